@@ -1,0 +1,97 @@
+# facecli pipeline: raw scans -> cleaned -> landmarks -> registered -> pruned -> aligned -> model.
+# Variables (override on the command line): DATA, OUT, TEMPLATE and the per-stage option strings.
+DATA ?= sample_data
+OUT ?= build
+CLEAN_OPTS ?=
+REGISTER_OPTS ?=
+TEXWARP_OPTS ?=
+ALIGN_OPTS ?=
+PCA_OPTS ?=
+PYTHON ?= python3
+
+VENV := .venv
+PY := $(VENV)/bin/python
+FACECLI := $(VENV)/bin/facecli
+STAMP := $(VENV)/.installed-stamp
+
+NAMES := $(sort $(basename $(notdir $(wildcard $(DATA)/scans/*.ply $(DATA)/scans/*.obj))))
+TEMPLATE ?= $(or $(strip $(shell cat $(DATA)/template.txt 2>/dev/null)),$(firstword $(NAMES)))
+DUPLICATES := $(sort $(foreach n,$(NAMES),$(if $(and $(wildcard $(DATA)/scans/$(n).ply),$(wildcard $(DATA)/scans/$(n).obj)),$(n))))
+
+.DELETE_ON_ERROR:
+.PHONY: all test bench sample-data clean venv check-data
+
+# naming every per-scan file keeps make from treating them as intermediate (and deleting them)
+PER_SCAN := $(foreach d,clean landmarks full registered,$(NAMES:%=$(OUT)/$(d)/%.$(if $(filter landmarks,$(d)),json,ply)))
+
+all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test]'
+	touch $@
+
+check-data: | $(STAMP)
+	@test -d $(DATA)/scans || { echo "make: DATA=$(DATA) has no scans/ folder" >&2; exit 2; }
+	@test -n "$(NAMES)" || { echo "make: no scans (.ply or .obj) in $(DATA)/scans" >&2; exit 2; }
+	@test -z "$(DUPLICATES)" || { echo "make: $(foreach n,$(DUPLICATES),$(DATA)/scans/$(n).ply and $(DATA)/scans/$(n).obj) both exist" >&2; exit 2; }
+	@test -n "$(filter $(TEMPLATE),$(NAMES))" || { echo "make: template '$(TEMPLATE)' is not a scan in $(DATA)/scans" >&2; exit 2; }
+
+# --- per scan ------------------------------------------------------------------------------
+$(OUT)/clean/%.ply: $(DATA)/scans/%.ply | check-data
+	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.obj | check-data
+	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
+
+LANDMARK_RULE = $(FACECLI) annotate-import $< --mesh $(word 2,$^) -o $@
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply
+	$(LANDMARK_RULE)
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.csv $(OUT)/clean/%.ply
+	$(LANDMARK_RULE)
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply
+	$(LANDMARK_RULE)
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply
+	$(LANDMARK_RULE)
+
+# every scan against the full (cleaned) template
+$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json
+	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
+	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REGISTER_OPTS)
+
+# --- all scans: prune the template from every registration, then crop each (cheap) ---------
+$(OUT)/template/template.ply $(OUT)/template/template.json &: $(NAMES:%=$(OUT)/full/%.ply)
+	$(FACECLI) prune $^ --template $(OUT)/clean/$(TEMPLATE).ply \
+	  --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/template/template.ply
+
+$(OUT)/registered/%.ply: $(OUT)/full/%.ply $(OUT)/template/template.ply
+	$(FACECLI) crop $< --template $(OUT)/template/template.ply -o $@
+
+$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply)
+	$(FACECLI) align $^ -o $@ $(ALIGN_OPTS)
+
+$(OUT)/model.npz: $(OUT)/aligned.npz
+	$(FACECLI) pca $< -o $@ $(PCA_OPTS)
+
+# the mean face and the first three modes at -3, 0 and +3 standard deviations
+$(OUT)/synth/mean.ply: $(OUT)/model.npz
+	for m in 1 2 3; do for s in -3 3; do \
+	  $(FACECLI) synth $< --mode $$m --sd $$s -o $(OUT)/synth/mode$${m}_$${s}sd.ply -q || exit 1; \
+	done; done
+	$(FACECLI) synth $< -o $@
+
+# --- development ---------------------------------------------------------------------------
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) bench/bench.py --data $(DATA)
+
+sample-data: $(STAMP)
+	rm -rf sample_data.new
+	$(FACECLI) simulate sample_data.new --scans 15 --seed 2003
+	rm -rf sample_data && mv sample_data.new sample_data
+
+clean:
+	rm -rf $(OUT)

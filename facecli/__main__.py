@@ -1,0 +1,3 @@
+from facecli.cli import main
+
+main()

@@ -1,0 +1,471 @@
+"""The facecli command line: one thin command per pipeline stage.
+
+Each command parses its options, reads its files, calls one library function and writes its
+outputs atomically. Heavy libraries are imported inside the commands, so start-up stays fast.
+"""
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from facecli import __version__
+from facecli.errors import FaceCliError, InputError
+
+
+def _say(ctx_quiet, message):
+    if not ctx_quiet:
+        click.echo(message, err=True)
+
+
+def stage(func):
+    """Decorate a command: -q option, one-line errors with their exit codes, timing."""
+
+    @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
+    @functools.wraps(func)
+    def wrapper(*args, quiet=False, **kwargs):
+        start = time.perf_counter()
+        try:
+            message = func(*args, **kwargs)
+        except FaceCliError as e:
+            click.echo(f"facecli {func.__name__.replace('_', '-')}: error: {e}", err=True)
+            sys.exit(e.exit_code)
+        except KeyboardInterrupt:
+            click.echo("facecli: interrupted", err=True)
+            sys.exit(130)
+        except MemoryError:
+            click.echo("facecli: error: out of memory (inputs too large for this machine)", err=True)
+            sys.exit(5)
+        if message:
+            _say(quiet, f"{message} [{time.perf_counter() - start:.2f} s]")
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="facecli")
+def main():
+    """Build a statistical 3-D appearance model of the face from textured scans.
+
+    Stages: clean → annotate-import → register → prune → crop → align → pca → synth.
+    The Makefile wires them into a pipeline; see README.md and docs/.
+    """
+
+
+# ------------------------------------------------------------------------------------- helpers
+
+def _read_scan(path, **kw):
+    from facecli.formats.mesh import read_mesh
+
+    return read_mesh(path, **kw)
+
+
+def _provenance_of_mesh(mesh):
+    from facecli.provenance import from_ply_comments
+
+    return from_ply_comments(mesh.comments)
+
+
+def _write_mesh(path, mesh, prov, texture_name=None):
+    from facecli.formats.mesh import write_ply
+    from facecli.provenance import PLY_TAG, to_json
+
+    write_ply(path, mesh, texture_name=texture_name, comments=[PLY_TAG + to_json(prov)])
+
+
+def _read_landmark_json(path):
+    from facecli.formats.landmarks import read_landmarks_json
+
+    lm = read_landmarks_json(path)
+    try:
+        lm["provenance"] = json.loads(Path(path).read_text()).get("provenance")
+    except (ValueError, AttributeError):
+        lm["provenance"] = None
+    return lm
+
+
+def _mesh_with(mesh, vertices, faces=None, props=None):
+    from facecli.formats.mesh import Mesh
+
+    return Mesh(vertices, mesh.faces if faces is None else faces, mesh.uv, None, props or {})
+
+
+# --------------------------------------------------------------------------------------- clean
+
+@main.command()
+@click.argument("scan", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Cleaned PLY; its texture is written beside it under the same name.")
+@click.option("--smooth-steps", default=10, show_default=True, type=click.IntRange(0, 1000),
+              help="Taubin smoothing iterations (λ 0.5, μ −0.53); 0 turns smoothing off.")
+@click.option("--min-component", default=0.05, show_default=True, type=click.FloatRange(0, 1),
+              help="Drop connected pieces with fewer faces than this fraction of the largest.")
+@click.option("--max-edge", default=8.0, show_default=True, type=click.FloatRange(1, None),
+              help="Drop faces with an edge longer than this many median edge lengths (junk).")
+@click.option("--no-texture", is_flag=True, help="Clean the shape only, ignoring any texture.")
+@click.option("--allow-outside", is_flag=True,
+              help="Allow texture paths that leave the scan's folder.")
+@click.option("--max-vertices", default=5_000_000, show_default=True, type=click.IntRange(1, None),
+              help="Refuse scans with more vertices.")
+@click.option("--max-texels", default=16384, show_default=True, type=click.IntRange(1, None),
+              help="Refuse texture images with a longer side.")
+@stage
+def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
+          max_vertices, max_texels):
+    """Clean a raw scan (PLY or OBJ+MTL) into OUTPUT.ply (+ its texture beside it).
+
+    Merges duplicate vertices, removes degenerate faces and small pieces (scanner junk), relaxes
+    the rough surface with volume-preserving Taubin smoothing, and fills missing texture
+    coordinates by linear interpolation from the neighbours over the mesh.
+    """
+    from facecli.formats.atomic import write_bytes
+    from facecli.formats.images import read_image
+    from facecli.provenance import record
+    from facecli.stages.clean import clean_scan
+
+    mesh = _read_scan(scan, no_texture=no_texture, allow_outside=allow_outside,
+                      max_vertices=max_vertices)
+    texture_name = None
+    if mesh.texture is not None:
+        read_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
+    elif not no_texture:
+        click.echo(f"facecli clean: warning: {scan} references no texture; cleaning the shape only",
+                   err=True)
+    try:
+        cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, min_component=min_component,
+                                     max_edge=max_edge)
+    except InputError as e:
+        raise InputError(f"{scan}: {e}") from None
+    if cleaned.uv is None:
+        cleaned.texture = None
+    options = {"smooth_steps": smooth_steps, "min_component": min_component,
+               "max_edge": max_edge, "no_texture": no_texture}
+    prov = record("clean", options, [scan, mesh.texture])
+    if cleaned.texture is not None:
+        texture_name = output.stem + mesh.texture.suffix.lower()
+        write_bytes(output.with_name(texture_name), mesh.texture.read_bytes())
+    _write_mesh(output, cleaned, prov, texture_name)
+    return (f"clean: {scan.name}: {report['vertices_out']} vertices, {report['faces_out']} faces "
+            f"({report['merged_vertices']} merged, {report['removed_faces']} faces and "
+            f"{report['removed_vertices']} vertices of junk removed, "
+            f"{report.get('filled_uv', 0)} texture coordinates filled)")
+
+
+# ----------------------------------------------------------------------------- annotate-import
+
+@main.command("annotate-import")
+@click.argument("landmarks", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--mesh", "mesh_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The cleaned mesh the landmarks were placed on.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Canonical landmark JSON.")
+@click.option("--max-distance", default=10.0, show_default=True, type=click.FloatRange(0, None),
+              help="Refuse landmarks farther than this from the mesh surface (mm).")
+@stage
+def annotate_import(landmarks, mesh_path, output, max_distance):
+    """Import a landmark file (.pp, .csv, .json, .fcsv) onto MESH as canonical JSON.
+
+    The nine landmarks are put in the paper's order, snapped onto the surface, and each gets its
+    triangle, barycentric coordinates and texture coordinate.
+    """
+    from facecli.errors import LandmarkError
+    from facecli.formats.landmarks import read_landmarks, write_landmarks_json
+    from facecli.provenance import record
+    from facecli.stages.annotate import snap_landmarks
+
+    points = read_landmarks(landmarks)
+    mesh = _read_scan(mesh_path, no_texture=True)
+    try:
+        snapped = snap_landmarks(points, mesh, max_distance)
+    except LandmarkError as e:
+        raise LandmarkError(f"{landmarks}: {e}") from None
+    prov = record("annotate-import", {"max_distance": max_distance}, [landmarks, mesh_path],
+                  [_provenance_of_mesh(mesh)])
+    write_landmarks_json(output, snapped["points"], triangle=snapped["triangle"],
+                         barycentric=snapped["barycentric"], uv=snapped["uv"], provenance=prov)
+    d = snapped["distance"]
+    return f"annotate-import: {landmarks.name}: 9 landmarks, snapped by mean {d.mean():.2f} mm, max {d.max():.2f} mm"
+
+
+# ------------------------------------------------------------------------------------ register
+
+@main.command()
+@click.argument("template", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("template_landmarks", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("scan", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("scan_landmarks", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Registered PLY in template topology, in SCAN's frame.")
+@stage
+def register(template, template_landmarks, scan, scan_landmarks, output):
+    """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
+
+    The output has the template's vertices and faces, placed on the scan, with per-vertex
+    properties `valid` (0 where the point fell on a border or hole rim) and `border` (1 on the
+    scan's outer border).
+    """
+    from facecli.provenance import record
+    from facecli.stages.register import register as register_scan
+
+    tmesh = _read_scan(template, no_texture=True)
+    target = _read_scan(scan, no_texture=True)
+    tl, sl = _read_landmark_json(template_landmarks), _read_landmark_json(scan_landmarks)
+    try:
+        reg = register_scan(tmesh.vertices, tmesh.faces, tl["points"], target, sl["points"])
+    except ValueError as e:
+        raise FaceCliError(f"{scan_landmarks}: {e}") from None
+    import numpy as np
+
+    prov = record("register", {}, [template, template_landmarks, scan, scan_landmarks],
+                  [_provenance_of_mesh(tmesh), _provenance_of_mesh(target), tl["provenance"],
+                   sl["provenance"]])
+    props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8)}
+    _write_mesh(output, _mesh_with(tmesh, reg["vertices"], props=props), prov)
+    moved = reg["moved"][reg["valid"]]
+    return (f"register: {scan.name}: {len(moved)} of {len(reg['valid'])} points valid, "
+            f"{int(reg['border'].sum())} on the border; closest-point step moved them "
+            f"mean {moved.mean():.2f} mm, p95 {np.percentile(moved, 95):.2f} mm")
+
+
+# --------------------------------------------------------------------------------- prune, crop
+
+@main.command()
+@click.argument("registrations", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--template", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The full (cleaned) template mesh the registrations were made with.")
+@click.option("--template-landmarks", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Its canonical landmark JSON.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Pruned template PLY; its landmarks go beside it as .json.")
+@stage
+def prune(registrations, template, template_landmarks, output):
+    """Prune the template to the extent present in every scan.
+
+    Template points that any registration put on its scan's outer border go; points over a
+    hole stay (flagged per scan). The pruned template keeps the template's texture
+    coordinates (the model's texture space) and records each vertex's index in the full
+    template as the property `full_index`.
+    """
+    import numpy as np
+
+    from facecli.errors import LandmarkError
+    from facecli.formats.landmarks import write_landmarks_json
+    from facecli.formats.mesh import Mesh
+    from facecli.provenance import record
+    from facecli.stages.annotate import snap_landmarks
+    from facecli.stages.prune import prune_template
+
+    tmesh = _read_scan(template, no_texture=True)
+    borders, ups = [], [_provenance_of_mesh(tmesh)]
+    for p in registrations:
+        reg = _read_scan(p, no_texture=True)
+        if len(reg.vertices) != len(tmesh.vertices) or "border" not in reg.props:
+            raise InputError(f"{p}: not a registration of {template} "
+                             f"({len(reg.vertices)} vertices, template has {len(tmesh.vertices)})")
+        borders.append(reg.props["border"] > 0)
+        ups.append(_provenance_of_mesh(reg))
+    kept, faces = prune_template(tmesh.faces, len(tmesh.vertices), np.stack(borders))
+    if tmesh.uv is None or not np.isfinite(tmesh.uv[kept]).all():
+        raise InputError(f"{template}: the template needs texture coordinates on every vertex")
+    pruned = Mesh(tmesh.vertices[kept], faces, tmesh.uv[kept], None,
+                  {"full_index": kept.astype(np.float64)})
+    tl = _read_landmark_json(template_landmarks)
+    try:
+        snapped = snap_landmarks(tl["points"], pruned)
+    except LandmarkError as e:
+        raise LandmarkError(f"{template_landmarks}: pruning cut off a landmark: {e}") from None
+    prov = record("prune", {}, [template, template_landmarks, *registrations], ups)
+    write_landmarks_json(output.with_suffix(".json"), snapped["points"],
+                         triangle=snapped["triangle"], barycentric=snapped["barycentric"],
+                         uv=snapped["uv"], provenance=prov)
+    _write_mesh(output, pruned, prov)
+    return (f"prune: kept {len(kept)} of {len(tmesh.vertices)} template points "
+            f"({len(faces)} faces) present in all {len(registrations)} scans")
+
+
+@main.command()
+@click.argument("registration", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--template", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The pruned template (from `facecli prune`).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The registration cropped to the pruned template.")
+@stage
+def crop(registration, template, output):
+    """Crop a registration against the full template to the pruned template's vertices."""
+    import numpy as np
+
+    from facecli.provenance import record
+
+    pruned = _read_scan(template, no_texture=True)
+    reg = _read_scan(registration, no_texture=True)
+    if "full_index" not in pruned.props:
+        raise InputError(f"{template}: not a pruned template (no full_index property)")
+    idx = pruned.props["full_index"].astype(np.int64)
+    if idx.max() >= len(reg.vertices) or "valid" not in reg.props:
+        raise InputError(f"{registration}: not a registration against this template's full version")
+    prov = record("crop", {}, [registration, template],
+                  [_provenance_of_mesh(reg), _provenance_of_mesh(pruned)])
+    out = _mesh_with(pruned, reg.vertices[idx], props={"valid": reg.props["valid"][idx]})
+    _write_mesh(output, out, prov)
+    return f"crop: {registration.name}: {len(idx)} points, {int((reg.props['valid'][idx] == 0).sum())} not valid"
+
+
+# --------------------------------------------------------------------------------------- align
+
+@main.command()
+@click.argument("registered", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Aligned stack (NPZ).")
+@click.option("--scale/--no-scale", default=False, show_default=True,
+              help="Also remove size (full Procrustes). By default size is kept.")
+@stage
+def align(registered, output, scale):
+    """Align registered shapes by generalized partial Procrustes (rotation + translation).
+
+    Points flagged not valid are missing data: they carry no weight in the fit.
+    """
+    import numpy as np
+
+    from facecli.formats.archive import save_npz
+    from facecli.provenance import record, to_json
+    from facecli.stages.align import align_shapes, to_paper_layout
+
+    if len(registered) < 2:
+        raise FaceCliError("align needs at least two registered shapes")
+    meshes = [_read_scan(p, no_texture=True) for p in registered]
+    n = len(meshes[0].vertices)
+    for p, m in zip(registered, meshes):
+        if len(m.vertices) != n or not np.array_equal(m.faces, meshes[0].faces):
+            raise InputError(f"{p}: not in the topology of {registered[0]} "
+                             f"({len(m.vertices)} vertices, want {n})")
+    shapes = np.stack([m.vertices for m in meshes])
+    valid = np.stack([m.props.get("valid", np.ones(n)) > 0 for m in meshes])
+    res = align_shapes(shapes, valid, scale=scale)
+    prov = record("align", {"scale": scale}, registered, [_provenance_of_mesh(m) for m in meshes])
+    save_npz(output, "aligned", {
+        "names": np.array([p.stem for p in registered]),
+        "shapes": to_paper_layout(res["aligned"]), "valid": valid,
+        "mean_shape": to_paper_layout(res["mean"][None])[0],
+        "rotations": res["rotations"], "scales": res["scales"],
+        "translations": res["translations"], "faces": meshes[0].faces,
+        "uv": meshes[0].uv if meshes[0].uv is not None else np.zeros((n, 2)),
+        "scaled": np.array(scale), "provenance": np.array(to_json(prov))})
+    rms = np.sqrt(((res["aligned"] - res["mean"]) ** 2).sum(2).mean())
+    return (f"align: {len(registered)} shapes of {n} points; RMS distance to the mean "
+            f"{rms:.2f} mm; {int((~valid).sum())} missing points")
+
+
+# ----------------------------------------------------------------------------------------- pca
+
+@main.command("pca")
+@click.argument("aligned", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Model (NPZ).")
+@click.option("--variance", default=0.98, show_default=True, type=click.FloatRange(0, 1, min_open=True),
+              help="Keep the fewest modes explaining this fraction of the variance.")
+@stage
+def pca_command(aligned, output, variance):
+    """Build the shape model by PCA (SVD of the data matrix) of the aligned stack."""
+    import numpy as np
+
+    from facecli.formats.archive import load_npz, save_npz
+    from facecli.model import build_shape_model
+    from facecli.provenance import record, to_json
+
+    data = load_npz(aligned, "aligned", ("shapes", "valid", "faces", "uv", "names"))
+    model = build_shape_model(data["shapes"], ~data["valid"], variance)
+    up = json.loads(str(data["provenance"])) if "provenance" in data else None
+    prov = record("pca", {"variance": variance}, [aligned], [up])
+    save_npz(output, "model", {**model, "names": data["names"], "faces": data["faces"],
+                               "uv": data["uv"], "variance_fraction": np.array(variance),
+                               "provenance": np.array(to_json(prov))})
+    v = model["shape_variance"]
+    share = v.sum() / float(model["shape_total_variance"]) if v.size else 0.0
+    n = data["valid"].shape[1]
+    return (f"pca: shape model of {len(data['names'])} faces: {len(v)} modes explain "
+            f"{100 * share:.1f} % of the variance (mode 1: {np.sqrt(v[0] / n):.2f} mm RMS per "
+            "point at 1 s.d.)")
+
+
+# --------------------------------------------------------------------------------------- synth
+
+@main.command()
+@click.argument("model_path", metavar="MODEL", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Synthesized PLY (with --random N: OUTPUT_001.ply, …).")
+@click.option("--model", "part", type=click.Choice(["combined", "shape", "texture"]),
+              help="Which model to sample (default: combined when present, else shape).")
+@click.option("--mode", type=click.IntRange(1, None), help="Mode number (from 1).")
+@click.option("--sd", type=float, help="Standard deviations along --mode (default 3).")
+@click.option("--params", "values", help="Explicit parameters in standard deviations, "
+              "comma-separated, mode 1 first (missing ones are 0).")
+@click.option("--random", type=click.IntRange(1, None), help="Write this many random faces.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed for --random.")
+@stage
+def synth(model_path, output, part, mode, sd, values, random, seed):
+    """Synthesize faces from MODEL: the mean (no selection), a mode at ±k s.d., explicit
+    parameters, or random draws."""
+    import numpy as np
+
+    from facecli.formats.mesh import Mesh
+    from facecli.model import load_model, parameters, synthesize_shape
+    from facecli.provenance import record
+    from facecli.stages.align import from_paper_layout
+
+    if sum(x is not None for x in (mode, values, random)) > 1:
+        raise FaceCliError("choose one of --mode, --params and --random")
+    if sd is not None and mode is None:
+        raise FaceCliError("--sd needs --mode")
+    model = load_model(model_path)
+    available = [p for p in ("combined", "shape", "texture") if f"{p}_variance" in model]
+    part = part or available[0]
+    if part not in available:
+        raise FaceCliError(f"{model_path}: has no {part} model (has: {', '.join(available)})")
+    vals = None
+    if values is not None:
+        try:
+            vals = [float(x) for x in values.split(",") if x.strip()]
+        except ValueError:
+            raise FaceCliError(f"--params {values!r}: want comma-separated numbers") from None
+    b = parameters(model, part, mode=mode, sd=sd, values=vals, random=random, seed=seed)
+    shapes = from_paper_layout(synthesize_shape(model, b))
+    options = {"model": part, "mode": mode, "sd": sd, "params": values, "random": random,
+               "seed": seed}
+    up = json.loads(str(model["provenance"])) if "provenance" in model else None
+    prov = record("synth", options, [model_path], [up])
+    if random is None:
+        outputs = [output]
+    else:
+        outputs = [output.with_name(f"{output.stem}_{i + 1:03d}{output.suffix}") for i in range(random)]
+    for path, pts in zip(outputs, shapes):
+        _write_mesh(path, Mesh(pts, model["faces"], model["uv"]), prov)
+    return f"synth: wrote {len(outputs)} face(s) from the {part} model, e.g. {outputs[0]}"
+
+
+# ------------------------------------------------------------------------------------ simulate
+
+@main.command()
+@click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+@click.option("-n", "--scans", default=15, show_default=True, type=click.IntRange(2, 1000),
+              help="Number of scans.")
+@click.option("--seed", default=2003, show_default=True, type=int, help="Random seed.")
+@click.option("--vertices", default=30000, show_default=True, type=click.IntRange(1000, None),
+              help="Approximate vertices per scan.")
+@click.option("--texture-size", default="800x400", show_default=True,
+              help="Texture map size WxH.")
+@stage
+def simulate(folder, scans, seed, vertices, texture_size):
+    """Write a dataset FOLDER of simulated textured face scans with ground truth."""
+    from facecli.simulate import simulate_dataset
+
+    try:
+        w, h = (int(x) for x in texture_size.lower().split("x"))
+    except ValueError:
+        raise FaceCliError(f"--texture-size {texture_size!r}: want WxH, e.g. 800x400") from None
+    names = simulate_dataset(folder, n_scans=scans, seed=seed, n_vertices=vertices, tex_size=(w, h))
+    return f"simulate: wrote {len(names)} scans to {folder}"

@@ -1,0 +1,1 @@
+"""Everything that crosses a file boundary: meshes, landmarks, images and NPZ archives."""

@@ -1,0 +1,79 @@
+"""Images through OpenImageIO: 8-bit textures in, linear float EXR with alpha and PNG previews out.
+
+Arrays are (H, W, C) float32, row 0 at the top of the image.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from facecli.errors import InputError, LimitError
+from facecli.formats.atomic import atomic_path
+
+MAX_TEXELS = 16384
+
+
+def read_image(path, max_size=MAX_TEXELS):
+    """Read an image as (H, W, C) float32 in [0, 1], values as stored (8-bit sRGB stays encoded).
+
+    Raises InputError when unreadable, LimitError when a side exceeds `max_size` texels.
+    """
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"{path}: unreadable image ({oiio.geterror().strip() or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        if max(spec.width, spec.height) > max_size:
+            raise LimitError(f"{path}: image {spec.width}x{spec.height} exceeds {max_size} texels "
+                             "per side (raise it with --max-texels)")
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+    finally:
+        inp.close()
+    if pixels is None or pixels.size == 0:
+        raise InputError(f"{path}: unreadable image data")
+    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    return pixels
+
+
+def srgb_to_linear(x):
+    """sRGB-encoded values in [0, 1] to linear light (IEC 61966-2-1), same shape."""
+    x = np.asarray(x, np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x):
+    """Linear-light values to sRGB-encoded values in [0, 1], same shape."""
+    x = np.clip(np.asarray(x, np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def write_image(path, pixels):
+    """Write (H, W, C) float pixels, atomically: EXR as 32-bit float, else 8-bit (PNG)."""
+    import OpenImageIO as oiio
+
+    pixels = np.ascontiguousarray(pixels, np.float32)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    h, w, c = pixels.shape
+    exr = Path(path).suffix.lower() == ".exr"
+    if not exr:
+        pixels = np.round(np.clip(pixels, 0.0, 1.0) * 255.0).astype(np.uint8)
+    spec = oiio.ImageSpec(w, h, c, oiio.FLOAT if exr else oiio.UINT8)
+    if c == 4:
+        spec.channelnames = ("R", "G", "B", "A")
+        spec.alpha_channel = 3
+    if exr:
+        spec.attribute("compression", "zip")
+    else:
+        spec.attribute("png:compressionLevel", 6)
+    with atomic_path(path) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None or not out.open(str(tmp), spec):
+            raise InputError(f"{path}: cannot write image ({oiio.geterror().strip()})")
+        ok = out.write_image(pixels)
+        out.close()
+        if not ok:
+            raise InputError(f"{path}: cannot write image ({out.geterror().strip()})")

@@ -1,0 +1,1 @@
+"""Pure math on arrays: thin-plate splines, Procrustes, closest points, mesh operations."""

@@ -1,0 +1,142 @@
+"""Mesh operations on (vertices (n, 3), faces (m, 3)) arrays: topology, boundaries, Laplacians."""
+
+import numpy as np
+import scipy.sparse as sp
+
+INTERIOR, OUTER_BORDER, HOLE_BORDER = 0, 1, 2
+
+
+def adjacency(faces, n):
+    """Symmetric (n, n) sparse 0/1 vertex adjacency matrix of a triangle mesh."""
+    i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
+    j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
+    A = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    A.data[:] = 1.0
+    return A
+
+
+def uniform_laplacian(faces, n):
+    """(n, n) sparse uniform graph Laplacian L = D − A (positive semi-definite)."""
+    A = adjacency(faces, n)
+    return sp.diags(np.asarray(A.sum(1)).ravel()) - A
+
+
+def components(faces, n):
+    """Connected-component label (n,) int of every vertex (through shared faces)."""
+    from scipy.sparse.csgraph import connected_components
+
+    return connected_components(adjacency(faces, n), directed=False)[1]
+
+
+def remove_unreferenced(vertices, faces):
+    """Drop vertices no face uses. Returns (kept vertex indices (n',), faces reindexed (m, 3))."""
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return used, remap[faces]
+
+
+def boundary_edges(faces):
+    """Edges used by exactly one face: (b, 2) vertex pairs, oriented as in their face."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(e, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return e[cnt[inv.ravel()] == 1]
+
+
+def boundary_labels(vertices, faces):
+    """Per-vertex boundary label (n,): INTERIOR, OUTER_BORDER (the longest boundary loop of each
+    connected piece) or HOLE_BORDER (every other loop)."""
+    n = len(vertices)
+    labels = np.zeros(n, np.int8)
+    be = boundary_edges(faces)
+    if len(be) == 0:
+        return labels
+    from scipy.sparse.csgraph import connected_components
+
+    g = sp.coo_matrix((np.ones(len(be)), (be[:, 0], be[:, 1])), shape=(n, n))
+    _, loop = connected_components(g, directed=False)
+    length = np.linalg.norm(vertices[be[:, 0]] - vertices[be[:, 1]], axis=1)
+    loop_len = np.bincount(loop[be[:, 0]], weights=length, minlength=n)
+    piece = components(faces, n)
+    bv = np.unique(be)
+    labels[bv] = HOLE_BORDER
+    # the longest loop in each connected piece is its outer border
+    order = np.lexsort((-loop_len[loop[bv]], piece[bv]))
+    first = np.ones(len(order), bool)
+    first[1:] = piece[bv][order][1:] != piece[bv][order][:-1]
+    outer_loops = np.unique(loop[bv][order][first])
+    labels[bv[np.isin(loop[bv], outer_loops)]] = OUTER_BORDER
+    return labels
+
+
+def point_boundary_label(faces, labels, triangle, bary, eps=1e-6):
+    """Whether surface points (triangle (p,), bary (p, 3)) lie on a mesh boundary.
+
+    A point on an edge whose two ends are boundary vertices of the same kind, or at a boundary
+    vertex, takes that label; others are INTERIOR. labels: per-vertex from boundary_labels.
+    Returns (p,) int8.
+    """
+    corner = labels[faces[triangle]]
+    on = bary > eps  # corners that carry weight
+    n_on = on.sum(1)
+    out = np.zeros(len(triangle), np.int8)
+    # at a vertex
+    at_v = n_on == 1
+    out[at_v] = corner[at_v][on[at_v]]
+    # on an edge: both carrying corners on the same boundary kind
+    at_e = n_on == 2
+    ce = corner[at_e][on[at_e]].reshape(-1, 2)
+    same = (ce[:, 0] == ce[:, 1]) & (ce[:, 0] > 0)
+    out[np.flatnonzero(at_e)[same]] = ce[same, 0]
+    return out
+
+
+def harmonic_fill(faces, values, known):
+    """Fill unknown per-vertex values by harmonic (Laplace) interpolation over the mesh.
+
+    values: (n, c) float, known: (n,) bool. Unknown vertices in a component without any known
+    vertex get the mean of all known values. Returns (n, c) float64.
+    """
+    from scipy.sparse.linalg import splu
+
+    values = np.asarray(values, np.float64).copy()
+    n = len(values)
+    unknown = ~known
+    if not unknown.any() or not known.any():
+        return values
+    L = uniform_laplacian(faces, n).tocsr()
+    comp = components(faces, n)
+    orphan = unknown & ~np.isin(comp, np.unique(comp[known]))
+    solve = unknown & ~orphan
+    if solve.any():
+        Luu = L[solve][:, solve].tocsc()
+        Luk = L[solve][:, known]
+        values[solve] = splu(Luu).solve(-(Luk @ values[known]))
+    values[orphan] = values[known].mean(0)
+    return values
+
+
+def edge_lengths(vertices, faces):
+    """(m, 3) lengths of each triangle's edges (v1−v0, v2−v1, v0−v2), mm."""
+    T = vertices[faces]
+    return np.linalg.norm(T[:, [1, 2, 0]] - T, axis=2)
+
+
+def face_normals(vertices, faces):
+    """(m, 3) unit face normals (zero for degenerate faces)."""
+    T = vertices[faces]
+    N = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    L = np.linalg.norm(N, axis=1, keepdims=True)
+    return np.divide(N, L, out=np.zeros_like(N), where=L > 0)
+
+
+def vertex_normals(vertices, faces):
+    """(n, 3) area-weighted unit vertex normals."""
+    T = vertices[faces]
+    N = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    VN = np.zeros_like(vertices, dtype=np.float64)
+    for k in range(3):
+        np.add.at(VN, faces[:, k], N)
+    L = np.linalg.norm(VN, axis=1, keepdims=True)
+    return np.divide(VN, L, out=np.zeros_like(VN), where=L > 0)

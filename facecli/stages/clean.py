@@ -1,0 +1,90 @@
+"""Clean a raw scan: merge duplicates, drop degenerate faces and scanner junk, relax the rough
+surface (Taubin smoothing) and fill in missing texture coordinates from their neighbours."""
+
+import numpy as np
+
+from facecli.errors import InputError
+from facecli.formats.mesh import Mesh
+from facecli.geometry import meshops
+
+MIN_VERTICES = 1000
+
+
+def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max_edge=8.0):
+    """Clean `mesh`; returns (cleaned Mesh, report dict of counts).
+
+    smooth_steps: Taubin iterations (λ = 0.5, μ = −0.53; 0 = none), volume-preserving.
+    min_component: components with fewer faces than this fraction of the largest are removed.
+    merge_tol: vertices closer than this (mm) are merged.
+    max_edge: faces with an edge longer than this many median edge lengths are removed (the
+    spikes and bridges scanner junk makes).
+    Texture coordinates missing after cleaning are filled by harmonic (linear) interpolation
+    from the neighbours over the mesh. Raises InputError when nothing face-like is left.
+    """
+    V, F = mesh.vertices, mesh.faces
+    uv = mesh.uv
+    report = {"vertices_in": len(V), "faces_in": len(F)}
+    # merge duplicate vertices (keeping the first one's texture coordinate when it has one)
+    key = np.round(V / merge_tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    report["merged_vertices"] = len(V) - len(first)
+    if uv is not None:
+        merged_uv = np.full((len(first), 2), np.nan)
+        have = np.isfinite(uv[:, 0])
+        order = np.argsort(~have, kind="stable")[::-1]  # vertices with uv written last: they win
+        merged_uv[inverse[order]] = uv[order]
+        uv = merged_uv
+    V, F = V[first], inverse[F]
+    # degenerate and duplicate faces
+    degenerate = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
+    area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    degenerate |= area < 1e-12
+    longest = meshops.edge_lengths(V, F).max(axis=1)
+    degenerate |= longest > max_edge * np.median(longest[~degenerate]) if (~degenerate).any() else False
+    _, uniq = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    dup = np.ones(len(F), bool)
+    dup[uniq] = False
+    report["removed_faces"] = int((degenerate | dup).sum())
+    F = F[~(degenerate | dup)]
+    if len(F) == 0:
+        raise InputError("nothing is left of the mesh after removing degenerate faces")
+    # tiny components (scanner junk)
+    comp = meshops.components(F, len(V))
+    face_comp = comp[F[:, 0]]
+    sizes = np.bincount(face_comp, minlength=comp.max() + 1)
+    keep = sizes[face_comp] >= min_component * sizes.max()
+    report["removed_components"] = int((sizes > 0).sum() - len(np.unique(face_comp[keep])))
+    F = F[keep]
+    used, F = meshops.remove_unreferenced(V, F)
+    report["removed_vertices"] = len(V) - len(used)
+    V = V[used]
+    uv = uv[used] if uv is not None else None
+    if len(V) < MIN_VERTICES:
+        raise InputError(f"only {len(V)} vertices left after cleaning (a face scan has at least "
+                         f"{MIN_VERTICES})")
+    if smooth_steps > 0:
+        V = taubin_smooth(V, F, smooth_steps)
+    if uv is not None:
+        known = np.isfinite(uv[:, 0])
+        report["filled_uv"] = int((~known).sum())
+        if not known.any():
+            uv = None
+        else:
+            uv = np.clip(meshops.harmonic_fill(F, uv, known), 0.0, 1.0)
+    report["vertices_out"], report["faces_out"] = len(V), len(F)
+    return Mesh(V, F, uv, mesh.texture, {}), report
+
+
+def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
+    """Taubin λ|μ smoothing (pymeshlab) of (n, 3) vertices; topology and order unchanged."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(vertices, np.float64),
+                               face_matrix=np.ascontiguousarray(faces, np.int32)))
+    ms.apply_coord_taubin_smoothing(lambda_=lam, mu=mu, stepsmoothnum=steps)
+    out = ms.current_mesh().vertex_matrix().astype(np.float64)
+    if out.shape != vertices.shape:
+        raise RuntimeError("pymeshlab changed the vertex count while smoothing")
+    return out
