@@ -19,6 +19,7 @@ PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": 
              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 UV_NAMES = (("texture_u", "texture_v"), ("s", "t"), ("u", "v"))
+UCHAR_PROPS = ("valid", "border", "boundary")
 
 
 @dataclass
@@ -307,8 +308,8 @@ def write_ply(path, mesh, *, texture_name=None, comments=()):
     """Write `mesh` as binary little-endian PLY, atomically.
 
     Vertices as double x, y, z; texture_u/texture_v (double, NaN where missing) when `mesh.uv` is
-    set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid` or
-    `border`, else double); `texture_name` as a `comment TextureFile` line (a bare file name).
+    set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
+    `border` or `boundary`, else double); `texture_name` as a `comment TextureFile` line (a bare file name).
     """
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.int64)
@@ -318,7 +319,7 @@ def write_ply(path, mesh, *, texture_name=None, comments=()):
         fields += [("texture_u", "<f8"), ("texture_v", "<f8")]
         cols += [mesh.uv[:, 0], mesh.uv[:, 1]]
     for k, v in mesh.props.items():
-        fields.append((k, "u1" if k in ("valid", "border") else "<f8"))
+        fields.append((k, "u1" if k in UCHAR_PROPS else "<f8"))
         cols.append(np.asarray(v))
     vert = np.empty(len(V), np.dtype(fields))
     for (k, _), c in zip(fields, cols):

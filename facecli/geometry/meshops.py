@@ -22,10 +22,18 @@ def uniform_laplacian(faces, n):
 
 
 def components(faces, n):
-    """Connected-component label (n,) int of every vertex (through shared faces)."""
-    from scipy.sparse.csgraph import connected_components
+    """Connected-component label (n,) int of every vertex (through shared faces); vertices no
+    face uses get labels of their own."""
+    import igl
 
-    return connected_components(adjacency(faces, n), directed=False)[1]
+    labels = np.arange(n, dtype=np.int64)
+    if len(faces):
+        c = np.asarray(igl.vertex_components(np.ascontiguousarray(faces, np.int64)), np.int64)
+        labels[:len(c)] = c
+        used = np.zeros(n, bool)
+        used[faces.ravel()] = True
+        labels[~used] = c.max() + 1 + np.arange((~used).sum())
+    return labels
 
 
 def remove_unreferenced(vertices, faces):
@@ -38,10 +46,10 @@ def remove_unreferenced(vertices, faces):
 
 def boundary_edges(faces):
     """Edges used by exactly one face: (b, 2) vertex pairs, oriented as in their face."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return e[cnt[inv.ravel()] == 1]
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    key = e.min(1) * (int(e.max(initial=0)) + 1) + e.max(1)
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    return e[cnt[inv] == 1]
 
 
 def boundary_labels(vertices, faces):
@@ -98,23 +106,47 @@ def harmonic_fill(faces, values, known):
     values: (n, c) float, known: (n,) bool. Unknown vertices in a component without any known
     vertex get the mean of all known values. Returns (n, c) float64.
     """
-    from scipy.sparse.linalg import splu
-
     values = np.asarray(values, np.float64).copy()
     n = len(values)
-    unknown = ~known
-    if not unknown.any() or not known.any():
+    if known.all() or not known.any():
         return values
-    L = uniform_laplacian(faces, n).tocsr()
     comp = components(faces, n)
-    orphan = unknown & ~np.isin(comp, np.unique(comp[known]))
-    solve = unknown & ~orphan
-    if solve.any():
-        Luu = L[solve][:, solve].tocsc()
-        Luk = L[solve][:, known]
-        values[solve] = splu(Luu).solve(-(Luk @ values[known]))
+    orphan = ~known & ~np.isin(comp, np.unique(comp[known]))
     values[orphan] = values[known].mean(0)
+    solve = ~known & ~orphan
+    if solve.any():
+        L = uniform_laplacian(faces, n).tocsr()
+        Luu = L[solve][:, solve]
+        rhs = -(L[solve][:, ~solve] @ values[~solve])
+        values[solve] = _conjugate_gradient(Luu, rhs, x0=np.full_like(rhs, 0) + values[known].mean(0))
     return values
+
+
+def _conjugate_gradient(A, b, x0, tol=1e-10, max_iter=5000):
+    """Solve A x = b for a sparse symmetric positive-definite A (Jacobi-preconditioned CG).
+
+    b: (u, c), solved column by column in one sweep. Kept here so that registration does not
+    pay for importing scipy.sparse.linalg.
+    """
+    inv_d = 1.0 / A.diagonal()[:, None]
+    x = x0.copy()
+    r = b - A @ x
+    z = r * inv_d
+    p = z.copy()
+    rz = (r * z).sum(0)
+    scale = np.maximum(np.abs(b).max(0), 1e-30)
+    for _ in range(max_iter):
+        if (np.abs(r).max(0) <= tol * scale).all():
+            break
+        Ap = A @ p
+        alpha = rz / np.where((p * Ap).sum(0) == 0, 1.0, (p * Ap).sum(0))
+        x += alpha * p
+        r -= alpha * Ap
+        z = r * inv_d
+        rz_new = (r * z).sum(0)
+        p = z + (rz_new / np.where(rz == 0, 1.0, rz)) * p
+        rz = rz_new
+    return x
 
 
 def edge_lengths(vertices, faces):

@@ -18,7 +18,8 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     merge_tol: vertices closer than this (mm) are merged.
     max_edge: faces with an edge longer than this many median edge lengths are removed (the
     spikes and bridges scanner junk makes).
-    Texture coordinates missing after cleaning are filled by harmonic (linear) interpolation
+    The cleaned mesh carries the per-vertex property `boundary` (meshops.boundary_labels: 0
+    interior, 1 outer border, 2 hole rim). Texture coordinates missing after cleaning are filled by harmonic (linear) interpolation
     from the neighbours over the mesh. Raises InputError when nothing face-like is left.
     """
     V, F = mesh.vertices, mesh.faces
@@ -73,7 +74,9 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
         else:
             uv = np.clip(meshops.harmonic_fill(F, uv, known), 0.0, 1.0)
     report["vertices_out"], report["faces_out"] = len(V), len(F)
-    return Mesh(V, F, uv, mesh.texture, {}), report
+    boundary = meshops.boundary_labels(V, F)
+    report["holes"] = int(_count_loops(F, boundary == meshops.HOLE_BORDER))
+    return Mesh(V, F, uv, mesh.texture, {"boundary": boundary}), report
 
 
 def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
@@ -88,3 +91,12 @@ def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
     if out.shape != vertices.shape:
         raise RuntimeError("pymeshlab changed the vertex count while smoothing")
     return out
+
+
+def _count_loops(faces, on_loop):
+    """Number of boundary loops among the vertices flagged `on_loop` (n,) bool."""
+    e = meshops.boundary_edges(faces)
+    e = e[on_loop[e[:, 0]] & on_loop[e[:, 1]]]
+    if len(e) == 0:
+        return 0
+    return len(np.unique(meshops.components(np.c_[e, e[:, 0]], len(on_loop))[e[:, 0]]))

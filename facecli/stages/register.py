@@ -12,6 +12,7 @@ ON_SURFACE_MM = 1e-4
 def register(template_vertices, template_faces, template_landmarks, target, target_landmarks):
     """Register the template onto `target` (a Mesh) by the paper's method.
 
+    The target's per-vertex `boundary` property (from clean) is used when present.
     A 3-D thin-plate spline through the nine landmark pairs warps the template
     (vertices (n, 3), faces (m, 3), landmarks (9, 3)) onto the target (landmarks (9, 3)); every
     warped point is then replaced by its closest point on the target surface.
@@ -28,13 +29,17 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
     warped = tps_apply(tps, template_vertices)
     tree = surface_tree(target.vertices, target.faces)
     moved, tri, closest, bary = closest_points(target.vertices, target.faces, warped, tree)
-    labels = meshops.boundary_labels(target.vertices, target.faces)
+    labels = target.props.get("boundary")
+    labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
+              else labels.astype(np.int8))
     # a point already on the surface (e.g. the template registered onto itself) stays valid
     # even at the border; one pulled onto a border or a hole rim lies beyond the scanned surface
     where = meshops.point_boundary_label(target.faces, labels, tri, bary)
     where[moved < ON_SURFACE_MM] = meshops.INTERIOR
     valid = where == meshops.INTERIOR
     border = where == meshops.OUTER_BORDER
-    offset = meshops.harmonic_fill(template_faces, closest - warped, valid)
+    # points over a hole: the warp plus the projection offset of their neighbours, filled in
+    # harmonically (border points keep their closest point; pruning removes them anyway)
+    offset = meshops.harmonic_fill(template_faces, closest - warped, valid | border)
     vertices = np.where(valid[:, None], closest, warped + offset)
     return {"vertices": vertices, "valid": valid, "border": border, "moved": moved}

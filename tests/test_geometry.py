@@ -1,0 +1,143 @@
+"""The numerical building blocks, against closed-form answers and brute force."""
+
+import numpy as np
+import pytest
+
+from facecli.geometry import meshops
+from facecli.geometry.closest import closest_points
+from facecli.geometry.procrustes import generalized_procrustes, rigid_fit
+from facecli.geometry.tps import tps_apply, tps_fit
+
+
+def grid_mesh(nx=30, ny=20, hole=None):
+    """A flat (nx × ny) grid in the z = 0 plane, 1 mm spacing; optionally with the faces within
+    `hole` = (cx, cy, r) removed."""
+    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    i = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    if hole is not None:
+        cx, cy, r = hole
+        centre = V[F].mean(1)
+        F = F[np.hypot(centre[:, 0] - cx, centre[:, 1] - cy) > r]
+    return V, F
+
+
+def random_rotation(rng):
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_tps_interpolates_landmarks_and_keeps_affine_maps():
+    rng = np.random.default_rng(1)
+    src = rng.uniform(-50, 50, (9, 3))
+    dst = src + rng.normal(0, 5, (9, 3))
+    tps = tps_fit(src, dst)
+    assert np.allclose(tps_apply(tps, src), dst, atol=1e-8)
+    A, t = random_rotation(rng) * 1.1, np.array([3.0, -2.0, 7.0])
+    affine = tps_fit(src, src @ A.T + t)
+    pts = rng.uniform(-60, 60, (100, 3))
+    assert np.allclose(tps_apply(affine, pts), pts @ A.T + t, atol=1e-8)
+
+
+def test_tps_2d_interpolates():
+    rng = np.random.default_rng(2)
+    src = rng.uniform(0, 1, (9, 2))
+    dst = src + rng.normal(0, 0.02, (9, 2))
+    assert np.allclose(tps_apply(tps_fit(src, dst), src), dst, atol=1e-9)
+
+
+def test_tps_refuses_degenerate_landmarks():
+    src = np.zeros((9, 3))
+    with pytest.raises(ValueError, match="degenerate"):
+        tps_fit(src, src)
+
+
+def test_rigid_fit_recovers_pose_and_never_reflects():
+    rng = np.random.default_rng(3)
+    X = rng.normal(0, 30, (200, 3))
+    R, t = random_rotation(rng), rng.normal(0, 10, 3)
+    R2, s, t2 = rigid_fit(X, X @ R.T + t)
+    assert np.allclose(R2, R, atol=1e-9) and s == 1.0 and np.allclose(t2, t, atol=1e-8)
+    mirrored = X * [-1, 1, 1]
+    R3, _, _ = rigid_fit(X, mirrored)
+    assert np.linalg.det(R3) > 0
+
+
+def test_rigid_fit_scale():
+    rng = np.random.default_rng(4)
+    X = rng.normal(0, 30, (100, 3))
+    R, s, t = rigid_fit(X, 1.3 * X @ random_rotation(rng).T, scale=True)
+    assert s == pytest.approx(1.3)
+
+
+def test_generalized_procrustes_removes_pose_keeps_size():
+    rng = np.random.default_rng(5)
+    base = rng.normal(0, 30, (300, 3))
+    shapes = np.stack([(base * (1 + 0.05 * i)) @ random_rotation(rng).T + rng.normal(0, 20, 3)
+                       for i in range(5)])
+    aligned, mean, tr = generalized_procrustes(shapes)
+    sizes = [np.sqrt(((a - a.mean(0)) ** 2).sum()) for a in aligned]
+    inputs = [np.sqrt(((s - s.mean(0)) ** 2).sum()) for s in shapes]
+    assert np.allclose(sizes, inputs)
+    # after alignment, shapes differ only by their scale about a common centre and orientation
+    for i in range(1, 5):
+        R, s, _ = rigid_fit(aligned[0], aligned[i], scale=True)
+        assert np.allclose(R, np.eye(3), atol=1e-6)
+    _, _, tr_s = generalized_procrustes(shapes, scale=True)
+    assert not np.allclose([s for _, s, _ in tr_s], 1.0)
+
+
+def test_generalized_procrustes_ignores_missing_points():
+    rng = np.random.default_rng(6)
+    base = rng.normal(0, 30, (200, 3))
+    shapes = np.stack([base @ random_rotation(rng).T for _ in range(4)])
+    w = np.ones((4, 200))
+    shapes[2, :20] += 500.0  # garbage where flagged missing
+    w[2, :20] = 0
+    aligned, _, _ = generalized_procrustes(shapes, w)
+    assert np.abs(aligned[2, 20:] - aligned[0, 20:]).max() < 1e-6
+
+
+def test_closest_points_are_on_the_surface_not_at_vertices():
+    V, F = grid_mesh()
+    rng = np.random.default_rng(7)
+    P = np.c_[rng.uniform(2, 27, 500), rng.uniform(2, 17, 500), rng.uniform(-3, 3, 500)]
+    d, tri, C, bary = closest_points(V, F, P)
+    assert np.allclose(C, np.c_[P[:, :2], np.zeros(500)], atol=1e-9)
+    assert np.allclose(d, np.abs(P[:, 2]))
+    assert np.allclose(np.einsum("pk,pkd->pd", bary, V[F[tri]]), C, atol=1e-9)
+
+
+def test_boundary_labels_tell_outer_border_from_hole():
+    V, F = grid_mesh(hole=(15, 10, 3))
+    labels = meshops.boundary_labels(V, F)
+    outer = (V[:, 0] == 0) | (V[:, 0] == 29) | (V[:, 1] == 0) | (V[:, 1] == 19)
+    assert (labels[outer] == meshops.OUTER_BORDER).all()
+    near_hole = np.hypot(V[:, 0] - 15, V[:, 1] - 10) < 4
+    assert ((labels == meshops.HOLE_BORDER) <= near_hole).all()
+    assert (labels == meshops.HOLE_BORDER).sum() > 8
+
+
+def test_point_boundary_label_on_edges_and_vertices():
+    V, F = grid_mesh()
+    labels = meshops.boundary_labels(V, F)
+    P = np.array([[5.5, -2.0, 0.0], [10.0, 10.0, 3.0], [-1.0, -1.0, 0.0]])
+    _, tri, _, bary = closest_points(V, F, P)
+    assert meshops.point_boundary_label(F, labels, tri, bary).tolist() == [1, 0, 1]
+
+
+def test_harmonic_fill_reproduces_linear_functions():
+    V, F = grid_mesh()
+    f = np.c_[2 * V[:, 0] - V[:, 1] + 1, V[:, 1]]
+    known = ~((np.abs(V[:, 0] - 12) < 4) & (np.abs(V[:, 1] - 9) < 4))
+    filled = meshops.harmonic_fill(F, np.where(known[:, None], f, 0.0), known)
+    assert np.abs(filled - f).max() < 1e-6
+
+
+def test_components_label_separate_pieces():
+    V, F = grid_mesh(10, 10)
+    F2 = np.r_[F, F + len(V)]
+    c = meshops.components(F2, 2 * len(V) + 1)
+    assert len(np.unique(c)) == 3
