@@ -131,14 +131,14 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     texture_name = None
     if mesh.texture is not None:
         read_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
-    elif not no_texture:
-        click.echo(f"facecli clean: warning: {scan} references no texture; cleaning the shape only",
-                   err=True)
     try:
         cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, min_component=min_component,
                                      max_edge=max_edge)
     except InputError as e:
         raise InputError(f"{scan}: {e}") from None
+    if mesh.texture is None and not no_texture:
+        click.echo(f"facecli clean: warning: {scan} references no texture; cleaning the shape only",
+                   err=True)
     if cleaned.uv is None:
         cleaned.texture = None
     options = {"smooth_steps": smooth_steps, "min_component": min_component,

@@ -28,7 +28,10 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     # merge duplicate vertices (keeping the first one's texture coordinate when it has one)
     key = np.round(V / merge_tol).astype(np.int64)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
+    # number the merged vertices in the order of their first occurrence (scanner order stays)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    inverse, first = rank[inverse.ravel()], np.sort(first)
     report["merged_vertices"] = len(V) - len(first)
     if uv is not None:
         merged_uv = np.full((len(first), 2), np.nan)

@@ -1,0 +1,150 @@
+"""The stages through the command line, on small synthetic scans: outputs and user errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import MESHMONK, curved_patch, patch_landmarks, run_cli
+from facecli.formats.mesh import Mesh, read_mesh, write_ply
+
+
+def assert_user_error(res, code, text, *absent):
+    """One line on stderr with `text`, exit code `code`, no traceback, no output files."""
+    assert res.returncode == code, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and text in lines[0] and "Traceback" not in res.stderr, res.stderr
+    for p in absent:
+        assert not p.exists(), p
+        assert not list(p.parent.glob(f".{p.stem}.*")), "temporary file left behind"
+
+
+def test_clean_writes_mesh_and_texture(patch_scan):
+    out = patch_scan / "out" / "c.ply"
+    res = run_cli("clean", patch_scan / "scan.ply", "-o", out)
+    assert res.returncode == 0, res.stderr
+    m = read_mesh(out)
+    assert m.texture == (patch_scan / "out" / "c.png").resolve()
+    assert np.isfinite(m.uv).all() and "boundary" in m.props
+    assert "clean: scan.ply: 2000 vertices" in res.stderr
+    assert run_cli("clean", patch_scan / "scan.ply", "-o", out, "-q").stderr == ""
+
+
+def test_clean_fills_missing_texture_coordinates_linearly(tmp_path):
+    V, F, uv = curved_patch()
+    missing = np.hypot(uv[:, 0] - 0.5, uv[:, 1] - 0.5) < 0.1
+    uv2 = uv.copy()
+    uv2[missing] = np.nan
+    write_ply(tmp_path / "s.ply", Mesh(V, F, uv2))
+    assert run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "c.ply", "--smooth-steps", "0").returncode == 0
+    m = read_mesh(tmp_path / "c.ply", no_texture=True)
+    assert np.abs(m.uv[missing] - uv[missing]).max() < 1e-6  # uv is linear over this grid
+
+
+@pytest.mark.skipif(not MESHMONK.is_dir(), reason="meshmonk_reference not here")
+def test_clean_copes_with_real_scanner_junk(tmp_path):
+    res = run_cli("clean", MESHMONK / "DemoFace_10K.obj", "-o", tmp_path / "d.ply")
+    assert res.returncode == 0, res.stderr
+    assert "references no texture" in res.stderr
+    V = read_mesh(tmp_path / "d.ply").vertices
+    assert np.linalg.norm(V - [-234.0, -179.0, -16.0], axis=1).min() > 1.0  # the stray vertex
+    assert len(V) > 9900
+
+
+def test_annotate_import_snaps_and_records(patch_scan):
+    out = patch_scan / "lm.json"
+    run_cli("clean", patch_scan / "scan.ply", "-o", patch_scan / "c.ply")
+    res = run_cli("annotate-import", patch_scan / "scan.csv", "--mesh", patch_scan / "c.ply", "-o", out)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["names"][0] == "chin" and len(doc["points"]) == 9
+    assert len(doc["triangle"]) == 9 and np.allclose(np.sum(doc["barycentric"], 1), 1)
+    assert all(0 <= c <= 1 for uv in doc["uv"] for c in uv)
+
+
+def test_annotate_import_names_far_landmarks(patch_scan):
+    lines = (patch_scan / "scan.csv").read_text().splitlines()
+    x, y, z = map(float, lines[3].split(","))
+    lines[3] = f"{x},{y},{z + 25}"
+    (patch_scan / "far.csv").write_text("\n".join(lines))
+    out = patch_scan / "lm.json"
+    res = run_cli("annotate-import", patch_scan / "far.csv", "--mesh", patch_scan / "scan.ply", "-o", out)
+    assert_user_error(res, 4, "nose_tip (", out)
+
+
+def test_register_identity_and_flags(patch_scan):
+    d = patch_scan
+    run_cli("clean", d / "scan.ply", "-o", d / "c.ply", "--smooth-steps", "0")
+    run_cli("annotate-import", d / "scan.csv", "--mesh", d / "c.ply", "-o", d / "c.json")
+    res = run_cli("register", d / "c.ply", d / "c.json", d / "c.ply", d / "c.json", "-o", d / "r.ply")
+    assert res.returncode == 0, res.stderr
+    r, c = read_mesh(d / "r.ply", no_texture=True), read_mesh(d / "c.ply")
+    assert np.abs(r.vertices - c.vertices).max() < 1e-6
+    assert r.props["valid"].all() and not r.props["border"].any()
+    assert "moved them mean 0.00 mm" in res.stderr
+
+
+def test_register_onto_a_smaller_scan_with_a_hole_flags_border_and_hole(tmp_path):
+    V, F, uv = curved_patch()
+    L = patch_landmarks(V, uv)
+    # the target: the same surface shifted, cropped at the sides and with a hole
+    keep = (uv[:, 0] > 0.1) & (uv[:, 0] < 0.9)
+    Ft = F[keep[F].all(1)]
+    c0 = uv[Ft].mean(1)
+    Ft = Ft[np.hypot(c0[:, 0] - 0.5, c0[:, 1] - 0.35) > 0.06]
+    shift = np.array([5.0, -3.0, 2.0])
+    write_ply(tmp_path / "t.ply", Mesh(V, F, uv))
+    write_ply(tmp_path / "s.ply", Mesh(V + shift, Ft, uv))
+    (tmp_path / "t.csv").write_text("\n".join(",".join(map(str, p)) for p in L))
+    (tmp_path / "s.csv").write_text("\n".join(",".join(map(str, p + shift)) for p in L))
+    for n in "ts":
+        assert run_cli("clean", tmp_path / f"{n}.ply", "-o", tmp_path / f"{n}c.ply", "--smooth-steps", "0").returncode == 0
+        assert run_cli("annotate-import", tmp_path / f"{n}.csv", "--mesh", tmp_path / f"{n}c.ply",
+                       "-o", tmp_path / f"{n}.json").returncode == 0
+    res = run_cli("register", tmp_path / "tc.ply", tmp_path / "t.json", tmp_path / "sc.ply",
+                  tmp_path / "s.json", "-o", tmp_path / "r.ply")
+    assert res.returncode == 0, res.stderr
+    r = read_mesh(tmp_path / "r.ply", no_texture=True)
+    outside = (uv[:, 0] < 0.09) | (uv[:, 0] > 0.91)
+    in_hole = np.hypot(uv[:, 0] - 0.5, uv[:, 1] - 0.35) < 0.03
+    assert r.props["border"][outside].all() and not r.props["border"][in_hole].any()
+    assert not r.props["valid"][in_hole].any()
+    assert np.isfinite(r.vertices).all()
+    # over the hole the estimate continues the surface: within 0.5 mm of the true position
+    assert np.abs(r.vertices[in_hole] - (V + shift)[in_hole]).max() < 0.5
+    inside = ~outside & ~in_hole & r.props["valid"].astype(bool)
+    assert np.abs(r.vertices[inside] - (V + shift)[inside]).max() < 1e-6
+
+
+def test_bad_scan_through_the_cli(tmp_path):
+    (tmp_path / "s.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nend_header\n")
+    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply")
+    assert_user_error(res, 3, "s.ply", tmp_path / "o.ply")
+
+
+def test_too_small_mesh_is_refused(tmp_path):
+    V, F, uv = curved_patch(10, 10)
+    write_ply(tmp_path / "s.ply", Mesh(V, F))
+    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply")
+    assert_user_error(res, 3, "at least 1000", tmp_path / "o.ply")
+
+
+def test_missing_texture_through_the_cli(tmp_path):
+    V, F, uv = curved_patch()
+    write_ply(tmp_path / "s.ply", Mesh(V, F, uv), texture_name="gone.png")
+    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply")
+    assert_user_error(res, 3, "gone.png", tmp_path / "o.ply")
+    assert run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply", "--no-texture").returncode == 0
+
+
+def test_wrong_npz_kind(tmp_path):
+    np.savez(tmp_path / "m.npz", x=np.arange(3))
+    res = run_cli("synth", tmp_path / "m.npz", "-o", tmp_path / "o.ply")
+    assert_user_error(res, 3, "not a facecli archive", tmp_path / "o.ply")
+
+
+def test_help_documents_every_stage():
+    for stage in ("clean", "annotate-import", "register", "prune", "crop", "align", "pca", "synth",
+                  "simulate"):
+        res = run_cli(stage, "--help")
+        assert res.returncode == 0 and "Usage:" in res.stdout
