@@ -76,9 +76,7 @@ $(OUT)/model.npz: $(OUT)/aligned.npz
 
 # the mean face and the first three modes at -3, 0 and +3 standard deviations
 $(OUT)/synth/mean.ply: $(OUT)/model.npz
-	for m in 1 2 3; do for s in -3 3; do \
-	  $(FACECLI) synth $< --mode $$m --sd $$s -o $(OUT)/synth/mode$${m}_$${s}sd.ply -q || exit 1; \
-	done; done
+	$(FACECLI) synth $< --modes 3 --sd 3 -o $(OUT)/synth/face.ply
 	$(FACECLI) synth $< -o $@
 
 # --- development ---------------------------------------------------------------------------

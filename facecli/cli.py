@@ -404,12 +404,15 @@ def pca_command(aligned, output, variance):
 @click.option("--sd", type=float, help="Standard deviations along --mode (default 3).")
 @click.option("--params", "values", help="Explicit parameters in standard deviations, "
               "comma-separated, mode 1 first (missing ones are 0).")
+@click.option("--modes", "first_modes", type=click.IntRange(1, None),
+              help="Write the first K modes (as many as the model has) at −SD and +SD: "
+                   "OUTPUT_mode1_-3sd.ply, OUTPUT_mode1_+3sd.ply, …")
 @click.option("--random", type=click.IntRange(1, None), help="Write this many random faces.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed for --random.")
 @stage
-def synth(model_path, output, part, mode, sd, values, random, seed):
-    """Synthesize faces from MODEL: the mean (no selection), a mode at ±k s.d., explicit
-    parameters, or random draws."""
+def synth(model_path, output, part, mode, sd, values, first_modes, random, seed):
+    """Synthesize faces from MODEL: the mean (no selection), a mode at ±k s.d., the first K
+    modes at ±k s.d., explicit parameters, or random draws."""
     import numpy as np
 
     from facecli.formats.mesh import Mesh
@@ -417,10 +420,10 @@ def synth(model_path, output, part, mode, sd, values, random, seed):
     from facecli.provenance import record
     from facecli.stages.align import from_paper_layout
 
-    if sum(x is not None for x in (mode, values, random)) > 1:
-        raise FaceCliError("choose one of --mode, --params and --random")
-    if sd is not None and mode is None:
-        raise FaceCliError("--sd needs --mode")
+    if sum(x is not None for x in (mode, values, first_modes, random)) > 1:
+        raise FaceCliError("choose one of --mode, --modes, --params and --random")
+    if sd is not None and mode is None and first_modes is None:
+        raise FaceCliError("--sd needs --mode or --modes")
     model = load_model(model_path)
     available = [p for p in ("combined", "shape", "texture") if f"{p}_variance" in model]
     part = part or available[0]
@@ -432,16 +435,21 @@ def synth(model_path, output, part, mode, sd, values, random, seed):
             vals = [float(x) for x in values.split(",") if x.strip()]
         except ValueError:
             raise FaceCliError(f"--params {values!r}: want comma-separated numbers") from None
-    b = parameters(model, part, mode=mode, sd=sd, values=vals, random=random, seed=seed)
+    if first_modes is not None:
+        k = 3.0 if sd is None else sd
+        picks = [(m, x) for m in range(1, min(first_modes, len(model[f"{part}_variance"])) + 1)
+                 for x in (-k, k)]
+        b = np.concatenate([parameters(model, part, mode=m, sd=x) for m, x in picks])
+        outputs = [output.with_name(f"{output.stem}_mode{m}_{x:+g}sd{output.suffix}") for m, x in picks]
+    else:
+        b = parameters(model, part, mode=mode, sd=sd, values=vals, random=random, seed=seed)
+        outputs = [output] if random is None else [
+            output.with_name(f"{output.stem}_{i + 1:03d}{output.suffix}") for i in range(random)]
     shapes = from_paper_layout(synthesize_shape(model, b))
-    options = {"model": part, "mode": mode, "sd": sd, "params": values, "random": random,
-               "seed": seed}
+    options = {"model": part, "mode": mode, "sd": sd, "params": values, "modes": first_modes,
+               "random": random, "seed": seed}
     up = json.loads(str(model["provenance"])) if "provenance" in model else None
     prov = record("synth", options, [model_path], [up])
-    if random is None:
-        outputs = [output]
-    else:
-        outputs = [output.with_name(f"{output.stem}_{i + 1:03d}{output.suffix}") for i in range(random)]
     for path, pts in zip(outputs, shapes):
         _write_mesh(path, Mesh(pts, model["faces"], model["uv"]), prov)
     return f"synth: wrote {len(outputs)} face(s) from the {part} model, e.g. {outputs[0]}"

@@ -21,15 +21,16 @@ Everything is drawn from `np.random.default_rng([seed, i, k])` (scan i; k = 0 su
 """
 
 import json
-import zipfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.interpolate import RegularGridInterpolator
 from scipy.ndimage import gaussian_filter, gaussian_filter1d, map_coordinates
 from scipy.special import expit
 
-from facecli.formats.atomic import atomic_path, write_text
+from facecli.formats.archive import write_npz
+from facecli.formats.atomic import write_text
 from facecli.formats.images import write_image
 from facecli.formats.landmarks import LANDMARK_NAMES, write_pp
 from facecli.formats.mesh import Mesh, write_ply
@@ -40,7 +41,7 @@ from facecli.geometry.meshops import (OUTER_BORDER, boundary_edges, boundary_lab
 R0 = 90.0                                # mm: canonical xi = R0 * theta
 XI_RANGE = (-125.0, 125.0)               # canonical domain (xi, eta), mm
 ETA_RANGE = (-190.0, 80.0)
-SRC_STEP = 1.0                           # source grid spacing, mm
+SRC_STEP = 1.5                           # source grid spacing, mm
 NOISE_STEP = 0.5                         # texel of the procedural noise fields, mm
 THETA_RANGE = (-np.pi / 2, np.pi / 2)    # cylindrical scan texture, rad
 TEX_HEIGHT = 200.0                       # height the scan texture spans, mm
@@ -61,7 +62,7 @@ LATENTS = ("size", "gender", "aspect", "nose", "eyes", "mouth", "fullness", "ton
 #        independent sd, clip range); lengths in mm
 SHAPE_PARAMS = {
     "face_height": (120.0, True, (3.5, 4.0, 0, 0, 0, 0), 3.0, (107.0, 133.0)),  # sellion-gnathion
-    "face_width": (137.0, True, (3.5, -3.0, 0, 0, 0, 2.5), 2.5, (127.0, 148.0)),  # bizygomatic
+    "face_width": (137.0, True, (2.0, -2.0, 0, 0, 0, 1.5), 1.5, (127.0, 148.0)),  # bizygomatic
     "jaw_width": (108.0, True, (5.0, -2.0, 0, 0, 0, 3.0), 3.0, (95.0, 122.0)),  # bigonial
     "depth": (76.0, True, (1.0, 0, 0, 0, 0, 1.0), 1.2, (70.0, 82.0)),  # axis to cheek plane
     "nose_height": (52.0, True, (2.0, 1.5, 1.2, 0, 0, 0), 2.0, (46.0, 59.0)),  # sellion-subnasale
@@ -70,13 +71,13 @@ SHAPE_PARAMS = {
     "tip_ratio": (0.79, False, (0, 0, 0.01, 0, 0, 0), 0.015, (0.74, 0.84)),  # tip height / nose
     "bridge": (5.5, False, (0.8, 0, 1.0, 0, 0, -0.3), 0.6, (3.0, 9.0)),  # bridge at the sellion
     "hump": (0.6, False, (0.5, 0, 0.4, 0, 0, 0), 0.4, (0.0, 2.5)),
-    "inner_eye": (33.0, True, (0.5, 0, 0, 1.8, 0, 0), 1.2, (29.0, 37.0)),  # endocanthion dist.
+    "inner_eye": (33.0, True, (0.5, 0, 0, 1.8, 0, 0), 1.2, (29.5, 36.5)),  # endocanthion dist.
     "eye_length": (29.5, True, (0.5, 0, 0, 0.8, 0, 0), 0.8, (26.0, 33.0)),  # eye fissure
     "eye_drop": (3.0, False, (0.3, 0, 0, 0.3, 0, 0), 0.8, (0.5, 6.0)),  # sellion over endocanth.
     "canthal_tilt": (3.0, False, (-0.3, 0, 0, 0, 0, 0), 0.8, (0.5, 5.5)),
-    "mouth_width": (52.0, True, (1.0, 0, 0, 0, 2.5, 0), 1.5, (46.0, 59.0)),  # cheilion dist.
+    "mouth_width": (52.0, True, (1.0, 0, 0, 0, 2.5, 0), 1.5, (46.5, 58.5)),  # cheilion dist.
     "upper_lip": (21.0, True, (1.2, 1.0, 0, 0, 0, 0), 1.2, (17.0, 25.0)),  # subnasale-stomion
-    "lip_fullness": (1.0, False, (-0.1, 0, 0, 0, 0.15, 0.05), 0.08, (0.6, 1.4)),
+    "lip_fullness": (1.0, False, (-0.08, 0, 0, 0, 0.12, 0.04), 0.07, (0.75, 1.3)),
     "brow_ridge": (3.5, False, (1.5, 0, 0, 0, 0, 0), 0.5, (1.0, 7.0)),
     "eye_depth": (8.0, False, (1.0, 0, 0, 0, 0, -1.0), 0.8, (5.0, 11.0)),
     "cheek": (4.5, False, (-0.5, 0, 0, 0, 0, 1.5), 0.6, (2.0, 8.0)),
@@ -127,14 +128,15 @@ def _draw_subject(rng):
     hair = np.array([0.30, 0.22, 0.16]) * rng.uniform(0.35, 1.0)
     app = {"tone": tone, "skin": (skin + rng.normal(0, 0.015, 3)).clip(0, 1).tolist(),
            "redness": float(np.clip(0.5 + 0.2 * z[8], 0.1, 1.0)),
-           "hair": hair.tolist(), "brow_density": float(rng.uniform(0.6, 0.95)),
-           "brow_thickness_mm": float(np.clip(5.0 + 0.8 * z[1] + 0.5 * rng.standard_normal(), 3.5, 7.5)),
+           "hair": hair.tolist(), "brow_density": float(rng.uniform(0.75, 0.95)),
+           "brow_thickness_mm": float(np.clip(6.2 + 0.8 * z[1] + 0.6 * rng.standard_normal(),
+                                              4.5, 8.5)),
            "beard": float(np.clip(0.45 * z[1] + 0.15 * rng.standard_normal(), 0.0, 1.0)),
            "lip_tint": float(rng.uniform(0.9, 1.1))}
-    n_moles = int(rng.integers(4, 16))
+    n_moles = int(rng.integers(3, 13))
     app["moles"] = np.column_stack([rng.uniform(-80, 80, n_moles), rng.uniform(-130, 60, n_moles),
-                                    rng.uniform(0.5, 1.4, n_moles),
-                                    rng.uniform(0.3, 0.6, n_moles)]).tolist()  # xi, eta, r, dark
+                                    rng.uniform(0.4, 1.0, n_moles),
+                                    rng.uniform(0.25, 0.5, n_moles)]).tolist()  # xi, eta, r, dark
     app["noise"] = {s: _noise_field(rng, s) for s in (10.0, 3.0, 1.0, 0.35)}  # sigma mm -> field
     return z, P, app
 
@@ -190,8 +192,8 @@ def _profile(knots, sigma, lo=-200.0, hi=100.0, step=0.1):
 def _head_profiles(P):
     """Half-width a(eta) and depth b(eta) (mm) of the head's superellipse cross-sections."""
     W, J, D = P["face_width"] / 2, P["jaw_width"] / 2, P["depth"]
-    a = _profile([(80, 0.84 * W), (40, 0.86 * W), (12, 0.9 * W), (-20, W), (-55, (W + J) / 2),
-                  (-95, J), (-135, 0.85 * J)], 10.0)
+    a = _profile([(80, 0.84 * W), (40, 0.87 * W), (12, 0.93 * W), (-20, W), (-55, (W + J) / 2),
+                  (-95, J), (-135, 0.85 * J)], 14.0)
     b = _profile([(80, D - 14), (55, D - 5), (30, D), (10, D + 1.5), (0, D), (-20, D + 1),
                   (-50, D + 2), (-80, D + 1.5), (-105, D), (-130, D - 3)], 6.0)
     return a, b
@@ -202,7 +204,8 @@ def _canonical_layout():
     P = _mean_params()
     a, b = _head_profiles(P)
     xh = _targets(P, np.zeros((len(CONTROLS), 2)))
-    theta = _solve_theta(xh[:, 0], lambda t: _superellipse(t, a(xh[:, 1]), b(xh[:, 1]), HEAD_EXPONENT))
+    a, b = a(xh[:, 1]), b(xh[:, 1])
+    theta = _solve_theta(xh[:, 0], lambda t: _superellipse(t, a, b, HEAD_EXPONENT))
     layout = np.column_stack([R0 * theta, xh[:, 1]])
     lm = slice(0, len(LANDMARK_NAMES))
     origin = np.array([XI_RANGE[0], ETA_RANGE[0]])
@@ -219,24 +222,27 @@ class _Warp:
         self.centres, self.sigma = src, sigma
         Pm = np.column_stack([np.ones(k), src])
         M = np.zeros((k + 3, k + 3))
-        M[:k, :k] = self._kernel(src)
+        M[:k, :k] = self._kernel(src)[0]
         M[:k, k:], M[k:, :k] = Pm, Pm.T
         sol = np.linalg.solve(M, np.vstack([dst, np.zeros((3, 2))]))
         self.weights, self.affine = sol[:k], sol[k:]  # (k, 2), (3, 2)
 
     def _kernel(self, q):
-        d2 = ((q[:, None, :] - self.centres[None]) ** 2).sum(-1)
-        return np.exp(-0.5 * d2 / self.sigma ** 2)
+        """(n, k) kernel values and the offsets dx, dy (n, k) of q (n, 2) from the centres."""
+        dx = q[:, :1] - self.centres[None, :, 0]
+        dy = q[:, 1:] - self.centres[None, :, 1]
+        return np.exp(-0.5 * (dx * dx + dy * dy) / self.sigma ** 2), dx, dy
 
     def __call__(self, q):
         """(n, 2) canonical -> (n, 2) subject (p, h)."""
-        return self.affine[0] + q @ self.affine[1:] + self._kernel(q) @ self.weights
+        return self.affine[0] + q @ self.affine[1:] + self._kernel(q)[0] @ self.weights
 
     def jacobian(self, q):
         """(n, 2, 2) d(p, h) / d(xi, eta)."""
-        d = q[:, None, :] - self.centres[None]
-        g = -self._kernel(q) / self.sigma ** 2
-        return self.affine[1:].T[None] + np.einsum("nk,ka,nkb->nab", g, self.weights, d)
+        k, dx, dy = self._kernel(q)
+        g = -k / self.sigma ** 2
+        return self.affine[1:].T[None] + np.stack([(g * dx) @ self.weights,
+                                                   (g * dy) @ self.weights], axis=2)
 
     def inverse(self, y, tol=1e-9):
         """(n, 2) subject (p, h) -> (n, 2) canonical (xi, eta), by Newton's method."""
@@ -262,13 +268,14 @@ class _Face:
         self.tip, self.sn, self.al = L["nose_tip"][1], L["subnasale"][1], L["alare_right"]
         self.mouth, self.gn = L["mouth_right"], L["chin"][1]
         B, NP, hump = P["bridge"], P["nose_protrusion"], P["hump"]
+        G = B + 2 + 0.6 * P["brow_ridge"]  # glabella, so the sellion is the deepest point
         t, sn = self.tip, self.sn
-        self.nose_h = _profile([(14, 0), (6, 0.45 * B), (0, B), (t / 3, B + (NP - B) / 3 + 0.7 * hump),
-                                (2 * t / 3, B + 2 * (NP - B) / 3 + hump), (t + 3, NP - 0.6), (t, NP),
-                                (t - 3.5, NP - 2.5), (sn + 2.5, 0.25 * NP), (sn, 0.1 * NP),
-                                (sn - 5, 0)], 1.8)
-        self.nose_w = _profile([(12, 10), (0, 7.5), (t / 2, 6), (t + 8, 6.5), (t, 8.5), (sn, 7),
-                                (sn - 5, 6)], 3.0)
+        self.nose_h = _profile([(28, 0), (12, G), (0, B), (t / 3, B + (NP - B) / 3 + 0.7 * hump),
+                                (2 * t / 3, B + 2 * (NP - B) / 3 + hump), (t + 3, NP - 0.6),
+                                (t, NP), (t - 3.5, NP - 2.5), (sn + 2.5, 0.25 * NP),
+                                (sn, 0.1 * NP), (sn - 5, 0)], 1.8)
+        self.nose_w = _profile([(28, 14), (12, 12), (0, 7.5), (t / 2, 6), (t + 8, 6.5), (t, 9),
+                                (sn, 8), (sn - 5, 6)], 3.0)
         xh = _targets(P, asym)
         theta = _solve_theta(xh[:, 0], lambda th: self.radius(th, layout[:, 0], layout[:, 1]))
         self.warp = _Warp(layout, np.column_stack([R0 * theta, xh[:, 1]]))
@@ -282,26 +289,28 @@ class _Face:
         return neck + expit((eta - jaw_line) / 4.5) * (head - neck)
 
     def relief(self, xi, eta):
-        """Facial features (mm, radial) over the head at canonical (xi, eta)."""
+        """Facial features (mm, radial) over the head at canonical (xi, eta) (n,)."""
         P, ax = self.P, np.abs(xi)
         ex, ey = self.eye
-        f = P["brow_ridge"] * (_bump(ax - ex, eta - ey - 13, 16, 6) + 0.8 * _bump(xi, eta - ey - 11, 10, 7))
+        f = P["brow_ridge"] * _bump(ax - ex, eta - ey - 13, 16, 6)
         # orbits, the eyeball under the closed lid, the lash line
         f -= P["eye_depth"] * _bump(ax - ex, eta - ey, 0.85 * self.eye_half, 8.5)
         f += 0.6 * P["eye_depth"] * _bump(ax - ex, eta - ey + 0.5, 0.6 * self.eye_half, 5)
         s, fissure = self._fissure(ax)
         f -= 0.5 * np.exp(-0.5 * ((eta - fissure) / 0.6) ** 2) * _window(s)
-        # nose: dorsum and tip, alae with the alar crease
+        crease = fissure + 6 + 2 * np.sin(np.pi * np.clip(s, 0, 1))  # upper-lid crease
+        f -= 0.7 * np.exp(-0.5 * (eta - crease) ** 2) * _window(s)
+        # glabella, nasal dorsum and tip; alae with the alar crease
         f += self.nose_h(eta) * np.exp(-0.5 * (xi / self.nose_w(eta)) ** 2)
-        ac = self.al[0] - 5.5
-        f += 0.3 * P["nose_protrusion"] * _bump(ax - ac, eta - self.al[1], 5, 5)
-        rho = np.hypot(ax - ac, eta - self.al[1]) / 7.5
-        f -= 1.2 * np.exp(-0.5 * ((rho - 1) / 0.15) ** 2)
+        ac = self.al[0] - 4.5
+        f += 0.2 * P["nose_protrusion"] * _bump(ax - ac, eta - self.al[1], 4.5, 4)
+        rho = np.hypot(ax - ac, eta - self.al[1]) / 6.5
+        f -= 1.0 * np.exp(-0.5 * ((rho - 1) / 0.15) ** 2) * expit((ax - ac) / 1.5)
         # cheeks, nasolabial folds, the dental arch under the mouth
         f += P["cheek"] * _bump(ax - 0.85 * self.eye_out[0], eta - ey + 30, 17, 13)
         mx, my = self.mouth
         d, u = _segment(ax, eta, (self.al[0] + 2, self.al[1] + 2), (mx + 6, my - 10))
-        f -= 1.0 * np.exp(-0.5 * (d / 2.2) ** 2) * _window(u)
+        f -= 0.6 * np.exp(-0.5 * (d / 2.2) ** 2) * _window(u)
         f += 6.0 * _bump(xi, eta - my - 3, 0.8 * mx + 8, 20)
         # lips, mouth slit, philtrum, mentolabial sulcus, chin
         t = xi / mx
@@ -324,18 +333,19 @@ class _Face:
     def _lips(self, t):
         """Lip window (1 between the mouth corners t = +-1) and vermilion heights (mm) up/down."""
         c = np.clip(1 - t ** 2, 0.05, None)
-        lip = self.P["lip_fullness"]
+        lip = 0.5 + 0.5 * self.P["lip_fullness"]
         return np.exp(-(t / 0.88) ** 8), 8.0 * lip * c ** 0.6, 9.5 * lip * c ** 0.7
 
     def albedo(self, xi, eta):
         """Ground-truth albedo (n, 3), sRGB-encoded in [0, 1], at canonical (xi, eta) (n,)."""
         A, ax = self.app, np.abs(xi)
         n = {s: _sample(f, xi, eta) for s, f in A["noise"].items()}
-        c = np.asarray(A["skin"])[None] * (1 + 0.06 * n[10.0] + 0.025 * n[3.0] + 0.02 * n[1.0])[:, None]
+        c = np.asarray(A["skin"])[None] \
+            * (1 + 0.035 * n[10.0] + 0.02 * n[3.0] + 0.015 * n[1.0])[:, None]
         ex, ey = self.eye
         red = A["redness"] * (0.7 * _bump(ax - 0.85 * self.eye_out[0], eta - ey + 30, 16, 12)
                               + 0.5 * _bump(xi, eta - self.tip, 8, 7)
-                              + 0.4 * _bump(ax - self.al[0] + 5.5, eta - self.al[1], 6, 6))
+                              + 0.4 * _bump(ax - self.al[0] + 4.5, eta - self.al[1], 6, 6))
         c *= 1 - red[:, None] * np.array([0.0, 0.18, 0.2])
         c *= 1 - 0.06 * _bump(ax - ex, eta - ey - 2, 0.7 * self.eye_half, 5)[:, None]  # eyelids
         c *= 1 - 0.75 * _bump(ax - 4.5, eta - self.sn - 2.5, 2.6, 1.6)[:, None]  # nostrils
@@ -343,32 +353,35 @@ class _Face:
         mx, my = self.mouth
         t = xi / mx
         _, up, lo = self._lips(t)
-        cupid = 0.8 * np.exp(-0.5 * ((np.abs(t) - 0.2) / 0.1) ** 2) - 0.6 * np.exp(-0.5 * (t / 0.08) ** 2)
+        cupid = (0.8 * np.exp(-0.5 * ((np.abs(t) - 0.2) / 0.1) ** 2)
+                 - 0.6 * np.exp(-0.5 * (t / 0.08) ** 2))
         m_lip = (expit((my + up + cupid - eta) / 0.4) * expit((eta - my + lo) / 0.4)
                  * expit((1 - np.abs(t)) / 0.02))
-        lip_colour = np.asarray(A["skin"]) * np.array([0.92, 0.6, 0.6]) * A["lip_tint"]
+        lip_colour = (np.asarray(A["skin"]) * np.array([0.9, 0.66, 0.66]) * A["lip_tint"])[None] \
+            * (1 + 0.04 * n[1.0] - 0.25 * np.exp(-0.5 * ((eta - my) / 0.9) ** 2))[:, None]
         c += m_lip[:, None] * (lip_colour - c)
         # beard shadow (moustache, chin, jaw, lower cheeks), stubble-textured
         (_, sy), (ox, _) = self.L["subnasale"], self.eye_out
         top = np.interp(ax, [0, self.al[0], mx + 3, mx + 25, ox + 20, 125],
                         [sy - 2, sy - 3, my + 2, my + 12, ey - 25, ey - 8])
         m_beard = (A["beard"] * expit((top - eta) / 2.5) * expit((eta - self.gn + 40) / 5)
-                   * (1 - m_lip) * (0.55 + 0.45 * np.clip(n[0.35], -1, 1)))
-        c += 0.6 * m_beard[:, None] * (np.array([0.28, 0.25, 0.24]) - c)
+                   * (1 - m_lip) * np.clip(0.7 + 0.15 * n[1.0] + 0.2 * n[0.35], 0, 1))
+        c += 0.5 * m_beard[:, None] * (np.array([0.3, 0.28, 0.28]) - c)
         # eyebrows (hair-textured) and lash lines
         hair = np.asarray(A["hair"])
         s = (ax - self.eye_in[0] + 2) / (self.eye_out[0] - self.eye_in[0] + 8)
         centre = self.eye_in[1] + 11.5 + 4 * np.sin(np.pi * np.clip(s, 0, 1) ** 0.8) - 2 * s
         half = A["brow_thickness_mm"] * (1 - 0.55 * np.clip(s, 0, 1)) / 2
-        m_brow = (expit((half - np.abs(eta - centre)) / 0.5) * expit(s / 0.04) * expit((1 - s) / 0.06)
-                  * A["brow_density"] * np.clip(0.6 + 0.5 * n[0.35], 0, 1))
+        strands = _sample(A["noise"][0.35], 0.3 * xi, eta)  # noise stretched along the brow
+        m_brow = (expit((half - np.abs(eta - centre)) / 0.5) * expit(s / 0.04)
+                  * expit((1 - s) / 0.06) * A["brow_density"] * np.clip(0.85 + 0.3 * strands, 0, 1))
         c += m_brow[:, None] * (hair - c)
         s, fissure = self._fissure(ax)
         m_lash = 0.85 * np.exp(-0.5 * ((eta - fissure) / 0.45) ** 2) * _window(s)
         c += m_lash[:, None] * (0.5 * hair - c)
         # moles
         moles = np.asarray(A["moles"])
-        dark = sum(k * _bump(xi - mx_, eta - my_, r, r) for mx_, my_, r, k in moles)
+        dark = sum(k * _bump(xi - cx, eta - cy, r, r) for cx, cy, r, k in moles)
         c *= 1 - dark[:, None] * np.array([1.0, 1.05, 1.15])
         return np.clip(c, 0.0, 1.0)
 
@@ -474,7 +487,8 @@ class _Crop:
 def _draw_crop(rng, lm_sh, R_ref):
     """Random crop around the landmarks lm_sh (9, 2) in (s, h) mm, at most TEX_HEIGHT - 8 tall."""
     m_side = rng.uniform(*RANGES["margin_side_mm"], 2)
-    m_bottom, m_top = rng.uniform(*RANGES["margin_bottom_mm"]), rng.uniform(*RANGES["margin_top_mm"])
+    m_bottom = rng.uniform(*RANGES["margin_bottom_mm"])
+    m_top = rng.uniform(*RANGES["margin_top_mm"])
     amp = rng.uniform(0, RANGES["crop_wobble"] / 3, 3)
     phase = rng.uniform(0, 2 * np.pi, 3)
     k = {n: i for i, n in enumerate(LANDMARK_NAMES)}
@@ -482,7 +496,8 @@ def _draw_crop(rng, lm_sh, R_ref):
     hc = lm_sh[[k["left_eye_left"], k["right_eye_right"]], 1].mean()
     excess = (h_top + m_top - h_bottom + m_bottom) * (1 + RANGES["crop_wobble"]) - (TEX_HEIGHT - 8)
     if excess > 0:  # shrink both vertical margins towards their minimum
-        slack = np.array([m_top - RANGES["margin_top_mm"][0], m_bottom - RANGES["margin_bottom_mm"][0]])
+        slack = np.array([m_top - RANGES["margin_top_mm"][0],
+                          m_bottom - RANGES["margin_bottom_mm"][0]])
         m_top, m_bottom = np.array([m_top, m_bottom]) - slack * min(1.0, excess / slack.sum())
     crop = _Crop(0.0, float(hc), float(m_side[0] - lm_sh[k["left_eye_left"], 0]),
                  float(lm_sh[k["right_eye_right"], 0] + m_side[1]), float(h_top + m_top - hc),
@@ -495,40 +510,19 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
     """Everything of one scan: the mesh, images, landmarks and gt arrays (dict)."""
     rng_subject, rng_scan, rng_tex, rng_lm = (np.random.default_rng([seed, i, k]) for k in range(4))
     z, P, app = _draw_subject(rng_subject)
-    asym = rng_subject.normal(0, 0.5, (len(CONTROLS), 2))
-    face = _Face(P, app, canon, asym)
-
-    # ground-truth surface on the source grid (canonical frame)
-    ph = face.warp(src.q)
-    theta_src = ph[:, 0] / R0
-    r_src = face.radius(theta_src, src.q[:, 0], src.q[:, 1])
-    G = np.column_stack([r_src * np.sin(theta_src), ph[:, 1], r_src * np.cos(theta_src)])
-    min_jac = float(np.linalg.det(face.warp.jacobian(src.q)).min())
-    if min_jac < 0.2:
-        raise RuntimeError(f"{name}: face warp folds (min Jacobian {min_jac:.3f})")
+    face = _Face(P, app, canon, rng_subject.normal(0, 0.3, (len(CONTROLS), 2)))
+    G, min_jac = _surface(face, src, name)
     lm_vertex = _grid_vertex(src, canon[:len(LANDMARK_NAMES)])
     lm_canon = G[lm_vertex]
-    lm_theta = np.arctan2(lm_canon[:, 0], lm_canon[:, 2])
 
-    # scan region, scanner grid, holes
+    # scan region (cylinder arc length s = R_ref theta at the outer eye corners), mesh, holes
     outer = [LANDMARK_NAMES.index("left_eye_left"), LANDMARK_NAMES.index("right_eye_right")]
     R_ref = float(np.hypot(lm_canon[outer, 0], lm_canon[outer, 2]).mean())
-    crop, crop_meta = _draw_crop(rng_scan, np.column_stack([R_ref * lm_theta, lm_canon[:, 1]]), R_ref)
+    lm_sh = np.column_stack([R_ref * np.arctan2(lm_canon[:, 0], lm_canon[:, 2]), lm_canon[:, 1]])
+    crop, crop_meta = _draw_crop(rng_scan, lm_sh, R_ref)
     sigma = rng_scan.uniform(*RANGES["noise_sigma_mm"])
-    s, h, idx, spacing, grid_meta = _scanner_grid(rng_scan, crop, n_vertices)
-    q = face.warp.inverse(np.column_stack([R0 * s / R_ref, h]))
-    tri, bary = src.locate(q)
-    bary = bary.astype(np.float32)
-    X0 = interpolate(G, src.triangles, tri, bary.astype(np.float64))
-    holes = _draw_holes(rng_scan, X0, crop.margin(s, h), lm_canon)
-    keep = np.ones(len(X0), bool)
-    for c, rad in holes:
-        keep &= np.linalg.norm(X0 - c, axis=1) >= rad
-    grid = np.full(idx.shape, -1, np.int64)
-    grid[idx >= 0] = np.where(keep, np.arange(len(X0)), -1)
-    F = _clean_topology(_grid_triangles(grid), len(X0))
-    used, F = remove_unreferenced(X0, F)
-    X0, tri, bary, s, h = X0[used], tri[used], bary[used], s[used], h[used]
+    X0, F, tri, bary, holes, grid_meta = _scan_mesh(rng_scan, face, G, src, crop, R_ref, lm_canon,
+                                                    n_vertices)
 
     # rough surface, texture coordinates, vertices without texture coordinates
     X = X0 + rng_scan.normal(0, sigma, len(X0))[:, None] * vertex_normals(X0, F)
@@ -546,10 +540,13 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
     centre = lm_canon.mean(0)
     shift = rng_scan.uniform(-RANGES["translation_mm"], RANGES["translation_mm"], 3)
     t = centre - R @ centre + shift
-    pose = lambda p: p @ R.T + t  # noqa: E731
+
+    def pose(p):
+        return p @ R.T + t
 
     # manual landmarks: tangential annotation noise, snapped onto the noisy scan
-    normals = vertex_normals(G, src.triangles)[lm_vertex]
+    around = src.triangles[np.isin(src.triangles, lm_vertex).any(1)]
+    normals = vertex_normals(G, around)[lm_vertex]
     e = rng_lm.normal(0, RANGES["landmark_sigma_mm"], (len(lm_vertex), 3))
     e -= (e * normals).sum(1, keepdims=True) * normals
     scan_posed = pose(X)
@@ -578,7 +575,7 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
             "sensor_noise_255": RANGES["sensor_noise_255"],
             "missing_uv_fraction": float(missing.mean()), "n_missing_uv_patches": n_patches,
             "holes": [{"centre_posed": pose(c).tolist(), "radius_mm": rad} for c, rad in holes],
-            "crop": {**crop.__dict__, **crop_meta, "min_landmark_border_dist_mm": min_border},
+            "crop": {**asdict(crop), **crop_meta, "min_landmark_border_dist_mm": min_border},
             "cylinder": cyl, "latent_names": list(LATENTS), "latents": z.tolist(),
             "shape_params_mm": P, "anthropometry_mm": anthro,
             "appearance": {k: v for k, v in app.items() if k != "noise"},
@@ -606,10 +603,44 @@ def _grid_vertex(src, q):
     return j * src.nc + i
 
 
+def _surface(face, src, name):
+    """Ground-truth surface (n_src, 3) mm on the source grid (canonical frame), and the warp's
+    smallest Jacobian determinant there (raises if the warp comes near folding)."""
+    ph = face.warp(src.q)
+    theta = ph[:, 0] / R0
+    r = face.radius(theta, src.q[:, 0], src.q[:, 1])
+    min_jac = float(np.linalg.det(face.warp.jacobian(src.q)).min())
+    if min_jac < 0.2:
+        raise RuntimeError(f"{name}: face warp folds (min Jacobian {min_jac:.3f})")
+    return np.column_stack([r * np.sin(theta), ph[:, 1], r * np.cos(theta)]), min_jac
+
+
+def _scan_mesh(rng, face, G, src, crop, R_ref, landmarks, n_vertices):
+    """Noise-free scan mesh over the crop, with holes, one manifold piece.
+
+    Returns vertices X0 (n, 3) on G (canonical frame), faces (m, 3), their source triangles (n,)
+    and float32 barycentric coordinates (n, 3), the holes [(centre (3,), radius)] and the grid
+    parameters (dict).
+    """
+    s, h, idx, grid_meta = _scanner_grid(rng, crop, n_vertices)
+    tri, bary = src.locate(face.warp.inverse(np.column_stack([R0 * s / R_ref, h])))
+    bary = bary.astype(np.float32)
+    X0 = interpolate(G, src.triangles, tri, bary.astype(np.float64))
+    holes = _draw_holes(rng, X0, crop.margin(s, h), landmarks)
+    keep = np.ones(len(X0), bool)
+    for c, rad in holes:
+        keep &= np.linalg.norm(X0 - c, axis=1) >= rad
+    grid = np.full(idx.shape, -1, np.int64)
+    grid[idx >= 0] = np.where(keep, np.arange(len(X0)), -1)
+    used, F = remove_unreferenced(X0, _clean_topology(_grid_triangles(grid), len(X0)))
+    return X0[used], F, tri[used], bary[used], holes, grid_meta
+
+
 def _scanner_grid(rng, crop, n_vertices):
     """A range-scanner grid over the crop: (s, h) (n,) mm of the points inside, their index grid
-    (rows top-down, -1 outside), the spacing (mm) and its parameters (dict)."""
-    bbox = np.array([-crop.a_left, crop.a_right, -crop.b_bottom, crop.b_top]) * (1 + RANGES["crop_wobble"])
+    (rows top-down, -1 outside) and its parameters (dict)."""
+    bbox = (np.array([-crop.a_left, crop.a_right, -crop.b_bottom, crop.b_top])
+            * (1 + RANGES["crop_wobble"]))
     fs, fh = np.meshgrid(np.arange(bbox[0], bbox[1], 0.5), np.arange(bbox[2], bbox[3], 0.5))
     area = 0.25 * np.count_nonzero(crop.margin(crop.sc + fs, crop.hc + fh) > 0)
     spacing = float(np.sqrt(area / (n_vertices * rng.uniform(0.97, 1.03))))
@@ -624,7 +655,7 @@ def _scanner_grid(rng, crop, n_vertices):
     idx = np.where(inside, np.cumsum(inside).reshape(inside.shape) - 1, -1)
     meta = {"spacing_mm": spacing, "grid_rotation_deg": float(np.degrees(alpha)),
             "grid_offset": offset.tolist()}
-    return s[inside], h[inside], idx, spacing, meta
+    return s[inside], h[inside], idx, meta
 
 
 def _draw_holes(rng, X0, margin, landmarks):
@@ -636,7 +667,8 @@ def _draw_holes(rng, X0, margin, landmarks):
         for v in rng.integers(0, len(X0), 500):
             c = X0[v]
             if (margin[v] > rad + 5
-                    and np.linalg.norm(landmarks - c, axis=1).min() >= RANGES["hole_landmark_clearance_mm"] + rad
+                    and np.linalg.norm(landmarks - c, axis=1).min()
+                    >= RANGES["hole_landmark_clearance_mm"] + rad
                     and all(np.linalg.norm(c - c2) > rad + r2 + 5 for c2, r2 in holes)):
                 holes.append((c, rad))
                 break
@@ -688,7 +720,13 @@ def _scan_texture(rng, face, crop, R_ref, h0, tex_size, gain, offset, blur):
     h = h0 + (1 - (np.arange(hgt) + 0.5) / hgt) * TEX_HEIGHT
     th, hh = np.meshgrid(theta, h)
     seen = crop.margin(R_ref * th, hh) > -2.0
-    q = face.warp.inverse(np.column_stack([R0 * th[seen], hh[seen]]))
+    # the inverse warp is smooth on a scale of RBF_SIGMA: solve it on a ~4 px lattice, interpolate
+    lat_t = np.linspace(theta[0], theta[-1], max(2, w // 4))
+    lat_h = np.linspace(h[-1], h[0], max(2, hgt // 4))
+    lt, lh = np.meshgrid(lat_t, lat_h)
+    lat_q = face.warp.inverse(np.column_stack([R0 * lt.ravel(), lh.ravel()]))
+    lookup = RegularGridInterpolator((lat_h, lat_t), lat_q.reshape(len(lat_h), len(lat_t), 2))
+    q = lookup(np.column_stack([hh[seen], th[seen]]))
     ok = ((q[:, 0] >= XI_RANGE[0]) & (q[:, 0] <= XI_RANGE[1])
           & (q[:, 1] >= ETA_RANGE[0]) & (q[:, 1] <= ETA_RANGE[1]))
     img = np.full((hgt, w, 3), BACKGROUND)
@@ -722,35 +760,26 @@ def _anthropometry(lm, P):
 # ------------------------------------------------------------------------------ output
 
 def _write_scan(out, name, scan):
-    write_ply(out / "scans" / f"{name}.ply", scan["mesh"], texture_name=f"{name}.png",
+    write_ply(out / "scans" / f"{name}.ply", scan["mesh"], texture_name=f"{name}.png", single=True,
               comments=("simulated Minolta-Vivid-like scan (facecli simulate), units mm",))
     write_image(out / "scans" / f"{name}.png", scan["texture"])
     write_pp(out / "landmarks" / f"{name}.pp", LANDMARK_NAMES, scan["landmarks"])
     write_image(out / "gt" / f"{name}_gt_texture.png", scan["gt_texture"])
-    _write_npz(out / "gt" / f"{name}_gt.npz", scan["gt"])
-
-
-def _write_npz(path, arrays):
-    """np.savez_compressed-compatible archive with fixed timestamps (byte-reproducible), atomic."""
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
-        for key, value in arrays.items():
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with zf.open(info, "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+    write_npz(out / "gt" / f"{name}_gt.npz", scan["gt"], compresslevel=1)
 
 
 def _readme(names, seed, n_vertices, tex_size, template_index):
+    size = f"{tex_size[0]}x{tex_size[1]}"
     return f"""# Simulated face scans ({len(names)} scans)
 
 Generated by `facecli simulate` (facecli.simulate.simulate_dataset) with seed {seed},
-n_scans={len(names)}, n_vertices={n_vertices}, tex_size={tex_size[0]}x{tex_size[1]},
+n_scans={len(names)}, n_vertices={n_vertices}, tex_size={size},
 template_index={template_index} ({names[template_index]}). Synthetic faces (no real subjects),
 Minolta-Vivid-style acquisition: units mm.
 
 ```
-scans/NAME.ply     binary PLY scan, per-vertex texture_u/texture_v (NaN = none), TextureFile NAME.png
-scans/NAME.png     {tex_size[0]}x{tex_size[1]} cylindrical texture (u = theta over -90..90 deg, v = height over 200 mm)
+scans/NAME.ply     binary PLY scan: texture_u/texture_v per vertex (NaN = none), texture NAME.png
+scans/NAME.png     {size} cylindrical texture (u: theta -90..90 deg, v: 200 mm height)
 landmarks/NAME.pp  9 "manual" landmarks (MeshLab PickedPoints), in the scan's frame
 gt/NAME_gt.npz     ground truth (simpop layout; never give it to the method under test)
 gt/NAME_gt_texture.png  ground-truth albedo on the source uv layout ({GT_TEX_SIZE}x{GT_TEX_SIZE})

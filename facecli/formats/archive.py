@@ -1,5 +1,7 @@
 """NPZ archives of facecli (aligned stacks, models): typed, versioned, never pickled."""
 
+import io
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -10,15 +12,27 @@ from facecli.formats.atomic import atomic_path
 FORMAT_VERSION = 1
 
 
+def write_npz(path, arrays, compresslevel=6):
+    """Write `arrays` (dict name -> array) as an NPZ archive np.load reads, atomically.
+
+    Unlike np.savez_compressed the bytes are reproducible (fixed member timestamps), so the
+    same arrays always give the same file. Object arrays are refused (no pickle).
+    """
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as zf:
+        for key, value in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asanyarray(value), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
+                        compresslevel=compresslevel)
+
+
 def save_npz(path, kind, arrays):
-    """Write `arrays` (dict name -> array) plus `kind` and `format_version` keys, atomically."""
+    """Write a facecli archive: `arrays` plus `kind` and `format_version` keys (see write_npz)."""
     for k, v in arrays.items():
         if np.asarray(v).dtype == object:
             raise TypeError(f"{k}: object arrays cannot be stored without pickle")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, kind=np.array(kind), format_version=np.array(FORMAT_VERSION),
-                                **arrays)
+    write_npz(path, {"kind": np.array(kind), "format_version": np.array(FORMAT_VERSION), **arrays})
 
 
 def load_npz(path, kind, required=()):

@@ -304,19 +304,20 @@ def _read_ply_ascii(body, elements):
     return tables
 
 
-def write_ply(path, mesh, *, texture_name=None, comments=()):
+def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
     """Write `mesh` as binary little-endian PLY, atomically.
 
-    Vertices as double x, y, z; texture_u/texture_v (double, NaN where missing) when `mesh.uv` is
-    set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
+    Vertices as double (float when `single`, as scanners write them) x, y, z; texture_u/texture_v
+    (NaN where missing) when `mesh.uv` is set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
     `border` or `boundary`, else double); `texture_name` as a `comment TextureFile` line (a bare file name).
     """
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.int64)
-    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    real = "<f4" if single else "<f8"
+    fields = [("x", real), ("y", real), ("z", real)]
     cols = [V[:, 0], V[:, 1], V[:, 2]]
     if mesh.uv is not None:
-        fields += [("texture_u", "<f8"), ("texture_v", "<f8")]
+        fields += [("texture_u", real), ("texture_v", real)]
         cols += [mesh.uv[:, 0], mesh.uv[:, 1]]
     for k, v in mesh.props.items():
         fields.append((k, "u1" if k in UCHAR_PROPS else "<f8"))
@@ -332,7 +333,8 @@ def write_ply(path, mesh, *, texture_name=None, comments=()):
         head.append(f"comment TextureFile {texture_name}")
     head += [f"comment {c}" for c in comments]
     head.append(f"element vertex {len(V)}")
-    head += [f"property {'uchar' if t == 'u1' else 'double'} {k}" for k, t in fields]
+    names = {"u1": "uchar", "<f4": "float", "<f8": "double"}
+    head += [f"property {names[t]} {k}" for k, t in fields]
     head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:

@@ -22,7 +22,9 @@ def tps_fit(source, target, regularization=0.0):
     target = np.asarray(target, np.float64)
     k, d = source.shape
     K = _kernel(np.linalg.norm(source[:, None] - source[None], axis=2), d)
-    K = K + regularization * np.eye(k)
+    # the 3-D kernel is conditionally negative definite, the 2-D one positive: smoothing
+    # adds to the bending energy in both cases
+    K = K - regularization * np.eye(k) if d == 3 else K + regularization * np.eye(k)
     P = np.hstack([np.ones((k, 1)), source])
     A = np.zeros((k + d + 1, k + d + 1))
     A[:k, :k], A[:k, k:], A[k:, :k] = K, P, P.T

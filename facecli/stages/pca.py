@@ -3,36 +3,55 @@
 import numpy as np
 
 
-def pca(data, variance_fraction=0.98, missing=None, em_iterations=20):
+def pca(data, variance_fraction=0.98, missing=None, em_iterations=200, tol=1e-2):
     """PCA of k examples (rows of `data`, (k, d)).
 
     Keeps the fewest modes whose variances sum to at least `variance_fraction` of the total
     (never more than k − 1). Variances are sample variances (÷ (k − 1)).
-    missing: optional (k, d) bool of entries that are missing data: they are imputed by
-    iterating fill → PCA → reconstruct (EM-style), starting from the values given.
+    missing: optional (k, d) bool of entries that are missing data. They are imputed by EM-style
+    iterations, starting from the values given: PCA, then each example's parameters fitted to
+    its observed entries only, then its missing entries set from that fit, until no entry
+    changes by more than `tol` (data units) or after `em_iterations`.
     Returns dict: mean (d,), basis (d, m) orthonormal columns, variance (m,) descending,
-    params (k, m) = basisᵀ (x − mean), imputed data (k, d).
+    params (k, m) = basisᵀ (x − mean), total_variance, the imputed data (k, d).
     """
     X = np.array(data, np.float64)
     k = len(X)
     if k < 2:
         raise ValueError("PCA needs at least two examples")
-    iterations = em_iterations if missing is not None and missing.any() else 1
-    for _ in range(iterations):
-        mean = X.mean(0)
-        U, S, Vt = np.linalg.svd(X - mean, full_matrices=False)
-        var = S ** 2 / (k - 1)
-        nonzero = var > var.sum() * 1e-12 if var.sum() > 0 else np.zeros_like(var, bool)
-        cum = np.cumsum(var) / max(var.sum(), 1e-300)
-        m = min(int(np.searchsorted(cum, variance_fraction - 1e-12) + 1), int(nonzero.sum()), k - 1)
-        m = max(m, 1)
-        basis = Vt[:m].T
-        params = (X - mean) @ basis
-        if iterations > 1:
-            recon = mean + params @ basis.T
-            change = np.abs(X[missing] - recon[missing]).max(initial=0.0)
-            X[missing] = recon[missing]
-            if change < 1e-6:
-                break
-    return {"mean": mean, "basis": basis, "variance": var[:m], "params": params,
-            "total_variance": float(var.sum()), "data": X}
+    incomplete = [] if missing is None else [i for i in range(k) if missing[i].any()]
+    for _ in range(em_iterations if incomplete else 1):
+        mean, basis, var, total = _svd_pca(X, variance_fraction)
+        change = 0.0
+        for i in incomplete:
+            # least squares on the observed entries; the basis is orthonormal, so the normal
+            # matrix is I minus the missing rows' part (no copy of the observed rows needed)
+            mis = missing[i]
+            r = X[i] - mean
+            Bm = basis[mis]
+            normal = np.eye(basis.shape[1]) - Bm.T @ Bm
+            b = np.linalg.lstsq(normal, basis.T @ r - Bm.T @ r[mis], rcond=1e-10)[0]
+            fill = mean[mis] + Bm @ b
+            change = max(change, float(np.abs(fill - X[i, mis]).max()))
+            X[i, mis] = fill
+        if change < tol:
+            break
+    if incomplete:
+        mean, basis, var, total = _svd_pca(X, variance_fraction)
+    return {"mean": mean, "basis": basis, "variance": var, "params": (X - mean) @ basis,
+            "total_variance": total, "data": X}
+
+
+def _svd_pca(X, variance_fraction):
+    """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d)."""
+    k = len(X)
+    mean = X.mean(0)
+    _, S, Vt = np.linalg.svd(X - mean, full_matrices=False)
+    var = S ** 2 / (k - 1)
+    total = float(var.sum())
+    if total <= 0:
+        raise ValueError("all examples are identical: there is no variation to model")
+    nonzero = int((var > total * 1e-12).sum())
+    cum = np.cumsum(var) / total
+    m = max(1, min(int(np.searchsorted(cum, variance_fraction - 1e-12) + 1), nonzero, k - 1))
+    return mean, Vt[:m].T.copy(), var[:m], total
