@@ -22,7 +22,8 @@ DUPLICATES := $(sort $(foreach n,$(NAMES),$(if $(and $(wildcard $(DATA)/scans/$(
 .PHONY: all test bench sample-data clean venv check-data
 
 # naming every per-scan file keeps make from treating them as intermediate (and deleting them)
-PER_SCAN := $(foreach d,clean landmarks full registered,$(NAMES:%=$(OUT)/$(d)/%.$(if $(filter landmarks,$(d)),json,ply)))
+PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
+  $(NAMES:%=$(OUT)/landmarks/%.json) $(NAMES:%=$(OUT)/textures/%.exr)
 
 all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply
 
@@ -68,8 +69,12 @@ $(OUT)/template/template.ply $(OUT)/template/template.json &: $(NAMES:%=$(OUT)/f
 $(OUT)/registered/%.ply: $(OUT)/full/%.ply $(OUT)/template/template.ply
 	$(FACECLI) crop $< --template $(OUT)/template/template.ply -o $@
 
-$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply)
-	$(FACECLI) align $^ -o $@ $(ALIGN_OPTS)
+$(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registered/%.ply $(OUT)/template/template.ply
+	$(FACECLI) texwarp $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json --template $(OUT)/template/template.ply \
+	  --registered $(OUT)/registered/$*.ply -o $@ $(TEXWARP_OPTS)
+
+$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/textures/%.exr)
+	$(FACECLI) align $(NAMES:%=$(OUT)/registered/%.ply) --textures $(OUT)/textures -o $@ $(ALIGN_OPTS)
 
 $(OUT)/model.npz: $(OUT)/aligned.npz
 	$(FACECLI) pca $< -o $@ $(PCA_OPTS)

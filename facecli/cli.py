@@ -247,8 +247,9 @@ def prune(registrations, template, template_landmarks, output):
 
     Template points that any registration put on its scan's outer border go; points over a
     hole stay (flagged per scan). The pruned template keeps the template's texture
-    coordinates (the model's texture space) and records each vertex's index in the full
-    template as the property `full_index`.
+    coordinates (the model's texture space; its texture image is copied beside it and fixes
+    the texture size) and records each vertex's index in the full template as the property
+    `full_index`.
     """
     import numpy as np
 
@@ -259,7 +260,7 @@ def prune(registrations, template, template_landmarks, output):
     from facecli.stages.annotate import snap_landmarks
     from facecli.stages.prune import prune_template
 
-    tmesh = _read_scan(template, no_texture=True)
+    tmesh = _read_scan(template)
     borders, ups = [], [_provenance_of_mesh(tmesh)]
     for p in registrations:
         reg = _read_scan(p, no_texture=True)
@@ -282,7 +283,13 @@ def prune(registrations, template, template_landmarks, output):
     write_landmarks_json(output.with_suffix(".json"), snapped["points"],
                          triangle=snapped["triangle"], barycentric=snapped["barycentric"],
                          uv=snapped["uv"], provenance=prov)
-    _write_mesh(output, pruned, prov)
+    texture_name = None
+    if tmesh.texture is not None:  # the template's texture defines the model's texture size
+        from facecli.formats.atomic import write_bytes
+
+        texture_name = output.stem + tmesh.texture.suffix
+        write_bytes(output.with_name(texture_name), tmesh.texture.read_bytes())
+    _write_mesh(output, pruned, prov, texture_name)
     return (f"prune: kept {len(kept)} of {len(tmesh.vertices)} template points "
             f"({len(faces)} faces) present in all {len(registrations)} scans")
 
@@ -314,6 +321,102 @@ def crop(registration, template, output):
     return f"crop: {registration.name}: {len(idx)} points, {int((reg.props['valid'][idx] == 0).sum())} not valid"
 
 
+# ------------------------------------------------------------------------------------- texwarp
+
+@main.command()
+@click.argument("scan", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("scan_landmarks", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--template", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The pruned template (its texture coordinates define the texture space).")
+@click.option("--template-landmarks", type=click.Path(dir_okay=False, path_type=Path),
+              help="Its landmarks (default: the .json beside it); used by --method tps.")
+@click.option("--registered", type=click.Path(dir_okay=False, path_type=Path),
+              help="SCAN's registration (template topology); needed by --method dense.")
+@click.option("--method", type=click.Choice(["dense", "tps"]), default="dense", show_default=True,
+              help="dense: through the registration's dense correspondence; tps: the paper's "
+                   "2-D thin-plate spline through the landmarks' texture coordinates.")
+@click.option("--size", help="Texture size WxH (default: the template's texture image size).")
+@click.option("--max-texels", default=16384, show_default=True, type=click.IntRange(1, None),
+              help="Refuse texture images with a longer side.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Warped texture: EXR (float, linear RGB, alpha = mask); a PNG preview beside it.")
+@stage
+def texwarp(scan, scan_landmarks, template, template_landmarks, registered, method, size,
+            max_texels, output):
+    """Warp the texture of (cleaned) SCAN into the template's texture space.
+
+    Texels the scan cannot supply (holes, missing texture coordinates, surface hidden in the
+    scan's own texture image, samples that would blend in the image's background) get alpha 0.
+    """
+    import numpy as np
+
+    from facecli.formats.images import linear_to_srgb, read_image, write_image
+    from facecli.provenance import record
+    from facecli.stages import texwarp as tw
+
+    tmesh = _read_scan(template)
+    smesh = _read_scan(scan)
+    if smesh.texture is None or smesh.uv is None:
+        raise InputError(f"{scan}: has no texture to warp")
+    if tmesh.uv is None:
+        raise InputError(f"{template}: the template has no texture coordinates")
+    width, height = _texture_size(size, tmesh, max_texels)
+    image = read_image(smesh.texture, max_texels, linear=True)[:, :, :3]
+    mask, ttri, tbary = tw.template_texels(tmesh.vertices, tmesh.faces, tmesh.uv, width, height)
+    coverage = tw.scan_coverage(smesh, image.shape)
+    inputs = [scan, scan_landmarks, template]
+    if method == "dense":
+        if registered is None:
+            raise FaceCliError("--method dense needs --registered (the scan's registration)")
+        reg = _read_scan(registered, no_texture=True)
+        if len(reg.vertices) != len(tmesh.vertices):
+            raise InputError(f"{registered}: {len(reg.vertices)} vertices, the template has "
+                             f"{len(tmesh.vertices)}")
+        valid = reg.props.get("valid", np.ones(len(reg.vertices))) > 0
+        rgb, ok, _ = tw.warp_dense(tmesh.faces, ttri, tbary, reg.vertices, valid, smesh, image,
+                                   coverage)
+        inputs.append(registered)
+    else:
+        tl = _read_landmark_json(template_landmarks or template.with_suffix(".json"))
+        sl = _read_landmark_json(scan_landmarks)
+        if not (np.isfinite(tl["uv"]).all() and np.isfinite(sl["uv"]).all()):
+            raise InputError(f"{scan_landmarks}: a landmark has no texture coordinate")
+        rgb, ok = tw.warp_tps(tw.texel_coordinates(mask), tl["uv"], sl["uv"], image, coverage)
+    out = np.zeros((height, width, 4), np.float32)
+    out[mask, :3] = np.where(ok[:, None], rgb, 0.0)
+    out[mask, 3] = ok
+    prov = record("texwarp", {"method": method, "size": [width, height]}, inputs,
+                  [_provenance_of_mesh(smesh), _provenance_of_mesh(tmesh)])
+    del prov  # EXR carries no provenance; align records the texture files' hashes
+    preview = np.dstack([linear_to_srgb(out[:, :, :3]), out[:, :, 3]])
+    write_image(output.with_suffix(".png"), preview)
+    write_image(output, out)
+    return (f"texwarp: {scan.name}: {int(ok.sum())} of {int(mask.sum())} texels valid "
+            f"({method}, {width}x{height})")
+
+
+def _texture_size(size, template_mesh, max_texels):
+    """(width, height) from a WxH option or the template's texture image."""
+    if size:
+        try:
+            w, h = (int(x) for x in size.lower().split("x"))
+        except ValueError:
+            raise FaceCliError(f"--size {size!r}: want WxH, e.g. 800x400") from None
+        if not (0 < w <= max_texels and 0 < h <= max_texels):
+            raise FaceCliError(f"--size {size}: each side must be 1..{max_texels}")
+        return w, h
+    if template_mesh.texture is None:
+        raise FaceCliError("the template has no texture image: give --size WxH")
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(template_mesh.texture))
+    if inp is None:
+        raise InputError(f"{template_mesh.texture}: unreadable image")
+    spec = inp.spec()
+    inp.close()
+    return spec.width, spec.height
+
+
 # --------------------------------------------------------------------------------------- align
 
 @main.command()
@@ -323,17 +426,24 @@ def crop(registration, template, output):
               help="Aligned stack (NPZ).")
 @click.option("--scale/--no-scale", default=False, show_default=True,
               help="Also remove size (full Procrustes). By default size is kept.")
+@click.option("--textures", "texture_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder of warped textures NAME.exr (from texwarp), one per registered NAME.")
+@click.option("--min-coverage", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+              help="Keep texels valid in at least this fraction of the scans; the others leave "
+                   "the model's texture mask.")
 @stage
-def align(registered, output, scale):
-    """Align registered shapes by generalized partial Procrustes (rotation + translation).
+def align(registered, output, scale, texture_dir, min_coverage):
+    """Align registered shapes by generalized partial Procrustes (rotation + translation) and,
+    with --textures, their textures by a 1-D Procrustes (intensity and colour balance removed).
 
-    Points flagged not valid are missing data: they carry no weight in the fit.
+    Points and texels flagged not valid are missing data: they carry no weight in the fits.
     """
     import numpy as np
 
     from facecli.formats.archive import save_npz
+    from facecli.formats.images import linear_to_srgb, read_image
     from facecli.provenance import record, to_json
-    from facecli.stages.align import align_shapes, to_paper_layout
+    from facecli.stages.align import align_shapes, align_textures, to_paper_layout
 
     if len(registered) < 2:
         raise FaceCliError("align needs at least two registered shapes")
@@ -346,18 +456,47 @@ def align(registered, output, scale):
     shapes = np.stack([m.vertices for m in meshes])
     valid = np.stack([m.props.get("valid", np.ones(n)) > 0 for m in meshes])
     res = align_shapes(shapes, valid, scale=scale)
-    prov = record("align", {"scale": scale}, registered, [_provenance_of_mesh(m) for m in meshes])
-    save_npz(output, "aligned", {
+    inputs = list(registered)
+    arrays = {
         "names": np.array([p.stem for p in registered]),
         "shapes": to_paper_layout(res["aligned"]), "valid": valid,
         "mean_shape": to_paper_layout(res["mean"][None])[0],
         "rotations": res["rotations"], "scales": res["scales"],
         "translations": res["translations"], "faces": meshes[0].faces,
         "uv": meshes[0].uv if meshes[0].uv is not None else np.zeros((n, 2)),
-        "scaled": np.array(scale), "provenance": np.array(to_json(prov))})
+        "scaled": np.array(scale)}
+    note = ""
+    if texture_dir is not None:
+        paths = [texture_dir / f"{p.stem}.exr" for p in registered]
+        images = []
+        for p in paths:
+            if not p.is_file():
+                raise InputError(f"{p}: no warped texture for {p.stem} (run texwarp)")
+            images.append(read_image(p))
+        shapes_ = {im.shape for im in images}
+        if len(shapes_) > 1 or images[0].shape[2] != 4:
+            raise InputError(f"{texture_dir}: the textures must all be RGBA of one size")
+        stack = np.stack(images)
+        texel_ok = stack[..., 3] > 0.5  # (k, H, W)
+        mask = texel_ok.mean(0) >= max(min_coverage, 1e-9)
+        tex = linear_to_srgb(stack[:, mask, :3])  # (k, q, 3) sRGB, as the paper's 8-bit images
+        tvalid = texel_ok[:, mask]
+        tres = align_textures(tex, tvalid)
+        arrays.update({"textures": np.ascontiguousarray(tres["aligned"].transpose(0, 2, 1)).reshape(len(tex), -1),
+                       "texture_valid": tvalid, "mean_texture": tres["mean"].T.ravel(),
+                       "texture_gain": tres["gain"], "texture_offset": tres["offset"],
+                       "texture_mask": mask})
+        inputs += paths
+        note = (f"; {int(mask.sum())} texels (valid in ≥ {min_coverage:.0%} of the scans), "
+                f"{int((~tvalid).sum())} missing")
+    prov = record("align", {"scale": scale, "textures": texture_dir is not None,
+                            "min_coverage": min_coverage}, inputs,
+                  [_provenance_of_mesh(m) for m in meshes])
+    arrays["provenance"] = np.array(to_json(prov))
+    save_npz(output, "aligned", arrays)
     rms = np.sqrt(((res["aligned"] - res["mean"]) ** 2).sum(2).mean())
     return (f"align: {len(registered)} shapes of {n} points; RMS distance to the mean "
-            f"{rms:.2f} mm; {int((~valid).sum())} missing points")
+            f"{rms:.2f} mm; {int((~valid).sum())} missing points" + note)
 
 
 # ----------------------------------------------------------------------------------------- pca
@@ -367,92 +506,208 @@ def align(registered, output, scale):
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Model (NPZ).")
 @click.option("--variance", default=0.98, show_default=True, type=click.FloatRange(0, 1, min_open=True),
-              help="Keep the fewest modes explaining this fraction of the variance.")
+              help="Keep the fewest modes explaining this fraction of the variance (each model).")
+@click.option("--shape-weight", type=click.FloatRange(0, None, min_open=True),
+              help="Ws = r·I of the combined model (default r = sqrt(Σλt / Σλs)).")
+@click.option("--params-csv", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write every training face's parameters (bs, bt, c) as CSV "
+                   "(default: OUTPUT with .csv).")
 @stage
-def pca_command(aligned, output, variance):
-    """Build the shape model by PCA (SVD of the data matrix) of the aligned stack."""
+def pca_command(aligned, output, variance, shape_weight, params_csv):
+    """Build the shape model, and with textures the texture and combined models, by PCA
+    (SVD of the data matrix, never a dense covariance). Missing points and texels are imputed
+    from the model (EM)."""
     import numpy as np
 
     from facecli.formats.archive import load_npz, save_npz
-    from facecli.model import build_shape_model
+    from facecli.formats.atomic import write_text
+    from facecli import model as fm
     from facecli.provenance import record, to_json
 
     data = load_npz(aligned, "aligned", ("shapes", "valid", "faces", "uv", "names"))
-    model = build_shape_model(data["shapes"], ~data["valid"], variance)
+    k = len(data["names"])
+    if k < 2:
+        raise InputError(f"{aligned}: a model needs at least two faces")
+    try:
+        model = fm.build_shape_model(data["shapes"], ~data["valid"], variance)
+        if "textures" in data:
+            model.update(fm.build_texture_model(data["textures"], ~data["texture_valid"], variance))
+            model.update(fm.build_combined_model(model["shape_params"], model["texture_params"],
+                                                 shape_weight, variance))
+            model["texture_mask"] = data["texture_mask"]
+    except ValueError as e:
+        raise FaceCliError(f"{aligned}: {e}") from None
     up = json.loads(str(data["provenance"])) if "provenance" in data else None
-    prov = record("pca", {"variance": variance}, [aligned], [up])
-    save_npz(output, "model", {**model, "names": data["names"], "faces": data["faces"],
-                               "uv": data["uv"], "variance_fraction": np.array(variance),
-                               "provenance": np.array(to_json(prov))})
-    v = model["shape_variance"]
-    share = v.sum() / float(model["shape_total_variance"]) if v.size else 0.0
+    prov = record("pca", {"variance": variance, "shape_weight": shape_weight}, [aligned], [up])
+    model.update({"names": data["names"], "faces": data["faces"], "uv": data["uv"],
+                  "scaled": data.get("scaled", np.array(False)),
+                  "variance_fraction": np.array(variance), "provenance": np.array(to_json(prov))})
+    csv_path = params_csv or output.with_suffix(".csv")
+    write_text(csv_path, fm.parameters_csv(model))
+    save_npz(output, "model", model)
+    lines = []
+    for part in fm.parts(model):
+        v = model[f"{part}_variance"]
+        lines.append(f"{part} {len(v)} modes ({100 * v.sum() / float(model[f'{part}_total_variance']):.1f} %)")
     n = data["valid"].shape[1]
-    return (f"pca: shape model of {len(data['names'])} faces: {len(v)} modes explain "
-            f"{100 * share:.1f} % of the variance (mode 1: {np.sqrt(v[0] / n):.2f} mm RMS per "
-            "point at 1 s.d.)")
+    return (f"pca: {k} faces: " + ", ".join(lines) +
+            f"; shape mode 1: {np.sqrt(model['shape_variance'][0] / n):.2f} mm RMS per point at 1 s.d.")
 
 
-# --------------------------------------------------------------------------------------- synth
+# ----------------------------------------------------------------------------------------- synth
 
 @main.command()
 @click.argument("model_path", metavar="MODEL", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Synthesized PLY (with --random N: OUTPUT_001.ply, …).")
+              help="Synthesized PLY (with --random N: OUTPUT_001.ply, …); its texture is written "
+                   "beside it as EXR (linear) and PNG (sRGB), and the PLY references the PNG.")
 @click.option("--model", "part", type=click.Choice(["combined", "shape", "texture"]),
               help="Which model to sample (default: combined when present, else shape).")
 @click.option("--mode", type=click.IntRange(1, None), help="Mode number (from 1).")
 @click.option("--sd", type=float, help="Standard deviations along --mode (default 3).")
 @click.option("--params", "values", help="Explicit parameters in standard deviations, "
               "comma-separated, mode 1 first (missing ones are 0).")
+@click.option("--bs", "shape_values", help="Shape parameters in standard deviations (with --bt "
+              "and/or alone: the separate models, the paper's second route).")
+@click.option("--bt", "texture_values", help="Texture parameters in standard deviations.")
 @click.option("--modes", "first_modes", type=click.IntRange(1, None),
               help="Write the first K modes (as many as the model has) at −SD and +SD: "
                    "OUTPUT_mode1_-3sd.ply, OUTPUT_mode1_+3sd.ply, …")
 @click.option("--random", type=click.IntRange(1, None), help="Write this many random faces.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed for --random.")
 @stage
-def synth(model_path, output, part, mode, sd, values, first_modes, random, seed):
+def synth(model_path, output, part, mode, sd, values, shape_values, texture_values, first_modes,
+          random, seed):
     """Synthesize faces from MODEL: the mean (no selection), a mode at ±k s.d., the first K
-    modes at ±k s.d., explicit parameters, or random draws."""
+    modes at ±k s.d., explicit parameters (c, or bs and bt), or random draws."""
     import numpy as np
 
-    from facecli.formats.mesh import Mesh
-    from facecli.model import load_model, parameters, synthesize_shape
+    from facecli import model as fm
     from facecli.provenance import record
-    from facecli.stages.align import from_paper_layout
 
-    if sum(x is not None for x in (mode, values, first_modes, random)) > 1:
-        raise FaceCliError("choose one of --mode, --modes, --params and --random")
+    separate = shape_values is not None or texture_values is not None
+    if sum(x is not None for x in (mode, values, first_modes, random)) + separate > 1:
+        raise FaceCliError("choose one of --mode, --modes, --params, --bs/--bt and --random")
     if sd is not None and mode is None and first_modes is None:
         raise FaceCliError("--sd needs --mode or --modes")
-    model = load_model(model_path)
-    available = [p for p in ("combined", "shape", "texture") if f"{p}_variance" in model]
+    model = fm.load_model(model_path)
+    available = fm.parts(model)
     part = part or available[0]
     if part not in available:
         raise FaceCliError(f"{model_path}: has no {part} model (has: {', '.join(available)})")
-    vals = None
-    if values is not None:
-        try:
-            vals = [float(x) for x in values.split(",") if x.strip()]
-        except ValueError:
-            raise FaceCliError(f"--params {values!r}: want comma-separated numbers") from None
-    if first_modes is not None:
-        k = 3.0 if sd is None else sd
-        picks = [(m, x) for m in range(1, min(first_modes, len(model[f"{part}_variance"])) + 1)
-                 for x in (-k, k)]
-        b = np.concatenate([parameters(model, part, mode=m, sd=x) for m, x in picks])
-        outputs = [output.with_name(f"{output.stem}_mode{m}_{x:+g}sd{output.suffix}") for m, x in picks]
+    if separate:
+        bs = fm.parameters(model, "shape", values=_numbers(shape_values, "--bs"))
+        shapes, textures = fm.synthesize(model, "shape", bs)
+        if texture_values is not None:
+            if "texture" not in available:
+                raise FaceCliError(f"{model_path}: has no texture model for --bt")
+            bt = fm.parameters(model, "texture", values=_numbers(texture_values, "--bt"))
+            textures = fm.synthesize(model, "texture", bt)[1]
+        outputs = [output]
     else:
-        b = parameters(model, part, mode=mode, sd=sd, values=vals, random=random, seed=seed)
-        outputs = [output] if random is None else [
-            output.with_name(f"{output.stem}_{i + 1:03d}{output.suffix}") for i in range(random)]
-    shapes = from_paper_layout(synthesize_shape(model, b))
-    options = {"model": part, "mode": mode, "sd": sd, "params": values, "modes": first_modes,
-               "random": random, "seed": seed}
+        if first_modes is not None:
+            k = 3.0 if sd is None else sd
+            picks = [(m, x) for m in range(1, min(first_modes, len(model[f"{part}_variance"])) + 1)
+                     for x in (-k, k)]
+            b = np.concatenate([fm.parameters(model, part, mode=m, sd=x) for m, x in picks])
+            outputs = [output.with_name(f"{output.stem}_mode{m}_{x:+g}sd{output.suffix}")
+                       for m, x in picks]
+        else:
+            b = fm.parameters(model, part, mode=mode, sd=sd, values=_numbers(values, "--params"),
+                              random=random, seed=seed)
+            outputs = [output] if random is None else [
+                output.with_name(f"{output.stem}_{i + 1:03d}{output.suffix}") for i in range(random)]
+        shapes, textures = fm.synthesize(model, part, b)
+    options = {"model": part, "mode": mode, "sd": sd, "params": values, "bs": shape_values,
+               "bt": texture_values, "modes": first_modes, "random": random, "seed": seed}
     up = json.loads(str(model["provenance"])) if "provenance" in model else None
     prov = record("synth", options, [model_path], [up])
-    for path, pts in zip(outputs, shapes):
-        _write_mesh(path, Mesh(pts, model["faces"], model["uv"]), prov)
+    _write_faces(model, outputs, shapes, textures, prov)
     return f"synth: wrote {len(outputs)} face(s) from the {part} model, e.g. {outputs[0]}"
+
+
+def _numbers(text, option):
+    """Comma-separated numbers of an option, or None."""
+    if text is None:
+        return None
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise FaceCliError(f"{option} {text!r}: want comma-separated numbers") from None
+
+
+def _write_faces(model, outputs, shapes, textures, prov):
+    """Write synthesized faces: PLY (template topology and texture coordinates) and, with a
+    texture model, each face's texture as EXR (linear) and PNG (sRGB) beside it."""
+    from facecli import model as fm
+    from facecli.formats.images import srgb_to_linear, write_image
+    from facecli.formats.mesh import Mesh
+    from facecli.stages.align import from_paper_layout
+
+    points = from_paper_layout(shapes)
+    images = fm.texture_image(model, textures) if textures is not None else [None] * len(points)
+    for path, pts, img in zip(outputs, points, images):
+        name = None
+        if img is not None:
+            linear = img.copy()
+            linear[..., :3] = srgb_to_linear(img[..., :3])
+            write_image(path.with_suffix(".exr"), linear)
+            write_image(path.with_suffix(".png"), img)
+            name = path.with_suffix(".png").name
+        _write_mesh(path, Mesh(pts, model["faces"], model["uv"]), prov, name)
+
+
+# ------------------------------------------------------------------------------------- project
+
+@main.command()
+@click.argument("model_path", metavar="MODEL", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("registered", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("texture", required=False, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the reconstruction (PLY + texture) here.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the parameters and distances as JSON here (default: stdout).")
+@stage
+def project(model_path, registered, texture, output, json_path):
+    """Project a registered face (template topology, any pose) and its warped TEXTURE (EXR from
+    texwarp) into MODEL: its parameters bs, bt, c and Mahalanobis distance."""
+    import numpy as np
+
+    from facecli import model as fm
+    from facecli.formats.atomic import write_text
+    from facecli.formats.images import linear_to_srgb, read_image
+    from facecli.provenance import record
+
+    model = fm.load_model(model_path)
+    reg = _read_scan(registered, no_texture=True)
+    n = len(model["uv"])
+    if len(reg.vertices) != n:
+        raise InputError(f"{registered}: {len(reg.vertices)} vertices, the model has {n}")
+    valid = reg.props.get("valid", np.ones(n)) > 0
+    tex = tvalid = None
+    if texture is not None:
+        if "texture_mask" not in model:
+            raise FaceCliError(f"{model_path}: has no texture model")
+        img = read_image(texture)
+        mask = model["texture_mask"].astype(bool)
+        if img.shape[:2] != mask.shape or img.shape[2] != 4:
+            raise InputError(f"{texture}: want an RGBA image of {mask.shape[1]}x{mask.shape[0]}")
+        tex = linear_to_srgb(img[mask][:, :3])
+        tvalid = img[mask][:, 3] > 0.5
+    res = fm.project(model, reg.vertices, valid, tex, tvalid)
+    doc = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items()
+           if k not in ("shape", "texture")}
+    text = json.dumps(doc, indent=1) + "\n"
+    if json_path:
+        write_text(json_path, text)
+    else:
+        click.echo(text, nl=False)
+    if output is not None:
+        prov = record("project", {}, [model_path, registered] + ([texture] if texture else []),
+                      [json.loads(str(model["provenance"])) if "provenance" in model else None])
+        textures = res["texture"][None] if res["texture"] is not None else None
+        _write_faces(model, [output], res["shape"][None], textures, prov)
+    return f"project: {registered.name}: Mahalanobis distance {res['mahalanobis']:.2f}"
 
 
 # ------------------------------------------------------------------------------------ simulate

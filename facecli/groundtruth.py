@@ -68,3 +68,32 @@ def evaluate_registrations(data, out):
     gt_t = load_gt(data / "gt" / f"{tname}_gt.npz")
     return {n: correspondence_error(template.vertices, regs[n], gt_t, load_gt(data / "gt" / f"{n}_gt.npz"))
             for n in names if n != tname}
+
+
+def true_texture(template_points, gt_template, gt_target, albedo):
+    """The true colour of the target at the correspondents of template surface points.
+
+    template_points (q, 3) in the template scan's posed frame (e.g. one per texel);
+    albedo (512, 512, 3) the target's ground-truth texture on the source UV layout
+    (DATA/gt/NAME_gt_texture.png, sRGB in [0, 1]). Returns (q, 3) sRGB in [0, 1].
+    """
+    from facecli.geometry.raster import sample_bilinear
+
+    tri, bary = source_locations(gt_template, template_points)
+    uv = interpolate(gt_target["src_uv"].astype(np.float64), gt_target["src_tri_uv"].astype(np.int64),
+                     tri, bary)
+    return sample_bilinear(albedo, uv)[0]
+
+
+def texture_error(warped, truth, ok):
+    """Mean absolute texture error (8-bit grey levels) of warped (q, 3) sRGB against truth (q, 3)
+    over texels `ok` (q,) bool, after removing a per-channel gain and offset (least squares): the
+    scan's colour balance, which texwarp keeps by design. Returns (mean error, per-texel (q,))."""
+    err = np.full(len(warped), np.nan)
+    fitted = np.empty_like(warped)
+    for c in range(3):
+        A = np.c_[warped[ok, c], np.ones(int(ok.sum()))]
+        coef, *_ = np.linalg.lstsq(A, truth[ok, c], rcond=None)
+        fitted[:, c] = warped[:, c] * coef[0] + coef[1]
+    err[ok] = np.abs(fitted[ok] - truth[ok]).mean(1) * 255.0
+    return float(np.nanmean(err)), err

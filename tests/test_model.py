@@ -35,12 +35,34 @@ def test_synth_mean_and_mode(out, tmp_path):
     mean = from_paper_layout(model["shape_mean"][None])[0]
     assert run_cli("synth", out / "model.npz", "-o", tmp_path / "m.ply").returncode == 0
     assert np.allclose(read_mesh(tmp_path / "m.ply").vertices, mean, atol=1e-9)
-    assert run_cli("synth", out / "model.npz", "--mode", 1, "--sd", 3, "-o", tmp_path / "p.ply").returncode == 0
+    assert run_cli("synth", out / "model.npz", "--model", "shape", "--mode", 1, "--sd", 3,
+                   "-o", tmp_path / "p.ply").returncode == 0
     moved = read_mesh(tmp_path / "p.ply").vertices - mean
     expected = 3 * np.sqrt(model["shape_variance"][0])
     assert np.sqrt((moved ** 2).sum()) == pytest.approx(expected, rel=1e-9)
     direction = from_paper_layout(model["shape_basis"][:, 0][None])[0]
     assert np.allclose(moved, expected * direction, atol=1e-8)
+
+
+def test_combined_mode_moves_shape_and_texture(out, tmp_path):
+    from facecli.model import texture_image
+
+    model = load_npz(out / "model.npz", "model")
+    assert run_cli("synth", out / "model.npz", "--mode", 1, "--sd", -3, "-o", tmp_path / "c.ply").returncode == 0
+    c1 = -3 * np.sqrt(model["combined_variance"][0])
+    b = c1 * model["combined_basis"][:, 0]
+    ms = model["shape_basis"].shape[1]
+    s = model["shape_mean"] + model["shape_basis"] @ (b[:ms] / model["shape_weight"])
+    t = model["texture_mean"] + model["texture_basis"] @ b[ms:]
+    mesh = read_mesh(tmp_path / "c.ply")
+    assert np.allclose(mesh.vertices, from_paper_layout(s[None])[0], atol=1e-9)
+    assert mesh.texture == (tmp_path / "c.png").resolve()
+    from facecli.formats.images import read_image
+
+    png = read_image(tmp_path / "c.png")
+    assert np.abs(png - texture_image(model, t)[0]).max() <= 0.5 / 255 + 1e-6
+    exr = read_image(tmp_path / "c.exr")
+    assert exr.shape == png.shape and np.array_equal(exr[..., 3] > 0, model["texture_mask"])
 
 
 def test_synth_random_and_params(out, tmp_path):
@@ -49,9 +71,12 @@ def test_synth_random_and_params(out, tmp_path):
     files = sorted(p.name for p in tmp_path.glob("r_*.ply"))
     assert files == ["r_001.ply", "r_002.ply", "r_003.ply"]
     run_cli("synth", out / "model.npz", "--random", 3, "--seed", 7, "-o", tmp_path / "again.ply")
-    assert (tmp_path / "r_002.ply").read_bytes() == (tmp_path / "again_002.ply").read_bytes()
+    assert np.array_equal(read_mesh(tmp_path / "r_002.ply").vertices,
+                          read_mesh(tmp_path / "again_002.ply").vertices)
+    assert (tmp_path / "r_002.exr").read_bytes() == (tmp_path / "again_002.exr").read_bytes()
     run_cli("synth", out / "model.npz", "--params", "3", "-o", tmp_path / "p.ply")
     run_cli("synth", out / "model.npz", "--mode", 1, "--sd", 3, "-o", tmp_path / "q.ply")
+    assert (tmp_path / "p.png").exists()  # the combined model carries texture
     assert np.allclose(read_mesh(tmp_path / "p.ply").vertices, read_mesh(tmp_path / "q.ply").vertices)
 
 

@@ -13,9 +13,11 @@ from facecli.formats.atomic import atomic_path
 MAX_TEXELS = 16384
 
 
-def read_image(path, max_size=MAX_TEXELS):
-    """Read an image as (H, W, C) float32 in [0, 1], values as stored (8-bit sRGB stays encoded).
+def read_image(path, max_size=MAX_TEXELS, linear=False):
+    """Read an image as (H, W, C) float32, integer formats scaled to [0, 1].
 
+    Values as stored (8-bit sRGB stays encoded), or with `linear` in linear light: integer
+    images (8/16-bit) are taken as sRGB-encoded and decoded, float images (EXR) as linear.
     Raises InputError when unreadable, LimitError when a side exceeds `max_size` texels.
     """
     import OpenImageIO as oiio
@@ -35,6 +37,9 @@ def read_image(path, max_size=MAX_TEXELS):
     if pixels is None or pixels.size == 0:
         raise InputError(f"{path}: unreadable image data")
     pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if linear and spec.format.basetype not in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE):
+        c = min(3, spec.nchannels)
+        pixels[:, :, :c] = srgb_to_linear(pixels[:, :, :c])
     return pixels
 
 

@@ -1,0 +1,371 @@
+"""Figures of models and meshes: mode sheets, variance plots, mesh views, registration checks.
+
+Each function takes arrays (and a model dict from facecli.model.load_model) and returns an
+image (H, W, 3) float32 sRGB in [0, 1], row 0 at the top, on a white background; none of them
+reads or writes files or prints. Faces are drawn by facecli.render (offscreen OpenGL), text and
+plots by matplotlib (Agg).
+"""
+
+import numpy as np
+
+from facecli import render as R
+
+DPI = 100
+PART_TITLES = {"combined": "Combined model", "shape": "Shape model", "texture": "Texture model"}
+LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_left",
+                  "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
+INVALID_COLOR = (0.15, 0.45, 0.95)
+DISTANCE_CMAP = "YlOrRd"
+
+
+# ------------------------------------------------------------------------------- composition
+
+class _Canvas:
+    """A matplotlib figure of an exact pixel size, addressed in pixels from the top-left."""
+
+    def __init__(self, width, height):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.w, self.h = int(width), int(height)
+        self.fig = Figure(figsize=(self.w / DPI, self.h / DPI), dpi=DPI, facecolor="white")
+        FigureCanvasAgg(self.fig)
+
+    def image(self, x, y, img):
+        """Paste image (h, w, 3|4) with its top-left corner at pixel (x, y), 1:1."""
+        rgb = np.clip(np.asarray(img, np.float32)[:, :, :3], 0, 1)
+        self.fig.figimage(rgb, xo=int(x), yo=int(self.h - y - rgb.shape[0]), origin="upper")
+
+    def text(self, x, y, s, size=14, ha="center", va="center", **kw):
+        return self.fig.text(x / self.w, 1 - y / self.h, s, fontsize=size, ha=ha, va=va, **kw)
+
+    def line(self, x0, y0, x1, y1, color="0.75", lw=1.0):
+        from matplotlib.lines import Line2D
+
+        self.fig.add_artist(Line2D([x0 / self.w, x1 / self.w], [1 - y0 / self.h, 1 - y1 / self.h],
+                                   transform=self.fig.transFigure, color=color, lw=lw))
+
+    def axes(self, x, y, w, h):
+        """Matplotlib axes filling the pixel box (x, y, w, h)."""
+        return self.fig.add_axes([x / self.w, 1 - (y + h) / self.h, w / self.w, h / self.h])
+
+    def array(self):
+        self.fig.canvas.draw()
+        rgba = np.asarray(self.fig.canvas.buffer_rgba())
+        return rgba[:, :, :3].astype(np.float32) / 255.0
+
+
+def placeholder(title, message, width=1000, height=420):
+    """An image that says `title` and, below it, `message` (e.g. 'no texture model in this file')."""
+    c = _Canvas(width, height)
+    c.text(width / 2, height * 0.32, title, size=22, weight="bold")
+    c.text(width / 2, height * 0.58, message, size=17, color="0.25", wrap=True)
+    return c.array()
+
+
+# -------------------------------------------------------------------------------- mode sheets
+
+def model_faces(model, part, params):
+    """Vertices (p, n, 3) and texture images (p, H, W, 4) or None of `part` parameters (p, m)."""
+    from facecli.model import synthesize, texture_image
+    from facecli.stages.align import from_paper_layout
+
+    shapes, textures = synthesize(model, part, params)
+    verts = from_paper_layout(shapes)
+    images = texture_image(model, textures) if textures is not None and "texture_mask" in model \
+        else None
+    return verts, images
+
+
+def model_frame(model):
+    """The viewing frame of a model's mean face (from its template texture coordinates)."""
+    from facecli.model import parameters
+
+    verts, _ = model_faces(model, "shape", parameters(model, "shape"))
+    return R.face_frame(verts[0], model.get("uv"))
+
+
+def variance_share(model, part):
+    """Each mode's share (m,) of the part's total variance, in [0, 1]."""
+    var = np.asarray(model[f"{part}_variance"], np.float64)
+    total = float(model.get(f"{part}_total_variance", var.sum()))
+    return var / total if total > 0 else np.zeros_like(var)
+
+
+def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source=""):
+    """The paper's figure: the first `n_modes` modes of `part` at −sd, 0, +sd standard
+    deviations, front and profile views, each row labelled with its share of the variance.
+
+    model: a dict from load_model; part: 'combined', 'shape' or 'texture'. A model without that
+    part gives a placeholder saying so (`source` names the file in it). panel: (width, height)
+    of one face view in pixels. Returns (H, W, 3) float32.
+    """
+    from facecli.model import parameters, parts
+
+    title = PART_TITLES[part]
+    if part not in parts(model):
+        return placeholder(f"{title}: modes of variation", _missing(model, part, source))
+    m = len(model[f"{part}_variance"])
+    k = max(0, min(int(n_modes), m))
+    if k == 0:
+        return placeholder(f"{title}: modes of variation", "the model has no modes")
+    share = variance_share(model, part)
+    sds = (-sd, 0.0, sd)
+    params = np.concatenate([parameters(model, part, mode=i + 1, sd=x) for i in range(k)
+                             for x in sds])
+    verts, textures = model_faces(model, part, params)
+    frame = model_frame(model)
+    pw, ph = panel
+    faces = model["faces"]
+    uv = model.get("uv")
+    views = []
+    for view in R.VIEWS:
+        cam = R.view_camera(frame, view, list(verts), pw / ph, margin=1.06)
+        row = []
+        for j in range(len(params)):
+            if j % 3 == 1 and j > 1:  # the mean again
+                row.append(row[1])
+                continue
+            tex = None if textures is None else textures[j]
+            surf = R.Surface(verts[j], faces, uv if tex is not None else None, tex)
+            row.append(R.render([surf], cam, pw, ph))
+        views.append(row)
+    left, top, gap, bottom = 190, 130, 24, 50
+    width = left + 6 * pw + gap + 20
+    height = top + k * ph + bottom
+    c = _Canvas(width, height)
+    c.text(width / 2, 30, f"{title}: modes 1–{k} at {_num(-sd)}, 0 and {_num(sd)} s.d."
+           if k > 1 else f"{title}: mode 1 at {_num(-sd)}, 0 and {_num(sd)} s.d.",
+           size=22, weight="bold")
+    n_faces = len(model["names"]) if "names" in model else None
+    c.text(width / 2, 62, f"{_faces(n_faces)}{m} modes kept, explaining "
+           f"{100 * share.sum():.1f} % of the variance", size=14, color="0.3")
+    for g, view in enumerate(("front view", "profile view")):
+        x0 = left + g * (3 * pw + gap)
+        c.text(x0 + 1.5 * pw, 92, view, size=16, weight="bold", color="0.2")
+        for j, x in enumerate(sds):
+            c.text(x0 + (j + 0.5) * pw, 116, "mean" if x == 0 else f"{_num(x)} s.d.", size=14)
+    c.line(left + 3 * pw + gap / 2, 85, left + 3 * pw + gap / 2, height - bottom + 10)
+    for i in range(k):
+        y = top + i * ph
+        c.text(left / 2 + 5, y + ph / 2 - 16, f"mode {i + 1}", size=20, weight="bold")
+        c.text(left / 2 + 5, y + ph / 2 + 16, f"{100 * share[i]:.1f} % of variance", size=13)
+        for g in range(2):
+            x0 = left + g * (3 * pw + gap)
+            for j in range(3):
+                c.image(x0 + j * pw, y, views[g][3 * i + j])
+        if i:
+            c.line(left, y, width - 20, y, color="0.9")
+    note = {"shape": "mean texture" if textures is not None else "no texture in the model: "
+            "a neutral skin colour", "texture": "mean shape", "combined": "shape and texture"}
+    c.text(width / 2, height - bottom / 2, f"{source + ' · ' if source else ''}"
+           f"{note[part]}", size=12, color="0.45")
+    return c.array()
+
+
+def variance_plot(model, part, width=1000, height=600, source=""):
+    """Variance explained by each mode of `part` (bars) and cumulatively (line), in % of the
+    part's total variance. A model without that part gives a placeholder. Returns (H, W, 3)."""
+    from facecli.model import parts
+
+    title = PART_TITLES[part]
+    if part not in parts(model):
+        return placeholder(f"{title}: variance explained", _missing(model, part, source),
+                           width, 420)
+    share = 100 * variance_share(model, part)
+    m = len(share)
+    c = _Canvas(width, height)
+    ax = c.axes(95, 80, width - 130, height - 160)
+    x = np.arange(1, m + 1)
+    ax.bar(x, share, color="#4c78a8", label="per mode", zorder=2)
+    cum = np.cumsum(share)
+    ax.plot(x, cum, "o-", color="#e45756", lw=2, label="cumulative", zorder=3)
+    if m <= 25:
+        for xi, s in zip(x, share):
+            inside = s > 12  # a tall bar: the label goes inside it, clear of the line
+            ax.annotate(f"{s:.1f}", (xi, s), textcoords="offset points",
+                        xytext=(0, -16 if inside else 4), ha="center", fontsize=10,
+                        color="white" if inside else "#2d4a6b")
+    ax.set_xlim(0.4, m + 0.6)
+    ax.set_ylim(0, 105)
+    ax.set_xticks(x if m <= 30 else np.unique(np.linspace(1, m, 15).round().astype(int)))
+    ax.set_xlabel("mode", fontsize=13)
+    ax.set_ylabel("% of total variance", fontsize=13)
+    ax.grid(axis="y", color="0.9", zorder=0)
+    ax.legend(loc="center right", fontsize=12, frameon=False)
+    for s in ("top", "right"):
+        ax.spines[s].set_visible(False)
+    c.text(width / 2, 28, f"{title}: variance explained", size=20, weight="bold")
+    n_faces = len(model["names"]) if "names" in model else None
+    c.text(width / 2, 56, f"{_faces(n_faces)}{m} modes kept, explaining {cum[-1]:.1f} % "
+           f"(mode 1: {share[0]:.1f} %){' · ' + source if source else ''}", size=13, color="0.3")
+    return c.array()
+
+
+# ------------------------------------------------------------------------------------ meshes
+
+def mesh_figure(vertices, faces, uv=None, texture=None, landmarks=None, title="",
+                panel=(560, 640), frame=None):
+    """Front and profile views of one mesh with its texture, optionally its landmarks.
+
+    vertices (n, 3) mm, faces (m, 3); uv (n, 2) and texture (H, W, 3|4) sRGB, or None (a
+    neutral skin colour); landmarks (9, 3) in facecli's order, drawn as numbered spheres.
+    Returns (H, W, 3) float32.
+    """
+    import matplotlib.patheffects as pe
+    from matplotlib import colormaps
+
+    V = np.asarray(vertices, np.float64)
+    frame = frame or R.face_frame(V, uv, landmarks)
+    pw, ph = panel
+    surf = R.Surface(V, faces, uv if texture is not None else None, texture)
+    layers = [surf]
+    colors = None
+    if landmarks is not None:
+        L = np.asarray(landmarks, np.float64)
+        radius = 0.012 * np.linalg.norm(np.ptp(V, axis=0))
+        sv, sf, owner = R.icospheres(L, radius)
+        colors = np.array([colormaps["tab10"](i)[:3] for i in range(len(L))])
+        layers.append(R.Surface(sv, sf, colors=colors[owner]))
+    top, bottom = 70, (80 if landmarks is not None else 20)
+    width, height = 2 * pw, top + ph + bottom
+    c = _Canvas(width, height)
+    c.text(width / 2, 28, title or "mesh", size=18, weight="bold")
+    c.text(width / 2, 54, f"{len(V)} vertices, {len(faces)} faces"
+           f"{', textured' if texture is not None else ', no texture'}", size=12, color="0.35")
+    for g, view in enumerate(R.VIEWS):
+        cam = R.view_camera(frame, view, V, pw / ph, margin=1.08)
+        c.image(g * pw, top, R.render(layers, cam, pw, ph))
+        if landmarks is not None and view == "front":
+            xy = cam.project(L, pw, ph)
+            for i, (x, y) in enumerate(xy):
+                c.text(g * pw + x + 10, top + y - 10, str(i + 1), size=12, weight="bold",
+                       color=colors[i], ha="left",
+                       path_effects=[pe.withStroke(linewidth=3, foreground="white")])
+    if landmarks is not None:
+        names = [f"{i + 1} {n}" for i, n in enumerate(LANDMARK_NAMES[:len(L)])]
+        per_row = 5
+        for i, s in enumerate(names):
+            r, q = divmod(i, per_row)
+            c.text(40 + q * (width - 80) / per_row, top + ph + 22 + 26 * r, s, size=12,
+                   ha="left", color=colors[i], weight="bold")
+    return c.array()
+
+
+def registration_distances(reg_vertices, reg_faces, scan_vertices, scan_faces):
+    """Two-sided point-to-surface distance (n,) mm at each registered template point.
+
+    Each template point's distance to the scan surface, or, when larger, the largest distance
+    to the template surface of the scan points whose closest template point lies on a triangle
+    of that point (scan points beyond the template's border are ignored). A registration whose
+    points all lie on the scan can still cut corners between them: the second term sees that.
+    """
+    from facecli.geometry import meshops
+    from facecli.geometry.closest import closest_points
+
+    d1, _, _, _ = closest_points(scan_vertices, scan_faces, reg_vertices)
+    d2, tri, _, bary = closest_points(reg_vertices, reg_faces, scan_vertices)
+    labels = meshops.boundary_labels(np.asarray(reg_vertices), reg_faces)
+    inside = meshops.point_boundary_label(reg_faces, labels, tri, bary) == meshops.INTERIOR
+    per = np.zeros(len(reg_vertices))
+    for k in range(3):
+        np.maximum.at(per, reg_faces[tri[inside], k], d2[inside])
+    return np.maximum(d1, per)
+
+
+def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan_uv=None,
+                        scan_texture=None, valid=None, max_distance=None, title="",
+                        panel=(440, 500)):
+    """The registered template over the scan, coloured by the point-to-surface distance.
+
+    reg_vertices (n, 3), reg_faces (m, 3): the registration (in the scan's frame); scan
+    vertices/faces/uv/texture as in mesh_figure; valid (n,) bool or None (points flagged not
+    valid are drawn blue). Colour scale 0..max_distance mm (default: the 99th percentile,
+    at least 0.5 mm). Left: the scan with its texture; right: the template coloured by distance,
+    over the scan in grey; front and profile rows.
+    Returns (image (H, W, 3) float32, stats dict: mean, p95, max mm, n, invalid).
+    """
+    from matplotlib import cm, colormaps
+    from matplotlib.colors import Normalize
+
+    RV = np.asarray(reg_vertices, np.float64)
+    SV = np.asarray(scan_vertices, np.float64)
+    d = registration_distances(RV, reg_faces, SV, scan_faces)
+    valid = np.ones(len(RV), bool) if valid is None else np.asarray(valid, bool)
+    if max_distance is None:
+        max_distance = _nice_ceil(max(np.percentile(d, 99), 0.5))
+    cmap = colormaps[DISTANCE_CMAP]
+    colors = cmap(np.clip(d / max_distance, 0, 1))[:, :3]
+    colors[~valid] = INVALID_COLOR
+    frame = R.face_frame(SV, scan_uv)
+    pw, ph = panel
+    scan_tex = R.Surface(SV, scan_faces, scan_uv if scan_texture is not None else None,
+                         scan_texture)
+    scan_grey = R.Surface(SV, scan_faces, color=(0.72, 0.72, 0.72))
+    reg = R.Surface(RV, reg_faces, colors=colors, depth_bias=2e-4)
+    left, top, bar_w = 110, 110, 190
+    width, height = left + 2 * pw + bar_w, top + 2 * ph + 60
+    c = _Canvas(width, height)
+    c.text(width / 2, 26, title or "registration check", size=18, weight="bold")
+    stats = {"n": int(len(d)), "mean": float(d.mean()), "p95": float(np.percentile(d, 95)),
+             "max": float(d.max()), "invalid": int((~valid).sum())}
+    c.text(width / 2, 54, f"{stats['n']} template points: distance to the scan surface mean "
+           f"{stats['mean']:.2f} mm, p95 {stats['p95']:.2f} mm, max {stats['max']:.2f} mm; "
+           f"{stats['invalid']} not valid", size=12, color="0.3")
+    c.text(left + pw / 2, 88, "scan", size=15, weight="bold", color="0.2")
+    c.text(left + 1.5 * pw, 88, "registered template over the scan", size=15, weight="bold",
+           color="0.2")
+    for r, view in enumerate(R.VIEWS):
+        cam = R.view_camera(frame, view, [SV, RV], pw / ph, margin=1.05)
+        c.image(left, top + r * ph, R.render([scan_tex], cam, pw, ph))
+        c.image(left + pw, top + r * ph, R.render([scan_grey, reg], cam, pw, ph))
+        c.text(left / 2, top + (r + 0.5) * ph, view, size=15, rotation=90, color="0.2")
+    ax = c.axes(left + 2 * pw + 30, top + 40, 22, 2 * ph - 160)
+    c.fig.colorbar(cm.ScalarMappable(Normalize(0, max_distance), cmap), cax=ax,
+                   extend="max" if d.max() > max_distance else "neither")
+    ax.set_ylabel("distance (mm)", fontsize=13)
+    ax.tick_params(labelsize=11)
+    bx, by = left + 2 * pw + 30, top + 2 * ph - 90
+    c.fig.add_artist(_swatch(c, bx, by, INVALID_COLOR))
+    c.text(bx + 30, by + 11, "not valid", size=12, ha="left")
+    c.text(bx + 30, by + 31, "(over a hole)", size=10, ha="left", color="0.4")
+    c.text(width / 2, height - 30, "colour: two-sided point-to-surface distance between the "
+           "registered template and the scan; grey: scan outside the template", size=11,
+           color="0.45")
+    return c.array(), stats
+
+
+def _swatch(c, x, y, color, size=22):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((x / c.w, 1 - (y + size) / c.h), size / c.w, size / c.h,
+                     transform=c.fig.transFigure, facecolor=color, edgecolor="0.3")
+
+
+# ----------------------------------------------------------------------------------- helpers
+
+def _num(x):
+    """'−3', '+3', '0', '−1.5' with a true minus sign."""
+    s = f"{x:+g}" if x else "0"
+    return s.replace("-", "−")
+
+
+def _faces(n):
+    return f"{n} faces · " if n else ""
+
+
+def _missing(model, part, source):
+    from facecli.model import parts
+
+    has = parts(model)
+    return (f"no {part} model in this file\n{source + ' holds ' if source else 'it holds '}"
+            f"{' and '.join(f'the {p} model' for p in has) if has else 'no model'}")
+
+
+def _nice_ceil(x):
+    """The smallest of 1, 2, 2.5, 5 × 10^k that is ≥ x."""
+    e = 10 ** np.floor(np.log10(x))
+    for f in (1, 2, 2.5, 5, 10):
+        if f * e >= x - 1e-12:
+            return float(f * e)
+    return float(10 * e)

@@ -1,0 +1,480 @@
+"""Offscreen rendering of textured, shaded face meshes: OpenGL through EGL (moderngl), no display.
+
+Rendering runs on whatever OpenGL driver EGL offers; on a machine without a GPU that is Mesa's
+software rasterizer (llvmpipe, Debian packages libegl1 libegl-mesa0 libgl1-mesa-dri, which
+scripts/system-deps.sh installs). One context per process is created on first use and reused.
+
+Coordinates are the meshes' own (mm). Images are (H, W, 4) float32: RGB sRGB-encoded in [0, 1]
+already composited over the background, alpha = coverage (1 where the mesh is, 0 on the
+background), row 0 at the top.
+
+The viewing frame is computed from the data (`face_frame`): scans come in any pose, so no axis
+is assumed. Shading is done in linear light (textures are decoded from sRGB, lit, re-encoded).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from facecli.errors import FaceCliError
+
+# a neutral skin tone (sRGB) for meshes without a texture or texels outside the texture's mask
+SKIN = (0.80, 0.66, 0.57)
+BACKGROUND = (1.0, 1.0, 1.0)
+
+
+class RenderError(FaceCliError):
+    """Offscreen OpenGL is not available (exit code 1)."""
+
+
+# --------------------------------------------------------------------------------- the frame
+
+@dataclass
+class Frame:
+    """A face's viewing frame: centre (3,) mm and orthonormal right, up, normal (3,) each.
+
+    `right` and `up` are as an observer facing the face sees them; `normal` points out of the
+    face, towards that observer (the way the nose points); right × up = normal.
+    """
+
+    center: np.ndarray
+    right: np.ndarray
+    up: np.ndarray
+    normal: np.ndarray
+
+    def rotation(self):
+        """(3, 3) rotation whose rows are right, up, normal: R @ (p − center) gives frame coords."""
+        return np.stack([self.right, self.up, self.normal])
+
+
+def face_frame(vertices, uv=None, landmarks=None):
+    """The viewing frame of a face mesh, from the data.
+
+    vertices (n, 3) mm; uv (n, 2) texture coordinates (u right, v up, NaN missing) or None;
+    landmarks (9, 3) in facecli's order or None. Uses, in this order of preference: the
+    landmarks (right = mouth_left → mouth_right, up = chin → nose_bridge); the texture
+    coordinates (the directions in which u and v grow, by least squares); else the principal
+    axes of the vertices (normal = least-variance axis, signed so the surface bulges towards the
+    viewer; up = the larger in-plane axis, signed towards +y). Returns a Frame.
+    """
+    V = np.asarray(vertices, np.float64)
+    center = V.mean(0)
+    right = up = None
+    if landmarks is not None:
+        L = np.asarray(landmarks, np.float64)
+        right, up = L[2] - L[1], L[6] - L[0]
+    elif uv is not None:
+        uv = np.asarray(uv, np.float64)
+        ok = np.isfinite(uv).all(1)
+        if ok.sum() >= 10 and np.ptp(uv[ok], axis=0).min() > 1e-6:
+            X = np.c_[V[ok] - V[ok].mean(0), np.ones(ok.sum())]
+            A, *_ = np.linalg.lstsq(X, uv[ok], rcond=None)
+            gu, gv = A[:3, 0], A[:3, 1]
+            if np.linalg.norm(gu) > 0 and np.linalg.norm(gv) > 0 and \
+                    abs(np.dot(gu, gv)) < 0.8 * np.linalg.norm(gu) * np.linalg.norm(gv):
+                right, up = gu, gv
+    if right is None:
+        return _pca_frame(V, center)
+    up = up / np.linalg.norm(up)
+    right = right - np.dot(right, up) * up
+    right /= np.linalg.norm(right)
+    normal = np.cross(right, up)
+    return Frame(center, right, up, normal)
+
+
+def _pca_frame(V, center):
+    X = V - center
+    _, _, Vt = np.linalg.svd(X[:: max(1, len(X) // 20000)], full_matrices=False)
+    a, b, normal = Vt
+    # the face bulges towards the viewer: points near the middle are nearer than the rim
+    d = X @ normal
+    r = np.hypot(X @ a, X @ b)
+    if np.corrcoef(r, d)[0, 1] > 0:
+        normal = -normal
+    up = a if np.ptp(X @ a) >= np.ptp(X @ b) else b
+    if up[1] < 0:
+        up = -up
+    right = np.cross(up, normal)
+    return Frame(center, right / np.linalg.norm(right), up, normal)
+
+
+# -------------------------------------------------------------------------------- the camera
+
+@dataclass
+class Camera:
+    """A perspective camera: eye, target and up (3,) mm, vertical field of view in degrees."""
+
+    eye: np.ndarray
+    target: np.ndarray
+    up: np.ndarray
+    fov: float = 15.0
+    near: float = 1.0
+    far: float = 10000.0
+
+    def view_matrix(self):
+        """(4, 4) world → camera (camera looks down −z, y up)."""
+        f = self.target - self.eye
+        f = f / np.linalg.norm(f)
+        r = np.cross(f, self.up)
+        r /= np.linalg.norm(r)
+        u = np.cross(r, f)
+        M = np.eye(4)
+        M[0, :3], M[1, :3], M[2, :3] = r, u, -f
+        M[:3, 3] = -M[:3, :3] @ self.eye
+        return M
+
+    def projection_matrix(self, aspect):
+        """(4, 4) OpenGL perspective projection for width/height `aspect`."""
+        t = 1.0 / np.tan(np.radians(self.fov) / 2)
+        n, f = self.near, self.far
+        return np.array([[t / aspect, 0, 0, 0], [0, t, 0, 0],
+                         [0, 0, (f + n) / (n - f), 2 * f * n / (n - f)], [0, 0, -1, 0]])
+
+    def project(self, points, width, height):
+        """Pixel coordinates (p, 2) (x right, y down from the top-left corner) of points (p, 3)."""
+        P = np.c_[np.asarray(points, np.float64), np.ones(len(points))]
+        clip = P @ (self.projection_matrix(width / height) @ self.view_matrix()).T
+        ndc = clip[:, :2] / clip[:, 3:4]
+        return np.c_[(ndc[:, 0] + 1) / 2 * width, (1 - ndc[:, 1]) / 2 * height]
+
+
+VIEWS = ("front", "profile")
+
+
+def view_camera(frame, view, points, aspect, fov=15.0, margin=1.1):
+    """A camera that frames `points` (p, 3) (or a list of such arrays) in `view` of `frame`.
+
+    view: 'front' (looking at the face along −normal) or 'profile' (from the face's own right
+    side, so the nose points to the right of the image), or an angle in degrees of rotation
+    about `frame.up` from the front view (90 = profile). The points' bounding box in the view,
+    enlarged by `margin`, fills the image of width/height `aspect` and is centred in it.
+    """
+    angle = {"front": 0.0, "profile": 90.0}.get(view, view)
+    a = np.radians(float(angle))
+    # the direction from the face to the eye
+    back = np.cos(a) * frame.normal - np.sin(a) * frame.right
+    screen_right = np.cross(frame.up, back)
+    P = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in
+                        (points if isinstance(points, (list, tuple)) else [points])])
+    X = P - frame.center
+    x, y, z = X @ screen_right, X @ frame.up, X @ back
+    cx, cy = (x.max() + x.min()) / 2, (y.max() + y.min()) / 2
+    half = max((y.max() - y.min()) / 2, (x.max() - x.min()) / 2 / aspect, 1e-3) * margin
+    dist = z.max() + half / np.tan(np.radians(fov) / 2)
+    target = frame.center + cx * screen_right + cy * frame.up
+    eye = target + dist * back
+    return Camera(eye, target, frame.up.copy(), fov, near=max(dist - z.max() - 10 * half, 0.1),
+                  far=dist - z.min() + 10 * half)
+
+
+# -------------------------------------------------------------------------------- the layers
+
+@dataclass
+class Surface:
+    """A triangle mesh to draw: vertices (n, 3) mm, faces (m, 3).
+
+    Colour, in order of preference: `texture` (H, W, 3|4) sRGB in [0, 1] through `uv` (n, 2),
+    u right, v up, NaN missing (such vertices, and texels with alpha 0, take `color`);
+    `colors` (n, 3) sRGB per vertex; else the uniform `color` (sRGB). `depth_bias` (in units of
+    the depth range, e.g. 1e-4) pulls it towards the camera, to draw over a coincident surface.
+    `wire` draws its edges as lines of colour `wire` (sRGB) instead of filled triangles.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    color: tuple = SKIN
+    depth_bias: float = 0.0
+    wire: tuple | None = None
+    normals: np.ndarray | None = field(default=None, repr=False)
+
+
+def fill_outside_mask(rgba):
+    """Texture (H, W, 4) with texels of alpha < ½ replaced by the nearest texel inside the mask.
+
+    Keeps bilinear filtering and mipmaps from bleeding black in from outside the mask.
+    Returns (H, W, 3) float32, or the RGB unchanged when there is no alpha or nothing masked.
+    """
+    rgba = np.asarray(rgba, np.float32)
+    if rgba.ndim == 2:
+        rgba = np.repeat(rgba[:, :, None], 3, axis=2)
+    if rgba.shape[2] < 4:
+        return np.repeat(rgba, 3, axis=2) if rgba.shape[2] == 1 else rgba[:, :, :3]
+    inside = rgba[:, :, 3] >= 0.5
+    if inside.all() or not inside.any():
+        return rgba[:, :, :3] if inside.any() else np.broadcast_to(
+            np.array(SKIN, np.float32), rgba.shape[:2] + (3,)).copy()
+    ii, jj = _nearest_inside(inside)
+    return rgba[ii, jj, :3]
+
+
+_NEAREST = {}
+
+
+def _nearest_inside(inside):
+    """Row and column (H, W) of the nearest True texel of mask `inside`; cached per mask (the
+    faces of one model share their texture mask)."""
+    import hashlib
+
+    from scipy.ndimage import distance_transform_edt
+
+    key = (inside.shape, hashlib.blake2b(np.packbits(inside).tobytes(), digest_size=16).digest())
+    if key not in _NEAREST:
+        if len(_NEAREST) > 4:
+            _NEAREST.clear()
+        _, (ii, jj) = distance_transform_edt(~inside, return_indices=True)
+        _NEAREST[key] = (ii, jj)
+    return _NEAREST[key]
+
+
+def vertex_normals(vertices, faces):
+    """(n, 3) area-weighted unit vertex normals (zero for unused vertices)."""
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    T = V[F]
+    N = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    idx = F.ravel()
+    VN = np.stack([np.bincount(idx, np.repeat(N[:, k], 3), minlength=len(V)) for k in range(3)], 1)
+    L = np.linalg.norm(VN, axis=1, keepdims=True)
+    return np.divide(VN, L, out=np.zeros_like(VN), where=L > 0)
+
+
+def icospheres(centers, radius, subdivisions=2):
+    """Spheres of `radius` mm at centers (k, 3): (vertices (k·v, 3), faces (k·f, 3), owner (k·v,))."""
+    t = (1 + 5 ** 0.5) / 2
+    V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
+    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9],
+                  [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2],
+                  [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
+                  [8, 6, 7], [9, 8, 1]])
+    for _ in range(subdivisions):
+        V, F = _subdivide(V, F)
+    V = V / np.linalg.norm(V, axis=1, keepdims=True)
+    C = np.asarray(centers, np.float64).reshape(-1, 3)
+    k = len(C)
+    verts = (C[:, None, :] + radius * V[None]).reshape(-1, 3)
+    faces = (F[None] + len(V) * np.arange(k)[:, None, None]).reshape(-1, 3)
+    return verts, faces, np.repeat(np.arange(k), len(V))
+
+
+def _subdivide(V, F):
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    mid = len(V) + inv.reshape(3, -1).T  # (m, 3): midpoints of edges 01, 12, 20
+    V2 = np.r_[V, (V[uniq[:, 0]] + V[uniq[:, 1]]) / 2]
+    a, b, c = F.T
+    ab, bc, ca = mid.T
+    F2 = np.concatenate([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
+    return V2, F2
+
+
+# ------------------------------------------------------------------------------ the renderer
+
+_VERTEX = """
+#version 330
+uniform mat4 mvp;
+uniform mat4 view;
+uniform float depth_bias;
+in vec3 in_pos;
+in vec3 in_normal;
+in vec3 in_color;
+in vec3 in_uv;
+out vec3 v_pos;
+out vec3 v_normal;
+out vec3 v_color;
+out vec3 v_uv;
+void main() {
+    gl_Position = mvp * vec4(in_pos, 1.0);
+    gl_Position.z -= depth_bias * gl_Position.w;
+    v_pos = (view * vec4(in_pos, 1.0)).xyz;
+    v_normal = mat3(view) * in_normal;
+    v_color = in_color;
+    v_uv = in_uv;
+}
+"""
+
+_FRAGMENT = """
+#version 330
+uniform int mode;          // 0 uniform colour, 1 vertex colours, 2 texture, 3 unlit (lines)
+uniform vec3 base_color;   // linear
+uniform sampler2D tex;
+in vec3 v_pos;
+in vec3 v_normal;
+in vec3 v_color;
+in vec3 v_uv;              // u, v, 1 when the vertex has texture coordinates
+out vec4 f_color;
+
+vec3 to_srgb(vec3 c) {
+    c = clamp(c, 0.0, 1.0);
+    return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(0.0031308, c));
+}
+
+void main() {
+    vec3 albedo = base_color;
+    if (mode == 1) albedo = v_color;
+    if (mode == 2 && v_uv.z > 0.999) albedo = texture(tex, v_uv.xy).rgb;
+    if (mode == 3) { f_color = vec4(to_srgb(base_color), 1.0); return; }
+    vec3 n = normalize(v_normal);
+    vec3 e = normalize(-v_pos);
+    if (dot(n, e) < 0.0) n = -n;               // two-sided: scans have either winding
+    vec3 key = normalize(vec3(-0.45, 0.55, 1.0));
+    vec3 fill = normalize(vec3(0.7, -0.15, 0.7));
+    float diffuse = 0.72 * max(dot(n, key), 0.0) + 0.22 * max(dot(n, fill), 0.0) + 0.16;
+    float spec = 0.10 * pow(max(dot(n, normalize(key + e)), 0.0), 28.0);
+    f_color = vec4(to_srgb(albedo * diffuse + spec), 1.0);
+}
+"""
+
+_CONTEXT = {}
+GL_SRGB8_ALPHA8 = 0x8C43
+
+
+def _gl():
+    """The process's moderngl context and shader program (created on first use)."""
+    if "ctx" not in _CONTEXT:
+        try:
+            import moderngl
+        except ImportError as e:
+            raise RenderError(f"rendering needs the moderngl package ({e}); run `make venv`") from None
+        try:
+            ctx = moderngl.create_standalone_context(backend="egl")
+        except Exception as e:  # glcontext raises plain Exceptions for a missing driver
+            raise RenderError(
+                f"no offscreen OpenGL (EGL) here ({str(e).strip() or type(e).__name__}); install "
+                "Debian's libegl1 libegl-mesa0 libgl1-mesa-dri (scripts/system-deps.sh)") from None
+        prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+        _CONTEXT.update(ctx=ctx, prog=prog, fbos={})
+    return _CONTEXT
+
+
+def gl_info():
+    """The OpenGL renderer and version strings, e.g. 'llvmpipe (LLVM 15.0.6, 256 bits)'."""
+    ctx = _gl()["ctx"]
+    return f"{ctx.info['GL_RENDERER']}, OpenGL {ctx.info['GL_VERSION']}"
+
+
+def _framebuffers(ctx, width, height, samples):
+    key = (width, height, samples)
+    fbos = _CONTEXT["fbos"]
+    if key not in fbos:
+        if len(fbos) > 8:
+            for f in fbos.values():
+                for x in f:
+                    x.release()
+            fbos.clear()
+        ms = ctx.framebuffer(ctx.renderbuffer((width, height), 4, samples=samples),
+                             ctx.depth_renderbuffer((width, height), samples=samples))
+        out = ctx.framebuffer(ctx.renderbuffer((width, height), 4))
+        fbos[key] = (ms, out)
+    return fbos[key]
+
+
+def srgb_to_linear(c):
+    c = np.asarray(c, np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def render(surfaces, camera, width=800, height=800, background=BACKGROUND, samples=4):
+    """Draw `surfaces` (a list of Surface) through `camera` into a (height, width, 4) image.
+
+    Returns float32 RGBA: RGB sRGB composited over `background`, alpha = coverage. Multisampled
+    (`samples` per pixel) against jagged edges.
+    """
+    import moderngl
+
+    g = _gl()
+    ctx, prog = g["ctx"], g["prog"]
+    ms, out = _framebuffers(ctx, width, height, samples)
+    ms.use()
+    bg = tuple(float(x) for x in background)
+    ctx.clear(*bg, 0.0)
+    ctx.enable(moderngl.DEPTH_TEST)
+    ctx.disable(moderngl.CULL_FACE)
+    view = camera.view_matrix()
+    mvp = camera.projection_matrix(width / height) @ view
+    prog["mvp"].write(mvp.T.astype("f4").tobytes())
+    prog["view"].write(view.T.astype("f4").tobytes())
+    released = []
+    try:
+        for s in surfaces:
+            released += _draw(ctx, prog, s)
+        ctx.copy_framebuffer(out, ms)
+        raw = out.read(components=4, dtype="f1")
+    finally:
+        for r in released:
+            r.release()
+    img = np.frombuffer(raw, np.uint8).reshape(height, width, 4)[::-1].astype(np.float32) / 255.0
+    # the alpha channel was cleared to 0 and written as 1: after the resolve it is coverage
+    return np.ascontiguousarray(img)
+
+
+def _draw(ctx, prog, s):
+    import moderngl
+
+    V = np.ascontiguousarray(s.vertices, np.float32)
+    F = np.ascontiguousarray(s.faces, np.int32)
+    n = len(V)
+    res = []
+
+    def buf(a):
+        b = ctx.buffer(np.ascontiguousarray(a, np.float32).tobytes())
+        res.append(b)
+        return b
+
+    normals = s.normals if s.normals is not None else vertex_normals(s.vertices, F)
+    colors = np.zeros((n, 3), np.float32)
+    uvw = np.zeros((n, 3), np.float32)
+    prog["depth_bias"].value = float(s.depth_bias)
+    prog["base_color"].value = tuple(float(x) for x in srgb_to_linear(s.color))
+    mode = 0
+    if s.wire is not None:
+        mode = 3
+        prog["base_color"].value = tuple(float(x) for x in srgb_to_linear(s.wire))
+    elif s.texture is not None and s.uv is not None:
+        mode = 2
+        uv = np.asarray(s.uv, np.float64)
+        ok = np.isfinite(uv).all(1)
+        uvw[ok, :2], uvw[ok, 2] = uv[ok], 1.0
+        rgb = fill_outside_mask(s.texture)
+        h, w = rgb.shape[:2]
+        rgba = np.full((h, w, 4), 255, np.uint8)
+        # image row 0 is the top (v = 1); OpenGL's first row is v = 0
+        rgba[:, :, :3] = np.round(np.clip(rgb[::-1], 0, 1) * 255)
+        # an sRGB texture: the sampler decodes to linear light (and filters there)
+        tex = ctx.texture((w, h), 4, rgba.tobytes(), internal_format=GL_SRGB8_ALPHA8)
+        tex.build_mipmaps()
+        tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = False
+        tex.use(0)
+        prog["tex"].value = 0
+        res.append(tex)
+    elif s.colors is not None:
+        mode = 1
+        colors[:] = srgb_to_linear(np.asarray(s.colors, np.float32)[:, :3])
+    prog["mode"].value = mode
+    content = [(buf(V), "3f", "in_pos"), (buf(normals), "3f", "in_normal"),
+               (buf(colors), "3f", "in_color"), (buf(uvw), "3f", "in_uv")]
+    if s.wire is not None:
+        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        idx = ctx.buffer(np.unique(e, axis=0).astype(np.int32).tobytes())
+        primitive = moderngl.LINES
+    else:
+        idx = ctx.buffer(F.tobytes())
+        primitive = moderngl.TRIANGLES
+    res.append(idx)
+    vao = ctx.vertex_array(prog, content, idx, index_element_size=4)
+    res.append(vao)
+    vao.render(primitive)
+    return res
+
+
+def coverage_center(image, threshold=0.5):
+    """Centre (x, y) in pixels of the covered pixels (alpha ≥ threshold) of an RGBA image, and
+    their bounding box (x0, y0, x1, y1); None when nothing is covered."""
+    ys, xs = np.nonzero(image[:, :, 3] >= threshold)
+    if len(xs) == 0:
+        return None
+    return (xs.mean(), ys.mean()), (xs.min(), ys.min(), xs.max(), ys.max())

@@ -1,0 +1,101 @@
+"""Warp a scan's texture map into the template's texture space.
+
+Two methods:
+- `dense`: every template texel is traced to its template triangle, to the registered points on
+  the scan, to the scan's texture coordinate there, and sampled;
+- `tps`: the paper's — a 2-D thin-plate spline through the landmarks' texture coordinates maps
+  template texture space onto the scan's texture map.
+Both crop to the template's texture mask (the texels its triangles cover, inside its closed
+boundary loop) and flag texels they cannot trust: no scan surface there (holes, missing texture
+coordinates), a point the scan's texture does not show (hidden behind a more outward surface of
+a cylindrical texture), or a sample that would blend in the image's background.
+"""
+
+import numpy as np
+
+from facecli.geometry.closest import closest_points, interpolate
+from facecli.geometry.projection import fit_cylinder, radial_depth
+from facecli.geometry.raster import rasterize, sample_bilinear, texel_uv
+from facecli.geometry.tps import tps_apply, tps_fit
+
+HIDDEN_TOLERANCE_MM = 1.5
+
+
+def template_texels(vertices, faces, uv, width, height):
+    """The model's texture space: which template triangle each texel of a W×H map shows.
+
+    vertices (n, 3), faces (m, 3), uv (n, 2) of the (pruned) template. Where the template's own
+    texture map folds (a cylindrical map under the nose), the outermost surface wins.
+    Returns (mask (H, W) bool, triangle (q,), barycentric (q, 3)) for the q texels in the mask,
+    in row-major order.
+    """
+    cyl = fit_cylinder(vertices, uv)
+    depth = radial_depth(cyl, vertices) if cyl is not None else None
+    tri, bary = rasterize(uv, faces, width, height, depth)
+    mask = tri >= 0
+    return mask, tri[mask], bary[mask]
+
+
+def scan_coverage(scan, image_shape):
+    """Where a scan's texture image shows the scan, and how far out.
+
+    scan: cleaned Mesh with uv (NaN where unknown); image_shape (h, w). Returns dict:
+    covered (h, w) bool, texels whose centre some scan triangle covers, eroded by one texel so
+    that bilinear samples never reach the background; depth (h, w) radial depth of the outermost
+    surface (NaN outside, or None without a cylindrical fit); cylinder (fit_cylinder's dict).
+    """
+    from scipy.ndimage import binary_erosion
+
+    h, w = image_shape[:2]
+    cyl = fit_cylinder(scan.vertices, scan.uv)
+    vdepth = radial_depth(cyl, scan.vertices) if cyl is not None else None
+    tri, bary = rasterize(scan.uv, scan.faces, w, h, vdepth)
+    covered = tri >= 0
+    depth = None
+    if vdepth is not None:
+        depth = np.full((h, w), np.nan)
+        depth[covered] = (vdepth[scan.faces[tri[covered]]] * bary[covered]).sum(1)
+    return {"covered": binary_erosion(covered, np.ones((3, 3), bool)), "depth": depth,
+            "cylinder": cyl}
+
+
+def warp_dense(template_faces, texel_triangle, texel_bary, registered, valid, scan, image,
+               coverage, hidden_tolerance=HIDDEN_TOLERANCE_MM):
+    """Dense texture warp through the registration.
+
+    template_faces (m, 3); texel_triangle (q,), texel_bary (q, 3) from template_texels;
+    registered (n, 3) the template's points on the scan (scan frame), valid (n,) bool;
+    scan: the cleaned Mesh (with uv); image (h, w, 3) linear RGB; coverage: scan_coverage.
+    Returns (rgb (q, 3) linear, ok (q,) bool, where (q, 3) the scan surface point each texel's
+    colour came from, mm).
+    """
+    corners = template_faces[texel_triangle]
+    points = np.einsum("qk,qkd->qd", texel_bary, registered[corners])
+    _, stri, where, sbary = closest_points(scan.vertices, scan.faces, points)
+    suv = interpolate(scan.uv, scan.faces, stri, sbary)
+    ok = valid[corners].all(1) & np.isfinite(suv).all(1)
+    suv = np.where(ok[:, None], suv, 0.5)
+    rgb, taps = sample_bilinear(image, suv)
+    ok &= coverage["covered"].ravel()[taps].all(1)
+    if coverage["depth"] is not None:
+        shown, _ = sample_bilinear(np.nan_to_num(coverage["depth"], nan=np.inf)[:, :, None], suv)
+        ok &= radial_depth(coverage["cylinder"], where) >= shown[:, 0] - hidden_tolerance
+    return rgb, ok, where
+
+
+def warp_tps(template_uv_texels, template_landmark_uv, scan_landmark_uv, image, coverage):
+    """The paper's texture warp: a 2-D TPS through the landmarks' texture coordinates.
+
+    template_uv_texels (q, 2) texture coordinates of the mask texels; landmark uv (9, 2) each.
+    Returns (rgb (q, 3), ok (q,) bool: the sample lies inside the scanned part of the image).
+    """
+    suv = np.clip(tps_apply(tps_fit(template_landmark_uv, scan_landmark_uv), template_uv_texels),
+                  0.0, 1.0)
+    rgb, taps = sample_bilinear(image, suv)
+    return rgb, coverage["covered"].ravel()[taps].all(1)
+
+
+def texel_coordinates(mask):
+    """Texture coordinates (q, 2) of the texel centres in `mask` (H, W), row-major."""
+    h, w = mask.shape
+    return texel_uv(w, h)[mask]

@@ -1,0 +1,368 @@
+"""Headless rendering: the viewing frame, the offscreen renderer, the figures and `facecli render`.
+
+Everything runs on small synthetic faces (a few thousand vertices) so the whole file takes a few
+seconds; the offscreen OpenGL context (EGL, Mesa's software renderer) is made once per process.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from facecli.formats.archive import save_npz
+from facecli.formats.images import read_image, write_image
+from facecli.formats.landmarks import write_landmarks_json
+from facecli.formats.mesh import Mesh, write_ply
+from facecli.stages.align import to_paper_layout
+
+# runs `facecli ARGS`, registering the render and view commands if cli.py does not yet
+BOOT = ("from facecli.cli import main\nfrom facecli.cli_view import render, view\n"
+        "for c in (render, view):\n    main.commands.setdefault(c.name, c)\n"
+        "main(prog_name='facecli')")
+
+
+def run_facecli(*args, env=None):
+    return subprocess.run([sys.executable, "-c", BOOT, *map(str, args)], capture_output=True,
+                          text=True, env=env)
+
+
+def rotation(ax, ay, az):
+    """(3, 3) rotation by angles (degrees) about x, then y, then z."""
+    ax, ay, az = np.radians([ax, ay, az])
+    Rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    Ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    Rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def toy_face(nx=48, ny=60, pose=(12, -15, 9), nose=25.0):
+    """A face-like patch: a cylinder section (x right, y up, z out) with a nose bump, turned by
+    `pose` (degrees) and shifted, so nothing may assume axes.
+
+    Returns (V (n, 3) mm, F (m, 3), uv (n, 2), landmarks (9, 3), pose rotation (3, 3)).
+    """
+    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny))
+    theta = (u - 0.5) * 1.8
+    x, y = 75 * np.sin(theta), (v - 0.5) * 170
+    z = 75 * np.cos(theta) - 75 + nose * np.exp(-(x ** 2 / 200 + (y - 5) ** 2 / 800))
+    P = np.c_[x.ravel(), y.ravel(), z.ravel()]
+    i = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    uv = np.c_[u.ravel(), v.ravel()]
+    # chin, mouth l/r, nose tip, eyes, bridge (observer's left/right)
+    targets = np.array([[0, -70], [-25, -40], [25, -40], [0, 5], [-50, 35], [-15, 35],
+                        [0, 35], [15, 35], [50, 35]])
+    idx = [int(np.argmin(((P[:, :2] - t) ** 2).sum(1))) for t in targets]
+    Rp = rotation(*pose)
+    V = P @ Rp.T + np.array([20.0, -40.0, 600.0])
+    return V, F, uv, V[idx], Rp
+
+
+def fake_model(textured=True, pose=(12, -15, 9)):
+    """A tiny model dict with the keys of facecli's model.npz: 2 shape modes (size, nose), and
+    when `textured` a 2-mode texture model on a 48×64 mask with its corners cut off, and a
+    combined model."""
+    V, F, uv, _, Rp = toy_face(pose=pose)
+    n = len(V)
+    c = V.mean(0)
+    scale = (V - c) / np.linalg.norm(V - c)
+    nose = np.zeros_like(V)
+    nose[:, 2] = np.exp(-(((uv[:, 0] - 0.5) * 130) ** 2 / 200 + ((uv[:, 1] - 0.53) * 170) ** 2 / 800))
+    nose = nose @ Rp.T
+    nose /= np.linalg.norm(nose)
+    basis = to_paper_layout(np.stack([scale, nose]))
+    q, r = np.linalg.qr(basis.T)
+    model = {
+        "shape_mean": to_paper_layout(V[None])[0], "shape_basis": q,
+        "shape_variance": np.array([10000.0, 2500.0]),
+        "shape_total_variance": np.array(13000.0),
+        "shape_params": np.zeros((4, 2)), "faces": F, "uv": uv,
+        "names": np.array(["a", "b", "c", "d"]),
+    }
+    if textured:
+        H, W = 48, 64
+        jj, ii = np.mgrid[0:H, 0:W]
+        mask = ((ii - W / 2 + 0.5) / (W / 2)) ** 2 + ((jj - H / 2 + 0.5) / (H / 2)) ** 2 < 1.15
+        qn = int(mask.sum())
+        mean = np.r_[np.full(qn, 0.78), np.full(qn, 0.6), np.full(qn, 0.5)]
+        left = (ii[mask] < W / 2).astype(float) - 0.5  # mode 1: red left, green right
+        t1 = np.r_[left, -left, np.zeros(qn)]
+        t2 = np.ones(3 * qn)                             # mode 2: brightness
+        tb, _ = np.linalg.qr(np.stack([t1, t2], 1))
+        model.update({
+            "texture_mean": mean, "texture_basis": tb, "texture_variance": np.array([30.0, 5.0]),
+            "texture_total_variance": np.array(36.0), "texture_params": np.zeros((4, 2)),
+            "texture_mask": mask,
+            "combined_basis": np.linalg.qr(np.random.default_rng(0).normal(size=(4, 3)))[0],
+            "combined_variance": np.array([3.0, 1.0, 0.5]),
+            "combined_total_variance": np.array(4.6), "combined_params": np.zeros((4, 3)),
+            "shape_weight": np.array(0.1),
+        })
+    return model
+
+
+@pytest.fixture(scope="module")
+def model_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("models")
+    save_npz(d / "shape.npz", "model", fake_model(textured=False))
+    save_npz(d / "textured.npz", "model", fake_model(textured=True))
+    return d
+
+
+@pytest.fixture(scope="module")
+def toy_scan(tmp_path_factory):
+    """A textured toy scan PLY (+ PNG: top half blue, bottom half red, a green left edge) and
+    its landmark JSON."""
+    d = tmp_path_factory.mktemp("scan")
+    V, F, uv, L, _ = toy_face()
+    tex = np.zeros((64, 96, 3), np.float32)
+    tex[:32] = (0.2, 0.3, 0.9)
+    tex[32:] = (0.9, 0.2, 0.2)
+    tex[:, :12] = (0.1, 0.8, 0.1)
+    write_image(d / "scan.png", tex)
+    write_ply(d / "scan.ply", Mesh(V, F, uv), texture_name="scan.png")
+    write_landmarks_json(d / "scan.json", L)
+    return d
+
+
+def covered(img, background=1.0, tol=0.03):
+    """(H, W) bool: pixels that differ from the white background."""
+    return (np.abs(img[:, :, :3] - background) > tol).any(2)
+
+
+def one_line_error(res):
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    assert res.returncode != 0
+    assert len(lines) == 1, res.stderr
+    assert "Traceback" not in res.stderr
+    return lines[0]
+
+
+# ---------------------------------------------------------------------------- frame, camera
+
+def test_face_frame_recovers_the_pose_from_landmarks_uv_or_shape():
+    from facecli.render import face_frame
+
+    V, F, uv, L, Rp = toy_face()
+    truth = Rp.T  # rows: the face's right, up, out directions in world coordinates
+    for frame in (face_frame(V, landmarks=L), face_frame(V, uv=uv), face_frame(V)):
+        R = frame.rotation()
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) > 0
+        # the normal points the way the nose does, up is up (within a few degrees)
+        assert R[2] @ truth[2] > 0.97, R
+        assert R[1] @ truth[1] > 0.95, R
+
+
+def test_face_frame_ignores_missing_or_degenerate_uv():
+    from facecli.render import face_frame
+
+    V, F, uv, L, Rp = toy_face()
+    uv = uv.copy()
+    uv[::3] = np.nan
+    assert face_frame(V, uv=uv).rotation()[2] @ Rp.T[2] > 0.97
+    flat = np.zeros_like(uv)  # a model without texture coordinates stores zeros
+    assert face_frame(V, uv=flat).rotation()[2] @ Rp.T[2] > 0.97
+
+
+# ---------------------------------------------------------------------------------- render
+
+def test_render_front_and_profile_centred_on_white():
+    from facecli import render as R
+
+    V, F, uv, L, _ = toy_face()
+    frame = R.face_frame(V, uv)
+    w, h = 320, 400
+    areas = {}
+    for view in R.VIEWS:
+        img = R.render([R.Surface(V, F)], R.view_camera(frame, view, V, w / h), w, h)
+        assert img.shape == (h, w, 4) and img.dtype == np.float32
+        (cx, cy), (x0, y0, x1, y1) = R.coverage_center(img)
+        assert abs((x0 + x1) / 2 - w / 2) < 0.05 * w and abs((y0 + y1) / 2 - h / 2) < 0.05 * h
+        assert (x1 - x0) > 0.25 * w and (y1 - y0) > 0.8 * h  # it fills the frame
+        assert np.allclose(img[img[:, :, 3] == 0][:, :3], 1.0)  # plain background
+        areas[view] = (img[:, :, 3] > 0.5).sum()
+        # shaded: the lit surface is not one flat colour
+        assert img[img[:, :, 3] > 0.99][:, :3].std() > 0.01
+    assert areas["profile"] < 0.7 * areas["front"]  # a side view of a face is narrower
+
+
+def test_render_maps_the_texture_the_right_way_up():
+    from facecli import render as R
+
+    V, F, uv, L, _ = toy_face(nose=0.0)
+    tex = np.zeros((64, 96, 3), np.float32)
+    tex[:32] = (0.1, 0.2, 0.9)   # image top (v near 1): blue
+    tex[32:] = (0.9, 0.1, 0.1)   # bottom: red
+    tex[:, :16] = (0.1, 0.8, 0.1)  # left (u near 0): green
+    frame = R.face_frame(V, uv)
+    w = h = 300
+    img = R.render([R.Surface(V, F, uv, tex)], R.view_camera(frame, "front", V, 1.0), w, h)
+    on = img[:, :, 3] > 0.99
+    ys, xs = np.nonzero(on)
+    top = img[ys.min() + 10, int(xs.mean())]
+    bottom = img[ys.max() - 10, int(xs.mean())]
+    left = img[int(ys.mean()) + 40, xs.min() + 5]
+    assert top[2] > top[0] + 0.3, top          # blue at the top of the image
+    assert bottom[0] > bottom[2] + 0.3, bottom  # red at the bottom
+    assert left[1] > left[0] + 0.2, left        # green on the observer's left
+
+
+def test_texture_outside_the_mask_does_not_bleed_black():
+    from facecli.render import fill_outside_mask
+
+    rgba = np.zeros((8, 8, 4), np.float32)
+    rgba[2:6, 2:6] = (0.5, 0.6, 0.7, 1.0)
+    out = fill_outside_mask(rgba)
+    assert out.shape == (8, 8, 3)
+    assert np.allclose(out, (0.5, 0.6, 0.7))
+
+
+# --------------------------------------------------------------------------------- figures
+
+@pytest.mark.parametrize("textured", [False, True])
+def test_mode_sheet_layout(textured):
+    from facecli.figures import mode_sheet
+
+    model = fake_model(textured)
+    parts_ = ["combined", "shape", "texture"] if textured else ["shape"]
+    for part in parts_:
+        img = mode_sheet(model, part, 2, panel=(200, 240))
+        assert img.shape[1] >= 800
+        h, w = img.shape[:2]
+        top, left, pw, ph = 130, 190, 200, 240
+        assert h == top + 2 * ph + 50
+        on = covered(img)
+        for row in range(2):
+            band = on[top + row * ph: top + (row + 1) * ph]
+            assert band[:, :left].any()  # the row's label
+            for col in range(6):
+                x0 = left + col * pw + (24 if col >= 3 else 0)
+                panel = band[:, x0: x0 + pw]
+                ys, xs = np.nonzero(panel)
+                assert abs((xs.min() + xs.max()) / 2 - pw / 2) < 0.08 * pw, (part, row, col)
+                assert abs((ys.min() + ys.max()) / 2 - ph / 2) < 0.08 * ph, (part, row, col)
+        assert on[:top].any()  # title and column headers
+        faces = img[top:top + ph, left:left + 3 * pw][on[top:top + ph, left:left + 3 * pw]]
+        if textured:
+            # the texture model's mode 1 turns the face red on one side and green on the other
+            if part == "texture":
+                m1 = img[top:top + ph, left:left + pw]
+                m3 = img[top:top + ph, left + 2 * pw:left + 3 * pw]
+                assert np.abs(m1 - m3).max() > 0.2
+        else:
+            assert faces.std(0).max() < 0.2  # one neutral colour, shaded
+
+
+def test_mode_sheet_of_a_missing_part_says_so():
+    from facecli.figures import _missing, mode_sheet, variance_plot
+
+    model = fake_model(textured=False)
+    for f in (mode_sheet, variance_plot):
+        img = f(model, "texture", source="m.npz")
+        assert img.shape[1] >= 800 and covered(img).any()
+    assert _missing(model, "texture", "m.npz").startswith("no texture model in this file")
+
+
+def test_variance_plot_and_shares():
+    from facecli.figures import variance_plot, variance_share
+
+    model = fake_model(True)
+    assert np.allclose(variance_share(model, "shape"), [10000 / 13000, 2500 / 13000])
+    img = variance_plot(model, "combined")
+    assert img.shape == (600, 1000, 3)
+    # blue bars and a red cumulative line
+    blue = (img[:, :, 2] > 0.55) & (img[:, :, 0] < 0.4)
+    red = (img[:, :, 0] > 0.8) & (img[:, :, 1] < 0.45)
+    assert blue.sum() > 2000 and red.sum() > 200
+
+
+def test_registration_distances_see_offsets_and_cut_corners():
+    from facecli.figures import registration_distances
+    from facecli.render import vertex_normals
+
+    nx, ny = 48, 60
+    V, F, uv, L, _ = toy_face(nx, ny, nose=0.0)
+    assert registration_distances(V, F, V, F).max() < 1e-6
+    off = V + 1.5 * vertex_normals(V, F)  # a registration 1.5 mm off the surface
+    assert np.median(registration_distances(off, F, V, F)) == pytest.approx(1.5, abs=0.05)
+    # a coarse registration with every point on the (curved) surface: its flat triangles cut
+    # the curve by R (1 − cos(Δθ/2)) ≈ 0.5 mm between the points, which the scan side sees
+    i = np.arange(nx * ny).reshape(ny, nx)[::6, ::6]
+    sub = i.ravel()
+    r, c = i.shape
+    j = np.arange(r * c).reshape(r, c)
+    a, b, cc, d = j[:-1, :-1].ravel(), j[:-1, 1:].ravel(), j[1:, :-1].ravel(), j[1:, 1:].ravel()
+    Fc = np.r_[np.c_[a, b, d], np.c_[a, d, cc]]
+    dc = registration_distances(V[sub], Fc, V, F)
+    assert 0.3 < dc.max() < 0.7
+
+
+# ------------------------------------------------------------------------------------- CLI
+
+def test_render_modes_and_figures_cli(model_files, tmp_path):
+    out = tmp_path / "modes.png"
+    res = run_facecli("render", "modes", model_files / "textured.npz", "-o", out, "--modes", 2)
+    assert res.returncode == 0, res.stderr
+    assert "combined model" in res.stderr
+    img = read_image(out)
+    assert img.shape[1] >= 800
+    on = covered(img)
+    ys, xs = np.nonzero(on[130:])
+    assert abs(xs.mean() - img.shape[1] / 2) < 0.1 * img.shape[1]
+    # textures are on: the faces are not one colour
+    assert img[130:][on[130:]].std(0).max() > 0.05
+
+    res = run_facecli("render", "figures", model_files / "shape.npz", "-o", tmp_path / "figs")
+    assert res.returncode == 0, res.stderr
+    assert "warning" in res.stderr and "texture" in res.stderr
+    for part in ("combined", "shape", "texture"):
+        for kind in ("modes", "variance"):
+            img = read_image(tmp_path / "figs" / f"{kind}_{part}.png")
+            assert img.shape[1] >= 800 and covered(img).any()
+
+
+def test_render_mesh_and_registration_cli(toy_scan, tmp_path):
+    out = tmp_path / "mesh.png"
+    res = run_facecli("render", "mesh", toy_scan / "scan.ply", "--landmarks",
+                      toy_scan / "scan.json", "-o", out)
+    assert res.returncode == 0, res.stderr
+    img = read_image(out)
+    assert img.shape[1] >= 800
+    face = img[70:-80][covered(img[70:-80])]
+    assert (face[:, 2] > face[:, 0] + 0.3).mean() > 0.1  # the blue texture is on
+    assert (face[:, 0] > face[:, 2] + 0.3).mean() > 0.1  # and the red
+
+    V, F, uv, L, _ = toy_face()
+    reg = V + np.random.default_rng(1).normal(0, 0.2, V.shape)
+    write_ply(tmp_path / "reg.ply", Mesh(reg[::1], F, None, None,
+                                         {"valid": (np.arange(len(V)) % 50 > 0).astype(np.uint8)}))
+    out = tmp_path / "reg.png"
+    res = run_facecli("render", "registration", tmp_path / "reg.ply", toy_scan / "scan.ply",
+                      "-o", out)
+    assert res.returncode == 0, res.stderr
+    assert "not valid" in res.stderr
+    img = read_image(out)
+    assert img.shape[1] >= 800 and covered(img).any()
+
+
+def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp_path):
+    bad = tmp_path / "notamodel.npz"
+    np.savez(bad, x=np.zeros(3))
+    cases = [
+        (("render", "modes", tmp_path / "missing.npz", "-o", tmp_path / "a.png"), 3, "no such file"),
+        (("render", "modes", bad, "-o", tmp_path / "b.png"), 3, "notamodel.npz"),
+        (("render", "variance", model_files / "shape.npz", "-o", tmp_path / "c.jpg"), 1, ".png"),
+        (("render", "mesh", toy_scan / "scan.png", "-o", tmp_path / "d.png"), 3, "scan.png"),
+        (("render", "mesh", toy_scan / "scan.ply", "--landmarks", toy_scan / "scan.ply",
+          "-o", tmp_path / "e.png"), 4, "scan.ply"),
+    ]
+    for args, code, needle in cases:
+        res = run_facecli(*args)
+        line = one_line_error(res)
+        assert res.returncode == code, (args, res.stderr)
+        assert needle in line and line.startswith("facecli render"), line
+    assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.jpg"))
+    assert not list(tmp_path.glob(".*tmp*"))
