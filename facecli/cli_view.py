@@ -253,9 +253,12 @@ def _parse_settings(settings, default_part):
 @click.option("--save-dir", default=".", show_default=True,
               type=click.Path(file_okay=False, path_type=Path),
               help="Where the Save PLY and Screenshot buttons write (face_001.ply, screenshot_001.png, …).")
+@click.option("--apart", is_flag=True,
+              help="Meshes side by side instead of where they are (a scan and its registration "
+                   "coincide).")
 @click.option("--allow-outside", is_flag=True, help="Allow texture paths that leave a mesh's folder.")
 @stage
-def view(paths, part, settings, size, screenshot, save_dir, allow_outside):
+def view(paths, part, settings, size, screenshot, save_dir, apart, allow_outside):
     """Interactive 3-D viewer of a MODEL.npz, or of meshes: `facecli view MESH [LANDMARKS] …`.
 
     A model: rotate (left drag), zoom (scroll), pan (right drag); a slider per mode of the
@@ -263,36 +266,46 @@ def view(paths, part, settings, size, screenshot, save_dir, allow_outside):
     OBJ, with their textures) are shown together; a landmark file (.json, .pp, .csv, .fcsv)
     after a mesh is drawn on it. Needs a display (or xvfb-run) unless --screenshot is given.
     """
-    from facecli.viewer import ModelViewer, MeshViewer
+    import os
+
+    from facecli.viewer import MeshViewer, ModelState, ModelViewer, ViewerError
 
     if screenshot is not None:
         _png(screenshot)
+    elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ViewerError("no display to open the viewer on (set DISPLAY, or run under "
+                          "xvfb-run; --screenshot works without one)")
     w, h = _size(size, "--size")
     models = [p for p in paths if p.suffix.lower() == ".npz"]
+    if models and apart:
+        raise FaceCliError("--apart is for meshes")
     if models:
         if len(paths) > 1:
             raise FaceCliError(f"{models[0]}: show a model on its own (got {len(paths)} files)")
-        model = _load_model(models[0])
-        viewer = ModelViewer(model, part, size=(w, h), save_dir=save_dir, name=models[0].name)
-        for p, mode, sd in _parse_settings(settings, viewer.state.part):
-            viewer.set_mode_value(p, mode, sd)
-        if part is not None:
-            viewer.set_part(part)
-        what = f"{models[0]}: {viewer.state.describe()}"
+        try:
+            state = ModelState(_load_model(models[0]), part)
+            for p, mode, sd in _parse_settings(settings, state.part):
+                state.set_mode_value(p, mode, sd)
+            if part is not None:
+                state.set_part(part)
+        except FaceCliError as e:
+            if str(models[0]) in str(e):
+                raise
+            raise type(e)(f"{models[0]}: {e}") from None
+        viewer = ModelViewer(None, size=(w, h), save_dir=save_dir, name=models[0].name,
+                             state=state)
+        what = f"{models[0]}: {state.describe()}"
     else:
         if settings or part:
             raise FaceCliError("--set and --model are for a model file (.npz)")
-        viewer = MeshViewer(_read_meshes(paths, allow_outside), size=(w, h))
-        what = f"{len(viewer_names(paths))} mesh(es)"
+        items = _read_meshes(paths, allow_outside)
+        viewer = MeshViewer(items, size=(w, h), apart=apart)
+        what = f"{len(items)} mesh(es)"
     if screenshot is not None:
         img = viewer.screenshot(screenshot)
         return f"view: {what} -> {screenshot} ({img.shape[1]}×{img.shape[0]})"
     viewer.show()
     return f"view: {what}"
-
-
-def viewer_names(paths):
-    return [p for p in paths if p.suffix.lower() not in LANDMARK_SUFFIXES]
 
 
 def _read_meshes(paths, allow_outside):

@@ -305,77 +305,120 @@ def combined_generalization(shape_data, texture_data, shape_weight, shape_modes,
 
 def point_groups(points, count):
     """Labels (p,) grouping points (p, dim) into about `count` spatial patches (a regular grid
-    over their bounding box), for the lower bound of the specificity search."""
+    over their bounding box), for the lower bounds of the specificity search."""
     P = np.asarray(points, np.float64)
     p, dim = P.shape
     lo, hi = P.min(0), P.max(0)
-    ext = np.maximum(hi - lo, 1e-12)
+    ext = np.maximum(hi - lo, 1e-9 * max(float((hi - lo).max()), 1e-12))
+    # cells of equal size over the extent, ~count of them over the occupied part
     cell = (np.prod(ext) / max(count, 1)) ** (1.0 / dim)
-    n = np.maximum(1, np.ceil(ext / cell)).astype(np.int64)
-    cells = np.minimum(((P - lo) / cell).astype(np.int64), n - 1)
-    key = np.ravel_multi_index(cells.T, n)
-    return np.unique(key, return_inverse=True)[1].ravel()
+    for _ in range(30):
+        n = np.maximum(1, np.ceil(ext / cell)).astype(np.int64)
+        cells = np.minimum(((P - lo) / cell).astype(np.int64), n - 1)
+        key = np.ravel_multi_index(cells.T, n)
+        labels, used = np.unique(key, return_inverse=True)[1].ravel(), len(np.unique(key))
+        if used >= 0.7 * min(count, p) or cell < 1e-12:
+            return labels
+        cell *= (used / max(count, 1)) ** (1.0 / dim)  # a surface fills few cells: refine
+    return labels
 
 
-def _space(modes, data, valid, points, groups, labels, dtype=np.float32):
-    """Precomputed d-space of one model part for the nearest-example search.
+def _groups(positions, points, count):
+    """Patch labels (m,) of the evaluated points: spatial when positions are known, else runs
+    of consecutive points."""
+    m = len(points)
+    if positions is None:
+        return (np.arange(m) * min(count, m)) // m
+    return point_groups(np.asarray(positions, np.float64)[points], count)
 
-    modes: principal_modes(data); points: the (m,) evaluated point indices; groups: the
-    number of patches for the lower bound; labels: optional (p,) patch labels; dtype: of the
-    exact d-space distances (float32 halves their cost at ~1e-7 relative error).
+
+def _patch_means(basis3, params, valid, lab):
+    """Per-example patch means of the basis rows over the valid points (the lower bound's
+    operators): F (k, r, 3g), q (k, 3g) the patch means of x_j − x̄, wg (k, g) patch weights."""
+    import scipy.sparse as sp
+
+    k, m = valid.shape
+    r = basis3.shape[2]
+    g = int(lab.max()) + 1
+    flat = basis3.transpose(1, 0, 2).reshape(m, 3 * r)
+    F = np.zeros((k, r, 3 * g))
+    wg = np.zeros((k, g))
+    for j in range(k):
+        vj = valid[j].astype(np.float64)
+        cnt = np.bincount(lab, weights=vj, minlength=g)
+        avg = sp.csr_matrix((vj / np.maximum(cnt, 1)[lab], (lab, np.arange(m))), shape=(g, m))
+        F[j] = (avg @ flat).reshape(g, 3, r).transpose(2, 1, 0).reshape(r, 3 * g)
+        wg[j] = cnt / max(cnt.sum(), 1.0)
+    return {"F": F, "q": np.einsum("jr,jrc->jc", params, F), "wg": wg, "g": g}
+
+
+COARSE_PATCHES, FINE_PATCHES = 256, 4096
+
+
+def _space(modes, data, valid, points, positions=None, dtype=np.float32):
+    """Precomputed arrays of one model part for the nearest-example search.
+
+    modes: principal_modes(data); points: the (m,) evaluated point indices; positions: optional
+    (p, dim) point positions (mean shape vertices, texel coordinates) for spatial patches;
+    dtype: of the exact d-space distances (float32 halves their cost at ~1e-7 relative error).
     """
     k, d = data.shape
     p = d // 3
     r = modes["basis"].shape[1]
     m = len(points)
     cols = np.concatenate([points, points + p, points + 2 * p])
-    basis_t = np.ascontiguousarray(modes["basis"][cols].T)        # (r, 3m)
+    basis3 = modes["basis"][cols].reshape(3, m, r)
     valid = np.ones((k, p), bool) if valid is None else np.asarray(valid, bool)
-    W = _weights(valid[:, points])                                  # (k, m)
-    if labels is None:
-        lab = (np.arange(m) * min(groups, m)) // m
-    else:
-        lab = np.unique(np.asarray(labels)[points], return_inverse=True)[1].ravel()
-    g = int(lab.max()) + 1
-    # F[j]: (r, 3g) per-patch mean over the valid points of example j of the basis rows
-    import scipy.sparse as sp
-
-    F = np.zeros((k, r, 3 * g))
-    wg = np.zeros((k, g))
-    B3 = modes["basis"][cols].reshape(3, m, r).transpose(1, 0, 2).reshape(m, 3 * r)
-    for j in range(k):
-        vj = valid[j, points].astype(np.float64)
-        cnt = np.bincount(lab, weights=vj, minlength=g)
-        avg = sp.csr_matrix((vj / np.maximum(cnt, 1)[lab], (lab, np.arange(m))), shape=(g, m))
-        F[j] = (avg @ B3).reshape(g, 3, r).transpose(2, 1, 0).reshape(r, 3 * g)
-        wg[j] = cnt / max(cnt.sum(), 1.0)
+    W = _weights(valid[:, points])                                    # (k, m)
+    # exact mean squared point distance of sample b to example j: (b − p_j)ᵀ K_j (b − p_j)
+    K = np.einsum("cmr,jm,cms->jrs", basis3, W, basis3, optimize=True)
     P = modes["params"]
-    q = np.einsum("jr,jrc->jc", P, F)                                # patch means of x_j − x̄
-    return {"basis_t": basis_t.astype(dtype), "params": P.astype(dtype), "W": W.astype(dtype),
-            "F": F, "q": q, "wg": wg, "g": g, "m": m}
+    levels = [_patch_means(basis3, P, valid[:, points], _groups(positions, points, n))
+              for n in (COARSE_PATCHES, FINE_PATCHES)]
+    return {"basis_t": np.ascontiguousarray(basis3.reshape(3 * m, r).T).astype(dtype),
+            "params": P, "params_t": P.astype(dtype), "W": W.astype(dtype), "K": K,
+            "KP": np.einsum("jrs,js->jr", K, P), "PKP": np.einsum("jr,jr->j", P,
+                                                                    np.einsum("jrs,js->jr", K, P)),
+            "coarse": levels[0], "fine": levels[1], "m": m}
 
 
-def _lower_bounds(S, Bt):
-    """(c, k) lower bounds of the mean point distance of samples Bt (c, r) to every example."""
-    k, g = S["wg"].shape
-    out = np.empty((len(Bt), k))
-    for j in range(k):
-        T = Bt @ S["F"][j] - S["q"][j]
+def _rms(S, B):
+    """(c, k) exact root-mean-square point distances of samples B (c, r) to every example."""
+    quad = np.einsum("cr,jrs,cs->cj", B, S["K"], B, optimize=True)
+    sq = quad - 2 * B @ S["KP"].T + S["PKP"]
+    return np.sqrt(np.maximum(sq, 0.0))
+
+
+def _bounds(L, B, ns=None, js=None):
+    """Lower bounds of mean point distances from patch means (level L of _space): for every
+    sample × example (c, k), or for the pairs (ns, js) only."""
+    g = L["g"]
+
+    def norms(T, j):
         sq = T[:, :g] ** 2 + T[:, g:2 * g] ** 2 + T[:, 2 * g:] ** 2
-        out[:, j] = np.sqrt(sq) @ S["wg"][j]
+        return np.sqrt(sq) @ L["wg"][j]
+
+    k = len(L["F"])
+    if ns is None:
+        return np.stack([norms(B @ L["F"][j] - L["q"][j], j) for j in range(k)], 1)
+    out = np.empty(len(ns))
+    for j in np.unique(js):
+        rows = np.flatnonzero(js == j)
+        out[rows] = norms(B[ns[rows]] @ L["F"][j] - L["q"][j], j)
     return out
 
 
-def _exact(S, Bt, js):
-    """(c,) exact mean point distances of samples Bt (c, r) to examples js (c,)."""
-    out = np.empty(len(Bt))
-    Bt = Bt.astype(S["basis_t"].dtype)
+def _exact(S, B, ns, js):
+    """Exact mean point distances (len(ns),) of samples B[ns] (B (c, r)) to examples js."""
+    out = np.empty(len(ns))
+    B = B.astype(S["basis_t"].dtype)
     step = max(1, CHUNK_ELEMENTS // max(3 * S["m"], 1))
     for j in np.unique(js):
         rows = np.flatnonzero(js == j)
         for a in range(0, len(rows), step):
             sel = rows[a:a + step]
-            out[sel] = mean_point_distance((Bt[sel] - S["params"][j]) @ S["basis_t"], S["W"][j])
+            diff = (B[ns[sel]] - S["params_t"][j]) @ S["basis_t"]
+            out[sel] = mean_point_distance(diff, S["W"][j])
     return out
 
 
@@ -383,28 +426,43 @@ def _nearest(spaces, weights, coeffs):
     """Exact nearest training example of each sample under Σ_parts weight·distance.
 
     spaces: list of _space; weights: per-part factors; coeffs: per-part (c, r) sample
-    coefficients. Returns per-part distances (n_parts, c) to the nearest example and the
-    number of exact evaluations done.
+    coefficients. The first candidate is the nearest by RMS distance (cheap, exact); every
+    other example is ruled out by a coarse patch bound, else by a fine one, else evaluated.
+    Returns per-part distances (n_parts, c) to the nearest example and the number of exact
+    evaluations.
     """
     c = len(coeffs[0])
-    LB = sum(w * _lower_bounds(S, B) for S, w, B in zip(spaces, weights, coeffs))
-    order = np.argsort(LB, axis=1)
-    best = np.full(c, np.inf)
-    best_parts = np.zeros((len(spaces), c))
-    evaluated = 0
     ar = np.arange(c)
-    for t in range(LB.shape[1]):
-        cand = order[:, t]
-        need = np.flatnonzero(LB[ar, cand] < best)
-        if need.size == 0:
-            break
-        evaluated += need.size
-        parts = np.array([_exact(S, B[need], cand[need]) for S, B in zip(spaces, coeffs)])
-        total = np.asarray(weights) @ parts
-        better = total < best[need]
-        rows = need[better]
-        best[rows] = total[better]
-        best_parts[:, rows] = parts[:, better]
+    w = np.asarray(weights, np.float64)
+
+    def exact(ns, js):
+        parts = np.array([_exact(S, B, ns, js) for S, B in zip(spaces, coeffs)])
+        return w @ parts, parts
+
+    first = np.argmin(sum(wi * _rms(S, B) for S, wi, B in zip(spaces, w, coeffs)), axis=1)
+    best, best_parts = exact(ar, first)
+    evaluated = c
+    coarse = sum(wi * _bounds(S["coarse"], B) for S, wi, B in zip(spaces, w, coeffs))
+    coarse[ar, first] = np.inf
+    ns, js = np.nonzero(coarse < best[:, None])
+    if ns.size:
+        fine = sum(wi * _bounds(S["fine"], B, ns, js) for S, wi, B in zip(spaces, w, coeffs))
+        keep = fine < best[ns]
+        ns, js, fine = ns[keep], js[keep], fine[keep]
+        order = np.lexsort((fine, ns))
+        ns, js, fine = ns[order], js[order], fine[order]
+        start = np.r_[0, np.flatnonzero(np.diff(ns)) + 1]
+        rank = np.arange(len(ns)) - np.repeat(start, np.diff(np.r_[start, len(ns)]))
+        for t in range(int(rank.max()) + 1 if len(rank) else 0):
+            sel = np.flatnonzero((rank == t) & (fine < best[ns]))
+            if sel.size == 0:
+                break
+            total, parts = exact(ns[sel], js[sel])
+            evaluated += sel.size
+            better = total < best[ns[sel]]
+            rows = ns[sel][better]
+            best[rows] = total[better]
+            best_parts[:, rows] = parts[:, better]
     return best_parts, evaluated
 
 
@@ -419,7 +477,7 @@ def _draws(samples, modes, seed):
 
 
 def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MAX_POINTS,
-                groups=512, labels=None, chunk=250, dtype=np.float32):
+                positions=None, chunk=250, dtype=np.float32):
     """Specificity S(M), M = 1…k−1: distance from random model instances to the nearest
     training example.
 
@@ -428,9 +486,10 @@ def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MA
     x̄ + Σ_{m≤M} z_nm √λm φm with z = default_rng(seed).standard_normal((samples, r)); its
     distance to training example j is the mean per-point distance over j's valid points (× scale);
     the minimum over j is found exactly (see the module docstring). max_points: above this many
-    points, distances use a fixed random subset of that many (seed); groups / labels: the
-    patches of the lower bound (about `groups` runs of consecutive points, or labels (p,));
-    dtype: of the d-space distance evaluations (float64 for bit-level checks).
+    points, distances use a fixed random subset of that many (seeded by `seed`); positions:
+    optional (p, dim) point positions (mean shape vertices, texel coordinates) that make the
+    search's patches spatial (faster, same result); dtype: of the d-space distance
+    evaluations (float64 for bit-level checks).
 
     Returns dict: mean (k−1,), se (k−1,) standard error over the samples, distances
     (samples, k−1), points (the number of points evaluated), evaluated (exact distance
@@ -442,7 +501,7 @@ def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MA
     r = len(modes["variance"])
     rng = np.random.default_rng([seed, 1])
     pts = _evaluation_points(d // 3, max_points, rng)
-    S = _space(modes, X, valid, pts, groups, labels, dtype)
+    S = _space(modes, X, valid, pts, positions, dtype)
     z = _draws(samples, r, seed)
     sd = np.sqrt(modes["variance"])
     dist = np.full((samples, k - 1), np.nan)
@@ -477,8 +536,8 @@ def combined_modes(shape_modes, texture_modes, shape_weight, shape_count, textur
 
 def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                          shape_valid=None, texture_valid=None, samples=1000, seed=0,
-                         texture_scale=GREY_LEVELS, max_points=MAX_POINTS, groups=512,
-                         shape_labels=None, texture_labels=None, chunk=250, dtype=np.float32):
+                         texture_scale=GREY_LEVELS, max_points=MAX_POINTS, shape_positions=None,
+                         texture_positions=None, chunk=250, dtype=np.float32):
     """Specificity of the combined model, M = 1…rc.
 
     Samples c = z·√λc on the first M combined modes (z as in specificity) give b = Φc c, shape
@@ -499,9 +558,9 @@ def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, te
     rs, rt, rc = len(ms_modes["variance"]), len(mt_modes["variance"]), len(comb["variance"])
     rng = np.random.default_rng([seed, 1])
     Ss = _space(ms_modes, Xs, shape_valid, _evaluation_points(Xs.shape[1] // 3, max_points, rng),
-                groups, shape_labels, dtype)
+                shape_positions, dtype)
     St = _space(mt_modes, Xt, texture_valid, _evaluation_points(Xt.shape[1] // 3, max_points, rng),
-                groups, texture_labels, dtype)
+                texture_positions, dtype)
     z = _draws(samples, rc, seed)
     sd = np.sqrt(comb["variance"])
     r = float(shape_weight)
@@ -549,7 +608,7 @@ def empty_part(note):
 
 
 def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_modes=None,
-                samples=1000, seed=0, max_points=MAX_POINTS, labels=None):
+                samples=1000, seed=0, max_points=MAX_POINTS, positions=None):
     """Every model measure of one part (shape or texture) as a JSON-ready dict.
 
     data: (k, 3p) completed training vectors (training_data); valid (k, p); scale and units:
@@ -561,7 +620,7 @@ def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_mode
     modes = principal_modes(X)
     c, share = compactness(modes["variance"], modes["total_variance"])
     gen = generalization(X, valid, scale)
-    spe = specificity(X, valid, samples, seed, scale, max_points, labels=labels)
+    spe = specificity(X, valid, samples, seed, scale, max_points, positions=positions)
     n = k - 1
     return {
         "available": True, "note": None,
@@ -583,7 +642,7 @@ def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_mode
 
 def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                     shape_valid=None, texture_valid=None, *, model_modes=None, samples=1000,
-                    seed=0, max_points=MAX_POINTS, shape_labels=None, texture_labels=None):
+                    seed=0, max_points=MAX_POINTS, shape_positions=None, texture_positions=None):
     """Every measure of the combined model as a JSON-ready dict; generalization and
     specificity entries are [shape (mm), texture (grey levels)] pairs."""
     Xs = np.asarray(shape_data, np.float64)
@@ -597,7 +656,8 @@ def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture
                                   texture_valid)
     spe = combined_specificity(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
                                texture_valid, samples, seed, max_points=max_points,
-                               shape_labels=shape_labels, texture_labels=texture_labels)
+                               shape_positions=shape_positions,
+                               texture_positions=texture_positions)
 
     def pairs(block, key):
         return _list(np.stack([block["shape"][key], block["texture"][key]], 1))

@@ -309,7 +309,7 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     c.text(width / 2, 26, title or "registration check", size=18, weight="bold")
     stats = {"n": int(len(d)), "mean": float(d.mean()), "p95": float(np.percentile(d, 95)),
              "max": float(d.max()), "invalid": int((~valid).sum())}
-    c.text(width / 2, 54, f"{stats['n']} template points: distance to the scan surface mean "
+    c.text(width / 2, 54, f"{stats['n']} template points: two-sided distance to the scan, mean "
            f"{stats['mean']:.2f} mm, p95 {stats['p95']:.2f} mm, max {stats['max']:.2f} mm; "
            f"{stats['invalid']} not valid", size=12, color="0.3")
     c.text(left + pw / 2, 88, "scan", size=15, weight="bold", color="0.2")

@@ -403,6 +403,8 @@ def render(surfaces, camera, width=800, height=800, background=BACKGROUND, sampl
             released += _draw(ctx, prog, s)
         ctx.copy_framebuffer(out, ms)
         raw = out.read(components=4, dtype="f1")
+    except moderngl.Error as e:
+        raise RenderError(f"OpenGL failed while drawing ({e})") from None
     finally:
         for r in released:
             r.release()

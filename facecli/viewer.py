@@ -183,17 +183,23 @@ class ModelViewer:
     """The model viewer: one face of `model`, a slider per mode of the active model.
 
     size: window (and screenshot) size in pixels; backend: polyscope's ('auto', 'openGL3_glfw',
-    'openGL3_egl'); save_dir: where the Save PLY and Screenshot buttons write.
+    'openGL3_egl'); save_dir: where the Save PLY and Screenshot buttons write; state: a
+    ModelState to start from (then `model` and `part` are ignored).
     """
 
     def __init__(self, model, part=None, size=(1280, 800), backend="auto", save_dir=".",
-                 name="model"):
-        self.state = ModelState(model, part)
+                 name="model", state=None):
+        self.state = state if state is not None else ModelState(model, part)
+        model = self.state.model
         self.save_dir = Path(save_dir)
         self.name = name
         self.message = ""
         self._ps = start_polyscope(size, backend)
+        # the camera frames the mean face, so every face is seen at the same scale
+        values = {p: v.copy() for p, v in self.state.values.items()}
+        self.state.reset()
         V, tex = self.state.face()
+        self.state.values = values
         self._mesh = self._ps.register_surface_mesh(
             "face", _display(self.state.frame, V), np.asarray(model["faces"]),
             smooth_shade=True, color=SKIN_LINEAR, material="clay", back_face_policy="identical")
@@ -201,6 +207,7 @@ class ModelViewer:
         if self._has_texture:
             _add_texture(self._mesh, model["uv"], tex)
         self._ps.reset_camera_to_home_view()
+        self.update()
 
     # -- driven from code or the panel
     def set_mode_value(self, part, mode, sd):
@@ -236,14 +243,16 @@ class ModelViewer:
         """The current view (H, W, 3) float32 sRGB, without the panel; PNG to `path` if given."""
         return _screenshot(self._ps, path)
 
-    def show(self):
-        """Open the window and run until it is closed."""
+    def show(self, frames=None):
+        """Open the window with the panel and run until it is closed (or for `frames` frames)."""
         if self._ps.is_headless():
             raise ViewerError("no display to open the viewer on (set DISPLAY, or run under "
                               "xvfb-run; --screenshot works without one)")
         self._ps.set_user_callback(self._panel)
-        self._ps.show()
-        self._ps.clear_user_callback()
+        try:
+            self._ps.show(frames)
+        finally:
+            self._ps.clear_user_callback()
 
     # -- the panel
     def _next_name(self, stem, suffix):
@@ -305,19 +314,30 @@ class ModelViewer:
 
 
 class MeshViewer:
-    """Meshes side by side in one scene: `meshes` a list of (name, Mesh, texture (H, W, C) or
-    None, landmarks (9, 3) or None). Shown in the first mesh's viewing frame; a per-vertex
-    `valid` property is offered as a colour quantity."""
+    """Meshes in one scene: `meshes` a list of (name, Mesh, texture (H, W, C) or None,
+    landmarks (9, 3) or None). Shown in the first mesh's viewing frame, where they are (a scan
+    and its registration coincide) or, with `apart`, side by side; a per-vertex `valid`
+    property is offered as a colour quantity."""
 
-    def __init__(self, meshes, size=(1280, 800), backend="auto"):
+    def __init__(self, meshes, size=(1280, 800), backend="auto", apart=False):
         if not meshes:
             raise FaceCliError("nothing to show")
         self._ps = start_polyscope(size, backend)
         name0, m0, _, lm0 = meshes[0]
         self.frame = R.face_frame(m0.vertices, m0.uv, lm0)
+        right_edge, gap = None, 0.0
         for name, mesh, texture, landmarks in meshes:
+            D = _display(self.frame, mesh.vertices)
+            offset = np.zeros(3)
+            if apart:  # side by side, left to right
+                if right_edge is not None:
+                    offset[0] = right_edge + gap - D[:, 0].min()
+                else:
+                    gap = 0.1 * np.ptp(D[:, 0])
+                D = D + offset
+                right_edge = D[:, 0].max()
             s = self._ps.register_surface_mesh(
-                name, _display(self.frame, mesh.vertices), np.asarray(mesh.faces),
+                name, D, np.asarray(mesh.faces),
                 smooth_shade=True, color=SKIN_LINEAR, material="clay", back_face_policy="identical")
             if texture is not None and mesh.uv is not None:
                 _add_texture(s, mesh.uv, texture)
@@ -326,8 +346,8 @@ class MeshViewer:
                                       enabled=False, vminmax=(0.0, 1.0))
             if landmarks is not None:
                 pc = self._ps.register_point_cloud(f"{name} landmarks",
-                                                   _display(self.frame, landmarks),
-                                                   radius=0.006, color=(0.9, 0.1, 0.1))
+                                                   _display(self.frame, landmarks) + offset,
+                                                   radius=0.01, color=(0.9, 0.1, 0.1))
                 pc.add_scalar_quantity("index", np.arange(1, len(landmarks) + 1, dtype=float),
                                        enabled=True, cmap="turbo")
         self._ps.reset_camera_to_home_view()

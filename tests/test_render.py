@@ -6,6 +6,7 @@ seconds; the offscreen OpenGL context (EGL, Mesa's software renderer) is made on
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,25 @@ from facecli.stages.align import to_paper_layout
 BOOT = ("from facecli.cli import main\nfrom facecli.cli_view import render, view\n"
         "for c in (render, view):\n    main.commands.setdefault(c.name, c)\n"
         "main(prog_name='facecli')")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def gl():
+    """Offscreen OpenGL (EGL); installs the Debian packages when missing and allowed to, and
+    skips only when they cannot be had."""
+    from facecli import render as R
+
+    try:
+        return R.gl_info()
+    except R.RenderError:
+        subprocess.run(["sh", str(ROOT / "scripts" / "system-deps.sh")], capture_output=True)
+    try:
+        return R.gl_info()
+    except R.RenderError as e:
+        pytest.skip(f"no offscreen OpenGL and scripts/system-deps.sh could not install it: {e}")
 
 
 def run_facecli(*args, env=None):
@@ -169,6 +189,7 @@ def test_face_frame_ignores_missing_or_degenerate_uv():
 
 # ---------------------------------------------------------------------------------- render
 
+@pytest.mark.usefixtures("gl")
 def test_render_front_and_profile_centred_on_white():
     from facecli import render as R
 
@@ -189,6 +210,7 @@ def test_render_front_and_profile_centred_on_white():
     assert areas["profile"] < 0.7 * areas["front"]  # a side view of a face is narrower
 
 
+@pytest.mark.usefixtures("gl")
 def test_render_maps_the_texture_the_right_way_up():
     from facecli import render as R
 
@@ -222,6 +244,7 @@ def test_texture_outside_the_mask_does_not_bleed_black():
 
 # --------------------------------------------------------------------------------- figures
 
+@pytest.mark.usefixtures("gl")
 @pytest.mark.parametrize("textured", [False, True])
 def test_mode_sheet_layout(textured):
     from facecli.figures import mode_sheet
@@ -256,6 +279,7 @@ def test_mode_sheet_layout(textured):
             assert faces.std(0).max() < 0.2  # one neutral colour, shaded
 
 
+@pytest.mark.usefixtures("gl")
 def test_mode_sheet_of_a_missing_part_says_so():
     from facecli.figures import _missing, mode_sheet, variance_plot
 
@@ -266,6 +290,7 @@ def test_mode_sheet_of_a_missing_part_says_so():
     assert _missing(model, "texture", "m.npz").startswith("no texture model in this file")
 
 
+@pytest.mark.usefixtures("gl")
 def test_variance_plot_and_shares():
     from facecli.figures import variance_plot, variance_share
 
@@ -302,6 +327,7 @@ def test_registration_distances_see_offsets_and_cut_corners():
 
 # ------------------------------------------------------------------------------------- CLI
 
+@pytest.mark.usefixtures("gl")
 def test_render_modes_and_figures_cli(model_files, tmp_path):
     out = tmp_path / "modes.png"
     res = run_facecli("render", "modes", model_files / "textured.npz", "-o", out, "--modes", 2)
@@ -324,6 +350,7 @@ def test_render_modes_and_figures_cli(model_files, tmp_path):
             assert img.shape[1] >= 800 and covered(img).any()
 
 
+@pytest.mark.usefixtures("gl")
 def test_render_mesh_and_registration_cli(toy_scan, tmp_path):
     out = tmp_path / "mesh.png"
     res = run_facecli("render", "mesh", toy_scan / "scan.ply", "--landmarks",

@@ -19,7 +19,7 @@ import pytest
 from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
-from test_render import covered, fake_model, one_line_error, run_facecli
+from test_render import covered, fake_model, gl, one_line_error, run_facecli  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -127,6 +127,8 @@ SCRIPT = textwrap.dedent("""
     shots["texture1"] = v.screenshot()
     v.reset()
     shots["reset"] = v.screenshot()
+    v.show(frames=3)                                   # the window, with its panel
+    shots["after_show"] = v.screenshot()
     v.random_face(seed=3)
     v.save_ply(out + "/random.ply")
     v.screenshot(out + "/shot.png")
@@ -136,6 +138,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.usefixtures("gl")
 def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, tmp_path):
     res = subprocess.run([sys.executable, "-c", SCRIPT, str(model_path), str(tmp_path)],
                          capture_output=True, text=True, env=_env(display), timeout=120)
@@ -152,10 +155,12 @@ def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, t
     diff = np.abs(img["texture1"] - img["reset"]).max(2)
     assert (diff > 0.1).mean() > 0.02  # the colours changed
     assert np.abs(img["reset"] - img["mean"]).max() < 0.05  # reset: the mean again
+    assert np.abs(read_image(tmp_path / "after_show.png") - img["mean"]).max() < 0.05
     assert read_mesh(tmp_path / "random.ply").texture.name == "random.png"
     assert read_image(tmp_path / "shot.png").shape == (480, 640, 3)
 
 
+@pytest.mark.usefixtures("gl")
 def test_view_cli_screenshots(display, model_path, tmp_path):
     env = _env(display)
     a, b = tmp_path / "a.png", tmp_path / "b.png"
@@ -200,7 +205,7 @@ def test_view_cli_errors(model_path, tmp_path):
         (("view", model_path, "--set", "7=1", "--screenshot", tmp_path / "x.png"), "modes 1.."),
         (("view", model_path, "--set", "one=1", "--screenshot", tmp_path / "x.png"), "--set"),
         (("view", tmp_path / "missing.ply", "--screenshot", tmp_path / "x.png"), "no such file"),
-        (("view", model_path, model_path), "on its own"),
+        (("view", model_path, model_path, "--screenshot", tmp_path / "x.png"), "on its own"),
     ]
     for args, needle in cases:
         res = run_facecli(*args, env=env)

@@ -72,6 +72,8 @@ def write_image(path, pixels):
         spec.alpha_channel = 3
     if exr:
         spec.attribute("compression", "zip")
+        # a fixed date: the same pixels always give the same bytes (OpenEXR would stamp "now")
+        spec.attribute("DateTime", "2000:01:01 00:00:00")
     else:
         spec.attribute("png:compressionLevel", 6)
     with atomic_path(path) as tmp:
