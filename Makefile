@@ -25,11 +25,15 @@ DUPLICATES := $(sort $(foreach n,$(NAMES),$(if $(and $(wildcard $(DATA)/scans/$(
 PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
   $(NAMES:%=$(OUT)/landmarks/%.json) $(NAMES:%=$(OUT)/textures/%.exr)
 
-all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply
+FIGURES := $(addprefix $(OUT)/figures/,$(foreach k,modes variance,$(foreach p,combined shape texture,$(k)_$(p).png)))
+REGISTRATION_FIGURES := $(NAMES:%=$(OUT)/figures/registration_%.png)
+
+all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply $(FIGURES) $(REGISTRATION_FIGURES)
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml constraints.txt scripts/system-deps.sh
+	sh scripts/system-deps.sh
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test]'
 	touch $@
@@ -83,6 +87,13 @@ $(OUT)/model.npz: $(OUT)/aligned.npz
 $(OUT)/synth/mean.ply: $(OUT)/model.npz
 	$(FACECLI) synth $< --modes 3 --sd 3 -o $(OUT)/synth/face.ply
 	$(FACECLI) synth $< -o $@
+
+# --- figures: mode sheets, variance plots, one registration check per scan -------------------
+$(FIGURES) &: $(OUT)/model.npz
+	$(FACECLI) render figures $< -o $(OUT)/figures
+
+$(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply
+	$(FACECLI) render registration $^ -o $@
 
 # --- development ---------------------------------------------------------------------------
 test: $(STAMP)

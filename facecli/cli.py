@@ -732,3 +732,11 @@ def simulate(folder, scans, seed, vertices, texture_size):
         raise FaceCliError(f"--texture-size {texture_size!r}: want WxH, e.g. 800x400") from None
     names = simulate_dataset(folder, n_scans=scans, seed=seed, n_vertices=vertices, tex_size=(w, h))
     return f"simulate: wrote {len(names)} scans to {folder}"
+
+
+from facecli.cli_evaluate import evaluate  # noqa: E402  (these modules import `stage` from here)
+from facecli.cli_view import render, view  # noqa: E402
+
+main.add_command(render)
+main.add_command(view)
+main.add_command(evaluate)

@@ -72,11 +72,10 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     shapes = _training(ev, aligned["shapes"], aligned["valid"], model, "shape", fraction,
                        out_dir / "aligned.npz")
     mean_points = shapes.mean(0).reshape(3, -1).T
-    labels = ev.point_groups(mean_points, 512)
     report = {"format": "facecli-evaluation", "version": 1, "build": str(out_dir),
               "examples": k, "names": names}
     report["shape"] = ev.part_report(shapes, aligned["valid"], model_modes=len(model["shape_variance"]),
-                                     labels=labels, **opts)
+                                     positions=mean_points, **opts)
     _note_mismatch(report["shape"], shapes, model, "shape")
 
     textures = tvalid = None
@@ -89,9 +88,11 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         tvalid = aligned.get("texture_valid")
         textures = _training(ev, aligned["textures"], tvalid, model, "texture", fraction,
                              out_dir / "aligned.npz")
+        texels = _texel_positions(aligned, model, textures.shape[1] // 3)
         report["texture"] = ev.part_report(textures, tvalid, scale=ev.GREY_LEVELS,
                                            units=("grey levels", "(sRGB value)²"),
-                                           model_modes=len(model["texture_variance"]), **opts)
+                                           model_modes=len(model["texture_variance"]),
+                                           positions=texels, **opts)
         _note_mismatch(report["texture"], textures, model, "texture")
 
     if "combined_variance" not in model:
@@ -103,7 +104,8 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         report["combined"] = ev.combined_report(
             shapes, textures, float(model["shape_weight"]), model["shape_basis"].shape[1],
             model["texture_basis"].shape[1], aligned["valid"], tvalid,
-            model_modes=len(model["combined_variance"]), shape_labels=labels, **opts)
+            model_modes=len(model["combined_variance"]), shape_positions=mean_points,
+            texture_positions=texels, **opts)
 
     _say(quiet, "evaluate: registrations ...")
     report["registration"] = _registration(ev, out_dir, data, names)
@@ -146,6 +148,19 @@ def _training(ev, data, valid, model, part, fraction, path):
                                 model.get(f"{part}_imputed"))
     except ValueError as e:
         raise InputError(f"{path}: {part}: {e}") from None
+
+
+def _texel_positions(aligned, model, q):
+    """(q, 2) column/row of every texel of the texture vectors (the mask's row-major order),
+    or None when no mask of q texels is known."""
+    import numpy as np
+
+    for source in (aligned, model):
+        mask = source.get("texture_mask")
+        if mask is not None and mask.ndim == 2 and int(np.count_nonzero(mask)) == q:
+            rows, cols = np.nonzero(mask)
+            return np.c_[cols, rows].astype(np.float64)
+    return None
 
 
 def _note_mismatch(block, data, model, part):

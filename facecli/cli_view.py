@@ -113,7 +113,8 @@ _model_option = click.option(
 @_named("render modes")
 def render_modes(model_path, output, part, n_modes, sd, panel):
     """Mode sheet of MODEL: each of the first modes at −SD, 0, +SD standard deviations, front
-    and profile views, labelled with the mode's share of the variance (the paper's figures 1–3)."""
+    and profile views, labelled with the mode's share of the variance (the paper's figures
+    1–3)."""
     from facecli.figures import mode_sheet
 
     _png(output)
@@ -180,7 +181,8 @@ def render_figures(model_path, folder, n_modes, sd):
 @click.option("--landmarks", type=PathArg,
               help="Landmarks to draw (.json, .pp, .csv or .fcsv), numbered in facecli's order.")
 @click.option("--no-texture", is_flag=True, help="Draw the shape only, in a neutral colour.")
-@click.option("--allow-outside", is_flag=True, help="Allow texture paths that leave the mesh's folder.")
+@click.option("--allow-outside", is_flag=True,
+              help="Allow texture paths that leave the mesh's folder.")
 @stage
 @_named("render mesh")
 def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
@@ -202,7 +204,8 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
 @click.option("-o", "--output", required=True, type=PathArg, help="The image (PNG).")
 @click.option("--max-distance", type=click.FloatRange(0, None, min_open=True),
               help="Top of the colour scale in mm (default: the 99th percentile, at least 0.5).")
-@click.option("--allow-outside", is_flag=True, help="Allow texture paths that leave the scan's folder.")
+@click.option("--allow-outside", is_flag=True,
+              help="Allow texture paths that leave the scan's folder.")
 @stage
 @_named("render registration")
 def render_registration(registered, scan, output, max_distance, allow_outside):
@@ -246,17 +249,21 @@ def _parse_settings(settings, default_part):
 @click.option("--model", "part", type=click.Choice(PARTS),
               help="The model to show first (default: combined when present, else shape).")
 @click.option("--set", "settings", multiple=True, metavar="[PART:]MODE=SD",
-              help="Start with mode MODE of PART (default: the shown model) at SD s.d.; repeatable.")
+              help="Start with mode MODE of PART (default: the shown model) at SD s.d.; "
+                   "repeatable.")
 @click.option("--size", default="1280x800", show_default=True, help="Window size WxH in pixels.")
 @click.option("--screenshot", type=PathArg,
-              help="Draw one frame into this PNG and exit, without a window (works with no display).")
+              help="Draw one frame into this PNG and exit, without a window (works with no "
+                   "display).")
 @click.option("--save-dir", default=".", show_default=True,
               type=click.Path(file_okay=False, path_type=Path),
-              help="Where the Save PLY and Screenshot buttons write (face_001.ply, screenshot_001.png, …).")
+              help="Where the Save PLY and Screenshot buttons write (face_001.ply, "
+                   "screenshot_001.png, …).")
 @click.option("--apart", is_flag=True,
               help="Meshes side by side instead of where they are (a scan and its registration "
                    "coincide).")
-@click.option("--allow-outside", is_flag=True, help="Allow texture paths that leave a mesh's folder.")
+@click.option("--allow-outside", is_flag=True,
+              help="Allow texture paths that leave a mesh's folder.")
 @stage
 def view(paths, part, settings, size, screenshot, save_dir, apart, allow_outside):
     """Interactive 3-D viewer of a MODEL.npz, or of meshes: `facecli view MESH [LANDMARKS] …`.

@@ -349,10 +349,13 @@ def _patch_means(basis3, params, valid, lab):
         avg = sp.csr_matrix((vj / np.maximum(cnt, 1)[lab], (lab, np.arange(m))), shape=(g, m))
         F[j] = (avg @ flat).reshape(g, 3, r).transpose(2, 1, 0).reshape(r, 3 * g)
         wg[j] = cnt / max(cnt.sum(), 1.0)
-    return {"F": F, "q": np.einsum("jr,jrc->jc", params, F), "wg": wg, "g": g}
+    q = np.einsum("jr,jrc->jc", params, F)
+    return {"F": F, "q": q, "wg": wg, "g": g,
+            "F_all": np.ascontiguousarray(F.transpose(1, 0, 2).reshape(r, k * 3 * g)),
+            "q_all": q.ravel()}
 
 
-COARSE_PATCHES, FINE_PATCHES = 256, 4096
+COARSE_PATCHES, FINE_PATCHES = 512, 4096
 
 
 def _space(modes, data, valid, points, positions=None, dtype=np.float32):
@@ -371,12 +374,13 @@ def _space(modes, data, valid, points, positions=None, dtype=np.float32):
     valid = np.ones((k, p), bool) if valid is None else np.asarray(valid, bool)
     W = _weights(valid[:, points])                                    # (k, m)
     # exact mean squared point distance of sample b to example j: (b − p_j)ᵀ K_j (b − p_j)
-    K = np.einsum("cmr,jm,cms->jrs", basis3, W, basis3, optimize=True)
+    basis_t = np.ascontiguousarray(basis3.reshape(3 * m, r).T)
+    K = np.stack([(basis_t * np.tile(W[j], 3)) @ basis_t.T for j in range(k)])
     P = modes["params"]
     levels = [_patch_means(basis3, P, valid[:, points], _groups(positions, points, n))
               for n in (COARSE_PATCHES, FINE_PATCHES)]
-    return {"basis_t": np.ascontiguousarray(basis3.reshape(3 * m, r).T).astype(dtype),
-            "params": P, "params_t": P.astype(dtype), "W": W.astype(dtype), "K": K,
+    return {"basis_t": basis_t.astype(dtype), "examples": (P @ basis_t).astype(dtype),
+            "params": P, "W": W.astype(dtype), "K": K,
             "KP": np.einsum("jrs,js->jr", K, P), "PKP": np.einsum("jr,jr->j", P,
                                                                     np.einsum("jrs,js->jr", K, P)),
             "coarse": levels[0], "fine": levels[1], "m": m}
@@ -384,8 +388,9 @@ def _space(modes, data, valid, points, positions=None, dtype=np.float32):
 
 def _rms(S, B):
     """(c, k) exact root-mean-square point distances of samples B (c, r) to every example."""
-    quad = np.einsum("cr,jrs,cs->cj", B, S["K"], B, optimize=True)
-    sq = quad - 2 * B @ S["KP"].T + S["PKP"]
+    k, r, _ = S["K"].shape
+    BK = (B @ S["K"].transpose(1, 0, 2).reshape(r, k * r)).reshape(len(B), k, r)
+    sq = (BK * B[:, None, :]).sum(2) - 2 * B @ S["KP"].T + S["PKP"]
     return np.sqrt(np.maximum(sq, 0.0))
 
 
@@ -399,35 +404,44 @@ def _bounds(L, B, ns=None, js=None):
         return np.sqrt(sq) @ L["wg"][j]
 
     k = len(L["F"])
+    used = np.flatnonzero(np.any(B != 0, axis=0))
+    u = int(used[-1]) + 1 if used.size else 0  # modes beyond u carry no weight in any sample
+    B = B[:, :u]
     if ns is None:
-        return np.stack([norms(B @ L["F"][j] - L["q"][j], j) for j in range(k)], 1)
+        T = (B @ L["F_all"][:u] - L["q_all"]).reshape(len(B), k, 3, g)
+        sq = T[:, :, 0] ** 2 + T[:, :, 1] ** 2 + T[:, :, 2] ** 2
+        return np.einsum("ckg,kg->ck", np.sqrt(sq), L["wg"])
     out = np.empty(len(ns))
     for j in np.unique(js):
         rows = np.flatnonzero(js == j)
-        out[rows] = norms(B[ns[rows]] @ L["F"][j] - L["q"][j], j)
+        out[rows] = norms(B[ns[rows]] @ L["F"][j][:u] - L["q"][j], j)
     return out
 
 
-def _exact(S, B, ns, js):
-    """Exact mean point distances (len(ns),) of samples B[ns] (B (c, r)) to examples js."""
+def _exact(S, vecs, ns, js):
+    """Exact mean point distances (len(ns),) of samples vecs[ns] to examples js.
+
+    vecs: (c, 3m) the samples minus the mean at the evaluated points (dtype of S)."""
     out = np.empty(len(ns))
-    B = B.astype(S["basis_t"].dtype)
     step = max(1, CHUNK_ELEMENTS // max(3 * S["m"], 1))
-    for j in np.unique(js):
-        rows = np.flatnonzero(js == j)
-        for a in range(0, len(rows), step):
-            sel = rows[a:a + step]
-            diff = (B[ns[sel]] - S["params_t"][j]) @ S["basis_t"]
-            out[sel] = mean_point_distance(diff, S["W"][j])
+    order = np.argsort(js, kind="stable")
+    bounds = np.r_[0, np.flatnonzero(np.diff(js[order])) + 1, len(js)]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        j = js[order[lo]]
+        for a in range(lo, hi, step):
+            sel = order[a:min(a + step, hi)]
+            out[sel] = mean_point_distance(vecs[ns[sel]] - S["examples"][j], S["W"][j])
     return out
 
 
-def _nearest(spaces, weights, coeffs):
+def _nearest(spaces, weights, coeffs, vecs):
     """Exact nearest training example of each sample under Σ_parts weight·distance.
 
     spaces: list of _space; weights: per-part factors; coeffs: per-part (c, r) sample
-    coefficients. The first candidate is the nearest by RMS distance (cheap, exact); every
-    other example is ruled out by a coarse patch bound, else by a fine one, else evaluated.
+    coefficients, vecs: per-part (c, 3m) the same samples at the evaluated points (minus the
+    mean). The first candidate is the nearest by RMS distance (cheap, exact); every
+    other example is ruled out by a coarse patch bound, else by a fine one (a lower bound at
+    or above the first candidate's distance cannot win), else evaluated.
     Returns per-part distances (n_parts, c) to the nearest example and the number of exact
     evaluations.
     """
@@ -436,7 +450,7 @@ def _nearest(spaces, weights, coeffs):
     w = np.asarray(weights, np.float64)
 
     def exact(ns, js):
-        parts = np.array([_exact(S, B, ns, js) for S, B in zip(spaces, coeffs)])
+        parts = np.array([_exact(S, V, ns, js) for S, V in zip(spaces, vecs)])
         return w @ parts, parts
 
     first = np.argmin(sum(wi * _rms(S, B) for S, wi, B in zip(spaces, w, coeffs)), axis=1)
@@ -448,21 +462,16 @@ def _nearest(spaces, weights, coeffs):
     if ns.size:
         fine = sum(wi * _bounds(S["fine"], B, ns, js) for S, wi, B in zip(spaces, w, coeffs))
         keep = fine < best[ns]
-        ns, js, fine = ns[keep], js[keep], fine[keep]
-        order = np.lexsort((fine, ns))
-        ns, js, fine = ns[order], js[order], fine[order]
-        start = np.r_[0, np.flatnonzero(np.diff(ns)) + 1]
-        rank = np.arange(len(ns)) - np.repeat(start, np.diff(np.r_[start, len(ns)]))
-        for t in range(int(rank.max()) + 1 if len(rank) else 0):
-            sel = np.flatnonzero((rank == t) & (fine < best[ns]))
-            if sel.size == 0:
-                break
-            total, parts = exact(ns[sel], js[sel])
-            evaluated += sel.size
-            better = total < best[ns[sel]]
-            rows = ns[sel][better]
-            best[rows] = total[better]
-            best_parts[:, rows] = parts[:, better]
+        ns, js = ns[keep], js[keep]
+        if ns.size:  # one round for every survivor: few enough, and far fewer calls
+            total, parts = exact(ns, js)
+            evaluated += ns.size
+            order = np.lexsort((total, ns))
+            first_of = order[np.r_[True, np.diff(ns[order]) != 0]]
+            rows = ns[first_of]
+            better = total[first_of] < best[rows]
+            best[rows[better]] = total[first_of][better]
+            best_parts[:, rows[better]] = parts[:, first_of[better]]
     return best_parts, evaluated
 
 
@@ -477,7 +486,7 @@ def _draws(samples, modes, seed):
 
 
 def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MAX_POINTS,
-                positions=None, chunk=250, dtype=np.float32):
+                positions=None, chunk=100, dtype=np.float32):
     """Specificity S(M), M = 1…k−1: distance from random model instances to the nearest
     training example.
 
@@ -506,12 +515,15 @@ def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MA
     sd = np.sqrt(modes["variance"])
     dist = np.full((samples, k - 1), np.nan)
     evaluated = 0
-    for M in range(1, r + 1):
-        for a in range(0, samples, chunk):
-            B = np.zeros((min(chunk, samples - a), r))
-            B[:, :M] = z[a:a + chunk, :M] * sd[:M]
-            parts, n = _nearest([S], [1.0], [B])
-            dist[a:a + chunk, M - 1] = scale * parts[0]
+    for a in range(0, samples, chunk):
+        c = min(chunk, samples - a)
+        B = np.zeros((c, r))
+        V = np.empty((c, 3 * S["m"]), S["basis_t"].dtype)
+        for M in range(1, r + 1):
+            B[:, M - 1] = z[a:a + c, M - 1] * sd[M - 1]
+            np.matmul(B[:, :M].astype(V.dtype), S["basis_t"][:M], out=V)
+            parts, n = _nearest([S], [1.0], [B], [V])
+            dist[a:a + c, M - 1] = scale * parts[0]
             evaluated += n
     return _summary(dist) | {"distances": dist, "points": len(pts), "evaluated": evaluated}
 
@@ -537,7 +549,7 @@ def combined_modes(shape_modes, texture_modes, shape_weight, shape_count, textur
 def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                          shape_valid=None, texture_valid=None, samples=1000, seed=0,
                          texture_scale=GREY_LEVELS, max_points=MAX_POINTS, shape_positions=None,
-                         texture_positions=None, chunk=250, dtype=np.float32):
+                         texture_positions=None, chunk=100, dtype=np.float32):
     """Specificity of the combined model, M = 1…rc.
 
     Samples c = z·√λc on the first M combined modes (z as in specificity) give b = Φc c, shape
@@ -567,16 +579,25 @@ def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, te
     dist_s = np.full((samples, k - 1), np.nan)
     dist_t = np.full((samples, k - 1), np.nan)
     evaluated = 0
-    for M in range(1, rc + 1):
-        for a in range(0, samples, chunk):
-            b = (z[a:a + chunk, :M] * sd[:M]) @ comb["basis"][:, :M].T
-            Bs = np.zeros((len(b), rs))
-            Bt = np.zeros((len(b), rt))
-            Bs[:, :ms] = b[:, :ms] / r
-            Bt[:, :mt] = b[:, ms:]
-            parts, n = _nearest([Ss, St], [r, 1.0], [Bs, Bt])
-            dist_s[a:a + chunk, M - 1] = parts[0]
-            dist_t[a:a + chunk, M - 1] = texture_scale * parts[1]
+    # combined mode M in each part's coordinates and at its evaluated points
+    dir_s = np.zeros((rc, rs))
+    dir_t = np.zeros((rc, rt))
+    dir_s[:, :ms] = comb["basis"][:ms].T / r
+    dir_t[:, :mt] = comb["basis"][ms:].T
+    pts_s = (dir_s @ Ss["basis_t"]).astype(Ss["basis_t"].dtype)
+    pts_t = (dir_t @ St["basis_t"]).astype(St["basis_t"].dtype)
+    for a in range(0, samples, chunk):
+        c = min(chunk, samples - a)
+        Vs = np.empty((c, 3 * Ss["m"]), pts_s.dtype)
+        Vt = np.empty((c, 3 * St["m"]), pts_t.dtype)
+        for M in range(1, rc + 1):
+            C = z[a:a + c, :M] * sd[:M]
+            Bs, Bt = C @ dir_s[:M], C @ dir_t[:M]
+            np.matmul(C.astype(Vs.dtype), pts_s[:M], out=Vs)
+            np.matmul(C.astype(Vt.dtype), pts_t[:M], out=Vt)
+            parts, n = _nearest([Ss, St], [r, 1.0], [Bs, Bt], [Vs, Vt])
+            dist_s[a:a + c, M - 1] = parts[0]
+            dist_t[a:a + c, M - 1] = texture_scale * parts[1]
             evaluated += n
     return {"shape": _summary(dist_s) | {"distances": dist_s},
             "texture": _summary(dist_t) | {"distances": dist_t},

@@ -56,7 +56,8 @@ class _Canvas:
 
 
 def placeholder(title, message, width=1000, height=420):
-    """An image that says `title` and, below it, `message` (e.g. 'no texture model in this file')."""
+    """An image that says `title` and, below it, `message` (e.g. 'no texture model in this
+    file')."""
     c = _Canvas(width, height)
     c.text(width / 2, height * 0.32, title, size=22, weight="bold")
     c.text(width / 2, height * 0.58, message, size=17, color="0.25", wrap=True)
@@ -181,7 +182,7 @@ def variance_plot(model, part, width=1000, height=600, source=""):
     cum = np.cumsum(share)
     ax.plot(x, cum, "o-", color="#e45756", lw=2, label="cumulative", zorder=3)
     if m <= 25:
-        for xi, s in zip(x, share):
+        for xi, s in zip(x, share, strict=True):
             inside = s > 12  # a tall bar: the label goes inside it, clear of the line
             ax.annotate(f"{s:.1f}", (xi, s), textcoords="offset points",
                         xytext=(0, -16 if inside else 4), ha="center", fontsize=10,

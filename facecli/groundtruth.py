@@ -97,3 +97,27 @@ def texture_error(warped, truth, ok):
         fitted[:, c] = warped[:, c] * coef[0] + coef[1]
     err[ok] = np.abs(fitted[ok] - truth[ok]).mean(1) * 255.0
     return float(np.nanmean(err)), err
+
+
+def evaluate_texture(data, out, name, texture_path, template_name):
+    """Texture error (8-bit grey levels, see texture_error) of a warped texture of scan `name`
+    (EXR from texwarp) against the ground-truth albedo, over its valid texels.
+
+    Returns (mean error, share of the template's texels that are valid)."""
+    from facecli.formats.images import linear_to_srgb, read_image
+    from facecli.formats.mesh import read_mesh
+    from facecli.geometry.raster import rasterize
+
+    data, out = Path(data), Path(out)
+    template = read_mesh(out / "template" / "template.ply", no_texture=True)
+    img = read_image(texture_path)
+    h, w = img.shape[:2]
+    tri, bary = rasterize(template.uv, template.faces, w, h)
+    mask = tri >= 0
+    pts = np.einsum("qk,qkd->qd", bary[mask], template.vertices[template.faces[tri[mask]]])
+    albedo = read_image(data / "gt" / f"{name}_gt_texture.png")[:, :, :3]
+    truth = true_texture(pts, load_gt(data / "gt" / f"{template_name}_gt.npz"),
+                         load_gt(data / "gt" / f"{name}_gt.npz"), albedo)
+    ok = img[mask][:, 3] > 0.5
+    err, _ = texture_error(linear_to_srgb(img[mask][:, :3]), truth, ok)
+    return err, float(ok.mean())

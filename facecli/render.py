@@ -43,7 +43,7 @@ class Frame:
     normal: np.ndarray
 
     def rotation(self):
-        """(3, 3) rotation whose rows are right, up, normal: R @ (p − center) gives frame coords."""
+        """(3, 3) rotation with rows right, up, normal: R @ (p − center) gives frame coords."""
         return np.stack([self.right, self.up, self.normal])
 
 
@@ -242,7 +242,9 @@ def vertex_normals(vertices, faces):
 
 
 def icospheres(centers, radius, subdivisions=2):
-    """Spheres of `radius` mm at centers (k, 3): (vertices (k·v, 3), faces (k·f, 3), owner (k·v,))."""
+    """Spheres of `radius` mm at centers (k, 3).
+
+    Returns (vertices (k·v, 3), faces (k·f, 3), owner (k·v,): the sphere of each vertex)."""
     t = (1 + 5 ** 0.5) / 2
     V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
                   [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
@@ -338,7 +340,8 @@ def _gl():
         try:
             import moderngl
         except ImportError as e:
-            raise RenderError(f"rendering needs the moderngl package ({e}); run `make venv`") from None
+            raise RenderError(f"rendering needs the moderngl package ({e}); run `make venv`") \
+                from None
         try:
             ctx = moderngl.create_standalone_context(backend="egl")
         except Exception as e:  # glcontext raises plain Exceptions for a missing driver

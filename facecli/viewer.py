@@ -127,7 +127,8 @@ def start_polyscope(size=(1280, 800), backend="auto"):
     try:
         import polyscope as ps
     except ImportError as e:
-        raise ViewerError(f"the viewer needs the polyscope package ({e}); run `make venv`") from None
+        raise ViewerError(f"the viewer needs the polyscope package ({e}); run `make venv`") \
+            from None
     if not ps.is_initialized():
         ps.set_program_name("facecli view")
         ps.set_use_prefs_file(False)
@@ -150,6 +151,7 @@ def start_polyscope(size=(1280, 800), backend="auto"):
     ps.set_background_color(BACKGROUND)
     ps.set_SSAA_factor(2)
     ps.set_build_default_gui_panels(True)
+    ps.set_user_gui_is_on_right_side(True)
     return ps
 
 
@@ -163,6 +165,18 @@ def _screenshot(ps, path=None):
 
         write_image(path, img)
     return img
+
+
+def _front_view(ps, points, fill=0.6):
+    """Look at `points` (display coordinates) from the front, the face filling `fill` of the
+    window's height (or width): room for the panel beside it."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    lo, hi = P.min(0), P.max(0)
+    center = (lo + hi) / 2
+    w, h = ps.get_window_size()
+    half = max((hi[1] - lo[1]) / 2, (hi[0] - lo[0]) / 2 * h / max(w, 1)) / fill
+    dist = half / np.tan(np.radians(ps.get_vertical_fov_degrees()) / 2) + (hi[2] - center[2])
+    ps.look_at(tuple(center + np.array([0.0, 0.0, dist])), tuple(center))
 
 
 def _display(frame, vertices):
@@ -195,6 +209,8 @@ class ModelViewer:
         self.name = name
         self.message = ""
         self._ps = start_polyscope(size, backend)
+        self._ps.set_build_default_gui_panels(False)
+        self._ps.set_user_gui_is_on_right_side(False)
         # the camera frames the mean face, so every face is seen at the same scale
         values = {p: v.copy() for p, v in self.state.values.items()}
         self.state.reset()
@@ -206,7 +222,8 @@ class ModelViewer:
         self._has_texture = tex is not None
         if self._has_texture:
             _add_texture(self._mesh, model["uv"], tex)
-        self._ps.reset_camera_to_home_view()
+        self._home = _display(self.state.frame, V)
+        self.reset_view()
         self.update()
 
     # -- driven from code or the panel
@@ -218,6 +235,10 @@ class ModelViewer:
     def set_part(self, part):
         self.state.set_part(part)
         self.update()
+
+    def reset_view(self):
+        """The camera back to the front view of the mean face."""
+        _front_view(self._ps, self._home)
 
     def reset(self):
         self.state.reset()
@@ -291,7 +312,8 @@ class ModelViewer:
         psim.Separator()
         if psim.Button("Reset"):
             self.reset()
-            self.message = "reset to the mean"
+            self.reset_view()
+            self.message = "reset to the mean face and the front view"
         psim.SameLine()
         if psim.Button("Random face"):
             self.random_face()
@@ -325,7 +347,7 @@ class MeshViewer:
         self._ps = start_polyscope(size, backend)
         name0, m0, _, lm0 = meshes[0]
         self.frame = R.face_frame(m0.vertices, m0.uv, lm0)
-        right_edge, gap = None, 0.0
+        right_edge, gap, shown = None, 0.0, []
         for name, mesh, texture, landmarks in meshes:
             D = _display(self.frame, mesh.vertices)
             offset = np.zeros(3)
@@ -344,13 +366,14 @@ class MeshViewer:
             if "valid" in mesh.props:
                 s.add_scalar_quantity("valid", np.asarray(mesh.props["valid"], np.float64),
                                       enabled=False, vminmax=(0.0, 1.0))
+            shown.append(D)
             if landmarks is not None:
                 pc = self._ps.register_point_cloud(f"{name} landmarks",
                                                    _display(self.frame, landmarks) + offset,
                                                    radius=0.01, color=(0.9, 0.1, 0.1))
                 pc.add_scalar_quantity("index", np.arange(1, len(landmarks) + 1, dtype=float),
                                        enabled=True, cmap="turbo")
-        self._ps.reset_camera_to_home_view()
+        _front_view(self._ps, np.concatenate(shown), fill=0.8)
 
     def screenshot(self, path=None):
         return _screenshot(self._ps, path)

@@ -85,11 +85,11 @@ def fake_model(textured=True, pose=(12, -15, 9)):
     when `textured` a 2-mode texture model on a 48×64 mask with its corners cut off, and a
     combined model."""
     V, F, uv, _, Rp = toy_face(pose=pose)
-    n = len(V)
     c = V.mean(0)
     scale = (V - c) / np.linalg.norm(V - c)
     nose = np.zeros_like(V)
-    nose[:, 2] = np.exp(-(((uv[:, 0] - 0.5) * 130) ** 2 / 200 + ((uv[:, 1] - 0.53) * 170) ** 2 / 800))
+    du, dv = (uv[:, 0] - 0.5) * 130, (uv[:, 1] - 0.53) * 170
+    nose[:, 2] = np.exp(-(du ** 2 / 200 + dv ** 2 / 800))
     nose = nose @ Rp.T
     nose /= np.linalg.norm(nose)
     basis = to_paper_layout(np.stack([scale, nose]))
@@ -379,7 +379,8 @@ def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp
     bad = tmp_path / "notamodel.npz"
     np.savez(bad, x=np.zeros(3))
     cases = [
-        (("render", "modes", tmp_path / "missing.npz", "-o", tmp_path / "a.png"), 3, "no such file"),
+        (("render", "modes", tmp_path / "missing.npz", "-o", tmp_path / "a.png"), 3,
+         "no such file"),
         (("render", "modes", bad, "-o", tmp_path / "b.png"), 3, "notamodel.npz"),
         (("render", "variance", model_files / "shape.npz", "-o", tmp_path / "c.jpg"), 1, ".png"),
         (("render", "mesh", toy_scan / "scan.png", "-o", tmp_path / "d.png"), 3, "scan.png"),

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_render import covered, fake_model, gl, one_line_error, run_facecli  # noqa: F401
 
 from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
-from test_render import covered, fake_model, gl, one_line_error, run_facecli  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -175,10 +175,11 @@ def test_view_cli_screenshots(display, model_path, tmp_path):
     assert (covered(ia) != covered(ib)).mean() > 0.01
 
     # meshes: a textured PLY with its landmarks
+    from test_render import toy_face
+
+    from facecli.formats.images import write_image
     from facecli.formats.landmarks import write_landmarks_json
     from facecli.formats.mesh import Mesh, write_ply
-    from facecli.formats.images import write_image
-    from test_render import toy_face
 
     V, F, uv, L, _ = toy_face()
     tex = np.zeros((32, 32, 3), np.float32)
@@ -193,7 +194,8 @@ def test_view_cli_screenshots(display, model_path, tmp_path):
     assert res.returncode == 0, res.stderr
     img = read_image(c)
     face = img[covered(img)]
-    assert (face[:, 2] > face[:, 0] + 0.2).mean() > 0.1 and (face[:, 0] > face[:, 2] + 0.2).mean() > 0.1
+    assert (face[:, 2] > face[:, 0] + 0.2).mean() > 0.1  # the blue half of the texture
+    assert (face[:, 0] > face[:, 2] + 0.2).mean() > 0.1  # and the red half
 
 
 def test_view_cli_errors(model_path, tmp_path):
