@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from facecli.cli import _say, stage
-from facecli.errors import FaceCliError, InputError
+from facecli.errors import InputError
 
 FIGURES = ("compactness", "generalization", "specificity")
 
@@ -42,6 +42,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     point distribution (edge lengths, flipped triangles) and, when DATA has ground truth, the
     true correspondence error. Writes one JSON, a PNG per curve and a table on stdout.
     """
+    _single_threaded_blas()
     import numpy as np
 
     from facecli import evaluate as ev
@@ -129,6 +130,17 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
 
 
 # ------------------------------------------------------------------------------- reading
+
+
+def _single_threaded_blas():
+    """Ask OpenBLAS for one thread, unless the user chose or numpy is already loaded: the
+    evaluation makes thousands of small matrix products, which threads slow down (3× on a
+    shared 2-core machine)."""
+    import os
+    import sys
+
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _training(ev, data, valid, model, part, fraction, path):

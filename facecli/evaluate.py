@@ -355,7 +355,7 @@ def _patch_means(basis3, params, valid, lab):
             "q_all": q.ravel()}
 
 
-COARSE_PATCHES, FINE_PATCHES = 512, 4096
+COARSE_PATCHES, FINE_PATCHES = 128, 2048
 
 
 def _space(modes, data, valid, points, positions=None, dtype=np.float32):
