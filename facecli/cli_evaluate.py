@@ -66,11 +66,10 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     k = len(names)
     if k < 3:
         raise InputError(f"{out_dir / 'aligned.npz'}: {k} examples; evaluation needs at least 3")
-    fraction = float(model.get("variance_fraction", 0.98))
     opts = {"samples": samples, "seed": seed, "max_points": max_points}
 
     _say(quiet, f"evaluate: shape model of {k} faces ...")
-    shapes = _training(ev, aligned["shapes"], aligned["valid"], model, "shape", fraction,
+    shapes = _training(ev, aligned["shapes"], aligned["valid"], model, "shape",
                        out_dir / "aligned.npz")
     mean_points = shapes.mean(0).reshape(3, -1).T
     report = {"format": "facecli-evaluation", "version": 1, "build": str(out_dir),
@@ -87,7 +86,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     else:
         _say(quiet, "evaluate: texture model ...")
         tvalid = aligned.get("texture_valid")
-        textures = _training(ev, aligned["textures"], tvalid, model, "texture", fraction,
+        textures = _training(ev, aligned["textures"], tvalid, model, "texture",
                              out_dir / "aligned.npz")
         texels = _texel_positions(aligned, model, textures.shape[1] // 3)
         report["texture"] = ev.part_report(textures, tvalid, scale=ev.GREY_LEVELS,
@@ -143,7 +142,7 @@ def _single_threaded_blas():
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
-def _training(ev, data, valid, model, part, fraction, path):
+def _training(ev, data, valid, model, part, path):
     import numpy as np
 
     data = np.asarray(data, np.float64)
@@ -155,11 +154,11 @@ def _training(ev, data, valid, model, part, fraction, path):
     if model[f"{part}_mean"].shape != (data.shape[1],):
         raise InputError(f"{path}: {part} vectors of length {data.shape[1]}, the model's have "
                          f"{model[f'{part}_mean'].shape[0]}")
-    try:
-        return ev.training_data(data, valid, float(model.get(f"{part}_variance_fraction", fraction)),
-                                model.get(f"{part}_imputed"))
-    except ValueError as e:
-        raise InputError(f"{path}: {part}: {e}") from None
+    if model[f"{part}_params"].shape[0] != len(data):
+        raise InputError(f"{path}: {len(data)} {part} vectors, the model has "
+                         f"{model[f'{part}_params'].shape[0]} training faces")
+    return ev.training_data(data, valid, model[f"{part}_mean"], model[f"{part}_basis"],
+                            model[f"{part}_params"])
 
 
 def _texel_positions(aligned, model, q):
@@ -181,7 +180,7 @@ def _note_mismatch(block, data, model, part):
 
     diff = float(np.abs(data.mean(0) - model[f"{part}_mean"]).max())
     spread = float(np.sqrt(max(block["total_variance"], 0.0) / data.shape[1]))
-    if diff > 1e-3 * max(spread, 1e-12):
+    if diff > 1e-2 * max(spread, 1e-12):
         block["note"] = (f"model.npz's {part} mean differs from the training data's by up to "
                          f"{diff:.3g}: the measures describe the model rebuilt from aligned.npz")
 

@@ -22,22 +22,77 @@ Specificity: N random parameter vectors are drawn (seeded) from the model's Gaus
 draws are nested in M (draw n for M modes is the first M coordinates of one standard-normal
 vector of the full model, scaled by the modes' standard deviations), so the curve is smooth in
 M. The nearest training example of each sample is found exactly (with respect to the very
-distance that is reported) without computing all k distances: a lower bound from group means
-(for points grouped into patches, the mean of norms over a patch is at least the norm of the
-mean difference — exact for smooth difference fields, cheap in k-space) orders and prunes the
-candidates, and only those whose bound beats the best exact distance so far are evaluated in
-full. Above `max_points` points (default 30 000: a texture of 10⁵–10⁶ texels) the distances of
-specificity are evaluated on a fixed random subset of that many points (seeded): an unbiased
-estimate of the mean per-point distance whose sampling error is well below the standard error
-of the specificity over 1 000 samples (see specificity_subset_error). Those d-space distances
-are computed in float32 by default (relative error ~1e-7, half the cost).
+distance that is reported) without computing all k distances in d-space: the candidate nearest
+by RMS distance (exact and cheap in k-space: an r × r quadratic form per example) is evaluated
+first; every other example is then ruled out by a lower bound from patch means — for points
+grouped into spatial patches, the mean of the norms over a patch is at least the norm of the
+mean difference, tight for smooth difference fields and cheap in k-space — at a coarse (128
+patches) and then a fine (2 048 patches) level, and only the survivors are evaluated in full
+(about 1.1 evaluations per sample for shape, 3 for the noisier textures). Above `max_points`
+points (default 30 000: a texture of 10⁵–10⁶ texels) the distances of specificity are
+evaluated on a fixed random subset of that many points (seeded): an unbiased
+estimate of the mean per-point distance (measured on sample_data's 114 620 texels: 0.5 % per
+distance, 0.1–0.25 % on S(M), about half its standard error at 1 000 samples). Those d-space
+distances are computed in float32 by default (relative error ~1e-7, half the cost).
 """
 
 import numpy as np
 
-from facecli.stages.pca import pca
-
 GREY_LEVELS = 255.0
+
+LAYOUT = """OUT/evaluation.json, written by `facecli evaluate` (all lengths in mm, texture distances
+in 8-bit grey levels; null where a value is undefined; every list indexed by the number of modes
+M = 1, 2, …, k − 1, k = the number of training faces):
+
+  format "facecli-evaluation", version 1, build (OUT_DIR), examples k, names [k]
+  shape, texture, combined — one block per model part, always present:
+    available        false when the part cannot be evaluated; then `note` says why and the
+                     lists below are empty
+    note             null, or a remark (e.g. model.npz does not match aligned.npz)
+    units            {distance, variance}: "mm", "mm²" (shape); "grey levels", "(sRGB value)²"
+                     (texture); combined: distance ["mm", "grey levels"]
+    examples         k;  points: vertices (shape) or texels (texture) per example
+    model_modes      the modes model.npz keeps (its variance fraction)
+    modes            [1 … k−1]
+    variance         [λ1 …]  sample variances (÷ k − 1) of every principal mode, not only the
+                     kept ones
+    total_variance   Σ of all variances
+    compactness      [C(M)] = Σ_{m≤M} λm
+    compactness_share [C(M) / total_variance]
+    modes_90         the fewest M with compactness_share ≥ 0.9
+    generalization   {mean: [G(M)], se: [standard error over the k left-out faces],
+                     per_example (shape and texture only): [k][k−1] each left-out face's error};
+                     leave-one-out models have at most k − 2 modes, so G(k − 1) is null
+    specificity      {mean: [S(M)], se: [standard error over the samples], samples N, seed,
+                     points: points (texels) evaluated per distance (a random subset above
+                     --max-points), for combined {shape, texture}}
+    combined only: columns ["shape", "texture"] — every generalization/specificity entry is a
+                     pair [shape part (mm), texture part (grey levels)]; shape_weight r;
+                     shape_modes, texture_modes (the parameters the combined PCA is built on);
+                     its variances are those of b = [r·bs; bt]
+  registration:
+    available, note  as above (note lists what could not be measured)
+    template         the scan the template was cut from (its registration is the template:
+                     left out of every pooled figure); scans [names]; pooled_scans (the others)
+    closest_point_step  {mean, median, p95, max, count}: how far register's closest-point step
+                     moved the TPS-warped template points (valid points of the pruned template),
+                     pooled over the scans; closest_point_step_source ["stored" | "recomputed"]
+    missing_share    {mean, max, min} over scans: share of pruned-template points not valid
+    border_share     {mean, max, min}: share of full-template points on the scan's outer border
+    hole_share       {mean, max, min}: share of full-template points over a hole (not valid,
+                     not on the border)
+    uniformity       {edge_cv_ratio, stretch_log_sd, flipped_share: each {mean, max, min}},
+                     template_edge_cv, flipped (total count) — see per_scan
+    ground_truth     null without DATA/gt; else {mean, median, p95, max, count, rms,
+                     counted_share, worst_scan_mean}: true correspondence error over the
+                     template points whose true correspondent lies on the scanned surface
+    per_scan         {NAME: {missing_share, closest_point_step {mean, median, p95, max, count},
+                     border_share, hole_share, uniformity {faces, edge_cv, template_edge_cv,
+                     edge_cv_ratio (1 = as even as the template), stretch_log_sd (s.d. of
+                     log edge-length ratios, global size removed), stretch_p5, stretch_p95,
+                     flipped (faces whose normal opposes the template's after a rigid fit),
+                     flipped_share}, ground_truth {…}}} (keys absent when not measurable)
+"""
 MODE_TOL = 1e-10  # modes with variance below this share of the total are numerically zero
 CHUNK_ELEMENTS = 4_000_000  # float64 elements per d-space block (32 MB)
 MAX_POINTS = 30_000  # specificity distances above this many points use a random subset
@@ -45,26 +100,26 @@ MAX_POINTS = 30_000  # specificity distances above this many points use a random
 # ----------------------------------------------------------------------------- training data
 
 
-def training_data(data, valid, variance_fraction=0.98, imputed=None):
-    """The completed training data a model was built from: missing entries filled.
+def training_data(data, valid, mean, basis, params):
+    """The completed training data a model was built from: missing entries filled as the model
+    fills them.
 
-    data: (k, 3p) vectors; valid: (k, p) bool (False = missing point) or None.
-    imputed: optional (number of missing entries,) values the model stored for them (row-major
-    order of the missing entries of the tiled (k, 3p) mask); otherwise the pipeline's own EM
-    imputation (facecli.stages.pca.pca with the model's `variance_fraction`) is re-run, which
-    reproduces the model's training data exactly. Returns (k, 3p) float64.
+    data: (k, 3p) vectors; valid: (k, p) bool (False = missing point) or None; mean (3p,),
+    basis (3p, m), params (k, m): the model part built from them (model.npz's {part}_mean,
+    _basis, _params). Missing entries get the model's reconstruction x̄ + Φ b_i — the fixed
+    point of pca's EM imputation (to its tolerance), and exact when the model keeps k − 1
+    modes — so the evaluation sees the model's own training data, however it imputed.
+    Returns (k, 3p) float64.
     """
     X = np.array(data, np.float64)
     if valid is None or np.all(valid):
         return X
     missing = np.tile(~np.asarray(valid, bool), (1, 3))
-    if imputed is not None:
-        imputed = np.asarray(imputed, np.float64).ravel()
-        if imputed.size != int(missing.sum()):
-            raise ValueError(f"{imputed.size} imputed values for {int(missing.sum())} missing entries")
-        X[missing] = imputed
-        return X
-    return pca(X, variance_fraction, missing)["data"]
+    B = np.asarray(basis, np.float64)
+    for i in np.flatnonzero(missing.any(1)):
+        cols = np.flatnonzero(missing[i])
+        X[i, cols] = mean[cols] + B[cols] @ params[i]
+    return X
 
 
 # ------------------------------------------------------------------------- principal modes
@@ -634,7 +689,7 @@ def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_mode
 
     data: (k, 3p) completed training vectors (training_data); valid (k, p); scale and units:
     the distance factor and (distance, variance) unit names; model_modes: the modes the
-    pipeline's model keeps (reported). Lists are indexed by M = 1…k−1 (see evaluation_layout).
+    pipeline's model keeps (reported). Lists are indexed by M = 1…k−1 (see LAYOUT).
     """
     X = np.asarray(data, np.float64)
     k = len(X)
@@ -777,7 +832,7 @@ def registration_report(template_vertices, faces, scans, template_name=None):
     the flags of the registration against the full template, gt_error (n,) mm and gt_counted
     (n,) bool the true correspondence error. template_name: the scan the template was cut
     from (excluded from pooled figures: its registration is the template itself).
-    Layout: see evaluation_layout.
+    Layout: see LAYOUT.
     """
     names = list(scans)
     pooled = [n for n in names if n != template_name]

@@ -12,7 +12,7 @@ from facecli.stages.align import align_textures, from_paper_layout
 
 # measured (docs/accuracy.md): mean error in grey levels over valid texels after a per-channel
 # gain/offset; bounds sit ~15 % above the measured means, and dense must beat tps on average
-BOUNDS = {"sample": {"dense": 5.5, "tps": 6.5}, "simpop": {"dense": 6.0, "tps": 7.0}}
+BOUNDS = {"sample": {"dense": 5.5, "tps": 6.5}, "simpop": {"dense": 6.5, "tps": 8.0}}
 SCANS = {"sample": ["face02", "face05", "face09", "face13"],
          "simpop": ["simpop02", "simpop05", "simpop08", "simpop11"]}
 

@@ -12,7 +12,7 @@ from facecli.formats.atomic import atomic_path
 FORMAT_VERSION = 1
 
 
-def write_npz(path, arrays, compresslevel=6):
+def write_npz(path, arrays, compresslevel=1):
     """Write `arrays` (dict name -> array) as an NPZ archive np.load reads, atomically.
 
     Unlike np.savez_compressed the bytes are reproducible (fixed member timestamps), so the

@@ -3,7 +3,7 @@
 import numpy as np
 
 
-def pca(data, variance_fraction=0.98, missing=None, em_iterations=200, tol=1e-2):
+def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2):
     """PCA of k examples (rows of `data`, (k, d)).
 
     Keeps the fewest modes whose variances sum to at least `variance_fraction` of the total
@@ -11,7 +11,8 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=200, tol=1e-2)
     missing: optional (k, d) bool of entries that are missing data. They are imputed by EM-style
     iterations, starting from the values given: PCA, then each example's parameters fitted to
     its observed entries only, then its missing entries set from that fit, until no entry
-    changes by more than `tol` (data units) or after `em_iterations`.
+    changes by more than `tol` (data units) or after `em_iterations`. When the model keeps
+    k − 1 modes, it fits every example exactly and the missing entries keep their start values.
     Returns dict: mean (d,), basis (d, m) orthonormal columns, variance (m,) descending,
     params (k, m) = basisᵀ (x − mean), total_variance, the imputed data (k, d).
     """
@@ -22,6 +23,8 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=200, tol=1e-2)
     incomplete = [] if missing is None else [i for i in range(k) if missing[i].any()]
     for _ in range(em_iterations if incomplete else 1):
         mean, basis, var, total = _svd_pca(X, variance_fraction)
+        if basis.shape[1] >= k - 1:
+            break  # every example is fitted exactly: the observed entries leave the rest free
         change = 0.0
         for i in incomplete:
             # least squares on the observed entries; the basis is orthonormal, so the normal
@@ -43,15 +46,26 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=200, tol=1e-2)
 
 
 def _svd_pca(X, variance_fraction):
-    """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d)."""
+    """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d).
+
+    The SVD of the centred data comes from its k × k Gram matrix (k ≪ d): Xc Xcᵀ = U S² Uᵀ,
+    Φ = Xcᵀ U S⁻¹ — O(k² d) work, no d × d matrix anywhere.
+    """
     k = len(X)
     mean = X.mean(0)
-    _, S, Vt = np.linalg.svd(X - mean, full_matrices=False)
-    var = S ** 2 / (k - 1)
+    Xc = X - mean
+    w, U = np.linalg.eigh(Xc @ Xc.T)
+    order = np.argsort(w)[::-1]
+    w, U = np.clip(w[order], 0.0, None), U[:, order]
+    var = w / (k - 1)
     total = float(var.sum())
     if total <= 0:
         raise ValueError("all examples are identical: there is no variation to model")
     nonzero = int((var > total * 1e-12).sum())
     cum = np.cumsum(var) / total
     m = max(1, min(int(np.searchsorted(cum, variance_fraction - 1e-12) + 1), nonzero, k - 1))
-    return mean, Vt[:m].T.copy(), var[:m], total
+    basis = Xc.T @ (U[:, :m] / np.sqrt(w[:m]))
+    # one Gram–Schmidt pass (QR) restores orthonormality to machine precision; keep signs
+    q, r = np.linalg.qr(basis)
+    basis = q * np.sign(np.diag(r))
+    return mean, basis, var[:m], total

@@ -1,0 +1,390 @@
+"""facecli evaluate: the measures against direct slow implementations, the command, and the
+sample-data regression against recorded baselines.
+
+Re-record the baselines after an intended change of the figures:
+    .venv/bin/python tests/test_evaluate.py OUT/evaluation.json > tests/baselines/evaluation_sample.json
+(OUT a `make all` build of sample_data, evaluated with the default options).
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, make, run_cli
+from facecli import evaluate as ev
+from facecli.model import build_combined_model
+from facecli.stages.pca import pca
+
+BASELINES = Path(__file__).parent / "baselines" / "evaluation_sample.json"
+
+
+# ------------------------------------------------------------------------- small synthetic data
+
+def _smooth_stack(rng, k, p, missing=0.08):
+    """k shape-like vectors (k, 3p) of smooth random fields, with missing points (k, p)."""
+    t = np.linspace(0, 1, p)
+    X = np.concatenate([
+        np.sin(np.outer(rng.normal(size=k) * 3, t * 6) + rng.normal(size=(k, 1)))
+        * rng.normal(size=(k, 1)) + rng.normal(size=(k, 1)) * t for _ in range(3)], axis=1)
+    X += 0.05 * rng.normal(size=X.shape)
+    return X, rng.random((k, p)) > missing
+
+
+def _texture_stack(rng, k, q, missing=0.05):
+    T = 0.4 + 0.3 * rng.random((k, 1)) + 0.1 * np.sin(np.outer(rng.normal(size=k),
+                                                              np.linspace(0, 9, 3 * q)))
+    return T + 0.02 * rng.normal(size=T.shape), rng.random((k, q)) > missing
+
+
+def _distance(a, b, valid):
+    """Mean per-point Euclidean distance of two paper-layout vectors over valid points."""
+    e = np.linalg.norm((a - b).reshape(3, len(valid)).T, axis=1)
+    return e[valid].mean()
+
+
+def _signed(model):
+    """pca output with the canonical mode signs (those evaluate's random draws use)."""
+    s = ev.canonical_signs(model["basis"])
+    return model["basis"] * s, model["params"] * s
+
+
+def _slow_generalization(X, valid, scale=1.0):
+    """Rebuild the PCA from scratch without each example; project; measure. (k, k−1)."""
+    k = len(X)
+    out = np.full((k, k - 1), np.nan)
+    for i in range(k):
+        m = pca(np.delete(X, i, 0), 1.0)
+        b = m["basis"].T @ (X[i] - m["mean"])
+        for M in range(1, m["basis"].shape[1] + 1):
+            out[i, M - 1] = scale * _distance(m["mean"] + m["basis"][:, :M] @ b[:M], X[i], valid[i])
+    return out
+
+
+def _slow_specificity(X, valid, samples, seed, scale=1.0):
+    """Brute force: every sample against every training example. (samples, k−1)."""
+    k = len(X)
+    m = pca(X, 1.0)
+    basis, _ = _signed(m)
+    z = np.random.default_rng(seed).standard_normal((samples, basis.shape[1]))
+    out = np.full((samples, k - 1), np.nan)
+    for M in range(1, basis.shape[1] + 1):
+        for n in range(samples):
+            x = m["mean"] + basis[:, :M] @ (z[n, :M] * np.sqrt(m["variance"][:M]))
+            out[n, M - 1] = scale * min(_distance(x, X[j], valid[j]) for j in range(k))
+    return out
+
+
+def _slow_combined(Xs, Xt, vs, vt, r, ms, mt, samples, seed):
+    """Direct combined generalization (k, k−1) × 2 and brute-force specificity × 2."""
+    k = len(Xs)
+    gs, gt = np.full((k, k - 1), np.nan), np.full((k, k - 1), np.nan)
+    for i in range(k):
+        a, b = pca(np.delete(Xs, i, 0), 1.0), pca(np.delete(Xt, i, 0), 1.0)
+        ms_, mt_ = min(ms, a["basis"].shape[1]), min(mt, b["basis"].shape[1])
+        c = build_combined_model(a["params"][:, :ms_], b["params"][:, :mt_], shape_weight=r,
+                                 variance_fraction=1.0)
+        phi = c["combined_basis"]
+        bs = a["basis"][:, :ms_].T @ (Xs[i] - a["mean"])
+        bt = b["basis"][:, :mt_].T @ (Xt[i] - b["mean"])
+        cc = phi.T @ np.r_[r * bs, bt]
+        for M in range(1, phi.shape[1] + 1):
+            bh = phi[:, :M] @ cc[:M]
+            gs[i, M - 1] = _distance(a["mean"] + a["basis"][:, :ms_] @ (bh[:ms_] / r), Xs[i], vs[i])
+            gt[i, M - 1] = 255 * _distance(b["mean"] + b["basis"][:, :mt_] @ bh[ms_:], Xt[i], vt[i])
+    a, b = pca(Xs, 1.0), pca(Xt, 1.0)
+    (Bs, Ps), (Bt, Pt) = _signed(a), _signed(b)
+    c = build_combined_model(Ps[:, :ms], Pt[:, :mt], shape_weight=r, variance_fraction=1.0)
+    phi = c["combined_basis"] * ev.canonical_signs(c["combined_basis"])
+    var = c["combined_variance"]
+    z = np.random.default_rng(seed).standard_normal((samples, len(var)))
+    ss, st = np.full((samples, k - 1), np.nan), np.full((samples, k - 1), np.nan)
+    for M in range(1, len(var) + 1):
+        for n in range(samples):
+            bb = phi[:, :M] @ (z[n, :M] * np.sqrt(var[:M]))
+            s, t = a["mean"] + Bs[:, :ms] @ (bb[:ms] / r), b["mean"] + Bt[:, :mt] @ bb[ms:]
+            d = [(_distance(s, Xs[j], vs[j]), _distance(t, Xt[j], vt[j])) for j in range(k)]
+            j = int(np.argmin([r * x + y for x, y in d]))
+            ss[n, M - 1], st[n, M - 1] = d[j][0], 255 * d[j][1]
+    return (gs, gt), (ss, st)
+
+
+# ----------------------------------------------------------------------------- model measures
+
+def test_generalization_matches_rebuilding_the_model_per_left_out_example():
+    X, valid = _smooth_stack(np.random.default_rng(1), 7, 400)
+    g = ev.generalization(X, valid)
+    slow = _slow_generalization(X, valid)
+    assert np.array_equal(np.isnan(g["errors"]), np.isnan(slow))
+    assert np.isnan(slow[:, -1]).all()  # k − 2 modes in every leave-one-out model
+    np.testing.assert_allclose(g["errors"], slow, rtol=1e-10, atol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(g["mean"][:-1], slow[:, :-1].mean(0), rtol=1e-10)
+    np.testing.assert_allclose(g["se"][:-1], slow[:, :-1].std(0, ddof=1) / np.sqrt(7), rtol=1e-9)
+
+
+@pytest.mark.parametrize("positions", [False, True])
+def test_specificity_matches_brute_force_nearest_neighbour(positions):
+    X, valid = _smooth_stack(np.random.default_rng(2), 6, 300)
+    pos = np.c_[np.linspace(0, 1, 300), np.zeros(300)] if positions else None
+    s = ev.specificity(X, valid, samples=40, seed=3, positions=pos, dtype=np.float64)
+    slow = _slow_specificity(X, valid, 40, 3)
+    np.testing.assert_allclose(s["distances"], slow, rtol=1e-10, atol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(s["mean"], slow.mean(0), rtol=1e-10)
+    np.testing.assert_allclose(s["se"], slow.std(0, ddof=1) / np.sqrt(40), rtol=1e-9)
+    # the default float32 distance evaluations agree to single precision
+    s32 = ev.specificity(X, valid, samples=40, seed=3, positions=pos)
+    np.testing.assert_allclose(s32["distances"], slow, rtol=1e-5, equal_nan=True)
+
+
+def test_texture_specificity_in_grey_levels_matches_brute_force():
+    T, tv = _texture_stack(np.random.default_rng(4), 6, 250)
+    s = ev.specificity(T, tv, samples=25, seed=1, scale=255, dtype=np.float64)
+    np.testing.assert_allclose(s["distances"], _slow_specificity(T, tv, 25, 1, scale=255),
+                               rtol=1e-10, equal_nan=True)
+    g = ev.generalization(T, tv, scale=255)
+    np.testing.assert_allclose(g["errors"], _slow_generalization(T, tv, 255), rtol=1e-10,
+                               equal_nan=True)
+
+
+def test_combined_measures_match_direct_implementations():
+    rng = np.random.default_rng(5)
+    Xs, vs = _smooth_stack(rng, 7, 200)
+    Xt, vt = _texture_stack(rng, 7, 300)
+    r, ms, mt = 0.01, 4, 3
+    (gs, gt), (ss, st) = _slow_combined(Xs, Xt, vs, vt, r, ms, mt, 30, 6)
+    g = ev.combined_generalization(Xs, Xt, r, ms, mt, vs, vt)
+    np.testing.assert_allclose(g["shape"]["errors"], gs, rtol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(g["texture"]["errors"], gt, rtol=1e-9, equal_nan=True)
+    s = ev.combined_specificity(Xs, Xt, r, ms, mt, vs, vt, samples=30, seed=6, dtype=np.float64)
+    np.testing.assert_allclose(s["shape"]["distances"], ss, rtol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(s["texture"]["distances"], st, rtol=1e-9, equal_nan=True)
+
+
+def test_compactness_is_the_cumulative_variance():
+    X, _ = _smooth_stack(np.random.default_rng(7), 9, 200)
+    ref = pca(X, 1.0)
+    modes = ev.principal_modes(X)
+    np.testing.assert_allclose(modes["variance"], ref["variance"], rtol=1e-10)
+    c, share = ev.compactness(modes["variance"], modes["total_variance"])
+    np.testing.assert_allclose(c, np.cumsum(ref["variance"]), rtol=1e-10)
+    np.testing.assert_allclose(share[-1], 1.0, rtol=1e-10)
+    M = ev.modes_for_share(share, 0.9)
+    assert share[M - 1] >= 0.9 and (M == 1 or share[M - 2] < 0.9)
+    # principal modes: orthonormal, canonical signs, params reproduce the centred data
+    B = modes["basis"]
+    np.testing.assert_allclose(B.T @ B, np.eye(B.shape[1]), atol=1e-10)
+    assert (ev.canonical_signs(B) > 0).all()
+    np.testing.assert_allclose(modes["params"] @ B.T, X - X.mean(0), atol=1e-10)
+
+
+def test_training_data_fills_missing_entries_as_the_model_does():
+    X, valid = _smooth_stack(np.random.default_rng(8), 6, 150, missing=0.1)
+    m = pca(X, 1.0, np.tile(~valid, (1, 3)), tol=1e-12, em_iterations=2000)
+    filled = ev.training_data(X, valid, m["mean"], m["basis"], m["params"])
+    np.testing.assert_allclose(filled, m["data"], atol=1e-8)
+    assert np.array_equal(filled[np.tile(valid, (1, 3))], X[np.tile(valid, (1, 3))])
+
+
+def test_part_report_layout_and_undefined_entries():
+    X, valid = _smooth_stack(np.random.default_rng(9), 5, 120)
+    rep = ev.part_report(X, valid, samples=20, model_modes=3)
+    json.dumps(rep, allow_nan=False)  # JSON-ready: no NaN, only None
+    for key in ("compactness", "compactness_share", "variance", "modes"):
+        assert len(rep[key]) == 4
+    assert len(rep["generalization"]["mean"]) == 4 and rep["generalization"]["mean"][-1] is None
+    assert None not in rep["specificity"]["mean"]
+    empty = ev.empty_part("why")
+    assert empty["generalization"] == {"mean": [], "se": []} and empty["note"] == "why"
+
+
+# ------------------------------------------------------------------------ registration measures
+
+def test_mesh_uniformity_of_a_stretched_and_a_folded_mesh():
+    from conftest import curved_patch
+
+    V, F, _ = curved_patch(20, 15)
+    same = ev.mesh_uniformity(V, V @ np.diag([1.1, 1.1, 1.1]), F)  # a uniform scale is even
+    assert same["flipped"] == 0 and abs(same["edge_cv_ratio"] - 1) < 1e-9
+    assert same["stretch_log_sd"] < 1e-9
+    W = V.copy()
+    W[[150, 151], 0] = W[[151, 150], 0]  # two neighbours swap places: folded triangles
+    folded = ev.mesh_uniformity(V, W, F)
+    assert folded["flipped"] > 0 and folded["edge_cv_ratio"] > 1
+    # faces touching an invalid point are left out
+    valid = np.ones(len(V), bool)
+    valid[[150, 151]] = False
+    assert ev.mesh_uniformity(V, W, F, valid)["flipped"] == 0
+
+
+def test_registration_report_pools_all_but_the_template():
+    from conftest import curved_patch
+
+    V, F, _ = curved_patch(20, 15)
+    n = len(V)
+    rng = np.random.default_rng(0)
+    scans = {"t": {"vertices": V, "valid": np.ones(n, bool), "moved": np.zeros(n)},
+             "a": {"vertices": V + 0.01, "valid": np.r_[np.zeros(3, bool), np.ones(n - 3, bool)],
+                   "moved": rng.random(n), "full_valid": np.ones(n + 10, bool),
+                   "full_border": np.r_[np.ones(10, bool), np.zeros(n, bool)],
+                   "gt_error": np.full(n, 2.0), "gt_counted": np.ones(n, bool)}}
+    rep = ev.registration_report(V, F, scans, "t")
+    json.dumps(rep, allow_nan=False)
+    assert rep["pooled_scans"] == 1 and rep["template"] == "t"
+    assert rep["closest_point_step"]["count"] == n - 3  # valid points of the scan only
+    assert rep["border_share"]["mean"] == pytest.approx(10 / (n + 10))
+    assert rep["missing_share"]["mean"] == pytest.approx(3 / n)
+    assert rep["ground_truth"]["mean"] == pytest.approx(2.0)
+    assert "ground_truth" not in rep["per_scan"]["t"]
+
+
+# ----------------------------------------------------------------------------------- the command
+
+def _evaluate(*args):
+    return run_cli("evaluate", *args)
+
+
+@pytest.fixture(scope="module")
+def tiny_build(tmp_path_factory):
+    """A 4-scan simulated dataset and its `make all` build."""
+    root = tmp_path_factory.mktemp("tiny_eval")
+    data, out = root / "data", root / "build"
+    res = run_cli("simulate", data, "-n", 4, "--vertices", 6000, "--texture-size", "200x100",
+                  "--seed", 11)
+    assert res.returncode == 0, res.stderr
+    make("all", data, out)
+    return data, out
+
+
+def test_evaluate_writes_json_plots_and_table(tiny_build, tmp_path):
+    data, out = tiny_build
+    target = tmp_path / "e" / "evaluation.json"
+    res = _evaluate(out, "--data", data, "-o", target, "--samples", 40, "--seed", 2)
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(target.read_text())
+    assert {"shape", "texture", "combined", "registration"} <= set(rep)
+    for part in ("shape", "texture", "combined"):
+        b = rep[part]
+        assert set(b["generalization"]) >= {"mean", "se"} and set(b["specificity"]) >= {"mean", "se"}
+        if b["available"]:
+            assert len(b["compactness"]) == 3 and b["compactness_share"][-1] == pytest.approx(1.0)
+            assert b["generalization"]["mean"][-1] is None
+            assert all(v is not None for v in b["specificity"]["mean"])
+        else:
+            assert b["compactness"] == [] and b["note"]
+    if rep["combined"]["available"]:
+        assert all(len(v) == 2 for v in rep["combined"]["specificity"]["mean"])
+    reg = rep["registration"]
+    assert reg["available"] and reg["pooled_scans"] == 3
+    assert reg["ground_truth"]["mean"] > 0 and reg["closest_point_step"]["mean"] > 0
+    for name in ("compactness", "generalization", "specificity"):
+        png = tmp_path / "e" / "figures" / f"evaluation_{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "shape" in res.stdout and "registration" in res.stdout
+    # -q: nothing but errors
+    quiet = _evaluate(out, "-o", tmp_path / "q.json", "--samples", 5, "-q")
+    assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == ""
+    assert json.loads((tmp_path / "q.json").read_text())["registration"]["ground_truth"] is None
+
+
+def test_evaluate_bad_input_one_line_no_output(tiny_build, tmp_path):
+    data, out = tiny_build
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    target = tmp_path / "x" / "evaluation.json"
+    res = _evaluate(empty, "-o", target)
+    assert res.returncode == 3 and len(res.stderr.strip().splitlines()) == 1
+    assert "aligned.npz" in res.stderr and "Traceback" not in res.stderr
+    assert not target.exists() and not (tmp_path / "x" / "figures").exists()
+    # an aligned stack from other scans than the model
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    z = dict(np.load(out / "aligned.npz", allow_pickle=False))
+    z["names"] = np.array([f"other{i}" for i in range(len(z["names"]))])
+    np.savez(broken / "aligned.npz", **z)
+    (broken / "model.npz").write_bytes((out / "model.npz").read_bytes())
+    res = _evaluate(broken, "-o", target)
+    assert res.returncode == 3 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "model.npz" in res.stderr and not target.exists()
+    # a corrupt model file
+    (broken / "model.npz").write_bytes(b"not a zip")
+    res = _evaluate(broken, "-o", target)
+    assert res.returncode == 3 and len(res.stderr.strip().splitlines()) == 1
+    assert not target.exists()
+
+
+# ---------------------------------------------------------------- regression on sample_data
+
+def figures(rep):
+    """The regression figures of an evaluation: {name: value}."""
+    out = {}
+    for part in ("shape", "texture", "combined"):
+        b = rep[part]
+        if not b["available"]:
+            continue
+        m = b["modes_90"]
+        out[f"{part}.modes_90"] = m
+        for measure in ("generalization", "specificity"):
+            v = b[measure]["mean"][m - 1]
+            if part == "combined":
+                out[f"combined.{measure}_90.shape"], out[f"combined.{measure}_90.texture"] = v
+            else:
+                out[f"{part}.{measure}_90"] = v
+    r = rep["registration"]
+    out["registration.closest_point_step.mean"] = r["closest_point_step"]["mean"]
+    out["registration.closest_point_step.p95"] = r["closest_point_step"]["p95"]
+    out["registration.border_share"] = r["border_share"]["mean"]
+    out["registration.edge_cv_ratio"] = r["uniformity"]["edge_cv_ratio"]["mean"]
+    if r["ground_truth"]:
+        out["registration.ground_truth.mean"] = r["ground_truth"]["mean"]
+        out["registration.ground_truth.p95"] = r["ground_truth"]["p95"]
+    return out
+
+
+# Tolerances, relative to the baseline: (worse, better). The pipeline is deterministic (seeded
+# simulator, seeded samples): rebuilding sample_data reproduces these figures to ~1e-6 on one
+# platform, so a tolerance guards against real changes only. "Worse" allows 5 % — about five
+# times specificity's sampling standard error at 1 000 samples (0.5-1 %), and well under what a
+# correspondence regression costs (a cut-off nose or an uneven point distribution moves G and
+# the true error by 10 % or more). A figure much *better* than recorded is also flagged (15 %):
+# it usually means the evaluation broke (e.g. a leak of the left-out face) or the baseline is
+# stale; re-record it then. Shares and the closest-point step describe behaviour rather than
+# quality, so they get a symmetric band.
+TOLERANCES = {"generalization": (0.05, 0.15), "specificity": (0.05, 0.15),
+              "ground_truth": (0.05, 0.15), "closest_point_step": (0.10, 0.10),
+              "border_share": (0.15, 0.15), "edge_cv_ratio": (0.05, 0.05)}
+
+
+def _tolerance(name):
+    return next(t for key, t in TOLERANCES.items() if key in name)
+
+
+def test_sample_data_figures_match_baselines(sample_build):
+    path = sample_build / "evaluation.json"
+    if not path.is_file():  # the Makefile writes it with `make all`; else evaluate here
+        res = _evaluate(sample_build, "--data", ROOT / "sample_data", "-o", path, "-q")
+        assert res.returncode == 0, res.stderr
+    got = figures(json.loads(path.read_text()))
+    base = json.loads(BASELINES.read_text())["figures"]
+    problems = []
+    for name, want in base.items():
+        if name not in got:
+            problems.append(f"{name}: missing (baseline {want})")
+        elif name.endswith("modes_90"):
+            continue  # reported; the figures below are taken at the current run's M
+        else:
+            worse, better = _tolerance(name)
+            if not want * (1 - better) <= got[name] <= want * (1 + worse):
+                problems.append(f"{name}: {got[name]:.4g} vs baseline {want:.4g} "
+                                f"(allowed -{better:.0%}/+{worse:.0%})")
+    new = sorted(set(got) - set(base))
+    assert not problems, "; ".join(problems) + (f"; not in the baseline yet: {new}" if new else "")
+
+
+if __name__ == "__main__":
+    rep = json.loads(Path(sys.argv[1]).read_text())
+    print(json.dumps({"dataset": "sample_data",
+                      "recorded_with": "make all; facecli evaluate OUT --data sample_data "
+                                       "(defaults: --samples 1000 --seed 0 --max-points 30000)",
+                      "figures": figures(rep)}, indent=1))
