@@ -60,10 +60,12 @@ $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
 
-# every scan against the full (cleaned) template
+# every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
+# (docs/method.md), REGISTER_OPTS="--refine 0" gives the paper's registration exactly
+REFINE := --refine 20
 $(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json
 	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
-	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REGISTER_OPTS)
+	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REFINE) $(REGISTER_OPTS)
 
 # --- all scans: prune the template from every registration, then crop each (cheap) ---------
 $(OUT)/template/template.ply $(OUT)/template/template.json &: $(NAMES:%=$(OUT)/full/%.ply)

@@ -4,16 +4,21 @@ Each command parses its options, reads its files, calls one library function and
 outputs atomically. Heavy libraries are imported inside the commands, so start-up stays fast.
 """
 
+import contextlib
 import functools
 import json
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 import click
 
 from facecli import __version__
-from facecli.errors import FaceCliError, InputError
+from facecli.errors import (INTERNAL_ERROR, FaceCliError, InputError, Interrupted, LimitError,
+                            OutputError)
 
 
 def _say(ctx_quiet, message):
@@ -22,27 +27,79 @@ def _say(ctx_quiet, message):
 
 
 def stage(func):
-    """Decorate a command: -q option, one-line errors with their exit codes, timing."""
+    """Decorate a command: -q option, one-line errors with their exit codes, timing.
+
+    The command runs inside facecli.formats.atomic.all_or_nothing(): when it fails or is
+    interrupted, the outputs it had written are removed again. Exit codes: facecli.errors.
+    """
 
     @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
     @functools.wraps(func)
     def wrapper(*args, quiet=False, **kwargs):
+        from facecli.formats.atomic import all_or_nothing
+
         start = time.perf_counter()
+        name = _command_name(func)
+        # the interactive viewer saves files on request while it runs: those stay
+        group = contextlib.nullcontext() if func.__name__ == "view" else all_or_nothing()
         try:
-            message = func(*args, **kwargs)
+            with group:
+                message = func(*args, **kwargs)
         except FaceCliError as e:
-            click.echo(f"facecli {func.__name__.replace('_', '-')}: error: {e}", err=True)
+            click.echo(f"{name}: error: {_one_line(e)}", err=True)
             sys.exit(e.exit_code)
-        except KeyboardInterrupt:
-            click.echo("facecli: interrupted", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as e:
+            signum = getattr(e, "signum", signal.SIGINT)
+            click.echo(f"{name}: interrupted ({signal.Signals(signum).name}); "
+                       "no output written", err=True)
+            sys.exit(128 + signum)
         except MemoryError:
-            click.echo("facecli: error: out of memory (inputs too large for this machine)", err=True)
-            sys.exit(5)
+            click.echo(f"{name}: error: out of memory (inputs too large for this machine; "
+                       "see the --max-vertices and --max-texels limits)", err=True)
+            sys.exit(LimitError.exit_code)
+        except OSError as e:
+            where = f"{e.filename}: " if e.filename else ""
+            click.echo(f"{name}: error: {where}{e.strerror or e}", err=True)
+            sys.exit(OutputError.exit_code)
+        except Exception as e:  # noqa: BLE001 - a bug: still one line, never a traceback
+            if os.environ.get("FACECLI_DEBUG"):
+                raise
+            click.echo(f"{name}: internal error: {type(e).__name__}: {_one_line(e)} "
+                       "(a bug in facecli; FACECLI_DEBUG=1 shows the traceback)", err=True)
+            sys.exit(INTERNAL_ERROR)
         if message:
             _say(quiet, f"{message} [{time.perf_counter() - start:.2f} s]")
 
     return wrapper
+
+
+def _command_name(func):
+    """'facecli STAGE' (or 'facecli GROUP STAGE') as the user typed it, for error lines."""
+    ctx = click.get_current_context(silent=True)
+    names = []
+    while ctx is not None and ctx.parent is not None:
+        names.append(ctx.info_name)
+        ctx = ctx.parent
+    return " ".join(["facecli", *reversed(names)]) if names else \
+        f"facecli {func.__name__.replace('_', '-')}"
+
+
+def _one_line(e):
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _interrupt(signum, frame):
+    """SIGTERM/SIGHUP handler: unwind like Ctrl-C, so temporary and partial outputs go."""
+    signal.signal(signum, signal.SIG_IGN)  # a second signal must not interrupt the cleanup
+    raise Interrupted(signum)
+
+
+def _install_signal_handlers():
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) == signal.SIG_DFL:  # keep nohup's SIG_IGN, a host's handler
+            signal.signal(sig, _interrupt)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -50,9 +107,11 @@ def stage(func):
 def main():
     """Build a statistical 3-D appearance model of the face from textured scans.
 
-    Stages: clean → annotate-import → register → prune → crop → align → pca → synth.
-    The Makefile wires them into a pipeline; see README.md and docs/.
+    Stages: clean → annotate-import → register → prune → crop → texwarp → align → pca → synth;
+    `check-data` validates a dataset folder. The Makefile wires them into a pipeline; see
+    README.md and docs/ (docs/errors.md: every error and the exit codes).
     """
+    _install_signal_handlers()
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -87,6 +146,12 @@ def _read_landmark_json(path):
     return lm
 
 
+def _labels(mesh):
+    """The per-vertex boundary labels clean stored (int8), or None."""
+    b = mesh.props.get("boundary")
+    return None if b is None else b.astype("int8")
+
+
 def _mesh_with(mesh, vertices, faces=None, props=None):
     from facecli.formats.mesh import Mesh
 
@@ -112,9 +177,12 @@ def _mesh_with(mesh, vertices, faces=None, props=None):
               help="Refuse scans with more vertices.")
 @click.option("--max-texels", default=16384, show_default=True, type=click.IntRange(1, None),
               help="Refuse texture images with a longer side.")
+@click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
+              help="The scan's length unit; it is converted to mm. annotate-import reads this "
+                   "from the cleaned PLY and converts the landmarks alike.")
 @stage
 def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
-          max_vertices, max_texels):
+          max_vertices, max_texels, units):
     """Clean a raw scan (PLY or OBJ+MTL) into OUTPUT.ply (+ its texture beside it).
 
     Merges duplicate vertices, removes degenerate faces and small pieces (scanner junk), relaxes
@@ -124,10 +192,15 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     from facecli.formats.atomic import write_bytes
     from facecli.formats.images import read_image
     from facecli.provenance import record
+    from facecli.stages.annotate import UNITS
     from facecli.stages.clean import clean_scan
 
     mesh = _read_scan(scan, no_texture=no_texture, allow_outside=allow_outside,
                       max_vertices=max_vertices)
+    mesh.vertices = mesh.vertices * UNITS[units]
+    hint = _units_hint(mesh.vertices)
+    if hint:
+        click.echo(f"facecli clean: warning: {scan}: {hint}", err=True)
     texture_name = None
     if mesh.texture is not None:
         read_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
@@ -142,7 +215,7 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     if cleaned.uv is None:
         cleaned.texture = None
     options = {"smooth_steps": smooth_steps, "min_component": min_component,
-               "max_edge": max_edge, "no_texture": no_texture}
+               "max_edge": max_edge, "no_texture": no_texture, "units": units}
     prov = record("clean", options, [scan, mesh.texture])
     if cleaned.texture is not None:
         texture_name = output.stem + mesh.texture.suffix.lower()
@@ -152,6 +225,21 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
             f"({report['merged_vertices']} merged, {report['removed_faces']} faces and "
             f"{report['removed_vertices']} vertices of junk removed, "
             f"{report.get('filled_uv', 0)} texture coordinates filled)")
+
+
+def _units_hint(vertices):
+    """A warning when a scan's extent (mm) is not a face scan's (5 cm to 3 m), naming the unit
+    it may be in; else ''."""
+    import numpy as np
+
+    extent = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0
+    if extent <= 0 or 50.0 <= extent <= 3000.0:
+        return ""
+    for unit, f in (("cm", 10.0), ("m", 1000.0)):
+        if 50.0 <= extent * f <= 3000.0:
+            return (f"the scan is only {extent:.3g} mm across; if it is in "
+                    f"{'centimetres' if unit == 'cm' else 'metres'}, clean it with --units {unit}")
+    return f"the scan is {extent:.3g} mm across, which is not a face scan's size"
 
 
 # ----------------------------------------------------------------------------- annotate-import
@@ -164,26 +252,46 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
               help="Canonical landmark JSON.")
 @click.option("--max-distance", default=10.0, show_default=True, type=click.FloatRange(0, None),
               help="Refuse landmarks farther than this from the mesh surface (mm).")
+@click.option("--units", type=click.Choice(["mm", "cm", "m"]),
+              help="The landmark file's length unit; it is converted to mm. Default: what "
+                   "`facecli clean --units` recorded in MESH, else mm.")
+@click.option("--left-right", "left_right", type=click.Choice(["check", "swap", "ignore"]),
+              default="check", show_default=True,
+              help="check: refuse landmarks whose left and right (the observer's) are swapped; "
+                   "swap: relabel them left for right first (a file annotated from the "
+                   "subject's point of view); ignore: no check.")
 @stage
-def annotate_import(landmarks, mesh_path, output, max_distance):
+def annotate_import(landmarks, mesh_path, output, max_distance, units, left_right):
     """Import a landmark file (.pp, .csv, .json, .fcsv) onto MESH as canonical JSON.
 
-    The nine landmarks are put in the paper's order, snapped onto the surface, and each gets its
+    The nine landmarks are put in the paper's order, checked (units: the face must measure
+    35–200 mm; left/right: the observer's), snapped onto the surface, and each gets its
     triangle, barycentric coordinates and texture coordinate.
     """
     from facecli.errors import LandmarkError
     from facecli.formats.landmarks import read_landmarks, write_landmarks_json
     from facecli.provenance import record
-    from facecli.stages.annotate import snap_landmarks
+    from facecli.stages import annotate as an
 
     points = read_landmarks(landmarks)
     mesh = _read_scan(mesh_path, no_texture=True)
+    mesh_prov = _provenance_of_mesh(mesh)
+    if units is None:
+        units = ((mesh_prov or {}).get("stages", {}).get("clean", {}) or {}).get("units", "mm")
+        units = units if units in an.UNITS else "mm"
+    points = points * an.UNITS[units]
     try:
-        snapped = snap_landmarks(points, mesh, max_distance)
+        an.check_units(points, units)
+        if left_right == "swap":
+            points = an.swap_left_right(points)
+        if left_right != "ignore":
+            an.check_left_right(points, mesh.vertices)
+        snapped = an.snap_landmarks(points, mesh, max_distance)
     except LandmarkError as e:
         raise LandmarkError(f"{landmarks}: {e}") from None
-    prov = record("annotate-import", {"max_distance": max_distance}, [landmarks, mesh_path],
-                  [_provenance_of_mesh(mesh)])
+    prov = record("annotate-import", {"max_distance": max_distance, "units": units,
+                                      "left_right": left_right}, [landmarks, mesh_path],
+                  [mesh_prov])
     write_landmarks_json(output, snapped["points"], triangle=snapped["triangle"],
                          barycentric=snapped["barycentric"], uv=snapped["uv"], provenance=prov)
     d = snapped["distance"]
@@ -199,8 +307,12 @@ def annotate_import(landmarks, mesh_path, output, max_distance):
 @click.argument("scan_landmarks", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Registered PLY in template topology, in SCAN's frame.")
+@click.option("--refine", default=0, show_default=True, type=click.IntRange(0, 500),
+              help="Iterations of a regularized non-rigid ICP between the TPS warp and the "
+                   "closest-point step (0: the paper's method). About 20 reduce the error by "
+                   "~15-20 % on simulated scans, at ~0.1 s each.")
 @stage
-def register(template, template_landmarks, scan, scan_landmarks, output):
+def register(template, template_landmarks, scan, scan_landmarks, output, refine):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
 
     The output has the template's vertices and faces, placed on the scan, with per-vertex
@@ -214,12 +326,13 @@ def register(template, template_landmarks, scan, scan_landmarks, output):
     target = _read_scan(scan, no_texture=True)
     tl, sl = _read_landmark_json(template_landmarks), _read_landmark_json(scan_landmarks)
     try:
-        reg = register_scan(tmesh.vertices, tmesh.faces, tl["points"], target, sl["points"])
+        reg = register_scan(tmesh.vertices, tmesh.faces, tl["points"], target, sl["points"],
+                            refine=refine, template_labels=_labels(tmesh))
     except ValueError as e:
         raise FaceCliError(f"{scan_landmarks}: {e}") from None
     import numpy as np
 
-    prov = record("register", {}, [template, template_landmarks, scan, scan_landmarks],
+    prov = record("register", {"refine": refine}, [template, template_landmarks, scan, scan_landmarks],
                   [_provenance_of_mesh(tmesh), _provenance_of_mesh(target), tl["provenance"],
                    sl["provenance"]])
     props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8)}
@@ -708,6 +821,24 @@ def project(model_path, registered, texture, output, json_path):
         textures = res["texture"][None] if res["texture"] is not None else None
         _write_faces(model, [output], res["shape"][None], textures, prov)
     return f"project: {registered.name}: Mahalanobis distance {res['mahalanobis']:.2f}"
+
+
+# ---------------------------------------------------------------------------------- check-data
+
+@main.command("check-data")
+@click.argument("data", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--template", default="",
+              help="The template NAME (default: DATA/template.txt, else the first scan by name).")
+@stage
+def check_data(data, template):
+    """Check dataset folder DATA before a build: every scan (scans/NAME.ply or .obj, not both)
+    has one landmark file (landmarks/NAME.pp, .csv, .json or .fcsv) and vice versa, and the
+    template is one of the scans. The Makefile's check-data target runs it."""
+    from facecli.formats.dataset import check_dataset
+
+    found = check_dataset(data, template or None)
+    return (f"check-data: {data}: {len(found['names'])} scans with landmarks, "
+            f"template {found['template']}")
 
 
 # ------------------------------------------------------------------------------------ simulate

@@ -279,7 +279,8 @@ def generalization(data, valid=None, scale=1.0):
     component (the stationarity conditions of the fit), and removing one example moves the mean
     by (x̄ − x_i)/(k − 1), itself rigid-free to first order, so re-aligning changes the frame only
     at second order — a rigid motion of 6 parameters against 3p coordinates. (Measured on
-    sample_data: re-running the alignment per fold changes G(M) by < 1 %.)
+    sample_data: re-running the generalized Procrustes alignment per fold and fitting the
+    left-out face to that fold's mean changes G(M) by at most 0.02 % for any example.)
 
     Returns dict: mean (k−1,), se (k−1,) standard error over the k examples, errors (k, k−1);
     NaN where the left-out model has fewer than M modes (always at M = k − 1).
@@ -735,8 +736,9 @@ def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture
                                shape_positions=shape_positions,
                                texture_positions=texture_positions)
 
-    def pairs(block, key):
-        return _list(np.stack([block["shape"][key], block["texture"][key]], 1))
+    def pairs(block, key):  # [shape, texture] per M; null where the M-mode model is undefined
+        rows = _list(np.stack([block["shape"][key], block["texture"][key]], 1))
+        return [None if row == [None, None] else row for row in rows]
 
     return {
         "available": True, "note": None,

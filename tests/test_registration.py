@@ -1,20 +1,22 @@
-"""Accuracy regressions: the registration error against ground truth, on full builds.
+"""Accuracy regressions: the registration error against ground truth.
 
-Thresholds come from measurements (docs/accuracy.md): the paper's TPS + closest point gives
-a mean of 1.99 mm over all counted template points on simpop_dev (template simpop01), the
-worst scan 2.71 mm; the issue's bound is 2.6 mm overall. Per-scan bounds leave ~15 % room for
-platform noise, not for regressions.
+Measured (docs/accuracy.md), mean over every counted template point:
+- the paper's TPS + closest point (`register --refine 0`) against the full template on
+  simpop_dev (template simpop01): 2.12 mm; the issue's bound is 2.6 mm;
+- the pipeline's default (`make all`: TPS, 20 iterations of regularized non-rigid ICP, closest
+  point; pruned template): 1.61 mm on simpop_dev, about 1.5 mm on sample_data.
+The bounds below leave ~10-15 % for platform differences, not for regressions.
 """
 
 import numpy as np
 import pytest
 
-from conftest import SAMPLE, SIMPOP
+from conftest import SAMPLE, SIMPOP, run_cli
 from facecli.formats.mesh import read_mesh
-from facecli.groundtruth import evaluate_registrations
+from facecli.groundtruth import correspondence_error, evaluate_registrations, load_gt
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (2.3, 3.1), "sample": (2.3, 3.1)}
+BOUNDS = {"simpop": (1.8, 2.6), "sample": (1.8, 2.6)}
 
 
 def _names(data):
@@ -41,10 +43,8 @@ def test_every_scan_registered_in_template_topology(build):
         assert reg.props["valid"].mean() > 0.98, name
 
 
-def test_registration_error_against_ground_truth(build):
+def test_pipeline_registration_error_against_ground_truth(build):
     kind, data, out = build
-    if not (data / "gt").is_dir():
-        pytest.skip("no ground truth")
     results = evaluate_registrations(data, out)
     means = {n: float(e[c].mean()) for n, (e, c) in results.items()}
     overall = float(np.concatenate([e[c] for e, c in results.values()]).mean())
@@ -56,13 +56,34 @@ def test_registration_error_against_ground_truth(build):
         assert c.mean() > 0.9, f"{n}: only {c.mean():.0%} of the template lies on the scan"
 
 
+@pytest.mark.skipif(not (SIMPOP / "scans").is_dir(), reason="simpop_dev is not here")
+def test_paper_method_on_simpop_meets_the_issue_bound(simpop_build, tmp_path):
+    """The paper's TPS + closest point, full template simpop01, all eleven other scans."""
+    out = simpop_build
+    template = read_mesh(out / "clean" / "simpop01.ply", no_texture=True)
+    gt_t = load_gt(SIMPOP / "gt" / "simpop01_gt.npz")
+    errors, means = [], {}
+    for name in _names(SIMPOP)[1:]:
+        res = run_cli("register", out / "clean" / "simpop01.ply", out / "landmarks" / "simpop01.json",
+                      out / "clean" / f"{name}.ply", out / "landmarks" / f"{name}.json",
+                      "--refine", "0", "-o", tmp_path / f"{name}.ply", "-q")
+        assert res.returncode == 0, res.stderr
+        reg = read_mesh(tmp_path / f"{name}.ply", no_texture=True).vertices
+        e, c = correspondence_error(template.vertices, reg, gt_t, load_gt(SIMPOP / "gt" / f"{name}_gt.npz"))
+        errors.append(e[c])
+        means[name] = round(float(e[c].mean()), 2)
+    overall = float(np.concatenate(errors).mean())
+    print(f"paper's method on simpop_dev: {overall:.3f} mm; {means}")
+    assert overall <= 2.4  # measured 2.12; the issue asks ≤ 2.6
+
+
 def test_template_pruned_to_the_common_extent(build):
     _, data, out = build
-    full = read_mesh(out / "clean" / f"{_template_name(data, out)}.ply", no_texture=True)
+    full = read_mesh(out / "clean" / f"{_template_name(data)}.ply", no_texture=True)
     pruned = read_mesh(out / "template" / "template.ply", no_texture=True)
     assert 0.6 * len(full.vertices) < len(pruned.vertices) < len(full.vertices)
 
 
-def _template_name(data, out):
+def _template_name(data):
     t = data / "template.txt"
     return t.read_text().strip() if t.exists() else _names(data)[0]

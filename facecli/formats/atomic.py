@@ -1,29 +1,71 @@
-"""Atomic output: write to a temporary name in the target folder, then rename into place."""
+"""Atomic output: write to a temporary name in the target folder, then rename into place.
+
+Every file facecli writes goes through `atomic_path` (directly or through write_bytes,
+write_text, formats.mesh.write_ply, formats.images.write_image, formats.archive.write_npz). A
+reader never sees a half-written file, and an interrupted writer leaves no temporary file (the
+`stage` decorator of facecli.cli turns SIGTERM/SIGHUP into an exception, so the cleanup runs).
+
+Commands that write several files (clean: PLY + texture; texwarp: EXR + PNG; prune: PLY + JSON +
+texture; pca: NPZ + CSV; synth: several faces) run inside `all_or_nothing()`: if the command
+fails or is interrupted after some of its files were renamed into place, those are removed
+again, so a failed command leaves none of its outputs behind.
+"""
 
 import contextlib
 import os
 import tempfile
 from pathlib import Path
 
+_transactions = []  # stack of lists: the final paths written inside each all_or_nothing()
+
 
 @contextlib.contextmanager
 def atomic_path(path):
     """Yield a temporary path beside `path`; on success rename it to `path`, on failure delete it.
 
-    The temporary name keeps the suffix, so writers that look at the extension work.
+    The temporary name (`.STEM.XXXX.tmpSUFFIX`) keeps the suffix, so writers that look at the
+    extension work.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+                                   dir=path.parent)
+        os.close(fd)
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
+        if _transactions:
+            _transactions[-1].append(path)  # before the rename: a kill in between still undoes it
         os.replace(tmp, path)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def all_or_nothing():
+    """Group the atomic writes of one command: if the block raises (any exception, including
+    KeyboardInterrupt), the files it had already renamed into place are removed.
+
+    Yields the list of paths written so far. Nested groups roll back their own files only.
+    """
+    written = []
+    _transactions.append(written)
+    try:
+        yield written
+    except BaseException:
+        for p in reversed(written):
+            with contextlib.suppress(OSError):
+                os.unlink(p)
+        raise
+    finally:
+        for i in range(len(_transactions) - 1, -1, -1):  # by identity: equal lists are not it
+            if _transactions[i] is written:
+                del _transactions[i]
+                break
 
 
 def write_bytes(path, data):

@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from defusedxml import DefusedXmlException
 
 from facecli.errors import LandmarkError
 from facecli.formats.atomic import write_text
@@ -26,9 +27,13 @@ def read_landmarks(path):
     """
     path = Path(path)
     if not path.is_file():
-        raise LandmarkError(f"{path}: no such file")
+        raise LandmarkError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
     name = path.name.lower()
     try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise LandmarkError(f"{path}: {size} bytes, more than a landmark file's "
+                                f"{MAX_FILE_BYTES // 1_000_000} MB: not a landmark file")
         text = path.read_text(encoding="utf-8-sig")
         if name.endswith(".pp"):
             names, points = _parse_pp(text)
@@ -40,21 +45,43 @@ def read_landmarks(path):
             names, points = _parse_json(text)
         else:
             raise LandmarkError(f"{path}: unknown landmark format (want .pp, .csv, .json or .fcsv)")
+        return _order(path, names, points)
     except LandmarkError:
         raise
     except UnicodeDecodeError:
-        raise LandmarkError(f"{path}: not a text file") from None
-    except ValueError as e:  # also json.JSONDecodeError and defusedxml's errors
-        raise LandmarkError(f"{path}: malformed landmark file ({e})") from None
+        raise LandmarkError(f"{path}: not a text file (want UTF-8)") from None
+    except OSError as e:
+        raise LandmarkError(f"{path}: cannot read ({e.strerror or e})") from None
+    except DefusedXmlException as e:
+        raise LandmarkError(f"{path}: malformed landmark file: refused XML ({type(e).__name__}: "
+                            "entity declarations and external references are not allowed)") from None
+    except ValueError as e:  # also json.JSONDecodeError
+        raise LandmarkError(f"{path}: malformed landmark file ({_short(e)})") from None
     except Exception as e:  # noqa: BLE001 - XML parser errors have no common base class
-        raise LandmarkError(f"{path}: malformed landmark file ({type(e).__name__}: {e})") from None
-    return _order(path, names, points)
+        raise LandmarkError(f"{path}: malformed landmark file ({type(e).__name__}: {_short(e)})") from None
+
+
+MAX_FILE_BYTES = 10_000_000  # a landmark file holds nine points: anything larger is refused
+
+
+def _short(e, limit=200):
+    text = " ".join(str(e).split())
+    return text if len(text) <= limit else text[:limit] + "…"
 
 
 def _order(path, names, points):
-    points = np.asarray(points, dtype=np.float64)
+    try:
+        points = np.asarray(points, dtype=np.float64)
+    except (ValueError, TypeError):
+        raise LandmarkError(f"{path}: landmark coordinates are not all numbers") from None
     if points.ndim != 2 or points.shape[1] != 3:
         raise LandmarkError(f"{path}: want 3 coordinates per landmark")
+    if names is not None:
+        if isinstance(names, str) or not all(n is None or isinstance(n, str) for n in names):
+            raise LandmarkError(f"{path}: landmark names must be strings")
+        names = list(names)
+        if len(names) != len(points):
+            raise LandmarkError(f"{path}: {len(names)} names for {len(points)} points")
     if names is None or all(n is None or n.strip().isdigit() or n.strip() == "" for n in names):
         if len(points) != 9:
             raise LandmarkError(f"{path}: {len(points)} landmarks, want 9")
@@ -104,12 +131,22 @@ def _parse_csv(text):
         ix, iy, iz = head.index("x"), head.index("y"), head.index("z")
         iname = head.index("name") if "name" in head else (head.index("label") if "label" in head else None)
         body = rows[1:]
+        need = max(ix, iy, iz, -1 if iname is None else iname) + 1
+        _check_columns(body, need, first_row=2)
         names = [r[iname] for r in body] if iname is not None else None
         points = [[float(r[ix]), float(r[iy]), float(r[iz])] for r in body]
         return names, points
     if len(rows[0]) == 4:
+        _check_columns(rows, 4)
         return [r[0] for r in rows], [[float(c) for c in r[1:4]] for r in rows]
+    _check_columns(rows, 3)
     return None, [[float(c) for c in r[:3]] for r in rows]
+
+
+def _check_columns(rows, need, first_row=1):
+    for i, r in enumerate(rows):
+        if len(r) < need:
+            raise ValueError(f"row {i + first_row} has {len(r)} columns, want {need}")
 
 
 def _parse_fcsv(text):
@@ -128,6 +165,7 @@ def _parse_fcsv(text):
                           "label", "desc", "associatedNodeID"]
     ix, iy, iz = columns.index("x"), columns.index("y"), columns.index("z")
     il = columns.index("label") if "label" in columns else None
+    _check_columns(rows, max(ix, iy, iz, -1 if il is None else il) + 1)
     points = np.array([[float(r[ix]), float(r[iy]), float(r[iz])] for r in rows]).reshape(-1, 3)
     if not lps:
         points[:, :2] *= -1.0
@@ -183,11 +221,28 @@ def write_landmarks_json(path, points, *, triangle=None, barycentric=None, uv=No
 def read_landmarks_json(path):
     """Read facecli's canonical landmark JSON: dict with points (9,3) and, if present,
     triangle (9,), barycentric (9,3), uv (9,2, NaN where null)."""
+    path = Path(path)
     points = read_landmarks(path)
-    doc = json.loads(Path(path).read_text())
     out = {"points": points}
-    if "triangle" in doc:
-        out["triangle"] = np.asarray(doc["triangle"], np.int64)
-        out["barycentric"] = np.asarray(doc["barycentric"], np.float64)
-        out["uv"] = np.array([[np.nan if c is None else c for c in r] for r in doc["uv"]], np.float64)
+    if not path.name.lower().endswith(".json"):
+        return out
+    doc = json.loads(path.read_text(encoding="utf-8-sig"))  # parsed by read_landmarks already
+    if not isinstance(doc, dict) or "triangle" not in doc:
+        return out
+    names = doc.get("names")
+    order = ([names.index(n) for n in LANDMARK_NAMES] if isinstance(names, list)
+             and sorted(map(str, names)) == sorted(LANDMARK_NAMES) else list(range(9)))
+    try:
+        tri = np.asarray(doc["triangle"], np.int64)
+        bary = np.asarray(doc["barycentric"], np.float64)
+        uv = np.array([[np.nan if c is None else c for c in r] for r in doc["uv"]], np.float64)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        raise LandmarkError(f"{path}: 'triangle', 'barycentric' and 'uv' must be 9 integers, "
+                            "9 × 3 and 9 × 2 numbers (as annotate-import writes them)") from None
+    if tri.shape != (9,) or bary.shape != (9, 3) or uv.shape != (9, 2):
+        raise LandmarkError(f"{path}: 'triangle', 'barycentric' and 'uv' must be 9, 9 × 3 and "
+                            f"9 × 2 (got {tri.shape}, {bary.shape}, {uv.shape})")
+    if (tri < 0).any() or not np.isfinite(bary).all():
+        raise LandmarkError(f"{path}: negative triangle index or non-finite barycentric coordinate")
+    out.update({"triangle": tri[order], "barycentric": bary[order], "uv": uv[order]})
     return out

@@ -14,6 +14,7 @@ from facecli.errors import InputError, LimitError
 from facecli.formats.atomic import atomic_path
 
 MAX_VERTICES = 5_000_000
+FACES_PER_VERTEX = 4  # a face scan has about 2 triangles per vertex; more faces is refused
 
 PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
@@ -49,7 +50,7 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such file")
+        raise InputError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
     suffix = path.suffix.lower()
     try:
         if suffix == ".ply":
@@ -58,14 +59,27 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
             mesh, texname = _read_obj(path, max_vertices, no_texture, allow_outside)
         else:
             raise InputError(f"{path}: unknown mesh format {path.suffix!r} (want .ply or .obj)")
-    except (ValueError, IndexError, UnicodeDecodeError, OverflowError, TypeError) as e:
-        raise InputError(f"{path}: malformed {suffix[1:].upper()} file ({e})") from None
+    except (ValueError, IndexError, KeyError, UnicodeDecodeError, OverflowError, TypeError) as e:
+        raise InputError(f"{path}: malformed {suffix[1:].upper()} file ({_reason(e)})") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
     _validate(path, mesh)
     if no_texture:
         mesh.texture = None
+    elif isinstance(texname, Path):  # OBJ: resolved through its MTL already
+        mesh.texture = texname
     elif texname is not None:
         mesh.texture = resolve_texture(path, texname, allow_outside)
     return mesh
+
+
+def _reason(e):
+    """A parser exception as a short phrase."""
+    if isinstance(e, KeyError):
+        return f"unknown name {e.args[0]!r}" if e.args else "unknown name"
+    if isinstance(e, UnicodeDecodeError):
+        return "not a text file where text was expected"
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 def resolve_texture(scan_path, name, allow_outside=False):
@@ -73,16 +87,29 @@ def resolve_texture(scan_path, name, allow_outside=False):
 
     Raises InputError when it does not exist or (unless `allow_outside`) leaves the folder tree.
     """
+    return _resolve_referenced(scan_path, name, allow_outside)
+
+
+def _resolve_referenced(scan_path, name, allow_outside=False, base=None, what="texture"):
+    """Resolve file `name` that scan `scan_path` references (a texture, an MTL, or a map_Kd of
+    an MTL: then relative to `base`, the MTL's folder). Without `allow_outside` the file must
+    lie in the scan's folder tree: no absolute path, no `..` out of it, no symlink out of it.
+    Raises InputError naming the scan, the reference and the problem."""
     scan_path = Path(scan_path)
-    folder = scan_path.parent.resolve()
     name = name.strip().strip('"')
-    target = (folder / name).resolve()
-    if not allow_outside and (Path(name).is_absolute() or not target.is_relative_to(folder)):
-        raise InputError(f"{scan_path}: texture path {name!r} leaves the scan's folder "
-                         "(use --allow-outside to permit it)")
-    if not target.is_file():
-        raise InputError(f"{scan_path}: texture file {name!r} not found "
-                         "(use --no-texture to clean the shape only)")
+    try:
+        folder = scan_path.parent.resolve()
+        target = (Path(base or folder) / name).resolve()
+        if not name:
+            raise InputError(f"{scan_path}: empty {what} file name")
+        if not allow_outside and (Path(name).is_absolute() or not target.is_relative_to(folder)):
+            raise InputError(f"{scan_path}: {what} path {name!r} leaves the scan's folder "
+                             "(use --allow-outside to permit it)")
+        if not target.is_file():
+            raise InputError(f"{scan_path}: {what} file {name!r} not found "
+                             "(use --no-texture to clean the shape only)")
+    except (ValueError, OSError) as e:  # a NUL byte, a name too long, a loop of symlinks
+        raise InputError(f"{scan_path}: bad {what} path {name!r} ({_reason(e)})") from None
     return target
 
 
@@ -112,10 +139,13 @@ def _validate(path, mesh):
         np.clip(uv, 0.0, 1.0, out=uv)
 
 
-def _check_count(path, n, max_vertices):
+def _check_count(path, n, max_vertices, faces=0):
     if n > max_vertices:
         raise LimitError(f"{path}: {n} vertices exceed the limit of {max_vertices} "
                          "(raise it with --max-vertices)")
+    if faces > FACES_PER_VERTEX * max_vertices:
+        raise LimitError(f"{path}: {faces} faces exceed the limit of {FACES_PER_VERTEX} × "
+                         f"{max_vertices} (raise it with --max-vertices)")
 
 
 def _triangulate(polys):
@@ -136,21 +166,26 @@ def _parse_ply_header(data):
         w = line.split()
         if not w:
             continue
-        if w[0] == "format":
-            fmt = w[1]
-        elif w[0] in ("comment", "obj_info"):
-            comments.append(line.split(None, 1)[1] if len(w) > 1 else "")
-        elif w[0] == "element":
-            elements.append((w[1], int(w[2]), []))
-        elif w[0] == "property":
-            if not elements:
-                raise ValueError("property before element")
-            if w[1] == "list":
-                elements[-1][2].append((w[4], "list", PLY_TYPES[w[2]], PLY_TYPES[w[3]]))
+        try:
+            if w[0] == "format":
+                fmt = w[1]
+            elif w[0] in ("comment", "obj_info"):
+                comments.append(line.split(None, 1)[1] if len(w) > 1 else "")
+            elif w[0] == "element":
+                elements.append((w[1], int(w[2]), []))
+            elif w[0] == "property":
+                if not elements:
+                    raise ValueError("property before element")
+                if w[1] == "list":
+                    elements[-1][2].append((w[4], "list", PLY_TYPES[w[2]], PLY_TYPES[w[3]]))
+                else:
+                    elements[-1][2].append((w[2], PLY_TYPES[w[1]]))
             else:
-                elements[-1][2].append((w[2], PLY_TYPES[w[1]]))
-        else:
-            raise ValueError(f"unknown header line {line!r}")
+                raise ValueError(f"unknown header line {line!r}")
+        except KeyError as e:
+            raise ValueError(f"unknown property type {e.args[0]!r} in header line {line!r}") from None
+        except IndexError:
+            raise ValueError(f"incomplete header line {line!r}") from None
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise ValueError(f"unknown format {fmt!r}")
     if any(n < 0 for _, n, _ in elements):
@@ -162,7 +197,7 @@ def _read_ply(path, max_vertices):
     data = path.read_bytes()
     fmt, elements, comments, start = _parse_ply_header(data)
     counts = {name: n for name, n, _ in elements}
-    _check_count(path, counts.get("vertex", 0), max_vertices)
+    _check_count(path, counts.get("vertex", 0), max_vertices, counts.get("face", 0))
     if fmt == "ascii":
         tables = _read_ply_ascii(data[start:], elements)
     else:
@@ -229,6 +264,8 @@ def _read_list_element(body, off, n, props, bo):
             if probe + ct.itemsize > len(body):
                 raise ValueError("truncated list data")
             c0 = int(np.frombuffer(body, ct, 1, probe)[0])
+            if c0 < 0:
+                raise ValueError(f"negative list length {c0} in {p[0]}")
             fields.append((p[0] + "__n", ct))
             fields.append((p[0], np.dtype(bo + p[3]), (c0,)) if c0 > 0 else (p[0] + "__e", "V0"))
             probe += ct.itemsize + c0 * np.dtype(bo + p[3]).itemsize
@@ -254,6 +291,8 @@ def _read_list_element(body, off, n, props, bo):
                     raise ValueError("truncated list data")
                 c = int(np.frombuffer(body, ct, 1, off)[0])
                 off += ct.itemsize
+                if c < 0:
+                    raise ValueError(f"negative list length {c} in {p[0]}")
                 if off + c * it.itemsize > len(body):
                     raise ValueError("truncated list data")
                 lists[p[0]].append(np.frombuffer(body, it, c, off).tolist())
@@ -285,12 +324,17 @@ def _read_ply_ascii(body, elements):
         for _ in range(n):
             for p in props:
                 if p[1] == "list":
-                    c = int(tokens[pos])
-                    lists[p[0]].append([float(t) for t in tokens[pos + 1:pos + 1 + c]])
-                    if pos + 1 + c > len(tokens):
+                    if pos >= len(tokens):
                         raise ValueError(f"truncated {name} data")
+                    c = int(tokens[pos])
+                    if c < 0 or pos + 1 + c > len(tokens):
+                        raise ValueError(f"truncated {name} data" if c >= 0 else
+                                         f"negative list length {c} in {p[0]}")
+                    lists[p[0]].append([float(t) for t in tokens[pos + 1:pos + 1 + c]])
                     pos += 1 + c
                 else:
+                    if pos >= len(tokens):
+                        raise ValueError(f"truncated {name} data")
                     pos += 1
         out = {}
         for k, v in lists.items():
@@ -352,7 +396,10 @@ def _read_obj(path, max_vertices, no_texture, allow_outside):
     for line in text.splitlines():
         if not line or line[0] == "#":
             continue
-        key, _, rest = line.partition(" ")
+        key, _, rest = line.strip().partition(" ")
+        if "\t" in key:
+            key, _, more = key.partition("\t")
+            rest = more + " " + rest
         if key == "v":
             v_rows.append(rest)
         elif key == "vt":
@@ -364,9 +411,11 @@ def _read_obj(path, max_vertices, no_texture, allow_outside):
         elif key == "usemtl":
             current = rest.strip()
             materials.append(current)
-    _check_count(path, len(v_rows), max_vertices)
-    V = _rows_to_array(v_rows, 3)
-    VT = _rows_to_array(vt_rows, 2) if vt_rows else np.zeros((0, 2))
+    _check_count(path, len(v_rows), max_vertices, len(face_rows))
+    if not v_rows:
+        raise ValueError("no vertices (no 'v' lines)")
+    V = _rows_to_array(v_rows, 3, "v")
+    VT = _rows_to_array(vt_rows, 2, "vt") if vt_rows else np.zeros((0, 2))
     n, nt = len(V), len(VT)
     polys, wedges = [], []
     for corners in face_rows:
@@ -396,24 +445,29 @@ def _read_obj(path, max_vertices, no_texture, allow_outside):
         has = T >= 0
         ok = (F >= 0) & (F < n)
         uv[F[has & ok]] = VT[T[has & ok]]
-    texname = None
+    texture = None
     if mtllib and not no_texture:
-        mtl = resolve_texture(path, mtllib, allow_outside)
+        mtl = _resolve_referenced(path, mtllib, allow_outside, what="material file (mtllib)")
         texname = _texture_from_mtl(mtl, materials)
-        if texname is not None:
-            # map_Kd paths are relative to the MTL file
-            texname = str((mtl.parent / texname).relative_to(path.parent.resolve())) \
-                if (mtl.parent / texname).resolve().is_relative_to(path.parent.resolve()) else texname
-    return Mesh(V, F, uv, None, {}), texname
+        if texname is not None:  # map_Kd paths are relative to the MTL file
+            texture = _resolve_referenced(path, texname, allow_outside, base=mtl.parent,
+                                          what=f"texture (map_Kd of {mtl.name})")
+    return Mesh(V, F, uv, None, {}), texture
 
 
-def _rows_to_array(rows, k):
+def _rows_to_array(rows, k, key="v"):
     first = len(rows[0].split())
     if all(len(r.split()) == first for r in rows[:1000]) and first >= k:
         arr = np.array(" ".join(rows).split(), dtype=np.float64)
         if arr.size == first * len(rows):
             return arr.reshape(len(rows), first)[:, :k].copy()
-    return np.array([[float(x) for x in r.split()[:k]] for r in rows], dtype=np.float64).reshape(-1, k)
+    out = []
+    for i, r in enumerate(rows):
+        w = r.split()[:k]
+        if len(w) < k:
+            raise ValueError(f"'{key}' line {i + 1} has {len(w)} numbers, want {k}")
+        out.append([float(x) for x in w])
+    return np.array(out, dtype=np.float64).reshape(-1, k)
 
 
 def _texture_from_mtl(mtl, materials):

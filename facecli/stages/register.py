@@ -9,13 +9,17 @@ from facecli.geometry.tps import tps_apply, tps_fit
 ON_SURFACE_MM = 1e-4
 
 
-def register(template_vertices, template_faces, template_landmarks, target, target_landmarks):
+def register(template_vertices, template_faces, template_landmarks, target, target_landmarks,
+             refine=0, template_labels=None):
     """Register the template onto `target` (a Mesh) by the paper's method.
 
     The target's per-vertex `boundary` property (from clean) is used when present.
     A 3-D thin-plate spline through the nine landmark pairs warps the template
     (vertices (n, 3), faces (m, 3), landmarks (9, 3)) onto the target (landmarks (9, 3)); every
-    warped point is then replaced by its closest point on the target surface.
+    warped point is then replaced by its closest point on the target surface. With `refine` > 0,
+    that many iterations of a regularized non-rigid ICP (see refine_warp) move the warped
+    template onto the target surface before the closest-point step; template_labels (n,)
+    are the template's boundary labels (computed when None).
 
     Returns a dict:
       vertices (n, 3)   registered points in the target's frame, all finite;
@@ -28,10 +32,14 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
     tps = tps_fit(template_landmarks, target_landmarks)
     warped = tps_apply(tps, template_vertices)
     tree = surface_tree(target.vertices, target.faces)
-    moved, tri, closest, bary = closest_points(target.vertices, target.faces, warped, tree)
     labels = target.props.get("boundary")
     labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
               else labels.astype(np.int8))
+    if refine > 0:
+        if template_labels is None:
+            template_labels = meshops.boundary_labels(template_vertices, template_faces)
+        warped = refine_warp(warped, template_faces, template_labels, target, labels, tree, refine)
+    moved, tri, closest, bary = closest_points(target.vertices, target.faces, warped, tree)
     # a point already on the surface (e.g. the template registered onto itself) stays valid
     # even at the border; one pulled onto a border or a hole rim lies beyond the scanned surface
     where = meshops.point_boundary_label(target.faces, labels, tri, bary)
@@ -43,3 +51,50 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
     offset = meshops.harmonic_fill(template_faces, closest - warped, valid | border)
     vertices = np.where(valid[:, None], closest, warped + offset)
     return {"vertices": vertices, "valid": valid, "border": border, "moved": moved}
+
+
+def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
+                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5):
+    """Regularized non-rigid ICP: move the warped template X (n, 3) onto the target surface.
+
+    Each iteration pulls every template point towards its closest point on the target
+    (forward) and pulls the template surface towards every second target vertex (backward, so
+    the target's features — nose, lips, chin — attract the template), ignoring pairs that land
+    on a border or whose normals differ by more than 60°; the weighted pull field is smoothed
+    over the template, (I + α L)⁻¹ with L the graph Laplacian, and added. α falls from
+    stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
+    template edges) in `levels` steps: coarse alignment first, finer detail later.
+    Returns the moved vertices (n, 3).
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    n = len(X)
+    V, F = target.vertices, target.faces
+    L = meshops.uniform_laplacian(faces, n).tocsc()
+    target_normals = meshops.vertex_normals(V, F)
+    target_face_normals = meshops.face_normals(V, F)
+    sample = np.flatnonzero(target_labels == meshops.INTERIOR)[::2]
+    per_level = np.diff(np.linspace(0, iterations, levels + 1).round().astype(int))
+    for alpha, count in zip(np.geomspace(*stiffness, levels), per_level):
+        if count == 0:
+            continue
+        smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc())
+        for _ in range(count):
+            _, tri, C, bary = closest_points(V, F, X, tree)
+            normals = meshops.vertex_normals(X, faces)
+            w = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
+                 & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)).astype(float)
+            pull = (C - X) * w[:, None]
+            _, btri, B, bbary = closest_points(X, faces, V[sample])
+            wb = ((meshops.point_boundary_label(faces, labels, btri, bbary) == meshops.INTERIOR)
+                  & ((meshops.face_normals(X, faces)[btri] * target_normals[sample]).sum(1)
+                     > max_angle_cos))
+            push = (V[sample] - B) * wb[:, None]
+            for k in range(3):
+                idx, wk = faces[btri, k], bbary[:, k] * wb
+                w = w + np.bincount(idx, wk, n)
+                for c in range(3):
+                    pull[:, c] += np.bincount(idx, wk * push[:, c], n)
+            X = X + smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
+    return X
