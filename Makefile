@@ -7,6 +7,7 @@ REGISTER_OPTS ?=
 TEXWARP_OPTS ?=
 ALIGN_OPTS ?=
 PCA_OPTS ?=
+EVALUATE_OPTS ?=
 PYTHON ?= python3
 
 VENV := .venv
@@ -28,7 +29,8 @@ PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
 FIGURES := $(addprefix $(OUT)/figures/,$(foreach k,modes variance,$(foreach p,combined shape texture,$(k)_$(p).png)))
 REGISTRATION_FIGURES := $(NAMES:%=$(OUT)/figures/registration_%.png)
 
-all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply $(FIGURES) $(REGISTRATION_FIGURES)
+all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply $(FIGURES) $(REGISTRATION_FIGURES) \
+  $(OUT)/evaluation.json
 
 venv: $(STAMP)
 
@@ -96,6 +98,11 @@ $(FIGURES) &: $(OUT)/model.npz
 
 $(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply
 	$(FACECLI) render registration $^ -o $@
+
+# model and registration measures; plots in $(OUT)/figures/evaluation_*.png
+$(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/template.ply \
+    $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/full/%.ply) $(wildcard $(DATA)/gt/*_gt.npz)
+	$(FACECLI) evaluate $(OUT) --data $(DATA) -o $@ $(EVALUATE_OPTS)
 
 # --- development ---------------------------------------------------------------------------
 test: $(STAMP)

@@ -95,7 +95,6 @@ def main():
             rows.append((stage, f"all {len(all_reg)} scans", t, m))
     reg = next(r for r in rows if r[0] == "register")[2]
     bare = next(r for r in rows if r[0] == "register (bare yardstick)")[2]
-    pca_t = next(r for r in rows if r[0] == "pca")[2]
     print(f"facecli bench on {args.data} ({len(names)} of the scans for per-scan stages; "
           f"{os.cpu_count()} cores)\n")
     print(f"| {'stage':<28} | {'runs on':<14} | {'wall s':>7} | {'peak MiB':>8} |")
@@ -103,8 +102,12 @@ def main():
     for stage, what, t, m in rows:
         print(f"| {stage:<28} | {what:<14} | {t:7.2f} | {m:8.0f} |")
     print(f"\nregister / bare yardstick: {reg / bare:.2f}x (bound 1.5x)")
-    ev = next(r for r in rows if r[0] == "evaluate")[2]
-    print(f"evaluate (leave-one-out and all measures) / pca: {ev / pca_t:.2f}x")
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_evaluate import time_leave_one_out
+
+    print()
+    for what, t, ratio in time_leave_one_out(15, 30_000):
+        print(f"leave-one-out: {what:<40} {t:7.3f} s  {ratio:5.2f}x one pca")
 
 
 if __name__ == "__main__":

@@ -335,11 +335,13 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
     prov = record("register", {"refine": refine}, [template, template_landmarks, scan, scan_landmarks],
                   [_provenance_of_mesh(tmesh), _provenance_of_mesh(target), tl["provenance"],
                    sl["provenance"]])
-    props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8)}
+    props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8),
+             "moved": reg["moved"]}
     _write_mesh(output, _mesh_with(tmesh, reg["vertices"], props=props), prov)
     moved = reg["moved"][reg["valid"]]
     return (f"register: {scan.name}: {len(moved)} of {len(reg['valid'])} points valid, "
-            f"{int(reg['border'].sum())} on the border; closest-point step moved them "
+            + (f"refined in {refine} iterations, " if refine else "") +
+            f"{int(reg['border'].sum())} on the border; the closest-point step moved them "
             f"mean {moved.mean():.2f} mm, p95 {np.percentile(moved, 95):.2f} mm")
 
 
@@ -378,8 +380,10 @@ def prune(registrations, template, template_landmarks, output):
     for p in registrations:
         reg = _read_scan(p, no_texture=True)
         if len(reg.vertices) != len(tmesh.vertices) or "border" not in reg.props:
-            raise InputError(f"{p}: not a registration of {template} "
-                             f"({len(reg.vertices)} vertices, template has {len(tmesh.vertices)})")
+            why = ("no per-vertex 'border' property: not an output of `facecli register`"
+                   if "border" not in reg.props else
+                   f"{len(reg.vertices)} vertices, the template has {len(tmesh.vertices)}")
+            raise InputError(f"{p}: not a registration of {template} ({why})")
         borders.append(reg.props["border"] > 0)
         ups.append(_provenance_of_mesh(reg))
     kept, faces = prune_template(tmesh.faces, len(tmesh.vertices), np.stack(borders))
@@ -429,7 +433,8 @@ def crop(registration, template, output):
         raise InputError(f"{registration}: not a registration against this template's full version")
     prov = record("crop", {}, [registration, template],
                   [_provenance_of_mesh(reg), _provenance_of_mesh(pruned)])
-    out = _mesh_with(pruned, reg.vertices[idx], props={"valid": reg.props["valid"][idx]})
+    props = {k: reg.props[k][idx] for k in ("valid", "moved") if k in reg.props}
+    out = _mesh_with(pruned, reg.vertices[idx], props=props)
     _write_mesh(output, out, prov)
     return f"crop: {registration.name}: {len(idx)} points, {int((reg.props['valid'][idx] == 0).sum())} not valid"
 

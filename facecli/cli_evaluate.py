@@ -74,7 +74,8 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     mean_points = shapes.mean(0).reshape(3, -1).T
     report = {"format": "facecli-evaluation", "version": 1, "build": str(out_dir),
               "examples": k, "names": names}
-    report["shape"] = ev.part_report(shapes, aligned["valid"], model_modes=len(model["shape_variance"]),
+    report["shape"] = ev.part_report(shapes, aligned["valid"],
+                                     model_modes=len(model["shape_variance"]),
                                      positions=mean_points, **opts)
     _note_mismatch(report["shape"], shapes, model, "shape")
 
@@ -146,7 +147,8 @@ def _training(ev, data, valid, model, part, path):
     import numpy as np
 
     data = np.asarray(data, np.float64)
-    if data.ndim != 2 or data.shape[1] % 3 or (valid is not None and valid.shape != (len(data), data.shape[1] // 3)):
+    shape_ok = data.ndim == 2 and data.shape[1] % 3 == 0
+    if not shape_ok or (valid is not None and valid.shape != (len(data), data.shape[1] // 3)):
         raise InputError(f"{path}: {part} vectors {data.shape} and valid mask "
                          f"{None if valid is None else valid.shape} do not fit")
     if not np.isfinite(data).all():
@@ -311,9 +313,10 @@ def table(report):
         g, gs = _at(b["generalization"]["mean"], m), _at(b["generalization"]["se"], m)
         s, ss = _at(b["specificity"]["mean"], m), _at(b["specificity"]["se"], m)
         if part == "combined":
-            u = (" mm", " gl")
-            gtxt = " / ".join(_fmt(a, e, x) for a, e, x in zip(g or [None] * 2, gs or [None] * 2, u))
-            stxt = " / ".join(_fmt(a, e, x) for a, e, x in zip(s or [None] * 2, ss or [None] * 2, u))
+            def pair(v, e):
+                return " / ".join(_fmt(a, b, x) for a, b, x in
+                                  zip(v or [None] * 2, e or [None] * 2, (" mm", " gl")))
+            gtxt, stxt = pair(g, gs), pair(s, ss)
         else:
             u = " mm" if part == "shape" else " gl"
             gtxt, stxt = _fmt(g, gs, u), _fmt(s, ss, u)
@@ -372,10 +375,10 @@ def _figures(report):
             M = np.array(b["modes"])
             mean, se = b[measure]["mean"], b[measure]["se"]
             if p == "combined":
-                arr = np.array([[np.nan, np.nan] if v is None else [np.nan if x is None else x for x in v]
-                                for v in mean], float)
-                err = np.array([[np.nan, np.nan] if v is None else [np.nan if x is None else x for x in v]
-                                for v in se], float)
+                def cols(values):
+                    return np.array([[np.nan] * 2 if v is None else
+                                     [np.nan if x is None else x for x in v] for v in values], float)
+                arr, err = cols(mean), cols(se)
                 ax.errorbar(M, arr[:, 0], err[:, 0], fmt="o-", ms=3, capsize=2, color="C0")
                 ax.set_ylabel("shape part (mm)", color="C0")
                 ax2 = ax.twinx()

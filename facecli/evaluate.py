@@ -351,7 +351,8 @@ def combined_generalization(shape_data, texture_data, shape_weight, shape_modes,
         Vs = (bhat[:, :ms] / r) @ (fs["U"][:, :ms] / np.sqrt(fs["lam"][:ms])).T
         Vt = bhat[:, ms:] @ (ft["U"][:, :mt] / np.sqrt(ft["lam"][:mt])).T
         err_s[i, :mc] = _residual_distances(_alpha(k, i, fs["others"], Vs), Zs, Ws[i])
-        err_t[i, :mc] = texture_scale * _residual_distances(_alpha(k, i, ft["others"], Vt), Zt, Wt[i])
+        alpha_t = _alpha(k, i, ft["others"], Vt)
+        err_t[i, :mc] = texture_scale * _residual_distances(alpha_t, Zt, Wt[i])
     return {"shape": _summary(err_s) | {"errors": err_s},
             "texture": _summary(err_t) | {"errors": err_t}}
 

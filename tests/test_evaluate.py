@@ -2,7 +2,8 @@
 sample-data regression against recorded baselines.
 
 Re-record the baselines after an intended change of the figures:
-    .venv/bin/python tests/test_evaluate.py OUT/evaluation.json > tests/baselines/evaluation_sample.json
+    .venv/bin/python tests/test_evaluate.py OUT/evaluation.json \
+        > tests/baselines/evaluation_sample.json
 (OUT a `make all` build of sample_data, evaluated with the default options).
 """
 
@@ -266,7 +267,8 @@ def test_evaluate_writes_json_plots_and_table(tiny_build, tmp_path):
     assert {"shape", "texture", "combined", "registration"} <= set(rep)
     for part in ("shape", "texture", "combined"):
         b = rep[part]
-        assert set(b["generalization"]) >= {"mean", "se"} and set(b["specificity"]) >= {"mean", "se"}
+        assert set(b["generalization"]) >= {"mean", "se"}
+        assert set(b["specificity"]) >= {"mean", "se"}
         if b["available"]:
             assert len(b["compactness"]) == 3 and b["compactness_share"][-1] == pytest.approx(1.0)
             assert b["generalization"]["mean"][-1] is None

@@ -50,12 +50,15 @@ def all_or_nothing():
     """Group the atomic writes of one command: if the block raises (any exception, including
     KeyboardInterrupt), the files it had already renamed into place are removed.
 
-    Yields the list of paths written so far. Nested groups roll back their own files only.
+    Yields the list of paths written so far. A nested group that fails removes its own files;
+    one that succeeds hands them to the enclosing group.
     """
     written = []
     _transactions.append(written)
     try:
         yield written
+        if len(_transactions) > 1:  # a nested group that succeeded: its files join the outer one
+            _transactions[-2].extend(written)
     except BaseException:
         for p in reversed(written):
             with contextlib.suppress(OSError):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facecli.errors import InputError, LimitError
+from facecli.errors import InputError, LimitError, OutputError
 from facecli.formats.atomic import atomic_path
 
 MAX_TEXELS = 16384
@@ -23,24 +23,43 @@ def read_image(path, max_size=MAX_TEXELS, linear=False):
     import OpenImageIO as oiio
 
     path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such image file")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise InputError(f"{path}: unreadable image ({oiio.geterror().strip() or 'unknown format'})")
+        raise InputError(f"{path}: unreadable image ({_error(oiio) or 'unknown format'})")
     try:
         spec = inp.spec()
         if max(spec.width, spec.height) > max_size:
             raise LimitError(f"{path}: image {spec.width}x{spec.height} exceeds {max_size} texels "
                              "per side (raise it with --max-texels)")
+        if spec.width <= 0 or spec.height <= 0 or spec.nchannels <= 0:
+            raise InputError(f"{path}: empty image ({spec.width}x{spec.height}, "
+                             f"{spec.nchannels} channels)")
         pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        problem = _error(inp) if pixels is None else ""
+    except (RuntimeError, ValueError, TypeError) as e:  # OpenImageIO's Python errors
+        raise InputError(f"{path}: unreadable image data ({e})") from None
     finally:
         inp.close()
-    if pixels is None or pixels.size == 0:
-        raise InputError(f"{path}: unreadable image data")
+    if pixels is None or pixels.size != spec.width * spec.height * spec.nchannels:
+        raise InputError(f"{path}: unreadable image data{f' ({problem})' if problem else ''}")
     pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if not np.isfinite(pixels).all():
+        raise InputError(f"{path}: the image has NaN or infinite values")
     if linear and spec.format.basetype not in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE):
         c = min(3, spec.nchannels)
         pixels[:, :, :c] = srgb_to_linear(pixels[:, :, :c])
     return pixels
+
+
+def _error(obj):
+    """OpenImageIO's last error message of `obj` (the module or an ImageInput/Output), one
+    line; '' when there is none or it is not text."""
+    try:
+        return " ".join(obj.geterror().split())[:300]
+    except (UnicodeDecodeError, AttributeError, RuntimeError):
+        return "undecodable error message"
 
 
 def srgb_to_linear(x):
@@ -79,8 +98,8 @@ def write_image(path, pixels):
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None or not out.open(str(tmp), spec):
-            raise InputError(f"{path}: cannot write image ({oiio.geterror().strip()})")
+            raise OutputError(f"{path}: cannot write image ({_error(oiio)})")
         ok = out.write_image(pixels)
         out.close()
         if not ok:
-            raise InputError(f"{path}: cannot write image ({out.geterror().strip()})")
+            raise OutputError(f"{path}: cannot write image ({_error(out)})")

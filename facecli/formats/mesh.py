@@ -425,6 +425,8 @@ def _read_obj(path, max_vertices, no_texture, allow_outside):
         for c in corners:
             parts = c.split("/")
             i = int(parts[0])
+            if i == 0:
+                raise ValueError("face index 0 (OBJ indices start at 1)")
             vi.append(i - 1 if i > 0 else n + i)
             if len(parts) > 1 and parts[1]:
                 t = int(parts[1])
@@ -447,7 +449,7 @@ def _read_obj(path, max_vertices, no_texture, allow_outside):
         uv[F[has & ok]] = VT[T[has & ok]]
     texture = None
     if mtllib and not no_texture:
-        mtl = _resolve_referenced(path, mtllib, allow_outside, what="material file (mtllib)")
+        mtl = _resolve_referenced(path, mtllib, allow_outside, what="material (mtllib)")
         texname = _texture_from_mtl(mtl, materials)
         if texname is not None:  # map_Kd paths are relative to the MTL file
             texture = _resolve_referenced(path, texname, allow_outside, base=mtl.parent,
