@@ -2,17 +2,43 @@
 
 Each command parses its options, reads its files, calls one library function and writes its
 outputs atomically. Heavy libraries are imported inside the commands, so start-up stays fast.
+
+Signals (in a facecli process): before a command starts and after it has finished, SIGINT,
+SIGTERM and SIGHUP end the process at once, quietly (nothing is being written); while it runs,
+they raise (KeyboardInterrupt, facecli.errors.Interrupted), so its temporary and partial
+outputs are removed, and it exits with 128 + the signal number.
 """
 
-import contextlib
-import functools
-import json
 import os
 import signal
 import sys
-import threading
-import time
-from pathlib import Path
+
+
+def _exit_quietly(signum, frame):
+    os._exit(128 + signum)
+
+
+def _is_facecli_process():
+    """True when this process is the facecli program (its console script or `python -m
+    facecli`), not a host that imports facecli.cli (pytest, a notebook)."""
+    arg0 = sys.argv[0] if sys.argv and sys.argv[0] else ""
+    name, parent = os.path.basename(arg0), os.path.basename(os.path.dirname(arg0))
+    return name == "facecli" or (name == "__main__.py" and parent == "facecli")
+
+
+_QUIET_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_DEFAULT_HANDLERS = (signal.SIG_DFL, signal.default_int_handler)
+if _is_facecli_process():  # first thing: a Ctrl-C while Python imports gives no traceback
+    for _sig in _QUIET_SIGNALS:
+        if signal.getsignal(_sig) in _DEFAULT_HANDLERS:
+            signal.signal(_sig, _exit_quietly)
+
+import contextlib  # noqa: E402
+import functools  # noqa: E402
+import json  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import click
 
@@ -42,26 +68,33 @@ def stage(func):
         name = _command_name(func)
         # the interactive viewer saves files on request while it runs: those stay
         group = contextlib.nullcontext() if func.__name__ == "view" else all_or_nothing()
+        _install_signal_handlers(name)
         try:
             with group:
                 message = func(*args, **kwargs)
+                _quiet_signals()  # the outputs are complete: a signal now just ends the process
         except FaceCliError as e:
+            _quiet_signals()
             click.echo(f"{name}: error: {_one_line(e)}", err=True)
             sys.exit(e.exit_code)
         except KeyboardInterrupt as e:
+            _quiet_signals()
             signum = getattr(e, "signum", signal.SIGINT)
             click.echo(f"{name}: interrupted ({signal.Signals(signum).name}); "
                        "no output written", err=True)
             sys.exit(128 + signum)
         except MemoryError:
+            _quiet_signals()
             click.echo(f"{name}: error: out of memory (inputs too large for this machine; "
                        "see the --max-vertices and --max-texels limits)", err=True)
             sys.exit(LimitError.exit_code)
         except OSError as e:
+            _quiet_signals()
             where = f"{e.filename}: " if e.filename else ""
             click.echo(f"{name}: error: {where}{e.strerror or e}", err=True)
             sys.exit(OutputError.exit_code)
         except Exception as e:  # noqa: BLE001 - a bug: still one line, never a traceback
+            _quiet_signals()
             if os.environ.get("FACECLI_DEBUG"):
                 raise
             click.echo(f"{name}: internal error: {type(e).__name__}: {_one_line(e)} "
@@ -88,18 +121,48 @@ def _one_line(e):
     return " ".join(str(e).split()) or type(e).__name__
 
 
+_running = ["facecli"]  # the name of the command running, for the signal handler's message
+
+
 def _interrupt(signum, frame):
-    """SIGTERM/SIGHUP handler: unwind like Ctrl-C, so temporary and partial outputs go."""
+    """Signal handler while a command runs: unwind like Ctrl-C (Interrupted, a
+    KeyboardInterrupt), so temporary and partial outputs go. Inside an import, where an
+    exception would break a compiled module's initialization (pybind11 aborts), remove them
+    here and end the process at once instead."""
     signal.signal(signum, signal.SIG_IGN)  # a second signal must not interrupt the cleanup
+    f = frame
+    while f is not None:
+        if f.f_code.co_filename.startswith("<frozen importlib"):
+            from facecli.formats.atomic import abandon
+
+            abandon()
+            os.write(2, f"{_running[0]}: interrupted ({signal.Signals(signum).name}); "
+                        "no output written\n".encode())
+            os._exit(128 + signum)
+        f = f.f_back
     raise Interrupted(signum)
 
 
-def _install_signal_handlers():
+def _install_signal_handlers(name):
+    """While a command runs: SIGTERM and SIGHUP (and in a facecli process SIGINT) go to
+    _interrupt."""
+    _running[0] = name
     if threading.current_thread() is not threading.main_thread():
         return
     for sig in (signal.SIGTERM, signal.SIGHUP):
-        if signal.getsignal(sig) == signal.SIG_DFL:  # keep nohup's SIG_IGN, a host's handler
+        # keep nohup's SIG_IGN and a host's own handler
+        if signal.getsignal(sig) in (signal.SIG_DFL, _exit_quietly):
             signal.signal(sig, _interrupt)
+    if signal.getsignal(signal.SIGINT) is _exit_quietly:  # only in a facecli process
+        signal.signal(signal.SIGINT, _interrupt)
+
+
+def _quiet_signals():
+    """After a command (in a facecli process only): signals end the process quietly."""
+    if _is_facecli_process() and threading.current_thread() is threading.main_thread():
+        for sig in _QUIET_SIGNALS:
+            if signal.getsignal(sig) in (_interrupt, signal.default_int_handler, signal.SIG_IGN):
+                signal.signal(sig, _exit_quietly)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -111,7 +174,6 @@ def main():
     `check-data` validates a dataset folder. The Makefile wires them into a pipeline; see
     README.md and docs/ (docs/errors.md: every error and the exit codes).
     """
-    _install_signal_handlers()
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -479,7 +541,7 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     if tmesh.uv is None:
         raise InputError(f"{template}: the template has no texture coordinates")
     width, height = _texture_size(size, tmesh, max_texels)
-    image = read_image(smesh.texture, max_texels, linear=True)[:, :, :3]
+    image = read_image(smesh.texture, max_texels, linear=True, rgb=True)
     mask, ttri, tbary = tw.template_texels(tmesh.vertices, tmesh.faces, tmesh.uv, width, height)
     coverage = tw.scan_coverage(smesh, image.shape)
     inputs = [scan, scan_landmarks, template]
@@ -653,6 +715,8 @@ def pca_command(aligned, output, variance, shape_weight, params_csv):
             model.update(fm.build_combined_model(model["shape_params"], model["texture_params"],
                                                  shape_weight, variance))
             model["texture_mask"] = data["texture_mask"]
+            model["texture_reference"] = data["mean_texture"]
+        model["shape_reference"] = data["mean_shape"]
     except ValueError as e:
         raise FaceCliError(f"{aligned}: {e}") from None
     up = json.loads(str(data["provenance"])) if "provenance" in data else None

@@ -187,7 +187,8 @@ def project(model, vertices, valid=None, texture=None, texture_valid=None):
 
     n = len(vertices)
     valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
-    mean_pts = from_paper_layout(model["shape_mean"][None])[0]
+    # align as align did: onto the Procrustes mean, photometrically onto align's mean texture
+    mean_pts = from_paper_layout(model.get("shape_reference", model["shape_mean"])[None])[0]
     scaled = bool(model["scaled"]) if "scaled" in model else False
     R, s, t = rigid_fit(vertices, mean_pts, valid.astype(float), scale=scaled)
     aligned = to_paper_layout((s * vertices @ R.T + t)[None])[0]
@@ -200,7 +201,7 @@ def project(model, vertices, valid=None, texture=None, texture_valid=None):
     if texture is not None and "texture_mean" in model:
         q = len(texture)
         tv = np.ones(q, bool) if texture_valid is None else np.asarray(texture_valid, bool)
-        mean_t = model["texture_mean"].reshape(3, q).T
+        mean_t = model.get("texture_reference", model["texture_mean"]).reshape(3, q).T
         gain, offset = np.ones(3), np.zeros(3)
         for c in range(3):
             A = np.c_[texture[tv, c], np.ones(int(tv.sum()))]

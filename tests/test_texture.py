@@ -11,8 +11,9 @@ from facecli.groundtruth import evaluate_texture
 from facecli.stages.align import align_textures, from_paper_layout
 
 # measured (docs/accuracy.md): mean error in grey levels over valid texels after a per-channel
-# gain/offset; bounds sit ~15 % above the measured means, and dense must beat tps on average
-BOUNDS = {"sample": {"dense": 5.5, "tps": 6.5}, "simpop": {"dense": 6.5, "tps": 8.0}}
+# gain/offset — sample dense 3.99, tps 5.21; simpop dense 4.84, tps 6.94 (these four scans);
+# bounds sit ~15 % above, and dense must beat tps on average
+BOUNDS = {"sample": {"dense": 4.6, "tps": 6.0}, "simpop": {"dense": 5.6, "tps": 8.0}}
 SCANS = {"sample": ["face02", "face05", "face09", "face13"],
          "simpop": ["simpop02", "simpop05", "simpop08", "simpop11"]}
 

@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 _transactions = []  # stack of lists: the final paths written inside each all_or_nothing()
+_live = set()  # temporary files being written right now
 
 
 @contextlib.contextmanager
@@ -32,6 +33,7 @@ def atomic_path(path):
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
                                    dir=path.parent)
+        _live.add(tmp)
         os.close(fd)
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
@@ -43,6 +45,21 @@ def atomic_path(path):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         raise
+    finally:
+        _live.discard(tmp)
+
+
+def abandon():
+    """Remove every temporary file being written and every file written inside the open
+    all_or_nothing() groups: for a process about to end at once (os._exit) on a signal that
+    arrived where raising is not safe (inside an import of a compiled module)."""
+    for p in list(_live):
+        with contextlib.suppress(OSError):
+            os.unlink(p)
+    for written in _transactions:
+        for p in written:
+            with contextlib.suppress(OSError):
+                os.unlink(p)
 
 
 @contextlib.contextmanager

@@ -13,12 +13,14 @@ from facecli.formats.atomic import atomic_path
 MAX_TEXELS = 16384
 
 
-def read_image(path, max_size=MAX_TEXELS, linear=False):
+def read_image(path, max_size=MAX_TEXELS, linear=False, rgb=False):
     """Read an image as (H, W, C) float32, integer formats scaled to [0, 1].
 
     Values as stored (8-bit sRGB stays encoded), or with `linear` in linear light: integer
     images (8/16-bit) are taken as sRGB-encoded and decoded, float images (EXR) as linear.
-    Raises InputError when unreadable, LimitError when a side exceeds `max_size` texels.
+    With `rgb`, always (H, W, 3): grey (and grey + alpha) repeated, alpha dropped.
+    Raises InputError when unreadable or not finite, LimitError when a side exceeds
+    `max_size` texels.
     """
     import OpenImageIO as oiio
 
@@ -47,9 +49,11 @@ def read_image(path, max_size=MAX_TEXELS, linear=False):
     pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
     if not np.isfinite(pixels).all():
         raise InputError(f"{path}: the image has NaN or infinite values")
+    colour = 1 if spec.nchannels < 3 else 3  # grey, grey + alpha; RGB, RGBA
     if linear and spec.format.basetype not in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE):
-        c = min(3, spec.nchannels)
-        pixels[:, :, :c] = srgb_to_linear(pixels[:, :, :c])
+        pixels[:, :, :colour] = srgb_to_linear(pixels[:, :, :colour])
+    if rgb:
+        pixels = np.repeat(pixels[:, :, :1], 3, axis=2) if colour == 1 else pixels[:, :, :3]
     return pixels
 
 

@@ -59,4 +59,7 @@ def generalized_procrustes(shapes, weights=None, scale=False, tol=1e-9, max_iter
         if change < tol or abs(prev - change) < tol * 1e-3:
             break
         prev = change
+    # the returned transforms are the fits onto the returned mean
+    transforms = [rigid_fit(shapes[i], mean, w[i], scale) for i in range(k)]
+    aligned = np.stack([s * shapes[i] @ R.T + t for i, (R, s, t) in enumerate(transforms)])
     return aligned, mean, transforms
