@@ -68,38 +68,41 @@ def stage(func):
         name = _command_name(func)
         # the interactive viewer saves files on request while it runs: those stay
         group = contextlib.nullcontext() if func.__name__ == "view" else all_or_nothing()
-        _install_signal_handlers(name)
+        previous = _install_signal_handlers(name)
         try:
-            with group:
-                message = func(*args, **kwargs)
-                _quiet_signals()  # the outputs are complete: a signal now just ends the process
-        except FaceCliError as e:
-            _quiet_signals()
-            click.echo(f"{name}: error: {_one_line(e)}", err=True)
-            sys.exit(e.exit_code)
-        except KeyboardInterrupt as e:
-            _quiet_signals()
-            signum = getattr(e, "signum", signal.SIGINT)
-            click.echo(f"{name}: interrupted ({signal.Signals(signum).name}); "
-                       "no output written", err=True)
-            sys.exit(128 + signum)
-        except MemoryError:
-            _quiet_signals()
-            click.echo(f"{name}: error: out of memory (inputs too large for this machine; "
-                       "see the --max-vertices and --max-texels limits)", err=True)
-            sys.exit(LimitError.exit_code)
-        except OSError as e:
-            _quiet_signals()
-            where = f"{e.filename}: " if e.filename else ""
-            click.echo(f"{name}: error: {where}{e.strerror or e}", err=True)
-            sys.exit(OutputError.exit_code)
-        except Exception as e:  # noqa: BLE001 - a bug: still one line, never a traceback
-            _quiet_signals()
-            if os.environ.get("FACECLI_DEBUG"):
-                raise
-            click.echo(f"{name}: internal error: {type(e).__name__}: {_one_line(e)} "
-                       "(a bug in facecli; FACECLI_DEBUG=1 shows the traceback)", err=True)
-            sys.exit(INTERNAL_ERROR)
+            try:
+                with group:
+                    message = func(*args, **kwargs)
+                    _quiet_signals()  # outputs complete: a signal now just ends the process
+            except FaceCliError as e:
+                _quiet_signals()
+                click.echo(f"{name}: error: {_one_line(e)}", err=True)
+                sys.exit(e.exit_code)
+            except KeyboardInterrupt as e:
+                _quiet_signals()
+                signum = getattr(e, "signum", signal.SIGINT)
+                click.echo(f"{name}: interrupted ({signal.Signals(signum).name}); "
+                           "no output written", err=True)
+                sys.exit(128 + signum)
+            except MemoryError:
+                _quiet_signals()
+                click.echo(f"{name}: error: out of memory (inputs too large for this machine; "
+                           "see the --max-vertices and --max-texels limits)", err=True)
+                sys.exit(LimitError.exit_code)
+            except OSError as e:
+                _quiet_signals()
+                where = f"{e.filename}: " if e.filename else ""
+                click.echo(f"{name}: error: {where}{e.strerror or e}", err=True)
+                sys.exit(OutputError.exit_code)
+            except Exception as e:  # noqa: BLE001 - a bug: still one line, never a traceback
+                _quiet_signals()
+                if os.environ.get("FACECLI_DEBUG"):
+                    raise
+                click.echo(f"{name}: internal error: {type(e).__name__}: {_one_line(e)} "
+                           "(a bug in facecli; FACECLI_DEBUG=1 shows the traceback)", err=True)
+                sys.exit(INTERNAL_ERROR)
+        finally:
+            _restore_signal_handlers(previous)
         if message:
             _say(quiet, f"{message} [{time.perf_counter() - start:.2f} s]")
 
@@ -145,16 +148,24 @@ def _interrupt(signum, frame):
 
 def _install_signal_handlers(name):
     """While a command runs: SIGTERM and SIGHUP (and in a facecli process SIGINT) go to
-    _interrupt."""
+    _interrupt. Returns the handlers it replaced ({} in a facecli process: no restoring)."""
     _running[0] = name
     if threading.current_thread() is not threading.main_thread():
-        return
+        return {}
+    previous = {} if _is_facecli_process() else {s: signal.getsignal(s) for s in _QUIET_SIGNALS}
     for sig in (signal.SIGTERM, signal.SIGHUP):
         # keep nohup's SIG_IGN and a host's own handler
         if signal.getsignal(sig) in (signal.SIG_DFL, _exit_quietly):
             signal.signal(sig, _interrupt)
     if signal.getsignal(signal.SIGINT) is _exit_quietly:  # only in a facecli process
         signal.signal(signal.SIGINT, _interrupt)
+    return previous
+
+
+def _restore_signal_handlers(previous):
+    """Give a host process (pytest, a notebook running a command) its handlers back."""
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
 
 
 def _quiet_signals():

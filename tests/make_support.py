@@ -7,6 +7,7 @@ builds again at the reference's OUT path and removes its build when done.
 """
 
 import hashlib
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -39,9 +40,17 @@ def make_command(data, out, jobs):
     return ["make", f"-j{jobs}", "all", f"DATA={data}", f"OUT={out}"]
 
 
+def make_env():
+    """The environment without the flags of a `make test` that runs these tests (its -j,
+    jobserver and variables must not leak into the builds under test)."""
+    return {k: v for k, v in os.environ.items()
+            if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES", "GNUMAKEFLAGS")}
+
+
 def build(data, out, jobs=2):
     """`make -jJOBS all` from the repository root; returns the CompletedProcess (checked)."""
-    res = subprocess.run(make_command(data, out, jobs), cwd=ROOT, capture_output=True, text=True)
+    res = subprocess.run(make_command(data, out, jobs), cwd=ROOT, env=make_env(),
+                         capture_output=True, text=True)
     assert res.returncode == 0, f"make failed:\n{res.stderr[-3000:]}"
     return res
 

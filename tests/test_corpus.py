@@ -320,6 +320,10 @@ CASES = [
                                          _obj_case({}, "s.ply")), 3, ["leaves the scan's folder", "--allow-outside"]),
     ("ply-texture-dotdot", _with_files({"sub/s.ply": _texture_ply("../scan.png"), "scan.png": _png},
                                        _obj_case({}, "sub/s.ply")), 3, ["'../scan.png' leaves the scan's folder"]),
+    ("ply-texture-symlink-out", _with_files({"sub/s.ply": _texture_ply("t.png"), "secret.png": _png},
+                                            lambda g, t: (_symlink(t / "sub/t.png", t / "secret.png") or
+                                                          _obj_case({}, "sub/s.ply")(g, t))), 3,
+     ["'t.png' leaves the scan's folder"]),
     ("ply-texture-nul", _with_files({"s.ply": _texture_ply("a\x00b.png")}, _obj_case({}, "s.ply")), 3,
      ["bad texture path"]),
     ("ply-texture-unreadable", _with_files({"s.ply": _texture_ply("t.png"), "t.png": b"\x89PNG junk"},
@@ -516,6 +520,10 @@ def _npy(value):
     buf = io.BytesIO()
     np.lib.format.write_array(buf, np.asarray(value), allow_pickle=False)
     return buf.getvalue()
+
+
+def _symlink(link, target):
+    link.symlink_to(target)
 
 
 def _small_mesh(path):

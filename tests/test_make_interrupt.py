@@ -8,16 +8,17 @@ import signal
 import subprocess
 import time
 
-from make_support import (ROOT, assert_same_build, make_command, reference_build, small_dataset,
-                          tree)
+from make_support import (ROOT, assert_same_build, make_command, make_env, reference_build,
+                          small_dataset, tree)
 
 
 def _run_until(data, out, trigger, sig, timeout=300):
     """Start `make -j2 all`; when a file matching glob `trigger` appears under OUT (the build
     is then in the middle of the next stages), send `sig` to make's process group. Returns
     make's exit code and whether the signal was sent before make finished."""
-    proc = subprocess.Popen(make_command(data, out, 2), cwd=ROOT, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(make_command(data, out, 2), cwd=ROOT, env=make_env(),
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     start, sent = time.monotonic(), False
     while proc.poll() is None and time.monotonic() - start < timeout:
         if list(out.glob(trigger)):
@@ -39,12 +40,14 @@ def test_killed_make_resumes_to_identical_results(tmp_path_factory):
     reference, out = reference_build(tmp_path_factory)
     try:
         # SIGTERM while the first registrations run, SIGINT while textures are warped
-        for trigger, sig in (("landmarks/*.json", signal.SIGTERM), ("textures/*.exr", signal.SIGINT)):
+        for trigger, sig in (("landmarks/*.json", signal.SIGTERM),
+                             ("textures/*.exr", signal.SIGINT)):
             code, sent = _run_until(data, out, trigger, sig)
             assert sent and code != 0, f"make was not interrupted by {sig.name} (exit {code})"
             leftovers = [p for p in tree(out) if os.path.basename(p).startswith(".")]
             assert not leftovers, f"temporary files left after {sig.name}: {leftovers}"
-        res = subprocess.run(make_command(data, out, 2), cwd=ROOT, capture_output=True, text=True)
+        res = subprocess.run(make_command(data, out, 2), cwd=ROOT, env=make_env(),
+                             capture_output=True, text=True)
         assert res.returncode == 0, res.stderr[-3000:]
         assert_same_build(reference, out)
     finally:

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import curved_patch, patch_landmarks
+from conftest import ROOT, curved_patch, patch_landmarks
 from facecli.errors import InputError, LandmarkError, LimitError
 from facecli.formats.archive import load_npz, save_npz
 from facecli.formats.atomic import all_or_nothing, atomic_path, write_text
@@ -252,3 +252,42 @@ def test_atomic_outputs_get_the_umask_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert (tmp_path / "p.txt").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+# ------------------------------------------------------------------------------ safety guards
+
+SOURCES = sorted((ROOT / "facecli").rglob("*.py"))
+
+
+def test_every_npz_is_loaded_without_pickle():
+    """np.load anywhere in facecli passes allow_pickle=False (a pickle in an NPZ runs code)."""
+    import re
+
+    for p in SOURCES:
+        for m in re.finditer(r"np\.load\((.*)", p.read_text()):
+            assert "allow_pickle=False" in m.group(1), f"{p}: np.load without allow_pickle=False"
+        assert "import pickle" not in p.read_text(), p
+
+
+def test_xml_is_parsed_only_by_defusedxml():
+    import re
+
+    for p in SOURCES:
+        text = p.read_text()
+        assert not re.search(r"^\s*(import|from) (xml\.|lxml)", text, re.M), f"{p}: parses XML unsafely"
+
+
+def test_every_file_is_written_through_atomic():
+    """Writers in facecli write to the temporary path of facecli.formats.atomic only: a bare
+    open(…, "w"), Path.write_text/write_bytes or savefig on a final path would leave a half-written
+    output when interrupted."""
+    import re
+
+    patterns = [r"open\(([^,()]+),\s*[\"'][wax]", r"([\w.()\[\]/ \"']+)\.write_(?:text|bytes)\(",
+                r"savefig\(([^,()]+)"]
+    for p in SOURCES:
+        if p.name == "atomic.py":
+            continue
+        for pat in patterns:
+            for m in re.finditer(pat, p.read_text()):
+                assert "tmp" in m.group(1), f"{p}: {m.group(0)!r} bypasses facecli.formats.atomic"
