@@ -3,6 +3,7 @@
 DATA ?= sample_data
 OUT ?= build
 CLEAN_OPTS ?=
+ANNOTATE_OPTS ?=
 REGISTER_OPTS ?=
 TEXWARP_OPTS ?=
 ALIGN_OPTS ?=
@@ -17,7 +18,6 @@ STAMP := $(VENV)/.installed-stamp
 
 NAMES := $(sort $(basename $(notdir $(wildcard $(DATA)/scans/*.ply $(DATA)/scans/*.obj))))
 TEMPLATE ?= $(or $(strip $(shell cat $(DATA)/template.txt 2>/dev/null)),$(firstword $(NAMES)))
-DUPLICATES := $(sort $(foreach n,$(NAMES),$(if $(and $(wildcard $(DATA)/scans/$(n).ply),$(wildcard $(DATA)/scans/$(n).obj)),$(n))))
 
 .DELETE_ON_ERROR:
 .PHONY: all test bench sample-data clean venv check-data
@@ -41,10 +41,8 @@ $(STAMP): pyproject.toml constraints.txt scripts/system-deps.sh
 	touch $@
 
 check-data: | $(STAMP)
-	@test -d $(DATA)/scans || { echo "make: DATA=$(DATA) has no scans/ folder" >&2; exit 2; }
 	@test -n "$(NAMES)" || { echo "make: no scans (.ply or .obj) in $(DATA)/scans" >&2; exit 2; }
-	@test -z "$(DUPLICATES)" || { echo "make: $(foreach n,$(DUPLICATES),$(DATA)/scans/$(n).ply and $(DATA)/scans/$(n).obj) both exist" >&2; exit 2; }
-	@test -n "$(filter $(TEMPLATE),$(NAMES))" || { echo "make: template '$(TEMPLATE)' is not a scan in $(DATA)/scans" >&2; exit 2; }
+	@$(FACECLI) check-data $(DATA) --template '$(TEMPLATE)' -q
 
 # --- per scan ------------------------------------------------------------------------------
 $(OUT)/clean/%.ply: $(DATA)/scans/%.ply | check-data
@@ -52,7 +50,7 @@ $(OUT)/clean/%.ply: $(DATA)/scans/%.ply | check-data
 $(OUT)/clean/%.ply: $(DATA)/scans/%.obj | check-data
 	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
 
-LANDMARK_RULE = $(FACECLI) annotate-import $< --mesh $(word 2,$^) -o $@
+LANDMARK_RULE = $(FACECLI) annotate-import $< --mesh $(word 2,$^) -o $@ $(ANNOTATE_OPTS)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.csv $(OUT)/clean/%.ply
@@ -106,7 +104,7 @@ $(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/temp
 
 # --- development ---------------------------------------------------------------------------
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 bench: $(STAMP)
 	$(PY) bench/bench.py --data $(DATA)

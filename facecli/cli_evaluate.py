@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from facecli.cli import _say, stage
+from facecli.command import _say, stage
 from facecli.errors import InputError
 
 FIGURES = ("compactness", "generalization", "specificity")
@@ -43,7 +43,6 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     true correspondence error. Writes one JSON, a PNG per curve and a table on stdout.
     """
     _single_threaded_blas()
-    import numpy as np
 
     from facecli import evaluate as ev
     from facecli.formats.archive import load_npz

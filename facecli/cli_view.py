@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from facecli.cli import stage
+from facecli.command import stage
 from facecli.errors import FaceCliError
 
 PARTS = ("combined", "shape", "texture")
@@ -78,7 +78,8 @@ def _read_mesh_and_texture(path, no_texture=False, allow_outside=False):
     from facecli.formats.mesh import read_mesh
 
     mesh = read_mesh(path, no_texture=no_texture, allow_outside=allow_outside)
-    texture = read_image(mesh.texture) if mesh.texture is not None and mesh.uv is not None else None
+    texture = (read_image(mesh.texture, rgb=True)
+               if mesh.texture is not None and mesh.uv is not None else None)
     return mesh, texture
 
 

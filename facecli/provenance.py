@@ -35,7 +35,7 @@ def record(stage, options, inputs, upstream=()):
     rec["stages"][stage] = {k: (str(v) if isinstance(v, Path) else v) for k, v in options.items()}
     for p in inputs:
         if p is not None:
-            rec["inputs"][f"{Path(p).parent.name}/{Path(p).name}"] = file_hash(p)
+            rec["inputs"][_input_key(Path(p))] = file_hash(p)
     rec["inputs"] = dict(sorted(rec["inputs"].items()))
     return rec
 
@@ -54,3 +54,14 @@ def from_ply_comments(comments):
             except ValueError:
                 return None
     return None
+
+
+# the folders of a dataset and of an output folder whose name tells what a file is
+_ROLE_FOLDERS = {"scans", "landmarks", "clean", "full", "registered", "textures", "template"}
+
+
+def _input_key(path):
+    """How an input is named in a record: FOLDER/NAME inside a dataset or output folder (the
+    same file name appears in several), else the bare NAME — never the user's own folder
+    names, so a record does not change with where the data lie."""
+    return f"{path.parent.name}/{path.name}" if path.parent.name in _ROLE_FOLDERS else path.name

@@ -85,9 +85,9 @@ def sample_build(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def simpop_build(tmp_path_factory):
-    """`make all` on ../shared/data/simpop_dev (template simpop01) into a temporary OUT."""
+    """The model of ../shared/data/simpop_dev (template simpop01) in a temporary OUT, by make."""
     if not (SIMPOP / "scans").is_dir():
         pytest.skip("../shared/data/simpop_dev is not here")
     out = tmp_path_factory.mktemp("simpop_build")
-    make("all", SIMPOP, out, "TEMPLATE=simpop01")
+    make(str(out / "model.npz"), SIMPOP, out, "TEMPLATE=simpop01")  # no figures: not tested here
     return out

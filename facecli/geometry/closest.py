@@ -18,7 +18,6 @@ def closest_points(vertices, faces, points, tree=None):
     vertices: (n, 3), faces: (m, 3), points: (p, 3) mm; tree: optional surface_tree of the mesh.
     Returns (distance (p,) mm, triangle (p,) int64, closest (p, 3), barycentric (p, 3)).
     """
-    import igl
 
     V = np.ascontiguousarray(vertices, np.float64)
     F = np.ascontiguousarray(faces, np.int64)
