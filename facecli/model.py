@@ -9,7 +9,7 @@ import numpy as np
 
 from facecli.errors import FaceCliError
 from facecli.formats.archive import load_npz
-from facecli.stages.pca import pca
+from facecli.stages.pca import fit_observed, pca
 
 MODEL_KEYS = ("shape_mean", "shape_basis", "shape_variance", "faces", "uv", "names")
 PARTS = ("combined", "shape", "texture")
@@ -163,14 +163,6 @@ def parameters_csv(model):
     return "\n".join(rows) + "\n"
 
 
-def _fit_observed(basis, mean, x, missing):
-    """Least-squares parameters of x (d,) over its observed entries (missing (d,) bool)."""
-    r = np.where(missing, 0.0, x - mean)
-    Bm = basis[missing]
-    normal = np.eye(basis.shape[1]) - Bm.T @ Bm
-    return np.linalg.lstsq(normal, basis.T @ r, rcond=1e-10)[0]
-
-
 def project(model, vertices, valid=None, texture=None, texture_valid=None):
     """Model parameters of a new registered face.
 
@@ -192,7 +184,7 @@ def project(model, vertices, valid=None, texture=None, texture_valid=None):
     scaled = bool(model["scaled"]) if "scaled" in model else False
     R, s, t = rigid_fit(vertices, mean_pts, valid.astype(float), scale=scaled)
     aligned = to_paper_layout((s * vertices @ R.T + t)[None])[0]
-    bs = _fit_observed(model["shape_basis"], model["shape_mean"], aligned, ~np.tile(valid, 3))
+    bs = fit_observed(model["shape_basis"], model["shape_mean"], aligned, ~np.tile(valid, 3))
     out = {"bs": bs, "bt": None, "c": None, "rotation": R, "scale": s, "translation": t}
     recon = from_paper_layout(synthesize_shape(model, bs))[0]
     out["shape"] = to_paper_layout((((recon - t) @ R) / s)[None])[0]
@@ -207,7 +199,7 @@ def project(model, vertices, valid=None, texture=None, texture_valid=None):
             A = np.c_[texture[tv, c], np.ones(int(tv.sum()))]
             (gain[c], offset[c]), *_ = np.linalg.lstsq(A, mean_t[tv, c], rcond=None)
         normalized = (texture * gain + offset).T.ravel()
-        bt = _fit_observed(model["texture_basis"], model["texture_mean"], normalized, ~np.tile(tv, 3))
+        bt = fit_observed(model["texture_basis"], model["texture_mean"], normalized, ~np.tile(tv, 3))
         b = np.r_[float(model["shape_weight"]) * bs, bt]
         c = model["combined_basis"].T @ b
         out.update({"bt": bt, "c": c, "texture_gain": gain, "texture_offset": offset})

@@ -27,14 +27,8 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2)
             break  # every example is fitted exactly: the observed entries leave the rest free
         change = 0.0
         for i in incomplete:
-            # least squares on the observed entries; the basis is orthonormal, so the normal
-            # matrix is I minus the missing rows' part (no copy of the observed rows needed)
             mis = missing[i]
-            r = X[i] - mean
-            Bm = basis[mis]
-            normal = np.eye(basis.shape[1]) - Bm.T @ Bm
-            b = np.linalg.lstsq(normal, basis.T @ r - Bm.T @ r[mis], rcond=1e-10)[0]
-            fill = mean[mis] + Bm @ b
+            fill = mean[mis] + basis[mis] @ fit_observed(basis, mean, X[i], mis)
             change = max(change, float(np.abs(fill - X[i, mis]).max()))
             X[i, mis] = fill
         if change < tol:
@@ -43,6 +37,16 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2)
         mean, basis, var, total = _svd_pca(X, variance_fraction)
     return {"mean": mean, "basis": basis, "variance": var, "params": (X - mean) @ basis,
             "total_variance": total, "data": X}
+
+
+def fit_observed(basis, mean, x, missing):
+    """Least-squares parameters (m,) of x (d,) in the model (mean (d,), orthonormal basis
+    (d, m)) over its observed entries only (missing (d,) bool). The normal matrix is I minus the
+    missing rows' part, so the observed rows are never copied."""
+    r = np.where(missing, 0.0, x - mean)
+    Bm = basis[missing]
+    normal = np.eye(basis.shape[1]) - Bm.T @ Bm
+    return np.linalg.lstsq(normal, basis.T @ r, rcond=1e-10)[0]
 
 
 def _svd_pca(X, variance_fraction):
