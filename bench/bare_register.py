@@ -13,9 +13,9 @@ def read_ply(path):
     head = data[:end].decode().splitlines()
     nv = int(next(h for h in head if h.startswith("element vertex")).split()[2])
     nf = int(next(h for h in head if h.startswith("element face")).split()[2])
-    props = [h.split()[2] for h in head if h.startswith("property") and "list" not in h]
-    types = {p: ("u1" if p in ("valid", "border") else "<f8") for p in props}
-    dt = np.dtype([(p, types[p]) for p in props])
+    kinds = {"uchar": "u1", "float": "<f4", "double": "<f8", "int": "<i4"}
+    props = [h.split()[1:] for h in head if h.startswith("property") and "list" not in h]
+    dt = np.dtype([(name, kinds[kind]) for kind, name in props])
     v = np.frombuffer(data, dt, nv, end)
     f = np.frombuffer(data, np.dtype([("n", "u1"), ("i", "<i4", (3,))]), nf, end + nv * dt.itemsize)
     return np.stack([v["x"], v["y"], v["z"]], 1).astype(float), f["i"].astype(np.int64)
