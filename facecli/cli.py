@@ -382,7 +382,7 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     import numpy as np
 
     from facecli.formats.images import linear_to_srgb, read_image, write_image
-    from facecli.provenance import record
+    from facecli.provenance import EXR_PROVENANCE, record, to_json
     from facecli.stages import texwarp as tw
 
     tmesh = _read_scan(template)
@@ -418,10 +418,9 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     out[mask, 3] = ok
     prov = record("texwarp", {"method": method, "size": [width, height]}, inputs,
                   [_provenance_of_mesh(smesh), _provenance_of_mesh(tmesh)])
-    del prov  # EXR carries no provenance; align records the texture files' hashes
     preview = np.dstack([linear_to_srgb(out[:, :, :3]), out[:, :, 3]])
     write_image(output.with_suffix(".png"), preview)
-    write_image(output, out)
+    write_image(output, out, metadata={EXR_PROVENANCE: to_json(prov)})
     return (f"texwarp: {scan.name}: {int(ok.sum())} of {int(mask.sum())} texels valid "
             f"({method}, {width}x{height})")
 
@@ -472,8 +471,8 @@ def align(registered, output, scale, texture_dir, min_coverage):
     import numpy as np
 
     from facecli.formats.archive import save_npz
-    from facecli.formats.images import linear_to_srgb, read_image
-    from facecli.provenance import record, to_json
+    from facecli.formats.images import linear_to_srgb, read_image, read_metadata
+    from facecli.provenance import EXR_PROVENANCE, record, to_json
     from facecli.stages.align import align_shapes, align_textures, to_paper_layout
 
     if len(registered) < 2:
@@ -496,7 +495,7 @@ def align(registered, output, scale, texture_dir, min_coverage):
         "translations": res["translations"], "faces": meshes[0].faces,
         "uv": meshes[0].uv if meshes[0].uv is not None else np.zeros((n, 2)),
         "scaled": np.array(scale)}
-    note = ""
+    note, texture_records = "", []
     if texture_dir is not None:
         paths = [texture_dir / f"{p.stem}.exr" for p in registered]
         images = []
@@ -518,11 +517,13 @@ def align(registered, output, scale, texture_dir, min_coverage):
                        "texture_gain": tres["gain"], "texture_offset": tres["offset"],
                        "texture_mask": mask})
         inputs += paths
+        texture_records = [read_metadata(p, EXR_PROVENANCE) for p in paths]
         note = (f"; {int(mask.sum())} texels (valid in ≥ {min_coverage:.0%} of the scans), "
                 f"{int((~tvalid).sum())} missing")
     prov = record("align", {"scale": scale, "textures": texture_dir is not None,
                             "min_coverage": min_coverage}, inputs,
-                  [_provenance_of_mesh(m) for m in meshes])
+                  [_provenance_of_mesh(m) for m in meshes]
+                  + [json.loads(r) for r in texture_records if r])
     arrays["provenance"] = np.array(to_json(prov))
     save_npz(output, "aligned", arrays)
     rms = np.sqrt(((res["aligned"] - res["mean"]) ** 2).sum(2).mean())

@@ -10,7 +10,8 @@ from pathlib import Path
 
 from facecli import __version__
 
-PLY_TAG = "facecli-provenance "
+PLY_TAG = "facecli-provenance "  # PLY: a header comment line
+EXR_PROVENANCE = "facecli:provenance"  # EXR: a string attribute
 
 
 def file_hash(path):

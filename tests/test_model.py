@@ -91,7 +91,9 @@ def test_model_records_its_provenance(out):
     model = load_npz(out / "model.npz", "model")
     prov = json.loads(str(model["provenance"]))
     assert prov["facecli"]
-    assert set(prov["stages"]) >= {"clean", "annotate-import", "register", "prune", "crop", "align", "pca"}
+    assert set(prov["stages"]) >= {"clean", "annotate-import", "register", "prune", "crop",
+                                   "texwarp", "align", "pca"}
+    assert prov["stages"]["texwarp"]["method"] == "dense" and prov["stages"]["register"]["refine"] == 20
     assert prov["stages"]["pca"]["variance"] == 0.98 and prov["stages"]["align"]["scale"] is False
     names = [str(n) for n in model["names"]]
     assert all(f"scans/{n}.ply" in prov["inputs"] or f"scans/{n}.obj" in prov["inputs"] for n in names)

@@ -78,8 +78,11 @@ def linear_to_srgb(x):
     return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
-def write_image(path, pixels):
-    """Write (H, W, C) float pixels, atomically: EXR as 32-bit float, else 8-bit (PNG)."""
+def write_image(path, pixels, metadata=None):
+    """Write (H, W, C) float pixels, atomically: EXR as 32-bit float, else 8-bit (PNG).
+
+    metadata: optional {name: str} stored as string attributes in the file's header.
+    """
     import OpenImageIO as oiio
 
     pixels = np.ascontiguousarray(pixels, np.float32)
@@ -97,6 +100,8 @@ def write_image(path, pixels):
         spec.attribute("compression", "zip")
         # a fixed date: the same pixels always give the same bytes (OpenEXR would stamp "now")
         spec.attribute("DateTime", "2000:01:01 00:00:00")
+    for key, value in (metadata or {}).items():
+        spec.attribute(key, str(value))
     else:
         spec.attribute("png:compressionLevel", 6)
     with atomic_path(path) as tmp:
@@ -107,3 +112,17 @@ def write_image(path, pixels):
         out.close()
         if not ok:
             raise OutputError(f"{path}: cannot write image ({_error(out)})")
+
+
+def read_metadata(path, name):
+    """The string attribute `name` of an image file's header, or None."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        return None
+    try:
+        value = inp.spec().getattribute(name)
+    finally:
+        inp.close()
+    return value if isinstance(value, str) else None
