@@ -299,7 +299,7 @@ def prune(registrations, template, template_landmarks, output):
             raise InputError(f"{p}: not a registration of {template} ({why})")
         borders.append(reg.props["border"] > 0)
         ups.append(_provenance_of_mesh(reg))
-    kept, faces = prune_template(tmesh.faces, len(tmesh.vertices), np.stack(borders))
+    kept, faces = prune_template(tmesh.vertices, tmesh.faces, np.stack(borders))
     if tmesh.uv is None or not np.isfinite(tmesh.uv[kept]).all():
         raise InputError(f"{template}: the template needs texture coordinates on every vertex")
     pruned = Mesh(tmesh.vertices[kept], faces, tmesh.uv[kept], None,

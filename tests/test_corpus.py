@@ -636,7 +636,7 @@ def test_failure_after_the_first_output_removes_it(good, tmp_path, monkeypatch, 
         args, outs = ["clean", d / "scan.ply", "-o", o / "c.ply"], [o / "c.ply", o / "c.png"]
     elif command == "texwarp":
         real = images.write_image
-        monkeypatch.setattr(images, "write_image", lambda p, x: boom(p) if str(p).endswith(".exr") else real(p, x))
+        monkeypatch.setattr(images, "write_image", lambda p, x, **kw: boom(p) if str(p).endswith(".exr") else real(p, x, **kw))
         args = ["texwarp", d / "clean/scan.ply", d / "lm/scan.json", "--template", d / "template/template.ply",
                 "--registered", d / "registered/scan.ply", "-o", o / "w.exr"]
         outs = [o / "w.exr", o / "w.png"]

@@ -141,3 +141,17 @@ def test_components_label_separate_pieces():
     F2 = np.r_[F, F + len(V)]
     c = meshops.components(F2, 2 * len(V) + 1)
     assert len(np.unique(c)) == 3
+
+
+def test_close_holes_fills_inner_loops_consistently():
+    V, F = grid_mesh(hole=(15, 10, 3))
+    new = meshops.close_holes(F, V)
+    assert len(new) > 0 and new.max() < len(V)
+    closed = np.r_[F, new]
+    labels = meshops.boundary_labels(V, closed)
+    assert not (labels == meshops.HOLE_BORDER).any()
+    # every interior edge is used once in each direction: the orientation is consistent
+    e = np.concatenate([closed[:, [0, 1]], closed[:, [1, 2]], closed[:, [2, 0]]])
+    assert len(np.unique(e, axis=0)) == len(e)
+    assert (meshops.face_normals(V, new)[:, 2] > 0).all() == (meshops.face_normals(V, F)[:, 2] > 0).all()
+    assert len(meshops.close_holes(grid_mesh()[1], V)) == 0

@@ -172,3 +172,73 @@ def vertex_normals(vertices, faces):
         np.add.at(VN, faces[:, k], N)
     L = np.linalg.norm(VN, axis=1, keepdims=True)
     return np.divide(VN, L, out=np.zeros_like(VN), where=L > 0)
+
+
+def close_holes(faces, vertices, max_share=0.5):
+    """Triangles (h, 3) that close the holes of a manifold mesh without new vertices.
+
+    Every boundary loop but the longest (the outer border) whose vertex count is below
+    `max_share` of the longest is triangulated by ear clipping in its best-fit plane, oriented
+    like the faces around it. Returns an empty (0, 3) array when the mesh has no such hole or its
+    boundary is not manifold.
+    """
+    import igl
+
+    try:
+        loops = [np.asarray(lp, np.int64)
+                 for lp in igl.boundary_loop_all(np.ascontiguousarray(faces, np.int64))]
+    except (RuntimeError, ValueError):
+        return np.zeros((0, 3), np.int64)
+    if len(loops) < 2:
+        return np.zeros((0, 3), np.int64)
+    longest = max(len(lp) for lp in loops)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    directed = set(map(tuple, e.tolist()))
+    new = []
+    for lp in loops:
+        if len(lp) == longest or len(lp) < 3 or len(lp) >= max_share * longest:
+            continue
+        tris = lp[_ear_clip(vertices[lp])]
+        # a hole's edge a→b already belongs to a face: the closing faces must run b→a
+        if (int(lp[0]), int(lp[1])) in directed:
+            tris = tris[:, [0, 2, 1]]
+        new.append(tris)
+    return np.concatenate(new) if new else np.zeros((0, 3), np.int64)
+
+
+def _ear_clip(points):
+    """Triangles (p − 2, 3) of local indices, in the polygon's own order, of a closed polygon
+    (p, 3) triangulated by ear clipping in its best-fit plane."""
+    c = points - points.mean(0)
+    _, _, Vt = np.linalg.svd(c, full_matrices=False)
+    xy = c @ Vt[:2].T
+    area = 0.5 * np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1])
+    sign = 1.0 if area >= 0 else -1.0  # clip in the polygon's own orientation
+    idx = list(range(len(points)))
+    tris = []
+    while len(idx) > 3:
+        for k in range(len(idx)):
+            a, b, d = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
+            u, v = xy[b] - xy[a], xy[d] - xy[b]
+            if sign * (u[0] * v[1] - u[1] * v[0]) <= 1e-12:
+                continue  # reflex or flat corner
+            others = [j for j in idx if j not in (a, b, d)]
+            if others and _inside(xy[others], xy[a], xy[b], xy[d], sign).any():
+                continue
+            tris.append((a, b, d))
+            idx.pop(k)
+            break
+        else:  # no ear (degenerate polygon): finish with a fan
+            tris += [(idx[0], idx[j], idx[j + 1]) for j in range(1, len(idx) - 1)]
+            idx = []
+            break
+    if len(idx) == 3:
+        tris.append(tuple(idx))
+    return np.array(tris, np.int64).reshape(-1, 3)
+
+
+def _inside(p, a, b, c, sign):
+    """Which points p (q, 2) lie inside or on triangle (a, b, c) of orientation `sign`."""
+    def side(q, s, t):
+        return sign * ((t[0] - s[0]) * (q[:, 1] - s[1]) - (t[1] - s[1]) * (q[:, 0] - s[0]))
+    return (side(p, a, b) >= 0) & (side(p, b, c) >= 0) & (side(p, c, a) >= 0)
