@@ -133,11 +133,6 @@ def synthesize(model, part, params):
     return shapes, textures
 
 
-def synthesize_shape(model, b):
-    """Shape vectors (p, 3n) for shape parameters b (p, m): s = s̄ + Φs b."""
-    return model["shape_mean"] + np.atleast_2d(b) @ model["shape_basis"].T
-
-
 def texture_image(model, textures):
     """Texture vectors (p, 3q) to RGBA images (p, H, W, 4), sRGB in [0, 1], alpha = the mask;
     texels outside the mask are black with alpha 0."""
@@ -186,7 +181,7 @@ def project(model, vertices, valid=None, texture=None, texture_valid=None):
     aligned = to_paper_layout((s * vertices @ R.T + t)[None])[0]
     bs = fit_observed(model["shape_basis"], model["shape_mean"], aligned, ~np.tile(valid, 3))
     out = {"bs": bs, "bt": None, "c": None, "rotation": R, "scale": s, "translation": t}
-    recon = from_paper_layout(synthesize_shape(model, bs))[0]
+    recon = from_paper_layout(synthesize(model, "shape", bs)[0])[0]
     out["shape"] = to_paper_layout((((recon - t) @ R) / s)[None])[0]
     out["rms_shape_mm"] = float(np.sqrt(((from_paper_layout(out["shape"][None])[0] - vertices)[valid] ** 2).sum(1).mean()))
     out["texture"] = None
@@ -203,8 +198,7 @@ def project(model, vertices, valid=None, texture=None, texture_valid=None):
         b = np.r_[float(model["shape_weight"]) * bs, bt]
         c = model["combined_basis"].T @ b
         out.update({"bt": bt, "c": c, "texture_gain": gain, "texture_offset": offset})
-        _, tex = synthesize(model, "combined", c)
-        shp, _ = synthesize(model, "combined", c)
+        shp, tex = synthesize(model, "combined", c)
         recon = from_paper_layout(shp)[0]
         out["shape"] = to_paper_layout((((recon - t) @ R) / s)[None])[0]
         out["texture"] = ((tex[0].reshape(3, q).T - offset) / gain).T.ravel()
