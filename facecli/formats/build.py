@@ -1,0 +1,81 @@
+"""The build folder's layout (OUT): the one place that spells its sub-folders and file names.
+
+The Makefile writes the same layout (docs/makefile.md); everything in Python that reads or
+writes a build folder asks a `Build` for its paths.
+
+    OUT/clean/NAME.ply          cleaned scans           OUT/landmarks/NAME.json  their landmarks
+    OUT/full/NAME.ply           registrations against the full template
+    OUT/template/template.ply   the pruned template     OUT/template/template.json its landmarks
+    OUT/registered/NAME.ply     registrations cropped to the pruned template
+    OUT/textures/NAME.exr       warped textures         OUT/aligned.npz, OUT/model.npz
+    OUT/figures/                figures                 OUT/evaluation.json
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+# the sub-folders of a build whose file names are scan NAMEs (provenance names inputs by them)
+SCAN_FOLDERS = ("clean", "landmarks", "full", "registered", "textures")
+
+
+@dataclass(frozen=True)
+class Build:
+    """Paths of the build folder `out`; it reads nothing but folder listings."""
+
+    out: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "out", Path(self.out))
+
+    def clean(self, name):
+        return self.out / "clean" / f"{name}.ply"
+
+    def landmarks(self, name):
+        return self.out / "landmarks" / f"{name}.json"
+
+    def full(self, name):
+        return self.out / "full" / f"{name}.ply"
+
+    def registered(self, name):
+        return self.out / "registered" / f"{name}.ply"
+
+    def texture(self, name):
+        return self.out / "textures" / f"{name}.exr"
+
+    @property
+    def template(self):
+        return self.out / "template" / "template.ply"
+
+    @property
+    def template_landmarks(self):
+        return self.out / "template" / "template.json"
+
+    @property
+    def aligned(self):
+        return self.out / "aligned.npz"
+
+    @property
+    def model(self):
+        return self.out / "model.npz"
+
+    @property
+    def figures(self):
+        return self.out / "figures"
+
+    @property
+    def evaluation(self):
+        return self.out / "evaluation.json"
+
+    def names(self, folder="registered"):
+        """Sorted scan NAMEs with a file in OUT/`folder`; hidden files (the temporary files of
+        an interrupted write, `.NAME.XXXX.tmp.ply`) are not outputs and never listed."""
+        suffix = ".exr" if folder == "textures" else ".json" if folder == "landmarks" else ".ply"
+        d = self.out / folder
+        if not d.is_dir():
+            return []
+        return sorted(p.stem for p in d.iterdir()
+                      if p.suffix == suffix and not p.name.startswith(".") and p.is_file())
+
+    def registrations(self):
+        """The registered PLY paths, sorted by NAME."""
+        return [self.registered(n) for n in self.names("registered")]
