@@ -20,7 +20,7 @@ NAMES := $(sort $(basename $(notdir $(wildcard $(DATA)/scans/*.ply $(DATA)/scans
 TEMPLATE ?= $(or $(strip $(shell cat $(DATA)/template.txt 2>/dev/null)),$(firstword $(NAMES)))
 
 .DELETE_ON_ERROR:
-.PHONY: all test bench sample-data clean venv check-data
+.PHONY: all test test-fast lint bench sample-data clean venv check-data
 
 # naming every per-scan file keeps make from treating them as intermediate (and deleting them)
 PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
@@ -103,8 +103,15 @@ $(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/temp
 	$(FACECLI) evaluate $(OUT) --data $(DATA) -o $@ $(EVALUATE_OPTS)
 
 # --- development ---------------------------------------------------------------------------
-test: $(STAMP)
+test: lint
 	$(PY) -m pytest -q --durations=15
+
+# the fast core (no make, no pipeline builds): the edit-run loop, under a minute
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not build"
+
+lint: $(STAMP)
+	$(PY) -m ruff check facecli tests bench scripts
 
 bench: $(STAMP)
 	$(PY) bench/bench.py --data $(DATA)

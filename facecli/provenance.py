@@ -46,6 +46,11 @@ def to_json(rec):
     return json.dumps(rec, sort_keys=True, separators=(",", ":"))
 
 
+def to_ply_comments(rec):
+    """The PLY header comment lines that store a record."""
+    return [PLY_TAG + to_json(rec)]
+
+
 def from_ply_comments(comments):
     """The record stored in a PLY's comments, or None."""
     for c in comments:
