@@ -1,8 +1,14 @@
-"""Shared fixtures: small synthetic meshes for behaviour tests, full pipeline builds for the
-accuracy regressions (sample_data always; ../shared/data/simpop_dev when it exists)."""
+"""Shared fixtures: small synthetic meshes and faces for behaviour tests, the offscreen OpenGL
+and Xvfb fixtures of the rendering and viewer tests, full pipeline builds for the accuracy
+regressions (sample_data always; ../shared/data/simpop_dev when it exists), and the `build`
+marker: every test that runs make or a whole pipeline build (directly or through a fixture) is
+marked `build` here, so `make test-fast` (`pytest -m "not build"`) leaves it out."""
 
+import os
+import shutil
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +21,9 @@ MESHMONK = SHARED / "meshmonk_reference"
 SAMPLE = ROOT / "sample_data"
 
 
-def run_cli(*args, cwd=None):
+def run_cli(*args, cwd=None, env=None):
     """Run `python -m facecli ARGS`; returns the CompletedProcess (text)."""
-    return subprocess.run([sys.executable, "-m", "facecli", *map(str, args)], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "facecli", *map(str, args)], cwd=cwd, env=env,
                           capture_output=True, text=True)
 
 
@@ -91,3 +97,217 @@ def simpop_build(tmp_path_factory):
     out = tmp_path_factory.mktemp("simpop_build")
     make(str(out / "model.npz"), SIMPOP, out, "TEMPLATE=simpop01")  # no figures: not tested here
     return out
+
+
+# -------------------------------------------------------------- rendering and the viewer
+
+@pytest.fixture(scope="session")
+def gl():
+    """Offscreen OpenGL (EGL on Mesa): the renderer's name; skips, naming the Debian packages,
+    when there is none (`make venv` installs them through scripts/system-deps.sh; tests never
+    install anything)."""
+    from facecli import render as R
+
+    try:
+        return R.gl_info()
+    except R.RenderError as e:
+        pytest.skip(f"no offscreen OpenGL ({e}): install Debian's libegl1 libegl-mesa0 libgl1 "
+                    "libgl1-mesa-dri (as root: sh scripts/system-deps.sh)")
+
+
+@pytest.fixture(scope="session")
+def display():
+    """':N' of an Xvfb server for the session (it picks a free display number itself); skips,
+    naming the Debian package, when Xvfb is not installed."""
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        pytest.skip("Xvfb is not installed: install Debian's xvfb and xauth (as root: sh "
+                    "scripts/system-deps.sh) to run the viewer tests")
+    r, w = os.pipe()
+    proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", "1280x1024x24",
+                             "-nolisten", "tcp"], pass_fds=(w,), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    os.close(w)
+    with os.fdopen(r) as f:
+        number = f.readline().strip()
+    if not number:
+        proc.kill()
+        err = proc.stderr.read().decode(errors="replace").strip().splitlines()[-1:]
+        pytest.fail(f"Xvfb did not start: {err}")
+    yield f":{number}"
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+def display_env(display):
+    """os.environ pointing at `display` (an X server), without Wayland."""
+    env = dict(os.environ, DISPLAY=display)
+    env.pop("WAYLAND_DISPLAY", None)
+    return env
+
+
+def rotation(ax, ay, az):
+    """(3, 3) rotation by angles (degrees) about x, then y, then z."""
+    ax, ay, az = np.radians([ax, ay, az])
+    Rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    Ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    Rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def toy_face(nx=48, ny=60, pose=(12, -15, 9), nose=25.0):
+    """A face-like patch: a cylinder section (x right, y up, z out) with a nose bump, turned by
+    `pose` (degrees) and shifted, so nothing may assume axes.
+
+    Returns (V (n, 3) mm, F (m, 3), uv (n, 2), landmarks (9, 3), pose rotation (3, 3)).
+    """
+    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny))
+    theta = (u - 0.5) * 1.8
+    x, y = 75 * np.sin(theta), (v - 0.5) * 170
+    z = 75 * np.cos(theta) - 75 + nose * np.exp(-(x ** 2 / 200 + (y - 5) ** 2 / 800))
+    P = np.c_[x.ravel(), y.ravel(), z.ravel()]
+    i = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    uv = np.c_[u.ravel(), v.ravel()]
+    # chin, mouth l/r, nose tip, eyes, bridge (observer's left/right)
+    targets = np.array([[0, -70], [-25, -40], [25, -40], [0, 5], [-50, 35], [-15, 35],
+                        [0, 35], [15, 35], [50, 35]])
+    idx = [int(np.argmin(((P[:, :2] - t) ** 2).sum(1))) for t in targets]
+    Rp = rotation(*pose)
+    V = P @ Rp.T + np.array([20.0, -40.0, 600.0])
+    return V, F, uv, V[idx], Rp
+
+
+def fake_model(textured=True, pose=(12, -15, 9)):
+    """A tiny model dict with the keys of facecli's model.npz: 2 shape modes (size, nose), and
+    when `textured` a 2-mode texture model on a 48×64 mask with its corners cut off, and a
+    combined model."""
+    V, F, uv, _, Rp = toy_face(pose=pose)
+    c = V.mean(0)
+    scale = (V - c) / np.linalg.norm(V - c)
+    nose = np.zeros_like(V)
+    du, dv = (uv[:, 0] - 0.5) * 130, (uv[:, 1] - 0.53) * 170
+    nose[:, 2] = np.exp(-(du ** 2 / 200 + dv ** 2 / 800))
+    nose = nose @ Rp.T
+    nose /= np.linalg.norm(nose)
+    from facecli.stages.align import to_paper_layout
+
+    basis = to_paper_layout(np.stack([scale, nose]))
+    q, r = np.linalg.qr(basis.T)
+    model = {
+        "shape_mean": to_paper_layout(V[None])[0], "shape_basis": q,
+        "shape_variance": np.array([10000.0, 2500.0]),
+        "shape_total_variance": np.array(13000.0),
+        "shape_params": np.zeros((4, 2)), "faces": F, "uv": uv,
+        "names": np.array(["a", "b", "c", "d"]),
+    }
+    if textured:
+        H, W = 48, 64
+        jj, ii = np.mgrid[0:H, 0:W]
+        mask = ((ii - W / 2 + 0.5) / (W / 2)) ** 2 + ((jj - H / 2 + 0.5) / (H / 2)) ** 2 < 1.15
+        qn = int(mask.sum())
+        mean = np.r_[np.full(qn, 0.78), np.full(qn, 0.6), np.full(qn, 0.5)]
+        left = (ii[mask] < W / 2).astype(float) - 0.5  # mode 1: red left, green right
+        t1 = np.r_[left, -left, np.zeros(qn)]
+        t2 = np.ones(3 * qn)                             # mode 2: brightness
+        tb, _ = np.linalg.qr(np.stack([t1, t2], 1))
+        model.update({
+            "texture_mean": mean, "texture_basis": tb, "texture_variance": np.array([30.0, 5.0]),
+            "texture_total_variance": np.array(36.0), "texture_params": np.zeros((4, 2)),
+            "texture_mask": mask,
+            "combined_basis": np.linalg.qr(np.random.default_rng(0).normal(size=(4, 3)))[0],
+            "combined_variance": np.array([3.0, 1.0, 0.5]),
+            "combined_total_variance": np.array(4.6), "combined_params": np.zeros((4, 3)),
+            "shape_weight": np.array(0.1),
+        })
+    return model
+
+
+def covered(img, background=1.0, tol=0.03):
+    """(H, W) bool: pixels that differ from the white background."""
+    return (np.abs(img[:, :, :3] - background) > tol).any(2)
+
+
+def one_line_error(res):
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    assert res.returncode != 0
+    assert len(lines) == 1, res.stderr
+    assert "Traceback" not in res.stderr
+    return lines[0]
+
+
+# ------------------------------------------------------------------------- the build marker
+
+BUILD_FIXTURES = frozenset({"sample_build", "simpop_build"})
+# functions that run make: (module, name) of conftest.make and tests/make_support's builders
+MAKE_RUNNERS = frozenset({("conftest", "make"), ("make_support", "build"),
+                          ("make_support", "reference_build"), ("make_support", "make_command")})
+
+
+def _constants(code):
+    """Every constant of `code` and of the functions, lambdas and tuples nested in it."""
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            yield from _constants(c)
+        elif isinstance(c, (tuple, frozenset)):
+            yield from c
+        else:
+            yield c
+
+
+def _names(code):
+    yield from code.co_names
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            yield from _names(c)
+
+
+def _unwrap(func):
+    func = getattr(func, "__func__", func)
+    while hasattr(func, "__wrapped__"):
+        func = func.__wrapped__
+    return func
+
+
+def runs_make(func):
+    """Whether `func` (a test or a fixture function) runs make: it calls conftest.make or one of
+    tests/make_support's builders, spells a "make" command line, or asks for a whole-build
+    fixture by name (request.getfixturevalue("sample_build"))."""
+    func = _unwrap(func)
+    code, scope = getattr(func, "__code__", None), getattr(func, "__globals__", {})
+    if code is None:
+        return False
+    for name in _names(code):
+        obj = scope.get(name)
+        if (getattr(obj, "__module__", None), getattr(obj, "__name__", None)) in MAKE_RUNNERS:
+            return True
+    return any(isinstance(c, str) and (c == "make" or c in BUILD_FIXTURES) for c in _constants(code))
+
+
+def needs_build(item):
+    """Whether the collected test `item` runs make or a whole build, itself or through any
+    fixture it uses (also a parametrized fixture whose parameter names a build fixture)."""
+    if BUILD_FIXTURES & set(getattr(item, "fixturenames", ())):
+        return True
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    if any(isinstance(v, str) and v in BUILD_FIXTURES for v in params.values()):
+        return True
+    info = getattr(item, "_fixtureinfo", None)
+    defs = {n: d[-1] for n, d in info.name2fixturedefs.items() if d} if info is not None else {}
+    for name, d in defs.items():
+        if runs_make(d.func):
+            return True
+        # request.getfixturevalue(f"{request.param}_build"): a parameter part of a build's name
+        p = params.get(name)
+        code = getattr(_unwrap(d.func), "__code__", None)
+        if (isinstance(p, str) and p and code is not None and "getfixturevalue" in set(_names(code))
+                and any(p in b for b in BUILD_FIXTURES)):
+            return True
+    return runs_make(getattr(item, "function", None))
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if needs_build(item) and not item.get_closest_marker("build"):
+            item.add_marker(pytest.mark.build)

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import MESHMONK, curved_patch, patch_landmarks, run_cli
+
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 
 

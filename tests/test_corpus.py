@@ -17,8 +17,8 @@ import zipfile
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import curved_patch, patch_landmarks
+
 from facecli.cli import main
 from facecli.formats.archive import load_npz, save_npz
 from facecli.formats.images import write_image

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import MESHMONK, SIMPOP, curved_patch
+
 from facecli.errors import InputError, LandmarkError, LimitError
 from facecli.formats.archive import load_npz, save_npz
 from facecli.formats.images import linear_to_srgb, read_image, srgb_to_linear, write_image
@@ -51,9 +51,9 @@ def test_ascii_ply_with_quads_and_st_names(tmp_path):
 
 def test_big_endian_binary_ply(tmp_path):
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], ">f4")
-    head = ("ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty float x\n"
-            "property float y\nproperty float z\nelement face 1\n"
-            "property list uchar int vertex_indices\nend_header\n").encode()
+    head = (b"ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty float x\n"
+            b"property float y\nproperty float z\nelement face 1\n"
+            b"property list uchar int vertex_indices\nend_header\n")
     face = np.array([3], ">u1").tobytes() + np.array([0, 1, 2], ">i4").tobytes()
     (tmp_path / "b.ply").write_bytes(head + V.tobytes() + face)
     m = read_mesh(tmp_path / "b.ply")

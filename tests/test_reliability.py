@@ -8,10 +8,10 @@ import os
 
 import numpy as np
 import pytest
+from conftest import ROOT, curved_patch, patch_landmarks
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT, curved_patch, patch_landmarks
 from facecli.errors import InputError, LandmarkError, LimitError
 from facecli.formats.archive import load_npz, save_npz
 from facecli.formats.atomic import all_or_nothing, atomic_path, write_text

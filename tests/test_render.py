@@ -4,123 +4,14 @@ Everything runs on small synthetic faces (a few thousand vertices) so the whole 
 seconds; the offscreen OpenGL context (EGL, Mesa's software renderer) is made once per process.
 """
 
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import covered, fake_model, one_line_error, run_cli, toy_face
 
 from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
-from facecli.stages.align import to_paper_layout
-
-# runs `facecli ARGS`, registering the render and view commands if cli.py does not yet
-BOOT = ("from facecli.cli import main\nfrom facecli.cli_view import render, view\n"
-        "for c in (render, view):\n    main.commands.setdefault(c.name, c)\n"
-        "main(prog_name='facecli')")
-
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="session")
-def gl():
-    """Offscreen OpenGL (EGL); installs the Debian packages when missing and allowed to, and
-    skips only when they cannot be had."""
-    from facecli import render as R
-
-    try:
-        return R.gl_info()
-    except R.RenderError:
-        subprocess.run(["sh", str(ROOT / "scripts" / "system-deps.sh")], capture_output=True)
-    try:
-        return R.gl_info()
-    except R.RenderError as e:
-        pytest.skip(f"no offscreen OpenGL and scripts/system-deps.sh could not install it: {e}")
-
-
-def run_facecli(*args, env=None):
-    return subprocess.run([sys.executable, "-c", BOOT, *map(str, args)], capture_output=True,
-                          text=True, env=env)
-
-
-def rotation(ax, ay, az):
-    """(3, 3) rotation by angles (degrees) about x, then y, then z."""
-    ax, ay, az = np.radians([ax, ay, az])
-    Rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
-    Ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
-    Rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
-
-
-def toy_face(nx=48, ny=60, pose=(12, -15, 9), nose=25.0):
-    """A face-like patch: a cylinder section (x right, y up, z out) with a nose bump, turned by
-    `pose` (degrees) and shifted, so nothing may assume axes.
-
-    Returns (V (n, 3) mm, F (m, 3), uv (n, 2), landmarks (9, 3), pose rotation (3, 3)).
-    """
-    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny))
-    theta = (u - 0.5) * 1.8
-    x, y = 75 * np.sin(theta), (v - 0.5) * 170
-    z = 75 * np.cos(theta) - 75 + nose * np.exp(-(x ** 2 / 200 + (y - 5) ** 2 / 800))
-    P = np.c_[x.ravel(), y.ravel(), z.ravel()]
-    i = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
-    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
-    uv = np.c_[u.ravel(), v.ravel()]
-    # chin, mouth l/r, nose tip, eyes, bridge (observer's left/right)
-    targets = np.array([[0, -70], [-25, -40], [25, -40], [0, 5], [-50, 35], [-15, 35],
-                        [0, 35], [15, 35], [50, 35]])
-    idx = [int(np.argmin(((P[:, :2] - t) ** 2).sum(1))) for t in targets]
-    Rp = rotation(*pose)
-    V = P @ Rp.T + np.array([20.0, -40.0, 600.0])
-    return V, F, uv, V[idx], Rp
-
-
-def fake_model(textured=True, pose=(12, -15, 9)):
-    """A tiny model dict with the keys of facecli's model.npz: 2 shape modes (size, nose), and
-    when `textured` a 2-mode texture model on a 48×64 mask with its corners cut off, and a
-    combined model."""
-    V, F, uv, _, Rp = toy_face(pose=pose)
-    c = V.mean(0)
-    scale = (V - c) / np.linalg.norm(V - c)
-    nose = np.zeros_like(V)
-    du, dv = (uv[:, 0] - 0.5) * 130, (uv[:, 1] - 0.53) * 170
-    nose[:, 2] = np.exp(-(du ** 2 / 200 + dv ** 2 / 800))
-    nose = nose @ Rp.T
-    nose /= np.linalg.norm(nose)
-    basis = to_paper_layout(np.stack([scale, nose]))
-    q, r = np.linalg.qr(basis.T)
-    model = {
-        "shape_mean": to_paper_layout(V[None])[0], "shape_basis": q,
-        "shape_variance": np.array([10000.0, 2500.0]),
-        "shape_total_variance": np.array(13000.0),
-        "shape_params": np.zeros((4, 2)), "faces": F, "uv": uv,
-        "names": np.array(["a", "b", "c", "d"]),
-    }
-    if textured:
-        H, W = 48, 64
-        jj, ii = np.mgrid[0:H, 0:W]
-        mask = ((ii - W / 2 + 0.5) / (W / 2)) ** 2 + ((jj - H / 2 + 0.5) / (H / 2)) ** 2 < 1.15
-        qn = int(mask.sum())
-        mean = np.r_[np.full(qn, 0.78), np.full(qn, 0.6), np.full(qn, 0.5)]
-        left = (ii[mask] < W / 2).astype(float) - 0.5  # mode 1: red left, green right
-        t1 = np.r_[left, -left, np.zeros(qn)]
-        t2 = np.ones(3 * qn)                             # mode 2: brightness
-        tb, _ = np.linalg.qr(np.stack([t1, t2], 1))
-        model.update({
-            "texture_mean": mean, "texture_basis": tb, "texture_variance": np.array([30.0, 5.0]),
-            "texture_total_variance": np.array(36.0), "texture_params": np.zeros((4, 2)),
-            "texture_mask": mask,
-            "combined_basis": np.linalg.qr(np.random.default_rng(0).normal(size=(4, 3)))[0],
-            "combined_variance": np.array([3.0, 1.0, 0.5]),
-            "combined_total_variance": np.array(4.6), "combined_params": np.zeros((4, 3)),
-            "shape_weight": np.array(0.1),
-        })
-    return model
 
 
 @pytest.fixture(scope="module")
@@ -145,19 +36,6 @@ def toy_scan(tmp_path_factory):
     write_ply(d / "scan.ply", Mesh(V, F, uv), texture_name="scan.png")
     write_landmarks_json(d / "scan.json", L)
     return d
-
-
-def covered(img, background=1.0, tol=0.03):
-    """(H, W) bool: pixels that differ from the white background."""
-    return (np.abs(img[:, :, :3] - background) > tol).any(2)
-
-
-def one_line_error(res):
-    lines = [x for x in res.stderr.splitlines() if x.strip()]
-    assert res.returncode != 0
-    assert len(lines) == 1, res.stderr
-    assert "Traceback" not in res.stderr
-    return lines[0]
 
 
 # ---------------------------------------------------------------------------- frame, camera
@@ -330,7 +208,7 @@ def test_registration_distances_see_offsets_and_cut_corners():
 @pytest.mark.usefixtures("gl")
 def test_render_modes_and_figures_cli(model_files, tmp_path):
     out = tmp_path / "modes.png"
-    res = run_facecli("render", "modes", model_files / "textured.npz", "-o", out, "--modes", 2)
+    res = run_cli("render", "modes", model_files / "textured.npz", "-o", out, "--modes", 2)
     assert res.returncode == 0, res.stderr
     assert "combined model" in res.stderr
     img = read_image(out)
@@ -341,7 +219,7 @@ def test_render_modes_and_figures_cli(model_files, tmp_path):
     # textures are on: the faces are not one colour
     assert img[130:][on[130:]].std(0).max() > 0.05
 
-    res = run_facecli("render", "figures", model_files / "shape.npz", "-o", tmp_path / "figs")
+    res = run_cli("render", "figures", model_files / "shape.npz", "-o", tmp_path / "figs")
     assert res.returncode == 0, res.stderr
     assert "warning" in res.stderr and "texture" in res.stderr
     for part in ("combined", "shape", "texture"):
@@ -353,7 +231,7 @@ def test_render_modes_and_figures_cli(model_files, tmp_path):
 @pytest.mark.usefixtures("gl")
 def test_render_mesh_and_registration_cli(toy_scan, tmp_path):
     out = tmp_path / "mesh.png"
-    res = run_facecli("render", "mesh", toy_scan / "scan.ply", "--landmarks",
+    res = run_cli("render", "mesh", toy_scan / "scan.ply", "--landmarks",
                       toy_scan / "scan.json", "-o", out)
     assert res.returncode == 0, res.stderr
     img = read_image(out)
@@ -367,7 +245,7 @@ def test_render_mesh_and_registration_cli(toy_scan, tmp_path):
     write_ply(tmp_path / "reg.ply", Mesh(reg[::1], F, None, None,
                                          {"valid": (np.arange(len(V)) % 50 > 0).astype(np.uint8)}))
     out = tmp_path / "reg.png"
-    res = run_facecli("render", "registration", tmp_path / "reg.ply", toy_scan / "scan.ply",
+    res = run_cli("render", "registration", tmp_path / "reg.ply", toy_scan / "scan.ply",
                       "-o", out)
     assert res.returncode == 0, res.stderr
     assert "not valid" in res.stderr
@@ -388,7 +266,7 @@ def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp
           "-o", tmp_path / "e.png"), 4, "scan.ply"),
     ]
     for args, code, needle in cases:
-        res = run_facecli(*args)
+        res = run_cli(*args)
         line = one_line_error(res)
         assert res.returncode == code, (args, res.stderr)
         assert needle in line and line.startswith("facecli render"), line

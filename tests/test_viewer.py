@@ -1,28 +1,23 @@
 """The interactive viewer: its state without a window, and polyscope on a virtual screen (Xvfb).
 
 The polyscope tests run in child processes (polyscope is one global window per process) with
-DISPLAY pointing at an Xvfb server this module starts. They skip, saying why, only when Xvfb is
-missing and scripts/system-deps.sh cannot install it (not root, no apt).
+DISPLAY pointing at an Xvfb server (conftest's `display` fixture). They skip, naming the Debian
+package, when Xvfb is not installed; the tests never install anything.
 """
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_render import covered, fake_model, gl, one_line_error, run_facecli  # noqa: F401
+from conftest import covered, display_env, fake_model, one_line_error, run_cli, toy_face
 
 from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
-
-ROOT = Path(__file__).resolve().parents[1]
-
 
 # ----------------------------------------------------------------------- state, no window
 
@@ -66,43 +61,6 @@ def test_save_face_writes_a_textured_ply(tmp_path):
 
 # ------------------------------------------------------------------------- Xvfb, polyscope
 
-def _xvfb_binary():
-    exe = shutil.which("Xvfb")
-    if exe is None:
-        subprocess.run(["sh", str(ROOT / "scripts" / "system-deps.sh")], capture_output=True)
-        exe = shutil.which("Xvfb")
-    return exe
-
-
-@pytest.fixture(scope="module")
-def display():
-    """':N' of an Xvfb server for this module (it picks a free display number itself)."""
-    exe = _xvfb_binary()
-    if exe is None:
-        pytest.skip("Xvfb is not installed and scripts/system-deps.sh could not install it "
-                    "(needs root and apt-get): install Debian's xvfb to run the viewer tests")
-    r, w = os.pipe()
-    proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", "1280x1024x24",
-                             "-nolisten", "tcp"], pass_fds=(w,), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    os.close(w)
-    with os.fdopen(r) as f:
-        number = f.readline().strip()
-    if not number:
-        proc.kill()
-        err = proc.stderr.read().decode(errors="replace").strip().splitlines()[-1:]
-        pytest.fail(f"Xvfb did not start: {err}")
-    yield f":{number}"
-    proc.terminate()
-    proc.wait(timeout=10)
-
-
-def _env(display):
-    env = dict(os.environ, DISPLAY=display)
-    env.pop("WAYLAND_DISPLAY", None)
-    return env
-
-
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
     p = tmp_path_factory.mktemp("viewer") / "model.npz"
@@ -141,7 +99,7 @@ SCRIPT = textwrap.dedent("""
 @pytest.mark.usefixtures("gl")
 def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, tmp_path):
     res = subprocess.run([sys.executable, "-c", SCRIPT, str(model_path), str(tmp_path)],
-                         capture_output=True, text=True, env=_env(display), timeout=120)
+                         capture_output=True, text=True, env=display_env(display), timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     info = json.loads(res.stdout.strip().splitlines()[-1])
     assert info["backend"] == "openGL3_glfw"  # a real window on the X server
@@ -162,11 +120,11 @@ def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, t
 
 @pytest.mark.usefixtures("gl")
 def test_view_cli_screenshots(display, model_path, tmp_path):
-    env = _env(display)
+    env = display_env(display)
     a, b = tmp_path / "a.png", tmp_path / "b.png"
-    res = run_facecli("view", model_path, "--size", "500x400", "--screenshot", a, env=env)
+    res = run_cli("view", model_path, "--size", "500x400", "--screenshot", a, env=env)
     assert res.returncode == 0, res.stderr
-    res = run_facecli("view", model_path, "--model", "shape", "--set", "1=-3", "--size",
+    res = run_cli("view", model_path, "--model", "shape", "--set", "1=-3", "--size",
                       "500x400", "--screenshot", b, env=env)
     assert res.returncode == 0, res.stderr
     assert "shape model, 1: -3.00 s.d." in res.stderr
@@ -175,8 +133,6 @@ def test_view_cli_screenshots(display, model_path, tmp_path):
     assert (covered(ia) != covered(ib)).mean() > 0.01
 
     # meshes: a textured PLY with its landmarks
-    from test_render import toy_face
-
     from facecli.formats.images import write_image
     from facecli.formats.landmarks import write_landmarks_json
     from facecli.formats.mesh import Mesh, write_ply
@@ -189,7 +145,7 @@ def test_view_cli_screenshots(display, model_path, tmp_path):
     write_ply(tmp_path / "s.ply", Mesh(V, F, uv), texture_name="s.png")
     write_landmarks_json(tmp_path / "s.json", L)
     c = tmp_path / "c.png"
-    res = run_facecli("view", tmp_path / "s.ply", tmp_path / "s.json", "--size", "500x400",
+    res = run_cli("view", tmp_path / "s.ply", tmp_path / "s.json", "--size", "500x400",
                       "--screenshot", c, env=env)
     assert res.returncode == 0, res.stderr
     img = read_image(c)
@@ -210,7 +166,7 @@ def test_view_cli_errors(model_path, tmp_path):
         (("view", model_path, model_path, "--screenshot", tmp_path / "x.png"), "on its own"),
     ]
     for args, needle in cases:
-        res = run_facecli(*args, env=env)
+        res = run_cli(*args, env=env)
         line = one_line_error(res)
         assert needle in line and line.startswith("facecli view"), line
     assert not (tmp_path / "x.png").exists()
