@@ -1,3 +1,14 @@
-from facecli.cli import main
+"""The facecli program: `facecli ...` (the console script) and `python -m facecli ...`."""
 
-main()
+
+def run():
+    from facecli._process import become_facecli
+
+    become_facecli()  # first: a Ctrl-C while the commands import gives no traceback
+    from facecli.cli import main
+
+    main()
+
+
+if __name__ == "__main__":
+    run()

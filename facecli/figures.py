@@ -1,9 +1,10 @@
 """Figures of models and meshes: mode sheets, variance plots, mesh views, registration checks.
 
-Each function takes arrays (and a model dict from facecli.model.load_model) and returns an
+Each function takes arrays (or a facecli.model.AppearanceModel) and returns an
 image (H, W, 3) float32 sRGB in [0, 1], row 0 at the top, on a white background; none of them
 reads or writes files or prints. Faces are drawn by facecli.render (offscreen OpenGL), text and
-plots by matplotlib (Agg).
+plots by matplotlib (Agg). The evaluation plots (evaluation_figures: compactness,
+generalization, specificity) are matplotlib Figures instead, for the caller to save.
 """
 
 import numpy as np
@@ -68,28 +69,24 @@ def placeholder(title, message, width=1000, height=420):
 
 def model_faces(model, part, params):
     """Vertices (p, n, 3) and texture images (p, H, W, 4) or None of `part` parameters (p, m)."""
-    from facecli.model import synthesize, texture_image
-    from facecli.stages.align import from_paper_layout
+    from facecli.geometry.layout import from_paper_layout
 
-    shapes, textures = synthesize(model, part, params)
+    shapes, textures = model.synthesize(part, params)
     verts = from_paper_layout(shapes)
-    images = texture_image(model, textures) if textures is not None and "texture_mask" in model \
-        else None
+    images = model.texture_image(textures) if textures is not None else None
     return verts, images
 
 
 def model_frame(model):
     """The viewing frame of a model's mean face (from its template texture coordinates)."""
-    from facecli.model import parameters
-
-    verts, _ = model_faces(model, "shape", parameters(model, "shape"))
-    return R.face_frame(verts[0], model.get("uv"))
+    verts, _ = model_faces(model, "shape", model.shape.parameters())
+    return R.face_frame(verts[0], model.uv)
 
 
 def variance_share(model, part):
     """Each mode's share (m,) of the part's total variance, in [0, 1]."""
-    var = np.asarray(model[f"{part}_variance"], np.float64)
-    total = float(model.get(f"{part}_total_variance", var.sum()))
+    var = np.asarray(model.part(part).variance, np.float64)
+    total = model.part(part).total_variance
     return var / total if total > 0 else np.zeros_like(var)
 
 
@@ -97,28 +94,25 @@ def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source=""):
     """The paper's figure: the first `n_modes` modes of `part` at −sd, 0, +sd standard
     deviations, front and profile views, each row labelled with its share of the variance.
 
-    model: a dict from load_model; part: 'combined', 'shape' or 'texture'. A model without that
+    model: an AppearanceModel; part: 'combined', 'shape' or 'texture'. A model without that
     part gives a placeholder saying so (`source` names the file in it). panel: (width, height)
     of one face view in pixels. Returns (H, W, 3) float32.
     """
-    from facecli.model import parameters, parts
-
     title = PART_TITLES[part]
-    if part not in parts(model):
+    if part not in model.parts():
         return placeholder(f"{title}: modes of variation", _missing(model, part, source))
-    m = len(model[f"{part}_variance"])
+    m = model.part(part).n_modes
     k = max(0, min(int(n_modes), m))
     if k == 0:
         return placeholder(f"{title}: modes of variation", "the model has no modes")
     share = variance_share(model, part)
     sds = (-sd, 0.0, sd)
-    params = np.concatenate([parameters(model, part, mode=i + 1, sd=x) for i in range(k)
+    params = np.concatenate([model.part(part).parameters(mode=i + 1, sd=x) for i in range(k)
                              for x in sds])
     verts, textures = model_faces(model, part, params)
     frame = model_frame(model)
     pw, ph = panel
-    faces = model["faces"]
-    uv = model.get("uv")
+    faces, uv = model.faces, model.uv
     views = []
     for view in R.VIEWS:
         cam = R.view_camera(frame, view, list(verts), pw / ph, margin=1.06)
@@ -138,7 +132,7 @@ def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source=""):
     c.text(width / 2, 30, f"{title}: modes 1–{k} at {_num(-sd)}, 0 and {_num(sd)} s.d."
            if k > 1 else f"{title}: mode 1 at {_num(-sd)}, 0 and {_num(sd)} s.d.",
            size=22, weight="bold")
-    n_faces = len(model["names"]) if "names" in model else None
+    n_faces = len(model.names)
     c.text(width / 2, 62, f"{_faces(n_faces)}{m} modes kept, explaining "
            f"{100 * share.sum():.1f} % of the variance", size=14, color="0.3")
     for g, view in enumerate(("front view", "profile view")):
@@ -167,10 +161,8 @@ def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source=""):
 def variance_plot(model, part, width=1000, height=600, source=""):
     """Variance explained by each mode of `part` (bars) and cumulatively (line), in % of the
     part's total variance. A model without that part gives a placeholder. Returns (H, W, 3)."""
-    from facecli.model import parts
-
     title = PART_TITLES[part]
-    if part not in parts(model):
+    if part not in model.parts():
         return placeholder(f"{title}: variance explained", _missing(model, part, source),
                            width, 420)
     share = 100 * variance_share(model, part)
@@ -197,7 +189,7 @@ def variance_plot(model, part, width=1000, height=600, source=""):
     for s in ("top", "right"):
         ax.spines[s].set_visible(False)
     c.text(width / 2, 28, f"{title}: variance explained", size=20, weight="bold")
-    n_faces = len(model["names"]) if "names" in model else None
+    n_faces = len(model.names)
     c.text(width / 2, 56, f"{_faces(n_faces)}{m} modes kept, explaining {cum[-1]:.1f} % "
            f"(mode 1: {share[0]:.1f} %){' · ' + source if source else ''}", size=13, color="0.3")
     return c.array()
@@ -356,9 +348,7 @@ def _faces(n):
 
 
 def _missing(model, part, source):
-    from facecli.model import parts
-
-    has = parts(model)
+    has = model.parts()
     return (f"no {part} model in this file\n{source + ' holds ' if source else 'it holds '}"
             f"{' and '.join(f'the {p} model' for p in has) if has else 'no model'}")
 
@@ -370,3 +360,70 @@ def _nice_ceil(x):
         if f * e >= x - 1e-12:
             return float(f * e)
     return float(10 * e)
+
+
+# ------------------------------------------------------------------------- evaluation plots
+
+EVALUATION_PLOTS = ("compactness", "generalization", "specificity")
+
+
+def _plot_figure(figsize):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _floats(values):
+    """A float array of JSON values, None as NaN (rows of pairs for the combined model)."""
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
+def evaluation_figures(report):
+    """The plots of an evaluation report (facecli.evaluate.evaluate_build): compactness,
+    generalization and specificity against the number of modes M, one panel per model part.
+
+    Returns {name: matplotlib Figure} for the names EVALUATION_PLOTS; the caller saves them
+    (`fig.savefig(path, dpi=110)` writes what `facecli evaluate` writes).
+    """
+    parts = [p for p in ("shape", "texture", "combined") if report[p]["available"]]
+    figs = {}
+    fig = _plot_figure((5.5, 4))
+    ax = fig.subplots()
+    for p in parts:
+        b = report[p]
+        ax.plot(b["modes"], 100 * _floats(b["compactness_share"]), "o-", ms=3, label=p)
+    ax.axhline(90, color="0.7", lw=0.8, ls="--")
+    ax.set(xlabel="modes M", ylabel="compactness C(M) (% of total variance)",
+           title="Compactness")
+    ax.legend() if parts else ax.text(0.5, 0.5, "no model", ha="center", transform=ax.transAxes)
+    figs["compactness"] = fig
+    for measure in ("generalization", "specificity"):
+        n = max(1, len(parts))
+        fig = _plot_figure((4.2 * n, 3.8))
+        axes = fig.subplots(1, n, squeeze=False)[0]
+        for ax, p in zip(axes, parts):
+            b = report[p]
+            M = np.array(b["modes"])
+            mean, se = b[measure]["mean"], b[measure]["se"]
+            if p == "combined":
+                def cols(values):
+                    return np.array([[np.nan] * 2 if v is None else
+                                     [np.nan if x is None else x for x in v] for v in values], float)
+                arr, err = cols(mean), cols(se)
+                ax.errorbar(M, arr[:, 0], err[:, 0], fmt="o-", ms=3, capsize=2, color="C0")
+                ax.set_ylabel("shape part (mm)", color="C0")
+                ax2 = ax.twinx()
+                ax2.errorbar(M, arr[:, 1], err[:, 1], fmt="s-", ms=3, capsize=2, color="C3")
+                ax2.set_ylabel("texture part (grey levels)", color="C3")
+            else:
+                ax.errorbar(M, _floats(mean), _floats(se), fmt="o-", ms=3, capsize=2)
+                ax.set_ylabel(f"mean distance ({b['units']['distance']})")
+            ax.set(xlabel="modes M", title=f"{measure.capitalize()}: {p}")
+        if not parts:
+            axes[0].text(0.5, 0.5, "no model", ha="center", transform=axes[0].transAxes)
+        fig.tight_layout()
+        figs[measure] = fig
+    return figs

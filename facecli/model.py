@@ -1,33 +1,104 @@
-"""The statistical face model: build from an aligned stack, synthesize, project, load.
+"""The statistical face model: PCAModel (one linear Gaussian model) and AppearanceModel (shape,
+texture and combined models of one template), with build, instance/synthesize, sample, project
+and save/load.
 
 Shape vectors use the paper's layout s = (x0…xn, y0…yn, z0…zn), mm, in the Procrustes frame;
 texture vectors t = (r0…rq, g0…gq, b0…bq), sRGB-encoded values in [0, 1], over the q texels of
-the texture mask (row-major order of the template's texture image). See docs/formats.md.
+the texture mask (row-major order of the template's texture image). The NPZ keys are those of
+docs/formats.md (`shape_mean`, `shape_basis`, …); only to_arrays/from_arrays spell them.
 """
+
+from dataclasses import dataclass
 
 import numpy as np
 
-from facecli.errors import FaceCliError
-from facecli.formats.archive import load_npz
-from facecli.stages.pca import fit_observed, pca
+from facecli.geometry.layout import from_paper_layout, to_paper_layout
+from facecli.geometry.pca import fit_observed, gain_offset, pca
 
-MODEL_KEYS = ("shape_mean", "shape_basis", "shape_variance", "faces", "uv", "names")
 PARTS = ("combined", "shape", "texture")
+REQUIRED_KEYS = ("shape_mean", "shape_basis", "shape_variance", "faces", "uv", "names")
+
+
+@dataclass(frozen=True, eq=False)
+class PCAModel:
+    """x = mean + basis · b with b ~ N(0, diag(variance)).
+
+    mean (d,); basis (d, m) orthonormal columns; variance (m,) sample variances (÷ (k − 1)),
+    descending; params (k, m) the training examples' parameters, or None; total_variance: the
+    training data's total variance (all modes, kept or not). Units are those of the data (mm²
+    for shape variances).
+    """
+
+    mean: np.ndarray
+    basis: np.ndarray
+    variance: np.ndarray
+    params: np.ndarray | None
+    total_variance: float
+
+    @property
+    def n_modes(self):
+        return len(self.variance)
+
+    @property
+    def sd(self):
+        """Standard deviation of each mode (m,)."""
+        return np.sqrt(self.variance)
+
+    @property
+    def explained(self):
+        """The share of the total variance the kept modes explain."""
+        return float(self.variance.sum() / self.total_variance) if self.total_variance > 0 else 1.0
+
+    def instance(self, b):
+        """Examples (p, d) from parameters b (p, m) in model units."""
+        return self.mean + np.atleast_2d(b) @ self.basis.T
+
+    def parameters(self, mode=None, sd=None, values=None):
+        """One parameter vector (1, m) in model units: mode `mode` (from 1) at `sd` standard
+        deviations (default 3), or `values` in standard deviations (mode 1 first, the rest 0),
+        or the mean (zeros). Raises ValueError for a mode or a count the model does not have."""
+        m = self.n_modes
+        b = np.zeros((1, m))
+        if mode is not None:
+            if not 1 <= mode <= m:
+                raise ValueError(f"has modes 1..{m}")
+            b[0, mode - 1] = (3.0 if sd is None else sd) * self.sd[mode - 1]
+        elif values is not None:
+            values = np.asarray(values, np.float64)
+            if len(values) > m:
+                raise ValueError(f"has {m} modes")
+            b[0, :len(values)] = values * self.sd[:len(values)]
+        return b
+
+    def sample(self, n, seed=0):
+        """n random parameter vectors (n, m) from the model's Gaussian (seeded)."""
+        return np.random.default_rng(seed).standard_normal((n, self.n_modes)) * self.sd
+
+    def coefficients(self, x, missing=None):
+        """Least-squares parameters (m,) of example x (d,) over its observed entries
+        (missing (d,) bool, default none)."""
+        missing = np.zeros(len(x), bool) if missing is None else missing
+        return fit_observed(self.basis, self.mean, x, missing)
+
+    def mahalanobis(self, b):
+        """Mahalanobis distance of parameters b (m,) from the mean."""
+        return float(np.sqrt((np.asarray(b) ** 2 / self.variance).sum()))
+
+
+def build_pca(data, missing=None, variance_fraction=0.98):
+    """A PCAModel of the rows of data (k, d) with missing entries (k, d) bool (EM-imputed)."""
+    p = pca(data, variance_fraction, missing)
+    return PCAModel(p["mean"], p["basis"], p["variance"], p["params"], float(p["total_variance"]))
 
 
 def build_shape_model(shapes, missing_points, variance_fraction=0.98):
-    """Shape PCA of aligned shapes (k, 3n) with missing points (k, n) bool.
-
-    Returns dict of model arrays: shape_mean (3n,), shape_basis (3n, m), shape_variance (m,),
-    shape_params (k, m) and shape_total_variance (mm²).
-    """
+    """Shape PCA of aligned shapes (k, 3n) mm with missing points (k, n) bool."""
     missing = np.tile(missing_points, (1, 3))  # paper layout: x block, y block, z block
-    return _prefixed("shape", pca(shapes, variance_fraction, missing))
+    return build_pca(shapes, missing, variance_fraction)
 
 
 def build_texture_model(textures, missing_texels, variance_fraction=0.98):
-    """Texture PCA of aligned textures (k, 3q) with missing texels (k, q) bool; keys texture_*
-    as for build_shape_model (units: sRGB values in [0, 1])."""
+    """Texture PCA of aligned textures (k, 3q) (sRGB in [0, 1]) with missing texels (k, q)."""
     missing = np.tile(missing_texels, (1, 3))
     # start the imputation from each texel's mean over the scans that have it: with as many
     # modes as examples minus one the fit leaves missing texels free, so the start is the answer
@@ -35,7 +106,7 @@ def build_texture_model(textures, missing_texels, variance_fraction=0.98):
     count = np.maximum((~missing).sum(0), 1)
     column_mean = np.where(missing, 0.0, X).sum(0) / count
     X[missing] = np.broadcast_to(column_mean, X.shape)[missing]
-    return _prefixed("texture", pca(X, variance_fraction, missing))
+    return build_pca(X, missing, variance_fraction)
 
 
 def build_combined_model(shape_params, texture_params, shape_weight=None, variance_fraction=0.98):
@@ -43,166 +114,249 @@ def build_combined_model(shape_params, texture_params, shape_weight=None, varian
 
     shape_params (k, ms) mm, texture_params (k, mt); shape_weight r defaults to
     sqrt(Σλt / Σλs) over the kept modes, which gives shape and texture equal total variance.
-    Returns combined_basis (ms + mt, mc), combined_variance (mc,), combined_params (k, mc),
-    combined_total_variance and shape_weight. The parameters have zero mean already.
+    Returns (PCAModel with a zero mean, r). The parameters have zero mean already.
     """
     if shape_weight is None:
         vs, vt = shape_params.var(0, ddof=1).sum(), texture_params.var(0, ddof=1).sum()
         shape_weight = float(np.sqrt(vt / vs)) if vs > 0 else 1.0
     b = np.hstack([shape_weight * shape_params, texture_params])
-    p = pca(b, variance_fraction)
-    out = _prefixed("combined", p)
-    del out["combined_mean"]  # zero by construction
-    out["shape_weight"] = np.array(shape_weight)
-    return out
+    return build_pca(b, None, variance_fraction), float(shape_weight)
 
 
-def _prefixed(part, p):
-    return {f"{part}_mean": p["mean"], f"{part}_basis": p["basis"], f"{part}_variance": p["variance"],
-            f"{part}_params": p["params"], f"{part}_total_variance": np.array(p["total_variance"])}
+@dataclass(frozen=True, eq=False)
+class AppearanceModel:
+    """The shape model, and with textures the texture and combined models, of one template.
+
+    faces (f, 3) and uv (n, 2) the template's topology and texture coordinates (zeros when it
+    has none); names (k,) the training faces; texture_mask (H, W) bool, the texels the texture
+    vectors cover; shape_reference (3n,) and texture_reference (3q,): align's Procrustes mean
+    and mean texture, what project aligns new faces to; scaled: whether align removed size;
+    provenance: the JSON record of how the model was built.
+    """
+
+    shape: PCAModel
+    faces: np.ndarray
+    uv: np.ndarray
+    names: np.ndarray
+    texture: PCAModel | None = None
+    combined: PCAModel | None = None
+    shape_weight: float | None = None
+    texture_mask: np.ndarray | None = None
+    shape_reference: np.ndarray | None = None
+    texture_reference: np.ndarray | None = None
+    scaled: bool = False
+    variance_fraction: float | None = None
+    provenance: str | None = None
+
+    @property
+    def n_points(self):
+        return len(self.shape.mean) // 3
+
+    def parts(self):
+        """The models held, combined first: a sublist of PARTS."""
+        return [p for p in PARTS if getattr(self, p) is not None]
+
+    def part(self, name):
+        """The PCAModel `name` ('combined', 'shape' or 'texture'); KeyError if absent."""
+        if name not in PARTS or getattr(self, name) is None:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def split_combined(self, c):
+        """Shape and texture parameters (bs (p, ms), bt (p, mt)) of combined parameters c
+        (p, mc): b = Φc c, bs = Ws⁻¹ b[:ms], bt = b[ms:]."""
+        b = np.atleast_2d(c) @ self.combined.basis.T
+        ms = self.shape.n_modes
+        return b[:, :ms] / self.shape_weight, b[:, ms:]
+
+    def synthesize(self, part, params):
+        """Faces from `part` parameters (p, m) in model units.
+
+        Returns (shapes (p, 3n) mm in the paper layout, textures (p, 3q) sRGB in [0, 1], or
+        None without a texture model). A shape-model face has the mean texture, a texture-model
+        face the mean shape; combined parameters drive both (s = s̄ + Φs Ws⁻¹ Φc,s c,
+        t = t̄ + Φt Φc,t c).
+        """
+        params = np.atleast_2d(params)
+        p = len(params)
+        bs = np.zeros((p, self.shape.n_modes))
+        bt = np.zeros((p, self.texture.n_modes)) if self.texture is not None else None
+        if part == "shape":
+            bs = params
+        elif part == "texture":
+            bt = params
+        elif part == "combined":
+            bs, bt = self.split_combined(params)
+        else:
+            raise ValueError(f"unknown model part {part!r}")
+        shapes = self.shape.instance(bs)
+        textures = self.texture.instance(bt) if self.texture is not None else None
+        return shapes, textures
+
+    def texture_image(self, textures):
+        """Texture vectors (p, 3q) to RGBA images (p, H, W, 4), sRGB in [0, 1], alpha = the
+        mask; texels outside the mask are black with alpha 0."""
+        textures = np.atleast_2d(textures)
+        mask = self.texture_mask.astype(bool)
+        h, w = mask.shape
+        q = int(mask.sum())
+        out = np.zeros((len(textures), h, w, 4), np.float32)
+        rgb = np.clip(textures.reshape(len(textures), 3, q).transpose(0, 2, 1), 0.0, 1.0)
+        out[:, mask, :3] = rgb
+        out[:, mask, 3] = 1.0
+        return out
+
+    def parameters_csv(self):
+        """Every training face's parameters as CSV text: name, bs1…, bt1…, c1… (model units)."""
+        cols = [(p, getattr(self, p).params) for p in ("shape", "texture", "combined")
+                if getattr(self, p) is not None and getattr(self, p).params is not None]
+        prefix = {"shape": "bs", "texture": "bt", "combined": "c"}
+        head = ["name"] + [f"{prefix[p]}{j + 1}" for p, a in cols for j in range(a.shape[1])]
+        rows = [",".join(head)]
+        for i, name in enumerate(self.names):
+            rows.append(",".join([str(name)] + [f"{v:.10g}" for _, a in cols for v in a[i]]))
+        return "\n".join(rows) + "\n"
+
+    def project(self, vertices, valid=None, texture=None, texture_valid=None):
+        """Model parameters of a new registered face.
+
+        vertices (n, 3) in any pose (template topology), valid (n,) bool; texture (q, 3) sRGB
+        over the model's texture mask with texture_valid (q,) bool, or None. The shape is
+        aligned to the mean shape (rigid, scaled when the model's shapes were), the texture's
+        gain and offset to the mean texture; missing points and texels are left out of the
+        fits. Returns dict: bs, bt, c (parameters in model units), mahalanobis (of c, or of bs
+        without a texture model), shape (3n,) and texture (3q,) reconstructions in the input's
+        own frame and colour balance, rms_shape_mm, and the pose/photometric transforms.
+        """
+        from facecli.geometry.procrustes import rigid_fit
+
+        n = len(vertices)
+        valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+        # align as align did: onto the Procrustes mean, photometrically onto align's mean texture
+        reference = self.shape.mean if self.shape_reference is None else self.shape_reference
+        mean_pts = from_paper_layout(reference[None])[0]
+        R, s, t = rigid_fit(vertices, mean_pts, valid.astype(float), scale=self.scaled)
+        aligned = to_paper_layout((s * vertices @ R.T + t)[None])[0]
+        bs = self.shape.coefficients(aligned, ~np.tile(valid, 3))
+        out = {"bs": bs, "bt": None, "c": None, "rotation": R, "scale": s, "translation": t}
+
+        def unposed(shapes):
+            return to_paper_layout((((from_paper_layout(shapes)[0] - t) @ R) / s)[None])[0]
+
+        out["shape"] = unposed(self.synthesize("shape", bs)[0])
+        out["rms_shape_mm"] = float(np.sqrt(
+            ((from_paper_layout(out["shape"][None])[0] - vertices)[valid] ** 2).sum(1).mean()))
+        out["texture"] = None
+        if texture is not None and self.texture is not None:
+            q = len(texture)
+            tv = np.ones(q, bool) if texture_valid is None else np.asarray(texture_valid, bool)
+            ref = self.texture.mean if self.texture_reference is None else self.texture_reference
+            gain, offset = gain_offset(texture[tv], ref.reshape(3, q).T[tv])
+            normalized = (texture * gain + offset).T.ravel()
+            bt = self.texture.coefficients(normalized, ~np.tile(tv, 3))
+            c = self.combined.basis.T @ np.r_[self.shape_weight * bs, bt]
+            out.update({"bt": bt, "c": c, "texture_gain": gain, "texture_offset": offset})
+            shp, tex = self.synthesize("combined", c)
+            out["shape"] = unposed(shp)
+            out["texture"] = ((tex[0].reshape(3, q).T - offset) / gain).T.ravel()
+            out["mahalanobis"] = self.combined.mahalanobis(c)
+        else:
+            out["mahalanobis"] = self.shape.mahalanobis(bs)
+        return out
+
+    # ------------------------------------------------------------------------- NPZ arrays
+
+    def to_arrays(self):
+        """The model.npz arrays (docs/formats.md), in the file's order."""
+        a = {}
+        for name in ("shape", "texture", "combined"):
+            m = getattr(self, name)
+            if m is None:
+                continue
+            if name != "combined":
+                a[f"{name}_mean"] = m.mean
+            a.update({f"{name}_basis": m.basis, f"{name}_variance": m.variance})
+            if m.params is not None:
+                a[f"{name}_params"] = m.params
+            a[f"{name}_total_variance"] = np.array(m.total_variance)
+        if self.combined is not None:
+            a["shape_weight"] = np.array(self.shape_weight)
+        if self.texture is not None:
+            a["texture_mask"] = self.texture_mask
+            a["texture_reference"] = self.texture_reference
+        if self.shape_reference is not None:
+            a["shape_reference"] = self.shape_reference
+        a.update({"names": self.names, "faces": self.faces, "uv": self.uv,
+                  "scaled": np.array(self.scaled)})
+        if self.variance_fraction is not None:
+            a["variance_fraction"] = np.array(self.variance_fraction)
+        if self.provenance is not None:
+            a["provenance"] = np.array(self.provenance)
+        return a
+
+    @classmethod
+    def from_arrays(cls, a):
+        """The model of model.npz arrays (a dict name -> array, as facecli.formats.archive
+        load_npz checked them)."""
+        def part(name):
+            if f"{name}_variance" not in a:
+                return None
+            d = len(a[f"{name}_basis"])
+            return PCAModel(a.get(f"{name}_mean", np.zeros(d)), a[f"{name}_basis"],
+                            a[f"{name}_variance"], a.get(f"{name}_params"),
+                            float(a.get(f"{name}_total_variance", a[f"{name}_variance"].sum())))
+
+        texture = part("texture")
+        return cls(shape=part("shape"), faces=a["faces"], uv=a["uv"], names=a["names"],
+                   texture=texture, combined=part("combined") if texture is not None else None,
+                   shape_weight=float(a["shape_weight"]) if "shape_weight" in a else None,
+                   texture_mask=a["texture_mask"].astype(bool) if "texture_mask" in a else None,
+                   shape_reference=a.get("shape_reference"),
+                   texture_reference=a.get("texture_reference"),
+                   scaled=bool(a["scaled"]) if "scaled" in a else False,
+                   variance_fraction=float(a["variance_fraction"]) if "variance_fraction" in a
+                   else None,
+                   provenance=str(a["provenance"]) if "provenance" in a else None)
+
+    @classmethod
+    def load(cls, path):
+        """Read model.npz; raises InputError when it is not one."""
+        from facecli.formats.archive import load_npz
+
+        return cls.from_arrays(load_npz(path, "model", REQUIRED_KEYS))
+
+    def save(self, path):
+        from facecli.formats.archive import save_npz
+
+        save_npz(path, "model", self.to_arrays())
+
+
+def build_model(aligned, variance_fraction=0.98, shape_weight=None, provenance=None):
+    """The appearance model of an aligned stack (the arrays of aligned.npz, docs/formats.md).
+
+    Shape PCA always; with textures, the texture PCA and the combined PCA of [Ws·bs; bt].
+    Raises ValueError when the faces do not vary (no variation to model).
+    """
+    shape = build_shape_model(aligned["shapes"], ~aligned["valid"], variance_fraction)
+    texture = combined = None
+    if "textures" in aligned:
+        texture = build_texture_model(aligned["textures"], ~aligned["texture_valid"],
+                                      variance_fraction)
+        combined, shape_weight = build_combined_model(shape.params, texture.params, shape_weight,
+                                                      variance_fraction)
+    return AppearanceModel(
+        shape=shape, faces=aligned["faces"], uv=aligned["uv"], names=aligned["names"],
+        texture=texture, combined=combined,
+        shape_weight=shape_weight if combined is not None else None,
+        texture_mask=aligned.get("texture_mask") if texture is not None else None,
+        shape_reference=aligned["mean_shape"],
+        texture_reference=aligned.get("mean_texture") if texture is not None else None,
+        scaled=bool(aligned.get("scaled", np.array(False))),
+        variance_fraction=variance_fraction, provenance=provenance)
 
 
 def load_model(path):
-    """Read model.npz (see docs/formats.md); raises InputError when it is not one."""
-    return load_npz(path, "model", MODEL_KEYS)
+    """model.npz as a dict of its arrays (for the code that has not moved to AppearanceModel.load)."""
+    from facecli.formats.archive import load_npz
 
-
-def parts(model):
-    """The models a model file holds, combined first: a sublist of PARTS."""
-    return [p for p in PARTS if f"{p}_variance" in model]
-
-
-def parameters(model, part, *, mode=None, sd=None, values=None, random=None, seed=0):
-    """Model parameter vectors for `part` ('combined', 'shape' or 'texture').
-
-    mode/sd: mode `mode` (1-based) at `sd` standard deviations; values: explicit parameters in
-    standard deviations (a sequence, shorter ones padded with zeros); random: that many draws from
-    the model's Gaussian (seeded). Nothing: the mean (zeros). Returns (p, m) parameters in model
-    units, one row per face.
-    """
-    var = model[f"{part}_variance"]
-    sdev = np.sqrt(var)
-    m = len(var)
-    if random is not None:
-        rng = np.random.default_rng(seed)
-        return rng.standard_normal((random, m)) * sdev
-    b = np.zeros((1, m))
-    if mode is not None:
-        if not 1 <= mode <= m:
-            raise FaceCliError(f"--mode {mode}: the {part} model has modes 1..{m}")
-        b[0, mode - 1] = (3.0 if sd is None else sd) * sdev[mode - 1]
-    elif values is not None:
-        values = np.asarray(values, np.float64)
-        if len(values) > m:
-            raise FaceCliError(f"{len(values)} parameters given, the {part} model has {m} modes")
-        b[0, :len(values)] = values * sdev[:len(values)]
-    return b
-
-
-def split_combined(model, c):
-    """Shape and texture parameters (bs (p, ms), bt (p, mt)) of combined parameters c (p, mc):
-    b = Φc c, bs = Ws⁻¹ b[:ms], bt = b[ms:]."""
-    b = np.atleast_2d(c) @ model["combined_basis"].T
-    ms = model["shape_basis"].shape[1]
-    return b[:, :ms] / float(model["shape_weight"]), b[:, ms:]
-
-
-def synthesize(model, part, params):
-    """Faces from `part` parameters (p, m).
-
-    Returns (shapes (p, 3n) mm in the paper layout, textures (p, 3q) sRGB in [0, 1], or None
-    when the model has no texture). A shape-model face has the mean texture, a texture-model
-    face the mean shape; combined parameters drive both (s = s̄ + Φs Ws⁻¹ Φc,s c,
-    t = t̄ + Φt Φc,t c).
-    """
-    params = np.atleast_2d(params)
-    p = len(params)
-    has_texture = "texture_mean" in model
-    bs = np.zeros((p, model["shape_basis"].shape[1]))
-    bt = np.zeros((p, model["texture_basis"].shape[1])) if has_texture else None
-    if part == "shape":
-        bs = params
-    elif part == "texture":
-        bt = params
-    elif part == "combined":
-        bs, bt = split_combined(model, params)
-    else:
-        raise ValueError(f"unknown model part {part!r}")
-    shapes = model["shape_mean"] + bs @ model["shape_basis"].T
-    textures = model["texture_mean"] + bt @ model["texture_basis"].T if has_texture else None
-    return shapes, textures
-
-
-def texture_image(model, textures):
-    """Texture vectors (p, 3q) to RGBA images (p, H, W, 4), sRGB in [0, 1], alpha = the mask;
-    texels outside the mask are black with alpha 0."""
-    textures = np.atleast_2d(textures)
-    mask = model["texture_mask"].astype(bool)
-    h, w = mask.shape
-    q = int(mask.sum())
-    out = np.zeros((len(textures), h, w, 4), np.float32)
-    rgb = np.clip(textures.reshape(len(textures), 3, q).transpose(0, 2, 1), 0.0, 1.0)
-    out[:, mask, :3] = rgb
-    out[:, mask, 3] = 1.0
-    return out
-
-
-def parameters_csv(model):
-    """Every training face's parameters as CSV text: name, bs1…, bt1…, c1… (model units)."""
-    cols = [(p, model[f"{p}_params"]) for p in ("shape", "texture", "combined") if f"{p}_params" in model]
-    prefix = {"shape": "bs", "texture": "bt", "combined": "c"}
-    head = ["name"] + [f"{prefix[p]}{j + 1}" for p, a in cols for j in range(a.shape[1])]
-    rows = [",".join(head)]
-    for i, name in enumerate(model["names"]):
-        rows.append(",".join([str(name)] + [f"{v:.10g}" for _, a in cols for v in a[i]]))
-    return "\n".join(rows) + "\n"
-
-
-def project(model, vertices, valid=None, texture=None, texture_valid=None):
-    """Model parameters of a new registered face.
-
-    vertices (n, 3) in any pose (template topology), valid (n,) bool; texture (q, 3) sRGB over
-    the model's texture mask with texture_valid (q,) bool, or None. The shape is aligned to the
-    mean shape (rigid, scaled when the model's shapes were), the texture's gain and offset to
-    the mean texture; missing points and texels are left out of the fits.
-    Returns dict: bs, bt, c (parameters), mahalanobis (of c, or of bs without a texture model),
-    shape (3n,) and texture (3q,) reconstructions in the input's own frame and colour balance,
-    rms_shape_mm, and the pose/photometric transforms.
-    """
-    from facecli.geometry.procrustes import rigid_fit
-    from facecli.stages.align import from_paper_layout, to_paper_layout
-
-    n = len(vertices)
-    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
-    # align as align did: onto the Procrustes mean, photometrically onto align's mean texture
-    mean_pts = from_paper_layout(model.get("shape_reference", model["shape_mean"])[None])[0]
-    scaled = bool(model["scaled"]) if "scaled" in model else False
-    R, s, t = rigid_fit(vertices, mean_pts, valid.astype(float), scale=scaled)
-    aligned = to_paper_layout((s * vertices @ R.T + t)[None])[0]
-    bs = fit_observed(model["shape_basis"], model["shape_mean"], aligned, ~np.tile(valid, 3))
-    out = {"bs": bs, "bt": None, "c": None, "rotation": R, "scale": s, "translation": t}
-    recon = from_paper_layout(synthesize(model, "shape", bs)[0])[0]
-    out["shape"] = to_paper_layout((((recon - t) @ R) / s)[None])[0]
-    out["rms_shape_mm"] = float(np.sqrt(((from_paper_layout(out["shape"][None])[0] - vertices)[valid] ** 2).sum(1).mean()))
-    out["texture"] = None
-    if texture is not None and "texture_mean" in model:
-        q = len(texture)
-        tv = np.ones(q, bool) if texture_valid is None else np.asarray(texture_valid, bool)
-        mean_t = model.get("texture_reference", model["texture_mean"]).reshape(3, q).T
-        gain, offset = np.ones(3), np.zeros(3)
-        for c in range(3):
-            A = np.c_[texture[tv, c], np.ones(int(tv.sum()))]
-            (gain[c], offset[c]), *_ = np.linalg.lstsq(A, mean_t[tv, c], rcond=None)
-        normalized = (texture * gain + offset).T.ravel()
-        bt = fit_observed(model["texture_basis"], model["texture_mean"], normalized, ~np.tile(tv, 3))
-        b = np.r_[float(model["shape_weight"]) * bs, bt]
-        c = model["combined_basis"].T @ b
-        out.update({"bt": bt, "c": c, "texture_gain": gain, "texture_offset": offset})
-        shp, tex = synthesize(model, "combined", c)
-        recon = from_paper_layout(shp)[0]
-        out["shape"] = to_paper_layout((((recon - t) @ R) / s)[None])[0]
-        out["texture"] = ((tex[0].reshape(3, q).T - offset) / gain).T.ravel()
-        out["mahalanobis"] = float(np.sqrt((c ** 2 / model["combined_variance"]).sum()))
-    else:
-        out["mahalanobis"] = float(np.sqrt((bs ** 2 / model["shape_variance"]).sum()))
-    return out
+    return load_npz(path, "model", REQUIRED_KEYS)

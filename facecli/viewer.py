@@ -33,23 +33,22 @@ class ViewerError(FaceCliError):
 class ModelState:
     """What the model viewer shows, as plain data.
 
-    model: a dict from facecli.model.load_model. `part` is the active model; `values[part]`
+    model: an AppearanceModel. `part` is the active model; `values[part]`
     (m,) that model's parameters in standard deviations. The face shown is the active model's
     face (a shape-model face has the mean texture, a texture-model face the mean shape).
     """
 
     def __init__(self, model, part=None):
         from facecli.figures import model_frame
-        from facecli.model import parts
 
         self.model = model
-        self.parts = parts(model)
+        self.parts = model.parts()
         if not self.parts:
             raise FaceCliError("the file holds no model (no *_variance arrays)")
         if part is not None and part not in self.parts:
             raise FaceCliError(f"the file has no {part} model (has: {', '.join(self.parts)})")
         self.part = part or self.parts[0]
-        self.values = {p: np.zeros(len(model[f"{p}_variance"])) for p in self.parts}
+        self.values = {p: np.zeros(model.part(p).n_modes) for p in self.parts}
         self.frame = model_frame(model)
 
     def n_modes(self, part=None):
@@ -84,7 +83,7 @@ class ModelState:
 
     def params(self):
         """(1, m) parameters of the active model in model units."""
-        sdev = np.sqrt(self.model[f"{self.part}_variance"])
+        sdev = self.model.part(self.part).sd
         return (self.values[self.part] * sdev)[None]
 
     def face(self):
@@ -114,7 +113,7 @@ def save_face(state, path):
     if tex is not None:
         texture_name = path.stem + ".png"
         write_image(path.with_name(texture_name), R.fill_outside_mask(tex))
-    write_ply(path, Mesh(V, state.model["faces"], state.model["uv"]), texture_name=texture_name,
+    write_ply(path, Mesh(V, state.model.faces, state.model.uv), texture_name=texture_name,
               comments=[f"facecli view: {state.describe()}"])
     return path
 
@@ -217,11 +216,11 @@ class ModelViewer:
         V, tex = self.state.face()
         self.state.values = values
         self._mesh = self._ps.register_surface_mesh(
-            "face", _display(self.state.frame, V), np.asarray(model["faces"]),
+            "face", _display(self.state.frame, V), np.asarray(model.faces),
             smooth_shade=True, color=SKIN_LINEAR, material="clay", back_face_policy="identical")
         self._has_texture = tex is not None
         if self._has_texture:
-            _add_texture(self._mesh, model["uv"], tex)
+            _add_texture(self._mesh, model.uv, tex)
         self._home = _display(self.state.frame, V)
         self.reset_view()
         self.update()
@@ -253,7 +252,7 @@ class ModelViewer:
         V, tex = self.state.face()
         self._mesh.update_vertex_positions(_display(self.state.frame, V))
         if tex is not None:
-            _add_texture(self._mesh, self.state.model["uv"], tex)
+            _add_texture(self._mesh, self.state.model.uv, tex)
         self._ps.request_redraw()
 
     def save_ply(self, path):

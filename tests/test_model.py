@@ -8,8 +8,8 @@ import pytest
 from conftest import run_cli
 from facecli.formats.archive import load_npz
 from facecli.formats.mesh import read_mesh
-from facecli.stages.align import from_paper_layout, to_paper_layout
-from facecli.stages.pca import pca
+from facecli.geometry.layout import from_paper_layout, to_paper_layout
+from facecli.geometry.pca import pca
 
 
 @pytest.fixture(params=["simpop_build", "sample_build"])
@@ -45,7 +45,7 @@ def test_synth_mean_and_mode(out, tmp_path):
 
 
 def test_combined_mode_moves_shape_and_texture(out, tmp_path):
-    from facecli.model import texture_image
+    from facecli.model import AppearanceModel
 
     model = load_npz(out / "model.npz", "model")
     assert run_cli("synth", out / "model.npz", "--mode", 1, "--sd", -3, "-o", tmp_path / "c.ply").returncode == 0
@@ -60,7 +60,7 @@ def test_combined_mode_moves_shape_and_texture(out, tmp_path):
     from facecli.formats.images import read_image
 
     png = read_image(tmp_path / "c.png")
-    assert np.abs(png - texture_image(model, t)[0]).max() <= 0.5 / 255 + 1e-6
+    assert np.abs(png - AppearanceModel.from_arrays(model).texture_image(t)[0]).max() <= 0.5 / 255 + 1e-6
     exr = read_image(tmp_path / "c.exr")
     assert exr.shape == png.shape and np.array_equal(exr[..., 3] > 0, model["texture_mask"])
 

@@ -72,11 +72,11 @@ SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np
     from facecli.formats.images import write_image
-    from facecli.model import load_model
+    from facecli.model import AppearanceModel
     from facecli.viewer import ModelViewer
 
     model_path, out = sys.argv[1], sys.argv[2]
-    v = ModelViewer(load_model(model_path), size=(640, 480), backend="openGL3_glfw",
+    v = ModelViewer(AppearanceModel.load(model_path), size=(640, 480), backend="openGL3_glfw",
                     save_dir=out)
     shots = {"mean": v.screenshot()}
     v.set_mode_value("shape", 1, 3.0)                  # a slider, moved from code

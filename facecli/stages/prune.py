@@ -1,4 +1,4 @@
-"""Prune the template to the extent every scan covers, and crop registrations to it."""
+"""Prune the template to the extent every scan covers (prune), and cut each registration to it (crop)."""
 
 import numpy as np
 
@@ -26,3 +26,43 @@ def prune_template(vertices, faces, border):
     # the template scan's own holes would be holes in every face of the model: close them
     # (triangles over the rim, no new points), so its texture space covers them too
     return kept, np.concatenate([F, meshops.close_holes(F, vertices[kept])])
+
+
+def prune(template, borders, landmarks):
+    """The pruned template and its landmarks.
+
+    template: the full (cleaned) template Mesh, with texture coordinates on every vertex it
+    keeps; borders (k, n) bool from the k registrations (see prune_template); landmarks (9, 3)
+    mm on the full template. Returns (pruned Mesh: the kept vertices, faces and uv, with
+    property full_index (n',) = each vertex's index in the full template; the landmarks snapped
+    onto it, a dict as stages.annotate.snap_landmarks returns). Raises InputError without
+    texture coordinates, LandmarkError when pruning cut off a landmark.
+    """
+    from facecli.formats.mesh import Mesh
+    from facecli.stages.annotate import snap_landmarks
+
+    kept, faces = prune_template(template.vertices, template.faces, borders)
+    if template.uv is None or not np.isfinite(template.uv[kept]).all():
+        raise InputError("the template needs texture coordinates on every vertex")
+    pruned = Mesh(template.vertices[kept], faces, template.uv[kept], None,
+                  {"full_index": kept.astype(np.float64)})
+    return pruned, snap_landmarks(landmarks, pruned)
+
+
+def crop(registration, pruned):
+    """A registration against the full template, cut to the pruned template.
+
+    registration: Mesh in the full template's topology with per-vertex `valid` (and `moved`);
+    pruned: the pruned template Mesh (property full_index). Returns the Mesh in the pruned
+    topology: vertices (n', 3), pruned.faces, pruned.uv, props valid (and moved). Raises
+    InputError when the two do not belong together.
+    """
+    from facecli.formats.mesh import Mesh
+
+    if "full_index" not in pruned.props:
+        raise InputError("the template is not a pruned template (no full_index property)")
+    idx = pruned.props["full_index"].astype(np.int64)
+    if idx.max() >= len(registration.vertices) or "valid" not in registration.props:
+        raise InputError("not a registration against this template's full version")
+    props = {k: registration.props[k][idx] for k in ("valid", "moved") if k in registration.props}
+    return Mesh(registration.vertices[idx], pruned.faces, pruned.uv, None, props)

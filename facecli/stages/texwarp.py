@@ -99,3 +99,41 @@ def texel_coordinates(mask):
     """Texture coordinates (q, 2) of the texel centres in `mask` (H, W), row-major."""
     h, w = mask.shape
     return texel_uv(w, h)[mask]
+
+
+def warp_texture(template, scan, image, size, method="dense", registered=None,
+                 template_landmark_uv=None, scan_landmark_uv=None):
+    """A scan's texture in the template's texture space, as texwarp writes it.
+
+    template: the pruned template Mesh (its uv define the texture space); scan: the cleaned
+    scan Mesh with uv; image (h, w, 3) its texture, linear RGB; size (W, H). method 'dense'
+    needs `registered`, the scan's registration Mesh (template topology, property `valid`);
+    'tps' needs the landmarks' texture coordinates (9, 2) on template and scan. Returns (RGBA
+    (H, W, 4) float32: linear RGB, alpha 1 where the scan supplies the texel, else 0 (and
+    black); the template's texture mask (H, W) bool). Raises InputError when the inputs do not
+    belong together.
+    """
+    from facecli.errors import InputError
+
+    width, height = size
+    mask, ttri, tbary = template_texels(template.vertices, template.faces, template.uv, width,
+                                        height)
+    coverage = scan_coverage(scan, image.shape)
+    if method == "dense":
+        if len(registered.vertices) != len(template.vertices):
+            raise InputError(f"{len(registered.vertices)} vertices, the template has "
+                             f"{len(template.vertices)}")
+        valid = registered.props.get("valid", np.ones(len(registered.vertices))) > 0
+        rgb, ok, _ = warp_dense(template.faces, ttri, tbary, registered.vertices, valid, scan,
+                                image, coverage)
+    elif method == "tps":
+        if not (np.isfinite(template_landmark_uv).all() and np.isfinite(scan_landmark_uv).all()):
+            raise InputError("a landmark has no texture coordinate")
+        rgb, ok = warp_tps(texel_coordinates(mask), template_landmark_uv, scan_landmark_uv,
+                           image, coverage)
+    else:
+        raise ValueError(f"unknown texture warp method {method!r}")
+    out = np.zeros((height, width, 4), np.float32)
+    out[mask, :3] = np.where(ok[:, None], rgb, 0.0)
+    out[mask, 3] = ok
+    return out, mask

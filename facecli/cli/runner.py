@@ -1,59 +1,47 @@
 """The machinery every facecli command shares: -q, one-line errors with their exit codes,
 all-or-nothing outputs, and signal handling.
 
-Signals (in a facecli process): before a command starts and after it has finished, SIGINT,
+Signals (in a facecli process, see facecli._process): before a command starts and after it has finished, SIGINT,
 SIGTERM and SIGHUP end the process at once, quietly (nothing is being written); while it runs,
 they raise (KeyboardInterrupt, facecli.errors.Interrupted), so its temporary and partial
 outputs are removed, and it exits with 128 + the signal number.
 """
 
 
+import contextlib
+import functools
 import os
 import signal
 import sys
-
-
-def _exit_quietly(signum, frame):
-    os._exit(128 + signum)
-
-
-def _is_facecli_process():
-    """True when this process is the facecli program (its console script or `python -m
-    facecli`), not a host that imports facecli.cli (pytest, a notebook)."""
-    arg0 = sys.argv[0] if sys.argv and sys.argv[0] else ""
-    name, parent = os.path.basename(arg0), os.path.basename(os.path.dirname(arg0))
-    return name == "facecli" or (name == "__main__.py" and parent == "facecli")
-
-
-_QUIET_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-_DEFAULT_HANDLERS = (signal.SIG_DFL, signal.default_int_handler)
-if _is_facecli_process():  # first thing: a Ctrl-C while Python imports gives no traceback
-    for _sig in _QUIET_SIGNALS:
-        if signal.getsignal(_sig) in _DEFAULT_HANDLERS:
-            signal.signal(_sig, _exit_quietly)
-
-import contextlib  # noqa: E402
-import functools  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
+import threading
+import time
 
 import click
 
+from facecli import _process
+from facecli._process import QUIET_SIGNALS, exit_quietly
 from facecli.errors import (INTERNAL_ERROR, FaceCliError, Interrupted, LimitError,
                             OutputError)
 
+_quiet = [False]  # -q of the command running
 
-def _say(ctx_quiet, message):
-    if not ctx_quiet:
+
+def say(message):
+    """Print one line of a command's report on stderr, unless the command runs with -q."""
+    if not _quiet[0]:
         click.echo(message, err=True)
 
 
-def stage(func):
+def stage(func=None, *, atomic=True):
     """Decorate a command: -q option, one-line errors with their exit codes, timing.
 
-    The command runs inside facecli.formats.atomic.all_or_nothing(): when it fails or is
-    interrupted, the outputs it had written are removed again. Exit codes: facecli.errors.
+    With atomic (the default) the command runs inside facecli.formats.atomic.all_or_nothing():
+    when it fails or is interrupted, the outputs it had written are removed again (the viewer,
+    which saves files on request while it runs, is not atomic). The command returns its report
+    line (or None). Exit codes: facecli.errors.
     """
+    if func is None:
+        return functools.partial(stage, atomic=atomic)
 
     @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
     @functools.wraps(func)
@@ -62,8 +50,8 @@ def stage(func):
 
         start = time.perf_counter()
         name = _command_name(func)
-        # the interactive viewer saves files on request while it runs: those stay
-        group = contextlib.nullcontext() if func.__name__ == "view" else all_or_nothing()
+        _quiet[0] = quiet
+        group = all_or_nothing() if atomic else contextlib.nullcontext()
         previous = _install_signal_handlers(name)
         try:
             try:
@@ -100,7 +88,7 @@ def stage(func):
         finally:
             _restore_signal_handlers(previous)
         if message:
-            _say(quiet, f"{message} [{time.perf_counter() - start:.2f} s]")
+            say(f"{message} [{time.perf_counter() - start:.2f} s]")
 
     return wrapper
 
@@ -148,12 +136,12 @@ def _install_signal_handlers(name):
     _running[0] = name
     if threading.current_thread() is not threading.main_thread():
         return {}
-    previous = {} if _is_facecli_process() else {s: signal.getsignal(s) for s in _QUIET_SIGNALS}
+    previous = {} if _process.is_facecli else {s: signal.getsignal(s) for s in QUIET_SIGNALS}
     for sig in (signal.SIGTERM, signal.SIGHUP):
         # keep nohup's SIG_IGN and a host's own handler
-        if signal.getsignal(sig) in (signal.SIG_DFL, _exit_quietly):
+        if signal.getsignal(sig) in (signal.SIG_DFL, exit_quietly):
             signal.signal(sig, _interrupt)
-    if signal.getsignal(signal.SIGINT) is _exit_quietly:  # only in a facecli process
+    if signal.getsignal(signal.SIGINT) is exit_quietly:  # only in a facecli process
         signal.signal(signal.SIGINT, _interrupt)
     return previous
 
@@ -166,7 +154,7 @@ def _restore_signal_handlers(previous):
 
 def _quiet_signals():
     """After a command (in a facecli process only): signals end the process quietly."""
-    if _is_facecli_process() and threading.current_thread() is threading.main_thread():
-        for sig in _QUIET_SIGNALS:
+    if _process.is_facecli and threading.current_thread() is threading.main_thread():
+        for sig in QUIET_SIGNALS:
             if signal.getsignal(sig) in (_interrupt, signal.default_int_handler, signal.SIG_IGN):
-                signal.signal(sig, _exit_quietly)
+                signal.signal(sig, exit_quietly)

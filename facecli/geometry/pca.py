@@ -1,4 +1,6 @@
-"""Principal component analysis by SVD of the data matrix (never a dense d×d covariance)."""
+"""Principal component analysis through the k × k Gram matrix (never a d × d covariance), the
+least-squares fit of a model to the observed entries of an example, and the per-channel
+gain/offset fit of the texture 1-D Procrustes."""
 
 import numpy as np
 
@@ -22,7 +24,7 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2)
         raise ValueError("PCA needs at least two examples")
     incomplete = [] if missing is None else [i for i in range(k) if missing[i].any()]
     for _ in range(em_iterations if incomplete else 1):
-        mean, basis, var, total = _svd_pca(X, variance_fraction)
+        mean, basis, var, total = gram_pca(X, variance_fraction)
         if basis.shape[1] >= k - 1:
             break  # every example is fitted exactly: the observed entries leave the rest free
         change = 0.0
@@ -34,7 +36,7 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2)
         if change < tol:
             break
     if incomplete:
-        mean, basis, var, total = _svd_pca(X, variance_fraction)
+        mean, basis, var, total = gram_pca(X, variance_fraction)
     return {"mean": mean, "basis": basis, "variance": var, "params": (X - mean) @ basis,
             "total_variance": total, "data": X}
 
@@ -49,11 +51,12 @@ def fit_observed(basis, mean, x, missing):
     return np.linalg.lstsq(normal, basis.T @ r, rcond=1e-10)[0]
 
 
-def _svd_pca(X, variance_fraction):
+def gram_pca(X, variance_fraction):
     """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d).
 
-    The SVD of the centred data comes from its k × k Gram matrix (k ≪ d): Xc Xcᵀ = U S² Uᵀ,
-    Φ = Xcᵀ U S⁻¹ — O(k² d) work, no d × d matrix anywhere.
+    The eigenvectors of the k × k Gram matrix of the centred data (k ≪ d), Xc Xcᵀ = U S² Uᵀ
+    (numpy's eigh), give the basis Φ = Xcᵀ U S⁻¹, as an SVD of Xc would — O(k² d) work, no
+    d × d matrix anywhere.
     """
     k = len(X)
     mean = X.mean(0)
@@ -63,7 +66,8 @@ def _svd_pca(X, variance_fraction):
     w, U = np.clip(w[order], 0.0, None), U[:, order]
     var = w / (k - 1)
     total = float(var.sum())
-    if total <= 0:
+    # identical examples leave only rounding noise: below 1e-9 of the data's own scale (RMS)
+    if total <= 1e-18 * max(float((X ** 2).mean()), 1e-300) * X.shape[1]:
         raise ValueError("all examples are identical: there is no variation to model")
     nonzero = int((var > total * 1e-12).sum())
     cum = np.cumsum(var) / total
@@ -73,3 +77,14 @@ def _svd_pca(X, variance_fraction):
     q, r = np.linalg.qr(basis)
     basis = q * np.sign(np.diag(r))
     return mean, basis, var[:m], total
+
+
+def gain_offset(x, y):
+    """Per-channel least-squares gain and offset taking colours x (q, c) onto y (q, c):
+    y ≈ gain · x + offset. Returns (gain (c,), offset (c,))."""
+    c = x.shape[1]
+    gain, offset = np.ones(c), np.zeros(c)
+    ones = np.ones(len(x))
+    for j in range(c):
+        (gain[j], offset[j]), *_ = np.linalg.lstsq(np.c_[x[:, j], ones], y[:, j], rcond=None)
+    return gain, offset

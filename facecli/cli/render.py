@@ -1,28 +1,13 @@
-"""`facecli render` (headless PNG figures) and `facecli view` (the interactive viewer).
-
-Thin commands in the style of facecli.cli: parse options, read files, call one function of
-facecli.figures or facecli.viewer, write the result atomically. cli.py registers them with
-`main.add_command`.
-"""
+"""`facecli render`: headless PNG figures (mode sheets, variance plots, meshes, registration
+checks). Each command reads, calls one function of facecli.figures and writes the PNG."""
 
 from pathlib import Path
 
 import click
 
-from facecli.command import stage
+from facecli.cli.options import PARTS, FolderArg, PathArg, Size
+from facecli.cli.runner import say, stage
 from facecli.errors import FaceCliError
-
-PARTS = ("combined", "shape", "texture")
-LANDMARK_SUFFIXES = (".json", ".pp", ".csv", ".fcsv")
-PathArg = click.Path(dir_okay=False, path_type=Path)
-
-
-def _named(name):
-    """Name a command function as its error messages should: 'facecli render modes: error: …'."""
-    def deco(func):
-        func.__name__ = name
-        return func
-    return deco
 
 
 def _png(output):
@@ -38,34 +23,18 @@ def _write(output, image):
 
 
 def _load_model(path):
-    from facecli.model import load_model
+    from facecli.model import AppearanceModel
 
-    return load_model(path)
+    return AppearanceModel.load(path)
 
 
 def _default_part(model, part):
-    from facecli.model import parts
-
-    have = parts(model)
-    return part or (have[0] if have else "shape")
+    return part or model.parts()[0]
 
 
 def _warn_missing(command, model, part, path):
-    from facecli.model import parts
-
-    if part not in parts(model):
-        click.echo(f"facecli {command}: warning: {path} has no {part} model; wrote an image "
-                   "that says so", err=True)
-
-
-def _size(text, option):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-        if w < 16 or h < 16 or w > 8192 or h > 8192:
-            raise ValueError
-    except ValueError:
-        raise FaceCliError(f"{option} {text!r}: want WxH in pixels, e.g. 1280x800") from None
-    return w, h
+    if part not in model.parts():
+        say(f"facecli {command}: warning: {path} has no {part} model; wrote an image that says so")
 
 
 def _short(path):
@@ -73,7 +42,8 @@ def _short(path):
     return f"{path.parent.name}/{path.name}" if path.parent.name else path.name
 
 
-def _read_mesh_and_texture(path, no_texture=False, allow_outside=False):
+def read_mesh_and_texture(path, no_texture=False, allow_outside=False):
+    """A mesh and its texture image (h, w, 3) (None when it has none or no_texture)."""
     from facecli.formats.images import read_image
     from facecli.formats.mesh import read_mesh
 
@@ -108,10 +78,9 @@ _model_option = click.option(
               help="How many modes (rows), from mode 1.")
 @click.option("--sd", default=3.0, show_default=True, type=click.FloatRange(0, 10, min_open=True),
               help="Standard deviations either side of the mean.")
-@click.option("--panel", default="300x360", show_default=True,
+@click.option("--panel", default="300x360", show_default=True, type=Size(16, 8192),
               help="Size WxH in pixels of one view of one face.")
 @stage
-@_named("render modes")
 def render_modes(model_path, output, part, n_modes, sd, panel):
     """Mode sheet of MODEL: each of the first modes at −SD, 0, +SD standard deviations, front
     and profile views, labelled with the mode's share of the variance (the paper's figures
@@ -119,7 +88,7 @@ def render_modes(model_path, output, part, n_modes, sd, panel):
     from facecli.figures import mode_sheet
 
     _png(output)
-    pw, ph = _size(panel, "--panel")
+    pw, ph = panel
     model = _load_model(model_path)
     part = _default_part(model, part)
     image = mode_sheet(model, part, n_modes, sd, (pw, ph), source=str(model_path))
@@ -132,7 +101,6 @@ def render_modes(model_path, output, part, n_modes, sd, panel):
 @click.option("-o", "--output", required=True, type=PathArg, help="The plot (PNG).")
 @_model_option
 @stage
-@_named("render variance")
 def render_variance(model_path, output, part):
     """Variance explained by each mode of MODEL and cumulatively, in % of the total."""
     from facecli.figures import variance_plot
@@ -148,31 +116,28 @@ def render_variance(model_path, output, part):
 @render.command("figures")
 @click.argument("model_path", metavar="MODEL", type=PathArg)
 @click.option("-o", "--output", "folder", required=True,
-              type=click.Path(file_okay=False, path_type=Path),
+              type=FolderArg,
               help="Folder for modes_{combined,shape,texture}.png and variance_*.png.")
 @click.option("--modes", "n_modes", default=3, show_default=True, type=click.IntRange(1, 20),
               help="Modes per sheet.")
 @click.option("--sd", default=3.0, show_default=True, type=click.FloatRange(0, 10, min_open=True),
               help="Standard deviations either side of the mean.")
 @stage
-@_named("render figures")
 def render_figures(model_path, folder, n_modes, sd):
     """All the model's figures in one go: a mode sheet and a variance plot for each of the
     combined, shape and texture models (an image saying so for a model the file lacks)."""
     from facecli.figures import mode_sheet, variance_plot
     from facecli.formats.images import write_image
-    from facecli.model import parts
-
     model = _load_model(model_path)
     for part in PARTS:
         write_image(folder / f"modes_{part}.png",
                     mode_sheet(model, part, n_modes, sd, source=str(model_path)))
         write_image(folder / f"variance_{part}.png",
                     variance_plot(model, part, source=str(model_path)))
-    missing = [p for p in PARTS if p not in parts(model)]
+    missing = [p for p in PARTS if p not in model.parts()]
     if missing:
-        click.echo(f"facecli render figures: warning: {model_path} has no {' or '.join(missing)} "
-                   "model; those figures say so", err=True)
+        say(f"facecli render figures: warning: {model_path} has no {' or '.join(missing)} model; "
+            "those figures say so")
     return f"render figures: {model_path} -> {folder}/modes_*.png, variance_*.png (6 images)"
 
 
@@ -185,7 +150,6 @@ def render_figures(model_path, folder, n_modes, sd):
 @click.option("--allow-outside", is_flag=True,
               help="Allow texture paths that leave the mesh's folder.")
 @stage
-@_named("render mesh")
 def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
     """Front and profile views of MESH (a scan, registration or synthesized face) with its
     texture, optionally with its landmarks."""
@@ -193,7 +157,7 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
     from facecli.formats.landmarks import read_landmarks
 
     _png(output)
-    mesh, texture = _read_mesh_and_texture(mesh_path, no_texture, allow_outside)
+    mesh, texture = read_mesh_and_texture(mesh_path, no_texture, allow_outside)
     points = read_landmarks(landmarks) if landmarks is not None else None
     image = mesh_figure(mesh.vertices, mesh.faces, mesh.uv, texture, points, title=mesh_path.name)
     return f"render mesh: {mesh_path} -> {_write(output, image)}"
@@ -208,7 +172,6 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
 @click.option("--allow-outside", is_flag=True,
               help="Allow texture paths that leave the scan's folder.")
 @stage
-@_named("render registration")
 def render_registration(registered, scan, output, max_distance, allow_outside):
     """Registration check: REGISTERED (a registration, in SCAN's frame) over SCAN, coloured by
     the point-to-surface distance between them; points flagged not valid in blue."""
@@ -217,7 +180,7 @@ def render_registration(registered, scan, output, max_distance, allow_outside):
 
     _png(output)
     reg = read_mesh(registered, no_texture=True)
-    mesh, texture = _read_mesh_and_texture(scan, allow_outside=allow_outside)
+    mesh, texture = read_mesh_and_texture(scan, allow_outside=allow_outside)
     valid = reg.props["valid"] > 0 if "valid" in reg.props else None
     image, st = registration_figure(reg.vertices, reg.faces, mesh.vertices, mesh.faces, mesh.uv,
                                     texture, valid, max_distance,
@@ -226,110 +189,3 @@ def render_registration(registered, scan, output, max_distance, allow_outside):
     return (f"render registration: {_short(registered)} on {_short(scan)}: distance mean "
             f"{st['mean']:.2f} mm, p95 {st['p95']:.2f} mm, max {st['max']:.2f} mm, "
             f"{st['invalid']} not valid -> {_write(output, image)}")
-
-
-# ----------------------------------------------------------------------------------- view
-
-def _parse_settings(settings, default_part):
-    out = []
-    for s in settings:
-        try:
-            left, sd = s.split("=")
-            part, _, mode = left.rpartition(":")
-            out.append((part or default_part, int(mode), float(sd)))
-        except ValueError:
-            raise FaceCliError(f"--set {s!r}: want [PART:]MODE=SD, e.g. shape:1=2.5") from None
-        if out[-1][0] not in PARTS:
-            raise FaceCliError(f"--set {s!r}: unknown model {out[-1][0]!r} (want one of "
-                               f"{', '.join(PARTS)})")
-    return out
-
-
-@click.command("view")
-@click.argument("paths", nargs=-1, required=True, type=PathArg)
-@click.option("--model", "part", type=click.Choice(PARTS),
-              help="The model to show first (default: combined when present, else shape).")
-@click.option("--set", "settings", multiple=True, metavar="[PART:]MODE=SD",
-              help="Start with mode MODE of PART (default: the shown model) at SD s.d.; "
-                   "repeatable.")
-@click.option("--size", default="1280x800", show_default=True, help="Window size WxH in pixels.")
-@click.option("--screenshot", type=PathArg,
-              help="Draw one frame into this PNG and exit, without a window (works with no "
-                   "display).")
-@click.option("--save-dir", default=".", show_default=True,
-              type=click.Path(file_okay=False, path_type=Path),
-              help="Where the Save PLY and Screenshot buttons write (face_001.ply, "
-                   "screenshot_001.png, …).")
-@click.option("--apart", is_flag=True,
-              help="Meshes side by side instead of where they are (a scan and its registration "
-                   "coincide).")
-@click.option("--allow-outside", is_flag=True,
-              help="Allow texture paths that leave a mesh's folder.")
-@stage
-def view(paths, part, settings, size, screenshot, save_dir, apart, allow_outside):
-    """Interactive 3-D viewer of a MODEL.npz, or of meshes: `facecli view MESH [LANDMARKS] …`.
-
-    A model: rotate (left drag), zoom (scroll), pan (right drag); a slider per mode of the
-    combined, shape and texture models; Reset, Random face, Save PLY, Screenshot. Meshes (PLY or
-    OBJ, with their textures) are shown together; a landmark file (.json, .pp, .csv, .fcsv)
-    after a mesh is drawn on it. Needs a display (or xvfb-run) unless --screenshot is given.
-    """
-    import os
-
-    from facecli.viewer import MeshViewer, ModelState, ModelViewer, ViewerError
-
-    if screenshot is not None:
-        _png(screenshot)
-    elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ViewerError("no display to open the viewer on (set DISPLAY, or run under "
-                          "xvfb-run; --screenshot works without one)")
-    w, h = _size(size, "--size")
-    models = [p for p in paths if p.suffix.lower() == ".npz"]
-    if models and apart:
-        raise FaceCliError("--apart is for meshes")
-    if models:
-        if len(paths) > 1:
-            raise FaceCliError(f"{models[0]}: show a model on its own (got {len(paths)} files)")
-        try:
-            state = ModelState(_load_model(models[0]), part)
-            for p, mode, sd in _parse_settings(settings, state.part):
-                state.set_mode_value(p, mode, sd)
-            if part is not None:
-                state.set_part(part)
-        except FaceCliError as e:
-            if str(models[0]) in str(e):
-                raise
-            raise type(e)(f"{models[0]}: {e}") from None
-        viewer = ModelViewer(None, size=(w, h), save_dir=save_dir, name=models[0].name,
-                             state=state)
-        what = f"{models[0]}: {state.describe()}"
-    else:
-        if settings or part:
-            raise FaceCliError("--set and --model are for a model file (.npz)")
-        items = _read_meshes(paths, allow_outside)
-        viewer = MeshViewer(items, size=(w, h), apart=apart)
-        what = f"{len(items)} mesh(es)"
-    if screenshot is not None:
-        img = viewer.screenshot(screenshot)
-        return f"view: {what} -> {screenshot} ({img.shape[1]}×{img.shape[0]})"
-    viewer.show()
-    return f"view: {what}"
-
-
-def _read_meshes(paths, allow_outside):
-    from facecli.formats.landmarks import read_landmarks
-
-    items = []
-    for p in paths:
-        if p.suffix.lower() in LANDMARK_SUFFIXES:
-            if not items:
-                raise FaceCliError(f"{p}: a landmark file goes after the mesh it belongs to")
-            name, mesh, tex, lm = items[-1]
-            if lm is not None:
-                raise FaceCliError(f"{p}: {name} has landmarks already")
-            items[-1] = (name, mesh, tex, read_landmarks(p))
-        else:
-            mesh, tex = _read_mesh_and_texture(p, allow_outside=allow_outside)
-            name = str(p)
-            items.append((name, mesh, tex, None))
-    return items

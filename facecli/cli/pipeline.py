@@ -1,0 +1,429 @@
+"""The pipeline's commands: clean, annotate-import, register, prune, crop, texwarp, align, pca.
+
+Each reads its files, calls one library function (facecli.stages, facecli.model) and writes its
+outputs; heavy libraries are imported inside the commands, so start-up stays fast.
+"""
+
+import click
+
+from facecli.cli import options as opt
+from facecli.cli.files import (provenance_of, read_landmark_json, read_scan, upstream,
+                               write_mesh)
+from facecli.cli.runner import say, stage
+from facecli.errors import FaceCliError, InputError, LandmarkError
+
+
+@click.command()
+@click.argument("scan", type=opt.PathArg)
+@opt.output("Cleaned PLY; its texture is written beside it under the same name.")
+@click.option("--smooth-steps", default=10, show_default=True, type=click.IntRange(0, 1000),
+              help="Taubin smoothing iterations (λ 0.5, μ −0.53); 0 turns smoothing off.")
+@click.option("--min-component", default=0.05, show_default=True, type=click.FloatRange(0, 1),
+              help="Drop connected pieces with fewer faces than this fraction of the largest.")
+@click.option("--max-edge", default=8.0, show_default=True, type=opt.Finite(1),
+              help="Drop faces with an edge longer than this many median edge lengths (junk).")
+@click.option("--no-texture", is_flag=True, help="Clean the shape only, ignoring any texture.")
+@opt.allow_outside()
+@opt.max_vertices()
+@opt.max_texels()
+@opt.units("mm", "The scan's length unit; it is converted to mm. annotate-import reads this "
+                 "from the cleaned PLY and converts the landmarks alike.")
+@stage
+def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
+          max_vertices, max_texels, units):
+    """Clean a raw scan (PLY or OBJ+MTL) into OUTPUT.ply (+ its texture beside it).
+
+    Merges duplicate vertices, removes degenerate faces and small pieces (scanner junk), relaxes
+    the rough surface with volume-preserving Taubin smoothing, and fills missing texture
+    coordinates by linear interpolation from the neighbours over the mesh.
+    """
+    from facecli.formats.atomic import write_bytes
+    from facecli.formats.images import read_image
+    from facecli.provenance import record
+    from facecli.stages.annotate import UNITS
+    from facecli.stages.clean import clean_scan
+
+    mesh = read_scan(scan, no_texture=no_texture, allow_outside=allow_outside,
+                     max_vertices=max_vertices)
+    mesh.vertices = mesh.vertices * UNITS[units]
+    if hint := _units_hint(mesh.vertices):
+        say(f"facecli clean: warning: {scan}: {hint}")
+    if mesh.texture is not None:
+        read_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
+    elif not no_texture:
+        say(f"facecli clean: warning: {scan} references no texture; cleaning the shape only")
+    try:
+        cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, min_component=min_component,
+                                     max_edge=max_edge)
+    except InputError as e:
+        raise InputError(f"{scan}: {e}") from None
+    options = {"smooth_steps": smooth_steps, "min_component": min_component,
+               "max_edge": max_edge, "no_texture": no_texture, "units": units}
+    prov = record("clean", options, [scan, mesh.texture])
+    texture_name = None
+    if cleaned.uv is not None and mesh.texture is not None:
+        texture_name = output.stem + mesh.texture.suffix.lower()
+        write_bytes(output.with_name(texture_name), mesh.texture.read_bytes())
+    write_mesh(output, cleaned, prov, texture_name)
+    return (f"clean: {scan.name}: {report['vertices_out']} vertices, {report['faces_out']} faces "
+            f"({report['merged_vertices']} merged, {report['removed_faces']} faces and "
+            f"{report['removed_vertices']} vertices of junk removed, "
+            f"{report.get('filled_uv', 0)} texture coordinates filled)")
+
+
+def _units_hint(vertices):
+    """A warning when a scan's extent (mm) is not a face scan's (5 cm to 3 m), naming the unit
+    it may be in; else ''."""
+    import numpy as np
+
+    extent = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0
+    if extent <= 0 or 50.0 <= extent <= 3000.0:
+        return ""
+    for unit, f in (("cm", 10.0), ("m", 1000.0)):
+        if 50.0 <= extent * f <= 3000.0:
+            return (f"the scan is only {extent:.3g} mm across; if it is in "
+                    f"{'centimetres' if unit == 'cm' else 'metres'}, clean it with --units {unit}")
+    return f"the scan is {extent:.3g} mm across, which is not a face scan's size"
+
+
+@click.command("annotate-import")
+@click.argument("landmarks", type=opt.PathArg)
+@click.option("--mesh", "mesh_path", required=True, type=opt.PathArg,
+              help="The cleaned mesh the landmarks were placed on.")
+@opt.output("Canonical landmark JSON.")
+@opt.max_distance()
+@opt.units(None, "The landmark file's length unit; it is converted to mm. Default: what "
+                 "`facecli clean --units` recorded in MESH, else mm.")
+@click.option("--left-right", "left_right", type=click.Choice(["check", "swap", "ignore"]),
+              default="check", show_default=True,
+              help="check: refuse landmarks whose left and right (the observer's) are swapped; "
+                   "swap: relabel them left for right first (a file annotated from the "
+                   "subject's point of view); ignore: no check.")
+@stage
+def annotate_import(landmarks, mesh_path, output, max_distance, units, left_right):
+    """Import a landmark file (.pp, .csv, .json, .fcsv) onto MESH as canonical JSON.
+
+    The nine landmarks are put in the paper's order, checked (units: the face must measure
+    35–200 mm; left/right: the observer's), snapped onto the surface, and each gets its
+    triangle, barycentric coordinates and texture coordinate.
+    """
+    from facecli.formats.landmarks import read_landmarks, write_landmarks_json
+    from facecli.provenance import record
+    from facecli.stages import annotate as an
+
+    points = read_landmarks(landmarks)
+    mesh = read_scan(mesh_path, no_texture=True)
+    mesh_prov = provenance_of(mesh)
+    if units is None:
+        units = ((mesh_prov or {}).get("stages", {}).get("clean", {}) or {}).get("units", "mm")
+        units = units if units in an.UNITS else "mm"
+    points = points * an.UNITS[units]
+    try:
+        an.check_units(points, units)
+        if left_right == "swap":
+            points = an.swap_left_right(points)
+        if left_right != "ignore":
+            an.check_left_right(points, mesh.vertices)
+        snapped = an.snap_landmarks(points, mesh, max_distance)
+    except LandmarkError as e:
+        raise LandmarkError(f"{landmarks}: {e}") from None
+    prov = record("annotate-import", {"max_distance": max_distance, "units": units,
+                                      "left_right": left_right}, [landmarks, mesh_path],
+                  [mesh_prov])
+    write_landmarks_json(output, snapped["points"], triangle=snapped["triangle"],
+                         barycentric=snapped["barycentric"], uv=snapped["uv"], provenance=prov)
+    d = snapped["distance"]
+    return (f"annotate-import: {landmarks.name}: 9 landmarks, snapped by mean {d.mean():.2f} mm, "
+            f"max {d.max():.2f} mm")
+
+
+@click.command()
+@click.argument("template", type=opt.PathArg)
+@click.argument("template_landmarks", type=opt.PathArg)
+@click.argument("scan", type=opt.PathArg)
+@click.argument("scan_landmarks", type=opt.PathArg)
+@opt.output("Registered PLY in template topology, in SCAN's frame.")
+@click.option("--refine", default=0, show_default=True, type=click.IntRange(0, 500),
+              help="Iterations of a regularized non-rigid ICP between the TPS warp and the "
+                   "closest-point step (0: the paper's method). About 20 reduce the error by "
+                   "~15-20 % on simulated scans, at ~0.1 s each.")
+@stage
+def register(template, template_landmarks, scan, scan_landmarks, output, refine):
+    """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
+
+    The output has the template's vertices and faces, placed on the scan, with per-vertex
+    properties `valid` (0 where the point fell on a border or hole rim), `border` (1 on the
+    scan's outer border) and `moved` (mm, the closest-point step's displacement).
+    """
+    import numpy as np
+
+    from facecli.formats.mesh import Mesh
+    from facecli.provenance import record
+    from facecli.stages.register import register as register_scan
+
+    tmesh = read_scan(template, no_texture=True)
+    target = read_scan(scan, no_texture=True)
+    tl, sl = read_landmark_json(template_landmarks), read_landmark_json(scan_landmarks)
+    labels = tmesh.props.get("boundary")
+    try:
+        reg = register_scan(tmesh.vertices, tmesh.faces, tl["points"], target, sl["points"],
+                            refine=refine,
+                            template_labels=None if labels is None else labels.astype("int8"))
+    except ValueError as e:
+        raise FaceCliError(f"{scan_landmarks}: {e}") from None
+    prov = record("register", {"refine": refine}, [template, template_landmarks, scan, scan_landmarks],
+                  [provenance_of(tmesh), provenance_of(target), tl["provenance"],
+                   sl["provenance"]])
+    props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8),
+             "moved": reg["moved"]}
+    write_mesh(output, Mesh(reg["vertices"], tmesh.faces, tmesh.uv, None, props), prov)
+    moved = reg["moved"][reg["valid"]]
+    return (f"register: {scan.name}: {len(moved)} of {len(reg['valid'])} points valid, "
+            + (f"refined in {refine} iterations, " if refine else "") +
+            f"{int(reg['border'].sum())} on the border; the closest-point step moved them "
+            f"mean {moved.mean():.2f} mm, p95 {np.percentile(moved, 95):.2f} mm")
+
+
+@click.command()
+@click.argument("registrations", nargs=-1, required=True, type=opt.PathArg)
+@click.option("--template", required=True, type=opt.PathArg,
+              help="The full (cleaned) template mesh the registrations were made with.")
+@click.option("--template-landmarks", required=True, type=opt.PathArg,
+              help="Its canonical landmark JSON.")
+@opt.output("Pruned template PLY; its landmarks go beside it as .json.")
+@stage
+def prune(registrations, template, template_landmarks, output):
+    """Prune the template to the extent present in every scan.
+
+    Template points that any registration put on its scan's outer border go; points over a
+    hole stay (flagged per scan). The pruned template keeps the template's texture
+    coordinates (the model's texture space; its texture image is copied beside it and fixes
+    the texture size) and records each vertex's index in the full template as the property
+    `full_index`.
+    """
+    import numpy as np
+
+    from facecli.formats.atomic import write_bytes
+    from facecli.formats.landmarks import write_landmarks_json
+    from facecli.provenance import record
+    from facecli.stages.prune import prune as prune_template
+
+    tmesh = read_scan(template)
+    borders, ups = [], [provenance_of(tmesh)]
+    for p in registrations:
+        reg = read_scan(p, no_texture=True)
+        if len(reg.vertices) != len(tmesh.vertices) or "border" not in reg.props:
+            why = ("no per-vertex 'border' property: not an output of `facecli register`"
+                   if "border" not in reg.props else
+                   f"{len(reg.vertices)} vertices, the template has {len(tmesh.vertices)}")
+            raise InputError(f"{p}: not a registration of {template} ({why})")
+        borders.append(reg.props["border"] > 0)
+        ups.append(provenance_of(reg))
+    tl = read_landmark_json(template_landmarks)
+    try:
+        pruned, snapped = prune_template(tmesh, np.stack(borders), tl["points"])
+    except InputError as e:
+        raise InputError(f"{template}: {e}") from None
+    except LandmarkError as e:
+        raise LandmarkError(f"{template_landmarks}: pruning cut off a landmark: {e}") from None
+    prov = record("prune", {}, [template, template_landmarks, *registrations], ups)
+    write_landmarks_json(output.with_suffix(".json"), snapped["points"],
+                         triangle=snapped["triangle"], barycentric=snapped["barycentric"],
+                         uv=snapped["uv"], provenance=prov)
+    texture_name = None
+    if tmesh.texture is not None:  # the template's texture defines the model's texture size
+        texture_name = output.stem + tmesh.texture.suffix
+        write_bytes(output.with_name(texture_name), tmesh.texture.read_bytes())
+    write_mesh(output, pruned, prov, texture_name)
+    return (f"prune: kept {len(pruned.vertices)} of {len(tmesh.vertices)} template points "
+            f"({len(pruned.faces)} faces) present in all {len(registrations)} scans")
+
+
+@click.command()
+@click.argument("registration", type=opt.PathArg)
+@click.option("--template", required=True, type=opt.PathArg,
+              help="The pruned template (from `facecli prune`).")
+@opt.output("The registration cropped to the pruned template.")
+@stage
+def crop(registration, template, output):
+    """Crop a registration against the full template to the pruned template's vertices."""
+    from facecli.provenance import record
+    from facecli.stages.prune import crop as crop_registration
+
+    pruned = read_scan(template, no_texture=True)
+    reg = read_scan(registration, no_texture=True)
+    try:
+        cropped = crop_registration(reg, pruned)
+    except InputError as e:
+        raise InputError(f"{template if 'full_index' not in pruned.props else registration}: "
+                         f"{e}") from None
+    prov = record("crop", {}, [registration, template],
+                  [provenance_of(reg), provenance_of(pruned)])
+    write_mesh(output, cropped, prov)
+    return (f"crop: {registration.name}: {len(cropped.vertices)} points, "
+            f"{int((cropped.props['valid'] == 0).sum())} not valid")
+
+
+@click.command()
+@click.argument("scan", type=opt.PathArg)
+@click.argument("scan_landmarks", type=opt.PathArg)
+@click.option("--template", required=True, type=opt.PathArg,
+              help="The pruned template (its texture coordinates define the texture space).")
+@click.option("--template-landmarks", type=opt.PathArg,
+              help="Its landmarks (default: the .json beside it); used by --method tps.")
+@click.option("--registered", type=opt.PathArg,
+              help="SCAN's registration (template topology); needed by --method dense.")
+@click.option("--method", type=click.Choice(["dense", "tps"]), default="dense", show_default=True,
+              help="dense: through the registration's dense correspondence; tps: the paper's "
+                   "2-D thin-plate spline through the landmarks' texture coordinates.")
+@click.option("--size", type=opt.Size(),
+              help="Texture size WxH (default: the template's texture image size).")
+@opt.max_texels()
+@opt.output("Warped texture: EXR (float, linear RGB, alpha = mask); a PNG preview beside it.")
+@stage
+def texwarp(scan, scan_landmarks, template, template_landmarks, registered, method, size,
+            max_texels, output):
+    """Warp the texture of (cleaned) SCAN into the template's texture space.
+
+    Texels the scan cannot supply (holes, missing texture coordinates, surface hidden in the
+    scan's own texture image, samples that would blend in the image's background) get alpha 0.
+    """
+    import numpy as np
+
+    from facecli.formats.images import image_size, linear_to_srgb, read_image, write_image
+    from facecli.provenance import EXR_PROVENANCE, record, to_json
+    from facecli.stages.texwarp import warp_texture
+
+    tmesh, smesh = read_scan(template), read_scan(scan)
+    if smesh.texture is None or smesh.uv is None:
+        raise InputError(f"{scan}: has no texture to warp")
+    if tmesh.uv is None:
+        raise InputError(f"{template}: the template has no texture coordinates")
+    if size is None and tmesh.texture is None:
+        raise FaceCliError("the template has no texture image: give --size WxH")
+    size = size or image_size(tmesh.texture)
+    if max(size) > max_texels:
+        raise FaceCliError(f"--size {size[0]}x{size[1]}: each side must be 1..{max_texels}")
+    image = read_image(smesh.texture, max_texels, linear=True, rgb=True)
+    inputs, reg, tuv, suv = [scan, scan_landmarks, template], None, None, None
+    if method == "dense":
+        if registered is None:
+            raise FaceCliError("--method dense needs --registered (the scan's registration)")
+        reg = read_scan(registered, no_texture=True)
+        inputs.append(registered)
+    else:
+        tuv = read_landmark_json(template_landmarks or template.with_suffix(".json"))["uv"]
+        suv = read_landmark_json(scan_landmarks)["uv"]
+    try:
+        out, mask = warp_texture(tmesh, smesh, image, size, method, reg, tuv, suv)
+    except InputError as e:
+        raise InputError(f"{registered if method == 'dense' else scan_landmarks}: {e}") from None
+    prov = record("texwarp", {"method": method, "size": list(size)}, inputs,
+                  [provenance_of(smesh), provenance_of(tmesh)])
+    write_image(output.with_suffix(".png"), np.dstack([linear_to_srgb(out[:, :, :3]), out[:, :, 3]]))
+    write_image(output, out, metadata={EXR_PROVENANCE: to_json(prov)})
+    return (f"texwarp: {scan.name}: {int((out[:, :, 3] > 0).sum())} of {int(mask.sum())} texels "
+            f"valid ({method}, {size[0]}x{size[1]})")
+
+
+@click.command()
+@click.argument("registered", nargs=-1, required=True, type=opt.PathArg)
+@opt.output("Aligned stack (NPZ).")
+@click.option("--scale/--no-scale", default=False, show_default=True,
+              help="Also remove size (full Procrustes). By default size is kept.")
+@click.option("--textures", "texture_dir", type=opt.FolderArg,
+              help="Folder of warped textures NAME.exr (from texwarp), one per registered NAME.")
+@click.option("--min-coverage", default=0.5, show_default=True, type=opt.Finite(0, 1),
+              help="Keep texels valid in at least this fraction of the scans; the others leave "
+                   "the model's texture mask.")
+@stage
+def align(registered, output, scale, texture_dir, min_coverage):
+    """Align registered shapes by generalized partial Procrustes (rotation + translation) and,
+    with --textures, their textures by a 1-D Procrustes (intensity and colour balance removed).
+
+    Points and texels flagged not valid are missing data: they carry no weight in the fits.
+    """
+    import json
+
+    import numpy as np
+
+    from facecli.formats.archive import save_npz
+    from facecli.formats.images import read_image, read_metadata
+    from facecli.provenance import EXR_PROVENANCE, record, to_json
+    from facecli.stages.align import align as align_stack
+
+    if len(registered) < 2:
+        raise FaceCliError("align needs at least two registered shapes")
+    meshes = [read_scan(p, no_texture=True) for p in registered]
+    n = len(meshes[0].vertices)
+    for p, m in zip(registered, meshes):
+        if len(m.vertices) != n or not np.array_equal(m.faces, meshes[0].faces):
+            raise InputError(f"{p}: not in the topology of {registered[0]} "
+                             f"({len(m.vertices)} vertices, want {n})")
+    valid = np.stack([m.props.get("valid", np.ones(n)) > 0 for m in meshes])
+    uv = meshes[0].uv if meshes[0].uv is not None else np.zeros((n, 2))
+    images, paths, records = None, [], []
+    if texture_dir is not None:
+        paths = [texture_dir / f"{p.stem}.exr" for p in registered]
+        for p in paths:
+            if not p.is_file():
+                raise InputError(f"{p}: no warped texture for {p.stem} (run texwarp)")
+        images = [read_image(p) for p in paths]
+        if len({im.shape for im in images}) > 1 or images[0].shape[2] != 4:
+            raise InputError(f"{texture_dir}: the textures must all be RGBA of one size")
+        images = np.stack(images)
+        records = [json.loads(r) for r in (read_metadata(p, EXR_PROVENANCE) for p in paths) if r]
+    arrays, report = align_stack(np.stack([m.vertices for m in meshes]), valid,
+                                 meshes[0].faces, uv, np.array([p.stem for p in registered]),
+                                 scale=scale, images=images, min_coverage=min_coverage)
+    prov = record("align", {"scale": scale, "textures": texture_dir is not None,
+                            "min_coverage": min_coverage}, [*registered, *paths],
+                  [provenance_of(m) for m in meshes] + records)
+    save_npz(output, "aligned", {**arrays, "provenance": np.array(to_json(prov))})
+    note = ""
+    if images is not None:
+        note = (f"; {report['texels']} texels (valid in ≥ {min_coverage:.0%} of the scans), "
+                f"{report['missing_texels']} missing")
+    return (f"align: {len(registered)} shapes of {n} points; RMS distance to the mean "
+            f"{report['rms_mm']:.2f} mm; {report['missing_points']} missing points" + note)
+
+
+@click.command("pca")
+@click.argument("aligned", type=opt.PathArg)
+@opt.output("Model (NPZ).")
+@click.option("--variance", default=0.98, show_default=True,
+              type=opt.Finite(0, 1, lo_open=True),
+              help="Keep the fewest modes explaining this fraction of the variance (each model).")
+@click.option("--shape-weight", type=opt.Finite(0, lo_open=True),
+              help="Ws = r·I of the combined model (default r = sqrt(Σλt / Σλs)).")
+@click.option("--params-csv", type=opt.PathArg,
+              help="Also write every training face's parameters (bs, bt, c) as CSV "
+                   "(default: OUTPUT with .csv).")
+@stage
+def pca_command(aligned, output, variance, shape_weight, params_csv):
+    """Build the shape model, and with textures the texture and combined models, by PCA
+    (through the k × k Gram matrix, never a dense covariance). Missing points and texels are
+    imputed from the model (EM)."""
+    import numpy as np
+
+    from facecli.formats.archive import load_npz
+    from facecli.formats.atomic import write_text
+    from facecli.model import build_model
+    from facecli.provenance import record, to_json
+
+    data = load_npz(aligned, "aligned", ("shapes", "valid", "faces", "uv", "names"))
+    k = len(data["names"])
+    if k < 2:
+        raise InputError(f"{aligned}: a model needs at least two faces")
+    prov = record("pca", {"variance": variance, "shape_weight": shape_weight}, [aligned],
+                  [upstream(data)])
+    try:
+        model = build_model(data, variance, shape_weight, provenance=to_json(prov))
+    except ValueError as e:
+        raise FaceCliError(f"{aligned}: {e}") from None
+    write_text(params_csv or output.with_suffix(".csv"), model.parameters_csv())
+    model.save(output)
+    lines = [f"{p} {model.part(p).n_modes} modes ({100 * model.part(p).explained:.1f} %)"
+             for p in model.parts()]
+    return (f"pca: {k} faces: " + ", ".join(lines) + f"; shape mode 1: "
+            f"{np.sqrt(model.shape.variance[0] / model.n_points):.2f} mm RMS per point at 1 s.d.")
