@@ -1,0 +1,95 @@
+"""facecli export: the model in the files other tools read (statismo, Basel/BFM, PLY and OBJ)."""
+
+from datetime import UTC, datetime
+
+import click
+
+from facecli.cli import options as opt
+from facecli.cli.runner import stage
+from facecli.errors import FaceCliError
+
+SUFFIX = {"statismo": ".h5", "bfm": ".h5", "ply": ".ply"}
+
+
+@click.command()
+@click.argument("model_path", metavar="MODEL", type=opt.PathArg)
+@opt.output("FILE.h5 for statismo and bfm; FILE.ply for ply (the mean face, with the mode "
+            "faces FILE_mode1_-3sd.ply … and the OBJ, MTL and PNG of each beside it).")
+@click.option("--format", "fmt", type=click.Choice(list(SUFFIX)), default="statismo",
+              show_default=True,
+              help="statismo: the shape model in the statismo 0.9 layout (statismo, scalismo, "
+                   "scalismo-ui); bfm: the Basel multi-model layout (shape + per-vertex colour "
+                   "model); ply: textured mode faces for Blender and MeshLab.")
+@opt.model_part("ply: which model's modes (default: combined when present, else shape).")
+@click.option("--modes", type=click.IntRange(0, None),
+              help="ply: the first K modes (default 3; 0: the mean face only).")
+@click.option("--sd", type=opt.Finite(0, opt.MAX_SD, lo_open=True),
+              help="ply: each mode at ±X standard deviations (default 3).")
+@stage
+def export(model_path, output, fmt, part, modes, sd):
+    """Export MODEL (model.npz) for other tools: statismo and Basel (BFM) HDF5 files, or the
+    mean and ±k s.d. faces as textured PLY and OBJ (see docs/formats.md, "Exports")."""
+    from facecli import export as ex
+    from facecli.model import AppearanceModel
+
+    if output.suffix.lower() != SUFFIX[fmt]:
+        raise FaceCliError(f"-o {output}: --format {fmt} writes a {SUFFIX[fmt]} file")
+    if fmt != "ply":
+        for name, value in (("--model", part), ("--modes", modes), ("--sd", sd)):
+            if value is not None:
+                raise FaceCliError(f"{name} applies to --format ply only")
+    model = AppearanceModel.load(model_path)
+    if fmt == "ply":
+        return _faces(model, model_path, output, part, 3 if modes is None else modes,
+                      3.0 if sd is None else sd)
+
+    from facecli.formats.statismo import write_bfm, write_statismo
+
+    mtime = datetime.fromtimestamp(model_path.stat().st_mtime, UTC)
+    info = ex.build_info(model, mtime.strftime("%Y-%m-%dT%H:%M:%SZ"))
+    shape = ex.shape_point_model(model)
+    n, k = len(shape.points), len(shape.variance)
+    if fmt == "statismo":
+        write_statismo(output, shape, info)
+        return f"export: {output}: statismo 0.9 shape model, {n} points, {k} modes"
+    try:
+        colour = ex.colour_point_model(model)
+    except ValueError as e:
+        raise FaceCliError(f"{model_path}: {e}: --format bfm needs one "
+                           "(--format statismo exports the shape model alone)") from None
+    write_bfm(output, shape, colour, info)
+    return (f"export: {output}: Basel multi-model, {n} points, {k} shape and "
+            f"{len(colour.variance)} colour modes")
+
+
+def _faces(model, model_path, output, part, modes, sd):
+    """--format ply: the mode faces as PLY + OBJ (+ MTL and PNG with a texture model)."""
+    from facecli import export as ex
+    from facecli.cli.files import model_record, write_mesh
+    from facecli.formats.images import write_image
+    from facecli.formats.mesh import Mesh
+    from facecli.formats.obj import write_obj
+    from facecli.provenance import record
+    from facecli.render import fill_outside_mask
+
+    part = part or ex.default_part(model)
+    if part not in model.parts():
+        raise FaceCliError(f"{model_path}: has no {part} model (has: {', '.join(model.parts())})")
+    labels, vertices, images = ex.mode_faces(model, part, modes, sd)
+    faces, uv = ex.topology(model)
+    prov = record("export", {"format": "ply", "model": part, "modes": modes, "sd": sd},
+                  [model_path], [model_record(model)])
+    for i, label in enumerate(labels):
+        ply = output.with_name(ex.face_file_stem(output.stem, label) + ".ply")
+        texture = None
+        if images is not None:
+            png = ply.with_suffix(".png")
+            # texels outside the mask take the nearest inside colour: no black seams when
+            # Blender or MeshLab filter the texture (the colour model samples it the same way)
+            write_image(png, fill_outside_mask(images[i]))
+            texture = png.name
+        write_mesh(ply, Mesh(vertices[i], faces, uv if texture else None), prov, texture)
+        write_obj(ply.with_suffix(".obj"), vertices[i], faces, uv if texture else None,
+                  texture_name=texture, comments=["facecli export", f"model {part}"])
+    what = "mean" if len(labels) == 1 else f"mean and {len(labels) - 1} mode faces"
+    return f"export: {output.parent / output.name}: {what} of the {part} model (PLY, OBJ)"

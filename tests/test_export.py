@@ -1,0 +1,374 @@
+"""facecli export: statismo and Basel (BFM) HDF5 files read back with h5py alone, the way
+scalismo and scalismo-faces read them, and the PLY/OBJ mode faces opened with trimesh and
+pymeshlab; every face compared with what `facecli synth` writes."""
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import one_line_error, rotation, run_cli, toy_face
+
+BASELINE = Path("/tmp/base/model.npz")  # a sample_data build, when one is lying around
+K = 6  # faces in the small model
+
+
+# ------------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A small textured model and a shape-only one, built by `facecli align` + `facecli pca`
+    from six registered toy faces (1 200 points) and their 40×32 EXR textures (a corner of
+    which no face covers, so the texture mask has an edge inside the image)."""
+    from facecli.formats.images import write_image
+    from facecli.formats.mesh import Mesh, write_ply
+
+    d = tmp_path_factory.mktemp("export_small")
+    (d / "registered").mkdir()
+    (d / "textures").mkdir()
+    V, F, uv, _, _ = toy_face(nx=30, ny=40)
+    rng = np.random.default_rng(7)
+    c = V.mean(0)
+    fields = [np.exp(-((uv[:, 0] - a) ** 2 + (uv[:, 1] - b) ** 2) / 0.05)[:, None] * rng.normal(0, 4, 3)
+              for a, b in ((0.5, 0.5), (0.2, 0.7), (0.8, 0.3), (0.5, 0.1))]
+    H, W = 32, 40
+    jj, ii = np.mgrid[0:H, 0:W]
+    for i in range(K):
+        shape = V + sum(rng.normal() * f for f in fields) + 0.02 * rng.normal() * (V - c)
+        shape = (shape - c) @ rotation(*rng.normal(0, 3, 3)).T + c + rng.normal(0, 5, 3)
+        valid = np.ones(len(V))
+        valid[rng.choice(len(V), 5, replace=False)] = 0  # a few missing points
+        write_ply(d / "registered" / f"face{i}.ply", Mesh(shape, F, uv, props={"valid": valid}))
+        # colour patterns that a per-channel gain and offset (align's 1-D Procrustes) leave
+        a = rng.normal(0, 0.06, (3, 3))
+        rgba = np.zeros((H, W, 4), np.float32)
+        for ch, base in enumerate((0.5, 0.3, 0.2)):
+            rgba[..., ch] = (base + a[ch, 0] * ii / W + a[ch, 1] * jj / H
+                             + a[ch, 2] * np.sin(ii / 5.0 + jj / 7.0))
+        rgba[..., :3] = np.clip(rgba[..., :3], 0.01, 1)
+        rgba[..., 3] = ~((ii < 8) & (jj < 6))
+        write_image(d / "textures" / f"face{i}.exr", rgba)
+    regs = sorted((d / "registered").glob("*.ply"))
+    for args, out in ((("--textures", d / "textures"), "model"), ((), "shape_only")):
+        res = run_cli("align", *regs, *args, "-o", d / f"{out}_aligned.npz", "-q")
+        assert res.returncode == 0, res.stderr
+        res = run_cli("pca", d / f"{out}_aligned.npz", "-o", d / f"{out}.npz", "-q")
+        assert res.returncode == 0, res.stderr
+    return d
+
+
+def export(model, out, *args):
+    res = run_cli("export", model, "-o", out, *args)
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+def synth_points(model, out, *args):
+    """The vertices (n, 3) of `facecli synth MODEL --model shape ARGS`."""
+    from facecli.formats.mesh import read_mesh
+
+    res = run_cli("synth", model, "-o", out, "--model", "shape", *args, "-q")
+    assert res.returncode == 0, res.stderr
+    return read_mesh(out, no_texture=True).vertices
+
+
+# ------------------------------------------------------------ reading as scalismo reads
+
+def strict(node, kind, ndim):
+    """A dataset's values as scalismo's jhdf casts demand them: float32 or int32 only, of
+    exactly `ndim` dimensions (0: a scalar, as readInt wants)."""
+    want = {"f": np.float32, "i": np.int32}[kind]
+    assert node.dtype == want, f"{node.name}: {node.dtype}, scalismo reads {np.dtype(want)}"
+    assert node.ndim == ndim, f"{node.name}: shape {node.shape}"
+    return node[()]
+
+
+def text(node):
+    """A scalar string dataset or attribute value (statismo: fixed length, NUL-terminated)."""
+    import h5py
+
+    value = node[()] if isinstance(node, h5py.Dataset) else node
+    assert isinstance(value, bytes | np.bytes_), f"not a scalar string: {value!r}"
+    return value.decode("utf-8")
+
+
+def read_point_model(g):
+    """What scalismo's StatismoIO.readStatismoPDM (and MoMoIO's readStatisticalModel3D) read
+    from group g: points (N, 3), cells (M, 3), mean (3N,), basis (3N, k), variance (k,),
+    noise variance; failing where scalismo's reader would."""
+    rep = g["representer"]
+    assert text(rep.attrs["datasetType"]) == "POLYGON_MESH"
+    assert text(rep.attrs["name"])
+    points = strict(rep["points"], "f", 2)
+    assert points.shape[0] == 3
+    cells = strict(rep["cells"], "i", 2)
+    assert cells.shape[0] == 3
+    mean = strict(g["model/mean"], "f", 1)
+    basis = strict(g["model/pcaBasis"], "f", 2)
+    variance = strict(g["model/pcaVariance"], "f", 1)
+    noise = strict(g["model/noiseVariance"], "f", 1)
+    assert noise.shape == (1,)
+    assert basis.shape == (len(mean), len(variance))
+    return (points.T.astype(np.float64), cells.T, mean.astype(np.float64),
+            basis.astype(np.float64), variance.astype(np.float64), float(noise[0]))
+
+
+def version(g):
+    return (int(strict(g["version/majorVersion"], "i", 0)),
+            int(strict(g["version/minorVersion"], "i", 0)))
+
+
+def every_dataset(f):
+    out = []
+    f.visititems(lambda name, obj: out.append(obj) if hasattr(obj, "dtype") else None)
+    return out
+
+
+def check_numbers_and_strings(f):
+    """Every number float32 or int32, every string a scalar (as statismo writes them)."""
+    for ds in every_dataset(f):
+        if ds.dtype.kind == "S":
+            assert ds.shape == (), ds.name
+        else:
+            assert ds.dtype in (np.float32, np.int32), f"{ds.name}: {ds.dtype}"
+
+
+def check_orthonormal(basis):
+    assert np.abs(basis.T @ basis - np.eye(basis.shape[1])).max() < 1e-5
+
+
+def check_modelinfo(g, model):
+    """/modelinfo: build-time, scores (k, K) in s.d., modelBuilder-0 with every member a
+    string; the provenance record is the model's."""
+    from facecli.model import AppearanceModel
+
+    m = AppearanceModel.load(model)
+    info = g["modelinfo"]
+    assert text(info["build-time"])
+    scores = strict(info["scores"], "f", 2)
+    assert scores.shape[1] == len(m.names)
+    b = info["modelBuilder-0"]
+    assert text(b["builderName"]) and text(b["buildTime"])
+    assert [text(b["dataInfo"][f"URI_{i}"]) for i in range(len(m.names))] == [str(x) for x in m.names]
+    params = {k: text(v) for k, v in b["parameters"].items()}
+    assert json.loads(params["provenance"]) == json.loads(m.provenance)
+    assert json.loads(params["pca-options"]) == json.loads(m.provenance)["stages"]["pca"]
+    return scores
+
+
+def check_shape_model(g, model, tmp):
+    """The shape model of group g reconstructs the mean and mode 1 at +2 s.d. as `facecli
+    synth --model shape` writes them, to 1e-3 mm; the reference mesh is the mean."""
+    from facecli.model import AppearanceModel
+
+    points, cells, mean, basis, variance, noise = read_point_model(g)
+    m = AppearanceModel.load(model)
+    assert np.array_equal(cells, m.faces)
+    assert noise == 0.0
+    check_orthonormal(basis)
+    np.testing.assert_allclose(variance, m.shape.variance, rtol=1e-6)
+    np.testing.assert_allclose(mean, points.ravel(), atol=1e-4)  # scalismo: mean - reference
+    np.testing.assert_allclose(mean.reshape(-1, 3), synth_points(model, tmp / "mean.ply"),
+                               atol=1e-3)
+    face = mean + basis[:, 0] * 2 * np.sqrt(variance[0])
+    np.testing.assert_allclose(face.reshape(-1, 3),
+                               synth_points(model, tmp / "m1.ply", "--mode", "1", "--sd", "2"),
+                               atol=1e-3)
+    return basis
+
+
+# ------------------------------------------------------------------------------ statismo
+
+def test_statismo_file_reads_back_as_scalismo_reads_it_and_reconstructs_synth(small, tmp_path):
+    import h5py
+
+    model = small / "model.npz"
+    with h5py.File(export(model, tmp_path / "face.h5", "--format", "statismo"), "r") as f:
+        check_numbers_and_strings(f)
+        assert version(f) == (0, 9)
+        assert text(f["representer"].attrs["name"]) == "itkStandardMeshRepresenter"
+        check_shape_model(f, model, tmp_path)
+        scores = check_modelinfo(f, model)
+        from facecli.model import AppearanceModel
+        m = AppearanceModel.load(model)
+        np.testing.assert_allclose(scores, (m.shape.params / m.shape.sd).T, rtol=1e-5, atol=1e-6)
+
+
+def test_statismo_export_of_a_shape_only_model_and_byte_identical_repeats(small, tmp_path):
+    import h5py
+
+    model = small / "shape_only.npz"
+    a = export(model, tmp_path / "a.h5")  # --format statismo is the default
+    time.sleep(1.1)  # a time stamp in the file would differ
+    b = export(model, tmp_path / "b.h5")
+    assert a.read_bytes() == b.read_bytes()
+    with h5py.File(a, "r") as f:
+        assert version(f) == (0, 9)
+        check_shape_model(f, model, tmp_path)
+
+
+# ------------------------------------------------------------------------------------ BFM
+
+def test_bfm_file_reads_back_as_scalismo_faces_reads_it(small, tmp_path):
+    import h5py
+
+    from facecli.geometry.raster import sample_bilinear
+    from facecli.model import AppearanceModel
+    from facecli.render import fill_outside_mask
+
+    model = small / "model.npz"
+    m = AppearanceModel.load(model)
+    with h5py.File(export(model, tmp_path / "face.h5", "--format", "bfm"), "r") as f:
+        check_numbers_and_strings(f)
+        assert version(f) == (0, 9)
+        catalog = {k: (text(v["modelType"]), text(v["modelPath"])) for k, v in f["catalog"].items()}
+        assert catalog == {"MorphableModel": ("CUSTOM_MODEL", "/"),
+                           "MorphableModel.shape": ("POLYGON_MESH_MODEL", "/shape"),
+                           "MorphableModel.color": ("POLYGON_MESH_DATA_MODEL", "/color")}
+        for part, name in (("shape", "gravis::MeshShapeRepresenter"),
+                           ("color", "gravis::MeshColorRepresenter")):
+            assert version(f[part]) == (0, 9)  # MoMoIO reads each model's own version
+            assert text(f[part]["representer"].attrs["name"]) == name
+            check_modelinfo(f[part], model)
+        assert text(f["color/representer/colorspace"]) == "RGB"
+        check_shape_model(f["shape"], model, tmp_path)
+        points, cells, mean, basis, variance, _ = read_point_model(f["color"])
+        assert np.array_equal(points, read_point_model(f["shape"])[0])  # MoMo: one point set
+        assert np.array_equal(cells, m.faces)
+        check_orthonormal(basis)
+        scores = strict(f["color/modelinfo/scores"], "f", 2)
+
+    # independently of the exporter: the colours of a texture vector t (3q,) are its texture
+    # image, filled outside the mask as the renderer fills it, sampled bilinearly at the
+    # vertices' texture coordinates (the fill is found on an image of texel numbers, so the
+    # sampling runs in float64)
+    q = int(m.texture_mask.sum())
+    numbers = np.zeros(m.texture_mask.shape + (4,))
+    numbers[m.texture_mask, 0], numbers[m.texture_mask, 3] = np.arange(q), 1
+    nearest = np.rint(fill_outside_mask(numbers)[..., 0]).astype(int)  # (H, W) -> texel
+
+    def vertex_colours(t):
+        return sample_bilinear(t.reshape(3, q).T[nearest], m.uv)[0].ravel()
+
+    np.testing.assert_allclose(mean, vertex_colours(m.texture.mean), atol=1e-6)
+    # the colour model's covariance is that of the sampled texture modes
+    B = np.stack([vertex_colours(m.texture.basis[:, j]) * s for j, s in enumerate(m.texture.sd)], 1)
+    assert np.abs(B).max() > 1e-3  # the textures vary
+    np.testing.assert_allclose((basis * variance) @ basis.T, B @ B.T,
+                               atol=1e-5 * np.abs(B @ B.T).max())
+    # a training face's colour scores give its vertex colours
+    i = 2
+    face = m.texture.instance(m.texture.params[i])[0]
+    np.testing.assert_allclose(mean + basis @ (scores[:, i] * np.sqrt(variance)),
+                               vertex_colours(face), atol=1e-4)
+
+
+def test_vertex_sampling_is_the_filled_texture_sampled_bilinearly():
+    from facecli.export import vertex_sampling
+    from facecli.geometry.raster import sample_bilinear
+    from facecli.render import fill_outside_mask
+
+    rng = np.random.default_rng(3)
+    H, W = 24, 36
+    jj, ii = np.mgrid[0:H, 0:W]
+    mask = (ii - 18) ** 2 / 15 ** 2 + (jj - 12) ** 2 / 10 ** 2 < 1
+    uv = np.r_[rng.uniform(0, 1, (300, 2)), [[0, 0], [1, 1], [0.5, 0.5]]]  # edges and corners
+    values = rng.uniform(0, 1, (int(mask.sum()), 3))
+    S = vertex_sampling(uv, mask)
+    assert S.shape == (len(uv), int(mask.sum()))
+    np.testing.assert_allclose(np.asarray(S.sum(1)).ravel(), 1.0)
+    image = np.zeros((H, W, 4))
+    image[mask, :3], image[mask, 3] = values, 1
+    np.testing.assert_allclose(S @ values, sample_bilinear(fill_outside_mask(image), uv)[0],
+                               atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ PLY / OBJ
+
+def test_ply_export_writes_synths_mode_faces_that_trimesh_opens_textured(small, tmp_path):
+    import trimesh
+
+    from facecli.formats.mesh import read_mesh
+    from facecli.model import AppearanceModel
+
+    model = small / "model.npz"
+    m = AppearanceModel.load(model)
+    export(model, tmp_path / "faces" / "face.ply", "--format", "ply", "--modes", "2", "--sd", "2")
+    res = run_cli("synth", model, "-o", tmp_path / "synth" / "face.ply", "--modes", "2",
+                  "--sd", "2", "-q")
+    assert res.returncode == 0, res.stderr
+    res = run_cli("synth", model, "-o", tmp_path / "synth" / "face.ply", "-q")
+    assert res.returncode == 0, res.stderr
+    stems = ["face", "face_mode1_-2sd", "face_mode1_+2sd", "face_mode2_-2sd", "face_mode2_+2sd"]
+    assert sorted(p.name for p in (tmp_path / "faces").iterdir()) == sorted(
+        f"{s}{e}" for s in stems for e in (".ply", ".obj", ".mtl", ".png"))
+    for stem in stems:
+        want = read_mesh(tmp_path / "synth" / f"{stem}.ply", no_texture=True).vertices
+        for suffix in (".ply", ".obj"):
+            t = trimesh.load(tmp_path / "faces" / f"{stem}{suffix}", process=False)
+            np.testing.assert_allclose(t.vertices, want, atol=1e-5)
+            assert np.array_equal(t.faces, m.faces)
+            np.testing.assert_allclose(t.visual.uv, m.uv, atol=1e-6)
+            image = t.visual.material.image
+            assert image is not None and image.size == m.texture_mask.shape[::-1]
+
+
+@pytest.mark.parametrize("suffix", [
+    ".obj",
+    pytest.param(".ply", marks=pytest.mark.xfail(
+        reason="MeshLab refuses PLY header lines over ~500 characters, and the provenance "
+               "comment is one long line until facecli.provenance.to_ply_comments splits it "
+               "(issue 11, item 1)")),
+])
+def test_exported_faces_open_in_meshlab_with_their_texture(small, tmp_path, suffix):
+    import pymeshlab
+
+    export(small / "model.npz", tmp_path / "face.ply", "--format", "ply", "--modes", "1")
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(tmp_path / f"face_mode1_+3sd{suffix}"))
+    mesh = ms.current_mesh()
+    assert mesh.vertex_number() == 1200 and mesh.face_number() > 2000
+    assert list(mesh.textures()) == ["face_mode1_+3sd.png"]
+    assert mesh.has_wedge_tex_coord() or mesh.has_vertex_tex_coord()
+
+
+def test_ply_export_of_a_shape_only_model_has_no_texture(small, tmp_path):
+    export(small / "shape_only.npz", tmp_path / "face.ply", "--format", "ply", "--modes", "1")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        f"{s}{e}" for s in ("face", "face_mode1_-3sd", "face_mode1_+3sd") for e in (".ply", ".obj"))
+
+
+# -------------------------------------------------------------------------------- refusals
+
+@pytest.mark.parametrize("args, model, exit_code, says", [
+    (("--format", "bfm"), "shape_only.npz", 1, "has no texture model"),
+    (("--format", "ply"), "model.npz", 1, "writes a .ply file"),
+    (("--format", "statismo", "--modes", "2"), "model.npz", 1, "--format ply only"),
+    (("--format", "bfm"), "registered/face0.ply", 3, "face0.ply"),
+])
+def test_export_refuses_in_one_line_and_writes_nothing(small, tmp_path, args, model, exit_code, says):
+    res = run_cli("export", small / model, "-o", tmp_path / "out.h5", *args)
+    line = one_line_error(res)
+    assert res.returncode == exit_code and says in line, line
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------- the sample_data model
+
+@pytest.mark.build
+def test_sample_model_exports_reconstruct_synth(request, tmp_path):
+    import h5py
+
+    if BASELINE.is_file():
+        model = BASELINE
+    else:
+        model = request.getfixturevalue("sample_build") / "model.npz"
+    with h5py.File(export(model, tmp_path / "s.h5", "--format", "statismo"), "r") as f:
+        check_numbers_and_strings(f)
+        assert version(f) == (0, 9)
+        check_shape_model(f, model, tmp_path)
+    with h5py.File(export(model, tmp_path / "b.h5", "--format", "bfm"), "r") as f:
+        check_numbers_and_strings(f)
+        check_shape_model(f["shape"], model, tmp_path)
+        check_orthonormal(read_point_model(f["color"])[3])
