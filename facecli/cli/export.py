@@ -32,7 +32,7 @@ def export(model_path, output, fmt, part, modes, sd):
     from facecli import export as ex
     from facecli.model import AppearanceModel
 
-    if output.suffix.lower() != SUFFIX[fmt]:
+    if output.suffix != SUFFIX[fmt]:  # exactly: scalismo opens only names ending in .h5
         raise FaceCliError(f"-o {output}: --format {fmt} writes a {SUFFIX[fmt]} file")
     if fmt != "ply":
         for name, value in (("--model", part), ("--modes", modes), ("--sd", sd)):
