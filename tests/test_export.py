@@ -341,14 +341,17 @@ def test_ply_export_of_a_shape_only_model_has_no_texture(small, tmp_path):
 
 # -------------------------------------------------------------------------------- refusals
 
-@pytest.mark.parametrize("args, model, exit_code, says", [
-    (("--format", "bfm"), "shape_only.npz", 1, "has no texture model"),
-    (("--format", "ply"), "model.npz", 1, "writes a .ply file"),
-    (("--format", "statismo", "--modes", "2"), "model.npz", 1, "--format ply only"),
-    (("--format", "bfm"), "registered/face0.ply", 3, "face0.ply"),
+@pytest.mark.parametrize("args, model, out, exit_code, says", [
+    (("--format", "bfm"), "shape_only.npz", "out.h5", 1, "has no texture model"),
+    (("--format", "ply"), "model.npz", "out.h5", 1, "writes a .ply file"),
+    (("--format", "statismo"), "model.npz", "out.H5", 1, "writes a .h5 file"),  # scalismo: .h5
+    (("--format", "statismo", "--modes", "2"), "model.npz", "out.h5", 1, "--format ply only"),
+    (("--format", "ply", "--model", "texture"), "shape_only.npz", "out.ply", 1, "has no texture"),
+    (("--format", "bfm"), "registered/face0.ply", "out.h5", 3, "face0.ply"),
 ])
-def test_export_refuses_in_one_line_and_writes_nothing(small, tmp_path, args, model, exit_code, says):
-    res = run_cli("export", small / model, "-o", tmp_path / "out.h5", *args)
+def test_export_refuses_in_one_line_and_writes_nothing(small, tmp_path, args, model, out,
+                                                       exit_code, says):
+    res = run_cli("export", small / model, "-o", tmp_path / out, *args)
     line = one_line_error(res)
     assert res.returncode == exit_code and says in line, line
     assert list(tmp_path.iterdir()) == []
