@@ -1,5 +1,5 @@
-"""Benchmark: leave-one-out generalization against one `pca` run (issue 5: k models of k − 1
-examples should cost at most about twice one model build).
+"""Benchmark: leave-one-out generalization against one `pca` run (the yardstick: the k models
+of k − 1 examples should cost at most about twice one model build).
 
     .venv/bin/python bench/bench_evaluate.py [--examples 15] [--points 30000] [--repeats 5]
 
@@ -37,7 +37,7 @@ def time_leave_one_out(examples=15, points=30_000, repeats=5, seed=0):
     """Time one pca build and the leave-one-out computations on (examples, 3·points) data.
 
     Returns a list of (what, seconds, ratio to one pca run) rows:
-      pca                       facecli.stages.pca.pca, complete data (the yardstick)
+      pca                       facecli.geometry.pca.pca, complete data (the yardstick)
       pca, 0.3 % missing        the same with EM imputation, as `facecli pca` runs it
       loo models + projections  the k leave-one-out models (Gram matrix once, k small
                                 eigen-decompositions) and each left-out example's parameters
@@ -46,8 +46,8 @@ def time_leave_one_out(examples=15, points=30_000, repeats=5, seed=0):
       naive rebuild             k pca runs on k − 1 examples + projections (what it replaces)
     Best of `repeats` wall times, one process, whatever BLAS threading the caller set.
     """
-    from facecli import evaluate as ev
-    from facecli.stages.pca import pca
+    from facecli.evaluate import measures as ev
+    from facecli.geometry.pca import pca
 
     X, valid = _data(examples, points, seed)
     missing = np.tile(~valid, (1, 3))

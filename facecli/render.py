@@ -475,11 +475,3 @@ def _draw(ctx, prog, s):
     vao.render(primitive)
     return res
 
-
-def coverage_center(image, threshold=0.5):
-    """Centre (x, y) in pixels of the covered pixels (alpha ≥ threshold) of an RGBA image, and
-    their bounding box (x0, y0, x1, y1); None when nothing is covered."""
-    ys, xs = np.nonzero(image[:, :, 3] >= threshold)
-    if len(xs) == 0:
-        return None
-    return (xs.mean(), ys.mean()), (xs.min(), ys.min(), xs.max(), ys.max())

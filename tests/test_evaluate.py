@@ -8,16 +8,18 @@ Re-record the baselines after an intended change of the figures:
 """
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import ROOT, make, run_cli
-from facecli import evaluate as ev
+
+from facecli.evaluate import measures as ev
+from facecli.evaluate import registration, report
+from facecli.geometry.pca import pca
 from facecli.model import build_combined_model
-from facecli.stages.pca import pca
 
 BASELINES = Path(__file__).parent / "baselines" / "evaluation_sample.json"
 
@@ -85,9 +87,9 @@ def _slow_combined(Xs, Xt, vs, vt, r, ms, mt, samples, seed):
     for i in range(k):
         a, b = pca(np.delete(Xs, i, 0), 1.0), pca(np.delete(Xt, i, 0), 1.0)
         ms_, mt_ = min(ms, a["basis"].shape[1]), min(mt, b["basis"].shape[1])
-        c = build_combined_model(a["params"][:, :ms_], b["params"][:, :mt_], shape_weight=r,
-                                 variance_fraction=1.0)
-        phi = c["combined_basis"]
+        c, _ = build_combined_model(a["params"][:, :ms_], b["params"][:, :mt_], shape_weight=r,
+                                    variance_fraction=1.0)
+        phi = c.basis
         bs = a["basis"][:, :ms_].T @ (Xs[i] - a["mean"])
         bt = b["basis"][:, :mt_].T @ (Xt[i] - b["mean"])
         cc = phi.T @ np.r_[r * bs, bt]
@@ -97,9 +99,9 @@ def _slow_combined(Xs, Xt, vs, vt, r, ms, mt, samples, seed):
             gt[i, M - 1] = 255 * _distance(b["mean"] + b["basis"][:, :mt_] @ bh[ms_:], Xt[i], vt[i])
     a, b = pca(Xs, 1.0), pca(Xt, 1.0)
     (Bs, Ps), (Bt, Pt) = _signed(a), _signed(b)
-    c = build_combined_model(Ps[:, :ms], Pt[:, :mt], shape_weight=r, variance_fraction=1.0)
-    phi = c["combined_basis"] * ev.canonical_signs(c["combined_basis"])
-    var = c["combined_variance"]
+    c, _ = build_combined_model(Ps[:, :ms], Pt[:, :mt], shape_weight=r, variance_fraction=1.0)
+    phi = c.basis * ev.canonical_signs(c.basis)
+    var = c.variance
     z = np.random.default_rng(seed).standard_normal((samples, len(var)))
     ss, st = np.full((samples, k - 1), np.nan), np.full((samples, k - 1), np.nan)
     for M in range(1, len(var) + 1):
@@ -190,13 +192,13 @@ def test_training_data_fills_missing_entries_as_the_model_does():
 
 def test_part_report_layout_and_undefined_entries():
     X, valid = _smooth_stack(np.random.default_rng(9), 5, 120)
-    rep = ev.part_report(X, valid, samples=20, model_modes=3)
+    rep = report.part_report(X, valid, samples=20, model_modes=3)
     json.dumps(rep, allow_nan=False)  # JSON-ready: no NaN, only None
     for key in ("compactness", "compactness_share", "variance", "modes"):
         assert len(rep[key]) == 4
     assert len(rep["generalization"]["mean"]) == 4 and rep["generalization"]["mean"][-1] is None
     assert None not in rep["specificity"]["mean"]
-    empty = ev.empty_part("why")
+    empty = report.empty_part("why")
     assert empty["generalization"] == {"mean": [], "se": []} and empty["note"] == "why"
 
 
@@ -206,17 +208,17 @@ def test_mesh_uniformity_of_a_stretched_and_a_folded_mesh():
     from conftest import curved_patch
 
     V, F, _ = curved_patch(20, 15)
-    same = ev.mesh_uniformity(V, V @ np.diag([1.1, 1.1, 1.1]), F)  # a uniform scale is even
+    same = registration.mesh_uniformity(V, V @ np.diag([1.1, 1.1, 1.1]), F)  # a uniform scale is even
     assert same["flipped"] == 0 and abs(same["edge_cv_ratio"] - 1) < 1e-9
     assert same["stretch_log_sd"] < 1e-9
     W = V.copy()
     W[[150, 151], 0] = W[[151, 150], 0]  # two neighbours swap places: folded triangles
-    folded = ev.mesh_uniformity(V, W, F)
+    folded = registration.mesh_uniformity(V, W, F)
     assert folded["flipped"] > 0 and folded["edge_cv_ratio"] > 1
     # faces touching an invalid point are left out
     valid = np.ones(len(V), bool)
     valid[[150, 151]] = False
-    assert ev.mesh_uniformity(V, W, F, valid)["flipped"] == 0
+    assert registration.mesh_uniformity(V, W, F, valid)["flipped"] == 0
 
 
 def test_registration_report_pools_all_but_the_template():
@@ -230,7 +232,7 @@ def test_registration_report_pools_all_but_the_template():
                    "moved": rng.random(n), "full_valid": np.ones(n + 10, bool),
                    "full_border": np.r_[np.ones(10, bool), np.zeros(n, bool)],
                    "gt_error": np.full(n, 2.0), "gt_counted": np.ones(n, bool)}}
-    rep = ev.registration_report(V, F, scans, "t")
+    rep = registration.registration_report(V, F, scans, "t")
     json.dumps(rep, allow_nan=False)
     assert rep["pooled_scans"] == 1 and rep["template"] == "t"
     assert rep["closest_point_step"]["count"] == n - 3  # valid points of the scan only
@@ -264,30 +266,65 @@ def test_evaluate_writes_json_plots_and_table(tiny_build, tmp_path):
     res = _evaluate(out, "--data", data, "-o", target, "--samples", 40, "--seed", 2)
     assert res.returncode == 0, res.stderr
     rep = json.loads(target.read_text())
-    assert {"shape", "texture", "combined", "registration"} <= set(rep)
-    for part in ("shape", "texture", "combined"):
+    names = [f"face{i:02d}" for i in range(1, 5)]
+    assert rep["names"] == names and rep["examples"] == 4
+    for part in ("shape", "texture", "combined"):  # a textured build: every part measured
         b = rep[part]
-        assert set(b["generalization"]) >= {"mean", "se"}
-        assert set(b["specificity"]) >= {"mean", "se"}
-        if b["available"]:
-            assert len(b["compactness"]) == 3 and b["compactness_share"][-1] == pytest.approx(1.0)
-            assert b["generalization"]["mean"][-1] is None
-            assert all(v is not None for v in b["specificity"]["mean"])
-        else:
-            assert b["compactness"] == [] and b["note"]
-    if rep["combined"]["available"]:
-        assert all(len(v) == 2 for v in rep["combined"]["specificity"]["mean"])
+        assert b["available"] and b["note"] is None, (part, b["note"])
+        assert b["modes"] == [1, 2, 3] and len(b["compactness"]) == 3
+        assert b["compactness_share"][-1] == pytest.approx(1.0)
+        assert 1 <= b["modes_90"] <= 3
+        assert all(v is not None for v in b["generalization"]["mean"][:-1])
+        assert b["generalization"]["mean"][-1] is None  # k − 2 modes left out of one
+        assert all(v is not None for v in b["specificity"]["mean"])
+        assert b["specificity"]["samples"] == 40 and b["specificity"]["seed"] == 2
+    assert rep["shape"]["units"]["distance"] == "mm"
+    assert rep["texture"]["units"]["distance"] == "grey levels"
+    assert all(len(v) == 2 for v in rep["combined"]["specificity"]["mean"])
     reg = rep["registration"]
-    assert reg["available"] and reg["pooled_scans"] == 3
+    template = (data / "template.txt").read_text().strip()
+    assert reg["available"] and reg["note"] is None, reg["note"]
+    assert reg["scans"] == names and set(reg["per_scan"]) == set(names)
+    assert reg["template"] == template and reg["pooled_scans"] == 3
+    assert reg["closest_point_step_source"] == ["stored"]
     assert reg["ground_truth"]["mean"] > 0 and reg["closest_point_step"]["mean"] > 0
+    assert "ground_truth" not in reg["per_scan"][template]
+    assert all("ground_truth" in reg["per_scan"][n] for n in names if n != template)
+    assert 0 < reg["border_share"]["mean"] < 0.5
     for name in ("compactness", "generalization", "specificity"):
         png = tmp_path / "e" / "figures" / f"evaluation_{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "shape" in res.stdout and "registration" in res.stdout
+    table = res.stderr.splitlines()
+    for part in ("shape", "texture", "combined"):
+        assert any(line.startswith(f"{part} ") and "%" in line for line in table), res.stderr
+    assert any(line.startswith("registration (3 scans") for line in table), res.stderr
     # -q: nothing but errors
     quiet = _evaluate(out, "-o", tmp_path / "q.json", "--samples", 5, "-q")
     assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == ""
-    assert json.loads((tmp_path / "q.json").read_text())["registration"]["ground_truth"] is None
+    rep = json.loads((tmp_path / "q.json").read_text())
+    assert rep["registration"]["ground_truth"] is None
+    assert "no --data" in rep["registration"]["note"]
+
+
+def test_evaluate_ignores_a_temporary_file_left_by_a_killed_stage(tiny_build, tmp_path):
+    """`kill -9` of crop or register leaves OUT/registered/.NAME.XXXX.tmp.ply (and full/):
+    not an output, so evaluate measures the build as if it were not there."""
+    data, out = tiny_build
+    args = ("--data", data, "--samples", 10, "--seed", 1)
+    res = _evaluate(out, *args, "-o", tmp_path / "clean.json")
+    assert res.returncode == 0, res.stderr
+    copy = tmp_path / "build"
+    shutil.copytree(out, copy)
+    for folder in ("registered", "full"):
+        whole = (copy / folder / "face02.ply").read_bytes()
+        (copy / folder / ".face02.k3j9x_.tmp.ply").write_bytes(whole[:len(whole) // 2])
+    res = _evaluate(copy, *args, "-o", tmp_path / "left.json")
+    assert res.returncode == 0, res.stderr
+    clean, left = (json.loads((tmp_path / f).read_text()) for f in ("clean.json", "left.json"))
+    assert left["registration"]["scans"] == [f"face{i:02d}" for i in range(1, 5)]
+    assert left["registration"]["ground_truth"] is not None, left["registration"]["note"]
+    clean["build"] = left["build"]
+    assert left == clean
 
 
 def test_evaluate_bad_input_one_line_no_output(tiny_build, tmp_path):
@@ -369,19 +406,48 @@ def test_sample_data_figures_match_baselines(sample_build):
         assert res.returncode == 0, res.stderr
     got = figures(json.loads(path.read_text()))
     base = json.loads(BASELINES.read_text())["figures"]
-    problems = []
+    problems = _baseline_problems(got, base)
+    assert not problems, "; ".join(problems)
+
+
+def _baseline_problems(got, base):
+    """Every way the figures `got` ({name: value}) depart from the recorded `base`: a figure
+    missing, one the baseline does not know, a different M90 (the other figures are taken at
+    it), a value outside its tolerance."""
+    problems = [f"{name}: missing (baseline {want})" for name, want in base.items()
+                if name not in got]
+    problems += [f"{name}: {got[name]} not in the baseline (re-record it)"
+                 for name in sorted(set(got) - set(base))]
     for name, want in base.items():
         if name not in got:
-            problems.append(f"{name}: missing (baseline {want})")
-        elif name.endswith("modes_90"):
-            continue  # reported; the figures below are taken at the current run's M
-        else:
-            worse, better = _tolerance(name)
-            if not want * (1 - better) <= got[name] <= want * (1 + worse):
-                problems.append(f"{name}: {got[name]:.4g} vs baseline {want:.4g} "
-                                f"(allowed -{better:.0%}/+{worse:.0%})")
-    new = sorted(set(got) - set(base))
-    assert not problems, "; ".join(problems) + (f"; not in the baseline yet: {new}" if new else "")
+            continue
+        if name.endswith("modes_90"):
+            if got[name] != want:
+                problems.append(f"{name}: {got[name]} modes vs baseline {want}")
+            continue
+        worse, better = _tolerance(name)
+        if not want * (1 - better) <= got[name] <= want * (1 + worse):
+            problems.append(f"{name}: {got[name]:.4g} vs baseline {want:.4g} "
+                            f"(allowed -{better:.0%}/+{worse:.0%})")
+    return problems
+
+
+def test_baseline_comparison_flags_every_departure():
+    base = json.loads(BASELINES.read_text())["figures"]
+    assert _baseline_problems(dict(base), base) == []
+    changed = dict(base)
+    changed["shape.modes_90"] += 1
+    changed["texture.generalization_90"] *= 1.06  # 6 % worse: beyond the 5 %
+    changed["combined.specificity_90.shape"] *= 0.8  # 20 % better: a broken evaluation
+    changed["registration.extra"] = 1.0
+    del changed["registration.ground_truth.mean"]
+    problems = " | ".join(_baseline_problems(changed, base))
+    for name in ("shape.modes_90", "texture.generalization_90", "combined.specificity_90.shape",
+                 "registration.extra", "registration.ground_truth.mean"):
+        assert name in problems, (name, problems)
+    assert len(_baseline_problems(changed, base)) == 5
+    slightly = dict(base, **{"texture.generalization_90": base["texture.generalization_90"] * 1.04})
+    assert _baseline_problems(slightly, base) == []
 
 
 if __name__ == "__main__":

@@ -10,10 +10,11 @@ The bounds below leave ~10-15 % for platform differences, not for regressions.
 
 import numpy as np
 import pytest
-
 from conftest import SAMPLE, SIMPOP, run_cli
+from oracles import build_correspondence_errors
+
 from facecli.formats.mesh import read_mesh
-from facecli.groundtruth import correspondence_error, evaluate_registrations, load_gt
+from facecli.synthetic.groundtruth import correspondence_error, load_gt
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
 BOUNDS = {"simpop": (1.8, 2.6), "sample": (1.8, 2.6)}
@@ -45,7 +46,7 @@ def test_every_scan_registered_in_template_topology(build):
 
 def test_pipeline_registration_error_against_ground_truth(build):
     kind, data, out = build
-    results = evaluate_registrations(data, out)
+    results = build_correspondence_errors(data, out)
     means = {n: float(e[c].mean()) for n, (e, c) in results.items()}
     overall = float(np.concatenate([e[c] for e, c in results.values()]).mean())
     print(f"{kind}: overall {overall:.3f} mm; " + ", ".join(f"{n} {m:.2f}" for n, m in means.items()))

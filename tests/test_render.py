@@ -7,6 +7,7 @@ seconds; the offscreen OpenGL context (EGL, Mesa's software renderer) is made on
 import numpy as np
 import pytest
 from conftest import covered, fake_model, one_line_error, run_cli, toy_face
+from oracles import coverage_center
 
 from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image, write_image
@@ -78,7 +79,7 @@ def test_render_front_and_profile_centred_on_white():
     for view in R.VIEWS:
         img = R.render([R.Surface(V, F)], R.view_camera(frame, view, V, w / h), w, h)
         assert img.shape == (h, w, 4) and img.dtype == np.float32
-        (cx, cy), (x0, y0, x1, y1) = R.coverage_center(img)
+        (cx, cy), (x0, y0, x1, y1) = coverage_center(img)
         assert abs((x0 + x1) / 2 - w / 2) < 0.05 * w and abs((y0 + y1) / 2 - h / 2) < 0.05 * h
         assert (x1 - x0) > 0.25 * w and (y1 - y0) > 0.8 * h  # it fills the frame
         assert np.allclose(img[img[:, :, 3] == 0][:, :3], 1.0)  # plain background

@@ -1,16 +1,19 @@
-"""Tests of the scan simulator (facecli.simulate), on small fast cases."""
+"""Tests of the scan simulator (facecli.synthetic.scans), on small fast cases, and of the test
+bench's boundary: the pipeline never imports facecli.synthetic."""
 
+import ast
 import json
 
 import igl
 import numpy as np
 import pytest
+from conftest import ROOT, run_cli
 
 from facecli.formats.images import read_image
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
 from facecli.formats.mesh import read_mesh
 from facecli.geometry.closest import interpolate
-from facecli.simulate import BACKGROUND, simulate_dataset
+from facecli.synthetic.scans import BACKGROUND, simulate_dataset
 
 SMALL = {"n_vertices": 4000, "tex_size": (200, 100)}
 # key: (dtype kind + itemsize, shape with None = scan-dependent), as in the simpop sidecars
@@ -42,7 +45,7 @@ def dataset(tmp_path_factory):
     return out, simulate_dataset(out, n_scans=10, seed=7, prefix="sim", template_index=2, **SMALL)
 
 
-def test_files_and_layout(dataset):
+def test_dataset_has_every_file_and_the_simpop_sidecar_layout(dataset):
     out, names = dataset
     assert names == [f"sim{i:02d}" for i in range(1, 11)]
     assert (out / "template.txt").read_text().strip() == "sim03"
@@ -65,7 +68,7 @@ def test_files_and_layout(dataset):
         assert json.loads(str(gt["meta_json"]))["name"] == name
 
 
-def test_deterministic(tmp_path):
+def test_same_seed_writes_identical_files_another_seed_differs(tmp_path):
     a = simulate_dataset(tmp_path / "a", n_scans=2, seed=3, **SMALL)
     simulate_dataset(tmp_path / "b", n_scans=2, seed=3, **SMALL)
     simulate_dataset(tmp_path / "c", n_scans=2, seed=4, **SMALL)
@@ -79,7 +82,7 @@ def test_deterministic(tmp_path):
     assert (tmp_path / "a/README.md").read_bytes() == (tmp_path / "b/README.md").read_bytes()
 
 
-def test_ground_truth_consistent(dataset):
+def test_ground_truth_matches_the_scans_and_their_landmarks(dataset):
     out, names = dataset
     lm_vertex = None
     for name in names:
@@ -112,13 +115,13 @@ def test_ground_truth_consistent(dataset):
         assert np.array_equal(gt["landmark_src_vertex"], lm_vertex)
 
 
-def test_anthropometry(dataset):
+def test_faces_have_adult_proportions_that_vary(dataset):
     out, names = dataset
     k = {n: i for i, n in enumerate(LANDMARK_NAMES)}
     measured = []
     for name in names:
         lm = _gt(out, name)["landmarks_gt_posed"]
-        dist = lambda a, b: np.linalg.norm(lm[k[a]] - lm[k[b]])  # noqa: E731
+        dist = lambda a, b, lm=lm: np.linalg.norm(lm[k[a]] - lm[k[b]])
         measured.append([dist("nose_bridge", "chin"), dist("left_eye_right", "right_eye_left"),
                          dist("mouth_left", "mouth_right")])
     measured = np.array(measured)
@@ -127,7 +130,7 @@ def test_anthropometry(dataset):
         assert measured[:, col].std() > 1.0  # subjects differ
 
 
-def test_texture_coordinates_and_holes(dataset):
+def test_missing_texture_coordinates_holes_and_skin_under_every_uv(dataset):
     out, names = dataset
     for name in names:
         gt = _gt(out, name)
@@ -144,3 +147,70 @@ def test_texture_coordinates_and_holes(dataset):
         px = img[np.clip(((1 - uv[:, 1]) * h).astype(int), 0, h - 1),
                  np.clip((uv[:, 0] * w).astype(int), 0, w - 1)]
         assert (px.mean(1) > BACKGROUND + 0.1).mean() > 0.97
+
+
+def test_coarse_scans_with_small_textures_are_simulated(tmp_path):
+    """At 1 000 vertices the scanner grid is ~4.5 mm: a landmark may sit nearer the mesh border
+    than the crop's margin by about one grid spacing, which the simulator once refused."""
+    res = run_cli("simulate", tmp_path / "d", "--vertices", 1000, "--texture-size", "64x32")
+    assert res.returncode == 0, res.stderr
+    names = sorted(p.stem for p in (tmp_path / "d" / "scans").glob("*.ply"))
+    assert names == [f"face{i:02d}" for i in range(1, 16)]
+    for name in names:
+        mesh = read_mesh(tmp_path / "d" / "scans" / f"{name}.ply")
+        assert abs(len(mesh.vertices) - 1000) <= 0.07 * 1000
+        assert read_image(mesh.texture).shape == (32, 64, 3)
+        assert len(read_landmarks(tmp_path / "d" / "landmarks" / f"{name}.pp")) == 9
+    assert run_cli("check-data", tmp_path / "d", "-q").returncode == 0
+
+
+# ------------------------------------------------------------------- the test bench's boundary
+
+PIPELINE = ("stages", "geometry", "formats")  # the packages that must not use the test bench
+
+
+def _imported(path, package):
+    """Every module name a Python file imports (relative imports resolved; `from a import b`
+    yields both a and a.b)."""
+    for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")[:len(package.split(".")) - node.level + 1]
+                base = ".".join(parts + ([node.module] if node.module else []))
+            yield base
+            yield from (f"{base}.{a.name}" for a in node.names)
+
+
+def _synthetic_imports(root):
+    """[(file, module)] of the imports of facecli.synthetic in root's pipeline packages."""
+    found = []
+    for sub in PIPELINE:
+        for path in sorted((root / "facecli" / sub).rglob("*.py")):
+            package = ".".join(path.relative_to(root).parent.parts)
+            found += [(str(path.relative_to(root)), m) for m in _imported(path, package)
+                      if m == "facecli.synthetic" or m.startswith("facecli.synthetic.")]
+    return found
+
+
+def test_stages_geometry_and_formats_never_import_the_test_bench():
+    assert (ROOT / "facecli" / "synthetic" / "scans.py").is_file()
+    assert _synthetic_imports(ROOT) == []
+
+
+@pytest.mark.parametrize("where, line", [
+    ("stages/clean.py", "from facecli.synthetic.groundtruth import load_gt"),
+    ("geometry/tps.py", "import facecli.synthetic.scans as s"),
+    ("formats/mesh.py", "from facecli import synthetic"),
+    ("stages/clean.py", "from ..synthetic import groundtruth"),
+    ("formats/sub/deep.py", "def f():\n    from ...synthetic.scans import simulate_dataset"),
+])
+def test_the_boundary_check_sees_every_form_of_import(tmp_path, where, line):
+    for sub in PIPELINE:
+        (tmp_path / "facecli" / sub).mkdir(parents=True)
+    (tmp_path / "facecli" / where).parent.mkdir(exist_ok=True)
+    (tmp_path / "facecli" / where).write_text(f"import numpy as np\n{line}\n")
+    (tmp_path / "facecli" / "stages" / "align.py").write_text("from facecli.geometry import tps\n")
+    assert sorted({f for f, _ in _synthetic_imports(tmp_path)}) == [f"facecli/{where}"]

@@ -1,0 +1,15 @@
+"""Evaluation of a build: model measures (compactness, generalization, specificity of the shape,
+texture and combined models) and registration measures, as the report `facecli evaluate`
+writes to OUT/evaluation.json (layout: docs/evaluation.md).
+
+    measures.py       compactness, generalization, specificity (scalismo's ModelMetrics)
+    search.py         mean per-point distances; the exact, bounded nearest-example search
+    registration.py   closest-point step, border and hole shares, uniformity, true error
+    report.py         evaluate_build: the report from the build's arrays; its JSON and table
+
+Arrays in, dicts out; nothing here prints or touches files.
+"""
+
+from facecli.evaluate.report import evaluate_build, table, to_json
+
+__all__ = ["evaluate_build", "table", "to_json"]

@@ -1,0 +1,319 @@
+"""The evaluation report of a build (evaluation.json) from its arrays: one block per model
+part (shape, texture, combined) and one for the registrations; its JSON text and the short
+table `facecli evaluate` prints. The layout is documented in docs/evaluation.md.
+
+Plain functions on arrays and dicts: no printing, no files (the caller reads the build and
+writes the report).
+"""
+
+import json
+
+import numpy as np
+
+from facecli.evaluate.measures import (
+    GREY_LEVELS,
+    MAX_POINTS,
+    combined_generalization,
+    combined_modes,
+    combined_specificity,
+    compactness,
+    generalization,
+    modes_for_share,
+    principal_modes,
+    specificity,
+    training_data,
+)
+from facecli.evaluate.registration import empty_registration, evaluate_registrations
+
+PARTS = ("shape", "texture", "combined")
+
+
+def evaluate_build(aligned, model, registrations=None, registration_note=None, *, build="",
+                   samples=1000, seed=0, max_points=MAX_POINTS, progress=None):
+    """Every measure of a build: the evaluation report, a JSON-ready dict (to_json).
+
+    aligned: the arrays of aligned.npz (names (k,), shapes (k, 3n) mm, valid (k, n) bool;
+    textures (k, 3q), texture_valid (k, q), texture_mask (H, W) when the build is textured);
+    model: the arrays of model.npz built from them (keys in docs/formats.md); registrations:
+    the keyword arguments of evaluate_registrations (template_vertices, faces, scans, truth,
+    truth_note), or None and registration_note says why there are none; build: the build's
+    name in the report; samples, seed, max_points: of specificity; progress: called with a
+    short phrase before each part (e.g. "texture model"), or None.
+    Raises ValueError when the aligned vectors do not fit the model.
+    """
+    def step(message):
+        if progress is not None:
+            progress(message)
+
+    names = [str(n) for n in aligned["names"]]
+    k = len(names)
+    if k < 3:
+        raise ValueError(f"{k} examples; evaluation needs at least 3")
+    opts = {"samples": samples, "seed": seed, "max_points": max_points}
+
+    step(f"shape model of {k} faces")
+    shapes = _training(aligned["shapes"], aligned["valid"], model, "shape")
+    mean_points = shapes.mean(0).reshape(3, -1).T
+    report = {"format": "facecli-evaluation", "version": 1, "build": str(build),
+              "examples": k, "names": names}
+    report["shape"] = part_report(shapes, aligned["valid"],
+                                  model_modes=len(model["shape_variance"]),
+                                  positions=mean_points, **opts)
+    _note_mismatch(report["shape"], shapes, model, "shape")
+
+    textures = tvalid = texels = None
+    if "texture_variance" not in model:
+        report["texture"] = empty_part("model.npz has no texture model")
+    elif "textures" not in aligned:
+        report["texture"] = empty_part("aligned.npz has no textures")
+    else:
+        step("texture model")
+        tvalid = aligned.get("texture_valid")
+        textures = _training(aligned["textures"], tvalid, model, "texture")
+        texels = _texel_positions(aligned, model, textures.shape[1] // 3)
+        report["texture"] = part_report(textures, tvalid, scale=GREY_LEVELS,
+                                        units=("grey levels", "(sRGB value)²"),
+                                        model_modes=len(model["texture_variance"]),
+                                        positions=texels, **opts)
+        _note_mismatch(report["texture"], textures, model, "texture")
+
+    if "combined_variance" not in model:
+        report["combined"] = empty_part("model.npz has no combined model")
+    elif textures is None:
+        report["combined"] = empty_part("no texture data for the combined model")
+    else:
+        step("combined model")
+        report["combined"] = combined_report(
+            shapes, textures, float(model["shape_weight"]), model["shape_basis"].shape[1],
+            model["texture_basis"].shape[1], aligned["valid"], tvalid,
+            model_modes=len(model["combined_variance"]), shape_positions=mean_points,
+            texture_positions=texels, **opts)
+
+    step("registrations")
+    report["registration"] = (empty_registration(registration_note) if registrations is None
+                              else evaluate_registrations(**registrations))
+    return report
+
+
+def _training(data, valid, model, part):
+    """The completed training vectors (k, 3p) of one part (training_data), after checking that
+    the aligned vectors fit the model."""
+    data = np.asarray(data, np.float64)
+    shape_ok = data.ndim == 2 and data.shape[1] % 3 == 0
+    if not shape_ok or (valid is not None and valid.shape != (len(data), data.shape[1] // 3)):
+        raise ValueError(f"{part} vectors {data.shape} and valid mask "
+                         f"{None if valid is None else valid.shape} do not fit")
+    if not np.isfinite(data).all():
+        raise ValueError(f"{part} vectors hold non-finite values")
+    if model[f"{part}_mean"].shape != (data.shape[1],):
+        raise ValueError(f"{part} vectors of length {data.shape[1]}, the model's have "
+                         f"{model[f'{part}_mean'].shape[0]}")
+    if model[f"{part}_params"].shape[0] != len(data):
+        raise ValueError(f"{len(data)} {part} vectors, the model has "
+                         f"{model[f'{part}_params'].shape[0]} training faces")
+    return training_data(data, valid, model[f"{part}_mean"], model[f"{part}_basis"],
+                         model[f"{part}_params"])
+
+
+def _texel_positions(aligned, model, q):
+    """(q, 2) column/row of every texel of the texture vectors (the mask's row-major order),
+    or None when no mask of q texels is known."""
+    for source in (aligned, model):
+        mask = source.get("texture_mask")
+        if mask is not None and mask.ndim == 2 and int(np.count_nonzero(mask)) == q:
+            rows, cols = np.nonzero(mask)
+            return np.c_[cols, rows].astype(np.float64)
+    return None
+
+
+def _note_mismatch(block, data, model, part):
+    """Note when model.npz's mean is not the mean of the training data (a stale model)."""
+    diff = float(np.abs(data.mean(0) - model[f"{part}_mean"]).max())
+    spread = float(np.sqrt(max(block["total_variance"], 0.0) / data.shape[1]))
+    if diff > 1e-2 * max(spread, 1e-12):
+        block["note"] = (f"model.npz's {part} mean differs from the training data's by up to "
+                         f"{diff:.3g}: the measures describe the model rebuilt from aligned.npz")
+
+
+# ---------------------------------------------------------------------------- part blocks
+
+
+def _list(x):
+    """A JSON-ready list: floats, NaN as None (nested for 2-D)."""
+    a = np.asarray(x, np.float64)
+    if a.ndim > 1:
+        return [_list(row) for row in a]
+    return [None if not np.isfinite(v) else float(v) for v in a]
+
+
+def _pad(x, n):
+    a = np.full(n, np.nan)
+    a[:min(n, len(x))] = np.asarray(x, np.float64)[:n]
+    return a
+
+
+def empty_part(note):
+    """The JSON block of a model part that cannot be evaluated (lists empty, `note` says why)."""
+    return {"available": False, "note": note, "modes": [], "variance": [], "compactness": [],
+            "compactness_share": [], "generalization": {"mean": [], "se": []},
+            "specificity": {"mean": [], "se": []}}
+
+
+def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_modes=None,
+                samples=1000, seed=0, max_points=MAX_POINTS, positions=None):
+    """Every model measure of one part (shape or texture) as a JSON-ready dict.
+
+    data: (k, 3p) completed training vectors (training_data); valid (k, p); scale and units:
+    the distance factor and (distance, variance) unit names; model_modes: the modes the
+    pipeline's model keeps (reported). Lists are indexed by M = 1…k−1 (docs/evaluation.md).
+    """
+    X = np.asarray(data, np.float64)
+    k = len(X)
+    modes = principal_modes(X)
+    c, share = compactness(modes["variance"], modes["total_variance"])
+    gen = generalization(X, valid, scale)
+    spe = specificity(X, valid, samples, seed, scale, max_points, positions=positions)
+    n = k - 1
+    return {
+        "available": True, "note": None,
+        "units": {"distance": units[0], "variance": units[1]},
+        "examples": k, "points": X.shape[1] // 3,
+        "model_modes": None if model_modes is None else int(model_modes),
+        "modes": list(range(1, n + 1)),
+        "variance": _list(_pad(modes["variance"], n)),
+        "total_variance": modes["total_variance"],
+        "compactness": _list(_pad(c, n)),
+        "compactness_share": _list(_pad(share, n)),
+        "modes_90": modes_for_share(share, 0.9),
+        "generalization": {"mean": _list(gen["mean"]), "se": _list(gen["se"]),
+                           "per_example": _list(gen["errors"])},
+        "specificity": {"mean": _list(spe["mean"]), "se": _list(spe["se"]), "samples": samples,
+                        "seed": seed, "points": spe["points"]},
+    }
+
+
+def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
+                    shape_valid=None, texture_valid=None, *, model_modes=None, samples=1000,
+                    seed=0, max_points=MAX_POINTS, shape_positions=None, texture_positions=None):
+    """Every measure of the combined model as a JSON-ready dict; generalization and
+    specificity entries are [shape (mm), texture (grey levels)] pairs."""
+    Xs = np.asarray(shape_data, np.float64)
+    Xt = np.asarray(texture_data, np.float64)
+    k = len(Xs)
+    n = k - 1
+    comb = combined_modes(principal_modes(Xs), principal_modes(Xt), shape_weight, shape_modes,
+                          texture_modes)
+    c, share = compactness(comb["variance"], comb["total_variance"])
+    gen = combined_generalization(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
+                                  texture_valid)
+    spe = combined_specificity(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
+                               texture_valid, samples, seed, max_points=max_points,
+                               shape_positions=shape_positions,
+                               texture_positions=texture_positions)
+
+    def pairs(block, key):  # [shape, texture] per M; null where the M-mode model is undefined
+        rows = _list(np.stack([block["shape"][key], block["texture"][key]], 1))
+        return [None if row == [None, None] else row for row in rows]
+
+    return {
+        "available": True, "note": None,
+        "units": {"distance": ["mm", "grey levels"], "variance": "(sRGB value)² of b = [r·bs; bt]"},
+        "columns": ["shape", "texture"],
+        "examples": k, "shape_weight": float(shape_weight),
+        "shape_modes": comb["ms"], "texture_modes": comb["mt"],
+        "model_modes": None if model_modes is None else int(model_modes),
+        "modes": list(range(1, n + 1)),
+        "variance": _list(_pad(comb["variance"], n)),
+        "total_variance": comb["total_variance"],
+        "compactness": _list(_pad(c, n)),
+        "compactness_share": _list(_pad(share, n)),
+        "modes_90": modes_for_share(share, 0.9),
+        "generalization": {"mean": pairs(gen, "mean"), "se": pairs(gen, "se")},
+        "specificity": {"mean": pairs(spe, "mean"), "se": pairs(spe, "se"), "samples": samples,
+                        "seed": seed, "points": spe["points"]},
+    }
+
+
+# ------------------------------------------------------------------------------- output
+
+
+def jsonable(x):
+    """x with numpy arrays and scalars as JSON types, non-finite floats as None."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def to_json(report):
+    """The text of evaluation.json (indent 1, a final newline, no NaN)."""
+    return json.dumps(jsonable(report), indent=1, allow_nan=False) + "\n"
+
+
+def _at(values, m):
+    """values[m − 1] or None."""
+    return values[m - 1] if values and 1 <= m <= len(values) else None
+
+
+def _fmt(v, se=None, unit=""):
+    if v is None:
+        return "–"
+    return f"{v:.3g} ± {se:.2g}{unit}" if se is not None else f"{v:.3g}{unit}"
+
+
+def table(report):
+    """The short text table of a report: every part's measures at the 90 %-variance mode
+    count, and the registration summary (lines joined by newlines)."""
+    rows = [f"{'model':<9} {'modes':>5} {'M90':>4} {'share':>7}  {'generalization G(M90)':<28} "
+            f"specificity S(M90)"]
+    for part in PARTS:
+        b = report[part]
+        if not b["available"]:
+            rows.append(f"{part:<9} {'–':>5} {'–':>4} {'–':>7}  ({b['note']})")
+            continue
+        m = b["modes_90"]
+        share = _at(b["compactness_share"], m)
+        g, gs = _at(b["generalization"]["mean"], m), _at(b["generalization"]["se"], m)
+        s, ss = _at(b["specificity"]["mean"], m), _at(b["specificity"]["se"], m)
+        if part == "combined":
+            def pair(v, e):
+                return " / ".join(_fmt(a, b, x) for a, b, x in
+                                  zip(v or [None] * 2, e or [None] * 2, (" mm", " gl")))
+            gtxt, stxt = pair(g, gs), pair(s, ss)
+        else:
+            u = " mm" if part == "shape" else " gl"
+            gtxt, stxt = _fmt(g, gs, u), _fmt(s, ss, u)
+        modes = sum(v is not None for v in b["variance"])
+        rows.append(f"{part:<9} {modes:>5} {m:>4} {100 * (share or 0):>6.1f}%  {gtxt:<28} {stxt}")
+    r = report["registration"]
+    if not r["available"]:
+        rows.append(f"registration: ({r['note']})")
+        return "\n".join(rows)
+    bits = []
+    c = r.get("closest_point_step")
+    if c and c["mean"] is not None:
+        bits.append(f"closest-point step {c['mean']:.2f} mm (p95 {c['p95']:.2f})")
+    for key, label in (("border_share", "border"), ("hole_share", "holes"),
+                       ("missing_share", "missing")):
+        if r.get(key):
+            bits.append(f"{label} {100 * r[key]['mean']:.2f} %")
+    u = r.get("uniformity") or {}
+    if u.get("edge_cv_ratio"):
+        bits.append(f"edge CV ×{u['edge_cv_ratio']['mean']:.2f}")
+    if u.get("flipped_share"):
+        bits.append(f"flipped {100 * u['flipped_share']['mean']:.3f} %")
+    gt = r.get("ground_truth")
+    if gt and gt["mean"] is not None:
+        bits.append(f"true error {gt['mean']:.2f} mm (p95 {gt['p95']:.2f})")
+    rows.append(f"registration ({r['pooled_scans']} scans, template {r['template']}): "
+                + "; ".join(bits))
+    return "\n".join(rows)

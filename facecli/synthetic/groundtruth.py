@@ -1,0 +1,68 @@
+"""Ground-truth sidecars (DATA/gt/NAME_gt.npz, the layout of the shared simpop sets, which
+facecli.synthetic.scans writes too) and the true correspondence error of a registration.
+
+Never used by the pipeline stages: only by tests, benchmarks and `facecli evaluate`.
+"""
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facecli.geometry.closest import closest_points, interpolate
+
+# the sidecar arrays correspondence_error reads
+GT_KEYS = ("gt_vertices_posed", "src_triangles", "scan_src_tri", "scan_src_bary")
+
+
+def sidecar_path(data, name):
+    """DATA/gt/NAME_gt.npz: the ground-truth sidecar of scan NAME of dataset folder `data`."""
+    return Path(data) / "gt" / f"{name}_gt.npz"
+
+
+def load_gt(path, required=GT_KEYS):
+    """The arrays of one sidecar as a dict (read without pickle). OSError when it cannot be
+    read; ValueError naming the file when it is not an NPZ archive or lacks a `required` array."""
+    try:
+        with np.load(Path(path), allow_pickle=False) as z:
+            gt = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError) as e:
+        raise ValueError(f"{path}: not an NPZ archive ({e})") from None
+    missing = [k for k in required if k not in gt]
+    if missing:
+        raise ValueError(f"{path}: no {', '.join(missing)}")
+    return gt
+
+
+def source_locations(gt, points):
+    """Source-surface location (triangle (p,), barycentric (p, 3)) of points (p, 3) given in the
+    scan's posed frame: their closest points on the noise-free surface."""
+    _, tri, _, bary = closest_points(gt["gt_vertices_posed"], gt["src_triangles"], points)
+    return tri, bary
+
+
+def scan_surface_tree(gt):
+    """KD-tree of a scan's vertices at their noise-free positions, and their median spacing (mm)."""
+    P = interpolate(gt["gt_vertices_posed"], gt["src_triangles"].astype(np.int64),
+                    gt["scan_src_tri"].astype(np.int64), gt["scan_src_bary"].astype(np.float64))
+    tree = cKDTree(P)
+    spacing = float(np.median(tree.query(P[:2000], k=2)[0][:, 1]))
+    return tree, spacing
+
+
+def correspondence_error(template_points, registered, gt_template, gt_target):
+    """True correspondence error of a registration.
+
+    template_points: (n, 3) template vertices in the template scan's posed frame;
+    registered: (n, 3) their registered positions in the target scan's posed frame.
+    Returns (error (n,) mm, counted (n,) bool): counted where the true correspondent lies on
+    the target's scanned surface (not cropped away, not in a hole).
+    """
+    tri, bary = source_locations(gt_template, template_points)
+    truth = interpolate(gt_target["gt_vertices_posed"], gt_target["src_triangles"].astype(np.int64),
+                        tri, bary)
+    tree, spacing = scan_surface_tree(gt_target)
+    d, _ = tree.query(truth)
+    counted = d < 1.5 * spacing
+    return np.linalg.norm(registered - truth, axis=1), counted
