@@ -171,6 +171,18 @@ def colour_point_model(model, rtol=1e-9):
                       basis=U, variance=sigma ** 2, scores=scores)
 
 
+def landmarks_on_mean(model, triangle, barycentric):
+    """Landmarks (9, 3) mm on the mean shape, from their triangles (9,) of the template and
+    barycentric coordinates (9, 3) there (what OUT/template/template.json holds). Raises
+    ValueError when a triangle is not one of the model's."""
+    faces = topology(model)[0]
+    triangle = np.asarray(triangle, np.int64)
+    if triangle.min() < 0 or triangle.max() >= len(faces):
+        raise ValueError(f"triangle {int(triangle.max())} is not one of the model's {len(faces)}")
+    points = shape_point_model(model).points
+    return (points[faces[triangle]] * np.asarray(barycentric)[:, :, None]).sum(1)
+
+
 # ------------------------------------------------------------------------------ model info
 
 def build_info(model, build_time):

@@ -22,12 +22,13 @@ def small(tmp_path_factory):
     from six registered toy faces (1 200 points) and their 40×32 EXR textures (a corner of
     which no face covers, so the texture mask has an edge inside the image)."""
     from facecli.formats.images import write_image
+    from facecli.formats.landmarks import LANDMARK_NAMES
     from facecli.formats.mesh import Mesh, write_ply
 
     d = tmp_path_factory.mktemp("export_small")
     (d / "registered").mkdir()
     (d / "textures").mkdir()
-    V, F, uv, _, _ = toy_face(nx=30, ny=40)
+    V, F, uv, L, _ = toy_face(nx=30, ny=40)
     rng = np.random.default_rng(7)
     c = V.mean(0)
     fields = [np.exp(-((uv[:, 0] - a) ** 2 + (uv[:, 1] - b) ** 2) / 0.05)[:, None] * rng.normal(0, 4, 3)
@@ -49,6 +50,17 @@ def small(tmp_path_factory):
         rgba[..., :3] = np.clip(rgba[..., :3], 0.01, 1)
         rgba[..., 3] = ~((ii < 8) & (jj < 6))
         write_image(d / "textures" / f"face{i}.exr", rgba)
+    # the template's landmarks as prune writes them: on the vertices nearest toy_face's landmarks
+    idx = [int(np.argmin(((V - p) ** 2).sum(1))) for p in L]
+    tri = [int(np.flatnonzero((F == i).any(1))[0]) for i in idx]
+    bary = (F[tri] == np.array(idx)[:, None]).astype(float)
+    doc = {"names": list(LANDMARK_NAMES), "points": V[idx].tolist(), "triangle": tri,
+           "barycentric": bary.tolist(), "uv": uv[idx].tolist(),
+           "provenance": {"facecli": "test", "stages": {"prune": {}}, "inputs": {}}}
+    (d / "template.json").write_text(json.dumps(doc))
+    doc["provenance"]["stages"] = {"annotate-import": {}}
+    (d / "scan_landmarks.json").write_text(json.dumps(doc))
+    np.save(d / "landmark_vertices.npy", idx)
     regs = sorted((d / "registered").glob("*.ply"))
     for args, out in ((("--textures", d / "textures"), "model"), ((), "shape_only")):
         res = run_cli("align", *regs, *args, "-o", d / f"{out}_aligned.npz", "-q")
@@ -219,9 +231,11 @@ def test_bfm_file_reads_back_as_scalismo_faces_reads_it(small, tmp_path):
 
     model = small / "model.npz"
     m = AppearanceModel.load(model)
-    with h5py.File(export(model, tmp_path / "face.h5", "--format", "bfm"), "r") as f:
+    out = export(model, tmp_path / "face.h5", "--format", "bfm", "--landmarks", small / "template.json")
+    with h5py.File(out, "r") as f:
         check_numbers_and_strings(f)
         assert version(f) == (0, 9)
+        landmarks = json.loads(text(f["metadata/landmarks/json"]))  # scalismo's landmark JSON
         catalog = {k: (text(v["modelType"]), text(v["modelPath"])) for k, v in f["catalog"].items()}
         assert catalog == {"MorphableModel": ("CUSTOM_MODEL", "/"),
                            "MorphableModel.shape": ("POLYGON_MESH_MODEL", "/shape"),
@@ -238,6 +252,11 @@ def test_bfm_file_reads_back_as_scalismo_faces_reads_it(small, tmp_path):
         assert np.array_equal(cells, m.faces)
         check_orthonormal(basis)
         scores = strict(f["color/modelinfo/scores"], "f", 2)
+    from facecli.formats.landmarks import LANDMARK_NAMES
+    assert [lm["id"] for lm in landmarks] == list(LANDMARK_NAMES)
+    mean_face = synth_points(model, tmp_path / "mean_face.ply")
+    np.testing.assert_allclose([lm["coordinates"] for lm in landmarks],
+                               mean_face[np.load(small / "landmark_vertices.npy")], atol=1e-4)
 
     # independently of the exporter: the colours of a texture vector t (3q,) are its texture
     # image, filled outside the mask as the renderer fills it, sampled bilinearly at the
@@ -348,9 +367,14 @@ def test_ply_export_of_a_shape_only_model_has_no_texture(small, tmp_path):
     (("--format", "statismo", "--modes", "2"), "model.npz", "out.h5", 1, "--format ply only"),
     (("--format", "ply", "--model", "texture"), "shape_only.npz", "out.ply", 1, "has no texture"),
     (("--format", "bfm"), "registered/face0.ply", "out.h5", 3, "face0.ply"),
+    (("--format", "bfm", "--landmarks", "scan_landmarks.json"), "model.npz", "out.h5", 4,
+     "not the pruned template's landmarks"),
+    (("--format", "statismo", "--landmarks", "template.json"), "model.npz", "out.h5", 1,
+     "--format bfm only"),
 ])
 def test_export_refuses_in_one_line_and_writes_nothing(small, tmp_path, args, model, out,
                                                        exit_code, says):
+    args = [small / a if a.endswith(".json") else a for a in args]
     res = run_cli("export", small / model, "-o", tmp_path / out, *args)
     line = one_line_error(res)
     assert res.returncode == exit_code and says in line, line
@@ -371,7 +395,16 @@ def test_sample_model_exports_reconstruct_synth(request, tmp_path):
         check_numbers_and_strings(f)
         assert version(f) == (0, 9)
         check_shape_model(f, model, tmp_path)
-    with h5py.File(export(model, tmp_path / "b.h5", "--format", "bfm"), "r") as f:
+    template = model.parent / "template" / "template.json"
+    out = export(model, tmp_path / "b.h5", "--format", "bfm", "--landmarks", template)
+    with h5py.File(out, "r") as f:
         check_numbers_and_strings(f)
         check_shape_model(f["shape"], model, tmp_path)
+        points, faces = read_point_model(f["color"])[:2]
         check_orthonormal(read_point_model(f["color"])[3])
+        landmarks = json.loads(text(f["metadata/landmarks/json"]))
+    # the template's landmarks, placed on the mean shape by their triangles and barycentrics
+    lm = json.loads(template.read_text())
+    on_mean = (points[faces[lm["triangle"]]] * np.array(lm["barycentric"])[:, :, None]).sum(1)
+    assert [x["id"] for x in landmarks] == lm["names"]
+    np.testing.assert_allclose([x["coordinates"] for x in landmarks], on_mean, atol=1e-4)

@@ -25,8 +25,11 @@ SUFFIX = {"statismo": ".h5", "bfm": ".h5", "ply": ".ply"}
               help="ply: the first K modes (default 3; 0: the mean face only).")
 @click.option("--sd", type=opt.Finite(0, opt.MAX_SD, lo_open=True),
               help="ply: each mode at ±X standard deviations (default 3).")
+@click.option("--landmarks", "landmarks_path", type=opt.PathArg,
+              help="bfm: also store these landmarks of the template (OUT/template/"
+                   "template.json), placed on the mean shape, as the file's landmarks.")
 @stage
-def export(model_path, output, fmt, part, modes, sd):
+def export(model_path, output, fmt, part, modes, sd, landmarks_path):
     """Export MODEL (model.npz) for other tools: statismo and Basel (BFM) HDF5 files, or the
     mean and ±k s.d. faces as textured PLY and OBJ (see docs/formats.md, "Exports")."""
     from facecli import export as ex
@@ -38,6 +41,8 @@ def export(model_path, output, fmt, part, modes, sd):
         for name, value in (("--model", part), ("--modes", modes), ("--sd", sd)):
             if value is not None:
                 raise FaceCliError(f"{name} applies to --format ply only")
+    if landmarks_path is not None and fmt != "bfm":
+        raise FaceCliError("--landmarks applies to --format bfm only")
     model = AppearanceModel.load(model_path)
     if fmt == "ply":
         return _faces(model, model_path, output, part, 3 if modes is None else modes,
@@ -57,9 +62,29 @@ def export(model_path, output, fmt, part, modes, sd):
     except ValueError as e:
         raise FaceCliError(f"{model_path}: {e}: --format bfm needs one "
                            "(--format statismo exports the shape model alone)") from None
-    write_bfm(output, shape, colour, info)
+    landmarks = None if landmarks_path is None else _landmarks(model, landmarks_path)
+    write_bfm(output, shape, colour, info, landmarks)
     return (f"export: {output}: Basel multi-model, {n} points, {k} shape and "
-            f"{len(colour.variance)} colour modes")
+            f"{len(colour.variance)} colour modes" + (", 9 landmarks" if landmarks else ""))
+
+
+def _landmarks(model, path):
+    """{name: (3,)} of a canonical landmark JSON of the template, on the model's mean shape."""
+    from facecli import export as ex
+    from facecli.cli.files import read_landmark_json
+    from facecli.errors import LandmarkError
+    from facecli.formats.landmarks import LANDMARK_NAMES
+
+    lm = read_landmark_json(path)
+    stages = (lm.get("provenance") or {}).get("stages", {})
+    if "triangle" not in lm or "prune" not in stages:  # a scan's landmarks have other triangles
+        raise LandmarkError(f"{path}: not the pruned template's landmarks (want "
+                            "OUT/template/template.json, as prune writes it)")
+    try:
+        points = ex.landmarks_on_mean(model, lm["triangle"], lm["barycentric"])
+    except ValueError as e:
+        raise LandmarkError(f"{path}: not landmarks of this model's template ({e})") from None
+    return dict(zip(LANDMARK_NAMES, points))
 
 
 def _faces(model, model_path, output, part, modes, sd):

@@ -63,9 +63,12 @@ def write_statismo(path, model, info):
             _point_model(f, model, info, "itkStandardMeshRepresenter", "0.1")
 
 
-def write_bfm(path, shape, colour, info):
+def write_bfm(path, shape, colour, info, landmarks=None):
     """Write a Basel multi-model file (scalismo-faces' MoMo without expressions) at `path`,
-    atomically: PointModel `shape` (mm) and `colour` (RGB in [0, 1]) on the same points."""
+    atomically: PointModel `shape` (mm) and `colour` (RGB in [0, 1]) on the same points, and
+    `landmarks` {name: (3,) mm} as scalismo's landmark JSON in /metadata/landmarks/json."""
+    import json
+
     import h5py
 
     if not np.array_equal(np.asarray(shape.points, np.float32), np.asarray(colour.points, np.float32)):
@@ -88,7 +91,11 @@ def write_bfm(path, shape, colour, info):
             _version(g)
             _point_model(g, colour, info, "gravis::MeshColorRepresenter", None)
             _string(g["representer"], "colorspace", "RGB")
-            f.create_group("metadata/landmarks")
+            g = f.create_group("metadata/landmarks")
+            if landmarks:
+                _string(g, "json", json.dumps([
+                    {"id": str(name), "coordinates": [float(c) for c in np.asarray(p, float)]}
+                    for name, p in landmarks.items()]))
 
 
 def _point_model(g, model, info, representer_name, representer_version):
