@@ -21,6 +21,9 @@ import numpy as np
 from facecli.formats.atomic import atomic_path
 
 MAJOR_VERSION, MINOR_VERSION = 0, 9
+# the oldest file format, and nothing newer than HDF5 1.8's: statismo was built on HDF5 1.8,
+# and scalismo's reader (jhdf) reads these versions
+LIBVER = ("earliest", "v108")
 
 
 @dataclass
@@ -58,7 +61,7 @@ def write_statismo(path, model, info):
     import h5py
 
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", libver=LIBVER) as f:
             _version(f)
             _point_model(f, model, info, "itkStandardMeshRepresenter", "0.1")
 
@@ -74,7 +77,7 @@ def write_bfm(path, shape, colour, info, landmarks=None):
     if not np.array_equal(np.asarray(shape.points, np.float32), np.asarray(colour.points, np.float32)):
         raise ValueError("the shape and colour models must share their points")
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", libver=LIBVER) as f:
             _version(f)
             catalog = f.create_group("catalog")
             for entry, model_type, model_path in (
