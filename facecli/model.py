@@ -85,28 +85,78 @@ class PCAModel:
         return float(np.sqrt((np.asarray(b) ** 2 / self.variance).sum()))
 
 
-def build_pca(data, missing=None, variance_fraction=0.98):
-    """A PCAModel of the rows of data (k, d) with missing entries (k, d) bool (EM-imputed)."""
-    p = pca(data, variance_fraction, missing)
-    return PCAModel(p["mean"], p["basis"], p["variance"], p["params"], float(p["total_variance"]))
+def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False, tile=1):
+    """A PCAModel of the rows of data (k, d) with missing entries (k, d) bool (EM-imputed).
+
+    data and missing may be arrays or row sources too large to hold (an archive NpzMember or
+    RowStream, read by runs of rows): then the PCA runs out of core (facecli.outofcore
+    ColumnStore scratch files, geometry.pca.pca_columns) and the basis is an np.memmap of a
+    scratch file (written block by block; save() streams it). missing may have d / tile
+    columns, repeated `tile` times (the paper layout's x, y, z or r, g, b blocks).
+    fill_column_mean: start each missing entry from its column's mean over the examples that
+    have it (else from the value given).
+    """
+    if isinstance(data, np.ndarray) and (missing is None or isinstance(missing, np.ndarray)):
+        X = np.array(data, np.float64)
+        if missing is not None:
+            missing = np.tile(missing, (1, tile))
+            if fill_column_mean:
+                X[missing] = np.broadcast_to(_column_means(X, missing), X.shape)[missing]
+        p = pca(X, variance_fraction, missing)
+        return PCAModel(p["mean"], p["basis"], p["variance"], p["params"],
+                        float(p["total_variance"]))
+    from facecli.geometry.pca import basis_blocks, pca_columns
+    from facecli.outofcore import ColumnStore, disk_array, write_rows
+
+    k, d = data.shape
+    dtype = np.float32 if np.dtype(data.dtype) == np.float32 else np.float64
+    store = _column_store(data, dtype, ColumnStore)
+    miss = None
+    if missing is not None:
+        miss = _column_store(missing, bool, ColumnStore, tile, int(store.starts[1]))
+        if fill_column_mean:
+            for b in range(store.n_blocks):
+                X, m = store.read(b).astype(np.float64), miss.read(b)
+                if m.any():
+                    store.write(b, np.where(m, _column_means(X, m), X))
+    p = pca_columns(store, miss, variance_fraction)
+    basis, fd = disk_array((d, p["coef"].shape[1]))
+    for cols, B in basis_blocks(store, p["mean"], p["coef"]):
+        write_rows(fd, basis, cols.start, B)
+    return PCAModel(p["mean"], basis, p["variance"], p["params"], float(p["total_variance"]))
+
+
+def _column_means(X, missing):
+    """Each column's mean (d,) over the rows where it is not missing (0 where all are)."""
+    count = np.maximum((~missing).sum(0), 1)
+    return np.where(missing, 0.0, X).sum(0) / count
+
+
+def _column_store(source, dtype, ColumnStore, tile=1, block_cols=None):
+    """A ColumnStore of a row source (NpzMember, RowStream or array), columns repeated `tile`
+    times."""
+    k = source.shape[0]
+    store = ColumnStore(k, source.shape[1] * tile, dtype, block_cols)
+    i = 0
+    for run in (source.runs() if hasattr(source, "runs") else [np.asarray(source)]):
+        store.write_rows(i, np.tile(run, (1, tile)) if tile > 1 else run)
+        i += len(run)
+    return store
 
 
 def build_shape_model(shapes, missing_points, variance_fraction=0.98):
-    """Shape PCA of aligned shapes (k, 3n) mm with missing points (k, n) bool."""
-    missing = np.tile(missing_points, (1, 3))  # paper layout: x block, y block, z block
-    return build_pca(shapes, missing, variance_fraction)
+    """Shape PCA of aligned shapes (k, 3n) mm with missing points (k, n) bool (arrays or row
+    sources, see build_pca)."""
+    # paper layout: x block, y block, z block
+    return build_pca(shapes, missing_points, variance_fraction, tile=3)
 
 
 def build_texture_model(textures, missing_texels, variance_fraction=0.98):
-    """Texture PCA of aligned textures (k, 3q) (sRGB in [0, 1]) with missing texels (k, q)."""
-    missing = np.tile(missing_texels, (1, 3))
+    """Texture PCA of aligned textures (k, 3q) (sRGB in [0, 1]) with missing texels (k, q)
+    (arrays or row sources, see build_pca)."""
     # start the imputation from each texel's mean over the scans that have it: with as many
     # modes as examples minus one the fit leaves missing texels free, so the start is the answer
-    X = np.array(textures, np.float64)
-    count = np.maximum((~missing).sum(0), 1)
-    column_mean = np.where(missing, 0.0, X).sum(0) / count
-    X[missing] = np.broadcast_to(column_mean, X.shape)[missing]
-    return build_pca(X, missing, variance_fraction)
+    return build_pca(textures, missing_texels, variance_fraction, fill_column_mean=True, tile=3)
 
 
 def build_combined_model(shape_params, texture_params, shape_weight=None, variance_fraction=0.98):
@@ -335,12 +385,14 @@ def build_model(aligned, variance_fraction=0.98, shape_weight=None, provenance=N
     """The appearance model of an aligned stack (the arrays of aligned.npz, docs/formats.md).
 
     Shape PCA always; with textures, the texture PCA and the combined PCA of [Ws·bs; bt].
-    Raises ValueError when the faces do not vary (no variation to model).
+    The stack's shapes, valid, textures and texture_valid may be row sources (archive.load_npz
+    with lazy=…): then the PCAs run out of core (see build_pca). Raises ValueError when the
+    faces do not vary (no variation to model).
     """
-    shape = build_shape_model(aligned["shapes"], ~aligned["valid"], variance_fraction)
+    shape = build_shape_model(aligned["shapes"], _negated(aligned["valid"]), variance_fraction)
     texture = combined = None
     if "textures" in aligned:
-        texture = build_texture_model(aligned["textures"], ~aligned["texture_valid"],
+        texture = build_texture_model(aligned["textures"], _negated(aligned["texture_valid"]),
                                       variance_fraction)
         combined, shape_weight = build_combined_model(shape.params, texture.params, shape_weight,
                                                       variance_fraction)
@@ -353,6 +405,15 @@ def build_model(aligned, variance_fraction=0.98, shape_weight=None, provenance=N
         texture_reference=aligned.get("mean_texture") if texture is not None else None,
         scaled=bool(aligned.get("scaled", np.array(False))),
         variance_fraction=variance_fraction, provenance=provenance)
+
+
+def _negated(valid):
+    """~valid for an array; for a row source (NpzMember, RowStream) a RowStream of it."""
+    if isinstance(valid, np.ndarray):
+        return ~valid
+    from facecli.formats.archive import RowStream
+
+    return RowStream(valid.shape, bool, lambda: (~run for run in valid.runs()))
 
 
 def load_model(path):

@@ -343,42 +343,60 @@ def align(registered, output, scale, texture_dir, min_coverage):
 
     Points and texels flagged not valid are missing data: they carry no weight in the fits.
     """
+    import functools
     import json
 
     import numpy as np
 
     from facecli.formats.archive import save_npz
     from facecli.formats.images import read_image, read_metadata
+    from facecli.outofcore import Lazy
     from facecli.provenance import EXR_PROVENANCE, record, to_json
     from facecli.stages.align import align as align_stack
 
     if len(registered) < 2:
         raise FaceCliError("align needs at least two registered shapes")
-    meshes = [read_scan(p, no_texture=True) for p in registered]
-    n = len(meshes[0].vertices)
-    for p, m in zip(registered, meshes):
-        if len(m.vertices) != n or not np.array_equal(m.faces, meshes[0].faces):
-            raise InputError(f"{p}: not in the topology of {registered[0]} "
+    # one scan's files at a time (facecli.outofcore.Lazy): memory does not grow with the scans
+    first = read_scan(registered[0], no_texture=True)
+    n, k = len(first.vertices), len(registered)
+    ups = {}
+
+    @functools.lru_cache(maxsize=1)
+    def mesh(i):
+        m = first if i == 0 else read_scan(registered[i], no_texture=True)
+        if len(m.vertices) != n or not np.array_equal(m.faces, first.faces):
+            raise InputError(f"{registered[i]}: not in the topology of {registered[0]} "
                              f"({len(m.vertices)} vertices, want {n})")
-    valid = np.stack([m.props.get("valid", np.ones(n)) > 0 for m in meshes])
-    uv = meshes[0].uv if meshes[0].uv is not None else np.zeros((n, 2))
+        ups[i] = provenance_of(m)
+        return m
+
+    shapes = Lazy(k, lambda i: mesh(i).vertices)
+    valid = Lazy(k, lambda i: mesh(i).props.get("valid", np.ones(n)) > 0)
+    uv = first.uv if first.uv is not None else np.zeros((n, 2))
     images, paths, records = None, [], []
     if texture_dir is not None:
         paths = [texture_dir / f"{p.stem}.exr" for p in registered]
         for p in paths:
             if not p.is_file():
                 raise InputError(f"{p}: no warped texture for {p.stem} (run texwarp)")
-        images = [read_image(p) for p in paths]
-        if len({im.shape for im in images}) > 1 or images[0].shape[2] != 4:
-            raise InputError(f"{texture_dir}: the textures must all be RGBA of one size")
-        images = np.stack(images)
+        size = read_image(paths[0]).shape
+
+        def image(i):
+            im = read_image(paths[i])
+            if im.shape != size or im.shape[2] != 4:
+                raise InputError(f"{paths[i]}: the textures must all be RGBA of one size "
+                                 f"({im.shape[1]}x{im.shape[0]}x{im.shape[2]}, "
+                                 f"{paths[0].name} is {size[1]}x{size[0]}x{size[2]})")
+            return im
+
+        images = Lazy(k, image)
         records = [json.loads(r) for r in (read_metadata(p, EXR_PROVENANCE) for p in paths) if r]
-    arrays, report = align_stack(np.stack([m.vertices for m in meshes]), valid,
-                                 meshes[0].faces, uv, np.array([p.stem for p in registered]),
+    arrays, report = align_stack(shapes, valid, first.faces, uv,
+                                 np.array([p.stem for p in registered]),
                                  scale=scale, images=images, min_coverage=min_coverage)
     prov = record("align", {"scale": scale, "textures": texture_dir is not None,
                             "min_coverage": min_coverage}, [*registered, *paths],
-                  [provenance_of(m) for m in meshes] + records)
+                  [ups[i] for i in range(k)] + records)
     save_npz(output, "aligned", {**arrays, "provenance": np.array(to_json(prov))})
     note = ""
     if images is not None:
@@ -411,7 +429,8 @@ def pca_command(aligned, output, variance, shape_weight, params_csv):
     from facecli.model import build_model
     from facecli.provenance import record, to_json
 
-    data = load_npz(aligned, "aligned", ("shapes", "valid", "faces", "uv", "names"))
+    data = load_npz(aligned, "aligned", ("shapes", "valid", "faces", "uv", "names"),
+                    lazy=("shapes", "valid", "textures", "texture_valid"))  # read by runs
     k = len(data["names"])
     if k < 2:
         raise InputError(f"{aligned}: a model needs at least two faces")

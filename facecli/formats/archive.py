@@ -12,51 +12,181 @@ from facecli.formats.atomic import atomic_path
 FORMAT_VERSION = 1
 
 
+class RowStream:
+    """An array too large to hold, given as consecutive runs of rows: shape, dtype, and
+    `runs()` yielding arrays (r, *shape[1:]) whose rows add up to shape[0]. write_npz writes it
+    run by run; `read()` assembles it (small cases only)."""
+
+    def __init__(self, shape, dtype, runs):
+        self.shape, self.dtype, self._runs = tuple(shape), np.dtype(dtype), runs
+
+    ndim = property(lambda self: len(self.shape))
+
+    def runs(self):
+        return self._runs()
+
+    def read(self):
+        return np.concatenate(list(self.runs())) if self.shape[0] else \
+            np.zeros(self.shape, self.dtype)
+
+
+def _streamed(value):
+    """Whether write_npz writes `value` run by run (it is not held in memory whole)."""
+    return isinstance(value, (RowStream, NpzMember, np.memmap))
+
+
+def _memmap_runs(arr):
+    """Row runs of a memmap, each one's pages dropped from memory after it is copied."""
+    from facecli.outofcore import block_bytes, release
+
+    budget = block_bytes()
+    row = max(int(np.prod(arr.shape[1:], dtype=np.int64)) * arr.dtype.itemsize, 1)
+    step = max(1, budget // row)
+    for i in range(0, max(len(arr), 1) if arr.ndim else 1, step):
+        run = np.array(arr[i:i + step]) if arr.ndim else np.array(arr)
+        release(arr)
+        yield run
+
+
+def _write_member(zf, key, value, compresslevel):
+    info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+    info.compress_type = zipfile.ZIP_DEFLATED
+    if not _streamed(value):
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, np.asanyarray(value), allow_pickle=False)
+        zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
+                    compresslevel=compresslevel)
+        return
+    if value.dtype == object:
+        raise TypeError(f"{key}: object arrays cannot be stored without pickle")
+    shape, dtype = tuple(value.shape), np.dtype(value.dtype)
+    runs = value.runs() if not isinstance(value, np.memmap) else _memmap_runs(value)
+    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+              "shape": shape}
+    head = io.BytesIO()
+    try:  # the version np.save picks: 1.0 unless the header needs more room
+        np.lib.format.write_array_header_1_0(head, header)
+    except ValueError:
+        head = io.BytesIO()
+        np.lib.format.write_array_header_2_0(head, header)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    info.file_size = len(head.getvalue()) + nbytes  # decides zip64 before the data is seen
+    info._compresslevel = compresslevel
+    written = 0
+    # a member of the zip that is being written at the atomic tmp path
+    with zf.open(info, mode="w") as f:
+        f.write(head.getvalue())
+        for run in runs:
+            run = np.ascontiguousarray(run, dtype)
+            f.write(run.data if run.size else b"")
+            written += run.nbytes
+    if written != nbytes:
+        raise ValueError(f"{key}: {written} bytes streamed for a {shape} {dtype} array")
+
+
 def write_npz(path, arrays, compresslevel=1):
     """Write `arrays` (dict name -> array) as an NPZ archive np.load reads, atomically.
 
     Unlike np.savez_compressed the bytes are reproducible (fixed member timestamps), so the
-    same arrays always give the same file. Object arrays are refused (no pickle).
+    same arrays always give the same file. Object arrays are refused (no pickle). A RowStream,
+    an NpzMember or an np.memmap value is written run by run of rows, never held whole.
     """
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as zf:
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", allowZip64=True) as zf:
         for key, value in arrays.items():
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.asanyarray(value), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
-                        compresslevel=compresslevel)
+            _write_member(zf, key, value, compresslevel)
 
 
 def save_npz(path, kind, arrays):
     """Write a facecli archive: `arrays` plus `kind` and `format_version` keys (see write_npz)."""
     for k, v in arrays.items():
-        if np.asarray(v).dtype == object:
+        if not _streamed(v) and np.asarray(v).dtype == object:
             raise TypeError(f"{k}: object arrays cannot be stored without pickle")
     write_npz(path, {"kind": np.array(kind), "format_version": np.array(FORMAT_VERSION), **arrays})
 
 
-def load_npz(path, kind, required=()):
+class NpzMember:
+    """One array of an NPZ archive, read run by run of rows (never whole unless asked).
+
+    shape, dtype and ndim as the array's; runs(rows) yields consecutive (r, *shape[1:]) arrays;
+    read() the whole array. A float array with NaN or infinite values raises InputError (naming
+    the file and key) when the run holding them is read.
+    """
+
+    def __init__(self, path, key):
+        self.path, self.key = Path(path), key
+        with zipfile.ZipFile(self.path) as zf, zf.open(f"{key}.npy") as f:
+            self._header(f)
+
+    def _header(self, f):
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+            np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(f)
+        if dtype.hasobject:
+            raise ValueError("object arrays are not read (no pickle)")
+        self.shape, self.fortran, self.dtype = tuple(shape), fortran, dtype
+        return f
+
+    ndim = property(lambda self: len(self.shape))
+
+    def runs(self, rows=None):
+        """Consecutive runs of `rows` rows (default: as many as fit in
+        facecli.outofcore.block_bytes())."""
+        from facecli.outofcore import block_bytes
+
+        if self.fortran or self.ndim == 0:
+            yield self.read()
+            return
+        row = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        rows = rows or max(1, block_bytes() // max(row, 1))
+        with zipfile.ZipFile(self.path) as zf, zf.open(f"{self.key}.npy") as f:
+            self._header(f)
+            for i in range(0, self.shape[0], rows):
+                r = min(rows, self.shape[0] - i)
+                data = f.read(r * row)
+                if len(data) != r * row:
+                    raise InputError(f"{self.path}: '{self.key}' is truncated")
+                run = np.frombuffer(data, self.dtype).reshape(r, *self.shape[1:])
+                self._check(run)
+                yield run
+
+    def read(self):
+        with np.load(self.path, allow_pickle=False) as z:
+            a = z[self.key]
+        self._check(a)
+        return a
+
+    def _check(self, a):
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise InputError(f"{self.path}: not a valid archive: '{self.key}' has NaN or "
+                             "infinite values")
+
+
+def load_npz(path, kind, required=(), lazy=()):
     """Read an archive written by save_npz; check its kind, version and required keys.
 
-    Returns a dict name -> array. Raises InputError naming the file and the problem.
+    Returns a dict name -> array; the keys named in `lazy` are NpzMember handles instead (read
+    run by run; their values are checked as they are read). Raises InputError naming the
+    file and the problem.
     """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     try:
         with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+            data = {k: (NpzMember(path, k) if k in lazy else z[k]) for k in z.files}
     except (OSError, ValueError, EOFError) as e:
         raise InputError(f"{path}: not a readable NPZ archive ({e})") from None
     except Exception as e:  # noqa: BLE001 - zipfile raises its own error types
         raise InputError(f"{path}: not a readable NPZ archive ({type(e).__name__})") from None
     got = data.get("kind")
-    got = str(got) if got is not None and got.ndim == 0 and got.dtype.kind == "U" else ""
+    got = str(got) if isinstance(got, np.ndarray) and got.ndim == 0 and got.dtype.kind == "U" \
+        else ""
     if got != kind:
         raise InputError(f"{path}: is {'a ' + repr(got) if got else 'not a facecli'} archive, "
                          f"want {kind!r}")
     version = data.get("format_version")
-    version = int(version) if version is not None and version.ndim == 0 \
+    version = int(version) if isinstance(version, np.ndarray) and version.ndim == 0 \
         and version.dtype.kind in "iu" else None
     if version != FORMAT_VERSION:
         raise InputError(f"{path}: format version {version if version is not None else 'missing'}"
@@ -111,8 +241,8 @@ def _check_matrix(data, key, rows=None, cols=None):
         return f"'{key}' has {a.shape[0]} rows, want {rows}"
     if cols is not None and a.shape[1] != cols:
         return f"'{key}' has {a.shape[1]} columns, want {cols}"
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
-        return f"'{key}' has NaN or infinite values"
+    if a.dtype.kind == "f" and not isinstance(a, NpzMember) and not np.isfinite(a).all():
+        return f"'{key}' has NaN or infinite values"  # an NpzMember checks as it is read
     return None
 
 

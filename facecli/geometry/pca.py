@@ -4,6 +4,8 @@ gain/offset fit of the texture 1-D Procrustes."""
 
 import numpy as np
 
+from facecli.outofcore import ArrayColumns, block_bytes
+
 
 def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2):
     """PCA of k examples (rows of `data`, (k, d)).
@@ -17,28 +19,133 @@ def pca(data, variance_fraction=0.98, missing=None, em_iterations=100, tol=1e-2)
     k − 1 modes, it fits every example exactly and the missing entries keep their start values.
     Returns dict: mean (d,), basis (d, m) orthonormal columns, variance (m,) descending,
     params (k, m) = basisᵀ (x − mean), total_variance, the imputed data (k, d).
+
+    The in-memory case of pca_columns (which see), on one array.
     """
     X = np.array(data, np.float64)
-    k = len(X)
+    store = ArrayColumns(X)
+    miss = None if missing is None else ArrayColumns(np.asarray(missing, bool))
+    p = pca_columns(store, miss, variance_fraction, em_iterations, tol)
+    basis = np.concatenate([B for _, B in basis_blocks(store, p["mean"], p["coef"])])
+    return {"mean": p["mean"], "basis": basis, "variance": p["variance"], "params": p["params"],
+            "total_variance": p["total_variance"], "data": X}
+
+
+def pca_columns(store, missing=None, variance_fraction=0.98, em_iterations=100, tol=1e-2):
+    """pca() of a (k, d) matrix swept by column blocks, never held whole.
+
+    store: a facecli.outofcore ColumnStore or ArrayColumns (k, n_blocks, read(b) -> (k, db),
+    write(b, block)); missing: the same over a bool matrix, or None. The imputed values are
+    written back into `store`. Memory: one block, the k × k Gram matrix and O(d) vectors.
+    Each EM iteration is two sweeps: the observed-entry fits, then the fill fused with the
+    next Gram matrix. Returns dict: mean (d,), coef (k, m) with basis = (X − mean)ᵀ coef
+    (basis_blocks writes it), variance (m,), params (k, m), total_variance.
+    """
+    k = store.k
     if k < 2:
         raise ValueError("PCA needs at least two examples")
-    incomplete = [] if missing is None else [i for i in range(k) if missing[i].any()]
-    for _ in range(em_iterations if incomplete else 1):
-        mean, basis, var, total = gram_pca(X, variance_fraction)
-        if basis.shape[1] >= k - 1:
+    incomplete = np.zeros(k, bool)
+    if missing is not None:
+        for b in range(missing.n_blocks):
+            incomplete |= missing.read(b).any(1)
+    mean, G, sumsq, _ = _sweep(store)
+    for _ in range(em_iterations if incomplete.any() else 1):
+        coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
+        if coef.shape[1] >= k - 1:
             break  # every example is fitted exactly: the observed entries leave the rest free
-        change = 0.0
-        for i in incomplete:
-            mis = missing[i]
-            fill = mean[mis] + basis[mis] @ fit_observed(basis, mean, X[i], mis)
-            change = max(change, float(np.abs(fill - X[i, mis]).max()))
-            X[i, mis] = fill
+        fits = _fit_observed_columns(store, missing, mean, coef, np.flatnonzero(incomplete))
+        mean, G, sumsq, change = _sweep(store, missing, mean, coef, fits)
         if change < tol:
             break
-    if incomplete:
-        mean, basis, var, total = gram_pca(X, variance_fraction)
-    return {"mean": mean, "basis": basis, "variance": var, "params": (X - mean) @ basis,
-            "total_variance": total, "data": X}
+    coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
+    return {"mean": mean, "coef": coef, "variance": var, "params": G @ coef,
+            "total_variance": total}
+
+
+def basis_blocks(store, mean, coef):
+    """The PCA basis (d, m) of pca_columns, block by block: yields (columns slice, basis rows
+    (db, m)) with basis = (X − mean)ᵀ coef."""
+    for b in range(store.n_blocks):
+        cols = store.columns(b)
+        yield cols, (store.read(b).astype(np.float64) - mean[cols]).T @ coef
+
+
+def _sweep(store, missing=None, mean=None, coef=None, fits=None):
+    """One pass over the blocks: with `fits` (dict example -> parameters (m,)), first set each
+    incomplete example's missing entries to mean + basis · its parameters (from the blocks as
+    they were) and write the blocks back. Returns the mean (d,), the centred Gram matrix
+    (k, k), Σx² and the largest change of a filled entry."""
+    k, d = store.k, store.d
+    new_mean, G, sumsq, change = np.empty(d), np.zeros((k, k)), 0.0, 0.0
+    rows = np.array(sorted(fits), int) if fits else np.zeros(0, int)
+    P = np.array([fits[i] for i in rows]) if fits else None
+    for b in range(store.n_blocks):
+        cols = store.columns(b)
+        X = store.read(b).astype(np.float64)
+        if fits:
+            mis = missing.read(b)[rows]
+            if mis.any():
+                B = (X - mean[cols]).T @ coef  # (db, m) basis rows from the data as it was
+                fill = mean[cols] + P @ B.T  # (len(rows), db)
+                sub = X[rows]
+                if np.issubdtype(store.dtype, np.floating) and store.dtype != np.float64:
+                    fill = fill.astype(store.dtype).astype(np.float64)  # as it is stored
+                change = max(change, float(np.abs(fill - sub)[mis].max(initial=0.0)))
+                X[rows] = np.where(mis, fill, sub)
+                store.write(b, X)
+        mu = X.mean(0)
+        new_mean[cols] = mu
+        Xc = X - mu
+        G += Xc @ Xc.T
+        sumsq += float(np.einsum("ij,ij->", X, X))
+    return new_mean, G, sumsq, change
+
+
+def _fit_observed_columns(store, missing, mean, coef, rows):
+    """fit_observed for each example in `rows` over the blocks: dict example -> (m,)."""
+    m = coef.shape[1]
+    group = max(1, block_bytes() // (8 * m * m))  # normal matrices held at once
+    out = {}
+    for g0 in range(0, len(rows), group):
+        sel = rows[g0:g0 + group]
+        V, N = np.zeros((len(sel), m)), np.zeros((len(sel), m, m))
+        for b in range(store.n_blocks):
+            cols = store.columns(b)
+            Xc = store.read(b).astype(np.float64) - mean[cols]
+            mis = missing.read(b)[sel]
+            B = Xc.T @ coef  # (db, m) basis rows
+            V += np.where(mis, 0.0, Xc[sel]) @ B
+            for j in np.flatnonzero(mis.any(1)):
+                Bm = B[mis[j]]
+                N[j] += Bm.T @ Bm
+        for j, i in enumerate(sel):
+            out[int(i)] = np.linalg.lstsq(np.eye(m) - N[j], V[j], rcond=1e-10)[0]
+    return out
+
+
+def _modes(G, sumsq, d, variance_fraction):
+    """The kept modes of a centred Gram matrix G (k, k): (coef (k, m), variances (m,), total).
+
+    Xc Xcᵀ = U S² Uᵀ (eigh) gives the basis Φ = Xcᵀ U S⁻¹, as an SVD of Xc would; coef is
+    U S⁻¹ times the inverse Cholesky factor of ΦᵀΦ = coefᵀ G coef, so that Φ = Xcᵀ coef is
+    orthonormal to machine precision (the QR of Φ, without Φ).
+    """
+    k = len(G)
+    w, U = np.linalg.eigh(G)
+    order = np.argsort(w)[::-1]
+    w, U = np.clip(w[order], 0.0, None), U[:, order]
+    var = w / (k - 1)
+    total = float(var.sum())
+    # identical examples leave only rounding noise: below 1e-9 of the data's own scale (RMS)
+    if total <= 1e-18 * max(sumsq / (k * d), 1e-300) * d:
+        raise ValueError("all examples are identical: there is no variation to model")
+    nonzero = int((var > total * 1e-12).sum())
+    cum = np.cumsum(var) / total
+    m = max(1, min(int(np.searchsorted(cum, variance_fraction - 1e-12) + 1), nonzero, k - 1))
+    coef = U[:, :m] / np.sqrt(w[:m])
+    R = np.linalg.cholesky(coef.T @ G @ coef).T  # upper, positive diagonal: ΦᵀΦ = RᵀR
+    coef = np.linalg.solve(R.T, coef.T).T  # coef R⁻¹
+    return coef, var[:m], total
 
 
 def fit_observed(basis, mean, x, missing):
@@ -52,39 +159,31 @@ def fit_observed(basis, mean, x, missing):
 
 
 def gram_pca(X, variance_fraction):
-    """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d).
-
-    The eigenvectors of the k × k Gram matrix of the centred data (k ≪ d), Xc Xcᵀ = U S² Uᵀ
-    (numpy's eigh), give the basis Φ = Xcᵀ U S⁻¹, as an SVD of Xc would — O(k² d) work, no
-    d × d matrix anywhere.
-    """
-    k = len(X)
-    mean = X.mean(0)
-    Xc = X - mean
-    w, U = np.linalg.eigh(Xc @ Xc.T)
-    order = np.argsort(w)[::-1]
-    w, U = np.clip(w[order], 0.0, None), U[:, order]
-    var = w / (k - 1)
-    total = float(var.sum())
-    # identical examples leave only rounding noise: below 1e-9 of the data's own scale (RMS)
-    if total <= 1e-18 * max(float((X ** 2).mean()), 1e-300) * X.shape[1]:
-        raise ValueError("all examples are identical: there is no variation to model")
-    nonzero = int((var > total * 1e-12).sum())
-    cum = np.cumsum(var) / total
-    m = max(1, min(int(np.searchsorted(cum, variance_fraction - 1e-12) + 1), nonzero, k - 1))
-    basis = Xc.T @ (U[:, :m] / np.sqrt(w[:m]))
-    # one Gram–Schmidt pass (QR) restores orthonormality to machine precision; keep signs
-    q, r = np.linalg.qr(basis)
-    basis = q * np.sign(np.diag(r))
-    return mean, basis, var[:m], total
+    """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d),
+    through the k × k Gram matrix (no d × d matrix anywhere; see _modes)."""
+    p = pca(X, variance_fraction)
+    return p["mean"], p["basis"], p["variance"], p["total_variance"]
 
 
 def gain_offset(x, y):
     """Per-channel least-squares gain and offset taking colours x (q, c) onto y (q, c):
-    y ≈ gain · x + offset. Returns (gain (c,), offset (c,))."""
+    y ≈ gain · x + offset. Returns (gain (c,), offset (c,)).
+
+    The closed form of the 2-parameter least squares (centred sums); a channel whose x is
+    constant gets the minimum-norm solution, as lstsq would."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
     c = x.shape[1]
-    gain, offset = np.ones(c), np.zeros(c)
-    ones = np.ones(len(x))
-    for j in range(c):
-        (gain[j], offset[j]), *_ = np.linalg.lstsq(np.c_[x[:, j], ones], y[:, j], rcond=None)
+    if len(x) == 0:
+        return np.ones(c), np.zeros(c)
+    mx, my = x.mean(0), y.mean(0)
+    xc = x - mx
+    sxx = np.einsum("ij,ij->j", xc, xc)
+    sxy = np.einsum("ij,ij->j", xc, y - my)
+    flat = sxx <= 1e-12 * np.maximum(np.einsum("ij,ij->j", x, x), 1e-300)
+    gain = np.where(flat, 0.0, sxy / np.where(flat, 1.0, sxx))
+    offset = my - gain * mx
+    for j in np.flatnonzero(flat):  # rare: a constant channel
+        (gain[j], offset[j]), *_ = np.linalg.lstsq(np.c_[x[:, j], np.ones(len(x))], y[:, j],
+                                                   rcond=None)
     return gain, offset

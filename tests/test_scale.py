@@ -1,0 +1,256 @@
+"""Bounded memory: align and pca stream the stack (scratch files, column blocks, row runs) and
+give the model the in-memory computation gives, to float32 precision.
+
+The oracle is the in-memory align (textures) and PCA of facecli before streaming, frozen here
+verbatim in spirit: whole (k, d) float64 arrays, numpy QR, lstsq gain/offset fits.
+"""
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from facecli.formats.archive import RowStream, load_npz, save_npz
+from facecli.formats.images import linear_to_srgb, write_image
+from facecli.formats.mesh import Mesh, write_ply
+from facecli.geometry.layout import to_paper_layout
+from facecli.geometry.pca import basis_blocks, pca_columns
+from facecli.geometry.procrustes import generalized_procrustes
+from facecli.outofcore import ColumnStore
+
+# ------------------------------------------------------------------ the in-memory oracle
+
+
+def _oracle_gram_pca(X, fraction):
+    k = len(X)
+    mean = X.mean(0)
+    Xc = X - mean
+    w, U = np.linalg.eigh(Xc @ Xc.T)
+    order = np.argsort(w)[::-1]
+    w, U = np.clip(w[order], 0.0, None), U[:, order]
+    var = w / (k - 1)
+    total = float(var.sum())
+    nonzero = int((var > total * 1e-12).sum())
+    cum = np.cumsum(var) / total
+    m = max(1, min(int(np.searchsorted(cum, fraction - 1e-12) + 1), nonzero, k - 1))
+    q, r = np.linalg.qr(Xc.T @ (U[:, :m] / np.sqrt(w[:m])))
+    return mean, q * np.sign(np.diag(r)), var[:m], total
+
+
+def _oracle_pca(data, fraction=0.98, missing=None, em_iterations=100, tol=1e-2):
+    X = np.array(data, np.float64)
+    k = len(X)
+    incomplete = [] if missing is None else [i for i in range(k) if missing[i].any()]
+    for _ in range(em_iterations if incomplete else 1):
+        mean, basis, var, total = _oracle_gram_pca(X, fraction)
+        if basis.shape[1] >= k - 1:
+            break
+        change = 0.0
+        for i in incomplete:
+            mis = missing[i]
+            r = np.where(mis, 0.0, X[i] - mean)
+            normal = np.eye(basis.shape[1]) - basis[mis].T @ basis[mis]
+            b = np.linalg.lstsq(normal, basis.T @ r, rcond=1e-10)[0]
+            fill = mean[mis] + basis[mis] @ b
+            change = max(change, float(np.abs(fill - X[i, mis]).max()))
+            X[i, mis] = fill
+        if change < tol:
+            break
+    mean, basis, var, total = _oracle_gram_pca(X, fraction)
+    return {"mean": mean, "basis": basis, "variance": var, "params": (X - mean) @ basis,
+            "total_variance": total}
+
+
+def _oracle_gain_offset(x, y):
+    out = [np.linalg.lstsq(np.c_[x[:, j], np.ones(len(x))], y[:, j], rcond=None)[0]
+           for j in range(x.shape[1])]
+    return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+
+
+def _oracle_align_textures(T, valid, tol=1e-7, max_iter=100):
+    T = np.asarray(T, np.float64)
+    w = valid.astype(np.float64)
+    wsum = np.maximum(w.sum(0), 1e-12)[:, None]
+    average = (T * w[:, :, None]).sum(0) / wsum
+    seen = w.sum(0) > 0
+    tm, ts = average[seen].mean(0), average[seen].std(0)
+    mean = average.copy()
+    k = len(T)
+    gain, offset = np.ones((k, 3)), np.zeros((k, 3))
+
+    def fit():
+        for i in range(k):
+            gain[i], offset[i] = _oracle_gain_offset(T[i, valid[i]], mean[valid[i]])
+
+    for _ in range(max_iter):
+        fit()
+        new = ((T * gain[:, None] + offset[:, None]) * w[:, :, None]).sum(0) / wsum
+        m, s = new[seen].mean(0), new[seen].std(0)
+        new = (new - m) / np.where(s > 0, s, 1.0) * ts + tm
+        change = np.abs(new - mean)[seen].max(initial=0.0)
+        mean = new
+        if change < tol:
+            break
+    fit()
+    return T * gain[:, None] + offset[:, None], mean
+
+
+def _oracle_model(shapes, valid, images, fraction=0.98, min_coverage=0.5):
+    """The model arrays the in-memory pipeline computed from registered shapes (k, n, 3),
+    valid (k, n) and texwarp images (k, H, W, 4)."""
+    aligned, gpa_mean, _ = generalized_procrustes(shapes, valid.astype(float))
+    S = to_paper_layout(aligned)
+    shape = _oracle_pca(S, fraction, np.tile(~valid, (1, 3)))
+    ok = images[..., 3] > 0.5
+    mask = ok.mean(0) >= min_coverage
+    T, tvalid = linear_to_srgb(images[:, mask, :3]), ok[:, mask]
+    at, tmean = _oracle_align_textures(T, tvalid)
+    X = np.ascontiguousarray(at.transpose(0, 2, 1)).reshape(len(at), -1)
+    missing = np.tile(~tvalid, (1, 3))
+    count = np.maximum((~missing).sum(0), 1)
+    X[missing] = np.broadcast_to(np.where(missing, 0.0, X).sum(0) / count, X.shape)[missing]
+    texture = _oracle_pca(X, fraction, missing)
+    vs, vt = shape["params"].var(0, ddof=1).sum(), texture["params"].var(0, ddof=1).sum()
+    r = np.sqrt(vt / vs)
+    combined = _oracle_pca(np.hstack([r * shape["params"], texture["params"]]), fraction)
+    out = {"shape_weight": r, "texture_mask": mask, "texture_reference": tmean.T.ravel(),
+           "shape_reference": to_paper_layout(gpa_mean[None])[0]}
+    for name, p in (("shape", shape), ("texture", texture), ("combined", combined)):
+        for key in ("mean", "basis", "variance", "params", "total_variance"):
+            if not (name == "combined" and key == "mean"):
+                out[f"{name}_{key}"] = p[key]
+    return out
+
+
+# ------------------------------------------------------------------ a small study on disk
+
+
+def _grid(nx=40, ny=30):
+    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny))
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    faces = np.r_[np.c_[a.ravel(), b.ravel(), c.ravel()], np.c_[b.ravel(), d.ravel(), c.ravel()]]
+    return np.c_[u.ravel(), v.ravel()], faces
+
+
+def _study(k=8, seed=0, size=(48, 24)):
+    """k faces: low-rank shape and texture variation plus noise, random poses and colour
+    balance, missing points and texels. Returns (shapes (k, n, 3), valid (k, n), faces,
+    uv (n, 2), images (k, H, W, 4))."""
+    rng = np.random.default_rng(seed)
+    uv, faces = _grid()
+    n = len(uv)
+    base = np.c_[uv * [150.0, 110.0], 30 * np.sin(3 * uv[:, :1]) * np.cos(2 * uv[:, 1:])]
+    modes = rng.normal(size=(4, n, 3)) * np.linspace(4, 0.5, 4)[:, None, None]
+    shapes, valid = [], []
+    for i in range(k):
+        s = base + np.einsum("j,jnc->nc", rng.normal(size=4), modes) + rng.normal(0, .05, (n, 3))
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        R = q * np.sign(np.linalg.det(q))
+        shapes.append(s @ R.T + rng.normal(0, 20, 3))
+        ok = np.ones(n, bool)
+        ok[rng.choice(n, 40 + 10 * i, replace=False)] = False
+        ok[:3] = False  # points no scan has
+        valid.append(ok)
+    w, h = size
+    yy, xx = np.mgrid[0:h, 0:w] / [[h], [w]][0][0]
+    tmodes = rng.normal(size=(3, h, w, 3)) * 0.05
+    images = []
+    for i in range(k):
+        rgb = 0.3 + 0.2 * np.sin(6 * xx)[..., None] * [1, .8, .6] + \
+            np.einsum("j,jhwc->hwc", rng.normal(size=3), tmodes) + rng.normal(0, .01, (h, w, 3))
+        rgb = np.clip(rgb * rng.uniform(.8, 1.2, 3) + rng.uniform(-.05, .05, 3), 0.01, 1.0)
+        alpha = np.ones((h, w))
+        alpha[:, : 2 + i % 3] = 0  # a border some scans lack: the coverage mask decides
+        alpha[rng.random((h, w)) < 0.03] = 0  # scattered missing texels
+        images.append(np.dstack([rgb, alpha]).astype(np.float32))
+    return np.array(shapes), np.array(valid), faces, uv, np.array(images)
+
+
+def _write_study(root, shapes, valid, faces, uv, images):
+    reg, tex = root / "registered", root / "textures"
+    for i, (s, ok, im) in enumerate(zip(shapes, valid, images)):
+        write_ply(reg / f"f{i:02d}.ply", Mesh(s, faces, uv, None, {"valid": ok.astype(np.uint8)}))
+        write_image(tex / f"f{i:02d}.exr", im)
+    return sorted(reg.glob("*.ply")), tex
+
+
+def _relative(a, b):
+    return float(np.abs(np.asarray(a, np.float64) - b).max() / max(np.abs(b).max(), 1e-300))
+
+
+def test_streamed_align_and_pca_give_the_in_memory_model_to_float32_precision(tmp_path,
+                                                                            monkeypatch):
+    study = _study()
+    shapes, valid, faces, uv, images = study
+    regs, tex = _write_study(tmp_path, *study)
+    # tiny blocks and runs: every sweep crosses many column blocks and row runs
+    monkeypatch.setenv("FACECLI_BLOCK_MB", "0.02")
+    res = run_cli("align", *regs, "--textures", tex, "-o", tmp_path / "aligned.npz")
+    assert res.returncode == 0, res.stderr
+    res = run_cli("pca", tmp_path / "aligned.npz", "-o", tmp_path / "model.npz")
+    assert res.returncode == 0, res.stderr
+    model = load_npz(tmp_path / "model.npz", "model")
+    want = _oracle_model(shapes, valid, images)
+    k = len(shapes)
+    assert len(model["shape_variance"]) < k - 1  # the shape EM imputation ran
+    assert np.array_equal(model["texture_mask"], want["texture_mask"])
+    for key, value in want.items():
+        if key != "texture_mask":
+            assert model[key].shape == np.shape(value), key
+            assert _relative(model[key], value) < 1e-5, key
+    aligned = load_npz(tmp_path / "aligned.npz", "aligned")
+    assert aligned["textures"].dtype == np.float32 and aligned["shapes"].dtype == np.float64
+
+
+def test_column_pca_with_missing_entries_equals_the_in_memory_em():
+    rng = np.random.default_rng(3)
+    k, d = 12, 900
+    X = rng.normal(size=(k, 3)) @ rng.normal(size=(3, d)) + rng.normal(0, 0.05, (k, d))
+    missing = rng.random((k, d)) < 0.05
+    missing[0] = False  # a complete example too
+    start = np.where(missing, 0.0, X)
+    want = _oracle_pca(start, 0.9, missing, tol=1e-6)
+    store = ColumnStore(k, d, np.float64, block_cols=64)
+    store.write_rows(0, start[:5])
+    store.write_rows(5, start[5:])
+    miss = ColumnStore(k, d, bool, block_cols=64)
+    miss.write_rows(0, missing)
+    got = pca_columns(store, miss, 0.9, tol=1e-6)
+    basis = np.concatenate([B for _, B in basis_blocks(store, got["mean"], got["coef"])])
+    assert len(got["variance"]) == 3 < k - 1
+    for key in ("mean", "variance", "params", "total_variance"):
+        assert _relative(got[key], want[key]) < 1e-9, key
+    assert _relative(basis, want["basis"]) < 1e-9
+    # the imputed values were written back: the store now holds the completed data
+    filled = np.concatenate([store.read(b) for b in range(store.n_blocks)], axis=1)
+    assert np.abs(filled[missing] - X[missing]).max() < 0.3
+    assert np.array_equal(filled[~missing], start[~missing])
+
+
+def test_streamed_archive_members_round_trip_and_refuse_nan(tmp_path):
+    a = np.random.default_rng(0).normal(size=(37, 101)).astype(np.float32)
+    runs = lambda: (a[i:i + 5] for i in range(0, len(a), 5))  # noqa: E731
+    save_npz(tmp_path / "s.npz", "aligned", {"x": RowStream(a.shape, np.float32, runs)})
+    with np.load(tmp_path / "s.npz") as z:
+        assert np.array_equal(z["x"], a)
+    member = load_npz(tmp_path / "s.npz", "aligned", lazy=("x",))["x"]
+    assert member.shape == a.shape and np.array_equal(np.concatenate(list(member.runs(7))), a)
+    a[20, 3] = np.nan
+    save_npz(tmp_path / "n.npz", "aligned", {"x": RowStream(a.shape, np.float32, runs)})
+    member = load_npz(tmp_path / "n.npz", "aligned", lazy=("x",))["x"]
+    with pytest.raises(Exception, match=r"n\.npz.*'x' has NaN"):
+        list(member.runs(7))
+
+
+def test_pca_of_a_stack_with_nan_texels_is_one_line_naming_the_file(tmp_path):
+    shapes, valid, faces, uv, images = _study(k=4)
+    regs, tex = _write_study(tmp_path, shapes, valid, faces, uv, images)
+    assert run_cli("align", *regs, "--textures", tex, "-o", tmp_path / "a.npz").returncode == 0
+    data = load_npz(tmp_path / "a.npz", "aligned")
+    data["textures"][2, 10] = np.nan
+    save_npz(tmp_path / "bad.npz", "aligned", {k: v for k, v in data.items()
+                                               if k not in ("kind", "format_version")})
+    res = run_cli("pca", tmp_path / "bad.npz", "-o", tmp_path / "m.npz")
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    assert "bad.npz" in res.stderr and "NaN" in res.stderr and len(res.stderr.splitlines()) == 1
+    assert not (tmp_path / "m.npz").exists() and not (tmp_path / "m.csv").exists()
