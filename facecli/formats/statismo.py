@@ -12,6 +12,10 @@ The layouts are those that statismo's `StatismoIO` / `ModelInfo` (C++) and scali
   `name`, `version` and `datasetType` as scalar string attributes;
 - `/modelinfo`: `build-time`, `scores` (k, K) and `modelBuilder-0` with `builderName`,
   `buildTime` and the groups `dataInfo` and `parameters`, whose every member is a string.
+
+Scalar versus one-element: scalismo reads through jhdf, whose `getData()` returns a bare value
+only for a scalar dataspace, so its `readInt`/`readString` casts need scalars, while MoMoIO
+reads `noiseVariance` with `readArrayFloat`, which needs a 1-D array.
 """
 
 from dataclasses import dataclass, field
