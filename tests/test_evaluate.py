@@ -202,6 +202,74 @@ def test_part_report_layout_and_undefined_entries():
     assert empty["generalization"] == {"mean": [], "se": []} and empty["note"] == "why"
 
 
+def _small_build(k=6):
+    """aligned.npz- and model.npz-like arrays of a small textured build (no missing data)."""
+    rng = np.random.default_rng(12)
+    Xs, _ = _smooth_stack(rng, k, 150)
+    Xt, _ = _texture_stack(rng, k, 200)
+    names = np.array([f"s{i}" for i in range(k)])
+    aligned = {"names": names, "shapes": Xs, "valid": np.ones((k, 150), bool), "textures": Xt,
+               "texture_valid": np.ones((k, 200), bool)}
+    model = {"names": names}
+    for part, X in (("shape", Xs), ("texture", Xt)):
+        m = pca(X, 1.0)
+        model |= {f"{part}_{key}": m[key] for key in ("mean", "basis", "variance", "params")}
+    r = 0.02
+    c, _ = build_combined_model(model["shape_params"], model["texture_params"], shape_weight=r,
+                                variance_fraction=1.0)
+    model |= {"combined_variance": c.variance, "shape_weight": np.array(r)}
+    return aligned, model
+
+
+def test_evaluate_build_measures_every_part_a_build_has():
+    aligned, model = _small_build()
+    steps = []
+    rep = report.evaluate_build(aligned, model, None, "no registrations here", build="B",
+                                samples=10, progress=steps.append)
+    assert steps == ["shape model of 6 faces", "texture model", "combined model", "registrations"]
+    assert rep["build"] == "B" and rep["names"] == [f"s{i}" for i in range(6)]
+    for part in report.PARTS:
+        assert rep[part]["available"] and rep[part]["note"] is None, part
+        assert len(rep[part]["modes"]) == 5 and rep[part]["model_modes"] == 5
+    assert rep["registration"] == registration.empty_registration("no registrations here")
+    want = report.part_report(aligned["shapes"], aligned["valid"], model_modes=5, samples=10)
+    assert rep["shape"]["generalization"] == want["generalization"]
+    assert rep["shape"]["compactness"] == want["compactness"]
+    json.loads(report.to_json(rep))
+    # a shape-only build: the texture and combined blocks say why they are empty
+    shape_only = {k: v for k, v in aligned.items() if not k.startswith("texture")}
+    rep2 = report.evaluate_build(shape_only, model, None, "none", samples=10)
+    assert not rep2["texture"]["available"] and "no textures" in rep2["texture"]["note"]
+    assert not rep2["combined"]["available"] and rep2["combined"]["note"]
+    assert rep2["shape"] == rep["shape"]
+    # a stale model: noted, not silently measured as if it were the build's
+    stale = dict(model, shape_mean=model["shape_mean"] + 1.0)
+    assert "differs" in report.evaluate_build(aligned, stale, None, "", samples=10)["shape"]["note"]
+    with pytest.raises(ValueError, match="training faces"):
+        report.evaluate_build(dict(aligned, shapes=aligned["shapes"][:5], valid=aligned["valid"][:5],
+                                   names=aligned["names"][:5]), model, None, "")
+    with pytest.raises(ValueError, match="at least 3"):
+        report.evaluate_build({k: v[:2] for k, v in aligned.items()}, model, None, "")
+
+
+def test_evaluation_figures_draw_every_measured_part():
+    from facecli.figures import EVALUATION_PLOTS, evaluation_figures
+
+    aligned, model = _small_build()
+    rep = report.evaluate_build(aligned, model, None, "", samples=10)
+    figs = evaluation_figures(rep)
+    assert tuple(figs) == EVALUATION_PLOTS
+    assert [line.get_label() for line in figs["compactness"].axes[0].get_lines()[:3]] == \
+        ["shape", "texture", "combined"]
+    for measure in ("generalization", "specificity"):
+        titles = [ax.get_title() for ax in figs[measure].axes if ax.get_title()]
+        assert titles == [f"{measure.capitalize()}: {p}" for p in report.PARTS]
+        assert len(figs[measure].axes) == 4  # three panels and the combined texture axis
+    shape_only = {k: v for k, v in aligned.items() if not k.startswith("texture")}
+    figs = evaluation_figures(report.evaluate_build(shape_only, model, None, "", samples=10))
+    assert [ax.get_title() for ax in figs["specificity"].axes] == ["Specificity: shape"]
+
+
 # ------------------------------------------------------------------------ registration measures
 
 def test_mesh_uniformity_of_a_stretched_and_a_folded_mesh():
