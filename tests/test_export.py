@@ -76,13 +76,27 @@ def export(model, out, *args):
     return out
 
 
+_SYNTH = {}  # (model, args) -> vertices: each synth runs once per session
+
+
 def synth_points(model, out, *args):
-    """The vertices (n, 3) of `facecli synth MODEL --model shape ARGS`."""
+    """The vertices (n, 3) of `facecli synth MODEL --model shape ARGS` (written to out)."""
     from facecli.formats.mesh import read_mesh
 
-    res = run_cli("synth", model, "-o", out, "--model", "shape", *args, "-q")
-    assert res.returncode == 0, res.stderr
-    return read_mesh(out, no_texture=True).vertices
+    key = (str(model), args)
+    if key not in _SYNTH:
+        res = run_cli("synth", model, "-o", out, "--model", "shape", *args, "-q")
+        assert res.returncode == 0, res.stderr
+        _SYNTH[key] = read_mesh(out, no_texture=True).vertices
+    return _SYNTH[key]
+
+
+@pytest.fixture(scope="module")
+def ply_faces(small, tmp_path_factory):
+    """`export --format ply --modes 2 --sd 2` of the small textured model: the folder."""
+    out = tmp_path_factory.mktemp("ply_faces")
+    export(small / "model.npz", out / "face.ply", "--format", "ply", "--modes", "2", "--sd", "2")
+    return out
 
 
 # ------------------------------------------------------------ reading as scalismo reads
@@ -305,7 +319,8 @@ def test_vertex_sampling_is_the_filled_texture_sampled_bilinearly():
 
 # ------------------------------------------------------------------------------ PLY / OBJ
 
-def test_ply_export_writes_synths_mode_faces_that_trimesh_opens_textured(small, tmp_path):
+def test_ply_export_writes_synths_mode_faces_that_trimesh_opens_textured(small, ply_faces,
+                                                                          tmp_path):
     import trimesh
 
     from facecli.formats.mesh import read_mesh
@@ -313,19 +328,18 @@ def test_ply_export_writes_synths_mode_faces_that_trimesh_opens_textured(small, 
 
     model = small / "model.npz"
     m = AppearanceModel.load(model)
-    export(model, tmp_path / "faces" / "face.ply", "--format", "ply", "--modes", "2", "--sd", "2")
     res = run_cli("synth", model, "-o", tmp_path / "synth" / "face.ply", "--modes", "2",
                   "--sd", "2", "-q")
     assert res.returncode == 0, res.stderr
     res = run_cli("synth", model, "-o", tmp_path / "synth" / "face.ply", "-q")
     assert res.returncode == 0, res.stderr
     stems = ["face", "face_mode1_-2sd", "face_mode1_+2sd", "face_mode2_-2sd", "face_mode2_+2sd"]
-    assert sorted(p.name for p in (tmp_path / "faces").iterdir()) == sorted(
+    assert sorted(p.name for p in ply_faces.iterdir()) == sorted(
         f"{s}{e}" for s in stems for e in (".ply", ".obj", ".mtl", ".png"))
     for stem in stems:
         want = read_mesh(tmp_path / "synth" / f"{stem}.ply", no_texture=True).vertices
         for suffix in (".ply", ".obj"):
-            t = trimesh.load(tmp_path / "faces" / f"{stem}{suffix}", process=False)
+            t = trimesh.load(ply_faces / f"{stem}{suffix}", process=False)
             np.testing.assert_allclose(t.vertices, want, atol=1e-5)
             assert np.array_equal(t.faces, m.faces)
             np.testing.assert_allclose(t.visual.uv, m.uv, atol=1e-6)
@@ -340,15 +354,14 @@ def test_ply_export_writes_synths_mode_faces_that_trimesh_opens_textured(small, 
                "comment is one long line until facecli.provenance.to_ply_comments splits it "
                "(issue 11, item 1)")),
 ])
-def test_exported_faces_open_in_meshlab_with_their_texture(small, tmp_path, suffix):
+def test_exported_faces_open_in_meshlab_with_their_texture(ply_faces, suffix):
     import pymeshlab
 
-    export(small / "model.npz", tmp_path / "face.ply", "--format", "ply", "--modes", "1")
     ms = pymeshlab.MeshSet()
-    ms.load_new_mesh(str(tmp_path / f"face_mode1_+3sd{suffix}"))
+    ms.load_new_mesh(str(ply_faces / f"face_mode1_+2sd{suffix}"))
     mesh = ms.current_mesh()
     assert mesh.vertex_number() == 1200 and mesh.face_number() > 2000
-    assert list(mesh.textures()) == ["face_mode1_+3sd.png"]
+    assert list(mesh.textures()) == ["face_mode1_+2sd.png"]
     assert mesh.has_wedge_tex_coord() or mesh.has_vertex_tex_coord()
 
 
