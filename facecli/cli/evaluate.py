@@ -13,8 +13,7 @@ import click
 from facecli.cli import options as opt
 from facecli.cli.runner import say, stage
 from facecli.errors import InputError
-
-MAX_POINTS = 30_000  # facecli.evaluate.measures.MAX_POINTS, without importing numpy here
+from facecli.evaluate.measures import MAX_POINTS
 
 
 @click.command()

@@ -10,6 +10,12 @@ writes to OUT/evaluation.json (layout: docs/evaluation.md).
 Arrays in, dicts out; nothing here prints or touches files.
 """
 
-from facecli.evaluate.report import evaluate_build, table, to_json
-
 __all__ = ["evaluate_build", "table", "to_json"]
+
+
+def __getattr__(name):  # the report on first use: `facecli.evaluate.measures` alone stays light
+    if name in __all__:
+        from facecli.evaluate import report
+
+        return getattr(report, name)
+    raise AttributeError(f"module 'facecli.evaluate' has no attribute {name!r}")
