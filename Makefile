@@ -1,5 +1,6 @@
 # facecli pipeline: raw scans -> cleaned -> landmarks -> registered -> pruned -> aligned -> model.
 # Variables (override on the command line): DATA, OUT, TEMPLATE and the per-stage option strings.
+# Needs GNU make 4.3 or later (grouped targets `&:`); docs/makefile.md.
 DATA ?= sample_data
 OUT ?= build
 CLEAN_OPTS ?=
@@ -10,14 +11,88 @@ ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
 PYTHON ?= python3
+# what creating .venv does about the Debian packages rendering needs: install (as root, when
+# missing), check (only say what is missing) or skip
+SYSTEM_DEPS ?= install
+
+ifeq ($(filter grouped-target,$(.FEATURES)),)
+$(error facecli's Makefile needs GNU make 4.3 or later, this is $(MAKE_VERSION) (macOS: brew install make, then run gmake))
+endif
 
 VENV := .venv
 PY := $(VENV)/bin/python
 FACECLI := $(VENV)/bin/facecli
 STAMP := $(VENV)/.installed-stamp
 
-NAMES := $(sort $(basename $(notdir $(wildcard $(DATA)/scans/*.ply $(DATA)/scans/*.obj))))
-TEMPLATE ?= $(or $(strip $(shell cat $(DATA)/template.txt 2>/dev/null)),$(firstword $(NAMES)))
+# --- what a dataset may not smuggle into a recipe -------------------------------------------
+# Recipes run in the shell and make splits words at spaces, so a name holding a space or one of
+# UNSAFE_CHARS could run a command or name other files. Such names never reach a recipe: an
+# unsafe DATA, OUT or TEMPLATE stops make at once; unsafe file names in DATA (and a template.txt
+# naming no scan) leave NAMES empty, so that nothing but check-data runs, and check-data (which
+# reads the folder itself, facecli/formats/dataset.py) refuses them, naming the file.
+HASH := \#
+COMMA := ,
+LPAREN := (
+RPAREN := )
+CR := $(shell printf '\r')
+BOM := $(shell printf '\357\273\277')
+SPACE := $(subst ,, )
+TAB := $(subst ,,	)
+define NEWLINE
+
+
+endef
+UNSAFE_CHARS := ! " $(HASH) $$ % & ' $(LPAREN) $(RPAREN) * + $(COMMA) : ; < = > ? @ [ \ ] ^ ` { | } ~
+# $(call safe_word,TEXT): TEXT when it is one word free of UNSAFE_CHARS, not starting with '-'
+safe_word = $(if $(and $(filter 1,$(words $1)),$(filter x$(strip $1)x,x$1x),$(filter-out -%,$1),\
+  $(if $(strip $(foreach c,$(UNSAFE_CHARS),$(findstring $c,$1))),,ok)),$1)
+
+$(foreach v,DATA OUT,$(if $(call safe_word,$($v)),,$(error $v='$($v)': a path make cannot use\
+  safely (spaces, quotes, brackets, $$ % * ? : ; = # \ and the like): use letters, digits, . _ - /)))
+# outputs inside the dataset could overwrite its files (and the dataset inside OUT be cleaned away)
+real_path = $(or $(realpath $1),$(abspath $1))
+inside = $(filter $(call real_path,$1) $(call real_path,$1)/%,$(call real_path,$2))
+$(if $(or $(call inside,$(DATA),$(OUT)),$(call inside,$(OUT),$(DATA))),\
+  $(error OUT=$(OUT) and DATA=$(DATA) overlap: keep the build folder outside the dataset and the dataset outside it))
+
+# NAME of each scan file whose name is safe (a name with a space comes in pieces: none fits)
+scan_name = $(foreach n,$(call safe_word,$(basename $(notdir $1))),$(if $(filter \
+  $(DATA)/scans/$n.ply $(DATA)/scans/$n.obj,$1),$n))
+SCAN_FILES := $(wildcard $(DATA)/scans/*.ply $(DATA)/scans/*.obj)
+NAMES := $(sort $(foreach f,$(SCAN_FILES),$(call scan_name,$f)))
+LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
+
+# template.txt: its first line that is not empty once a leading byte-order mark, everything
+# from a '#' on and surrounding blanks are removed (dataset.template_name, the same rule).
+# Each line becomes one word (blanks encoded), then the text before its '#'.
+encode_blanks = $(subst $(TAB),^s,$(subst $(SPACE),^s,$(subst ^,^c,$1)))
+decode_blanks = $(subst ^c,^,$(subst ^s, ,$1))
+line_text = $(patsubst x%,%,$(firstword $(subst $(HASH), ,x$(patsubst $(BOM)%,%,$1))))
+TEMPLATE_FILE := $(DATA)/template.txt
+TEMPLATE_TEXT := $(if $(wildcard $(TEMPLATE_FILE)/.),,$(if $(wildcard $(TEMPLATE_FILE)),$(file <$(TEMPLATE_FILE))))
+TEMPLATE_LINE := $(strip $(call decode_blanks,$(firstword $(foreach l,$(subst $(NEWLINE), ,\
+  $(call encode_blanks,$(subst $(CR),,$(TEMPLATE_TEXT)))),$(if $(strip $(call decode_blanks,\
+  $(call line_text,$l))),$(call line_text,$l))))))
+ifneq ($(filter command line environment override,$(origin TEMPLATE)),)
+ifeq ($(call safe_word,$(TEMPLATE)),)
+$(error TEMPLATE='$(TEMPLATE)': not a NAME make can use safely (letters, digits, . _ -))
+endif
+TEMPLATE_OPTION := --template $(TEMPLATE)
+else
+TEMPLATE := $(or $(TEMPLATE_LINE),$(firstword $(NAMES)))
+endif
+
+# every scan file gave a NAME, each has a landmark file, the template is one of them: else
+# check-data says what is wrong, and make keeps every name out of the recipes
+missing_landmarks = $(strip $(foreach n,$(NAMES),$(if $(wildcard $(LANDMARK_SUFFIXES:%=$(DATA)/landmarks/$n%)),,$n)))
+DATA_PROBLEM := $(strip $(if $(or $(filter-out $(words $(SCAN_FILES)),$(words $(NAMES))),\
+  $(if $(NAMES),,none),$(call missing_landmarks),$(filter-out 1,$(words $(TEMPLATE))),\
+  $(filter-out $(NAMES),$(TEMPLATE))),$(DATA): scan file names make cannot use (letters$(COMMA)\
+  digits$(COMMA) . _ - only)$(COMMA) or no scans$(COMMA) a scan without landmarks or no template scan))
+ifneq ($(DATA_PROBLEM),)
+NAMES :=
+TEMPLATE :=
+endif
 
 .DELETE_ON_ERROR:
 .PHONY: all test test-fast lint bench sample-data clean venv check-data
@@ -29,20 +104,33 @@ PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
 FIGURES := $(addprefix $(OUT)/figures/,$(foreach k,modes variance,$(foreach p,combined shape texture,$(k)_$(p).png)))
 REGISTRATION_FIGURES := $(NAMES:%=$(OUT)/figures/registration_%.png)
 
-all: $(PER_SCAN) $(OUT)/model.npz $(OUT)/synth/mean.ply $(FIGURES) $(REGISTRATION_FIGURES) \
+# the mean face and mode 1 at -3 and +3 s.d. (modes 2 and 3 too, when the model has them)
+SYNTH := $(addprefix $(OUT)/synth/,mean.ply face_mode1_-3sd.ply face_mode1_+3sd.ply)
+
+all: $(PER_SCAN) $(OUT)/model.npz $(SYNTH) $(FIGURES) $(REGISTRATION_FIGURES) \
   $(OUT)/evaluation.json
+
+# nothing runs before check-data has passed: the per-scan chains start with it (clean), and so
+# do the steps over all scans (which, without scans, would run on nothing)
+$(OUT)/template/template.ply $(OUT)/template/template.json $(OUT)/aligned.npz $(OUT)/model.npz \
+  $(SYNTH) $(FIGURES) $(OUT)/evaluation.json: | check-data
 
 venv: $(STAMP)
 
+ifeq ($(filter install check skip,$(SYSTEM_DEPS)),)
+$(error SYSTEM_DEPS='$(SYSTEM_DEPS)': want install, check or skip)
+endif
 $(STAMP): pyproject.toml constraints.txt scripts/system-deps.sh
-	sh scripts/system-deps.sh
+	$(if $(filter install,$(SYSTEM_DEPS)),sh scripts/system-deps.sh)
+	$(if $(filter check,$(SYSTEM_DEPS)),-sh scripts/system-deps.sh --check)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test]'
 	touch $@
 
+# check-data reads DATA/template.txt itself (by make's rule); TEMPLATE only when given
 check-data: | $(STAMP)
-	@test -n "$(NAMES)" || { echo "make: no scans (.ply or .obj) in $(DATA)/scans" >&2; exit 2; }
-	@$(FACECLI) check-data $(DATA) --template '$(TEMPLATE)' -q
+	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) -q
+	$(if $(DATA_PROBLEM),@echo "make: $(DATA_PROBLEM)" >&2; exit 2)
 
 # --- per scan ------------------------------------------------------------------------------
 $(OUT)/clean/%.ply: $(DATA)/scans/%.ply | check-data
@@ -55,14 +143,16 @@ $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.csv $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.mrk.json $(OUT)/clean/%.ply
+	$(LANDMARK_RULE)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
 
 # every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
-# (docs/method.md), REGISTER_OPTS="--refine 0" gives the paper's registration exactly
-REFINE := --refine 20
+# (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration)
+REFINE := $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20)
 $(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json
 	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
 	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REFINE) $(REGISTER_OPTS)
@@ -85,10 +175,10 @@ $(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/textures
 $(OUT)/model.npz: $(OUT)/aligned.npz
 	$(FACECLI) pca $< -o $@ $(PCA_OPTS)
 
-# the mean face and the first three modes at -3, 0 and +3 standard deviations
-$(OUT)/synth/mean.ply: $(OUT)/model.npz
+# the mean face and the first three modes at -3 and +3 standard deviations
+$(SYNTH) &: $(OUT)/model.npz
 	$(FACECLI) synth $< --modes 3 --sd 3 -o $(OUT)/synth/face.ply
-	$(FACECLI) synth $< -o $@
+	$(FACECLI) synth $< -o $(OUT)/synth/mean.ply
 
 # --- figures: mode sheets, variance plots, one registration check per scan -------------------
 $(FIGURES) &: $(OUT)/model.npz
@@ -99,7 +189,7 @@ $(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply
 
 # model and registration measures; plots in $(OUT)/figures/evaluation_*.png
 $(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/template.ply \
-    $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/full/%.ply) $(wildcard $(DATA)/gt/*_gt.npz)
+    $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/full/%.ply) $(wildcard $(NAMES:%=$(DATA)/gt/%_gt.npz))
 	$(FACECLI) evaluate $(OUT) --data $(DATA) -o $@ $(EVALUATE_OPTS)
 
 # --- development ---------------------------------------------------------------------------
@@ -121,5 +211,20 @@ sample-data: $(STAMP)
 	$(FACECLI) simulate sample_data.new --scans 15 --seed 2003
 	rm -rf sample_data && mv sample_data.new sample_data
 
+# removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)
+# (DATA: refused above), or holds files a build does not write
+BUILD_ENTRIES := clean landmarks full template registered textures figures synth aligned.npz \
+  model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.%
+ifneq ($(filter clean,$(MAKECMDGOALS)),)
+CLEAN_REFUSED := $(strip $(if $(filter /,$(call real_path,$(OUT))),it is the root folder,\
+  $(if $(call inside,$(OUT),$(CURDIR)),it holds this repository $(CURDIR),\
+  $(if $(and $(HOME),$(call inside,$(OUT),$(HOME))),it holds your home folder $(HOME),\
+  $(foreach f,$(filter-out $(BUILD_ENTRIES),$(filter-out . ..,$(notdir $(wildcard $(OUT)/* $(OUT)/.*)))),\
+  $(OUT)/$f)))))
+ifneq ($(CLEAN_REFUSED),)
+$(error make clean: refusing to delete OUT=$(OUT): $(strip $(if $(filter it,$(firstword $(CLEAN_REFUSED))),\
+  $(CLEAN_REFUSED),it holds what a build does not write ($(CLEAN_REFUSED)); remove it yourself if you mean it)))
+endif
+endif
 clean:
-	rm -rf $(OUT)
+	rm -rf -- '$(OUT)'

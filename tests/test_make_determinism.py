@@ -5,8 +5,9 @@ fixed date, EXR a fixed DateTime). Both builds use the same OUT path, as rebuild
 does: evaluation.json and the figures name the build folder they were made from."""
 
 import shutil
+import subprocess
 
-from make_support import assert_same_build, build, reference_build, small_dataset
+from make_support import ROOT, assert_same_build, build, make_env, reference_build, small_dataset
 
 
 def test_make_j1_gives_the_bytes_of_make_j2(tmp_path_factory):
@@ -16,3 +17,15 @@ def test_make_j1_gives_the_bytes_of_make_j2(tmp_path_factory):
         assert_same_build(reference, out)
     finally:
         shutil.rmtree(out, ignore_errors=True)
+
+
+def test_an_up_to_date_build_has_nothing_to_run_but_check_data(tmp_path_factory):
+    """Every output a rule writes is one make knows (no undeclared outputs make would miss):
+    on a finished build `make all` would run check-data only."""
+    reference, _ = reference_build(tmp_path_factory)
+    res = subprocess.run(["make", "-n", "all", f"DATA={small_dataset(tmp_path_factory)}",
+                          f"OUT={reference}"], cwd=ROOT, env=make_env(), capture_output=True,
+                         text=True)
+    assert res.returncode == 0, res.stderr
+    commands = [line for line in res.stdout.splitlines() if "facecli" in line]
+    assert len(commands) == 1 and " check-data " in commands[0], res.stdout

@@ -1,20 +1,91 @@
 """Dataset folders (the Makefile's DATA): scans/, landmarks/ and an optional template.txt.
 
     DATA/scans/NAME.ply | NAME.obj (+ NAME.mtl)   texture image beside it
-    DATA/landmarks/NAME.pp | .csv | .json | .fcsv  nine landmarks
+    DATA/landmarks/NAME.pp | .csv | .json | .fcsv | .mrk.json   nine landmarks
     DATA/template.txt                               optional: the NAME of the template scan
 
 check_dataset validates the layout only (names, pairs, the template): each file's contents are
-checked by the stage that reads it.
+checked by the stage that reads it. File names reach the Makefile's shell recipes, so a NAME may
+hold only letters and digits (of any script), '.', '_' and '-' and may not start with '-' or
+'.'; the Makefile keeps every other name out of its recipes (docs/makefile.md), and
+check_dataset refuses it, naming the file.
 """
 
+import unicodedata
 from pathlib import Path
 
 from facecli.errors import InputError
 
 SCAN_SUFFIXES = (".ply", ".obj")
-LANDMARK_SUFFIXES = (".pp", ".csv", ".json", ".fcsv")  # the Makefile's rule order
+# the Makefile's rule order; ".mrk.json" (3D Slicer markups) before ".json", which it ends with
+LANDMARK_SUFFIXES = (".pp", ".csv", ".mrk.json", ".json", ".fcsv")
 MAX_LISTED = 5
+SAFE_PUNCTUATION = "._-"
+UNSAFE_HINT = "rename it: letters, digits, '.', '_' and '-' only, not starting with '-'"
+
+
+def is_safe_name(name):
+    """Whether `name` (str) is a NAME the Makefile passes to the shell: one or more letters,
+    digits or combining marks of any script, '.', '_' or '-', not starting with '-' or '.'."""
+    return (bool(name) and name[0] not in "-." and
+            all(c in SAFE_PUNCTUATION or unicodedata.category(c)[0] in "LNM" for c in name))
+
+
+def is_safe_path(path):
+    """Whether folder path `path` is one the Makefile accepts as DATA or OUT: the characters
+    of a NAME and '/', not starting with '-'."""
+    s = str(path)
+    return bool(s) and not s.startswith("-") and all(
+        c in SAFE_PUNCTUATION + "/" or unicodedata.category(c)[0] in "LNM" for c in s)
+
+
+def template_name(text):
+    """The template NAME a template.txt holds: its first line that is not empty once a leading
+    UTF-8 byte-order mark, everything from a '#' on and surrounding spaces, tabs and carriage
+    returns are removed; None when there is none. The Makefile reads the file by the same rule.
+    The result may be several words or an unsafe name: check_dataset refuses those."""
+    for line in text.split("\n"):
+        line = line.removeprefix("\ufeff").split("#", 1)[0].strip(" \t\r")
+        if line:
+            return line
+    return None
+
+
+def _shown(path):
+    """`path` as one printable line: control characters and undecodable bytes escaped."""
+    s = str(path)
+    return s if s.isprintable() else ascii(s)[1:-1]
+
+
+def _split(filename, suffixes):
+    """(NAME, suffix) of a file name by the longest of `suffixes` it ends with, matched
+    case-insensitively; (None, None) when none fits."""
+    for suffix in sorted(suffixes, key=len, reverse=True):
+        if filename.lower().endswith(suffix) and len(filename) > len(suffix):
+            return filename[:-len(suffix)], filename[-len(suffix):]
+    return None, None
+
+
+def _listing(folder, suffixes, problems):
+    """{NAME: [paths]} of the files in `folder` with one of `suffixes`; appends to `problems`
+    the files whose name or suffix the Makefile cannot use. Hidden files are not listed (the
+    Makefile's wildcards skip them too)."""
+    found = {}
+    for p in sorted(folder.iterdir()):
+        name, suffix = _split(p.name, suffixes)
+        if name is None or p.name.startswith("."):
+            continue
+        if suffix not in suffixes:
+            problems.append(f"{_shown(p)}: upper-case suffix '{suffix}' "
+                            f"(rename it {_shown(name)}{suffix.lower()})")
+        elif not is_safe_name(name):
+            problems.append(f"{_shown(p)}: a file name the Makefile cannot use safely "
+                            f"({UNSAFE_HINT})")
+        elif not p.is_file():
+            problems.append(f"{_shown(p)}: not a file")
+        else:
+            found.setdefault(name, []).append(p)
+    return found
 
 
 def check_dataset(folder, template=None):
@@ -24,63 +95,71 @@ def check_dataset(folder, template=None):
     Returns {"names": sorted scan NAMEs, "scans": {NAME: Path}, "landmarks": {NAME: Path},
     "template": NAME}. Raises InputError listing every problem (a NAME with both a .ply and an
     .obj scan, a scan without landmarks or landmarks without a scan, several landmark files for
-    one NAME, a template that is not a scan), one line.
+    one NAME, a template that is not a scan, a file name or template.txt line the Makefile
+    cannot use safely), one line.
     """
     folder = Path(folder)
+    if not is_safe_path(folder):
+        raise InputError(f"{_shown(folder)}: a folder path the Makefile cannot use safely "
+                         f"(letters, digits, '.', '_', '-' and '/' only)")
     if not folder.is_dir():
         raise InputError(f"{folder}: no such dataset folder")
     scans_dir, lm_dir = folder / "scans", folder / "landmarks"
     if not scans_dir.is_dir():
         raise InputError(f"{folder}: no scans/ folder (want {folder}/scans/NAME.ply or .obj)")
-    scans, problems = {}, []
-    for p in sorted(scans_dir.iterdir()):
-        if p.suffix in SCAN_SUFFIXES and p.is_file():  # lower case, as the Makefile's wildcard
-            if p.stem in scans:
-                problems.append(f"{scans[p.stem]} and {p} both exist (keep one scan per NAME)")
-            else:
-                scans[p.stem] = p
-    if not scans:
+    problems, reported = [], set()
+    scans = {}
+    for name, paths in _listing(scans_dir, SCAN_SUFFIXES, problems).items():
+        if len(paths) > 1:
+            problems.append(f"{paths[0]} and {paths[1]} both exist (keep one scan per NAME)")
+        scans[name] = paths[0]
+    if not scans and not problems:
         raise InputError(f"{scans_dir}: no scans (.ply or .obj)")
     landmarks = {}
-    if lm_dir.is_dir():
-        for p in sorted(lm_dir.iterdir(), key=lambda q: (q.stem, _rank(q.suffix))):
-            if p.suffix not in LANDMARK_SUFFIXES or not p.is_file():
-                continue
-            if p.stem not in scans:
-                hint = ""
-                if p.name.endswith(".mrk.json") and p.name[:-9] in scans:
-                    hint = f" (name it {p.name[:-9]}.json)"
-                problems.append(f"{p}: landmarks without a scan {scans_dir}/{p.stem}.ply|.obj{hint}")
-            elif p.stem in landmarks:
-                problems.append(f"{landmarks[p.stem]} and {p}: two landmark files for "
-                                f"{p.stem} (keep one)")
-            else:
-                landmarks[p.stem] = p
+    found = _listing(lm_dir, LANDMARK_SUFFIXES, problems) if lm_dir.is_dir() else {}
+    for name, paths in found.items():
+        paths.sort(key=lambda q: _rank(_split(q.name, LANDMARK_SUFFIXES)[1]))
+        if name not in scans:
+            problems += [f"{p}: landmarks without a scan {scans_dir}/{name}.ply|.obj"
+                         for p in paths]
+        elif len(paths) > 1:
+            problems.append(f"{paths[0]} and {paths[1]}: two landmark files for {name} (keep one)")
+            reported.add(name)
+        else:
+            landmarks[name] = paths[0]
     for name, p in scans.items():
-        if name not in landmarks:
-            problems.append(f"{p}: no landmarks (want {lm_dir}/{name}.pp, .csv, .json or .fcsv)")
+        if name not in landmarks and name not in reported:
+            problems.append(f"{p}: no landmarks (want {lm_dir}/{name}.pp, .csv, .json, "
+                            f".mrk.json or .fcsv)")
     names = sorted(scans)
     if not template:
         template_file = folder / "template.txt"
-        text = ""
-        if template_file.is_file():
+        text = None
+        if template_file.exists():
+            if not template_file.is_file():
+                raise InputError(f"{template_file}: not a file")
             try:
-                text = template_file.read_text(encoding="utf-8").strip()
+                text = template_name(template_file.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError) as e:
                 raise InputError(f"{template_file}: unreadable ({e})") from None
         origin = f" (named in {template_file})"
-        template = text.split()[0] if text else names[0]
+        template = text if text is not None else names[0] if names else None
     else:
         origin = " (given as TEMPLATE / --template)"
-    if template not in scans:
+    if template is not None and not is_safe_name(template):
+        problems.append(f"template '{_shown(template)}'{origin}: not a NAME the Makefile can "
+                        f"use safely (one word of letters, digits, '.', '_' and '-')")
+    elif template is not None and template not in scans:
         problems.append(f"template '{template}'{origin} is not a scan in {scans_dir} "
-                        f"(scans: {', '.join(names[:MAX_LISTED])}{', …' if len(names) > MAX_LISTED else ''})")
+                        f"(scans: {', '.join(names[:MAX_LISTED])}"
+                        f"{', …' if len(names) > MAX_LISTED else ''})")
     if problems:
         more = len(problems) - MAX_LISTED
-        raise InputError(f"{folder}: " + "; ".join(problems[:MAX_LISTED]) +
+        raise InputError(f"{_shown(folder)}: " + "; ".join(problems[:MAX_LISTED]) +
                          (f"; and {more} more problem(s)" if more > 0 else ""))
     return {"names": names, "scans": scans, "landmarks": landmarks, "template": template}
 
 
 def _rank(suffix):
+    suffix = suffix.lower()
     return LANDMARK_SUFFIXES.index(suffix) if suffix in LANDMARK_SUFFIXES else len(LANDMARK_SUFFIXES)

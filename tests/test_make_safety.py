@@ -1,0 +1,233 @@
+"""A stranger's dataset never runs anything and `make clean` deletes OUT and nothing else.
+
+Names that could run a command in a recipe (a scan or landmark file name, DATA/template.txt)
+are refused by check-data, naming the file, before any stage runs; paths make cannot use
+(spaces, quotes, brackets, %) in DATA or OUT stop make at once; `make clean` refuses an OUT
+that is or holds the root, the repository, $HOME or DATA, or files a build does not write.
+Dry runs (`make -n`) test what would otherwise delete real folders if the refusal failed.
+"""
+
+import re
+import subprocess
+
+import pytest
+from make_support import ROOT, make_env
+
+from facecli.errors import InputError
+from facecli.formats.dataset import check_dataset
+
+pytestmark = pytest.mark.build
+
+MARKER = "pwned_by_a_dataset"  # what the hostile names try to create (in make's folder)
+
+
+def _make(*args, env=None):
+    return subprocess.run(["make", *map(str, args)], cwd=ROOT, capture_output=True, text=True,
+                          env={**make_env(), **(env or {})})
+
+
+def _dataset(folder, names=("face01", "face02"), landmark=".pp", template=None):
+    """A dataset of empty files (check-data checks names only; the stages never get to run)."""
+    for d in ("scans", "landmarks"):
+        (folder / d).mkdir(parents=True, exist_ok=True)
+    for n in names:
+        (folder / "scans" / f"{n}.ply").write_bytes(b"")
+        (folder / "landmarks" / f"{n}{landmark}").write_bytes(b"")
+    if template is not None:
+        (folder / "template.txt").write_text(template, encoding="utf-8")
+    return folder
+
+
+@pytest.fixture
+def no_marker():
+    marker = ROOT / MARKER
+    marker.unlink(missing_ok=True)
+    yield marker
+    ran = marker.exists()
+    marker.unlink(missing_ok=True)
+    assert not ran, f"a dataset's name ran a command: {marker} was created"
+
+
+HOSTILE = [f"a$(touch${{IFS}}{MARKER})b", f"a`touch${{IFS}}{MARKER}`b", f"a;touch${{IFS}}{MARKER};b",
+           f"a'$(touch${{IFS}}{MARKER})'b", f'a"$(touch${{IFS}}{MARKER})"b', "with space",
+           "per%cent", "brack[1]"]
+
+
+@pytest.mark.parametrize("name", HOSTILE)
+@pytest.mark.parametrize("where", ["scans", "landmarks"])
+def test_a_hostile_file_name_is_refused_by_check_data_and_runs_nothing(tmp_path, no_marker,
+                                                                       name, where):
+    data = _dataset(tmp_path / "data")
+    hostile = data / where / f"{name}{'.ply' if where == 'scans' else '.pp'}"
+    hostile.write_bytes(b"")
+    if where == "scans":
+        (data / "landmarks" / f"{name}.pp").write_bytes(b"")
+    out = tmp_path / "out"
+    res = _make("-j2", "all", f"DATA={data}", f"OUT={out}")
+    assert res.returncode != 0
+    errors = [line for line in res.stderr.splitlines() if line.startswith("facecli check-data: error:")]
+    assert len(errors) == 1 and f"{hostile}: a file name the Makefile cannot use safely" in errors[0], \
+        res.stderr
+    assert "Traceback" not in res.stderr and not out.exists(), res.stderr
+
+
+@pytest.mark.parametrize("text", [f"face02'; touch {MARKER}; echo '\n", f"$(touch {MARKER})\n",
+                                  f"face01 ;touch {MARKER}\n", f"`touch {MARKER}`\n",
+                                  f'face01"; touch {MARKER}; "\n'])
+def test_a_template_txt_holding_a_command_is_refused_and_runs_nothing(tmp_path, no_marker, text):
+    data = _dataset(tmp_path / "data", template=text)
+    out = tmp_path / "out"
+    res = _make("-j2", "all", f"DATA={data}", f"OUT={out}")
+    assert res.returncode != 0
+    assert re.search(rf"^facecli check-data: error: .*template '.*' \(named in {data}/template.txt\): "
+                     r"not a NAME the Makefile can use safely", res.stderr, re.M), res.stderr
+    assert "Traceback" not in res.stderr and not out.exists(), res.stderr
+
+
+def _make_template(data, tmp_path):
+    """The template NAME `make all` would register against (dry run), or None when make
+    leaves every scan out (a dataset check-data refuses)."""
+    res = _make("-n", "all", f"DATA={data}", f"OUT={tmp_path / 'out'}")
+    assert res.returncode == 0, res.stderr
+    m = re.search(r"facecli register \S+/clean/(\S+)\.ply", res.stdout)
+    return m and m.group(1)
+
+
+@pytest.mark.parametrize("text", [
+    "face02\n", "face02", "face02 # the scan with the fewest holes\n", "# template:\n\n  face02\n",
+    "face02\r\n", "\ufeffface02\n", "\t face02 \t\n", "#face01\nface02 #face01\nface01\n",
+    "", "\n# nothing\n", "face01 face02\n", "face09\n", "face02\u00a0\n", "face 02\n", "fa#ce02\n"])
+def test_make_and_check_data_read_template_txt_alike(tmp_path, text):
+    """The first non-empty line, '#' to the end of a line a comment, blanks, CR and a BOM
+    stripped: the NAME make registers against is the one check-data accepts, and a line
+    check-data refuses leaves make nothing to build."""
+    data = _dataset(tmp_path / "data", names=("face01", "face02", "fa"), template=text)
+    try:
+        expected = check_dataset(data)["template"]
+    except InputError:
+        expected = None
+    assert _make_template(data, tmp_path) == expected
+
+
+def test_a_template_named_on_the_command_line_is_used_and_checked(tmp_path):
+    data = _dataset(tmp_path / "data", template="face01\n")
+    res = _make("-n", "all", f"DATA={data}", f"OUT={tmp_path / 'out'}", "TEMPLATE=face02")
+    assert "check-data" in res.stdout and "--template face02" in res.stdout
+    assert re.search(r"facecli register \S+/clean/face02\.ply", res.stdout), res.stdout
+    res = _make("-n", "all", f"DATA={data}", f"OUT={tmp_path / 'out'}", "TEMPLATE=a;b")
+    assert res.returncode == 2 and "TEMPLATE='a;b'" in res.stderr and "facecli" not in res.stdout
+
+
+@pytest.mark.parametrize("case", ["no folder", "no scans"])
+def test_a_missing_dataset_gets_check_datas_line_and_nothing_runs(tmp_path, case):
+    data = tmp_path / "data"
+    if case == "no scans":
+        (data / "scans").mkdir(parents=True)
+    out = tmp_path / "out"
+    res = _make("-j2", "all", f"DATA={data}", f"OUT={out}")
+    want = "no such dataset folder" if case == "no folder" else "no scans (.ply or .obj)"
+    assert res.returncode == 2 and f"facecli check-data: error: {data}" in res.stderr
+    assert want in res.stderr and "Missing argument" not in res.stderr, res.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("var", ["DATA", "OUT"])
+@pytest.mark.parametrize("bad", ["face build", "face(1)", "face[1]", "50%", "a'b", "a$$b", "-x",
+                                 "build "])
+def test_paths_make_cannot_use_are_refused_before_anything_runs(tmp_path, var, bad):
+    paths = {"DATA": tmp_path / "data", "OUT": tmp_path / "out"}
+    _dataset(paths["DATA"])
+    paths[var] = f"{tmp_path}/{bad}" if bad != "-x" else bad
+    res = _make("-j2", "all", f"DATA={paths['DATA']}", f"OUT={paths['OUT']}")
+    assert res.returncode == 2 and f"{var}='" in res.stderr and "cannot use safely" in res.stderr
+    assert "facecli" not in res.stdout + res.stderr, res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+def _build_like(folder):
+    """A folder laid out as a build (what clean may delete)."""
+    for f in ("clean/face01.ply", "registered/face01.ply", "model.npz", "figures/modes_shape.png"):
+        (folder / f).parent.mkdir(parents=True, exist_ok=True)
+        (folder / f).write_bytes(b"x")
+    return folder
+
+
+def test_clean_removes_out_and_nothing_beside_it(tmp_path):
+    out = _build_like(tmp_path / "out")
+    decoys = [_build_like(tmp_path / "out2"), _build_like(tmp_path / "out.old")]
+    (tmp_path / "out.txt").write_text("keep")
+    res = _make("clean", f"OUT={out}")
+    assert res.returncode == 0, res.stderr
+    assert not out.exists() and all(d.exists() for d in decoys) and (tmp_path / "out.txt").exists()
+
+
+def test_clean_with_a_space_in_out_deletes_nothing(tmp_path):
+    folders = [_build_like(tmp_path / n) for n in ("face", "build", "face build")]
+    res = _make("clean", f"OUT={tmp_path}/face build")
+    assert res.returncode == 2 and f"OUT='{tmp_path}/face build'" in res.stderr, res.stderr
+    assert all((f / "model.npz").exists() for f in folders)
+
+
+def test_clean_refuses_an_out_holding_files_a_build_does_not_write(tmp_path):
+    out = _build_like(tmp_path / "out")
+    (out / "thesis.tex").write_text("keep")
+    res = _make("clean", f"OUT={out}")
+    assert res.returncode == 2 and f"{out}/thesis.tex" in res.stderr, res.stderr
+    assert (out / "thesis.tex").exists() and (out / "model.npz").exists()
+
+
+def test_clean_refuses_the_home_folder(tmp_path):
+    home = _build_like(tmp_path / "home")  # a home that looks like a build: only the name protects it
+    res = _make("clean", f"OUT={home}", env={"HOME": str(home)})
+    assert res.returncode == 2 and "home folder" in res.stderr and (home / "model.npz").exists()
+    res = _make("clean", f"OUT={tmp_path}", env={"HOME": str(home)})
+    assert res.returncode == 2 and (home / "model.npz").exists()
+
+
+def test_clean_and_builds_refuse_an_out_overlapping_data(tmp_path):
+    data = _build_like(_dataset(tmp_path / "data"))
+    for out in (data, data / "scans", tmp_path):
+        for goal in ("clean", "all"):
+            res = _make(goal, f"DATA={data}", f"OUT={out}")
+            assert res.returncode == 2 and "overlap" in res.stderr, res.stderr
+            assert "facecli" not in res.stdout + res.stderr
+    assert (data / "scans/face01.ply").exists() and (data / "model.npz").exists()
+
+
+@pytest.mark.parametrize("out", ["/", ".", "..", str(ROOT), str(ROOT.parent), "//", "./"])
+def test_clean_refuses_the_root_and_the_repository(tmp_path, out):
+    """Dry runs: were the refusal missing, make -n only prints the `rm -rf`."""
+    data = _dataset(tmp_path / "data")
+    res = _make("-n", "clean", f"OUT={out}", f"DATA={data}")
+    assert res.returncode == 2 and "refusing to delete" in res.stderr, res.stderr
+    assert "rm -rf" not in res.stdout
+
+
+def test_a_failed_stage_stops_make_with_its_line_and_code(tmp_path):
+    """make exits 2 whatever the stage's code; the stage's one line says what failed and
+    make's `Error N` line carries the stage's exit code."""
+    data = _dataset(tmp_path / "data", names=("face01",))
+    res = _make("all", f"DATA={data}", f"OUT={tmp_path / 'out'}")
+    assert res.returncode == 2
+    assert re.search(r"^facecli clean: error: \S+/face01\.ply: malformed PLY file", res.stderr, re.M)
+    assert re.search(r"^make: \*\*\* \[.*/clean/face01\.ply\] Error 3$", res.stderr, re.M), res.stderr
+    assert not (tmp_path / "out/clean/face01.ply").exists()
+
+
+def test_slicer_markups_are_a_scans_landmark_file(tmp_path):
+    data = _dataset(tmp_path / "data", names=("face01", "face02"), landmark=".mrk.json")
+    assert check_dataset(data)["landmarks"]["face01"].name == "face01.mrk.json"
+    res = _make("-n", "all", f"DATA={data}", f"OUT={tmp_path / 'out'}")
+    assert f"annotate-import {data}/landmarks/face02.mrk.json --mesh" in res.stdout, res.stdout
+    (data / "landmarks/face02.json").write_bytes(b"")
+    with pytest.raises(InputError, match="two landmark files for face02"):
+        check_dataset(data)
+
+
+def test_register_opts_refine_replaces_the_default_refinement(tmp_path):
+    data = _dataset(tmp_path / "data")
+    for opts, want in (("", "--refine 20"), ("--refine 0", "--refine 0"),
+                       ("--refine=5", "--refine=5")):
+        res = _make("-n", "all", f"DATA={data}", f"OUT={tmp_path / 'out'}", f"REGISTER_OPTS={opts}")
+        lines = [ln for ln in res.stdout.splitlines() if "--refine" in ln]
+        assert lines and all(ln.count("--refine") == 1 and want in ln for ln in lines), lines
