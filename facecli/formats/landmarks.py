@@ -1,12 +1,17 @@
 """Landmark files: MeshLab .pp, CSV, JSON (facecli, scalismo, 3D Slicer markups) and Slicer .fcsv.
 
 Every reader returns the nine landmarks in the canonical order (LANDMARK_NAMES) as a (9, 3)
-float64 array in the mesh file's frame, mm.
+float64 array in the mesh file's frame, mm. Names are matched as people write them: ignoring
+case, spaces, hyphens and underscores (`Mouth Left` is `mouth_left`). Numbered labels (MeshLab's
+`0`…`8`, 3D Slicer's `F-1`…`F-9`, `F_1`, `F1`, `L-3`, …) mean the canonical order. A file with
+the nine named landmarks and others uses the nine; load_landmarks says which it left out.
 """
 
 import csv
 import io
 import json
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,17 +23,58 @@ from facecli.formats.atomic import write_text
 LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_left",
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
 
+FORMATS = (".pp", ".csv", ".json", ".mrk.json", ".fcsv")  # what read_landmarks reads
+
+_NUMBERED = re.compile(r"[A-Za-z]*[-_ ]?(\d+)")  # MeshLab 0…8, Slicer F-1…F-9, F_1, F1
+
+
+def name_key(name):
+    """The form in which landmark names are compared: lower case, no spaces, hyphens or
+    underscores (`Mouth Left`, `mouth-left` and `MOUTH_LEFT` are all `mouthleft`)."""
+    return re.sub(r"[\s_\-]+", "", name).lower()
+
+
+_CANONICAL = {name_key(n): n for n in LANDMARK_NAMES}
+
+
+@dataclass(frozen=True)
+class LandmarkFile:
+    """What load_landmarks read from a landmark file.
+
+    points: (9, 3) float64, LANDMARK_NAMES order, the mesh file's frame (mm, unless the file
+    is in other units); notes: warnings for the user (e.g. the landmarks left out), one line
+    each, without the file name; coordinate_system: "LPS" or "RAS" as a 3D Slicer file
+    declares it (None for other formats); frame_fix: how to correct the file if its points
+    turn out to have x and y negated (RAS where LPS is meant, or the reverse).
+    """
+
+    points: np.ndarray
+    notes: tuple = ()
+    coordinate_system: str | None = None
+    frame_fix: str = ""
+
 
 def read_landmarks(path):
     """Read a landmark file; returns (9, 3) float64 points in LANDMARK_NAMES order.
 
-    Files with names are matched by name; files without names (and MeshLab's default numeric
-    names) are read in the canonical order. Raises LandmarkError naming the file and problem.
+    Raises LandmarkError naming the file and problem. load_landmarks also returns the notes
+    (landmarks left out, ...) that a command should print.
+    """
+    return load_landmarks(path).points
+
+
+def load_landmarks(path):
+    """Read a landmark file (.pp, .csv, .json, .mrk.json, .fcsv) into a LandmarkFile.
+
+    Files with names are matched by name (see name_key); files without names, and files whose
+    labels are all numbered defaults, are read in the canonical order. Raises LandmarkError
+    naming the file and the problem.
     """
     path = Path(path)
     if not path.is_file():
         raise LandmarkError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
     name = path.name.lower()
+    info = {}
     try:
         size = path.stat().st_size
         if size > MAX_FILE_BYTES:
@@ -38,14 +84,17 @@ def read_landmarks(path):
         if name.endswith(".pp"):
             names, points = _parse_pp(text)
         elif name.endswith(".fcsv"):
-            names, points = _parse_fcsv(text)
+            names, points = _parse_fcsv(text, info)
         elif name.endswith(".csv"):
             names, points = _parse_csv(text)
+        elif name.endswith(".mrk.json"):
+            names, points = _parse_markups(text, info)
         elif name.endswith(".json"):
-            names, points = _parse_json(text)
+            names, points = _parse_json(text, info)
         else:
-            raise LandmarkError(f"{path}: unknown landmark format (want .pp, .csv, .json or .fcsv)")
-        return _order(path, names, points)
+            raise LandmarkError(f"{path}: unknown landmark format (want .pp, .csv, .json, "
+                                ".mrk.json or .fcsv)")
+        points, notes = _order(path, names, points)
     except LandmarkError:
         raise
     except UnicodeDecodeError:
@@ -59,6 +108,8 @@ def read_landmarks(path):
         raise LandmarkError(f"{path}: malformed landmark file ({_short(e)})") from None
     except Exception as e:  # noqa: BLE001 - XML parser errors have no common base class
         raise LandmarkError(f"{path}: malformed landmark file ({type(e).__name__}: {_short(e)})") from None
+    system = info.get("coordinate_system")
+    return LandmarkFile(points, tuple(notes), system, _frame_fix(info))
 
 
 MAX_FILE_BYTES = 10_000_000  # a landmark file holds nine points: anything larger is refused
@@ -69,41 +120,101 @@ def _short(e, limit=200):
     return text if len(text) <= limit else text[:limit] + "…"
 
 
+def _frame_fix(info):
+    """How to correct a file whose points have x and y negated, in the file's own terms."""
+    kind, system = info.get("kind"), info.get("coordinate_system")
+    other = {"LPS": "RAS", "RAS": "LPS"}.get(system)
+    if kind == "fcsv":
+        if info.get("declared"):
+            return (f"the header says {system} but the points are {other} coordinates: change "
+                    f"its line `# CoordinateSystem = {info['declared']}` to "
+                    f"`# CoordinateSystem = {other}`")
+        return (f"the file declares no coordinate system (so it is read as {system}) but the "
+                f"points are {other} coordinates: add the header line "
+                f"`# CoordinateSystem = {other}`")
+    if kind == "markups":
+        if info.get("declared"):
+            return (f"the file says \"coordinateSystem\": \"{info['declared']}\" but the points "
+                    f"are {other} coordinates: change it to \"coordinateSystem\": \"{other}\"")
+        return (f"the file declares no \"coordinateSystem\" (so it is read as {system}) but the "
+                f"points are {other} coordinates: add \"coordinateSystem\": \"{other}\" to its "
+                "markup")
+    return ("the points look like 3D Slicer RAS coordinates while the mesh file's frame is LPS: "
+            "negate their x and y in the file (or export them from Slicer in LPS)")
+
+
+def _classify(names):
+    """Per label: 'name' (one of the nine, as name_key matches it), 'number' (a numbered
+    default label), 'none' (no label) or 'other'."""
+    out = []
+    for n in names:
+        s = "" if n is None else n.strip()
+        if not s:
+            out.append("none")
+        elif name_key(s) in _CANONICAL:
+            out.append("name")
+        elif _NUMBERED.fullmatch(s):
+            out.append("number")
+        else:
+            out.append("other")
+    return out
+
+
 def _order(path, names, points):
+    """The (9, 3) points in canonical order, and notes; raises LandmarkError."""
     try:
         points = np.asarray(points, dtype=np.float64)
     except (ValueError, TypeError):
         raise LandmarkError(f"{path}: landmark coordinates are not all numbers") from None
     if points.ndim != 2 or points.shape[1] != 3:
         raise LandmarkError(f"{path}: want 3 coordinates per landmark")
+    notes = []
     if names is not None:
         if isinstance(names, str) or not all(n is None or isinstance(n, str) for n in names):
             raise LandmarkError(f"{path}: landmark names must be strings")
         names = list(names)
         if len(names) != len(points):
             raise LandmarkError(f"{path}: {len(names)} names for {len(points)} points")
-    if names is None or all(n is None or n.strip().isdigit() or n.strip() == "" for n in names):
+    kinds = _classify(names) if names is not None else ["none"] * len(points)
+    if "name" not in kinds and "other" not in kinds:
         if len(points) != 9:
-            raise LandmarkError(f"{path}: {len(points)} landmarks, want 9")
+            raise LandmarkError(f"{path}: {len(points)} landmarks, want 9 (a file without "
+                                "landmark names holds the nine in order)")
+        numbers = [int(_NUMBERED.fullmatch(n.strip()).group(1))
+                   for n, k in zip(names or [], kinds) if k == "number"]
+        if any(b <= a for a, b in zip(numbers, numbers[1:])):
+            notes.append(f"numbered labels {', '.join(map(str, numbers))} are not in increasing "
+                         "order; read in the file's order as " + ", ".join(LANDMARK_NAMES))
         ordered = points
     else:
-        names = [n.strip() for n in names]
-        unknown = [n for n in names if n not in LANDMARK_NAMES]
-        if unknown:
-            raise LandmarkError(f"{path}: unknown landmark name {unknown[0]!r} "
-                                f"(want {', '.join(LANDMARK_NAMES)})")
-        dup = sorted({n for n in names if names.count(n) > 1})
+        keys = [_CANONICAL.get(name_key(n.strip())) if k == "name" else None
+                for n, k in zip(names, kinds)]
+        dup = sorted({c for c in keys if c is not None and keys.count(c) > 1})
         if dup:
-            raise LandmarkError(f"{path}: duplicate landmark {dup[0]!r}")
-        missing = [n for n in LANDMARK_NAMES if n not in names]
+            spelled = [n.strip() for n, c in zip(names, keys) if c == dup[0]]
+            raise LandmarkError(f"{path}: duplicate landmark {dup[0]!r}"
+                                + (f" ({' and '.join(map(repr, spelled))})"
+                                   if len(set(spelled)) > 1 else ""))
+        missing = [n for n in LANDMARK_NAMES if n not in keys]
+        rest = [n.strip() if n is not None else "(unnamed)"
+                for n, c in zip(names, keys) if c is None]
         if missing:
-            raise LandmarkError(f"{path}: missing landmark {missing[0]!r}")
-        ordered = points[[names.index(n) for n in LANDMARK_NAMES]]
+            unknown = [n for n, k in zip(names, kinds) if k == "other"]
+            want = f"(want {', '.join(LANDMARK_NAMES)}; case, spaces, hyphens and underscores " \
+                   "do not matter)"
+            if unknown:
+                raise LandmarkError(f"{path}: unknown landmark name {unknown[0].strip()!r} and "
+                                    f"missing landmark {missing[0]!r} {want}")
+            raise LandmarkError(f"{path}: missing landmark {missing[0]!r} {want}")
+        if rest:
+            notes.append(f"{len(rest)} landmark{'s' if len(rest) > 1 else ''} besides the nine "
+                         f"left out: {', '.join(map(repr, rest))}")
+        ordered = points[[keys.index(n) for n in LANDMARK_NAMES]]
     bad = ~np.isfinite(ordered).all(axis=1)
     if bad.any():
         raise LandmarkError(f"{path}: landmark {LANDMARK_NAMES[int(np.argmax(bad))]!r} "
                             "has a NaN or infinite coordinate")
-    return ordered
+    return ordered, notes
 
 
 def _parse_pp(text):
@@ -149,13 +260,17 @@ def _check_columns(rows, need, first_row=1):
             raise ValueError(f"row {i + first_row} has {len(r)} columns, want {need}")
 
 
-def _parse_fcsv(text):
-    lps, columns, rows = False, None, []
+def _parse_fcsv(text, info=None):
+    """Slicer .fcsv: (names, points (k, 3) in LPS). info (a dict), when given, gets the file's
+    coordinate system: kind "fcsv", coordinate_system "LPS"/"RAS" (as read; RAS when the header
+    says none, as Slicer before 4.11 wrote), declared (the header's own value, or None)."""
+    lps, declared, columns, rows = False, None, None, []
     for line in text.splitlines():
         if line.startswith("#"):
             low = line.lower()
             if "coordinatesystem" in low:
                 lps = "lps" in low or low.rstrip().endswith("= 1")
+                declared = line.split("=", 1)[1].strip() if "=" in line else line
             if low.startswith("# columns"):
                 columns = [c.strip() for c in line.split("=", 1)[1].split(",")]
             continue
@@ -170,23 +285,50 @@ def _parse_fcsv(text):
     if not lps:
         points[:, :2] *= -1.0
     names = [r[il] for r in rows] if il is not None else None
+    if info is not None:
+        info.update(kind="fcsv", coordinate_system="LPS" if lps else "RAS", declared=declared)
     return names, points
 
 
-def _parse_json(text):
+def _parse_json(text, info=None):
     data = json.loads(text)
     if isinstance(data, dict) and "points" in data:
         return data.get("names"), data["points"]
     if isinstance(data, dict) and "markups" in data:
-        cps = data["markups"][0]["controlPoints"]
-        pts = np.array([cp["position"] for cp in cps], dtype=np.float64).reshape(-1, 3)
-        system = str(data["markups"][0].get("coordinateSystem", "LPS")).upper()
-        if system == "RAS":
-            pts[:, :2] *= -1.0
-        return [cp.get("label") for cp in cps], pts
+        return _markups(data, info)
     if isinstance(data, list) and all(isinstance(d, dict) and "coordinates" in d for d in data):
         return [d.get("id") for d in data], [d["coordinates"] for d in data]
     raise ValueError("not a facecli, scalismo or 3D Slicer landmark JSON")
+
+
+def _parse_markups(text, info=None):
+    """A 3D Slicer markups file (NAME.mrk.json): (labels, points (k, 3) in LPS)."""
+    data = json.loads(text)
+    if not isinstance(data, dict) or "markups" not in data:
+        raise ValueError("not a 3D Slicer markups file (no \"markups\" list)")
+    return _markups(data, info)
+
+
+def _markups(data, info):
+    """The first point list of a Slicer markups document (the first "Fiducial" markup, else the
+    first markup); control points whose positionStatus is not "defined" (Slicer's placeholders
+    for points not yet placed) are left out. RAS files get x and y negated."""
+    markups = data["markups"]
+    if not isinstance(markups, list) or not markups:
+        raise ValueError("\"markups\" is not a list of markups")
+    fiducial = [m for m in markups if isinstance(m, dict) and m.get("type") == "Fiducial"]
+    markup = (fiducial or markups)[0]
+    cps = [cp for cp in markup["controlPoints"]
+           if cp.get("positionStatus", "defined") == "defined"]
+    pts = np.array([cp["position"] for cp in cps], dtype=np.float64).reshape(-1, 3)
+    declared = markup.get("coordinateSystem")
+    system = str(declared if declared is not None else "LPS").upper()
+    if system == "RAS":
+        pts[:, :2] *= -1.0
+    if info is not None:
+        info.update(kind="markups", coordinate_system="RAS" if system == "RAS" else "LPS",
+                    declared=None if declared is None else str(declared))
+    return [cp.get("label") for cp in cps], pts
 
 
 def write_pp(path, names, points):

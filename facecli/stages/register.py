@@ -2,9 +2,11 @@
 
 import numpy as np
 
+from facecli.errors import LandmarkError
 from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points, surface_tree
 from facecli.geometry.tps import tps_apply, tps_fit
+from facecli.stages.annotate import check_landmarks
 
 ON_SURFACE_MM = 1e-4
 
@@ -28,7 +30,16 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
                         projection offset) and is missing data for align and pca;
       border (n,) bool  the closest point lies on the target's outer border (pruning uses it);
       moved (n,) mm     how far the closest-point step moved each warped point.
+
+    Raises ValueError when either landmark set cannot be a face's (annotate.check_landmarks,
+    the checks that do not depend on the labels) or the warp is degenerate. The result does not
+    depend on the meshes' triangle winding (refine_warp orients the normals it compares).
     """
+    for which, points in (("the template's", template_landmarks), ("the scan's", target_landmarks)):
+        try:
+            check_landmarks(points, "ignore")
+        except LandmarkError as e:
+            raise ValueError(f"{which} landmarks: {e}") from None
     tps = tps_fit(template_landmarks, target_landmarks)
     warped = tps_apply(tps, template_vertices)
     tree = surface_tree(target.vertices, target.faces)
@@ -60,8 +71,10 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     Each iteration pulls every template point towards its closest point on the target
     (forward) and pulls the template surface towards every second target vertex (backward, so
     the target's features — nose, lips, chin — attract the template), ignoring pairs that land
-    on a border or whose normals differ by more than 60°; the weighted pull field is smoothed
-    over the template, (I + α L)⁻¹ with L the graph Laplacian, and added. α falls from
+    on a border or whose normals differ by more than 60° (the target's normals are first
+    oriented like the template's, so neither mesh's winding matters: _winding_agreement); the
+    weighted pull field is smoothed over the template, (I + α L)⁻¹ with L the graph Laplacian,
+    and added. α falls from
     stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
     template edges) in `levels` steps: coarse alignment first, finer detail later.
     Returns the moved vertices (n, 3).
@@ -74,6 +87,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     L = meshops.uniform_laplacian(faces, n).tocsc()
     target_normals = meshops.vertex_normals(V, F)
     target_face_normals = meshops.face_normals(V, F)
+    oriented = False
     sample = np.flatnonzero(target_labels == meshops.INTERIOR)[::2]
     per_level = np.diff(np.linspace(0, iterations, levels + 1).round().astype(int))
     for alpha, count in zip(np.geomspace(*stiffness, levels), per_level):
@@ -83,6 +97,10 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
         for _ in range(count):
             _, tri, C, bary = closest_points(V, F, X, tree)
             normals = meshops.vertex_normals(X, faces)
+            if not oriented:  # the first closest points tell how the two meshes are wound
+                oriented = True
+                if _winding_agreement(normals, target_face_normals[tri]) < 0:
+                    target_normals, target_face_normals = -target_normals, -target_face_normals
             w = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
                  & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)).astype(float)
             pull = (C - X) * w[:, None]
@@ -98,3 +116,10 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                     pull[:, c] += np.bincount(idx, wk * push[:, c], n)
             X = X + smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
     return X
+
+
+def _winding_agreement(template_normals, target_normals):
+    """The sum of n_template · n_target over closest-point pairs ((p, 3) each): negative when
+    the template and the target are wound opposite ways. Flipping either mesh's winding flips
+    its sign, so orienting the target's normals by it makes the refinement winding-free."""
+    return float((template_normals * target_normals).sum())
