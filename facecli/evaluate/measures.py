@@ -280,7 +280,7 @@ def _draws(samples, modes, seed):
 
 
 def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MAX_POINTS,
-                positions=None, chunk=100, dtype=np.float32):
+                positions=None, chunk=100, dtype=np.float32, modes=None):
     """Specificity S(M), M = 1…k−1: distance from random model instances to the nearest
     training example.
 
@@ -292,7 +292,8 @@ def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MA
     points, distances use a fixed random subset of that many (seeded by `seed`); positions:
     optional (p, dim) point positions (mean shape vertices, texel coordinates) that make the
     search's patches spatial (faster, same result); dtype: of the d-space distance
-    evaluations (float64 for bit-level checks).
+    evaluations (float64 for bit-level checks); modes: principal_modes(data), when the caller
+    has it already.
 
     Returns dict: mean (k−1,), se (k−1,) standard error over the samples, distances
     (samples, k−1), points (the number of points evaluated), evaluated (exact distance
@@ -300,7 +301,7 @@ def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MA
     """
     X = np.asarray(data, np.float64)
     k, d = X.shape
-    modes = principal_modes(X)
+    modes = principal_modes(X) if modes is None else modes
     r = len(modes["variance"])
     rng = np.random.default_rng([seed, 1])
     pts = evaluation_points(d // 3, max_points, rng)
@@ -346,14 +347,15 @@ def combined_modes(shape_modes, texture_modes, shape_weight, shape_count, textur
 def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                          shape_valid=None, texture_valid=None, samples=1000, seed=0,
                          texture_scale=GREY_LEVELS, max_points=MAX_POINTS, shape_positions=None,
-                         texture_positions=None, chunk=100, dtype=np.float32):
+                         texture_positions=None, chunk=100, dtype=np.float32, principal=None):
     """Specificity of the combined model, M = 1…rc.
 
     Samples c = z·√λc on the first M combined modes (z as in specificity) give b = Φc c, shape
     s̄ + Φs bs/r and texture t̄ + Φt bt. The nearest training face minimises r·Ds + Dt — the
     shape distance (mm) put into texture units by the model's own shape weight r, the weighting
     the combined model is built with — and both parts of that face's distance are reported.
-    Other arguments as for specificity.
+    principal: (principal_modes(shape_data), principal_modes(texture_data)), when the caller has
+    them already. Other arguments as for specificity.
 
     Returns dict: shape {mean, se, distances (samples, k−1)} mm, texture {…} grey levels,
     points {shape, texture}, evaluated.
@@ -361,7 +363,7 @@ def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, te
     Xs = np.asarray(shape_data, np.float64)
     Xt = np.asarray(texture_data, np.float64)
     k = len(Xs)
-    ms_modes, mt_modes = principal_modes(Xs), principal_modes(Xt)
+    ms_modes, mt_modes = principal or (principal_modes(Xs), principal_modes(Xt))
     comb = combined_modes(ms_modes, mt_modes, shape_weight, shape_modes, texture_modes)
     ms, mt = comb["ms"], comb["mt"]
     rs, rt, rc = len(ms_modes["variance"]), len(mt_modes["variance"]), len(comb["variance"])

@@ -56,12 +56,13 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
     mean_points = shapes.mean(0).reshape(3, -1).T
     report = {"format": "facecli-evaluation", "version": 1, "build": str(build),
               "examples": k, "names": names}
+    shape_principal = principal_modes(shapes)
     report["shape"] = part_report(shapes, aligned["valid"],
                                   model_modes=len(model["shape_variance"]),
-                                  positions=mean_points, **opts)
+                                  positions=mean_points, modes=shape_principal, **opts)
     _note_mismatch(report["shape"], shapes, model, "shape")
 
-    textures = tvalid = texels = None
+    textures = tvalid = texels = texture_principal = None
     if "texture_variance" not in model:
         report["texture"] = empty_part("model.npz has no texture model")
     elif "textures" not in aligned:
@@ -71,10 +72,11 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
         tvalid = aligned.get("texture_valid")
         textures = _training(aligned["textures"], tvalid, model, "texture")
         texels = _texel_positions(aligned, model, textures.shape[1] // 3)
+        texture_principal = principal_modes(textures)
         report["texture"] = part_report(textures, tvalid, scale=GREY_LEVELS,
                                         units=("grey levels", "(sRGB value)²"),
                                         model_modes=len(model["texture_variance"]),
-                                        positions=texels, **opts)
+                                        positions=texels, modes=texture_principal, **opts)
         _note_mismatch(report["texture"], textures, model, "texture")
 
     if "combined_variance" not in model:
@@ -87,7 +89,7 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
             shapes, textures, float(model["shape_weight"]), model["shape_basis"].shape[1],
             model["texture_basis"].shape[1], aligned["valid"], tvalid,
             model_modes=len(model["combined_variance"]), shape_positions=mean_points,
-            texture_positions=texels, **opts)
+            texture_positions=texels, principal=(shape_principal, texture_principal), **opts)
 
     step("registrations")
     report["registration"] = (empty_registration(registration_note) if registrations is None
@@ -160,19 +162,21 @@ def empty_part(note):
 
 
 def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_modes=None,
-                samples=1000, seed=0, max_points=MAX_POINTS, positions=None):
+                samples=1000, seed=0, max_points=MAX_POINTS, positions=None, modes=None):
     """Every model measure of one part (shape or texture) as a JSON-ready dict.
 
     data: (k, 3p) completed training vectors (training_data); valid (k, p); scale and units:
     the distance factor and (distance, variance) unit names; model_modes: the modes the
-    pipeline's model keeps (reported). Lists are indexed by M = 1…k−1 (docs/evaluation.md).
+    pipeline's model keeps (reported); modes: principal_modes(data) when the caller has it.
+    Lists are indexed by M = 1…k−1 (docs/evaluation.md).
     """
     X = np.asarray(data, np.float64)
     k = len(X)
-    modes = principal_modes(X)
+    modes = principal_modes(X) if modes is None else modes
     c, share = compactness(modes["variance"], modes["total_variance"])
     gen = generalization(X, valid, scale)
-    spe = specificity(X, valid, samples, seed, scale, max_points, positions=positions)
+    spe = specificity(X, valid, samples, seed, scale, max_points, positions=positions,
+                      modes=modes)
     n = k - 1
     return {
         "available": True, "note": None,
@@ -194,22 +198,24 @@ def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_mode
 
 def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                     shape_valid=None, texture_valid=None, *, model_modes=None, samples=1000,
-                    seed=0, max_points=MAX_POINTS, shape_positions=None, texture_positions=None):
+                    seed=0, max_points=MAX_POINTS, shape_positions=None, texture_positions=None,
+                    principal=None):
     """Every measure of the combined model as a JSON-ready dict; generalization and
-    specificity entries are [shape (mm), texture (grey levels)] pairs."""
+    specificity entries are [shape (mm), texture (grey levels)] pairs. principal: the
+    principal_modes of shape_data and texture_data, when the caller has them."""
     Xs = np.asarray(shape_data, np.float64)
     Xt = np.asarray(texture_data, np.float64)
     k = len(Xs)
     n = k - 1
-    comb = combined_modes(principal_modes(Xs), principal_modes(Xt), shape_weight, shape_modes,
-                          texture_modes)
+    principal = principal or (principal_modes(Xs), principal_modes(Xt))
+    comb = combined_modes(*principal, shape_weight, shape_modes, texture_modes)
     c, share = compactness(comb["variance"], comb["total_variance"])
     gen = combined_generalization(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
                                   texture_valid)
     spe = combined_specificity(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
                                texture_valid, samples, seed, max_points=max_points,
                                shape_positions=shape_positions,
-                               texture_positions=texture_positions)
+                               texture_positions=texture_positions, principal=principal)
 
     def pairs(block, key):  # [shape, texture] per M; null where the M-mode model is undefined
         rows = _list(np.stack([block["shape"][key], block["texture"][key]], 1))
