@@ -421,6 +421,15 @@ def test_evaluate_bad_input_one_line_no_output(tiny_build, tmp_path):
     assert not target.exists()
 
 
+@pytest.mark.parametrize("option", [["--seed", "-1"], ["--seed", "1.5"], ["--samples", "1"],
+                                    ["--max-points", "10"], ["--samples", "nan"]])
+def test_evaluate_bad_option_values_are_usage_errors_before_anything_is_read(tmp_path, option):
+    target = tmp_path / "x" / "evaluation.json"
+    res = _evaluate(tmp_path / "no-such-build", "-o", target, *option)
+    assert res.returncode == 2 and "Usage:" in res.stderr and "Traceback" not in res.stderr
+    assert option[0] in res.stderr and not (tmp_path / "x").exists()
+
+
 # ---------------------------------------------------------------- regression on sample_data
 
 def figures(rep):
