@@ -37,8 +37,8 @@ def pca_columns(store, missing=None, variance_fraction=0.98, em_iterations=100, 
     store: a facecli.outofcore ColumnStore or ArrayColumns (k, n_blocks, read(b) -> (k, db),
     write(b, block)); missing: the same over a bool matrix, or None. The imputed values are
     written back into `store`. Memory: one block, the k × k Gram matrix and O(d) vectors.
-    Each EM iteration is two sweeps: the observed-entry fits, then the fill fused with the
-    next Gram matrix. Returns dict: mean (d,), coef (k, m) with basis = (X − mean)ᵀ coef
+    Each EM iteration is two sweeps: the observed-entry fits, then the fill, which updates
+    the Gram matrix by the (sparse) change rather than recomputing it. Returns dict: mean (d,), coef (k, m) with basis = (X − mean)ᵀ coef
     (basis_blocks writes it), variance (m,), params (k, m), total_variance.
     """
     k = store.k
@@ -51,10 +51,10 @@ def pca_columns(store, missing=None, variance_fraction=0.98, em_iterations=100, 
     mean, G, sumsq, _ = _sweep(store)
     for _ in range(em_iterations if incomplete.any() else 1):
         coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
-        if coef.shape[1] >= k - 1:
+        if coef.shape[1] >= k - 1 or not incomplete.any():
             break  # every example is fitted exactly: the observed entries leave the rest free
         fits = _fit_observed_columns(store, missing, mean, coef, np.flatnonzero(incomplete))
-        mean, G, sumsq, change = _sweep(store, missing, mean, coef, fits)
+        mean, G, sumsq, change = _fill(store, missing, mean, coef, fits, G, sumsq)
         if change < tol:
             break
     coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
@@ -70,35 +70,66 @@ def basis_blocks(store, mean, coef):
         yield cols, (store.read(b).astype(np.float64) - mean[cols]).T @ coef
 
 
-def _sweep(store, missing=None, mean=None, coef=None, fits=None):
-    """One pass over the blocks: with `fits` (dict example -> parameters (m,)), first set each
-    incomplete example's missing entries to mean + basis · its parameters (from the blocks as
-    they were) and write the blocks back. Returns the mean (d,), the centred Gram matrix
-    (k, k), Σx² and the largest change of a filled entry."""
+def _sweep(store):
+    """One pass over the blocks: the mean (d,), the centred Gram matrix (k, k), Σx² and 0.0
+    (no entry changed)."""
     k, d = store.k, store.d
-    new_mean, G, sumsq, change = np.empty(d), np.zeros((k, k)), 0.0, 0.0
-    rows = np.array(sorted(fits), int) if fits else np.zeros(0, int)
-    P = np.array([fits[i] for i in rows]) if fits else None
+    mean, G, sumsq = np.empty(d), np.zeros((k, k)), 0.0
     for b in range(store.n_blocks):
         cols = store.columns(b)
         X = store.read(b).astype(np.float64)
-        if fits:
-            mis = missing.read(b)[rows]
-            if mis.any():
-                B = (X - mean[cols]).T @ coef  # (db, m) basis rows from the data as it was
-                fill = mean[cols] + P @ B.T  # (len(rows), db)
-                sub = X[rows]
-                if np.issubdtype(store.dtype, np.floating) and store.dtype != np.float64:
-                    fill = fill.astype(store.dtype).astype(np.float64)  # as it is stored
-                change = max(change, float(np.abs(fill - sub)[mis].max(initial=0.0)))
-                X[rows] = np.where(mis, fill, sub)
-                store.write(b, X)
         mu = X.mean(0)
-        new_mean[cols] = mu
+        mean[cols] = mu
         Xc = X - mu
         G += Xc @ Xc.T
         sumsq += float(np.einsum("ij,ij->", X, X))
-    return new_mean, G, sumsq, change
+    return mean, G, sumsq, 0.0
+
+
+def _fill(store, missing, mean, coef, fits, G, sumsq):
+    """Set each incomplete example's missing entries to mean + basis · its parameters (`fits`:
+    dict example -> (m,); the basis from the blocks as they were) and write the blocks back.
+
+    The Gram matrix is updated, not recomputed: with Δ the (sparse) change of the data and
+    Δc = Δ − 1 Δ̄ᵀ its centred form, G' = G + Xc Δcᵀ + Δc Xcᵀ + Δc Δcᵀ, O(k × missing) work
+    per block instead of O(k² × columns). Returns (mean', G', Σx²', the largest change)."""
+    from scipy import sparse
+
+    k = store.k
+    mean, G = mean.copy(), G.copy()
+    rows = np.array(sorted(fits), int)
+    P = np.array([fits[i] for i in rows])
+    rounded = np.issubdtype(store.dtype, np.floating) and store.dtype != np.float64
+    change = 0.0
+    for b in range(store.n_blocks):
+        cols = store.columns(b)
+        mis = missing.read(b)[rows]
+        hit = np.flatnonzero(mis.any(0))  # the block's columns where something is filled
+        if not len(hit):
+            continue
+        X = store.read(b).astype(np.float64)
+        Xc = X[:, hit] - mean[cols][hit]
+        fill = mean[cols][hit] + P @ (Xc.T @ coef).T  # (len(rows), len(hit))
+        if rounded:
+            fill = fill.astype(store.dtype).astype(np.float64)  # as it will be stored
+        r, c = np.nonzero(mis[:, hit])
+        delta = fill[r, c] - X[rows[r], hit[c]]
+        if not len(delta):
+            continue
+        change = max(change, float(np.abs(delta).max()))
+        D = sparse.csr_matrix((delta, (rows[r], c)), shape=(k, len(hit)))
+        dbar = np.asarray(D.sum(0)).ravel() / k
+        XD = np.asarray((D @ Xc.T).T) - np.outer(Xc @ dbar, np.ones(k))  # Xc Δcᵀ
+        Dd = D @ dbar
+        DD = (D @ D.T).toarray() - np.outer(Dd, np.ones(k)) - np.outer(np.ones(k), Dd) \
+            + float(dbar @ dbar)
+        G += XD + XD.T + DD
+        old = X[rows[r], hit[c]]
+        sumsq += float(((old + delta) ** 2 - old ** 2).sum())
+        X[rows[r], hit[c]] += delta
+        mean[cols.start + hit] += dbar
+        store.write(b, X)
+    return mean, G, sumsq, change
 
 
 def _fit_observed_columns(store, missing, mean, coef, rows):
