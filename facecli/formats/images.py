@@ -3,6 +3,7 @@
 Arrays are (H, W, C) float32, row 0 at the top of the image.
 """
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,48 +14,121 @@ from facecli.formats.atomic import atomic_path
 MAX_TEXELS = 16384
 
 
-def read_image(path, max_size=MAX_TEXELS, linear=False, rgb=False):
-    """Read an image as (H, W, C) float32, integer formats scaled to [0, 1].
+CHUNK_VALUES = 1 << 24  # values decoded at a time: memory beyond the output stays ~64 MB
 
-    Values as stored (8-bit sRGB stays encoded), or with `linear` in linear light: integer
-    images (8/16-bit) are taken as sRGB-encoded and decoded, float images (EXR) as linear.
-    With `rgb`, always (H, W, 3): grey (and grey + alpha) repeated, alpha dropped.
-    Raises InputError when unreadable or not finite, LimitError when a side exceeds
-    `max_size` texels.
-    """
+
+def oiio_name(path, error=InputError):
+    """`path` as OpenImageIO takes it: the file system's bytes of the name, as UTF-8 text
+    (whatever the process's locale: Python's C/POSIX locale may decode names as ASCII)."""
+    try:
+        return os.fsencode(path).decode("utf-8")
+    except UnicodeDecodeError:
+        raise error(f"{path}: the file name is not UTF-8, which OpenImageIO needs") from None
+
+
+def _open(path):
+    """An OpenImageIO ImageInput on `path`, colours unassociated (as stored: OIIO would
+    otherwise premultiply them by alpha). Raises InputError naming the file."""
     import OpenImageIO as oiio
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such image file")
-    inp = oiio.ImageInput.open(str(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(oiio_name(path), config)
     if inp is None:
         raise InputError(f"{path}: unreadable image ({_error(oiio) or 'unknown format'})")
+    return inp
+
+
+def image_size(path):
+    """(width, height) in texels of an image file, from its header. Raises InputError when the
+    file is missing or not an image."""
+    inp = _open(path)
     try:
         spec = inp.spec()
-        if max(spec.width, spec.height) > max_size:
-            raise LimitError(f"{path}: image {spec.width}x{spec.height} exceeds {max_size} texels "
+        return spec.width, spec.height
+    finally:
+        inp.close()
+
+
+def read_image(path, max_size=MAX_TEXELS, linear=False, rgb=False):
+    """Read an image as (H, W, C) float32, integer formats scaled to [0, 1].
+
+    Values as stored (8-bit sRGB stays encoded), or with `linear` in linear light: integer
+    images (8/16-bit) are taken as sRGB-encoded and decoded, float images (EXR) as linear.
+    Colour is read as stored, never premultiplied by an alpha channel. With `rgb`, always
+    (H, W, 3): grey (and grey + alpha) repeated, alpha dropped (it is no part of the colour).
+    Decoded a band of rows at a time: memory beyond the result stays small. Raises InputError
+    when unreadable or not finite, LimitError when a side exceeds `max_size` texels.
+    """
+    return _decode(path, max_size, linear, rgb, keep=True)
+
+
+def check_image(path, max_size=MAX_TEXELS):
+    """Decode an image completely without keeping it (a band of rows at a time), raising
+    what read_image would. Returns (width, height)."""
+    return _decode(path, max_size, False, False, keep=False)
+
+
+def _decode(path, max_size, linear, rgb, keep):
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    inp = _open(path)
+    try:
+        spec = inp.spec()
+        w, h, nch = spec.width, spec.height, spec.nchannels
+        if max(w, h) > max_size:
+            raise LimitError(f"{path}: image {w}x{h} exceeds {max_size} texels "
                              "per side (raise it with --max-texels)")
-        if spec.width <= 0 or spec.height <= 0 or spec.nchannels <= 0:
-            raise InputError(f"{path}: empty image ({spec.width}x{spec.height}, "
-                             f"{spec.nchannels} channels)")
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
-        problem = _error(inp) if pixels is None else ""
+        if w <= 0 or h <= 0 or nch <= 0:
+            raise InputError(f"{path}: empty image ({w}x{h}, {nch} channels)")
+        colour = 1 if nch < 3 else 3  # grey, grey + alpha; RGB, RGBA
+        read = colour if rgb else nch  # channels decoded
+        decode = linear and spec.format.basetype not in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+        out = np.empty((h, w, 3 if rgb else nch), np.float32) if keep else None
+        step = max(1, CHUNK_VALUES // (w * read))
+        for y0 in range(0, h, step):
+            y1 = min(h, y0 + step)
+            band = inp.read_scanlines(0, 0, y0, y1, 0, 0, read, oiio.FLOAT)
+            if band is None or np.size(band) != (y1 - y0) * w * read:
+                problem = _error(inp)
+                raise InputError(f"{path}: unreadable image data{f' ({problem})' if problem else ''}")
+            band = np.asarray(band, np.float32).reshape(y1 - y0, w, read)
+            if not np.isfinite(band).all():
+                raise InputError(f"{path}: the image has NaN or infinite values")
+            if not keep:
+                continue
+            if decode:
+                band[:, :, :colour] = srgb_to_linear(band[:, :, :colour])
+            out[y0:y1] = band if not (rgb and colour == 1) else band[:, :, :1]
     except (RuntimeError, ValueError, TypeError) as e:  # OpenImageIO's Python errors
         raise InputError(f"{path}: unreadable image data ({e})") from None
     finally:
         inp.close()
-    if pixels is None or pixels.size != spec.width * spec.height * spec.nchannels:
-        raise InputError(f"{path}: unreadable image data{f' ({problem})' if problem else ''}")
-    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
-    if not np.isfinite(pixels).all():
-        raise InputError(f"{path}: the image has NaN or infinite values")
-    colour = 1 if spec.nchannels < 3 else 3  # grey, grey + alpha; RGB, RGBA
-    if linear and spec.format.basetype not in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE):
-        pixels[:, :, :colour] = srgb_to_linear(pixels[:, :, :colour])
-    if rgb:
-        pixels = np.repeat(pixels[:, :, :1], 3, axis=2) if colour == 1 else pixels[:, :, :3]
-    return pixels
+    return out if keep else (w, h)
+
+
+def compose_atlas(atlas, max_size=MAX_TEXELS):
+    """The one image (H, W, 3) float32, values as stored, that Mesh.atlas describes: each
+    texture (RGB; grey repeated, alpha dropped) at its region, black between. Raises
+    LimitError when the atlas exceeds `max_size` texels per side, InputError for a texture
+    that is unreadable or not the size the atlas was packed for."""
+    W, H = atlas["size"]
+    if max(W, H) > max_size:
+        raise LimitError(f"{atlas['regions'][0][0]}: the atlas of {len(atlas['regions'])} "
+                         f"textures would be {W}x{H}, over {max_size} texels per side (raise it "
+                         "with --max-texels)")
+    out = np.zeros((H, W, 3), np.float32)
+    for path, (x, y, w, h) in atlas["regions"]:
+        img = read_image(path, max_size, rgb=True)
+        if img.shape[:2] != (h, w):
+            raise InputError(f"{path}: changed while being read ({img.shape[1]}x{img.shape[0]}, "
+                             f"was {w}x{h})")
+        out[y:y + h, x:x + w] = img
+    return out
 
 
 def _error(obj):
@@ -100,13 +174,14 @@ def write_image(path, pixels, metadata=None):
         spec.attribute("compression", "zip")
         # a fixed date: the same pixels always give the same bytes (OpenEXR would stamp "now")
         spec.attribute("DateTime", "2000:01:01 00:00:00")
-    for key, value in (metadata or {}).items():
-        spec.attribute(key, str(value))
     else:
         spec.attribute("png:compressionLevel", 6)
+    for key, value in (metadata or {}).items():
+        spec.attribute(key, str(value))
     with atomic_path(path) as tmp:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None or not out.open(str(tmp), spec):
+        name = oiio_name(tmp, OutputError)
+        out = oiio.ImageOutput.create(name)
+        if out is None or not out.open(name, spec):
             raise OutputError(f"{path}: cannot write image ({_error(oiio)})")
         ok = out.write_image(pixels)
         out.close()
@@ -118,7 +193,10 @@ def read_metadata(path, name):
     """The string attribute `name` of an image file's header, or None."""
     import OpenImageIO as oiio
 
-    inp = oiio.ImageInput.open(str(path))
+    try:
+        inp = oiio.ImageInput.open(oiio_name(path))
+    except InputError:
+        return None
     if inp is None:
         return None
     try:
@@ -126,3 +204,4 @@ def read_metadata(path, name):
     finally:
         inp.close()
     return value if isinstance(value, str) else None
+

@@ -4,20 +4,25 @@ Texture coordinates follow the OBJ/PLY convention (u to the right, v up; v = 0 i
 image row); a vertex without one has NaN in both. Units are whatever the file holds (mm).
 """
 
+import codecs
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from facecli.errors import InputError, LimitError
+from facecli.errors import InputError, LimitError, OutputError
 from facecli.formats.atomic import atomic_path
 
 MAX_VERTICES = 5_000_000
+MAX_HEADER_BYTES = 16 << 20  # a PLY header longer than this is refused
 FACES_PER_VERTEX = 4  # a face scan has about 2 triangles per vertex; more faces is refused
 
+# the type names of the PLY specification and their sized aliases, as trimesh reads them
 PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+             "int64": "i8", "uint64": "u8", "float16": "f2",
              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 UV_NAMES = (("texture_u", "texture_v"), ("s", "t"), ("u", "v"))
 UCHAR_PROPS = ("valid", "border", "boundary")
@@ -31,6 +36,9 @@ class Mesh:
     uv: (n, 2) float64 texture coordinates, NaN where missing, or None for an untextured mesh.
     texture: path of the texture image, or None. props: extra per-vertex scalars, name -> (n,).
     comments: the file's comment lines (PLY), e.g. facecli's provenance record.
+    atlas: for an OBJ whose materials use several textures (read with `atlas=True`), how they
+    pack into one image: {"size": (W, H), "regions": [(texture Path, (x, y, w, h)), …]} in
+    texels from the top left (images.compose_atlas makes it); uv already points into it.
     """
 
     vertices: np.ndarray
@@ -39,14 +47,18 @@ class Mesh:
     texture: Path | None = None
     props: dict = field(default_factory=dict)
     comments: list = field(default_factory=list)
+    atlas: dict | None = None
 
 
-def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_VERTICES):
-    """Read a PLY or OBJ scan, validate it and resolve its texture image.
+def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_VERTICES,
+              atlas=False):
+    """Read a PLY or OBJ scan (either suffix in any case), validate it and resolve its texture.
 
     Raises InputError for a broken file, a missing referenced texture (unless `no_texture`) or a
     texture path leaving the scan's folder (unless `allow_outside`); LimitError above
-    `max_vertices`. Non-triangular faces are triangulated (fan).
+    `max_vertices`. Non-triangular faces are triangulated (fan). An OBJ whose materials use
+    several textures is refused, unless `atlas`: then its texture coordinates point into the
+    atlas that Mesh.atlas describes (mesh.texture is None).
     """
     path = Path(path)
     if not path.is_file():
@@ -56,7 +68,7 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
         if suffix == ".ply":
             mesh, texname = _read_ply(path, max_vertices)
         elif suffix == ".obj":
-            mesh, texname = _read_obj(path, max_vertices, no_texture, allow_outside)
+            mesh, texname = _read_obj(path, max_vertices, no_texture, allow_outside, atlas)
         else:
             raise InputError(f"{path}: unknown mesh format {path.suffix!r} (want .ply or .obj)")
     except (ValueError, IndexError, KeyError, UnicodeDecodeError, OverflowError, TypeError) as e:
@@ -65,7 +77,7 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
     _validate(path, mesh)
     if no_texture:
-        mesh.texture = None
+        mesh.texture, mesh.atlas = None, None
     elif isinstance(texname, Path):  # OBJ: resolved through its MTL already
         mesh.texture = texname
     elif texname is not None:
@@ -98,6 +110,7 @@ def _resolve_referenced(scan_path, name, allow_outside=False, base=None, what="t
     scan_path = Path(scan_path)
     name = name.strip().strip('"')
     try:
+        name = os.fsdecode(name.encode("utf-8"))  # the UTF-8 name as this process spells paths
         folder = scan_path.parent.resolve()
         target = (Path(base or folder) / name).resolve()
         if not name:
@@ -148,29 +161,104 @@ def _check_count(path, n, max_vertices, faces=0):
                          f"{max_vertices} (raise it with --max-vertices)")
 
 
-def _triangulate(polys):
-    """Fan-triangulate a list of index lists into an (m, 3) int64 array."""
-    tris = [(p[0], p[i], p[i + 1]) for p in polys for i in range(1, len(p) - 1)]
-    return np.array(tris, dtype=np.int64).reshape(-1, 3)
-
-
 # ----------------------------------------------------------------------------------------- PLY
 
+PLY_NEEDED = ("vertex", "face")  # other elements (range_grid, edge, material, …) are skipped
+FACE_LISTS = ("vertex_indices", "vertex_index", "texcoord")
+
+
+def _read_ply(path, max_vertices):
+    with open(path, "rb") as f:
+        head = f.read(65536)
+        while _end_of_header(head) is None and len(head) < MAX_HEADER_BYTES:
+            more = f.read(65536)
+            if not more:
+                break
+            head += more
+        fmt, elements, comments, start = _parse_ply_header(head)
+        counts = {name: n for name, n, _ in elements}
+        _check_count(path, counts.get("vertex", 0), max_vertices, counts.get("face", 0))
+        f.seek(start)
+        body = f.read()
+    if fmt == "ascii":
+        tables = _read_ply_ascii(body, elements)
+    else:
+        tables = _read_ply_binary(body, elements, "<" if fmt == "binary_little_endian" else ">")
+    del body
+    if "vertex" not in tables:
+        raise ValueError("no vertex element")
+    vert = tables["vertex"]
+    for c in "xyz":
+        if c not in vert:
+            raise ValueError(f"no vertex property {c!r}")
+    V = np.stack([vert.pop(c) for c in "xyz"], axis=1).astype(np.float64)
+    uv = None
+    for a, b in UV_NAMES:
+        if a in vert and b in vert:
+            uv = np.stack([vert.pop(a), vert.pop(b)], axis=1).astype(np.float64)
+            break
+    face = tables.get("face", {})
+    polys = face.get("vertex_indices", face.get("vertex_index"))
+    F = np.zeros((0, 3), np.int64)
+    if polys is not None:
+        counts, flat = polys
+        if (counts < 3).any():
+            raise ValueError("a face has fewer than 3 vertices")
+        if np.any(flat != np.round(flat)):
+            raise ValueError("a face index is not an integer")
+        F = _fan(counts, flat.astype(np.int64))
+        wedge = face.get("texcoord")
+        if uv is None and wedge is not None:
+            uv = np.full((len(V), 2), np.nan)
+            if (counts == 3).all() and (wedge[0] == 6).all():  # one (u, v) per triangle corner
+                uv[F.ravel()] = wedge[1].reshape(-1, 2)
+    texname = None
+    for c in comments:
+        w = c.split(None, 1)
+        if len(w) == 2 and w[0].lower() == "texturefile":
+            texname = w[1].strip()
+    props = {k: v.astype(np.float64) for k, v in vert.items() if isinstance(v, np.ndarray)}
+    return Mesh(V, F, uv, None, props, comments), texname
+
+
+def _end_of_header(head):
+    """(start, end) of the `end_header` line in the bytes `head`, or None."""
+    m = re.search(rb"(?:\A|\n)end_header[ \t]*\r?\n", head)
+    return None if m is None else (m.start(), m.end())
+
+
 def _parse_ply_header(data):
-    m = re.search(rb"end_header\r?\n", data[:65536])
-    if not data.startswith(b"ply") or m is None:
-        raise ValueError("no PLY header")
-    lines = data[:m.start()].decode("ascii").splitlines()
+    """Parse a PLY header from the first bytes `data` of the file.
+
+    Returns (format, [(element name, count, properties)], comments, byte offset of the body);
+    a property is (name, numpy type) or (name, "list", count type, item type). Comments may
+    hold any bytes (decoded as UTF-8, undecodable bytes replaced); a `TextureFile` name must be
+    UTF-8; every other line ASCII/UTF-8 text.
+    """
+    span = _end_of_header(data) if data.startswith(b"ply") else None
+    if span is None:
+        raise ValueError("no PLY header" + (f" (no end_header line in the first "
+                                            f"{MAX_HEADER_BYTES >> 20} MiB)"
+                                            if len(data) >= MAX_HEADER_BYTES else ""))
     fmt, elements, comments = None, [], []
-    for line in lines[1:]:
-        w = line.split()
+    for raw in data[:span[0]].split(b"\n")[1:]:
+        w = raw.split()
         if not w:
             continue
+        if w[0] in (b"comment", b"obj_info"):
+            text = raw.strip().split(None, 1)[1] if len(w) > 1 else b""
+            if text[:11].lower() == b"texturefile":
+                try:
+                    text.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise ValueError("the TextureFile name is not UTF-8 text") from None
+            comments.append(text.decode("utf-8", "replace"))
+            continue
+        line = raw.decode("utf-8").strip()
+        w = line.split()
         try:
             if w[0] == "format":
                 fmt = w[1]
-            elif w[0] in ("comment", "obj_info"):
-                comments.append(line.split(None, 1)[1] if len(w) > 1 else "")
             elif w[0] == "element":
                 elements.append((w[1], int(w[2]), []))
             elif w[0] == "property":
@@ -190,161 +278,242 @@ def _parse_ply_header(data):
         raise ValueError(f"unknown format {fmt!r}")
     if any(n < 0 for _, n, _ in elements):
         raise ValueError("negative element count")
-    return fmt, elements, comments, m.end()
+    return fmt, elements, comments, span[1]
 
 
-def _read_ply(path, max_vertices):
-    data = path.read_bytes()
-    fmt, elements, comments, start = _parse_ply_header(data)
-    counts = {name: n for name, n, _ in elements}
-    _check_count(path, counts.get("vertex", 0), max_vertices, counts.get("face", 0))
-    if fmt == "ascii":
-        tables = _read_ply_ascii(data[start:], elements)
-    else:
-        tables = _read_ply_binary(data[start:], elements, "<" if fmt == "binary_little_endian" else ">")
-    if "vertex" not in tables:
-        raise ValueError("no vertex element")
-    vert = tables["vertex"]
-    for c in "xyz":
-        if c not in vert:
-            raise ValueError(f"no vertex property {c!r}")
-    V = np.stack([vert.pop(c).astype(np.float64) for c in "xyz"], axis=1)
-    uv = None
-    for a, b in UV_NAMES:
-        if a in vert and b in vert:
-            uv = np.stack([vert.pop(a), vert.pop(b)], axis=1).astype(np.float64)
-            break
-    face = tables.get("face", {})
-    polys = face.get("vertex_indices", face.get("vertex_index"))
-    F = np.zeros((0, 3), np.int64) if polys is None else polys
-    wedge = face.get("texcoord")
-    if uv is None and wedge is not None and polys is not None:
-        uv = _wedge_to_vertex_uv(len(V), F, wedge.reshape(len(F), -1, 2) if wedge.ndim == 2 else None)
-    if F.ndim != 2 or F.shape[1] != 3:
-        F = _triangulate(F)
-    texname = None
-    for c in comments:
-        w = c.split(None, 1)
-        if len(w) == 2 and w[0].lower() == "texturefile":
-            texname = w[1].strip()
-    props = {k: v.astype(np.float64) for k, v in vert.items() if v.ndim == 1}
-    return Mesh(V, F.astype(np.int64), uv, None, props, comments), texname
+def _wanted(name, props):
+    """The properties of element `name` facecli uses (all of a vertex's, a face's lists)."""
+    if name == "vertex":
+        return {p[0] for p in props}
+    if name == "face":
+        return {p[0] for p in props if p[0] in FACE_LISTS}
+    return set()
 
 
-def _wedge_to_vertex_uv(n, F, wedge):
-    uv = np.full((n, 2), np.nan)
-    if wedge is not None and wedge.shape[1] == F.shape[1]:
-        uv[F.ravel()] = wedge.reshape(-1, 2)
-    return uv
+def _last_needed(elements):
+    """Index of the last element facecli uses: the elements after it are not read at all."""
+    idx = [i for i, (name, _, _) in enumerate(elements) if name in PLY_NEEDED]
+    return max(idx, default=-1)
 
 
 def _read_ply_binary(body, elements, bo):
+    """Tables {element: {property: (n,) array, or (counts (n,), flat values) for a list}} of
+    the elements facecli uses; the others are skipped (their bytes still counted)."""
     tables, off = {}, 0
-    for name, n, props in elements:
+    for name, n, props in elements[:_last_needed(elements) + 1]:
+        want = _wanted(name, props)
         if all(p[1] != "list" for p in props):
             dt = np.dtype([(p[0], bo + p[1]) for p in props])
             if off + n * dt.itemsize > len(body):
                 raise ValueError(f"truncated {name} data")
-            arr = np.frombuffer(body, dt, n, off)
+            if want:
+                arr = np.frombuffer(body, dt, n, off)
+                tables.setdefault(name, {k: arr[k].copy() for k in dt.names})
             off += n * dt.itemsize
-            tables[name] = {k: arr[k].copy() for k in dt.names}
             continue
-        # list properties: fast path when every list has the length of the first one
-        tables[name], off = _read_list_element(body, off, n, props, bo)
+        table, off = _read_list_element(body, off, name, n, props, bo, want)
+        if want:
+            tables.setdefault(name, table)
     return tables
 
 
-def _read_list_element(body, off, n, props, bo):
+def _read_list_element(body, off, name, n, props, bo, want):
+    """One binary element with list properties: (table, offset after it)."""
     if n == 0:
-        return {p[0]: np.zeros((0, 3), np.int64) for p in props}, off
+        return {p[0]: (np.zeros(0, np.int64), np.zeros(0)) if p[1] == "list" else np.zeros(0)
+                for p in props if p[0] in want}, off
+    # fast path: every record has the list lengths of the first one
     fields, probe = [], off
     for p in props:
         if p[1] == "list":
-            ct = np.dtype(bo + p[2])
+            ct, it = np.dtype(bo + p[2]), np.dtype(bo + p[3])
             if probe + ct.itemsize > len(body):
-                raise ValueError("truncated list data")
+                raise ValueError(f"truncated {name} data")
             c0 = int(np.frombuffer(body, ct, 1, probe)[0])
             if c0 < 0:
                 raise ValueError(f"negative list length {c0} in {p[0]}")
             fields.append((p[0] + "__n", ct))
-            fields.append((p[0], np.dtype(bo + p[3]), (c0,)) if c0 > 0 else (p[0] + "__e", "V0"))
-            probe += ct.itemsize + c0 * np.dtype(bo + p[3]).itemsize
+            fields.append((p[0], it, (c0,)) if c0 > 0 else (p[0] + "__e", "V0"))
+            probe += ct.itemsize + c0 * it.itemsize
         else:
             fields.append((p[0], np.dtype(bo + p[1])))
             probe += np.dtype(bo + p[1]).itemsize
     dt = np.dtype(fields)
     if off + n * dt.itemsize <= len(body):
         arr = np.frombuffer(body, dt, n, off)
-        firsts = [arr[p[0] + "__n"] for p in props if p[1] == "list"]
-        heads = [int(f[0]) for f in firsts]
-        if all((f == h).all() for f, h in zip(firsts, heads)):
-            out = {p[0]: arr[p[0]].astype(np.int64 if p[0].startswith("vertex") else np.float64)
-                   for p in props if p[1] == "list" and p[0] in dt.names}
-            return out, off + n * dt.itemsize
-    # mixed list lengths: element by element
-    lists = {p[0]: [] for p in props}
+        lists = [p for p in props if p[1] == "list"]
+        heads = [int(arr[p[0] + "__n"][0]) for p in lists]
+        if all((arr[p[0] + "__n"] == h).all() for p, h in zip(lists, heads)):
+            table = {}
+            for p, h in zip(lists, heads):
+                if p[0] in want:
+                    flat = arr[p[0]].ravel() if h > 0 else np.zeros(0)
+                    table[p[0]] = (np.full(n, h, np.int64), flat.astype(np.float64))
+            for p in props:
+                if p[1] != "list" and p[0] in want:
+                    table[p[0]] = arr[p[0]].astype(np.float64)
+            return table, off + n * dt.itemsize
+    # list lengths vary (triangles and quads, a Stanford range_grid): record by record
+    import struct
+
+    steps = []  # per property: ("list", count struct, item size, name) or ("scalar", size, name)
+    for p in props:
+        if p[1] == "list":
+            ct, it = np.dtype(bo + p[2]), np.dtype(bo + p[3])
+            steps.append((True, struct.Struct(bo + ct.char), ct.itemsize, it, p[0]))
+        else:
+            dt1 = np.dtype(bo + p[1])
+            steps.append((False, None, dt1.itemsize, dt1, p[0]))
+    starts = {s[4]: [] for s in steps if s[4] in want}
+    counts = {s[4]: [] for s in steps if s[0] and s[4] in want}
+    size = len(body)
     for _ in range(n):
-        for p in props:
-            if p[1] == "list":
-                ct, it = np.dtype(bo + p[2]), np.dtype(bo + p[3])
-                if off + ct.itemsize > len(body):
-                    raise ValueError("truncated list data")
-                c = int(np.frombuffer(body, ct, 1, off)[0])
-                off += ct.itemsize
-                if c < 0:
-                    raise ValueError(f"negative list length {c} in {p[0]}")
-                if off + c * it.itemsize > len(body):
-                    raise ValueError("truncated list data")
-                lists[p[0]].append(np.frombuffer(body, it, c, off).tolist())
-                off += c * it.itemsize
-            else:
-                off += np.dtype(bo + p[1]).itemsize
-    out = {}
-    for k, v in lists.items():
-        if k.startswith("vertex"):
-            if any(len(x) < 3 for x in v):
-                raise ValueError("a face has fewer than 3 vertices")
-            out[k] = _triangulate(v)
-    return out, off
+        for is_list, cs, csize, it, pname in steps:
+            if not is_list:
+                if pname in starts:
+                    starts[pname].append(off)
+                off += csize
+                continue
+            if off + csize > size:
+                raise ValueError(f"truncated {name} data")
+            c = cs.unpack_from(body, off)[0]
+            off += csize
+            if c < 0:
+                raise ValueError(f"negative list length {c} in {pname}")
+            if pname in starts:
+                starts[pname].append(off)
+                counts[pname].append(c)
+            off += c * it.itemsize
+    if off > size:
+        raise ValueError(f"truncated {name} data")
+    table = {}
+    raw = np.frombuffer(body, np.uint8)
+    for is_list, _, _, it, pname in steps:
+        if pname not in starts:
+            continue
+        s = np.asarray(starts[pname], np.int64)
+        c = np.asarray(counts[pname], np.int64) if is_list else np.ones(n, np.int64)
+        item = np.repeat(s, c) + _ranks(c) * it.itemsize  # byte offset of every item
+        b = raw[item[:, None] + np.arange(it.itemsize)].reshape(-1)
+        values = b.view(it).astype(np.float64)
+        table[pname] = (c, values) if is_list else values
+    return table, off
+
+
+def _ranks(counts):
+    """0, 1, …, c−1 for every count c in `counts` (k,), concatenated."""
+    total = int(counts.sum())
+    return np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+def _fan(counts, flat):
+    """Fan-triangulate polygons given as (counts (m,), flat indices (Σ counts,)): (t, 3) int64,
+    polygon by polygon in order, triangle (p0, pi, pi+1)."""
+    counts = np.asarray(counts, np.int64)
+    if len(counts) and (counts == 3).all():
+        return flat.reshape(-1, 3)
+    first = np.cumsum(counts) - counts
+    ntri = np.maximum(counts - 2, 0)
+    base = np.repeat(first, ntri)
+    k = _ranks(ntri)
+    return np.stack([flat[base], flat[base + k + 1], flat[base + k + 2]], axis=1).reshape(-1, 3)
+
+
+def _numbers(text):
+    """Every whitespace-separated number of ASCII bytes `text` as float64, parsed in C.
+
+    Returns (values, complete): parsing stops at the first token that is not a number."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        values = np.fromstring(text, dtype=np.float64, sep=" ")
+    return values, not caught
 
 
 def _read_ply_ascii(body, elements):
-    tokens = body.split()
+    """As _read_ply_binary, for an ASCII body (any whitespace between the numbers)."""
+    flat, complete = _numbers(body)
     tables, pos = {}, 0
-    for name, n, props in elements:
+
+    def need(k, name):
+        if pos + k > len(flat):
+            raise ValueError(f"truncated {name} data" if complete else
+                             f"a value that is not a number in the {name} data")
+
+    for name, n, props in elements[:_last_needed(elements) + 1]:
+        want = _wanted(name, props)
+        if n == 0:
+            if want:
+                tables.setdefault(name, {p[0]: (np.zeros(0, np.int64), np.zeros(0)) if p[1] == "list"
+                                         else np.zeros(0) for p in props if p[0] in want})
+            continue
         if all(p[1] != "list" for p in props):
             k = len(props)
-            if pos + n * k > len(tokens):
-                raise ValueError(f"truncated {name} data")
-            arr = np.array(tokens[pos:pos + n * k], dtype=np.float64).reshape(n, k)
+            need(n * k, name)
+            if want:
+                arr = flat[pos:pos + n * k].reshape(n, k)
+                tables.setdefault(name, {p[0]: arr[:, i] for i, p in enumerate(props)})
             pos += n * k
-            tables[name] = {p[0]: arr[:, i] for i, p in enumerate(props)}
             continue
-        lists = {p[0]: [] for p in props}
+        # fast path: every record has the list lengths of the first one
+        row, probe = [], pos
+        for p in props:
+            if p[1] == "list":
+                need(probe - pos + 1, name)
+                c0 = flat[probe]
+                if c0 < 0 or c0 != int(c0):
+                    raise ValueError(f"bad list length {c0:g} in {p[0]}")
+                row.append((p[0], probe - pos, int(c0)))
+                probe += 1 + int(c0)
+            else:
+                row.append((p[0], probe - pos, None))
+                probe += 1
+        width = probe - pos
+        table = {}
+        if pos + n * width <= len(flat):
+            rows = flat[pos:pos + n * width].reshape(n, width)
+            if all((rows[:, at] == c).all() for _, at, c in row if c is not None):
+                for pname, at, c in row:
+                    if pname in want:
+                        table[pname] = (rows[:, at + 1:at + 1 + c].ravel() if c is not None
+                                        else rows[:, at].copy())
+                        if c is not None:
+                            table[pname] = (np.full(n, c, np.int64), table[pname])
+                pos += n * width
+                if want:
+                    tables.setdefault(name, table)
+                continue
+        # list lengths vary: record by record
+        starts = {pname: [] for pname, _, _ in row if pname in want}
+        counts = {pname: [] for pname, _, c in row if c is not None and pname in want}
         for _ in range(n):
-            for p in props:
-                if p[1] == "list":
-                    if pos >= len(tokens):
-                        raise ValueError(f"truncated {name} data")
-                    c = int(tokens[pos])
-                    if c < 0 or pos + 1 + c > len(tokens):
-                        raise ValueError(f"truncated {name} data" if c >= 0 else
-                                         f"negative list length {c} in {p[0]}")
-                    lists[p[0]].append([float(t) for t in tokens[pos + 1:pos + 1 + c]])
-                    pos += 1 + c
-                else:
-                    if pos >= len(tokens):
-                        raise ValueError(f"truncated {name} data")
+            for pname, _, c in row:
+                need(1, name)
+                if c is None:
+                    if pname in starts:
+                        starts[pname].append(pos)
                     pos += 1
-        out = {}
-        for k, v in lists.items():
-            if k.startswith("vertex"):
-                if any(len(x) < 3 for x in v):
-                    raise ValueError("a face has fewer than 3 vertices")
-                out[k] = _triangulate([[int(i) for i in x] for x in v])
-            elif v and all(len(x) == len(v[0]) for x in v):
-                out[k] = np.array(v, dtype=np.float64)
-        tables[name] = out
+                    continue
+                c = flat[pos]
+                if c < 0 or c != int(c):
+                    raise ValueError(f"bad list length {c:g} in {pname}")
+                c = int(c)
+                need(1 + c, name)
+                if pname in starts:
+                    starts[pname].append(pos + 1)
+                    counts[pname].append(c)
+                pos += 1 + c
+        for pname, _, c in row:
+            if pname in starts:
+                s = np.asarray(starts[pname], np.int64)
+                if c is None:
+                    table[pname] = flat[s]
+                else:
+                    cc = np.asarray(counts[pname], np.int64)
+                    table[pname] = (cc, flat[np.repeat(s, cc) + _ranks(cc)])
+        if want:
+            tables.setdefault(name, table)
     return tables
 
 
@@ -353,7 +522,8 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
 
     Vertices as double (float when `single`, as scanners write them) x, y, z; texture_u/texture_v
     (NaN where missing) when `mesh.uv` is set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
-    `border` or `boundary`, else double); `texture_name` as a `comment TextureFile` line (a bare file name).
+    `border` or `boundary`, else double); `texture_name` as a `comment TextureFile` line (a bare file name,
+    UTF-8).
     """
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.int64)
@@ -376,112 +546,277 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
     if texture_name:
         head.append(f"comment TextureFile {texture_name}")
     head += [f"comment {c}" for c in comments]
+    if any("\n" in h or "\r" in h for h in head):
+        raise OutputError(f"{path}: a texture name or comment holds a line break")
     head.append(f"element vertex {len(V)}")
     names = {"u1": "uchar", "<f4": "float", "<f8": "double"}
     head += [f"property {names[t]} {k}" for k, t in fields]
     head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            f.write(("\n".join(head) + "\n").encode("ascii"))
+            # names are UTF-8; a name that came from the file system in an ASCII locale holds
+            # its bytes as surrogates: surrogateescape writes those bytes back
+            f.write(("\n".join(head) + "\n").encode("utf-8", "surrogateescape"))
             f.write(vert.tobytes())
             f.write(face.tobytes())
 
 
 # ----------------------------------------------------------------------------------------- OBJ
 
-def _read_obj(path, max_vertices, no_texture, allow_outside):
-    text = path.read_text(encoding="utf-8", errors="strict")
-    v_rows, vt_rows, face_rows, mtllib, materials = [], [], [], None, []
-    current = None
-    for line in text.splitlines():
-        if not line or line[0] == "#":
+MTL_OPTIONS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1,
+               "-imfchan": 1, "-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1, "-type": 1}
+NUMERIC_MTL_OPTIONS = ("-bm", "-boost", "-mm", "-o", "-s", "-t", "-texres")
+
+
+def _text_lines(path, data):
+    """The lines of an OBJ or MTL file's bytes, a UTF-8 byte-order mark dropped; NUL bytes
+    mean a binary file."""
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8):]
+    if b"\0" in data:
+        raise ValueError("not a text file where text was expected (NUL bytes)")
+    return data.splitlines()
+
+
+def _name(raw, key, lineno):
+    """A name (file, material) of an OBJ/MTL line, which must be UTF-8 text."""
+    try:
+        return raw.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise ValueError(f"the {key} name on line {lineno} is not UTF-8 text") from None
+
+
+def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
+    v_rows, vt_rows, f_rows = [], [], []
+    runs, last = [], None  # (first face row, v count, vt count, material) where one changes
+    mtllib, current, materials = None, None, {}
+    for lineno, line in enumerate(_text_lines(path, path.read_bytes()), 1):
+        w = line.split(None, 1)
+        if not w:
             continue
-        key, _, rest = line.strip().partition(" ")
-        if "\t" in key:
-            key, _, more = key.partition("\t")
-            rest = more + " " + rest
-        if key == "v":
-            v_rows.append(rest)
-        elif key == "vt":
-            vt_rows.append(rest)
-        elif key == "f":
-            face_rows.append(rest.split())
-        elif key == "mtllib":
-            mtllib = rest.strip()
-        elif key == "usemtl":
-            current = rest.strip()
-            materials.append(current)
-    _check_count(path, len(v_rows), max_vertices, len(face_rows))
+        key = w[0]
+        if key == b"v":
+            v_rows.append(w[1] if len(w) > 1 else b"")
+        elif key == b"vt":
+            vt_rows.append(w[1] if len(w) > 1 else b"")
+        elif key == b"f":
+            state = (len(v_rows), len(vt_rows), current)
+            if state != last:
+                runs.append((len(f_rows), *state))
+                last = state
+            f_rows.append(w[1] if len(w) > 1 else b"")
+        elif key == b"mtllib" and len(w) > 1:
+            mtllib = _name(w[1], "mtllib", lineno)
+        elif key == b"usemtl":
+            current = materials.setdefault(_name(w[1] if len(w) > 1 else b"", "usemtl", lineno),
+                                           len(materials))
+    _check_count(path, len(v_rows), max_vertices, len(f_rows))
     if not v_rows:
         raise ValueError("no vertices (no 'v' lines)")
     V = _rows_to_array(v_rows, 3, "v")
+    del v_rows
     VT = _rows_to_array(vt_rows, 2, "vt") if vt_rows else np.zeros((0, 2))
+    del vt_rows
     n, nt = len(V), len(VT)
-    polys, wedges = [], []
-    for corners in face_rows:
-        if len(corners) < 3:
-            raise ValueError("a face has fewer than 3 vertices")
-        vi, ti = [], []
-        for c in corners:
-            parts = c.split("/")
-            i = int(parts[0])
-            if i == 0:
-                raise ValueError("face index 0 (OBJ indices start at 1)")
-            vi.append(i - 1 if i > 0 else n + i)
-            if len(parts) > 1 and parts[1]:
-                t = int(parts[1])
-                ti.append(t - 1 if t > 0 else nt + t)
-            else:
-                ti.append(-1)
-        polys.append(vi)
-        wedges.append(ti)
-    if any(len(p) != 3 for p in polys):
-        F, T = _triangulate(polys), _triangulate(wedges)
-    else:
-        F, T = np.array(polys, np.int64).reshape(-1, 3), np.array(wedges, np.int64).reshape(-1, 3)
+    counts, vi, ti = _parse_faces(f_rows)
+    del f_rows
+    # relative (negative) indices count back from the end of the v/vt lists at their line
+    run_start = np.array([r[0] for r in runs] + [len(counts)], np.int64)
+    per_face = np.diff(run_start)
+    corner_run = np.repeat(np.repeat(np.arange(len(runs)), per_face), counts)
+    nv_at = np.array([r[1] for r in runs], np.int64)[corner_run]
+    nvt_at = np.array([r[2] for r in runs], np.int64)[corner_run]
+    if (vi == 0).any() or (ti == 0).any():
+        raise ValueError("face index 0 (OBJ indices start at 1)")
+    vi = np.where(vi > 0, vi - 1, nv_at + vi)
+    has_t = ti != MISSING
+    ti = np.where(~has_t, -1, np.where(ti > 0, ti - 1, nvt_at + ti))
+    if has_t.any() and (ti[has_t].max() >= nt or ti[has_t].min() < 0):
+        raise ValueError("texture coordinate index out of range")
+    F, T = _fan(counts, vi), _fan(counts, ti)
+    face_material = np.repeat(np.array([-1 if r[3] is None else r[3] for r in runs], np.int64),
+                              per_face)
+    material = np.repeat(face_material, counts - 2)  # per triangle
     uv = None
     if nt:
-        if T.max(initial=-1) >= nt:
-            raise ValueError("texture coordinate index out of range")
         uv = np.full((n, 2), np.nan)
-        has = T >= 0
-        ok = (F >= 0) & (F < n)
-        uv[F[has & ok]] = VT[T[has & ok]]
-    texture = None
-    if mtllib and not no_texture:
-        mtl = _resolve_referenced(path, mtllib, allow_outside, what="material (mtllib)")
-        texname = _texture_from_mtl(mtl, materials)
-        if texname is not None:  # map_Kd paths are relative to the MTL file
-            texture = _resolve_referenced(path, texname, allow_outside, base=mtl.parent,
-                                          what=f"texture (map_Kd of {mtl.name})")
-    return Mesh(V, F, uv, None, {}), texture
+        ok = (T >= 0) & (F >= 0) & (F < n)
+        uv[F[ok]] = VT[T[ok]]  # a vertex with several vt (a seam) keeps the last
+    mesh = Mesh(V, F, uv, None, {})
+    if not mtllib or no_texture:
+        return mesh, None
+    mtl = _resolve_referenced(path, mtllib, allow_outside, what="material (mtllib)")
+    maps = _mtl_maps(mtl)
+    names = sorted(materials, key=materials.get)
+    used = [names[m] for m in np.unique(material[material >= 0])]
+    textures = {}  # resolved texture -> the used materials showing it
+    for m in used:
+        if m in maps:
+            t = _resolve_referenced(path, maps[m], allow_outside, base=mtl.parent,
+                                    what=f"texture (map_Kd of {mtl.name})")
+            textures.setdefault(t, []).append(m)
+    if len(textures) <= 1:
+        texname = next(iter(textures), None)
+        if texname is None and maps:  # no used material has a map_Kd: the MTL's first one
+            texname = _resolve_referenced(path, next(iter(maps.values())), allow_outside,
+                                          base=mtl.parent, what=f"texture (map_Kd of {mtl.name})")
+        return mesh, texname
+    if not atlas:
+        listed = "; ".join(f"{', '.join(repr(m) for m in ms)}: {t.name}" for t, ms in textures.items())
+        raise InputError(f"{path}: {len(textures)} textures for its materials ({listed}); this "
+                         "command reads one texture per scan (merge them into one image, or use "
+                         "--no-texture)")
+    mesh.atlas = _pack_atlas(mesh, T, material, VT, list(textures.items()),
+                             {m: i for i, m in enumerate(names)})
+    return mesh, None
+
+
+MISSING = np.iinfo(np.int64).min  # a corner without a vt index
+
+
+def _parse_faces(rows):
+    """OBJ face rows (the bytes after `f`) as (corner counts (m,), vertex indices (Σ,),
+    vt indices (Σ,), MISSING where a corner has none), indices as written (1-based, negative
+    relative). Corners `a`, `a/t`, `a/t/n`, `a//n`."""
+    m = len(rows)
+    if m == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    text = b"\n".join(rows)
+    a = np.frombuffer(text, np.uint8)
+    line_end = np.flatnonzero(a == 10)
+    sep = a <= 32
+    token = np.flatnonzero(~sep & np.r_[True, sep[:-1]])
+    corners = np.bincount(np.searchsorted(line_end, token), minlength=m)
+    slashes = np.bincount(np.searchsorted(line_end, np.flatnonzero(a == 47)), minlength=m)
+    double = np.flatnonzero((a[:-1] == 47) & (a[1:] == 47))
+    doubles = np.bincount(np.searchsorted(line_end, double), minlength=m)
+    del sep, token, double
+    # per row: numbers per corner and where its vt is (1) or none (0)
+    per = np.where(slashes == 0, 1, np.where(slashes == corners, 2, 3))
+    with_t = (slashes > 0) & (doubles == 0)
+    per = np.where(doubles == corners, 2, per)
+    regular = ((slashes == 0) | (slashes == corners) | ((slashes == 2 * corners)
+                                                        & ((doubles == 0) | (doubles == corners))))
+    if (corners < 3).any():
+        raise ValueError("a face has fewer than 3 vertices")
+    if regular.all():
+        numbers, complete = _numbers(text.replace(b"/", b" "))
+        if complete and len(numbers) == int((per * corners).sum()):
+            if np.any(numbers != np.round(numbers)):
+                raise ValueError("a face index is not an integer")
+            numbers = numbers.astype(np.int64)
+            cpc = np.repeat(per, corners)  # numbers per corner
+            start = np.cumsum(cpc) - cpc
+            vi = numbers[start]
+            ti = np.where(np.repeat(with_t, corners), numbers[np.minimum(start + 1, len(numbers) - 1)],
+                          MISSING)
+            return corners.astype(np.int64), vi, ti
+    # irregular rows (corners of different forms in one face) or a bad number: row by row
+    counts, vi, ti = [], [], []
+    for row in rows:
+        cs = row.split()
+        counts.append(len(cs))
+        for c in cs:
+            parts = c.split(b"/")
+            vi.append(int(parts[0]))
+            ti.append(int(parts[1]) if len(parts) > 1 and parts[1] else MISSING)
+    return np.array(counts, np.int64), np.array(vi, np.int64), np.array(ti, np.int64)
 
 
 def _rows_to_array(rows, k, key="v"):
+    """`v`/`vt` rows (bytes after the key) as an (n, k) float64 array (extra numbers, e.g.
+    vertex colours, dropped)."""
+    text = b"\n".join(rows)
+    numbers, complete = _numbers(text)
     first = len(rows[0].split())
-    if all(len(r.split()) == first for r in rows[:1000]) and first >= k:
-        arr = np.array(" ".join(rows).split(), dtype=np.float64)
-        if arr.size == first * len(rows):
-            return arr.reshape(len(rows), first)[:, :k].copy()
-    out = []
+    if complete and first >= k and len(numbers) == first * len(rows):
+        a = np.frombuffer(text, np.uint8)
+        sep = a <= 32
+        token = np.flatnonzero(~sep & np.r_[True, sep[:-1]])
+        per_row = np.bincount(np.searchsorted(np.flatnonzero(a == 10), token), minlength=len(rows))
+        if (per_row == first).all():
+            return numbers.reshape(len(rows), first)[:, :k].copy()
+    out = np.empty((len(rows), k))
     for i, r in enumerate(rows):
         w = r.split()[:k]
         if len(w) < k:
             raise ValueError(f"'{key}' line {i + 1} has {len(w)} numbers, want {k}")
-        out.append([float(x) for x in w])
-    return np.array(out, dtype=np.float64).reshape(-1, k)
+        out[i] = [float(x) for x in w]
+    return out
 
 
-def _texture_from_mtl(mtl, materials):
-    """The first `map_Kd` of the used materials (or of any material) in MTL file `mtl`."""
+def _mtl_maps(mtl):
+    """{material: map_Kd file name} of MTL file `mtl` (the first map_Kd of each material); the
+    name is the rest of the line after the map's options, spaces included."""
     maps, current = {}, None
-    for line in mtl.read_text(encoding="utf-8", errors="replace").splitlines():
-        w = line.strip().split(None, 1)
-        if len(w) == 2 and w[0] == "newmtl":
-            current = w[1].strip()
-        elif len(w) == 2 and w[0] == "map_Kd":
-            maps.setdefault(current, w[1].split()[-1])
-    for m in materials:
-        if m in maps:
-            return maps[m]
-    return next(iter(maps.values()), None)
+    for lineno, line in enumerate(_text_lines(mtl, mtl.read_bytes()), 1):
+        w = line.split(None, 1)
+        if len(w) < 2:
+            continue
+        if w[0] == b"newmtl":
+            current = _name(w[1], "newmtl", lineno)
+        elif w[0] == b"map_Kd":
+            maps.setdefault(current, _map_file(_name(w[1], "map_Kd", lineno)))
+    return maps
+
+
+def _map_file(rest):
+    """The file name of a map statement's arguments `rest`: after the options (`-s 1 1 1`,
+    `-clamp on`, …), the rest of the line, inner spaces kept (`my face.jpg` is one name)."""
+    words = rest.split()
+    i = 0
+    while i < len(words) - 1 and words[i] in MTL_OPTIONS:
+        option, i = words[i], i + 1
+        if option in NUMERIC_MTL_OPTIONS:  # up to n numbers
+            for _ in range(MTL_OPTIONS[option]):
+                if i < len(words) - 1 and _is_number(words[i]):
+                    i += 1
+        elif i < len(words) - 1:  # one word (on/off, a channel, a type)
+            i += 1
+    pos = 0
+    for w in words[:i]:
+        pos = rest.index(w, pos) + len(w)
+    return rest[pos:].strip()
+
+
+def _is_number(word):
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
+
+
+# ---------------------------------------------------------------------------- texture atlas
+
+ATLAS_GAP = 4  # texels between two packed textures: bilinear samples never bleed across
+
+
+def _pack_atlas(mesh, T, material, VT, textures, material_index):
+    """Stack the textures of an OBJ's materials into one atlas (top to bottom, in order of
+    use, ATLAS_GAP rows apart, padded on the right to the widest) and move every corner's
+    texture coordinate into its material's region; mesh.uv is rebuilt from them (a vertex
+    shared by two materials keeps the last, like a seam). Corners of materials without a
+    texture lose their texture coordinate. Returns the atlas description (Mesh.atlas)."""
+    from facecli.formats.images import image_size
+
+    sizes = [image_size(t) for t, _ in textures]
+    W = max(w for w, _ in sizes)
+    H = sum(h for _, h in sizes) + ATLAS_GAP * (len(sizes) - 1)
+    regions, y = [], 0
+    tri_texture = np.full(len(T), -1, np.int64)
+    for k, ((t, ms), (w, h)) in enumerate(zip(textures, sizes)):
+        regions.append((t, (0, y, w, h)))
+        for m in ms:
+            tri_texture[material == material_index[m]] = k
+        y += h + ATLAS_GAP
+    uv = np.full((len(mesh.vertices), 2), np.nan)
+    for k, (_, (x0, y0, w, h)) in enumerate(regions):
+        sel = (tri_texture == k)[:, None] & (T >= 0)
+        corner_uv = VT[T[sel]]
+        # pixel (x, y from the top) in the region -> the same texel in the atlas
+        u = (x0 + corner_uv[:, 0] * w) / W
+        v = 1.0 - (y0 + (1.0 - corner_uv[:, 1]) * h) / H
+        uv[mesh.faces[sel]] = np.stack([u, v], axis=1)
+    mesh.uv = uv
+    return {"size": (W, H), "regions": regions}

@@ -36,27 +36,53 @@ def template_texels(vertices, faces, uv, width, height):
     return mask, tri[mask], bary[mask]
 
 
+BAND_TEXELS = 1 << 22  # a large scan texture is rasterized this many texels at a time
+
+
 def scan_coverage(scan, image_shape):
     """Where a scan's texture image shows the scan, and how far out.
 
     scan: cleaned Mesh with uv (NaN where unknown); image_shape (h, w). Returns dict:
     covered (h, w) bool, texels whose centre some scan triangle covers, eroded by one texel so
-    that bilinear samples never reach the background; depth (h, w) radial depth of the outermost
-    surface (NaN outside, or None without a cylindrical fit); cylinder (fit_cylinder's dict).
+    that bilinear samples never reach the background; depth (h, w) float64 radial depth of the
+    outermost surface (NaN outside, or None without a cylindrical fit); cylinder (fit_cylinder's
+    dict). An image of more than BAND_TEXELS texels is rasterized in bands of rows, so memory
+    beyond the two (h, w) results stays bounded.
     """
     from scipy.ndimage import binary_erosion
 
     h, w = image_shape[:2]
     cyl = fit_cylinder(scan.vertices, scan.uv)
     vdepth = radial_depth(cyl, scan.vertices) if cyl is not None else None
-    tri, bary = rasterize(scan.uv, scan.faces, w, h, vdepth)
-    covered = tri >= 0
-    depth = None
-    if vdepth is not None:
-        depth = np.full((h, w), np.nan)
-        depth[covered] = (vdepth[scan.faces[tri[covered]]] * bary[covered]).sum(1)
+    covered = np.zeros((h, w), bool)
+    depth = None if vdepth is None else np.full((h, w), np.nan)
+    for r0, r1, uv, faces in _bands(scan, w, h):
+        tri, bary = rasterize(uv, faces, w, r1 - r0, vdepth)
+        hit = tri >= 0
+        covered[r0:r1] = hit
+        if depth is not None:
+            depth[r0:r1][hit] = (vdepth[faces[tri[hit]]] * bary[hit]).sum(1)
+        del tri, bary
     return {"covered": binary_erosion(covered, np.ones((3, 3), bool)), "depth": depth,
             "cylinder": cyl}
+
+
+def _bands(scan, w, h):
+    """(first row, end row, uv, faces) for each band of rows of a w × h scan texture, each an
+    image of its own: uv moved so that rows r0..r1 of the texture are its rows, and only the
+    faces that reach the band. A texture of at most BAND_TEXELS texels is one band, as is."""
+    rows = max(1, BAND_TEXELS // w)
+    if rows >= h:
+        yield 0, h, scan.uv, scan.faces
+        return
+    y = (1.0 - scan.uv[:, 1]) * h  # pixel rows of the vertices (raster.uv_to_pixel's)
+    fy = y[scan.faces]
+    top, bottom = fy.min(axis=1), fy.max(axis=1)  # NaN for a face with a missing corner
+    del fy
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        sel = (bottom >= r0 - 1) & (top <= r1 + 1)
+        yield r0, r1, np.stack([scan.uv[:, 0], 1.0 - (y - r0) / (r1 - r0)], axis=1), scan.faces[sel]
 
 
 def warp_dense(template_faces, texel_triangle, texel_bary, registered, valid, scan, image,
@@ -78,7 +104,8 @@ def warp_dense(template_faces, texel_triangle, texel_bary, registered, valid, sc
     rgb, taps = sample_bilinear(image, suv)
     ok &= coverage["covered"].ravel()[taps].all(1)
     if coverage["depth"] is not None:
-        shown, _ = sample_bilinear(np.nan_to_num(coverage["depth"], nan=np.inf)[:, :, None], suv)
+        # NaN (no surface) in a tap makes `shown` NaN and the test False: hidden (no copy)
+        shown, _ = sample_bilinear(coverage["depth"][:, :, None], suv)
         ok &= radial_depth(coverage["cylinder"], where) >= shown[:, 0] - hidden_tolerance
     return rgb, ok, where
 
