@@ -245,10 +245,10 @@ def test_evaluate_build_measures_every_part_a_build_has():
     # a stale model: noted, not silently measured as if it were the build's
     stale = dict(model, shape_mean=model["shape_mean"] + 1.0)
     assert "differs" in report.evaluate_build(aligned, stale, None, "", samples=10)["shape"]["note"]
-    with pytest.raises(ValueError, match="training faces"):
+    with pytest.raises(report.MisfitError, match="training faces"):
         report.evaluate_build(dict(aligned, shapes=aligned["shapes"][:5], valid=aligned["valid"][:5],
                                    names=aligned["names"][:5]), model, None, "")
-    with pytest.raises(ValueError, match="at least 3"):
+    with pytest.raises(report.MisfitError, match="at least 3"):
         report.evaluate_build({k: v[:2] for k, v in aligned.items()}, model, None, "")
 
 

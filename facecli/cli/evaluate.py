@@ -44,6 +44,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     """
     _single_threaded_blas()
     from facecli.evaluate import evaluate_build, table, to_json
+    from facecli.evaluate.report import MisfitError
     from facecli.figures import evaluation_figures
     from facecli.formats.archive import load_npz
     from facecli.formats.atomic import atomic_path, write_text
@@ -57,7 +58,8 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     output = output or build.evaluation
     figures_dir = figures_dir or output.parent / "figures"
     aligned = load_npz(build.aligned, "aligned", ("names", "shapes", "valid"))
-    model = load_npz(build.model, "model", ("shape_mean", "shape_basis", "shape_params", "names"))
+    model = load_npz(build.model, "model", ("shape_mean", "shape_basis", "shape_variance",
+                                                  "shape_params", "names"))
     names = [str(n) for n in aligned["names"]]
     if names != [str(n) for n in model["names"]]:
         raise InputError(f"{build.model}: built from other scans than {build.aligned}")
@@ -66,7 +68,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         report = evaluate_build(aligned, model, registrations, note, build=out_dir,
                                 samples=samples, seed=seed, max_points=max_points,
                                 progress=lambda step: say(f"evaluate: {step} ..."))
-    except ValueError as e:
+    except MisfitError as e:
         raise InputError(f"{build.aligned}: {e}") from None
     figures = evaluation_figures(report)
     for name, fig in figures.items():

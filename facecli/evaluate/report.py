@@ -28,6 +28,10 @@ from facecli.evaluate.registration import empty_registration, evaluate_registrat
 PARTS = ("shape", "texture", "combined")
 
 
+class MisfitError(ValueError):
+    """The aligned vectors do not fit the model they are said to have built (or are too few)."""
+
+
 def evaluate_build(aligned, model, registrations=None, registration_note=None, *, build="",
                    samples=1000, seed=0, max_points=MAX_POINTS, progress=None):
     """Every measure of a build: the evaluation report, a JSON-ready dict (to_json).
@@ -39,7 +43,7 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
     truth_note), or None and registration_note says why there are none; build: the build's
     name in the report; samples, seed, max_points: of specificity; progress: called with a
     short phrase before each part (e.g. "texture model"), or None.
-    Raises ValueError when the aligned vectors do not fit the model.
+    Raises MisfitError when the aligned vectors do not fit the model.
     """
     def step(message):
         if progress is not None:
@@ -48,7 +52,7 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
     names = [str(n) for n in aligned["names"]]
     k = len(names)
     if k < 3:
-        raise ValueError(f"{k} examples; evaluation needs at least 3")
+        raise MisfitError(f"{k} examples; evaluation needs at least 3")
     opts = {"samples": samples, "seed": seed, "max_points": max_points}
 
     step(f"shape model of {k} faces")
@@ -103,15 +107,15 @@ def _training(data, valid, model, part):
     data = np.asarray(data, np.float64)
     shape_ok = data.ndim == 2 and data.shape[1] % 3 == 0
     if not shape_ok or (valid is not None and valid.shape != (len(data), data.shape[1] // 3)):
-        raise ValueError(f"{part} vectors {data.shape} and valid mask "
+        raise MisfitError(f"{part} vectors {data.shape} and valid mask "
                          f"{None if valid is None else valid.shape} do not fit")
     if not np.isfinite(data).all():
-        raise ValueError(f"{part} vectors hold non-finite values")
+        raise MisfitError(f"{part} vectors hold non-finite values")
     if model[f"{part}_mean"].shape != (data.shape[1],):
-        raise ValueError(f"{part} vectors of length {data.shape[1]}, the model's have "
+        raise MisfitError(f"{part} vectors of length {data.shape[1]}, the model's have "
                          f"{model[f'{part}_mean'].shape[0]}")
     if model[f"{part}_params"].shape[0] != len(data):
-        raise ValueError(f"{len(data)} {part} vectors, the model has "
+        raise MisfitError(f"{len(data)} {part} vectors, the model has "
                          f"{model[f'{part}_params'].shape[0]} training faces")
     return training_data(data, valid, model[f"{part}_mean"], model[f"{part}_basis"],
                          model[f"{part}_params"])
