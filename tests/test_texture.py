@@ -117,5 +117,13 @@ def test_project_reconstructs_a_training_face(sample_build, tmp_path):
     doc = json.loads((tmp_path / "p.json").read_text())
     model = load_npz(full, "model")
     i = list(model["names"]).index(name)
-    assert np.allclose(doc["c"], model["combined_params"][i], atol=1e-3 * np.abs(doc["c"]).max())
-    assert doc["mahalanobis"] > 0
+    c_sd = model["combined_params"][i] / np.sqrt(model["combined_variance"])
+    assert doc["units"] == "sd"
+    assert np.allclose(doc["c"], c_sd, atol=1e-3 * np.abs(c_sd).max())
+    assert doc["mahalanobis"] == pytest.approx(np.sqrt((c_sd ** 2).sum()), rel=1e-3)
+    # project and synth speak the same units: synth --params c gives the projected face back
+    params = ",".join(repr(x) for x in doc["c"])
+    assert run_cli("synth", full, "--params", params, "-o", tmp_path / "s.ply").returncode == 0
+    aligned_recon = read_mesh(tmp_path / "s.ply").vertices
+    R, t = np.array(doc["rotation"]), np.array(doc["translation"])
+    assert np.abs(aligned_recon - (doc["scale"] * recon @ R.T + t)).max() < 1e-6

@@ -105,7 +105,8 @@ def _text(values):
 @stage
 def project(model_path, registered, texture, output, json_path):
     """Project a registered face (template topology, any pose) and its warped TEXTURE (EXR from
-    texwarp) into MODEL: its parameters bs, bt, c and Mahalanobis distance."""
+    texwarp) into MODEL: its parameters bs, bt, c in standard deviations (what `synth --bs`,
+    `--bt` and `--params` take) and its Mahalanobis distance."""
     import json
 
     import numpy as np
@@ -135,8 +136,13 @@ def project(model_path, registered, texture, output, json_path):
         tex = linear_to_srgb(img[mask][:, :3])
         tvalid = img[mask][:, 3] > 0.5
     res = model.project(reg.vertices, valid, tex, tvalid)
-    doc = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items()
-           if k not in ("shape", "texture")}
+    doc = {"units": "sd", "mahalanobis": res["mahalanobis"],
+           "rms_shape_mm": res["rms_shape_mm"]}
+    for key, part in (("bs", "shape"), ("bt", "texture"), ("c", "combined")):
+        # in standard deviations, as synth --bs/--bt/--params take them
+        doc[key] = None if res[key] is None else (res[key] / model.part(part).sd).tolist()
+    doc.update({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items()
+                if k in ("rotation", "scale", "translation", "texture_gain", "texture_offset")})
     text = json.dumps(doc, indent=1) + "\n"
     if json_path:
         write_text(json_path, text)
