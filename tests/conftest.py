@@ -258,6 +258,7 @@ def _constants(code):
 
 def _names(code):
     yield from code.co_names
+    yield from code.co_freevars
     for c in code.co_consts:
         if isinstance(c, types.CodeType):
             yield from _names(c)
@@ -275,9 +276,15 @@ def runs_make(func):
     tests/make_support's builders, spells a "make" command line, or asks for a whole-build
     fixture by name (request.getfixturevalue("sample_build"))."""
     func = _unwrap(func)
-    code, scope = getattr(func, "__code__", None), getattr(func, "__globals__", {})
+    code = getattr(func, "__code__", None)
     if code is None:
         return False
+    scope = dict(getattr(func, "__globals__", {}))
+    for name, cell in zip(code.co_freevars, func.__closure__ or ()):
+        try:
+            scope[name] = cell.cell_contents
+        except ValueError:  # an empty cell
+            pass
     for name in _names(code):
         obj = scope.get(name)
         if (getattr(obj, "__module__", None), getattr(obj, "__name__", None)) in MAKE_RUNNERS:

@@ -1,0 +1,92 @@
+"""The `build` marker conftest.py puts on every test that runs make or a whole pipeline build,
+so that `make test-fast` (`pytest -m "not build"`) leaves exactly those out."""
+
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+from conftest import runs_make
+
+HERE = Path(__file__).resolve().parent
+
+SUITE = textwrap.dedent('''
+    import subprocess
+    import pytest
+    from conftest import make, run_cli
+
+    @pytest.fixture(scope="module")
+    def small_build(tmp_path_factory):
+        make("all", "data", tmp_path_factory.mktemp("b"))
+
+    @pytest.fixture(params=["sample", "plain"])
+    def either(request):
+        return request.getfixturevalue(f"{request.param}_build") if request.param == "sample" else 1
+
+    @pytest.fixture
+    def plain_build():
+        return 1
+
+    def test_plain():
+        assert run_cli("--help").returncode == 0
+
+    def test_uses_sample_build(sample_build):
+        pass
+
+    def test_uses_a_fixture_that_calls_make(small_build):
+        pass
+
+    def test_calls_make(tmp_path):
+        make("all", "data", tmp_path)
+
+    def test_runs_make_itself(tmp_path):
+        subprocess.run(["make", "-C", str(tmp_path), "all"])
+
+    def test_parametrized_by_fixture_name(either):
+        pass
+
+    @pytest.mark.parametrize("out", ["simpop_build"])
+    def test_getfixturevalue(request, out):
+        request.getfixturevalue(out)
+
+    def test_unrelated_strings():
+        assert "makefile" != "make it"
+''')
+
+
+def test_collection_marks_exactly_the_tests_that_run_make(tmp_path):
+    shutil.copy(HERE / "conftest.py", tmp_path / "conftest.py")
+    (tmp_path / "test_suite.py").write_text(SUITE)
+    res = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-m", "not build",
+                          "-p", "no:cacheprovider", str(tmp_path)], capture_output=True, text=True,
+                         cwd=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    fast = sorted(line.split("::", 1)[1] for line in res.stdout.splitlines() if "::" in line)
+    assert fast == ["test_parametrized_by_fixture_name[plain]", "test_plain",
+                    "test_unrelated_strings"], res.stdout
+
+
+# what runs_make looks at (at module level: a test that held them would be a `build` test)
+
+def _calls(tmp_path):
+    from conftest import make
+
+    make("all", "d", tmp_path)
+
+
+def _nested():
+    return [lambda: ["make", "all"]]
+
+
+def _by_name(request):
+    return request.getfixturevalue("sample_build")
+
+
+def _neither(tmp_path):
+    return ["pytest", "-m", "not build", "maker", "make_build"]
+
+
+def test_runs_make_sees_calls_commands_and_fixture_names():
+    assert runs_make(_calls) and runs_make(_nested) and runs_make(_by_name)
+    assert not runs_make(_neither) and not runs_make(len)
