@@ -1,16 +1,18 @@
-"""register does not depend on how the meshes' triangles are wound (issue 12): a scan (or
-template) wound the other way gives the same registered vertices. On two cleaned sample_data
-scans, with the refinement make all uses (fewer iterations: one per stiffness level exercises
-every step)."""
+"""register does not depend on where the meshes sit or how their triangles are wound (issue 12):
+a template in a scanner's world frame 20 m away registers like one at the origin, a translated
+scan gives the translated registration, and a scan (or template) wound the other way gives the
+same registered vertices. On two cleaned sample_data scans, with the refinement make all uses
+(fewer iterations: one per stiffness level exercises every step)."""
 
 import numpy as np
 import pytest
 from conftest import SAMPLE, run_cli
 
 from facecli.formats.landmarks import read_landmarks_json
-from facecli.formats.mesh import Mesh, read_mesh
+from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.stages.register import register
 
+FAR = np.array([-20_000.0, 10_000.0, 20_000.0])  # mm: a scanner's world frame, 20 m off
 REFINE = 4
 
 
@@ -49,6 +51,17 @@ def same(a, b, shift=0.0, atol=1e-6):
         assert np.array_equal(a[key], b[key]), key
 
 
+def test_a_template_20_m_away_registers_like_one_at_the_origin(pair, base):
+    t, tl, s, sl, _ = pair
+    same(register(t.vertices + FAR, t.faces, tl + FAR, s, sl, refine=REFINE), base)
+
+
+def test_a_translated_scan_gives_the_translated_registration(pair, base):
+    t, tl, s, sl, _ = pair
+    same(register(t.vertices, t.faces, tl, moved(s, s.vertices + FAR), sl + FAR, refine=REFINE),
+         base, shift=FAR)
+
+
 @pytest.mark.parametrize("flip", ["scan", "template", "both"])
 def test_triangle_winding_does_not_change_the_registration(pair, base, flip):
     t, tl, s, sl, _ = pair
@@ -56,3 +69,18 @@ def test_triangle_winding_does_not_change_the_registration(pair, base, flip):
     scan = moved(s, faces=s.faces[:, ::-1]) if flip in ("scan", "both") else s
     same(register(t.vertices, tf, tl, scan, sl, refine=REFINE), base, atol=1e-9)
 
+
+def test_register_accepts_a_template_in_a_world_frame(pair, tmp_path):
+    """Through the CLI: the offset template is not refused as "landmarks degenerate"."""
+    from facecli.formats.landmarks import write_landmarks_json
+
+    t, tl, _, _, d = pair
+    write_ply(tmp_path / "far.ply", moved(t, t.vertices + FAR))
+    write_landmarks_json(tmp_path / "far.json", tl + FAR)
+    res = run_cli("register", tmp_path / "far.ply", tmp_path / "far.json", d / "face02.ply",
+                  d / "face02.json", "-o", tmp_path / "r.ply", "--refine", "0")
+    assert res.returncode == 0, res.stderr
+    reg = read_mesh(tmp_path / "r.ply", no_texture=True)
+    want = register(t.vertices, t.faces, tl, read_mesh(d / "face02.ply", no_texture=True),
+                    read_landmarks_json(d / "face02.json")["points"])
+    assert np.abs(reg.vertices - want["vertices"]).max() < 1e-6
