@@ -10,6 +10,7 @@ evaluate.py and export.py.
 import click
 
 from facecli import __version__
+from facecli.cli.build import build
 from facecli.cli.evaluate import evaluate
 from facecli.cli.pipeline import align, annotate_import, clean, crop, pca_command, prune, register, texwarp
 from facecli.cli.render import render
@@ -29,7 +30,7 @@ def main():
 
 
 for _command in (clean, annotate_import, register, prune, crop, texwarp, align, pca_command,
-                 synth, project, check_data, simulate, render, view, evaluate):
+                 synth, project, check_data, simulate, render, view, evaluate, build):
     main.add_command(_command)
 
 try:

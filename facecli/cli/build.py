@@ -1,0 +1,97 @@
+"""facecli build: the pipeline of `make all` on a Dask cluster (facecli.cluster)."""
+
+import click
+
+from facecli.cli import options as opt
+from facecli.cli.runner import say, stage
+from facecli.errors import FaceCliError
+
+STAGE_OPTIONS = ("clean", "annotate", "register", "texwarp", "align", "pca", "evaluate")
+
+
+def _stage_options(func):
+    for name in reversed(STAGE_OPTIONS):
+        func = click.option(f"--{name}-opts", default="", metavar='"..."',
+                            help=f"Options passed to every `facecli {name if name != 'annotate' else 'annotate-import'}` "
+                                 f"(make's {name.upper()}_OPTS).")(func)
+    return func
+
+
+@click.command("build")
+@click.argument("data", type=opt.FolderArg)
+@click.argument("out", type=opt.FolderArg)
+@click.option("--template", help="The NAME of the template scan (default: DATA/template.txt, "
+                                 "else the first scan by name).")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="A running Dask scheduler (tcp://HOST:8786, or a scheduler JSON file); "
+                   "default: a local cluster on this machine.")
+@click.option("--workers", type=click.IntRange(1, 1024),
+              help="Worker processes of the local cluster (default: the CPU count).")
+@click.option("--until", type=click.Choice(["model", "all"]), default="all", show_default=True,
+              help="model: stop at model.npz (no synth faces, figures or evaluation).")
+@click.option("--retries", default=2, show_default=True, type=click.IntRange(0, 100),
+              help="Re-run a task this many times when it fails other than by a bad input.")
+@_stage_options
+@stage(atomic=False)
+def build(data, out, template, scheduler, workers, until, retries, **stage_opts):
+    """Build the model from dataset DATA into OUT on a Dask cluster, as `make all DATA=… OUT=…`
+    does on one machine: the same commands, options and OUT layout.
+
+    Each per-scan stage is a task on the workers, prune, align and pca one task each (align and
+    pca stream the scans, out of core). Without --scheduler a local cluster starts. Every
+    output is written atomically: a worker that dies mid-task loses nothing, its tasks run on
+    the others. Workers need DATA and OUT at the same paths (a shared file system) and facecli
+    installed; give them one thread each (`dask worker --nthreads 1`).
+    """
+    import logging
+    import os
+    import uuid
+
+    from facecli.formats.dataset import check_dataset
+
+    try:
+        from distributed import Client, LocalCluster
+    except ModuleNotFoundError:
+        raise FaceCliError("facecli build needs dask.distributed: pip install "
+                           "'dask[distributed]'") from None
+    from facecli import cluster
+
+    data, out = data.resolve(), out.resolve()
+    if out == data or data in out.parents or out in data.parents:
+        raise FaceCliError(f"OUT={out} and DATA={data} overlap: keep the build folder outside "
+                           "the dataset and the dataset outside it")
+    dataset = check_dataset(data, template)
+    opts = {k: stage_opts[f"{k}_opts"] for k in STAGE_OPTIONS}
+    tasks = cluster.pipeline(data, out, dataset, opts, until)
+    local = None
+    try:
+        if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
+            client = Client(scheduler_file=scheduler, timeout="30s")
+        elif scheduler:
+            client = Client(scheduler, timeout="30s")
+        else:
+            local = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                                 processes=True, host="127.0.0.1", dashboard_address=None,
+                                 silence_logs=logging.ERROR)
+            client = Client(local)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise FaceCliError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: "
+                           f"{' '.join(str(e).split())}") from None
+
+    def progress(res, done, total):
+        if res["code"] == 0:
+            lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
+            say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
+
+    try:
+        with client:
+            failed, done = cluster.run(client, tasks, uuid.uuid4().hex[:8], retries, progress)
+    finally:
+        if local is not None:
+            local.close()
+    if failed is not None:  # the failed command's own error line and exit code
+        error = FaceCliError(f"{cluster.message(failed)} (in task {' '.join(failed['args'][:2])})")
+        error.exit_code = failed["code"]
+        raise error
+    workers_note = f"scheduler {scheduler}" if scheduler else "a local cluster"
+    return f"build: {len(dataset['names'])} scans, {done} tasks on {workers_note} into {out}"

@@ -1,0 +1,154 @@
+"""facecli build on a real Dask cluster (a scheduler and two worker processes on 127.0.0.1):
+the model equals make's to float32 precision, also when a worker dies mid-build."""
+
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from facecli.formats.archive import load_npz
+from facecli.formats.build import Build
+
+DASK = str(Path(sys.executable).parent / "dask")
+SAMPLE = ROOT / "sample_data"
+
+
+def _make_commands(out, *variables):
+    """The facecli commands `make -n all` would run (argv after `facecli`), as tuples."""
+    res = subprocess.run(["make", "-n", "--no-print-directory", "all", f"DATA={SAMPLE}",
+                          f"OUT={out}", *variables], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    text = res.stdout.replace("\\\n", " ")
+    cmds = set()
+    for line in text.splitlines():
+        words = shlex.split(line)
+        if words and words[0].endswith("/facecli") and words[1] != "check-data":
+            cmds.add(tuple(words[1:]))
+    return cmds
+
+
+def test_build_runs_the_commands_make_runs(tmp_path):
+    """The task graph is the Makefile's pipeline: the same commands, arguments and options
+    (stage option strings passed through, make's --refine 20 default unless given)."""
+    from facecli.cluster import pipeline
+    from facecli.formats.dataset import check_dataset
+
+    out = tmp_path / "out"
+    opts = {"register": "--refine 5", "align": "--scale", "pca": "--variance 0.9",
+            "texwarp": "--method tps", "clean": "--smooth-steps 3"}
+    want = _make_commands(out, *[f"{k.upper()}_OPTS={v}" for k, v in opts.items()])
+    tasks = pipeline(SAMPLE, out, check_dataset(SAMPLE), opts)
+    got = {t.args for t in tasks}
+    assert got == want
+    keys = [t.key for t in tasks]
+    for i, t in enumerate(tasks):  # each task after the ones it waits for
+        assert set(t.deps) <= set(keys[:i]), t.key
+    default = pipeline(SAMPLE, out, check_dataset(SAMPLE), {})
+    assert {t.args for t in default} == _make_commands(out)  # make's --refine 20 default
+
+
+distributed = pytest.importorskip("distributed")
+
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """(address, [worker Popen, worker Popen]): `dask scheduler` and two `dask worker`
+    processes without nannies (a killed worker stays dead), one thread each."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs = [subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL,
+                              stderr=open(logs / "scheduler.log", "w"))]
+    workers = [subprocess.Popen([DASK, "worker", address, "--nthreads", "1", "--no-nanny",
+                                 "--no-dashboard", "--host", "127.0.0.1", "--name", f"w{i}"],
+                                stdout=subprocess.DEVNULL, stderr=open(logs / f"w{i}.log", "w"))
+               for i in range(2)]
+    procs += workers
+    from distributed import Client
+
+    try:
+        with Client(address, timeout="60s") as client:
+            client.wait_for_workers(2, timeout=120)
+        yield address, workers
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def _build(address, out, **kw):
+    return subprocess.Popen([sys.executable, "-m", "facecli", "build", str(ROOT / "sample_data"),
+                             str(out), "--scheduler", address, "--until", "model"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _assert_same_model(got_path, want_path):
+    got, want = load_npz(got_path, "model"), load_npz(want_path, "model")
+    assert set(got) == set(want)
+    for key, w in want.items():
+        g = got[key]
+        if key == "provenance":
+            continue
+        assert g.shape == w.shape, key
+        if w.dtype.kind == "f":
+            scale = max(float(np.abs(w).max()), 1e-300)
+            assert float(np.abs(g - w).max()) <= 1e-5 * scale, key
+        else:
+            assert np.array_equal(g, w), key
+
+
+def _assert_complete_layout(out, names):
+    b = Build(out)
+    for folder in ("clean", "landmarks", "full", "registered", "textures"):
+        assert b.names(folder) == names, folder
+    assert b.template.is_file() and b.template_landmarks.is_file() and b.aligned.is_file()
+
+
+@pytest.mark.build
+def test_build_on_a_dask_cluster_gives_makes_model(dask_cluster, sample_build, tmp_path):
+    address, _ = dask_cluster
+    out = tmp_path / "out"
+    proc = _build(address, out)
+    _, err = proc.communicate(timeout=900)
+    assert proc.returncode == 0, err
+    _assert_complete_layout(out, Build(sample_build).names())
+    _assert_same_model(out / "model.npz", sample_build / "model.npz")
+
+
+@pytest.mark.build
+def test_build_survives_a_worker_killed_mid_build(dask_cluster, sample_build, tmp_path):
+    address, workers = dask_cluster
+    out = tmp_path / "out"
+    proc = _build(address, out)
+    deadline = time.monotonic() + 600
+    while len(Build(out).names("full")) < 3:  # registrations under way on both workers
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+        time.sleep(0.2)
+    os.kill(workers[0].pid, signal.SIGKILL)
+    workers[0].wait(timeout=30)
+    _, err = proc.communicate(timeout=900)
+    assert proc.returncode == 0, err
+    _assert_complete_layout(out, Build(sample_build).names())
+    _assert_same_model(out / "model.npz", sample_build / "model.npz")
