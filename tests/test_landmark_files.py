@@ -249,3 +249,20 @@ def test_annotate_import_warns_about_the_landmarks_it_leaves_out(scan, tmp_path)
     res = annotate(path, mesh, tmp_path / "out.json")
     assert res.returncode == 0, res.stderr
     assert f"warning: {path}: 1 landmark besides the nine left out: 'ear_left'" in res.stderr
+
+
+
+def test_canonical_json_triangles_follow_the_names_as_the_points_do(tmp_path):
+    """triangle, barycentric and uv stay with their landmark however its name is written."""
+    from facecli.formats.landmarks import read_landmarks_json
+
+    tri, bary = np.arange(9) * 10, RNG.dirichlet(np.ones(3), 9)
+    uv = RNG.uniform(0, 1, (9, 2))
+    order = RNG.permutation(9)
+    (tmp_path / "l.json").write_text(json.dumps({
+        "names": [TITLE_CASE[i] for i in order], "points": POINTS[order].tolist(),
+        "triangle": tri[order].tolist(), "barycentric": bary[order].tolist(),
+        "uv": uv[order].tolist()}))
+    got = read_landmarks_json(tmp_path / "l.json")
+    assert np.array_equal(got["points"], POINTS) and np.array_equal(got["triangle"], tri)
+    assert np.array_equal(got["barycentric"], bary) and np.array_equal(got["uv"], uv)

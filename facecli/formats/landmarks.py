@@ -168,53 +168,58 @@ def _order(path, names, points):
         raise LandmarkError(f"{path}: landmark coordinates are not all numbers") from None
     if points.ndim != 2 or points.shape[1] != 3:
         raise LandmarkError(f"{path}: want 3 coordinates per landmark")
+    index, notes = _select(path, names, len(points))
+    ordered = points[index]
+    bad = ~np.isfinite(ordered).all(axis=1)
+    if bad.any():
+        raise LandmarkError(f"{path}: landmark {LANDMARK_NAMES[int(np.argmax(bad))]!r} "
+                            "has a NaN or infinite coordinate")
+    return ordered, notes
+
+
+def _select(path, names, count):
+    """Which of `count` labelled points are the nine, in canonical order: (index list (9,),
+    notes); raises LandmarkError."""
     notes = []
     if names is not None:
         if isinstance(names, str) or not all(n is None or isinstance(n, str) for n in names):
             raise LandmarkError(f"{path}: landmark names must be strings")
         names = list(names)
-        if len(names) != len(points):
-            raise LandmarkError(f"{path}: {len(names)} names for {len(points)} points")
-    kinds = _classify(names) if names is not None else ["none"] * len(points)
+        if len(names) != count:
+            raise LandmarkError(f"{path}: {len(names)} names for {count} points")
+    kinds = _classify(names) if names is not None else ["none"] * count
     if "name" not in kinds and "other" not in kinds:
-        if len(points) != 9:
-            raise LandmarkError(f"{path}: {len(points)} landmarks, want 9 (a file without "
+        if count != 9:
+            raise LandmarkError(f"{path}: {count} landmarks, want 9 (a file without "
                                 "landmark names holds the nine in order)")
         numbers = [int(_NUMBERED.fullmatch(n.strip()).group(1))
                    for n, k in zip(names or [], kinds) if k == "number"]
         if any(b <= a for a, b in zip(numbers, numbers[1:])):
             notes.append(f"numbered labels {', '.join(map(str, numbers))} are not in increasing "
                          "order; read in the file's order as " + ", ".join(LANDMARK_NAMES))
-        ordered = points
-    else:
-        keys = [_CANONICAL.get(name_key(n.strip())) if k == "name" else None
-                for n, k in zip(names, kinds)]
-        dup = sorted({c for c in keys if c is not None and keys.count(c) > 1})
-        if dup:
-            spelled = [n.strip() for n, c in zip(names, keys) if c == dup[0]]
-            raise LandmarkError(f"{path}: duplicate landmark {dup[0]!r}"
-                                + (f" ({' and '.join(map(repr, spelled))})"
-                                   if len(set(spelled)) > 1 else ""))
-        missing = [n for n in LANDMARK_NAMES if n not in keys]
-        rest = [n.strip() if n is not None else "(unnamed)"
-                for n, c in zip(names, keys) if c is None]
-        if missing:
-            unknown = [n for n, k in zip(names, kinds) if k == "other"]
-            want = f"(want {', '.join(LANDMARK_NAMES)}; case, spaces, hyphens and underscores " \
-                   "do not matter)"
-            if unknown:
-                raise LandmarkError(f"{path}: unknown landmark name {unknown[0].strip()!r} and "
-                                    f"missing landmark {missing[0]!r} {want}")
-            raise LandmarkError(f"{path}: missing landmark {missing[0]!r} {want}")
-        if rest:
-            notes.append(f"{len(rest)} landmark{'s' if len(rest) > 1 else ''} besides the nine "
-                         f"left out: {', '.join(map(repr, rest))}")
-        ordered = points[[keys.index(n) for n in LANDMARK_NAMES]]
-    bad = ~np.isfinite(ordered).all(axis=1)
-    if bad.any():
-        raise LandmarkError(f"{path}: landmark {LANDMARK_NAMES[int(np.argmax(bad))]!r} "
-                            "has a NaN or infinite coordinate")
-    return ordered, notes
+        return list(range(9)), notes
+    keys = [_CANONICAL.get(name_key(n.strip())) if k == "name" else None
+            for n, k in zip(names, kinds)]
+    dup = sorted({c for c in keys if c is not None and keys.count(c) > 1})
+    if dup:
+        spelled = [n.strip() for n, c in zip(names, keys) if c == dup[0]]
+        raise LandmarkError(f"{path}: duplicate landmark {dup[0]!r}"
+                            + (f" ({' and '.join(map(repr, spelled))})"
+                               if len(set(spelled)) > 1 else ""))
+    missing = [n for n in LANDMARK_NAMES if n not in keys]
+    if missing:
+        unknown = [n for n, k in zip(names, kinds) if k == "other"]
+        want = (f"(want {', '.join(LANDMARK_NAMES)}; case, spaces, hyphens and underscores "
+                "do not matter)")
+        if unknown:
+            raise LandmarkError(f"{path}: unknown landmark name {unknown[0].strip()!r} and "
+                                f"missing landmark {missing[0]!r} {want}")
+        raise LandmarkError(f"{path}: missing landmark {missing[0]!r} {want}")
+    rest = [n.strip() if n is not None else "(unnamed)" for n, c in zip(names, keys) if c is None]
+    if rest:
+        notes.append(f"{len(rest)} landmark{'s' if len(rest) > 1 else ''} besides the nine "
+                     f"left out: {', '.join(map(repr, rest))}")
+    return [keys.index(n) for n in LANDMARK_NAMES], notes
 
 
 def _parse_pp(text):
@@ -371,10 +376,8 @@ def read_landmarks_json(path):
     doc = json.loads(path.read_text(encoding="utf-8-sig"))  # parsed by read_landmarks already
     if not isinstance(doc, dict) or "triangle" not in doc:
         return out
-    names = doc.get("names")
-    order = ([names.index(n) for n in LANDMARK_NAMES] if isinstance(names, list)
-             and sorted(map(str, names)) == sorted(LANDMARK_NAMES) else list(range(9)))
     try:
+        order, _ = _select(path, doc.get("names"), len(doc["points"]))  # as the points were
         tri = np.asarray(doc["triangle"], np.int64)
         bary = np.asarray(doc["barycentric"], np.float64)
         uv = np.array([[np.nan if c is None else c for c in r] for r in doc["uv"]], np.float64)
@@ -384,6 +387,9 @@ def read_landmarks_json(path):
     if tri.shape != (9,) or bary.shape != (9, 3) or uv.shape != (9, 2):
         raise LandmarkError(f"{path}: 'triangle', 'barycentric' and 'uv' must be 9, 9 × 3 and "
                             f"9 × 2 (got {tri.shape}, {bary.shape}, {uv.shape})")
+    if max(order) >= 9:
+        raise LandmarkError(f"{path}: 'triangle', 'barycentric' and 'uv' hold 9 entries, for "
+                            f"{len(doc['points'])} points (want one per point)")
     if (tri < 0).any() or not np.isfinite(bary).all():
         raise LandmarkError(f"{path}: negative triangle index or non-finite barycentric coordinate")
     out.update({"triangle": tri[order], "barycentric": bary[order], "uv": uv[order]})
