@@ -395,6 +395,24 @@ def test_evaluate_ignores_a_temporary_file_left_by_a_killed_stage(tiny_build, tm
     assert left == clean
 
 
+@pytest.mark.parametrize("damage", ["truncated", "missing"])
+def test_evaluate_reports_unusable_ground_truth_and_measures_the_rest(tiny_build, tmp_path, damage):
+    data, out = tiny_build
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    sidecar = copy / "gt" / "face03_gt.npz"
+    if damage == "truncated":  # a download cut short: not a readable zip
+        sidecar.write_bytes(sidecar.read_bytes()[:1000])
+    else:
+        sidecar.unlink()
+    res = _evaluate(out, "--data", copy, "-o", tmp_path / "e.json", "--samples", 5)
+    assert res.returncode == 0, res.stderr
+    reg = json.loads((tmp_path / "e.json").read_text())["registration"]
+    assert reg["ground_truth"] is None and "unusable ground truth" in reg["note"]
+    assert "face03_gt.npz" in reg["note"]
+    assert reg["closest_point_step"]["count"] > 0 and reg["border_share"] is not None
+
+
 def test_evaluate_bad_input_one_line_no_output(tiny_build, tmp_path):
     data, out = tiny_build
     empty = tmp_path / "empty"
