@@ -347,13 +347,7 @@ def test_ply_export_writes_synths_mode_faces_that_trimesh_opens_textured(small, 
             assert image is not None and image.size == m.texture_mask.shape[::-1]
 
 
-@pytest.mark.parametrize("suffix", [
-    ".obj",
-    pytest.param(".ply", marks=pytest.mark.xfail(
-        reason="MeshLab refuses PLY header lines over ~500 characters, and the provenance "
-               "comment is one long line until facecli.provenance.to_ply_comments splits it "
-               "(issue 11, item 1)")),
-])
+@pytest.mark.parametrize("suffix", [".obj", ".ply"])
 def test_exported_faces_open_in_meshlab_with_their_texture(ply_faces, suffix):
     import pymeshlab
 
