@@ -39,8 +39,8 @@ def align_shapes(shapes, valid, scale=False, tol=1e-9, max_iter=100):
     """Generalized Procrustes analysis of registered shapes with missing points.
 
     shapes: (k, n, 3) mm, each in its scan's frame — an array, or any sequence of k (n, 3)
-    arrays read on demand (each item read once); valid: (k, n) bool or a sequence of k (n,)
-    bool (False = missing, given zero weight). scale: also remove size (full Procrustes);
+    arrays read on demand (each item read once, shape i just before valid i); valid: (k, n)
+    bool or a sequence of k (n,) bool (False = missing, given zero weight). scale: also remove size (full Procrustes);
     default keeps size. Each shape is rotated and translated (and scaled) onto the evolving
     mean, kept in the first shape's frame (with `scale`, its centroid size pinned to the
     inputs' mean centroid size), until the mean moves less than `tol` mm RMS.
@@ -49,8 +49,16 @@ def align_shapes(shapes, valid, scale=False, tol=1e-9, max_iter=100):
     to the mean), with aligned_i = scale_i · R_i · shape_i + t_i.
     """
     k = len(shapes)
-    raw = _store_rows(shapes, k, np.float64)
-    ok = _store_rows(valid, k, bool)
+    raw = ok = None
+    for i in range(k):  # shape i and its valid flags together: one file read per scan
+        s, v = np.asarray(shapes[i], np.float64), np.asarray(valid[i], bool)
+        if raw is None:
+            raw, ok = RowStore(k, s.shape, np.float64), RowStore(k, v.shape, bool)
+        elif s.shape != raw.row or v.shape != ok.row:
+            raise ValueError(f"shape {i} is {s.shape} with {v.shape} flags, shape 0 "
+                             f"{raw.row} with {ok.row}")
+        raw.write(i, s)
+        ok.write(i, v)
     n = raw.row[0]
     mean = raw.read(0, 1)[0].copy()
     size0 = None
