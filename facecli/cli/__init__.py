@@ -12,6 +12,7 @@ import click
 from facecli import __version__
 from facecli.cli.build import build
 from facecli.cli.evaluate import evaluate
+from facecli.cli.export import export
 from facecli.cli.pipeline import align, annotate_import, clean, crop, pca_command, prune, register, texwarp
 from facecli.cli.render import render
 from facecli.cli.use import check_data, project, simulate, synth
@@ -30,13 +31,6 @@ def main():
 
 
 for _command in (clean, annotate_import, register, prune, crop, texwarp, align, pca_command,
-                 synth, project, check_data, simulate, render, view, evaluate, build):
+                 synth, project, check_data, simulate, render, view, evaluate, export, build):
     main.add_command(_command)
 
-try:
-    from facecli.cli.export import export
-except ModuleNotFoundError as e:  # until facecli/cli/export.py lands
-    if e.name != "facecli.cli.export":
-        raise
-else:
-    main.add_command(export)

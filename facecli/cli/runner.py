@@ -58,6 +58,9 @@ def stage(func=None, *, atomic=True):
                 with group:
                     message = func(*args, **kwargs)
                     _quiet_signals()  # outputs complete: a signal now just ends the process
+            except click.ClickException:
+                _quiet_signals()  # a usage error found in a command body: click's own line, exit 2
+                raise
             except FaceCliError as e:
                 _quiet_signals()
                 click.echo(f"{name}: error: {_one_line(e)}", err=True)
