@@ -4,6 +4,7 @@ Reads the build through facecli.formats.build.Build, calls facecli.evaluate.eval
 writes the JSON (docs/evaluation.md) and the plots of facecli.figures.evaluation_figures.
 """
 
+import contextlib
 import glob
 import os
 import sys
@@ -42,7 +43,6 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     point distribution (edge lengths, flipped triangles) and, when DATA has ground truth, the
     true correspondence error. Writes one JSON, a PNG per curve and prints a table.
     """
-    _single_threaded_blas()
     from facecli.evaluate import evaluate_build, table, to_json
     from facecli.evaluate.report import MisfitError
     from facecli.figures import evaluation_figures
@@ -65,9 +65,10 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         raise InputError(f"{build.model}: built from other scans than {build.aligned}")
     registrations, note = _registrations(build, names, data)
     try:
-        report = evaluate_build(aligned, model, registrations, note, build=out_dir,
-                                samples=samples, seed=seed, max_points=max_points,
-                                progress=lambda step: say(f"evaluate: {step} ..."))
+        with _single_threaded_blas():
+            report = evaluate_build(aligned, model, registrations, note, build=out_dir,
+                                    samples=samples, seed=seed, max_points=max_points,
+                                    progress=lambda step: say(f"evaluate: {step} ..."))
     except MisfitError as e:
         raise InputError(f"{build.aligned}: {e}") from None
     figures = evaluation_figures(report)
@@ -119,25 +120,37 @@ def _registrations(build, names, data):
             "truth": truth, "truth_note": truth_note}, None
 
 
+@contextlib.contextmanager
 def _single_threaded_blas():
-    """One OpenBLAS thread, unless the user chose (OPENBLAS_NUM_THREADS): the evaluation makes
-    thousands of small matrix products, which threads slow down (3× on a shared 2-core machine),
-    and its figures then do not depend on the machine's core count. Before numpy loads, the
-    environment variable does it; after, OpenBLAS's own setter in numpy's bundled library (a
-    numpy without one keeps its threads)."""
+    """One OpenBLAS thread while the evaluation runs, unless the user chose
+    (OPENBLAS_NUM_THREADS): it makes thousands of small matrix products, which threads slow
+    down (3× on a shared 2-core machine), and its figures then do not depend on the machine's
+    core count. Uses the setter of the OpenBLAS bundled with numpy (a numpy without one keeps
+    its threads); the previous count comes back afterwards (a host process, e.g. a Dask worker
+    running commands in-process, keeps its own)."""
     import ctypes
 
-    if "OPENBLAS_NUM_THREADS" in os.environ:
+    lib = None
+    if "OPENBLAS_NUM_THREADS" not in os.environ:
+        root = os.path.dirname(os.path.dirname(sys.modules["numpy"].__file__))
+        for path in (glob.glob(os.path.join(root, "numpy.libs", "*openblas*"))
+                     + glob.glob(os.path.join(root, "numpy", ".dylibs", "*openblas*"))):
+            lib = ctypes.CDLL(path)
+            names = [(f"{p}openblas_set_num_threads{s}", f"{p}openblas_get_num_threads{s}")
+                     for p in ("scipy_", "") for s in ("64_", "")]
+            found = [(getattr(lib, a), getattr(lib, b)) for a, b in names
+                     if hasattr(lib, a) and hasattr(lib, b)]
+            if found:
+                set_threads, get_threads = found[0]
+                break
+        else:
+            lib = None
+    if lib is None:
+        yield
         return
-    if "numpy" not in sys.modules:
-        os.environ["OPENBLAS_NUM_THREADS"] = "1"
-        return
-    root = os.path.dirname(os.path.dirname(sys.modules["numpy"].__file__))
-    for path in glob.glob(os.path.join(root, "numpy.libs", "*openblas*")) + glob.glob(
-            os.path.join(root, "numpy", ".dylibs", "*openblas*")):
-        lib = ctypes.CDLL(path)
-        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                     "openblas_set_num_threads64_", "openblas_set_num_threads"):
-            if hasattr(lib, name):
-                getattr(lib, name)(1)
-                return
+    before = get_threads()
+    set_threads(1)
+    try:
+        yield
+    finally:
+        set_threads(before)
