@@ -101,7 +101,7 @@ def _units_hint(vertices):
                    "subject's point of view); ignore: no check.")
 @stage
 def annotate_import(landmarks, mesh_path, output, max_distance, units, left_right):
-    """Import a landmark file (.pp, .csv, .json, .fcsv) onto MESH as canonical JSON.
+    """Import a landmark file (.pp, .csv, .json, .mrk.json, .fcsv) onto MESH as canonical JSON.
 
     The nine landmarks are put in the paper's order, checked (units: the face must measure
     35–200 mm; left/right: the observer's), snapped onto the surface, and each gets its

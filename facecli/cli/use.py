@@ -163,7 +163,7 @@ def project(model_path, registered, texture, output, json_path):
 @stage
 def check_data(data, template):
     """Check dataset folder DATA before a build: every scan (scans/NAME.ply or .obj, not both)
-    has one landmark file (landmarks/NAME.pp, .csv, .json or .fcsv) and vice versa, and the
+    has one landmark file (landmarks/NAME.pp, .csv, .json, .fcsv or .mrk.json) and vice versa, and the
     template is one of the scans. The Makefile's check-data target runs it."""
     from facecli.formats.dataset import check_dataset
 
