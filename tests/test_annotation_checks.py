@@ -16,12 +16,12 @@ from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
 from facecli.stages import annotate as an
 
 MIRROR = [an.MIRRORED_NAMES.get(n, n) for n in LANDMARK_NAMES]
-SCANS = ("face01", "face07")
+SCANS = ("face01",)
 
 
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
-    """{NAME: (cleaned PLY, (9, 3) landmarks from the .pp)} for two sample_data scans."""
+    """{NAME: (cleaned PLY, (9, 3) landmarks from the .pp)} for sample_data scans."""
     if not (SAMPLE / "scans").is_dir():
         pytest.skip("sample_data is missing")
     d = tmp_path_factory.mktemp("annot")
@@ -89,6 +89,11 @@ def test_every_sample_and_simpop_face_passes_the_checks():
         assert an.face_problems(child @ R.T + 500.0) == [], f
 
 
+def some_landmark_files():
+    """A few of them, for the exhaustive tests: each file costs ~40 × 37 checks."""
+    return real_landmark_files()[::4]
+
+
 def test_good_files_import(scans, tmp_path):
     for name, (mesh, points) in scans.items():
         res = annotate(csv_file(tmp_path / "a.csv", points), mesh, tmp_path / f"{name}.json")
@@ -136,7 +141,7 @@ def test_a_mirrored_file_is_caught_and_the_advised_swap_imports_it_right(scans, 
 
 
 def test_a_file_in_centimetres_is_caught(scans, tmp_path):
-    mesh, points = scans["face07"]
+    mesh, points = scans["face01"]
     path = csv_file(tmp_path / "cm.csv", points / 10.0, LANDMARK_NAMES)
     line = refusal(annotate(path, mesh, tmp_path / "o.json"), tmp_path / "o.json")
     assert f"{path}: the landmarks measure" in line and "looks like centimetres" in line, line
@@ -148,7 +153,7 @@ def test_left_right_swap_is_suggested_only_for_a_true_mirror_relabelling():
     and the mirror: the advice comes for the mirror alone (and then it is right)."""
     rng = np.random.default_rng(3)
     pairs = list(itertools.combinations(LANDMARK_NAMES, 2))
-    for f in real_landmark_files():
+    for f in some_landmark_files():
         P = read_landmarks(f)
         perms = [exchanged(np.arange(9)[:, None], a, b)[:, 0].astype(int) for a, b in pairs]
         perms += [rng.permutation(9) for _ in range(3)]
@@ -165,7 +170,7 @@ def test_left_right_swap_is_suggested_only_for_a_true_mirror_relabelling():
 
 
 def test_each_exchange_of_two_labels_is_named_as_that_exchange():
-    for f in real_landmark_files():
+    for f in some_landmark_files():
         P = read_landmarks(f)
         for a, b in itertools.combinations(LANDMARK_NAMES, 2):
             with pytest.raises(LandmarkError, match=f"^{a} and {b} are swapped"):

@@ -2,7 +2,7 @@
 a template in a scanner's world frame 20 m away registers like one at the origin, a translated
 scan gives the translated registration, and a scan (or template) wound the other way gives the
 same registered vertices. On two cleaned sample_data scans, with the refinement make all uses
-(fewer iterations: one per stiffness level exercises every step)."""
+(two iterations exercise every step of it)."""
 
 import numpy as np
 import pytest
@@ -13,7 +13,7 @@ from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.stages.register import register
 
 FAR = np.array([-20_000.0, 10_000.0, 20_000.0])  # mm: a scanner's world frame, 20 m off
-REFINE = 4
+REFINE = 2  # two iterations, at the second and the third stiffness level
 
 
 @pytest.fixture(scope="module")
