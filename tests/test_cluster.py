@@ -55,6 +55,23 @@ def test_build_runs_the_commands_make_runs(tmp_path):
     assert {t.args for t in default} == _make_commands(out)  # make's --refine 20 default
 
 
+def test_a_task_reports_a_bad_input_as_its_result_and_skips_after_a_failed_one(tmp_path):
+    """A bad input is the command's own one-line error and exit code, returned (so the
+    scheduler does not retry it), the output absent; a task after a failed one does not run."""
+    from facecli.cluster import message, run_command
+
+    bad = tmp_path / "scan.ply"
+    bad.write_text("ply\nformat ascii 1.0\nend_header\n")
+    res = run_command(["clean", bad, "-o", tmp_path / "out.ply"])
+    assert res["code"] not in (0, None) and "Traceback" not in res["stderr"]
+    assert message(res).startswith("facecli clean: error: ") and str(bad) in message(res)
+    assert not (tmp_path / "out.ply").exists()
+    skipped = run_command(["clean", bad, "-o", tmp_path / "out.ply"], {"code": 0}, res)
+    assert skipped["code"] is None and skipped["stderr"] == ""
+    ok = run_command(["--version"])
+    assert ok["code"] == 0
+
+
 distributed = pytest.importorskip("distributed")
 
 
