@@ -219,13 +219,12 @@ def test_an_old_ras_fcsv_is_refused_with_the_ras_hint_by_annotate_import(scan, t
     path = fcsv_file(tmp_path / "a.fcsv", LANDMARK_NAMES, points, "RAS")
     line = refused(annotate(path, mesh, tmp_path / "out.json"))
     assert line.startswith(f"facecli annotate-import: error: {path}: landmarks farther than "), line
-    assert "with x and y negated all nine lie within" in line and "looks like RAS" in line, line
-    assert "CoordinateSystem" in line, line
+    assert "with x and y negated all nine lie within" in line, line
+    assert line.endswith("change its line `# CoordinateSystem = RAS` to "
+                         "`# CoordinateSystem = LPS`"), line
     assert not (tmp_path / "out.json").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="annotate-import passes LandmarkFile.frame_fix once it "
-                                       "calls stages.annotate.import_landmarks (the lead's change)")
 def test_annotate_import_gives_the_exact_fix_for_the_file(scan, tmp_path):
     mesh, points = scan
     path = fcsv_file(tmp_path / "a.fcsv", LANDMARK_NAMES, points, "RAS")
@@ -241,8 +240,6 @@ def test_far_points_that_do_not_fit_negated_get_no_ras_hint(scan, tmp_path):
     assert "landmarks farther than 10 mm" in line and "negated" not in line, line
 
 
-@pytest.mark.xfail(strict=True, reason="annotate-import prints LandmarkFile.notes once it calls "
-                                       "formats.landmarks.load_landmarks (the lead's CLI change)")
 def test_annotate_import_warns_about_the_landmarks_it_leaves_out(scan, tmp_path):
     mesh, points = scan
     path = csv_file(tmp_path / "a.csv", [*LANDMARK_NAMES, "ear_left"], np.r_[points, [[0.0, 0, 0]]])

@@ -9,7 +9,7 @@ import click
 from facecli.cli import options as opt
 from facecli.cli.files import (provenance_of, read_landmark_json, read_scan, upstream,
                                write_mesh)
-from facecli.cli.runner import say, stage
+from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 
 
@@ -47,16 +47,16 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
                      max_vertices=max_vertices)
     mesh.vertices = mesh.vertices * UNITS[units]
     if hint := _units_hint(mesh.vertices):
-        say(f"facecli clean: warning: {scan}: {hint}")
+        warn(f"facecli clean: warning: {scan}: {hint}")
     if mesh.texture is not None:
         read_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
-    elif not no_texture:
-        say(f"facecli clean: warning: {scan} references no texture; cleaning the shape only")
     try:
         cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, min_component=min_component,
                                      max_edge=max_edge)
     except InputError as e:
         raise InputError(f"{scan}: {e}") from None
+    if mesh.texture is None and not no_texture:
+        warn(f"facecli clean: warning: {scan} references no texture; cleaning the shape only")
     options = {"smooth_steps": smooth_steps, "min_component": min_component,
                "max_edge": max_edge, "no_texture": no_texture, "units": units}
     prov = record("clean", options, [scan, mesh.texture])
@@ -98,33 +98,31 @@ def _units_hint(vertices):
               default="check", show_default=True,
               help="check: refuse landmarks whose left and right (the observer's) are swapped; "
                    "swap: relabel them left for right first (a file annotated from the "
-                   "subject's point of view); ignore: no check.")
+                   "subject's point of view); ignore: skip the label checks (the face's "
+                   "shape is still checked).")
 @stage
 def annotate_import(landmarks, mesh_path, output, max_distance, units, left_right):
     """Import a landmark file (.pp, .csv, .json, .mrk.json, .fcsv) onto MESH as canonical JSON.
 
     The nine landmarks are put in the paper's order, checked (units: the face must measure
-    35–200 mm; left/right: the observer's), snapped onto the surface, and each gets its
-    triangle, barycentric coordinates and texture coordinate.
+    35–200 mm; a face's configuration; left/right: the observer's), snapped onto the surface,
+    and each gets its triangle, barycentric coordinates and texture coordinate.
     """
-    from facecli.formats.landmarks import read_landmarks, write_landmarks_json
+    from facecli.formats.landmarks import load_landmarks, write_landmarks_json
     from facecli.provenance import record
-    from facecli.stages import annotate as an
+    from facecli.stages.annotate import UNITS, import_landmarks
 
-    points = read_landmarks(landmarks)
+    found = load_landmarks(landmarks)
+    for note in found.notes:
+        warn(f"facecli annotate-import: warning: {landmarks}: {note}")
     mesh = read_scan(mesh_path, no_texture=True)
     mesh_prov = provenance_of(mesh)
     if units is None:
         units = ((mesh_prov or {}).get("stages", {}).get("clean", {}) or {}).get("units", "mm")
-        units = units if units in an.UNITS else "mm"
-    points = points * an.UNITS[units]
+        units = units if units in UNITS else "mm"
     try:
-        an.check_units(points, units)
-        if left_right == "swap":
-            points = an.swap_left_right(points)
-        if left_right != "ignore":
-            an.check_left_right(points, mesh.vertices)
-        snapped = an.snap_landmarks(points, mesh, max_distance)
+        snapped = import_landmarks(found.points, mesh, units, left_right, max_distance,
+                                   frame_fix=found.frame_fix)
     except LandmarkError as e:
         raise LandmarkError(f"{landmarks}: {e}") from None
     prov = record("annotate-import", {"max_distance": max_distance, "units": units,
@@ -170,7 +168,8 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
                             refine=refine,
                             template_labels=None if labels is None else labels.astype("int8"))
     except ValueError as e:
-        raise FaceCliError(f"{scan_landmarks}: {e}") from None
+        which = template_landmarks if str(e).startswith("the template's") else scan_landmarks
+        raise FaceCliError(f"{which}: {e}") from None
     prov = record("register", {"refine": refine}, [template, template_landmarks, scan, scan_landmarks],
                   [provenance_of(tmesh), provenance_of(target), tl["provenance"],
                    sl["provenance"]])

@@ -32,6 +32,11 @@ def say(message):
         click.echo(message, err=True)
 
 
+def warn(message):
+    """Print a warning line on stderr (also with -q: a warning is not a report)."""
+    click.echo(message, err=True)
+
+
 def stage(func=None, *, atomic=True):
     """Decorate a command: -q option, one-line errors with their exit codes, timing.
 
