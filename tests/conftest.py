@@ -180,9 +180,9 @@ def toy_face(nx=48, ny=60, pose=(12, -15, 9), nose=25.0):
 
 
 def fake_model(textured=True, pose=(12, -15, 9)):
-    """A tiny model dict with the keys of facecli's model.npz: 2 shape modes (size, nose), and
-    when `textured` a 2-mode texture model on a 48×64 mask with its corners cut off, and a
-    combined model."""
+    """A tiny AppearanceModel: 2 shape modes (size, nose), and when `textured` a 2-mode texture
+    model on a 48×64 mask with its corners cut off, and a combined model (its .save() writes a
+    model.npz)."""
     V, F, uv, _, Rp = toy_face(pose=pose)
     c = V.mean(0)
     scale = (V - c) / np.linalg.norm(V - c)
@@ -191,12 +191,14 @@ def fake_model(textured=True, pose=(12, -15, 9)):
     nose[:, 2] = np.exp(-(du ** 2 / 200 + dv ** 2 / 800))
     nose = nose @ Rp.T
     nose /= np.linalg.norm(nose)
-    from facecli.stages.align import to_paper_layout
+    from facecli.geometry.layout import to_paper_layout
+    from facecli.model import AppearanceModel
 
     basis = to_paper_layout(np.stack([scale, nose]))
     q, r = np.linalg.qr(basis.T)
     model = {
-        "shape_mean": to_paper_layout(V[None])[0], "shape_basis": q,
+        "shape_mean": to_paper_layout(V[None])[0], "shape_reference": to_paper_layout(V[None])[0],
+        "shape_basis": q,
         "shape_variance": np.array([10000.0, 2500.0]),
         "shape_total_variance": np.array(13000.0),
         "shape_params": np.zeros((4, 2)), "faces": F, "uv": uv,
@@ -213,7 +215,8 @@ def fake_model(textured=True, pose=(12, -15, 9)):
         t2 = np.ones(3 * qn)                             # mode 2: brightness
         tb, _ = np.linalg.qr(np.stack([t1, t2], 1))
         model.update({
-            "texture_mean": mean, "texture_basis": tb, "texture_variance": np.array([30.0, 5.0]),
+            "texture_mean": mean, "texture_reference": mean, "texture_basis": tb,
+            "texture_variance": np.array([30.0, 5.0]),
             "texture_total_variance": np.array(36.0), "texture_params": np.zeros((4, 2)),
             "texture_mask": mask,
             "combined_basis": np.linalg.qr(np.random.default_rng(0).normal(size=(4, 3)))[0],
@@ -221,7 +224,7 @@ def fake_model(textured=True, pose=(12, -15, 9)):
             "combined_total_variance": np.array(4.6), "combined_params": np.zeros((4, 3)),
             "shape_weight": np.array(0.1),
         })
-    return model
+    return AppearanceModel.from_arrays(model)
 
 
 def covered(img, background=1.0, tol=0.03):

@@ -125,7 +125,7 @@ def test_bad_scan_through_the_cli(tmp_path):
 def test_too_small_mesh_is_refused(tmp_path):
     V, F, uv = curved_patch(10, 10)
     write_ply(tmp_path / "s.ply", Mesh(V, F))
-    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply")
+    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply", "--no-texture")
     assert_user_error(res, 3, "at least 1000", tmp_path / "o.ply")
 
 

@@ -60,12 +60,13 @@ def assert_refused(res, code, texts, outputs):
 @pytest.fixture(scope="module")
 def good(tmp_path_factory):
     """Good files: a raw textured scan and its landmarks, and a mini pipeline built from it
-    (clean, annotate-import, register onto itself and onto a shifted copy, prune, crop,
-    texwarp, align, pca)."""
+    (clean, annotate-import, register onto itself and onto a shifted copy with a bump, prune,
+    crop, texwarp, align, pca)."""
     d = tmp_path_factory.mktemp("good")
     V, F, uv = curved_patch()
     write_ply(d / "scan.ply", Mesh(V, F, uv), texture_name="scan.png")
-    write_ply(d / "shifted.ply", Mesh(V + [4.0, -2.0, 1.0], F, uv), texture_name="scan.png")
+    bump = np.c_[0 * V[:, :2], 2.0 * np.exp(-((uv - [0.5, 0.4]) ** 2).sum(1) / 0.01)]
+    write_ply(d / "shifted.ply", Mesh(V + [4.0, -2.0, 1.0] + bump, F, uv), texture_name="scan.png")
     yy, xx = np.mgrid[0:64, 0:128] / 64.0
     write_image(d / "scan.png", np.dstack([xx / 2, yy, 0.5 + 0 * xx]))
     L = patch_landmarks(V, uv)
@@ -304,7 +305,8 @@ CASES = [
      ["truncated vertex data"]),
     ("ply-binary-truncated-faces", _clean("s.ply", lambda g: ply_bytes(g)[:-10], binary=True), 3,
      ["truncated"]),
-    ("ply-too-few-vertices", _clean("s.ply", lambda g: ascii_ply(*curved_patch(10, 10)[:2])), 3,
+    ("ply-too-few-vertices", _clean("s.ply", lambda g: ascii_ply(*curved_patch(10, 10)[:2]),
+                                    extra=["--no-texture"]), 3,
      ["at least 1000"]),
     ("ply-vertex-limit", _clean("s.ply", GOOD_ASCII, extra=["--max-vertices", "100"]), 5,
      ["2000 vertices exceed the limit of 100", "--max-vertices"]),

@@ -11,6 +11,7 @@ atomic-output helpers and source-level safety guards."""
 import csv
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -37,12 +38,13 @@ N = LANDMARK_NAMES
 # ------------------------------------------------------------------------ corruptions
 
 @st.composite
-def corruption(draw, size, alphabet=None, max_delete=16, at=None):
+def corruption(draw, size, alphabet=None, max_delete=16, at=None, kinds=None):
     """A list of edits of a file of `size` bytes: ("cut", n), ("flip", i, byte),
     ("insert", i, bytes), ("delete", i, n). With `alphabet` (bytes), flips and inserts use only
-    its bytes and there are no cuts; with `at` (offsets), edits happen only there."""
+    its bytes and there are no cuts; with `at` (offsets), edits happen only there; `kinds`
+    limits the kinds of edit."""
     byte = st.integers(0, 255) if alphabet is None else st.sampled_from(list(alphabet))
-    kinds = ["cut", "flip", "flip", "insert", "delete"][alphabet is not None:]
+    kinds = kinds or ["cut", "flip", "flip", "insert", "delete"][alphabet is not None:]
     where = st.integers(0, max(size - 1, 0)) if at is None else st.sampled_from(list(at))
     edits = []
     for _ in range(draw(st.integers(1, 4))):
@@ -123,6 +125,13 @@ def prefix_intact(data, edits, ends, positional=False):
 def header_biased(data):
     """Corruptions concentrated on the first 400 bytes (headers) half of the time."""
     return st.one_of(corruption(min(len(data), 400)), corruption(len(data)))
+
+
+def binary_corruption(data, start):
+    """Corruptions of a binary file, on its header (the first `start` bytes) and anywhere, and
+    a third of the time byte flips in its body only (which often still read)."""
+    return st.one_of(header_biased(data),
+                     corruption(len(data), at=range(start, len(data)), kinds=["flip"]))
 
 
 def _write(folder, name, data):
@@ -330,25 +339,49 @@ def test_corrupted_landmark_file_reads_its_intact_landmarks_exactly_or_is_refuse
 OPEN = "open"  # the spec does not say (booleans or numeric strings as coordinates)
 
 
-def spec_landmarks(names, rows):
-    """(9, 3) points in canonical order for `rows` (lists of 3 floats) and `names` (None or one
-    per row), or None when refused: named files are matched by name (blanks around a name do
-    not count), files without names or with only numbers or blanks as names (MeshLab's
-    default) are taken in the canonical order; every coordinate finite."""
-    P = np.array(rows, np.float64).reshape(-1, 3)
+NUMBERED = re.compile(r"[A-Za-z]*[-_ ]?(\d+)")  # 0…8, F-1…F-9, F_1, F1, L-3
+SPELLINGS = {re.sub(r"[\s_-]+", "", n).lower(): n for n in N}
+
+
+def _label(name):
+    """A label as docs/formats.md reads it: ("name", the landmark), ("number", None),
+    ("none", None) for no label or a blank one, ("other", None)."""
+    s = "" if name is None else name.strip()
+    if not s:
+        return "none", None
+    key = re.sub(r"[\s_-]+", "", s).lower()
+    if key in SPELLINGS:
+        return "name", SPELLINGS[key]
+    return ("number" if NUMBERED.fullmatch(s) else "other"), None
+
+
+def spec_order(names, count):
+    """The row of each canonical landmark, (9,) ints, or None when refused: labels matched by
+    name ignoring case, spaces, hyphens and underscores, each at most once, the others left
+    out; a file whose labels are all numbers or blank (or that has none) holds exactly the nine
+    in canonical order."""
     if names is not None:
-        if isinstance(names, str) or len(names) != len(P):
+        if isinstance(names, str) or len(names) != count:
             return None
         if not all(n is None or isinstance(n, str) for n in names):
             return None
-    if names is None or all(n is None or n.strip() == "" or n.strip().isdigit() for n in names):
-        ordered = P if len(P) == 9 else None
-    else:
-        clean = [n.strip() if isinstance(n, str) else None for n in names]
-        if sorted(map(str, clean)) != sorted(N):
-            return None
-        ordered = P[[clean.index(n) for n in N]]
-    return ordered if ordered is not None and np.isfinite(ordered).all() else None
+    labels = [_label(n) for n in names] if names is not None else [("none", None)] * count
+    if all(kind in ("number", "none") for kind, _ in labels):
+        return list(range(9)) if count == 9 else None
+    found = [landmark for _, landmark in labels]
+    if any(found.count(n) != 1 for n in N):
+        return None  # missing or twice
+    return [found.index(n) for n in N]
+
+
+def spec_landmarks(names, rows):
+    """(9, 3) points in canonical order for `rows` (lists of 3 floats) and `names` (None or one
+    per row), or None when refused (see spec_order; the nine must be finite)."""
+    P = np.array(rows, np.float64).reshape(-1, 3)
+    order = spec_order(names, len(P))
+    if order is None or not np.isfinite(P[order]).all():
+        return None
+    return P[order]
 
 
 def _number(c):
@@ -389,15 +422,22 @@ def spec_json(doc):
     if isinstance(doc, dict) and "points" in doc:
         names, entries = doc.get("names"), doc["points"]
     elif isinstance(doc, dict) and "markups" in doc:
-        try:
-            first = doc["markups"][0]
-            cps = first["controlPoints"]
-        except (KeyError, IndexError, TypeError):
+        markups = doc["markups"]
+        if not isinstance(markups, list) or not markups:
             return None
-        if not isinstance(cps, list) or not all(isinstance(c, dict) and "position" in c for c in cps):
+        first = ([m for m in markups if isinstance(m, dict) and m.get("type") == "Fiducial"]
+                 or markups)[0]
+        if not isinstance(first, dict) or not isinstance(first.get("controlPoints"), list):
+            return None
+        cps = first["controlPoints"]
+        if not all(isinstance(c, dict) for c in cps):
+            return None
+        cps = [c for c in cps if c.get("positionStatus", "defined") == "defined"]  # placed
+        if not all("position" in c for c in cps):
             return None
         names, entries = [c.get("label") for c in cps], [c["position"] for c in cps]
-        ras = str(first.get("coordinateSystem", "LPS")).upper() == "RAS"
+        system = first.get("coordinateSystem")
+        ras = str(system if system is not None else "LPS").upper() == "RAS"
     elif isinstance(doc, list) and all(isinstance(d, dict) and "coordinates" in d for d in doc):
         names, entries = [d.get("id") for d in doc], [d["coordinates"] for d in doc]
     else:
@@ -441,8 +481,9 @@ def _spec_extras(doc, names):
     bary, uv = np.array(bary), np.array(uv)
     if not np.isfinite(bary).all():
         return None
-    unnamed = names is None or all(n is None or n.strip() == "" or n.strip().isdigit() for n in names)
-    order = list(range(9)) if unnamed else [[n.strip() for n in names].index(m) for m in N]
+    if len(doc["points"]) != 9:
+        return OPEN  # nine entries for more points: unspecified
+    order = spec_order(names, 9)
     return {"triangle": np.array(tri, np.int64)[order], "barycentric": bary[order], "uv": uv[order]}
 
 
@@ -472,7 +513,8 @@ def _check_against_spec(path, doc, want, seen):
 GOOD_COORD = st.one_of(st.floats(-300, 300, allow_nan=False), st.integers(-300, 300))
 GOOD_POINT = st.lists(GOOD_COORD, min_size=3, max_size=3)
 JUNK_NAME = st.sampled_from(["", " ", "4", "nose", "Chin", None, 7])
-NAME_FAULTS = ["junk", "drop", "extra", "twice", "digits", "pad"]
+NAME_FAULTS = ["junk", "drop", "extra", "twice", "digits", "slicer-numbers", "pad", "spelled",
+               "spelled-twice"]
 POINT_FAULTS = ["nan", "inf", "null", "text", "numeric-text", "true", "list", "short", "long",
                 "drop-point", "extra-point"]
 EXTRA_FAULTS = ["tri-negative", "tri-2.5", "tri-short", "bary-nan", "uv-short", "uv-number",
@@ -483,7 +525,8 @@ BAD = {"nan": float("nan"), "inf": float("inf"), "null": None, "text": "x", "num
 
 def faulty_names(draw, fault, padded=True):
     """The nine names in a random order, with `fault` (one of NAME_FAULTS) if it is one: a
-    wrong name, one missing, one too many, one twice, MeshLab's default numbers, blanks."""
+    wrong name, one missing, one more, one twice, MeshLab's or Slicer's numbers, and (when
+    `padded`) blanks around one or one spelled another way."""
     i = draw(st.integers(0, 8))
     names = list(draw(st.permutations(N)))
     if fault == "junk":
@@ -496,8 +539,14 @@ def faulty_names(draw, fault, padded=True):
         names.insert(i, names[draw(st.integers(0, 8))])
     elif fault == "digits":
         names = [str(k) for k in range(9)]
+    elif fault == "slicer-numbers":
+        names = [f"F-{k + 1}" for k in range(9)]
     elif fault == "pad" and padded:
         names[i] = f" {names[i]}  "
+    elif fault == "spelled" and padded:
+        names[i] = names[i].replace("_", draw(st.sampled_from([" ", "-", ""]))).title()
+    elif fault == "spelled-twice":  # one landmark in two spellings
+        names.insert(i, names[i].upper())
     return names
 
 
@@ -558,7 +607,7 @@ def landmark_documents(draw, fault):
     extras = layout == "facecli" and (fault in EXTRA_FAULTS or draw(st.booleans()))
     # padded names with extras: see test_canonical_json_extras_follow_padded_names
     names = faulty_names(draw, fault, padded=not extras)
-    points = faulty_points(draw, len(names) if names[0] != "0" else 9,
+    points = faulty_points(draw, len(names),
                            "extra-point" if fault == "unnamed-ten" else fault)
     if layout == "facecli":
         doc = {"points": points}
@@ -617,7 +666,7 @@ def test_random_json_landmark_file_is_read_as_the_format_says_or_refused(tmp_pat
         _check_against_spec(path, doc, spec_json(doc), seen)
 
     check()
-    assert seen["refused"] >= 90, seen
+    assert seen["refused"] >= 80, seen
 
 
 @pytest.mark.xfail(strict=True, reason="read_landmarks_json orders the extras by the unstripped "
@@ -800,10 +849,11 @@ def test_corrupted_mesh_reads_its_intact_records_exactly_or_is_refused(mesh_file
     good_bytes, v_ends, f_ends, positional = mesh_files[name]
     good = mesh_files["good"][name]
     seen = {"read": 0, "refused": 0}
+    body = good_bytes.index(b"end_header\n") + len(b"end_header\n") if positional else 0
 
     @FAST
     @example(edits=[])
-    @given(edits=header_biased(good_bytes) if positional else text_corruption(good_bytes))
+    @given(edits=binary_corruption(good_bytes, body) if positional else text_corruption(good_bytes))
     def check(edits):
         path = _write(mesh_files["dir"], name, corrupt(good_bytes, edits))
         try:
@@ -962,17 +1012,50 @@ def test_xml_is_parsed_only_by_defusedxml():
         assert not re.search(r"^\s*(import|from) (xml\.|lxml)", text, re.M), f"{p}: parses XML unsafely"
 
 
+def _file_writes(tree, text):
+    """(call source, what it writes to) for every open(…, "w"/"a"/"x"…), .write_text(…),
+    .write_bytes(…) and .savefig(…) call in a parsed module (not in strings or comments)."""
+    import ast
+
+    calls = sorted((n for n in ast.walk(tree) if isinstance(n, ast.Call)),
+                   key=lambda n: (n.lineno, n.col_offset))
+    for node in calls:
+        f = node.func
+        target = None
+        if isinstance(f, ast.Name) and f.id == "open" and node.args:
+            mode = node.args[1] if len(node.args) > 1 else next(
+                (k.value for k in node.keywords if k.arg == "mode"), None)
+            if isinstance(mode, ast.Constant) and isinstance(mode.value, str) and mode.value[:1] in "wax":
+                target = node.args[0]
+        elif isinstance(f, ast.Attribute) and f.attr in ("write_text", "write_bytes"):
+            target = f.value
+        elif isinstance(f, ast.Attribute) and f.attr == "savefig" and node.args:
+            target = node.args[0]
+        if target is not None:
+            yield ast.get_source_segment(text, node), ast.get_source_segment(text, target)
+
+
 def test_every_file_is_written_through_atomic():
     """Writers in facecli write to the temporary path of facecli.formats.atomic only: a bare
     open(…, "w"), Path.write_text/write_bytes or savefig on a final path would leave a half-written
     output when interrupted."""
-    import re
+    import ast
 
-    patterns = [r"open\(([^,()]+),\s*[\"'][wax]", r"([\w.()\[\]/ \"']+)\.write_(?:text|bytes)\(",
-                r"savefig\(([^,()]+)"]
+    found = 0
     for p in SOURCES:
         if p.name == "atomic.py":
             continue
-        for pat in patterns:
-            for m in re.finditer(pat, p.read_text()):
-                assert "tmp" in m.group(1), f"{p}: {m.group(0)!r} bypasses facecli.formats.atomic"
+        text = p.read_text()
+        for call, target in _file_writes(ast.parse(text), text):
+            found += 1
+            assert "tmp" in target, f"{p}: {call!r} bypasses facecli.formats.atomic"
+    assert found > 0  # the writers are seen at all
+
+
+def test_the_atomic_guard_sees_bare_writes_and_not_docstrings():
+    import ast
+
+    text = ('open(out, "w").write(x)\nPath(p).write_bytes(b)\nfig.savefig(path, dpi=1)\n'
+            'open(tmp, "wb")\nopen(p)\nopen(p, mode="a")\n"""fig.savefig(path)"""\n# open(q, "w")\n')
+    found = [t for _, t in _file_writes(ast.parse(text), text)]
+    assert found == ["out", "Path(p)", "path", "tmp", "p"], found

@@ -9,7 +9,6 @@ import pytest
 from conftest import covered, fake_model, one_line_error, run_cli, toy_face
 from oracles import coverage_center
 
-from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
@@ -18,8 +17,8 @@ from facecli.formats.mesh import Mesh, write_ply
 @pytest.fixture(scope="module")
 def model_files(tmp_path_factory):
     d = tmp_path_factory.mktemp("models")
-    save_npz(d / "shape.npz", "model", fake_model(textured=False))
-    save_npz(d / "textured.npz", "model", fake_model(textured=True))
+    fake_model(textured=False).save(d / "shape.npz")
+    fake_model(textured=True).save(d / "textured.npz")
     return d
 
 

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 from conftest import covered, display_env, fake_model, one_line_error, run_cli, toy_face
 
-from facecli.formats.archive import save_npz
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
 
@@ -64,7 +63,7 @@ def test_save_face_writes_a_textured_ply(tmp_path):
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
     p = tmp_path_factory.mktemp("viewer") / "model.npz"
-    save_npz(p, "model", fake_model(True))
+    fake_model(True).save(p)
     return p
 
 
