@@ -415,9 +415,3 @@ def _negated(valid):
 
     return RowStream(valid.shape, bool, lambda: (~run for run in valid.runs()))
 
-
-def load_model(path):
-    """model.npz as a dict of its arrays (for the code that has not moved to AppearanceModel.load)."""
-    from facecli.formats.archive import load_npz
-
-    return load_npz(path, "model", REQUIRED_KEYS)

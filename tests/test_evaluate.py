@@ -210,14 +210,19 @@ def _small_build(k=6):
     names = np.array([f"s{i}" for i in range(k)])
     aligned = {"names": names, "shapes": Xs, "valid": np.ones((k, 150), bool), "textures": Xt,
                "texture_valid": np.ones((k, 200), bool)}
-    model = {"names": names}
+    from facecli.model import AppearanceModel, PCAModel
+
+    parts = {}
     for part, X in (("shape", Xs), ("texture", Xt)):
         m = pca(X, 1.0)
-        model |= {f"{part}_{key}": m[key] for key in ("mean", "basis", "variance", "params")}
+        parts[part] = PCAModel(m["mean"], m["basis"], m["variance"], m["params"],
+                               float(m["total_variance"]))
     r = 0.02
-    c, _ = build_combined_model(model["shape_params"], model["texture_params"], shape_weight=r,
+    c, _ = build_combined_model(parts["shape"].params, parts["texture"].params, shape_weight=r,
                                 variance_fraction=1.0)
-    model |= {"combined_variance": c.variance, "shape_weight": np.array(r)}
+    model = AppearanceModel(shape=parts["shape"], faces=np.zeros((0, 3), np.int64),
+                            uv=np.zeros((50, 2)), names=names, texture=parts["texture"],
+                            combined=c, shape_weight=r)
     return aligned, model
 
 
@@ -243,7 +248,9 @@ def test_evaluate_build_measures_every_part_a_build_has():
     assert not rep2["combined"]["available"] and rep2["combined"]["note"]
     assert rep2["shape"] == rep["shape"]
     # a stale model: noted, not silently measured as if it were the build's
-    stale = dict(model, shape_mean=model["shape_mean"] + 1.0)
+    from dataclasses import replace
+
+    stale = replace(model, shape=replace(model.shape, mean=model.shape.mean + 1.0))
     assert "differs" in report.evaluate_build(aligned, stale, None, "", samples=10)["shape"]["note"]
     with pytest.raises(report.MisfitError, match="training faces"):
         report.evaluate_build(dict(aligned, shapes=aligned["shapes"][:5], valid=aligned["valid"][:5],
@@ -362,7 +369,7 @@ def test_evaluate_writes_json_plots_and_table(tiny_build, tmp_path):
     for name in ("compactness", "generalization", "specificity"):
         png = tmp_path / "e" / "figures" / f"evaluation_{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    table = res.stderr.splitlines()
+    table = res.stdout.splitlines()
     for part in ("shape", "texture", "combined"):
         assert any(line.startswith(f"{part} ") and "%" in line for line in table), res.stderr
     assert any(line.startswith("registration (3 scans") for line in table), res.stderr

@@ -14,7 +14,7 @@ import click
 from facecli.cli import options as opt
 from facecli.cli.runner import say, stage
 from facecli.errors import InputError
-from facecli.evaluate.measures import MAX_POINTS
+from facecli.limits import MAX_POINTS
 
 
 @click.command()
@@ -49,6 +49,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     from facecli.formats.archive import load_npz
     from facecli.formats.atomic import atomic_path, write_text
     from facecli.formats.build import Build
+    from facecli.model import AppearanceModel
 
     build = Build(out_dir)
     if not out_dir.is_dir():
@@ -58,10 +59,9 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     output = output or build.evaluation
     figures_dir = figures_dir or output.parent / "figures"
     aligned = load_npz(build.aligned, "aligned", ("names", "shapes", "valid"))
-    model = load_npz(build.model, "model", ("shape_mean", "shape_basis", "shape_variance",
-                                                  "shape_params", "names"))
+    model = AppearanceModel.load(build.model)
     names = [str(n) for n in aligned["names"]]
-    if names != [str(n) for n in model["names"]]:
+    if names != [str(n) for n in model.names]:
         raise InputError(f"{build.model}: built from other scans than {build.aligned}")
     registrations, note = _registrations(build, names, data)
     try:
@@ -76,7 +76,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         with atomic_path(figures_dir / f"evaluation_{name}.png") as tmp:
             fig.savefig(tmp, dpi=110)
     write_text(output, to_json(report))
-    say(table(report))
+    say(table(report), stdout=True)
     parts = [p for p in ("shape", "texture", "combined") if report[p]["available"]]
     return (f"evaluate: {', '.join(parts)} model(s) of {len(names)} faces and "
             f"{len(report['registration']['scans'])} registrations: wrote {output} "

@@ -9,9 +9,7 @@ from pathlib import Path
 
 import click
 
-from facecli.formats.images import MAX_TEXELS
-from facecli.formats.mesh import MAX_VERTICES
-from facecli.stages.annotate import MAX_DISTANCE_MM, UNITS
+from facecli.limits import MAX_DISTANCE_MM, MAX_TEXELS, MAX_VERTICES, UNITS
 
 PathArg = click.Path(dir_okay=False, path_type=Path)
 FolderArg = click.Path(file_okay=False, path_type=Path)

@@ -26,10 +26,11 @@ from facecli.errors import (INTERNAL_ERROR, FaceCliError, Interrupted, LimitErro
 _quiet = [False]  # -q of the command running
 
 
-def say(message):
-    """Print one line of a command's report on stderr, unless the command runs with -q."""
+def say(message, stdout=False):
+    """Print a command's report line on stderr (a result, e.g. a table: stdout=True, on
+    stdout), unless the command runs with -q."""
     if not _quiet[0]:
-        click.echo(message, err=True)
+        click.echo(message, err=not stdout)
 
 
 def warn(message):

@@ -47,7 +47,7 @@ from facecli.evaluate.search import (
 
 GREY_LEVELS = 255.0
 MODE_TOL = 1e-10  # modes with variance below this share of the total are numerically zero
-MAX_POINTS = 30_000  # specificity distances above this many points use a random subset
+from facecli.limits import MAX_POINTS  # noqa: F401  (specificity's default)
 
 # ----------------------------------------------------------------------------- training data
 

@@ -38,7 +38,7 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
 
     aligned: the arrays of aligned.npz (names (k,), shapes (k, 3n) mm, valid (k, n) bool;
     textures (k, 3q), texture_valid (k, q), texture_mask (H, W) when the build is textured);
-    model: the arrays of model.npz built from them (keys in docs/formats.md); registrations:
+    model: the facecli.model.AppearanceModel built from them; registrations:
     the keyword arguments of evaluate_registrations (template_vertices, faces, scans, truth,
     truth_note), or None and registration_note says why there are none; build: the build's
     name in the report; samples, seed, max_points: of specificity; progress: called with a
@@ -62,12 +62,12 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
               "examples": k, "names": names}
     shape_principal = principal_modes(shapes)
     report["shape"] = part_report(shapes, aligned["valid"],
-                                  model_modes=len(model["shape_variance"]),
+                                  model_modes=model.shape.n_modes,
                                   positions=mean_points, modes=shape_principal, **opts)
     _note_mismatch(report["shape"], shapes, model, "shape")
 
     textures = tvalid = texels = texture_principal = None
-    if "texture_variance" not in model:
+    if model.texture is None:
         report["texture"] = empty_part("model.npz has no texture model")
     elif "textures" not in aligned:
         report["texture"] = empty_part("aligned.npz has no textures")
@@ -79,20 +79,20 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
         texture_principal = principal_modes(textures)
         report["texture"] = part_report(textures, tvalid, scale=GREY_LEVELS,
                                         units=("grey levels", "(sRGB value)²"),
-                                        model_modes=len(model["texture_variance"]),
+                                        model_modes=model.texture.n_modes,
                                         positions=texels, modes=texture_principal, **opts)
         _note_mismatch(report["texture"], textures, model, "texture")
 
-    if "combined_variance" not in model:
+    if model.combined is None:
         report["combined"] = empty_part("model.npz has no combined model")
     elif textures is None:
         report["combined"] = empty_part("no texture data for the combined model")
     else:
         step("combined model")
         report["combined"] = combined_report(
-            shapes, textures, float(model["shape_weight"]), model["shape_basis"].shape[1],
-            model["texture_basis"].shape[1], aligned["valid"], tvalid,
-            model_modes=len(model["combined_variance"]), shape_positions=mean_points,
+            shapes, textures, model.shape_weight, model.shape.n_modes,
+            model.texture.n_modes, aligned["valid"], tvalid,
+            model_modes=model.combined.n_modes, shape_positions=mean_points,
             texture_positions=texels, principal=(shape_principal, texture_principal), **opts)
 
     step("registrations")
@@ -111,21 +111,20 @@ def _training(data, valid, model, part):
                          f"{None if valid is None else valid.shape} do not fit")
     if not np.isfinite(data).all():
         raise MisfitError(f"{part} vectors hold non-finite values")
-    if model[f"{part}_mean"].shape != (data.shape[1],):
+    pm = model.part(part)
+    if pm.mean.shape != (data.shape[1],):
         raise MisfitError(f"{part} vectors of length {data.shape[1]}, the model's have "
-                         f"{model[f'{part}_mean'].shape[0]}")
-    if model[f"{part}_params"].shape[0] != len(data):
+                         f"{pm.mean.shape[0]}")
+    if pm.params is None or pm.params.shape[0] != len(data):
         raise MisfitError(f"{len(data)} {part} vectors, the model has "
-                         f"{model[f'{part}_params'].shape[0]} training faces")
-    return training_data(data, valid, model[f"{part}_mean"], model[f"{part}_basis"],
-                         model[f"{part}_params"])
+                         f"{'no' if pm.params is None else pm.params.shape[0]} training faces")
+    return training_data(data, valid, pm.mean, pm.basis, pm.params)
 
 
 def _texel_positions(aligned, model, q):
     """(q, 2) column/row of every texel of the texture vectors (the mask's row-major order),
     or None when no mask of q texels is known."""
-    for source in (aligned, model):
-        mask = source.get("texture_mask")
+    for mask in (aligned.get("texture_mask"), model.texture_mask):
         if mask is not None and mask.ndim == 2 and int(np.count_nonzero(mask)) == q:
             rows, cols = np.nonzero(mask)
             return np.c_[cols, rows].astype(np.float64)
@@ -134,7 +133,7 @@ def _texel_positions(aligned, model, q):
 
 def _note_mismatch(block, data, model, part):
     """Note when model.npz's mean is not the mean of the training data (a stale model)."""
-    diff = float(np.abs(data.mean(0) - model[f"{part}_mean"]).max())
+    diff = float(np.abs(data.mean(0) - model.part(part).mean).max())
     spread = float(np.sqrt(max(block["total_variance"], 0.0) / data.shape[1]))
     if diff > 1e-2 * max(spread, 1e-12):
         block["note"] = (f"model.npz's {part} mean differs from the training data's by up to "

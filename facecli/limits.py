@@ -1,0 +1,8 @@
+"""The defaults that bound what facecli accepts, in a module that imports nothing, so the
+command line can show them as option defaults without loading numpy (docs/formats.md, Limits)."""
+
+MAX_VERTICES = 5_000_000  # vertices of a scan
+MAX_TEXELS = 16384  # texels of a texture image's longer side
+MAX_DISTANCE_MM = 10.0  # a landmark's distance from the mesh surface
+UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}  # millimetres per length unit
+MAX_POINTS = 30_000  # evaluate: specificity distances above this many points use a random subset
