@@ -66,9 +66,11 @@ def good(tmp_path_factory):
     V, F, uv = curved_patch()
     write_ply(d / "scan.ply", Mesh(V, F, uv), texture_name="scan.png")
     bump = np.c_[0 * V[:, :2], 2.0 * np.exp(-((uv - [0.5, 0.4]) ** 2).sum(1) / 0.01)]
-    write_ply(d / "shifted.ply", Mesh(V + [4.0, -2.0, 1.0] + bump, F, uv), texture_name="scan.png")
+    write_ply(d / "shifted.ply", Mesh(V + [4.0, -2.0, 1.0] + bump, F, uv), texture_name="shifted.png")
     yy, xx = np.mgrid[0:64, 0:128] / 64.0
     write_image(d / "scan.png", np.dstack([xx / 2, yy, 0.5 + 0 * xx]))
+    # a texture of its own (identical textures have no variation to model: pca refuses them)
+    write_image(d / "shifted.png", np.dstack([xx / 2, yy, 0.5 + 0.3 * np.sin(8 * xx) * yy]))
     L = patch_landmarks(V, uv)
     rows = "\n".join(f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in zip(LANDMARK_NAMES, L))
     (d / "scan.csv").write_text("name,x,y,z\n" + rows + "\n")
