@@ -77,9 +77,31 @@ def model_faces(model, part, params):
     return verts, images
 
 
-def model_frame(model):
-    """The viewing frame of a model's mean face (from its template texture coordinates)."""
+def landmarks_on(vertices, faces, triangle, barycentric):
+    """Points (k, 3) at barycentric coordinates (k, 3) on triangles (k,) of a mesh (vertices
+    (n, 3), faces (m, 3)); the way a landmark JSON's triangle and barycentric place its points on
+    a mesh of the same topology. Raises ValueError for a triangle the mesh does not have."""
+    tri = np.asarray(triangle, np.int64).reshape(-1)
+    faces = np.asarray(faces)
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(faces)):
+        raise ValueError(f"triangle {int(tri.max() if tri.max() >= len(faces) else tri.min())} "
+                         f"is not one of the mesh's {len(faces)}")
+    corners = np.asarray(vertices, np.float64)[faces[tri]]
+    return np.einsum("kc,kcd->kd", np.asarray(barycentric, np.float64).reshape(-1, 3), corners)
+
+
+def model_frame(model, landmarks=None):
+    """The viewing frame of a model's mean face (a facecli.render.Frame).
+
+    landmarks: None, or (triangle (9,), barycentric (9, 3)) of the template's nine landmarks on
+    the model's template triangles (what OUT/template/template.json holds): then the frame is
+    the landmarks' (render.landmark_frame) on the mean shape. Without them, the mean shape's
+    own (render.shape_frame): never the texture layout alone.
+    """
     verts, _ = model_faces(model, "shape", model.shape.parameters())
+    if landmarks is not None:
+        L = landmarks_on(verts[0], model.faces, *landmarks)
+        return R.face_frame(verts[0], model.uv, L)
     return R.face_frame(verts[0], model.uv)
 
 
@@ -90,13 +112,14 @@ def variance_share(model, part):
     return var / total if total > 0 else np.zeros_like(var)
 
 
-def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source=""):
+def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source="", landmarks=None):
     """The paper's figure: the first `n_modes` modes of `part` at −sd, 0, +sd standard
     deviations, front and profile views, each row labelled with its share of the variance.
 
     model: an AppearanceModel; part: 'combined', 'shape' or 'texture'. A model without that
     part gives a placeholder saying so (`source` names the file in it). panel: (width, height)
-    of one face view in pixels. Returns (H, W, 3) float32.
+    of one face view in pixels. landmarks: the template's (triangle, barycentric), which frame
+    the views (model_frame). Returns (H, W, 3) float32.
     """
     title = PART_TITLES[part]
     if part not in model.parts():
@@ -110,7 +133,7 @@ def mode_sheet(model, part, n_modes=3, sd=3.0, panel=(300, 360), source=""):
     params = np.concatenate([model.part(part).parameters(mode=i + 1, sd=x) for i in range(k)
                              for x in sds])
     verts, textures = model_faces(model, part, params)
-    frame = model_frame(model)
+    frame = model_frame(model, landmarks)
     pw, ph = panel
     faces, uv = model.faces, model.uv
     views = []
@@ -266,18 +289,28 @@ def registration_distances(reg_vertices, reg_faces, scan_vertices, scan_faces):
     return np.maximum(d1, per)
 
 
+SCAN_LANDMARK_COLOR = (0.05, 0.05, 0.05)
+REG_LANDMARK_COLOR = (1.0, 1.0, 1.0)
+
+
 def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan_uv=None,
                         scan_texture=None, valid=None, max_distance=None, title="",
-                        panel=(440, 500)):
+                        panel=(440, 500), scan_landmarks=None, reg_landmarks=None):
     """The registered template over the scan, coloured by the point-to-surface distance.
 
     reg_vertices (n, 3), reg_faces (m, 3): the registration (in the scan's frame); scan
     vertices/faces/uv/texture as in mesh_figure; valid (n,) bool or None (points flagged not
     valid are drawn blue). Colour scale 0..max_distance mm (default: the 99th percentile,
     at least 0.5 mm). Left: the scan with its texture; right: the template coloured by distance,
-    over the scan in grey; front and profile rows.
-    Returns (image (H, W, 3) float32, stats dict: mean, p95, max mm, n, invalid).
+    over the scan in grey; front and profile rows, framed by scan_landmarks (9, 3) mm (the
+    scan's own, facecli's order) when given, else by the scan's shape.
+    reg_landmarks (9, 3) mm: where the registration puts the template's landmarks (landmarks_on
+    with the template's triangles); with both, the nine landmark residuals |scan − reg| are
+    drawn (the scan's landmarks black, the registration's white, numbered) and listed.
+    Returns (image (H, W, 3) float32, stats dict: mean, p95, max mm, n, invalid; with both
+    landmark sets also residuals (9,) mm, residual_mean, residual_max).
     """
+    import matplotlib.patheffects as pe
     from matplotlib import cm, colormaps
     from matplotlib.colors import Normalize
 
@@ -290,18 +323,32 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     cmap = colormaps[DISTANCE_CMAP]
     colors = cmap(np.clip(d / max_distance, 0, 1))[:, :3]
     colors[~valid] = INVALID_COLOR
-    frame = R.face_frame(SV, scan_uv)
+    SL = None if scan_landmarks is None else np.asarray(scan_landmarks, np.float64)
+    RL = None if reg_landmarks is None else np.asarray(reg_landmarks, np.float64)
+    frame = R.face_frame(SV, landmarks=SL)
     pw, ph = panel
     scan_tex = R.Surface(SV, scan_faces, scan_uv if scan_texture is not None else None,
                          scan_texture)
     scan_grey = R.Surface(SV, scan_faces, color=(0.72, 0.72, 0.72))
     reg = R.Surface(RV, reg_faces, colors=colors, depth_bias=2e-4)
-    left, top, bar_w = 110, 110, 190
-    width, height = left + 2 * pw + bar_w, top + 2 * ph + 60
-    c = _Canvas(width, height)
-    c.text(width / 2, 26, title or "registration check", size=18, weight="bold")
+    marks = []
+    radius = 0.008 * np.linalg.norm(np.ptp(SV, axis=0))
+    for pts, color in ((SL, SCAN_LANDMARK_COLOR), (RL, REG_LANDMARK_COLOR)):
+        if pts is not None:
+            sv, sf, _ = R.icospheres(pts, radius)
+            marks.append(R.Surface(sv, sf, color=color, depth_bias=4e-4))
     stats = {"n": int(len(d)), "mean": float(d.mean()), "p95": float(np.percentile(d, 95)),
              "max": float(d.max()), "invalid": int((~valid).sum())}
+    residuals = None
+    if SL is not None and RL is not None:
+        residuals = np.linalg.norm(SL - RL, axis=1)
+        stats.update(residuals=residuals.tolist(), residual_mean=float(residuals.mean()),
+                     residual_max=float(residuals.max()))
+    left, top, bar_w = 110, 110, 190
+    foot = 60 + (84 if residuals is not None else 0)
+    width, height = left + 2 * pw + bar_w, top + 2 * ph + foot
+    c = _Canvas(width, height)
+    c.text(width / 2, 26, title or "registration check", size=18, weight="bold")
     c.text(width / 2, 54, f"{stats['n']} template points: two-sided distance to the scan, mean "
            f"{stats['mean']:.2f} mm, p95 {stats['p95']:.2f} mm, max {stats['max']:.2f} mm; "
            f"{stats['invalid']} not valid", size=12, color="0.3")
@@ -310,9 +357,14 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
            color="0.2")
     for r, view in enumerate(R.VIEWS):
         cam = R.view_camera(frame, view, [SV, RV], pw / ph, margin=1.05)
-        c.image(left, top + r * ph, R.render([scan_tex], cam, pw, ph))
-        c.image(left + pw, top + r * ph, R.render([scan_grey, reg], cam, pw, ph))
+        c.image(left, top + r * ph, R.render([scan_tex] + marks[:1], cam, pw, ph))
+        c.image(left + pw, top + r * ph, R.render([scan_grey, reg] + marks, cam, pw, ph))
         c.text(left / 2, top + (r + 0.5) * ph, view, size=15, rotation=90, color="0.2")
+        if residuals is not None and view == "front":
+            for i, (x, y) in enumerate(cam.project(SL, pw, ph)):
+                c.text(left + pw + x + 8, top + y - 8, str(i + 1), size=11, weight="bold",
+                       ha="left", color="0.1",
+                       path_effects=[pe.withStroke(linewidth=3, foreground="white")])
     ax = c.axes(left + 2 * pw + 30, top + 40, 22, 2 * ph - 160)
     c.fig.colorbar(cm.ScalarMappable(Normalize(0, max_distance), cmap), cax=ax,
                    extend="max" if d.max() > max_distance else "neither")
@@ -322,7 +374,19 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     c.fig.add_artist(_swatch(c, bx, by, INVALID_COLOR))
     c.text(bx + 30, by + 11, "not valid", size=12, ha="left")
     c.text(bx + 30, by + 31, "(over a hole)", size=10, ha="left", color="0.4")
-    c.text(width / 2, height - 30, "colour: two-sided point-to-surface distance between the "
+    y0 = top + 2 * ph
+    if residuals is not None:
+        c.text(width / 2, y0 + 22, f"landmark residuals (black: the scan's landmarks, white: "
+               f"where the registration puts the template's): mean {residuals.mean():.2f} mm, "
+               f"max {residuals.max():.2f} mm", size=12, color="0.2")
+        per_row = 5
+        for i, (name, r) in enumerate(zip(LANDMARK_NAMES, residuals)):
+            row, q = divmod(i, per_row)
+            c.text(40 + q * (width - 80) / per_row, y0 + 48 + 22 * row,
+                   f"{i + 1} {name} {r:.2f} mm", size=11, ha="left",
+                   color="#b2182b" if r == residuals.max() else "0.15")
+        y0 += 84
+    c.text(width / 2, y0 + 30, "colour: two-sided point-to-surface distance between the "
            "registered template and the scan; grey: scan outside the template", size=11,
            color="0.45")
     return c.array(), stats

@@ -8,8 +8,9 @@ Coordinates are the meshes' own (mm). Images are (H, W, 4) float32: RGB sRGB-enc
 already composited over the background, alpha = coverage (1 where the mesh is, 0 on the
 background), row 0 at the top.
 
-The viewing frame is computed from the data (`face_frame`): scans come in any pose, so no axis
-is assumed. Shading is done in linear light (textures are decoded from sRGB, lit, re-encoded).
+The viewing frame is computed from the face (`face_frame`): from its landmarks when known, else
+from its shape (principal axes, mirror symmetry, the nose profile); scans come in any pose and
+templates with any texture layout, so neither an axis nor the UV layout is assumed. Shading is done in linear light (textures are decoded from sRGB, lit, re-encoded).
 """
 
 from dataclasses import dataclass, field
@@ -48,54 +49,169 @@ class Frame:
 
 
 def face_frame(vertices, uv=None, landmarks=None):
-    """The viewing frame of a face mesh, from the data.
+    """The viewing frame of a face mesh, from the face itself (never from the mesh's axes).
 
-    vertices (n, 3) mm; uv (n, 2) texture coordinates (u right, v up, NaN missing) or None;
-    landmarks (9, 3) in facecli's order or None. Uses, in this order of preference: the
-    landmarks (right = mouth_left → mouth_right, up = chin → nose_bridge); the texture
-    coordinates (the directions in which u and v grow, by least squares); else the principal
-    axes of the vertices (normal = least-variance axis, signed so the surface bulges towards the
-    viewer; up = the larger in-plane axis, signed towards +y). Returns a Frame.
+    vertices (n, 3) mm; landmarks (9, 3) mm in facecli's order, or None; uv (n, 2) texture
+    coordinates (u right, v up, NaN missing) or None.
+
+    With landmarks (`landmark_frame`): normal = the nose tip's side of the plane through the
+    eye and mouth corners, up = chin → nose_bridge made orthogonal to it, right = up × normal
+    (the observer's right). Without (`shape_frame`): from the shape alone. The texture
+    coordinates only break a tie the shape leaves open (a face without a nose); the UV layout
+    never decides the frame on its own. The centre is the vertices' mean. Returns a Frame.
     """
     V = np.asarray(vertices, np.float64)
-    center = V.mean(0)
-    right = up = None
+    center = V[np.isfinite(V).all(1)].mean(0)
     if landmarks is not None:
-        L = np.asarray(landmarks, np.float64)
-        right, up = L[2] - L[1], L[6] - L[0]
-    elif uv is not None:
-        uv = np.asarray(uv, np.float64)
-        ok = np.isfinite(uv).all(1)
-        if ok.sum() >= 10 and np.ptp(uv[ok], axis=0).min() > 1e-6:
-            X = np.c_[V[ok] - V[ok].mean(0), np.ones(ok.sum())]
-            A, *_ = np.linalg.lstsq(X, uv[ok], rcond=None)
-            gu, gv = A[:3, 0], A[:3, 1]
-            if np.linalg.norm(gu) > 0 and np.linalg.norm(gv) > 0 and \
-                    abs(np.dot(gu, gv)) < 0.8 * np.linalg.norm(gu) * np.linalg.norm(gv):
-                right, up = gu, gv
-    if right is None:
-        return _pca_frame(V, center)
-    up = up / np.linalg.norm(up)
-    right = right - np.dot(right, up) * up
-    right /= np.linalg.norm(right)
-    normal = np.cross(right, up)
-    return Frame(center, right, up, normal)
+        frame = landmark_frame(landmarks, center)
+        if frame is not None:
+            return frame
+    return shape_frame(V, uv)
 
 
-def _pca_frame(V, center):
-    X = V - center
-    _, _, Vt = np.linalg.svd(X[:: max(1, len(X) // 20000)], full_matrices=False)
+def landmark_frame(landmarks, center=None):
+    """The Frame of the nine landmarks (9, 3) mm (facecli's order), or None when they do not
+    span one (collinear, coincident, or not finite).
+
+    normal: the unit normal of the least-squares plane through mouth_left, mouth_right and the
+    four eye corners, on the nose tip's side; up: nose_bridge − chin without its component
+    along the normal; right = up × normal, the observer's right (left_eye_* lie towards −right
+    on a face that is not mirrored). center (3,) defaults to the landmarks' mean.
+    """
+    L = np.asarray(landmarks, np.float64).reshape(-1, 3)
+    if len(L) < 9 or not np.isfinite(L[:9]).all():
+        return None
+    plane = L[[1, 2, 4, 5, 7, 8]]
+    c = plane.mean(0)
+    _, s, Vt = np.linalg.svd(plane - c)
+    normal = Vt[2]
+    tip = np.dot(L[3] - c, normal)
+    if s[1] < 1e-6 * max(s[0], 1e-12) or abs(tip) < 1e-9:
+        return None
+    normal = normal if tip > 0 else -normal
+    up = L[6] - L[0]
+    up = up - np.dot(up, normal) * normal
+    if np.linalg.norm(up) < 1e-9:
+        return None
+    up /= np.linalg.norm(up)
+    right = np.cross(up, normal)
+    return Frame(L.mean(0) if center is None else np.asarray(center, np.float64),
+                 right, up, normal)
+
+
+# the nose profile: depth of the midline this far (mm) above and below the nose tip, in bands
+# NOSE_STRIP wide and NOSE_BAND high; the side nearer the viewer is up (the nasal ridge rises
+# slowly towards the bridge, below the tip the profile drops to the lip: 10-20 mm on faces)
+NOSE_OFFSETS = (8.0, 12.0, 16.0)
+NOSE_STRIP, NOSE_BAND, NOSE_TIE = 6.0, 2.0, 2.0
+
+
+def shape_frame(vertices, uv=None, max_points=10000, seed=0):
+    """The viewing frame of a face from its shape alone (vertices (n, 3) mm).
+
+    normal: the least-variance principal axis, signed so the middle of the surface is nearer
+    the viewer than its rim (a face bulges); right: of the two other principal axes, the one
+    the surface is most mirror-symmetric across (a plane through the nose tip, the most
+    protruding point of the middle), refined by iterated mirror pairs; up: the
+    remaining axis, signed by the nose profile (the midline above the tip, towards the bridge,
+    stands out further than below it, towards the lip). When the profile does not tell (under
+    NOSE_TIE mm: no nose), the texture coordinates uv (n, 2) decide the sign (the way v
+    grows), else +y. Points further than 4× the median distance from the median point are
+    ignored (scanner junk). Returns a Frame centred on the vertices' mean.
+    """
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, np.float64)
+    finite = np.isfinite(V).all(1)
+    center = V[finite].mean(0)
+    med = np.median(V[finite], axis=0)
+    dist = np.linalg.norm(V - med, axis=1)
+    keep = finite & (dist <= 4 * np.median(dist[finite]) + 1e-9)
+    idx = np.flatnonzero(keep)
+    sub = idx[:: max(1, len(idx) // max_points)]
+    P = V[sub]
+    if len(P) < 4:
+        return Frame(center, np.eye(3)[0], np.eye(3)[1], np.eye(3)[2])
+    c = P.mean(0)
+    X = P - c
+    _, _, Vt = np.linalg.svd(X, full_matrices=False)
     a, b, normal = Vt
-    # the face bulges towards the viewer: points near the middle are nearer than the rim
     d = X @ normal
     r = np.hypot(X @ a, X @ b)
     if np.corrcoef(r, d)[0, 1] > 0:
         normal = -normal
-    up = a if np.ptp(X @ a) >= np.ptp(X @ b) else b
-    if up[1] < 0:
+        d = -d
+    # the nose tip: the most protruding point within the middle half of the face
+    middle = r <= 0.5 * r.max()
+    tip = P[middle][np.argmax(d[middle])] if middle.any() else P[np.argmax(d)]
+    tree = cKDTree(P)
+    probe = P[np.random.default_rng(seed).permutation(len(P))[:1500]]
+    starts = (a, b, (a + b) / np.sqrt(2), (a - b) / np.sqrt(2))
+    right, _ = min((_mirror_plane(P, tree, probe, w, tip) for w in starts), key=lambda x: x[1])
+    normal = normal - np.dot(normal, right) * right
+    normal /= np.linalg.norm(normal)
+    up = np.cross(normal, right)
+    up /= np.linalg.norm(up)
+    sign = _nose_profile(P, tip, right, up, normal)
+    if abs(sign) < NOSE_TIE:
+        sign = _uv_sign(V[keep], None if uv is None else np.asarray(uv, np.float64)[keep], up)
+    if sign == 0:
+        sign = up[1] if up[1] != 0 else 1.0
+    if sign < 0:
         up = -up
     right = np.cross(up, normal)
     return Frame(center, right / np.linalg.norm(right), up, normal)
+
+
+def _mirror_plane(P, tree, probe, w, origin, iterations=15):
+    """The plane the points P (n, 3) (in `tree`) are most mirror-symmetric across, from the
+    plane through `origin` (3,) with unit normal w (3,): each probe point (k, 3) is paired with
+    the point of P nearest its mirror image, the plane's normal is the principal direction of
+    the pairs' differences and it passes through their midpoints (the nearer half of the pairs
+    only). Returns (unit normal (3,), median distance of the mirrored probe points to P, mm)."""
+    c = np.asarray(origin, np.float64)
+    for _ in range(iterations):
+        mirrored = probe - 2 * ((probe - c) @ w)[:, None] * w
+        dist, j = tree.query(mirrored)
+        near = dist <= np.median(dist)
+        D = probe[near] - P[j[near]]
+        _, vecs = np.linalg.eigh(D.T @ D)
+        w_new = vecs[:, -1] * (1.0 if vecs[:, -1] @ w >= 0 else -1.0)
+        c = ((probe[near] + P[j[near]]) / 2).mean(0)
+        converged = w_new @ w > np.cos(np.radians(0.1))
+        w = w_new
+        if converged:
+            break
+    mirrored = probe - 2 * ((probe - c) @ w)[:, None] * w
+    return w, float(np.median(tree.query(mirrored)[0]))
+
+
+def _nose_profile(P, tip, right, up, normal):
+    """Depth (mm) of the midline above the nose tip minus below it, summed over NOSE_OFFSETS
+    (positive: `up` points up); 0 when a band is empty."""
+    X = P - tip
+    x, y, z = X @ right, X @ up, X @ normal
+    strip = np.abs(x) < NOSE_STRIP
+    total = 0.0
+    for dy in NOSE_OFFSETS:
+        above = strip & (np.abs(y - dy) < NOSE_BAND)
+        below = strip & (np.abs(y + dy) < NOSE_BAND)
+        if not above.any() or not below.any():
+            return 0.0
+        total += np.median(z[above]) - np.median(z[below])
+    return total / len(NOSE_OFFSETS)
+
+
+def _uv_sign(V, uv, up):
+    """+1 when v grows along `up` on the mesh, −1 when against it, 0 without usable uv."""
+    if uv is None or len(uv) != len(V):
+        return 0.0
+    ok = np.isfinite(uv).all(1)
+    if ok.sum() < 10 or np.ptp(uv[ok, 1]) < 1e-6:
+        return 0.0
+    h = (V[ok] - V[ok].mean(0)) @ up
+    cor = np.corrcoef(h, uv[ok, 1])[0, 1]
+    return 0.0 if not np.isfinite(cor) or abs(cor) < 0.5 else float(np.sign(cor))
 
 
 # -------------------------------------------------------------------------------- the camera

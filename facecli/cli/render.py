@@ -1,8 +1,6 @@
 """`facecli render`: headless PNG figures (mode sheets, variance plots, meshes, registration
 checks). Each command reads, calls one function of facecli.figures and writes the PNG."""
 
-from pathlib import Path
-
 import click
 
 from facecli.cli.options import PARTS, FolderArg, PathArg, Size
@@ -53,6 +51,31 @@ def read_mesh_and_texture(path, no_texture=False, allow_outside=False):
     return mesh, texture
 
 
+def template_landmarks(path, faces, what):
+    """(triangle (9,), barycentric (9, 3)) of the template's landmark JSON `path` (as prune
+    writes OUT/template/template.json) on a mesh or model with triangles faces (m, 3); `what`
+    names that mesh in the errors (LandmarkError naming the file)."""
+    from facecli.cli.files import read_landmark_json
+    from facecli.errors import LandmarkError
+
+    lm = read_landmark_json(path)
+    stages = (lm.get("provenance") or {}).get("stages") or {}
+    if "triangle" not in lm or (stages and "prune" not in stages):
+        raise LandmarkError(f"{path}: not the pruned template's landmarks (want "
+                            "OUT/template/template.json, as prune writes it, with each "
+                            "landmark's triangle and barycentric coordinates)")
+    if lm["triangle"].max() >= len(faces):
+        raise LandmarkError(f"{path}: not landmarks of {what}'s template (triangle "
+                            f"{int(lm['triangle'].max())}; it has {len(faces)} triangles)")
+    return lm["triangle"], lm["barycentric"]
+
+
+_landmarks_option = click.option(
+    "--landmarks", "landmarks_path", type=PathArg,
+    help="The template's landmarks (OUT/template/template.json): the views are framed by them "
+         "on the mean face (default: by the mean face's shape).")
+
+
 # --------------------------------------------------------------------------------- render
 
 @click.group("render")
@@ -80,8 +103,9 @@ _model_option = click.option(
               help="Standard deviations either side of the mean.")
 @click.option("--panel", default="300x360", show_default=True, type=Size(16, 8192),
               help="Size WxH in pixels of one view of one face.")
+@_landmarks_option
 @stage
-def render_modes(model_path, output, part, n_modes, sd, panel):
+def render_modes(model_path, output, part, n_modes, sd, panel, landmarks_path):
     """Mode sheet of MODEL: each of the first modes at −SD, 0, +SD standard deviations, front
     and profile views, labelled with the mode's share of the variance (the paper's figures
     1–3)."""
@@ -91,7 +115,9 @@ def render_modes(model_path, output, part, n_modes, sd, panel):
     pw, ph = panel
     model = _load_model(model_path)
     part = _default_part(model, part)
-    image = mode_sheet(model, part, n_modes, sd, (pw, ph), source=str(model_path))
+    lm = (template_landmarks(landmarks_path, model.faces, model_path)
+          if landmarks_path is not None else None)
+    image = mode_sheet(model, part, n_modes, sd, (pw, ph), source=str(model_path), landmarks=lm)
     _warn_missing("render modes", model, part, model_path)
     return f"render modes: {part} model of {model_path} -> {_write(output, image)}"
 
@@ -122,16 +148,19 @@ def render_variance(model_path, output, part):
               help="Modes per sheet.")
 @click.option("--sd", default=3.0, show_default=True, type=click.FloatRange(0, 10, min_open=True),
               help="Standard deviations either side of the mean.")
+@_landmarks_option
 @stage
-def render_figures(model_path, folder, n_modes, sd):
+def render_figures(model_path, folder, n_modes, sd, landmarks_path):
     """All the model's figures in one go: a mode sheet and a variance plot for each of the
     combined, shape and texture models (an image saying so for a model the file lacks)."""
     from facecli.figures import mode_sheet, variance_plot
     from facecli.formats.images import write_image
     model = _load_model(model_path)
+    lm = (template_landmarks(landmarks_path, model.faces, model_path)
+          if landmarks_path is not None else None)
     for part in PARTS:
         write_image(folder / f"modes_{part}.png",
-                    mode_sheet(model, part, n_modes, sd, source=str(model_path)))
+                    mode_sheet(model, part, n_modes, sd, source=str(model_path), landmarks=lm))
         write_image(folder / f"variance_{part}.png",
                     variance_plot(model, part, source=str(model_path)))
     missing = [p for p in PARTS if p not in model.parts()]
@@ -152,7 +181,7 @@ def render_figures(model_path, folder, n_modes, sd):
 @stage
 def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
     """Front and profile views of MESH (a scan, registration or synthesized face) with its
-    texture, optionally with its landmarks."""
+    texture, optionally with its landmarks (which then frame the views)."""
     from facecli.figures import mesh_figure
     from facecli.formats.landmarks import read_landmarks
 
@@ -169,23 +198,48 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
 @click.option("-o", "--output", required=True, type=PathArg, help="The image (PNG).")
 @click.option("--max-distance", type=click.FloatRange(0, None, min_open=True),
               help="Top of the colour scale in mm (default: the 99th percentile, at least 0.5).")
+@click.option("--landmarks", "landmarks_path", type=PathArg,
+              help="SCAN's own landmarks (OUT/landmarks/NAME.json, or any landmark file): they "
+                   "frame the views and are drawn.")
+@click.option("--template-landmarks", "template_path", type=PathArg,
+              help="The template's landmarks (OUT/template/template.json); with --landmarks, "
+                   "the figure shows each landmark's residual: its distance from where the "
+                   "registration puts the template's.")
 @click.option("--allow-outside", is_flag=True,
               help="Allow texture paths that leave the scan's folder.")
 @stage
-def render_registration(registered, scan, output, max_distance, allow_outside):
+def render_registration(registered, scan, output, max_distance, landmarks_path, template_path,
+                        allow_outside):
     """Registration check: REGISTERED (a registration, in SCAN's frame) over SCAN, coloured by
-    the point-to-surface distance between them; points flagged not valid in blue."""
-    from facecli.figures import registration_figure
+    the point-to-surface distance between them; points flagged not valid in blue; with
+    --landmarks and --template-landmarks, the nine landmark residuals."""
+    import numpy as np
+
+    from facecli.figures import landmarks_on, registration_figure
+    from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
     from facecli.formats.mesh import read_mesh
 
     _png(output)
+    if template_path is not None and landmarks_path is None:
+        raise click.UsageError("--template-landmarks needs --landmarks (the scan's own)")
     reg = read_mesh(registered, no_texture=True)
     mesh, texture = read_mesh_and_texture(scan, allow_outside=allow_outside)
     valid = reg.props["valid"] > 0 if "valid" in reg.props else None
+    scan_lm = read_landmarks(landmarks_path) if landmarks_path is not None else None
+    reg_lm = None
+    if template_path is not None:
+        reg_lm = landmarks_on(reg.vertices, reg.faces,
+                              *template_landmarks(template_path, reg.faces, registered))
     image, st = registration_figure(reg.vertices, reg.faces, mesh.vertices, mesh.faces, mesh.uv,
                                     texture, valid, max_distance,
                                     title=f"registration check: {_short(registered)} on "
-                                          f"{_short(scan)}")
+                                          f"{_short(scan)}",
+                                    scan_landmarks=scan_lm, reg_landmarks=reg_lm)
+    lms = ""
+    if "residuals" in st:
+        worst = int(np.argmax(st["residuals"]))
+        lms = (f"; landmark residuals mean {st['residual_mean']:.2f} mm, max "
+               f"{st['residual_max']:.2f} mm ({LANDMARK_NAMES[worst]})")
     return (f"render registration: {_short(registered)} on {_short(scan)}: distance mean "
             f"{st['mean']:.2f} mm, p95 {st['p95']:.2f} mm, max {st['max']:.2f} mm, "
-            f"{st['invalid']} not valid -> {_write(output, image)}")
+            f"{st['invalid']} not valid{lms} -> {_write(output, image)}")
