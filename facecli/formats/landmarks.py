@@ -347,13 +347,18 @@ def write_pp(path, names, points):
 
 
 def write_landmarks_json(path, points, *, triangle=None, barycentric=None, uv=None,
-                         provenance=None):
+                         provenance=None, source=None, confidence=None):
     """Write facecli's canonical landmark JSON, atomically.
 
     points: (9, 3) mm; triangle: (9,) int; barycentric: (9, 3); uv: (9, 2), NaN -> null;
-    provenance: a facecli provenance record (dict).
+    provenance: a facecli provenance record (dict); source: "manual" (imported) or "auto"
+    (found by landmark-auto); confidence: (9,) mm, how far each landmark may be off.
     """
     doc = {"names": list(LANDMARK_NAMES), "points": np.round(points, 6).tolist()}
+    if source is not None:
+        doc["source"] = source
+    if confidence is not None:
+        doc["confidence"] = np.round(np.asarray(confidence, np.float64), 4).tolist()
     if triangle is not None:
         doc["triangle"] = [int(t) for t in triangle]
     if barycentric is not None:
