@@ -313,3 +313,33 @@ def test_render_registration_reports_the_landmark_residuals(files, tmp_path):
                   "--template-landmarks", files / "template.json", "-o", tmp_path / "x.png")
     assert res.returncode == 2 and "--template-landmarks needs --landmarks" in res.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def test_meshmonk_template_in_any_pose_shows_front_and_profile():
+    """The issue's case: MeshMonk's Template.obj (its own UV layout, which turned the face about
+    130° and showed its back) in a random pose, drawn with a marker texture in that layout."""
+    from conftest import MESHMONK
+
+    from facecli.figures import mesh_figure
+    from facecli.formats.mesh import read_mesh
+
+    path = MESHMONK / "Template.obj"
+    if not path.is_file():
+        pytest.skip("../shared/data/meshmonk_reference is not here")
+    mesh = read_mesh(path, no_texture=True)
+    index = json.loads((MESHMONK / "Template_landmarks9.json").read_text())["indices_0based"]
+    V, F, uv = mesh.vertices, mesh.faces, mesh.uv
+    e = np.r_[F[:, [0, 1]], F[:, [1, 2]]]
+    mm_per_uv = np.median(np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+                          / np.maximum(np.linalg.norm(uv[e[:, 0]] - uv[e[:, 1]], axis=1), 1e-9))
+    jj, ii = np.mgrid[0:TEX, 0:TEX]
+    tu, tv = (ii + 0.5) / TEX, 1 - (jj + 0.5) / TEX
+    tex = np.empty((TEX, TEX, 3), np.float32)
+    tex[:] = (0.80, 0.66, 0.57)
+    for k, (color, _) in MARKERS.items():
+        tex[np.hypot(tu - uv[index[k], 0], tv - uv[index[k], 1]) * mm_per_uv < DISC_MM] = color
+    Q = Rotation.random(random_state=110).as_matrix()
+    pw, ph = 300, 340
+    img = mesh_figure(V @ Q.T + 500.0, F, uv, tex, panel=(pw, ph))
+    assert_front(img[70:70 + ph, :pw], "MeshMonk front")
+    assert_profile(img[70:70 + ph, pw:2 * pw], "MeshMonk profile")
