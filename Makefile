@@ -181,11 +181,15 @@ $(SYNTH) &: $(OUT)/model.npz
 	$(FACECLI) synth $< -o $(OUT)/synth/mean.ply
 
 # --- figures: mode sheets, variance plots, one registration check per scan -------------------
-$(FIGURES) &: $(OUT)/model.npz
-	$(FACECLI) render figures $< -o $(OUT)/figures
+# framed by the template's landmarks (front and profile come from the face, not the mesh's axes)
+$(FIGURES) &: $(OUT)/model.npz $(OUT)/template/template.json
+	$(FACECLI) render figures $< --landmarks $(OUT)/template/template.json -o $(OUT)/figures
 
-$(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply
-	$(FACECLI) render registration $^ -o $@
+# with each landmark's residual: the scan's own against where the registration puts the template's
+$(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply $(OUT)/landmarks/%.json \
+    $(OUT)/template/template.json
+	$(FACECLI) render registration $(OUT)/registered/$*.ply $(OUT)/clean/$*.ply \
+	  --landmarks $(OUT)/landmarks/$*.json --template-landmarks $(OUT)/template/template.json -o $@
 
 # model and registration measures; plots in $(OUT)/figures/evaluation_*.png
 $(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/template.ply \
