@@ -481,9 +481,9 @@ def _spec_extras(doc, names):
     bary, uv = np.array(bary), np.array(uv)
     if not np.isfinite(bary).all():
         return None
-    if len(doc["points"]) != 9:
-        return OPEN  # nine entries for more points: unspecified
-    order = spec_order(names, 9)
+    order = spec_order(names, len(doc["points"]))
+    if max(order) >= 9:
+        return None  # entry i is point i's: none for a landmark beyond the ninth point
     return {"triangle": np.array(tri, np.int64)[order], "barycentric": bary[order], "uv": uv[order]}
 
 
@@ -523,10 +523,10 @@ BAD = {"nan": float("nan"), "inf": float("inf"), "null": None, "text": "x", "num
        "true": True, "list": []}
 
 
-def faulty_names(draw, fault, padded=True):
+def faulty_names(draw, fault):
     """The nine names in a random order, with `fault` (one of NAME_FAULTS) if it is one: a
-    wrong name, one missing, one more, one twice, MeshLab's or Slicer's numbers, and (when
-    `padded`) blanks around one or one spelled another way."""
+    wrong name, one missing, one more, one twice, MeshLab's or Slicer's numbers, blanks around
+    one, one spelled another way, one twice in two spellings."""
     i = draw(st.integers(0, 8))
     names = list(draw(st.permutations(N)))
     if fault == "junk":
@@ -541,9 +541,9 @@ def faulty_names(draw, fault, padded=True):
         names = [str(k) for k in range(9)]
     elif fault == "slicer-numbers":
         names = [f"F-{k + 1}" for k in range(9)]
-    elif fault == "pad" and padded:
+    elif fault == "pad":
         names[i] = f" {names[i]}  "
-    elif fault == "spelled" and padded:
+    elif fault == "spelled":
         names[i] = names[i].replace("_", draw(st.sampled_from([" ", "-", ""]))).title()
     elif fault == "spelled-twice":  # one landmark in two spellings
         names.insert(i, names[i].upper())
@@ -595,7 +595,7 @@ def faulty_extras(draw, fault):
 
 
 JSON_FAULTS = ["none", *NAME_FAULTS, *POINT_FAULTS, *EXTRA_FAULTS, "unnamed", "unnamed-ten",
-               "no-labels"]
+               "no-labels", "unplaced"]
 
 
 @st.composite
@@ -604,9 +604,10 @@ def landmark_documents(draw, fault):
     layout = draw(st.sampled_from(["facecli", "scalismo", "markups"]))
     if fault in EXTRA_FAULTS:
         layout = "facecli"
+    elif fault == "unplaced":
+        layout = "markups"
     extras = layout == "facecli" and (fault in EXTRA_FAULTS or draw(st.booleans()))
-    # padded names with extras: see test_canonical_json_extras_follow_padded_names
-    names = faulty_names(draw, fault, padded=not extras)
+    names = faulty_names(draw, fault)
     points = faulty_points(draw, len(names),
                            "extra-point" if fault == "unnamed-ten" else fault)
     if layout == "facecli":
@@ -623,6 +624,10 @@ def landmark_documents(draw, fault):
                for k, p in enumerate(points)]
     if layout == "scalismo":
         return entries
+    if fault == "unplaced":  # a point Slicer has not placed yet, with a landmark's name
+        entries.insert(draw(st.integers(0, len(entries))), {
+            "label": draw(st.sampled_from(N)), "position": [0.0, 0.0, 0.0],
+            "positionStatus": draw(st.sampled_from(["undefined", "preview"]))})
     markup = {"type": "Fiducial", "controlPoints": entries}
     system = draw(st.sampled_from(["RAS", "LPS", "ras", None, 0]))
     if system is not None:
@@ -669,8 +674,6 @@ def test_random_json_landmark_file_is_read_as_the_format_says_or_refused(tmp_pat
     assert seen["refused"] >= 80, seen
 
 
-@pytest.mark.xfail(strict=True, reason="read_landmarks_json orders the extras by the unstripped "
-                   "names and the points by the stripped ones (reported; formats/landmarks.py)")
 def test_canonical_json_extras_follow_padded_names(tmp_path):
     """triangle, barycentric and uv belong to the same landmark as its point, also when a
     name has blanks around it (which the points' name matching ignores)."""
@@ -886,17 +889,34 @@ def test_corrupted_mesh_reads_its_intact_records_exactly_or_is_refused(mesh_file
 
 # -------------------------------------------------------------------------- NPZ, images
 
+MODEL_ARRAYS = {
+    "shape_mean": np.arange(3 * len(MESH_V), dtype=float), "shape_basis": np.eye(3 * len(MESH_V), 2),
+    "shape_variance": np.array([2.0, 1.0]), "shape_params": np.arange(6.0).reshape(3, 2),
+    "faces": MESH_F, "uv": np.nan_to_num(MESH_UV), "names": np.array(["a", "b", "c"])}
+IMAGES = {"t.png": np.random.default_rng(0).random((8, 16, 3)),
+          "t.exr": np.random.default_rng(1).random((8, 16, 4)).astype(np.float32)}
+
+
 @pytest.fixture(scope="module")
 def npz_and_images(tmp_path_factory):
     d = tmp_path_factory.mktemp("npz")
-    k, n = 3, len(MESH_V)
-    save_npz(d / "model.npz", "model", {
-        "shape_mean": np.arange(3 * n, dtype=float), "shape_basis": np.eye(3 * n, 2),
-        "shape_variance": np.array([2.0, 1.0]), "shape_params": np.arange(6.0).reshape(k, 2),
-        "faces": MESH_F, "uv": np.nan_to_num(MESH_UV), "names": np.array(["a", "b", "c"])})
-    write_image(d / "t.png", np.random.default_rng(0).random((8, 16, 3)))
-    write_image(d / "t.exr", np.random.default_rng(1).random((8, 16, 4)))
+    save_npz(d / "model.npz", "model", MODEL_ARRAYS)
+    for name, img in IMAGES.items():
+        write_image(d / name, img)
     return d
+
+
+def test_good_npz_and_images_read_as_written(npz_and_images):
+    d = npz_and_images
+    got = load_npz(d / "model.npz", "model", required=tuple(MODEL_ARRAYS))
+    assert set(got) == set(MODEL_ARRAYS) | {"kind", "format_version"}
+    for k, v in MODEL_ARRAYS.items():
+        assert got[k].dtype == v.dtype and np.array_equal(got[k], v), k
+    save_npz(d / "short.npz", "model", {k: v for k, v in MODEL_ARRAYS.items() if k != "uv"})
+    with pytest.raises(InputError, match="missing key 'uv'"):
+        load_npz(d / "short.npz", "model", required=tuple(MODEL_ARRAYS))
+    assert np.abs(read_image(d / "t.png") - IMAGES["t.png"]).max() <= 0.5 / 255 + 1e-6
+    assert np.array_equal(read_image(d / "t.exr"), IMAGES["t.exr"])
 
 
 def test_corrupted_model_npz_reads_the_good_arrays_or_is_refused(npz_and_images):
