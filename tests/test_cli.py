@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import MESHMONK, curved_patch, patch_landmarks, run_cli
+from conftest import MESHMONK, ROOT, curved_patch, patch_landmarks, run_cli
 
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 
@@ -51,7 +51,7 @@ def test_clean_copes_with_real_scanner_junk(tmp_path):
     assert len(V) > 9900
 
 
-def test_annotate_import_snaps_and_records(patch_scan):
+def test_annotate_import_snaps_landmarks_onto_the_surface(patch_scan):
     out = patch_scan / "lm.json"
     run_cli("clean", patch_scan / "scan.ply", "-o", patch_scan / "c.ply")
     res = run_cli("annotate-import", patch_scan / "scan.csv", "--mesh", patch_scan / "c.ply", "-o", out)
@@ -72,7 +72,7 @@ def test_annotate_import_names_far_landmarks(patch_scan):
     assert_user_error(res, 4, "nose_tip (", out)
 
 
-def test_register_identity_and_flags(patch_scan):
+def test_register_onto_itself_is_the_identity_and_flags_nothing(patch_scan):
     d = patch_scan
     run_cli("clean", d / "scan.ply", "-o", d / "c.ply", "--smooth-steps", "0")
     run_cli("annotate-import", d / "scan.csv", "--mesh", d / "c.ply", "-o", d / "c.json")
@@ -116,7 +116,7 @@ def test_register_onto_a_smaller_scan_with_a_hole_flags_border_and_hole(tmp_path
     assert np.abs(r.vertices[inside] - (V + shift)[inside]).max() < 1e-6
 
 
-def test_bad_scan_through_the_cli(tmp_path):
+def test_broken_scan_is_one_line_exit_3_and_no_output(tmp_path):
     (tmp_path / "s.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nend_header\n")
     res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply")
     assert_user_error(res, 3, "s.ply", tmp_path / "o.ply")
@@ -129,7 +129,7 @@ def test_too_small_mesh_is_refused(tmp_path):
     assert_user_error(res, 3, "at least 1000", tmp_path / "o.ply")
 
 
-def test_missing_texture_through_the_cli(tmp_path):
+def test_missing_texture_is_refused_unless_no_texture(tmp_path):
     V, F, uv = curved_patch()
     write_ply(tmp_path / "s.ply", Mesh(V, F, uv), texture_name="gone.png")
     res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply")
@@ -137,14 +137,45 @@ def test_missing_texture_through_the_cli(tmp_path):
     assert run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "o.ply", "--no-texture").returncode == 0
 
 
-def test_wrong_npz_kind(tmp_path):
+def test_synth_refuses_a_plain_numpy_archive(tmp_path):
     np.savez(tmp_path / "m.npz", x=np.arange(3))
     res = run_cli("synth", tmp_path / "m.npz", "-o", tmp_path / "o.ply")
     assert_user_error(res, 3, "not a facecli archive", tmp_path / "o.ply")
 
 
-def test_help_documents_every_stage():
-    for stage in ("clean", "annotate-import", "register", "prune", "crop", "align", "pca", "synth",
-                  "simulate"):
-        res = run_cli(stage, "--help")
-        assert res.returncode == 0 and "Usage:" in res.stdout
+def _commands(group, path=()):
+    """(command line words, click command) of every command and subcommand of `group`."""
+    import click
+
+    for name, cmd in group.commands.items():
+        yield (*path, name), cmd
+        if isinstance(cmd, click.Group):
+            yield from _commands(cmd, (*path, name))
+
+
+def test_help_documents_every_command_and_option():
+    """`facecli CMD --help` works for every command of the click group (and every subcommand),
+    shows the command's description and documents every option."""
+    import click
+    from click.testing import CliRunner
+
+    from facecli.cli import main
+
+    commands = list(_commands(main))
+    assert len(commands) >= 15
+    for words, cmd in commands:
+        res = CliRunner().invoke(main, [*words, "--help"], prog_name="facecli")
+        assert res.exit_code == 0, (words, res.output)
+        assert f"Usage: facecli {' '.join(words)}" in res.output, res.output
+        summary = (cmd.help or "").strip().split("\n")[0]
+        assert summary and " ".join(summary.split()[:4]) in " ".join(res.output.split()), words
+        for opt in cmd.params:
+            if isinstance(opt, click.Option) and not opt.hidden:
+                assert opt.help, f"facecli {' '.join(words)} {opt.opts[0]} has no help"
+    res = run_cli("--help")  # the real entry point lists them all
+    assert res.returncode == 0
+    listed = {line.split()[0] for line in res.stdout.split("Commands:")[1].splitlines() if line.strip()}
+    assert listed == set(main.commands), listed ^ set(main.commands)
+    docs = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
+    for name in main.commands:  # the user documentation names every command
+        assert f"facecli {name}" in docs or f"`{name}`" in docs, f"{name} is in no README/docs page"

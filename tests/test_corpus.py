@@ -405,6 +405,9 @@ CASES = [
     ("lm-pp-missing-attribute", _annotate("l.pp", lambda g: pp_text(*landmark_rows(g)).replace(' y="', ' w="', 1)),
      4, ["malformed"]),
     ("lm-json-malformed", _annotate("l.json", '{"names": ['), 4, ["malformed"]),
+    ("lm-mrk-json-not-markups", _annotate("l.mrk.json", lambda g: json.dumps(
+        {"names": list(LANDMARK_NAMES), "points": landmark_rows(g)[1].tolist()})), 4,
+     ["l.mrk.json", "not a 3D Slicer markups file"]),
     ("lm-json-unknown-layout", _annotate("l.json", '{"landmarks": []}'), 4,
      ["not a facecli, scalismo or 3D Slicer landmark JSON"]),
     ("lm-json-names-not-strings", _annotate("l.json", json.dumps({"names": list(range(9)),
@@ -554,8 +557,28 @@ def _edit_aligned(good, tmp):
     return True
 
 
-def test_corpus_has_enough_distinct_cases():
-    assert len({c[0] for c in CASES}) == len(CASES) >= 40
+def test_corpus_covers_every_user_error_and_every_landmark_format(good, tmp_path):
+    """The corpus exercises the exit code of every user error class in facecli.errors, and
+    refuses a file of every landmark format the reader knows (formats.landmarks.FORMATS)."""
+    import facecli.errors as errors
+    from facecli.formats.landmarks import FORMATS
+
+    assert len({c[0] for c in CASES}) == len(CASES)
+    classes = [c for c in vars(errors).values()
+               if isinstance(c, type) and issubclass(c, errors.FaceCliError)]
+    # exit 6 (OutputError): test_failure_after_the_first_output_removes_it
+    codes = {c.exit_code for c in classes} - {errors.OutputError.exit_code}
+    assert codes <= {c[2] for c in CASES}, codes - {c[2] for c in CASES}
+    refused = set()
+    for i, (_name, make, code, _) in enumerate(CASES):
+        if code == 4:
+            (tmp_path / str(i)).mkdir()
+            args, _ = make(good, tmp_path / str(i))
+            if args[0] == "annotate-import":
+                refused.add(str(args[1]).lower())
+    for suffix in FORMATS:
+        assert any(f.endswith(suffix) and not (suffix == ".json" and f.endswith(".mrk.json"))
+                   for f in refused), f"no refused {suffix} landmark file in the corpus"
 
 
 @pytest.mark.parametrize("make, code, texts", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
@@ -602,6 +625,12 @@ def test_left_right_swap_option_relabels(good, tmp_path):
 
 
 def test_quads_are_triangulated_and_allow_outside_permits(good, tmp_path):
+    """A PLY mixing triangles and quads, its texture in the parent folder: refused without
+    --allow-outside (naming the path); with it, read with each quad split into two triangles
+    along its first diagonal, and cleaned with that texture."""
+    from facecli.formats.images import read_image
+    from facecli.formats.mesh import read_mesh
+
     V, F, uv = curved_patch()
     quads = np.array([[i, i + 1, i + 51, i + 50] for i in range(0, 49)])
     text = ascii_ply(V, F, uv, texture="../scan.png").replace(
@@ -609,8 +638,18 @@ def test_quads_are_triangulated_and_allow_outside_permits(good, tmp_path):
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub/q.ply").write_text(text + "\n".join(f"4 {' '.join(map(str, q))}" for q in quads) + "\n")
     (tmp_path / "scan.png").write_bytes((good / "scan.png").read_bytes())
-    res = cli("clean", tmp_path / "sub/q.ply", "-o", tmp_path / "c.ply", "--allow-outside")
+    m = read_mesh(tmp_path / "sub/q.ply", allow_outside=True)
+    fan = np.stack([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
+    assert np.array_equal(m.faces, np.r_[F, fan])
+    assert m.texture == (tmp_path / "scan.png").resolve()
+    out = tmp_path / "c.ply"
+    res = cli("clean", tmp_path / "sub/q.ply", "-o", out)
+    assert_refused(res, 3, ["'../scan.png' leaves the scan's folder", "--allow-outside"], [out])
+    res = cli("clean", tmp_path / "sub/q.ply", "-o", out, "--allow-outside")
     assert res.exit_code == 0, res.stderr
+    c = read_mesh(out)
+    assert len(c.vertices) == len(V) and np.isfinite(c.uv).all()
+    assert np.array_equal(read_image(c.texture), read_image(tmp_path / "scan.png"))
 
 
 def test_check_data_accepts_a_good_dataset(tmp_path):

@@ -39,7 +39,7 @@ def test_ply_roundtrip_keeps_nan_uv_and_props(tmp_path):
     assert m.texture == (tmp_path / "a.png").resolve()
 
 
-def test_ascii_ply_with_quads_and_st_names(tmp_path):
+def test_ascii_ply_quads_are_fan_triangulated_and_s_t_are_uv(tmp_path):
     V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], float)
     F = [[0, 1, 2, 3], [1, 4, 2]]
     p = tmp_path / "q.ply"
@@ -49,7 +49,7 @@ def test_ascii_ply_with_quads_and_st_names(tmp_path):
     assert np.allclose(m.uv, 0.5)
 
 
-def test_big_endian_binary_ply(tmp_path):
+def test_big_endian_binary_ply_reads_the_same_mesh(tmp_path):
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], ">f4")
     head = (b"ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty float x\n"
             b"property float y\nproperty float z\nelement face 1\n"
@@ -81,7 +81,7 @@ def test_broken_ply_is_an_input_error(tmp_path, body, message):
         read_mesh(p)
 
 
-def test_vertex_limit(tmp_path):
+def test_vertex_limit_is_a_limit_error_naming_its_option(tmp_path):
     V, F, uv = curved_patch(10, 8)
     write_ply(tmp_path / "a.ply", Mesh(V, F))
     with pytest.raises(LimitError, match="--max-vertices"):
@@ -131,7 +131,7 @@ def test_simpop_obj_and_ply_missing_uv_match_ground_truth():
 
 
 @pytest.mark.skipif(not MESHMONK.is_dir(), reason="meshmonk_reference not here")
-def test_real_obj_without_texture():
+def test_meshmonk_obj_reads_without_texture():
     m = read_mesh(MESHMONK / "DemoFace_10K.obj")
     assert m.vertices.shape == (10000, 3) and m.uv is None and m.texture is None
 
@@ -158,7 +158,7 @@ def test_pp_refuses_entity_expansion(tmp_path):
         read_landmarks(tmp_path / "bomb.pp")
 
 
-def test_csv_with_and_without_header(tmp_path):
+def test_csv_named_rows_by_name_and_unnamed_rows_in_canonical_order(tmp_path):
     rows = "\n".join(f"{n},{p[0]},{p[1]},{p[2]}" for n, p in zip(LANDMARK_NAMES, POINTS))
     (tmp_path / "a.csv").write_text("name,x,y,z\n" + rows)
     (tmp_path / "b.csv").write_text("\n".join(f"{p[0]},{p[1]},{p[2]}" for p in POINTS))
@@ -166,7 +166,7 @@ def test_csv_with_and_without_header(tmp_path):
     assert np.allclose(read_landmarks(tmp_path / "b.csv"), POINTS)
 
 
-def test_json_variants(tmp_path):
+def test_facecli_scalismo_and_slicer_json_give_the_same_points(tmp_path):
     (tmp_path / "f.json").write_text(json.dumps({"names": list(LANDMARK_NAMES), "points": POINTS.tolist()}))
     (tmp_path / "s.json").write_text(json.dumps(
         [{"id": n, "coordinates": p.tolist()} for n, p in zip(LANDMARK_NAMES, POINTS)]))
@@ -176,7 +176,7 @@ def test_json_variants(tmp_path):
         assert np.allclose(read_landmarks(tmp_path / f"{f}.json"), POINTS), f
 
 
-def test_fcsv_lps_and_ras(tmp_path):
+def test_fcsv_lps_is_read_as_is_and_ras_negates_x_and_y(tmp_path):
     rows = "\n".join(f"vtkMRMLMarkupsFiducialNode_{i},{p[0]},{p[1]},{p[2]},0,0,0,1,1,1,0,{n},,"
                      for i, (n, p) in enumerate(zip(LANDMARK_NAMES, POINTS)))
     head = "# Markups fiducial file version = 4.11\n# CoordinateSystem = {}\n" \
@@ -196,7 +196,7 @@ def test_fcsv_lps_and_ras(tmp_path):
     ("name,x,y,z\n" + "\n".join(f"{n},1,2,{'nan' if n == 'chin' else 3}" for n in LANDMARK_NAMES), "'chin' has a NaN"),
     ("name,x,y,z\nchin,a,b,c\n", "malformed"),
 ])
-def test_bad_landmark_csv(tmp_path, text, message):
+def test_bad_landmark_csv_is_refused_naming_the_problem(tmp_path, text, message):
     (tmp_path / "bad.csv").write_text(text)
     with pytest.raises(LandmarkError, match=message):
         read_landmarks(tmp_path / "bad.csv")
@@ -204,7 +204,7 @@ def test_bad_landmark_csv(tmp_path, text, message):
 
 @pytest.mark.parametrize("name, text", [("a.pp", "<PickedPoints><point x="), ("a.json", "{"),
                                         ("a.json", '{"other": 1}'), ("a.txt", "1,2,3")])
-def test_malformed_landmark_files(tmp_path, name, text):
+def test_malformed_landmark_file_is_a_landmark_error(tmp_path, name, text):
     (tmp_path / name).write_text(text)
     with pytest.raises(LandmarkError):
         read_landmarks(tmp_path / name)
@@ -212,7 +212,7 @@ def test_malformed_landmark_files(tmp_path, name, text):
 
 # ------------------------------------------------------------------------------ images, npz
 
-def test_srgb_roundtrip():
+def test_srgb_encoding_inverts_decoding():
     x = np.linspace(0, 1, 256, dtype=np.float32)
     assert np.abs(linear_to_srgb(srgb_to_linear(x)) - x).max() < 1e-5
 
@@ -225,13 +225,13 @@ def test_exr_with_alpha_and_png_roundtrip(tmp_path):
     assert np.abs(read_image(tmp_path / "a.png") - rgba[..., :3]).max() <= 0.5 / 255 + 1e-6
 
 
-def test_unreadable_image(tmp_path):
+def test_unreadable_image_is_an_input_error(tmp_path):
     (tmp_path / "x.png").write_bytes(b"not an image")
     with pytest.raises(InputError, match="unreadable"):
         read_image(tmp_path / "x.png")
 
 
-def test_npz_kind_and_version_checked(tmp_path):
+def test_npz_of_another_kind_with_objects_or_junk_is_refused(tmp_path):
     save_npz(tmp_path / "a.npz", "aligned", {"x": np.arange(3)})
     assert load_npz(tmp_path / "a.npz", "aligned")["x"].tolist() == [0, 1, 2]
     with pytest.raises(InputError, match="want 'model'"):

@@ -41,7 +41,7 @@ def test_tps_interpolates_landmarks_and_keeps_affine_maps():
     assert np.allclose(tps_apply(affine, pts), pts @ A.T + t, atol=1e-8)
 
 
-def test_tps_2d_interpolates():
+def test_tps_in_2d_interpolates_the_landmarks():
     rng = np.random.default_rng(2)
     src = rng.uniform(0, 1, (9, 2))
     dst = src + rng.normal(0, 0.02, (9, 2))
@@ -65,7 +65,7 @@ def test_rigid_fit_recovers_pose_and_never_reflects():
     assert np.linalg.det(R3) > 0
 
 
-def test_rigid_fit_scale():
+def test_rigid_fit_with_scale_recovers_the_scale():
     rng = np.random.default_rng(4)
     X = rng.normal(0, 30, (100, 3))
     R, s, t = rigid_fit(X, 1.3 * X @ random_rotation(rng).T, scale=True)
@@ -136,7 +136,7 @@ def test_harmonic_fill_reproduces_linear_functions():
     assert np.abs(filled - f).max() < 1e-6
 
 
-def test_components_label_separate_pieces():
+def test_components_count_separate_pieces_and_isolated_vertices():
     V, F = grid_mesh(10, 10)
     F2 = np.r_[F, F + len(V)]
     c = meshops.components(F2, 2 * len(V) + 1)

@@ -124,7 +124,7 @@ def test_texture_outside_the_mask_does_not_bleed_black():
 
 @pytest.mark.usefixtures("gl")
 @pytest.mark.parametrize("textured", [False, True])
-def test_mode_sheet_layout(textured):
+def test_mode_sheet_rows_and_columns_hold_faces_centred_in_their_panels(textured):
     from facecli.figures import mode_sheet
 
     model = fake_model(textured)
@@ -169,7 +169,7 @@ def test_mode_sheet_of_a_missing_part_says_so():
 
 
 @pytest.mark.usefixtures("gl")
-def test_variance_plot_and_shares():
+def test_variance_shares_and_the_plot_of_bars_and_cumulative_line():
     from facecli.figures import variance_plot, variance_share
 
     model = fake_model(True)
@@ -206,7 +206,7 @@ def test_registration_distances_see_offsets_and_cut_corners():
 # ------------------------------------------------------------------------------------- CLI
 
 @pytest.mark.usefixtures("gl")
-def test_render_modes_and_figures_cli(model_files, tmp_path):
+def test_render_modes_and_figures_write_textured_sheets_and_placeholders(model_files, tmp_path):
     out = tmp_path / "modes.png"
     res = run_cli("render", "modes", model_files / "textured.npz", "-o", out, "--modes", 2)
     assert res.returncode == 0, res.stderr
@@ -229,7 +229,7 @@ def test_render_modes_and_figures_cli(model_files, tmp_path):
 
 
 @pytest.mark.usefixtures("gl")
-def test_render_mesh_and_registration_cli(toy_scan, tmp_path):
+def test_render_mesh_and_registration_show_the_texture_and_invalid_vertices(toy_scan, tmp_path):
     out = tmp_path / "mesh.png"
     res = run_cli("render", "mesh", toy_scan / "scan.ply", "--landmarks",
                       toy_scan / "scan.json", "-o", out)

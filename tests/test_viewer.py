@@ -20,7 +20,7 @@ from facecli.formats.mesh import read_mesh
 
 # ----------------------------------------------------------------------- state, no window
 
-def test_state_sliders_reset_random_and_errors():
+def test_model_state_sliders_move_shape_or_texture_reset_and_refuse_bad_modes():
     from facecli.errors import FaceCliError
     from facecli.viewer import ModelState
 
@@ -118,7 +118,7 @@ def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, t
 
 
 @pytest.mark.usefixtures("gl")
-def test_view_cli_screenshots(display, model_path, tmp_path):
+def test_view_screenshots_follow_the_sliders_and_show_a_mesh_texture(display, model_path, tmp_path):
     env = display_env(display)
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     res = run_cli("view", model_path, "--size", "500x400", "--screenshot", a, env=env)
@@ -153,7 +153,7 @@ def test_view_cli_screenshots(display, model_path, tmp_path):
     assert (face[:, 0] > face[:, 2] + 0.2).mean() > 0.1  # and the red half
 
 
-def test_view_cli_errors(model_path, tmp_path):
+def test_view_errors_are_one_line_and_write_nothing(model_path, tmp_path):
     env = dict(os.environ)
     env.pop("DISPLAY", None)
     env.pop("WAYLAND_DISPLAY", None)
