@@ -152,9 +152,20 @@ def linear_to_srgb(x):
     return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
+# what every EXR facecli writes holds: linear light, Rec.709 primaries, D65 white (what the
+# sRGB decoding of 8-bit textures gives). The colour space by its Color Interop Forum name, which
+# OpenImageIO 3.1+ stores as the EXR attribute colorInteropID and reads back as oiio:ColorSpace
+# (OIIO 3.0's "lin_rec709" is an alias of it); chromaticities as OpenEXR's standard attribute:
+# red x y, green x y, blue x y, white x y (CIE 1931).
+EXR_COLOR_SPACE = "lin_rec709_scene"
+REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+
+
 def write_image(path, pixels, metadata=None):
     """Write (H, W, C) float pixels, atomically: EXR as 32-bit float, else 8-bit (PNG).
 
+    An EXR is linear light in Rec.709 primaries (D65 white) and says so: oiio:ColorSpace
+    EXR_COLOR_SPACE and the chromaticities attribute REC709_CHROMATICITIES.
     metadata: optional {name: str} stored as string attributes in the file's header.
     """
     import OpenImageIO as oiio
@@ -174,6 +185,8 @@ def write_image(path, pixels, metadata=None):
         spec.attribute("compression", "zip")
         # a fixed date: the same pixels always give the same bytes (OpenEXR would stamp "now")
         spec.attribute("DateTime", "2000:01:01 00:00:00")
+        spec.attribute("oiio:ColorSpace", EXR_COLOR_SPACE)
+        spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
     else:
         spec.attribute("png:compressionLevel", 6)
     for key, value in (metadata or {}).items():
