@@ -10,6 +10,7 @@ evaluate.py and export.py.
 import click
 
 from facecli import __version__
+from facecli.cli.auto import landmark_auto, landmark_prior
 from facecli.cli.build import build
 from facecli.cli.evaluate import evaluate
 from facecli.cli.export import export
@@ -31,6 +32,7 @@ def main():
 
 
 for _command in (clean, annotate_import, register, prune, crop, texwarp, align, pca_command,
-                 synth, project, check_data, simulate, render, view, evaluate, export, build):
+                 synth, project, check_data, simulate, render, view, evaluate, export, build,
+                 landmark_prior, landmark_auto):
     main.add_command(_command)
 

@@ -1,0 +1,146 @@
+"""Landmarks found automatically: landmark-prior (where the annotated scans put the nine
+landmarks on the template) and landmark-auto (a scan without a landmark file gets its nine from
+a registration without landmarks and that prior)."""
+
+import click
+
+from facecli.cli import options as opt
+from facecli.cli.files import provenance_of, read_landmark_json, read_scan
+from facecli.cli.runner import stage, warn
+from facecli.errors import FaceCliError, InputError, LandmarkError
+
+# the library's defaults (stages.autolandmark.ITERATIONS, MAX_CONFIDENCE_MM; a test checks they
+# agree), spelled here so that the command line loads no numpy
+AUTO_ITERATIONS = 30
+MAX_CONFIDENCE_MM = 5.0
+
+
+def _template(template, template_landmarks):
+    """The template mesh, its landmark JSON (with triangle and barycentric) and boundary
+    labels; refuses a landmark file without surface locations."""
+    tmesh = read_scan(template, no_texture=True)
+    tl = read_landmark_json(template_landmarks)
+    if "triangle" not in tl:
+        raise LandmarkError(f"{template_landmarks}: no triangle/barycentric locations (import "
+                            "it onto the template with annotate-import)")
+    if (tl["triangle"] >= len(tmesh.faces)).any():
+        raise LandmarkError(f"{template_landmarks}: its triangles are not {template}'s "
+                            "(imported onto another mesh?)")
+    labels = tmesh.props.get("boundary")
+    return tmesh, tl, None if labels is None else labels.astype("int8")
+
+
+@click.command("landmark-prior")
+@click.argument("template", type=opt.PathArg)
+@click.argument("template_landmarks", type=opt.PathArg)
+@click.argument("annotated", nargs=-1, type=opt.PathArg)
+@opt.output("Landmark prior JSON (docs/formats.md).")
+@click.option("--iterations", default=AUTO_ITERATIONS, show_default=True,
+              type=click.IntRange(1, 500), help="Non-rigid ICP iterations per registration.")
+@stage
+def landmark_prior(template, template_landmarks, annotated, output, iterations):
+    """Locate every annotated scan's landmarks on TEMPLATE (the cleaned template scan and its
+    landmark JSON), for landmark-auto.
+
+    ANNOTATED are pairs SCAN.ply SCAN.json of the other annotated (cleaned) scans, possibly
+    none. Each is registered without its landmarks, and its nine landmarks are carried back
+    onto the template; an annotation more than 10 mm from the others' consensus is left out
+    with a warning (swapped or misplaced landmarks).
+    """
+    from facecli.formats.landmarks import LANDMARK_NAMES
+    from facecli.formats.prior import write_prior
+    from facecli.provenance import record
+    from facecli.stages import autolandmark as al
+
+    if len(annotated) % 2:
+        raise click.BadParameter("want pairs SCAN.ply SCAN.json", param_hint="ANNOTATED")
+    tmesh, tl, labels = _template(template, template_landmarks)
+    pairs = list(zip(annotated[::2], annotated[1::2]))
+    scans = [(read_scan(s, no_texture=True), read_landmark_json(j)) for s, j in pairs]
+    prior = al.landmark_prior(tmesh.vertices, tmesh.faces, tl["triangle"], tl["barycentric"],
+                              [(m, lm["points"]) for m, lm in scans], labels, iterations)
+    names = [template.stem] + [s.stem for s, _ in pairs]
+    for i, j in zip(*(~prior["use"]).nonzero()):
+        warn(f"facecli landmark-prior: warning: {([template_landmarks] + [j for _, j in pairs])[i]}: "
+             f"{LANDMARK_NAMES[j]} lies {prior['disagreement'][i, j]:.1f} mm from where the "
+             "other annotated scans put it on the template: left out (swapped or misplaced?)")
+    inputs = [template, template_landmarks] + list(annotated)
+    ups = [provenance_of(tmesh), tl["provenance"]] + [provenance_of(m) for m, _ in scans]
+    prov = record("landmark-prior", {"iterations": iterations}, inputs, ups)
+    write_prior(output, names, len(tmesh.faces), prior, prov)
+    return (f"landmark-prior: {len(names)} annotated scans located on {template.name} "
+            f"({int((~prior['use']).sum())} landmarks left out); registration fit mean "
+            f"{prior['fit'][1:].mean() if len(names) > 1 else 0.0:.2f} mm")
+
+
+@click.command("landmark-auto")
+@click.argument("scan", type=opt.PathArg)
+@click.option("--template", required=True, type=opt.PathArg,
+              help="The cleaned template scan the prior was made on.")
+@click.option("--prior", "prior_path", required=True, type=opt.PathArg,
+              help="The landmark prior (landmark-prior).")
+@opt.output("Canonical landmark JSON, \"source\": \"auto\", with a confidence per landmark.")
+@click.option("--max-confidence", default=MAX_CONFIDENCE_MM, show_default=True,
+              type=opt.Finite(0, lo_open=True),
+              help="Refuse the scan when a landmark's confidence (its expected error, mm) is "
+                   "worse than this.")
+@click.option("--iterations", default=AUTO_ITERATIONS, show_default=True,
+              type=click.IntRange(1, 500), help="Non-rigid ICP iterations of the registration.")
+@stage
+def landmark_auto(scan, template, prior_path, output, max_confidence, iterations):
+    """Find SCAN's nine landmarks without a landmark file.
+
+    The template is placed on the scan in any pose (no landmarks), the scan cut to the face
+    region the template covers, the template registered onto it (affine, then non-rigid ICP),
+    and each annotated scan's landmarks in the prior carried through that registration; their
+    mean, snapped onto the scan, is written with a confidence per landmark (mm).
+    """
+    import numpy as np
+
+    from facecli.formats.landmarks import LANDMARK_NAMES, write_landmarks_json
+    from facecli.formats.prior import read_prior
+    from facecli.geometry.closest import interpolate
+    from facecli.provenance import record
+    from facecli.stages import autolandmark as al
+    from facecli.stages.annotate import check_landmarks
+
+    tmesh = read_scan(template, no_texture=True)
+    labels = tmesh.props.get("boundary")
+    prior = read_prior(prior_path, len(tmesh.faces))
+    target = read_scan(scan, no_texture=True)
+    try:
+        reg = al.register_free(tmesh.vertices, tmesh.faces, target,
+                               None if labels is None else labels.astype("int8"), iterations)
+    except ValueError as e:
+        raise InputError(f"{scan}: cannot be registered without landmarks ({e})") from None
+    out = al.auto_landmarks(reg["vertices"], tmesh.faces, reg["residual"], prior["triangle"],
+                            prior["barycentric"], target, prior["use"])
+    conf = out["confidence"]
+    bad = np.flatnonzero(~(conf <= max_confidence))
+    if len(bad):
+        which = ", ".join(f"{LANDMARK_NAMES[i]} {conf[i]:.1f} mm" for i in bad)
+        raise FaceCliError(f"{scan}: cannot be landmarked reliably: confidence worse than "
+                           f"{max_confidence:g} mm for {which} (annotate it by hand, or raise "
+                           "--max-confidence)")
+    try:
+        check_landmarks(out["points"], "check")
+    except LandmarkError as e:
+        raise FaceCliError(f"{scan}: cannot be landmarked reliably: the automatic landmarks "
+                           f"are not a face's ({e}); annotate it by hand") from None
+    uv = (interpolate(target.uv, target.faces, out["triangle"], out["barycentric"])
+          if target.uv is not None else np.full((9, 2), np.nan))
+    prov = record("landmark-auto", {"max_confidence": max_confidence, "iterations": iterations},
+                  [scan, template, prior_path],
+                  [provenance_of(target), provenance_of(tmesh), prior["provenance"]])
+    write_landmarks_json(output, out["points"], triangle=out["triangle"],
+                         barycentric=out["barycentric"], uv=uv, provenance=prov, source="auto",
+                         confidence=conf)
+    region = reg["region"]
+    cut = int((~region).sum())
+    worst = int(np.argmax(conf))
+    return (f"landmark-auto: {scan.name}: pose from {reg['pose']['candidates']} candidates "
+            f"(residual {reg['pose']['residual']:.2f} mm); face region: cut {cut} of "
+            f"{len(region)} faces ({100.0 * cut / len(region):.1f} %) beyond the template's "
+            f"extent + {al.rigid.MARGIN_MM:g} mm; 9 landmarks from {len(prior['scans'])} "
+            f"annotated scans, confidence mean {conf.mean():.2f} mm, worst "
+            f"{LANDMARK_NAMES[worst]} {conf[worst]:.2f} mm")

@@ -1,0 +1,245 @@
+"""Automatic landmarks: the pose-free rigid start, the face region, the landmark transfer and
+the landmark-prior / landmark-auto commands."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from facecli.cli import main
+from facecli.formats.landmarks import read_landmarks_json, write_landmarks_json
+from facecli.formats.mesh import Mesh, read_mesh
+from facecli.geometry.closest import closest_points
+from facecli.stages import autolandmark as al
+from facecli.stages import rigid
+from facecli.stages.rigid import rotation_angle
+from facecli.synthetic.groundtruth import load_gt
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_data"
+SIMPOP = ROOT.parent / "shared" / "data" / "simpop_dev"
+
+
+def _scan(name, data=SAMPLE):
+    mesh = read_mesh(data / "scans" / f"{name}.ply", no_texture=True)
+    return mesh, load_gt(data / "gt" / f"{name}_gt.npz", required=())
+
+
+def _true_pose(gt_template, gt_scan):
+    """The rigid map (R, t) from the template scan's frame to the scan's (their canonical
+    frames agree)."""
+    R = gt_scan["R"] @ gt_template["R"].T
+    return R, gt_scan["t"] - R @ gt_template["t"]
+
+
+def _rotation(seed):
+    q = np.random.default_rng(seed).normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _axis_rotations():
+    """The 24 proper signed permutation matrices, spelled out independently of facecli's."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            M = np.zeros((3, 3))
+            M[range(3), perm] = signs
+            if np.linalg.det(M) > 0:
+                out.append(M)
+    return out
+
+
+def test_the_24_axis_rotations_are_the_proper_signed_permutations():
+    S = rigid.proper_axis_rotations()
+    assert S.shape == (24, 3, 3)
+    assert np.allclose(np.linalg.det(S), 1.0)
+    assert np.allclose(S @ S.transpose(0, 2, 1), np.eye(3))
+    assert ({tuple(m.ravel()) for m in S.round().astype(int)}
+            == {tuple(m.ravel()) for m in np.asarray(_axis_rotations(), int)})
+
+
+def test_rigid_start_recovers_the_pose_under_every_axis_rotation_and_mirror_lookalike():
+    """The scan, cropped to a strip narrower than the template (so that its principal axes
+    come in another order than the template's), turned by each of the 24 rotations of its own
+    principal axes (the poses whose axes look alike, mirror-symmetric faces' look-alikes among
+    them) on top of a random rotation: the rigid start finds each pose within 5°."""
+    template, gt_t = _scan("face01")
+    scan, gt_s = _scan("face02")
+    R_true, t_true = _true_pose(gt_t, gt_s)
+    c, A = rigid.principal_frame(scan.vertices)
+    strip = (np.abs((scan.vertices - c) @ A[:, 0]) < 35.0)[scan.faces].all(1)
+    used, faces = rigid.submesh(scan.vertices, scan.faces, strip)
+    V = scan.vertices[used]
+    _, B = rigid.principal_frame(V)
+    assert abs(B[:, 0] @ A[:, 0]) < 0.5  # the strip's first axis is not the scan's
+    errors = []
+    for k, S in enumerate(_axis_rotations()):
+        Q = _rotation(k) @ B @ S @ B.T
+        pose = rigid.pose_search(template.vertices, template.faces, V @ Q.T, faces)
+        errors.append(rotation_angle(pose["R"], Q @ R_true))
+    assert max(errors) < 5.0, np.round(errors, 1)
+
+
+def test_face_region_cuts_what_the_template_does_not_cover():
+    """A scan with a chair back (a plate 30 mm beyond the face along its least-variance axis,
+    wider than the face and with more triangles): the face region keeps the face and drops
+    the plate."""
+    scan, _ = _scan("face02")
+    V, F = scan.vertices, scan.faces
+    c, A = rigid.principal_frame(V)
+    k = 251
+    g = np.linspace(-100, 100, k)
+    u, v = np.meshgrid(g, g)
+    depth = ((V - c) @ A[:, 2]).min() - 30.0
+    plate = c + u.ravel()[:, None] * A[:, 0] + v.ravel()[:, None] * A[:, 1] + depth * A[:, 2]
+    i = (np.arange(k - 1)[:, None] * k + np.arange(k - 1)).ravel()
+    plate_faces = np.concatenate([np.stack([i, i + 1, i + k + 1], 1),
+                                  np.stack([i, i + k + 1, i + k], 1)]) + len(V)
+    assert len(plate_faces) > len(F)
+    V2 = np.concatenate([V, plate])
+    F2 = np.concatenate([F, plate_faces])
+    keep = rigid.face_region(V2, F2, V, F)  # the template placed exactly: the scan itself
+    assert keep[:len(F)].mean() > 0.99
+    assert not keep[len(F):].any()
+
+
+def test_auto_landmarks_average_the_annotated_locations_and_leave_outliers_out():
+    """Three annotations on a flat square, mapped through the identity registration: the
+    landmarks are their mean, the spread their RMS distance from it, and an annotation the
+    prior leaves out does not count."""
+    g = np.linspace(0, 100, 21)
+    x, y = np.meshgrid(g, g)
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    i = (np.arange(20)[:, None] * 21 + np.arange(20)).ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + 22], 1), np.stack([i, i + 22, i + 21], 1)])
+    base = np.stack([np.linspace(20, 80, 9), np.full(9, 50.0), np.zeros(9)], 1)
+    offsets = np.array([[-1.0, 0, 0], [1.0, 0, 0], [0, 30.0, 0]])
+    tris, barys = [], []
+    for o in offsets:
+        _, tri, _, bary = closest_points(V, F, base + o)
+        tris.append(tri)
+        barys.append(bary)
+    tri, bary = np.stack(tris), np.stack(barys)
+    mesh = Mesh(V, F)
+    use = np.ones((3, 9), bool)
+    use[2] = False
+    out = al.auto_landmarks(V, F, np.zeros(len(V)), tri, bary, mesh, use)
+    assert np.allclose(out["points"], base, atol=1e-6)
+    assert np.allclose(out["spread"], 1.0, atol=1e-6)
+    assert np.allclose(out["confidence"], 1.0, atol=1e-6)
+    out = al.auto_landmarks(V, F, np.full(len(V), 0.5), tri, bary, mesh)
+    assert np.allclose(out["points"], base + [0, 10.0, 0], atol=1e-6)
+    spread = np.sqrt((1 + 1 + 2 * 10 ** 2 + 20 ** 2) / 3)
+    assert np.allclose(out["spread"], spread, atol=1e-6)
+    assert np.allclose(out["confidence"], np.hypot(spread, 0.5), atol=1e-6)
+
+
+def test_landmark_json_says_its_source_and_confidence(tmp_path):
+    P = np.arange(27.0).reshape(9, 3)
+    write_landmarks_json(tmp_path / "a.json", P, source="auto", confidence=np.arange(9) / 4)
+    doc = json.loads((tmp_path / "a.json").read_text())
+    assert doc["source"] == "auto"
+    assert doc["confidence"] == [k / 4 for k in range(9)]
+    assert np.allclose(read_landmarks_json(tmp_path / "a.json")["points"], P)
+    write_landmarks_json(tmp_path / "b.json", P)
+    assert "source" not in json.loads((tmp_path / "b.json").read_text())
+
+
+def test_command_defaults_are_the_library_constants():
+    from facecli.cli import auto
+
+    assert auto.AUTO_ITERATIONS == al.ITERATIONS
+    assert auto.MAX_CONFIDENCE_MM == al.MAX_CONFIDENCE_MM
+
+
+def _landmark_json(out, data, name, mesh_path):
+    r = CliRunner().invoke(main, ["annotate-import", str(data / "landmarks" / f"{name}.pp"),
+                                  "--mesh", str(mesh_path), "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+
+
+@pytest.mark.build
+def test_landmark_auto_finds_a_sample_scans_landmarks_and_refuses_unsure_ones(tmp_path):
+    """face01 (template) and face02 annotated: face03's automatic landmarks lie within 5 mm of
+    the truth, say "source": "auto" and carry nine confidences; a confidence bound no
+    landmark meets is an error naming the scan, with no output left behind."""
+    runner = CliRunner()
+    names = ("face01", "face02", "face03")
+    for n in names:  # the raw scans stand in for cleaned ones (a test of the method, not clean)
+        if n != "face03":
+            _landmark_json(tmp_path / f"{n}.json", SAMPLE, n, SAMPLE / "scans" / f"{n}.ply")
+    scans = {n: str(SAMPLE / "scans" / f"{n}.ply") for n in names}
+    prior = tmp_path / "prior.json"
+    r = runner.invoke(main, ["landmark-prior", scans["face01"], str(tmp_path / "face01.json"),
+                             scans["face02"], str(tmp_path / "face02.json"), "-o", str(prior)])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "face03.json"
+    r = runner.invoke(main, ["landmark-auto", scans["face03"], "--template", scans["face01"],
+                             "--prior", str(prior), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "face region: cut" in r.output
+    doc = json.loads(out.read_text())
+    assert doc["source"] == "auto" and len(doc["confidence"]) == 9
+    truth = load_gt(SAMPLE / "gt" / "face03_gt.npz", required=())["landmarks_gt_posed"]
+    err = np.linalg.norm(np.asarray(doc["points"]) - truth, axis=1)
+    assert err.max() < 5.0, err.round(2)
+    bad = tmp_path / "bad.json"
+    r = runner.invoke(main, ["landmark-auto", scans["face03"], "--template", scans["face01"],
+                             "--prior", str(prior), "-o", str(bad), "--max-confidence", "0.01"])
+    assert r.exit_code == 1
+    assert "face03.ply: cannot be landmarked reliably" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert not bad.exists()
+
+
+@pytest.mark.build
+@pytest.mark.skipif(not SIMPOP.is_dir(), reason="needs ../shared/data/simpop_dev")
+def test_simpop_dev_with_five_annotated_scans_gets_landmarks_and_correspondence_right():
+    """simpop_dev with only the template and four more scans annotated: the other seven
+    scans' automatic landmarks are within 2 mm of the truth on average, under 2 % of them more
+    than 5 mm off; registered through them (TPS + 20 refinement iterations, the pipeline's
+    registration), their dense correspondence error is within 10 % of the manual landmarks'."""
+    from facecli.stages.register import register
+    from facecli.synthetic.groundtruth import correspondence_error
+
+    def cleaned(name):  # the scans as read (the pipeline's clean smooths; the method is the same)
+        path = SIMPOP / "scans" / f"{name}.ply"
+        return read_mesh(path if path.exists() else path.with_suffix(".obj"), no_texture=True)
+
+    def manual(name):
+        from facecli.formats.landmarks import read_landmarks
+        return read_landmarks(next((SIMPOP / "landmarks").glob(f"{name}.*")))
+
+    names = [f"simpop{i:02d}" for i in range(1, 13)]
+    template = cleaned(names[0])
+    TV, TF = template.vertices, template.faces
+    gts = {n: load_gt(SIMPOP / "gt" / f"{n}_gt.npz", required=()) for n in names}
+    tl = manual(names[0])
+    _, ttri, _, tbary = closest_points(TV, TF, tl)
+    prior = al.landmark_prior(TV, TF, ttri, tbary,
+                              [(cleaned(n), manual(n)) for n in names[1:5]])
+    errors, ratio = [], []
+    for n in names[5:]:
+        scan = cleaned(n)
+        reg = al.register_free(TV, TF, scan)
+        auto = al.auto_landmarks(reg["vertices"], TF, reg["residual"], prior["triangle"],
+                                 prior["barycentric"], scan, prior["use"])
+        errors.append(np.linalg.norm(auto["points"] - gts[n]["landmarks_gt_posed"], axis=1))
+        dense = []
+        for lm in (auto["points"], manual(n)):
+            r = register(TV, TF, tl, scan, lm, refine=20)
+            e, counted = correspondence_error(TV, r["vertices"], gts[names[0]], gts[n])
+            dense.append(e[counted].mean())
+        ratio.append(dense)
+    errors = np.concatenate(errors)
+    dense = np.asarray(ratio).mean(0)
+    assert errors.mean() < 2.0, errors.round(2)
+    assert (errors > 5.0).mean() < 0.02, errors.round(2)
+    assert dense[0] <= 1.10 * dense[1], dense
