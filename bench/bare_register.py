@@ -36,7 +36,9 @@ def main(tpl, tlm, scan, slm, out):
     face = np.empty(len(TF), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
     face["n"], face["i"] = 3, TF
     with open(out, "wb") as f:
-        f.write(head.encode()); f.write(C.astype("<f8").tobytes()); f.write(face.tobytes())
+        f.write(head.encode())
+        f.write(C.astype("<f8").tobytes())
+        f.write(face.tobytes())
 
 
 if __name__ == "__main__":

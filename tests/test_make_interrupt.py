@@ -8,8 +8,7 @@ import signal
 import subprocess
 import time
 
-from make_support import (ROOT, assert_same_build, make_command, make_env, reference_build,
-                          small_dataset, tree)
+from make_support import ROOT, assert_same_build, make_command, make_env, reference_build, small_dataset, tree
 
 
 def _run_until(data, out, trigger, sig, timeout=300):

@@ -53,7 +53,7 @@ def test_pipeline_registration_error_against_ground_truth(build):
     bound, per_scan = BOUNDS[kind]
     assert overall <= bound
     assert max(means.values()) <= per_scan, means
-    for n, (e, c) in results.items():
+    for n, (_, c) in results.items():
         assert c.mean() > 0.9, f"{n}: only {c.mean():.0%} of the template lies on the scan"
 
 

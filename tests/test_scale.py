@@ -7,8 +7,8 @@ verbatim in spirit: whole (k, d) float64 arrays, numpy QR, lstsq gain/offset fit
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
+
 from facecli.formats.archive import RowStream, load_npz, save_npz
 from facecli.formats.images import linear_to_srgb, write_image
 from facecli.formats.mesh import Mesh, write_ply

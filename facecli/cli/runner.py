@@ -20,8 +20,7 @@ import click
 
 from facecli import _process
 from facecli._process import QUIET_SIGNALS, exit_quietly
-from facecli.errors import (INTERNAL_ERROR, FaceCliError, Interrupted, LimitError,
-                            OutputError)
+from facecli.errors import INTERNAL_ERROR, FaceCliError, Interrupted, LimitError, OutputError
 
 _quiet = [False]  # -q of the command running
 

@@ -44,10 +44,10 @@ from facecli.evaluate.search import (
     residual_distances,
     search_space,
 )
+from facecli.limits import MAX_POINTS  # noqa: F401  (specificity's default)
 
 GREY_LEVELS = 255.0
 MODE_TOL = 1e-10  # modes with variance below this share of the total are numerically zero
-from facecli.limits import MAX_POINTS  # noqa: F401  (specificity's default)
 
 # ----------------------------------------------------------------------------- training data
 

@@ -24,9 +24,7 @@ import numpy as np
 from facecli.errors import LandmarkError
 from facecli.formats.landmarks import LANDMARK_NAMES
 from facecli.geometry.closest import closest_points, interpolate
-
 from facecli.limits import MAX_DISTANCE_MM, UNITS  # noqa: F401
-
 
 # accepted face size (mean of the outer eye-corner distance and the nose_bridge–chin distance),
 # mm: an adult's is 90–130 (outer eye corners 80–105, nasion–chin 100–140), a newborn's about 55
