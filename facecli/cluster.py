@@ -138,14 +138,20 @@ def run(client, tasks, token, retries=2, progress=None):
     """
     from distributed import as_completed
 
-    futures = {}
+    futures, args = {}, {}
     for t in tasks:
         futures[t.key] = client.submit(run_command, list(t.args), *[futures[d] for d in t.deps],
                                        key=f"facecli-{t.key}-{token}", retries=retries,
                                        pure=False)
+        args[futures[t.key].key] = list(t.args)
     done, failed = 0, None
     for fut in as_completed(list(futures.values())):
-        res = fut.result()
+        try:
+            res = fut.result()
+        except Exception as e:  # noqa: BLE001 - the cluster gave up on the task (e.g. KilledWorker)
+            res = {"args": args[fut.key], "code": 1,
+                   "stderr": f"facecli build: the cluster gave up on the task: "
+                             f"{type(e).__name__}: {' '.join(str(e).split())}"}
         done += 1
         if res["code"] not in (0, None) and failed is None:
             failed = res

@@ -105,9 +105,9 @@ def dask_cluster(tmp_path):
             client.wait_for_workers(2, timeout=120)
         yield address, workers
     finally:
-        for p in reversed(procs):
+        for p in reversed(procs):  # workers killed (nothing of theirs to keep), then the scheduler
             if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
+                p.send_signal(signal.SIGKILL if p in workers else signal.SIGTERM)
         for p in procs:
             try:
                 p.wait(timeout=30)
