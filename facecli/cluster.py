@@ -119,10 +119,13 @@ def pipeline(data, out, dataset, opts, until="all"):
     add("synth", ["synth", b.model, "--modes", "3", "--sd", "3", "-o", b.out / "synth" /
                   "face.ply"], ["pca"])
     add("synth-mean", ["synth", b.model, "-o", b.out / "synth" / "mean.ply"], ["pca"])
-    add("figures", ["render", "figures", b.model, "-o", b.figures], ["pca"])
+    add("figures", ["render", "figures", b.model, "--landmarks", b.template_landmarks, "-o",
+                    b.figures], ["pca", "prune"])
     for n in names:
-        add(f"figure-{n}", ["render", "registration", b.registered(n), b.clean(n), "-o",
-                            b.figures / f"registration_{n}.png"], [f"crop-{n}", f"clean-{n}"])
+        add(f"figure-{n}", ["render", "registration", b.registered(n), b.clean(n),
+                            "--landmarks", b.landmarks(n), "--template-landmarks",
+                            b.template_landmarks, "-o", b.figures / f"registration_{n}.png"],
+            [f"crop-{n}", f"clean-{n}", f"landmarks-{n}", "prune"])
     add("evaluate", ["evaluate", b.out, "--data", data, "-o", b.evaluation,
                      *o.get("evaluate", [])],
         ["pca", "align", "prune", *[f"crop-{n}" for n in names]], [b.evaluation])
