@@ -507,7 +507,7 @@ CASES = [
                                          ["texwarp", t / "n.ply", g / "lm/scan.json", "--template",
                                           g / "template/template.ply", "--registered",
                                           g / "registered/scan.ply", "-o", t / "w.exr"],
-                                         [t / "w.exr", t / "w.png"]), 3, ["has no texture to warp"]),
+                                         [t / "w.exr", t / "w.png"]), 3, ["n.ply: has no ", " to warp"]),
     ("align-other-topology", lambda g, t: (_small_mesh(t / "s.ply") or
                                            ["align", g / "registered/scan.ply", t / "s.ply",
                                             "-o", t / "a.npz"], [t / "a.npz"]), 3,

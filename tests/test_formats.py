@@ -84,8 +84,12 @@ def test_broken_ply_is_an_input_error(tmp_path, body, message):
 def test_vertex_limit_is_a_limit_error_naming_its_option(tmp_path):
     V, F, uv = curved_patch(10, 8)
     write_ply(tmp_path / "a.ply", Mesh(V, F))
-    with pytest.raises(LimitError, match="--max-vertices"):
-        read_mesh(tmp_path / "a.ply", max_vertices=10)
+    (tmp_path / "a.obj").write_text("".join(f"v {x} {y} {z}\n" for x, y, z in V) +
+                                    "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in F))
+    for name in ("a.ply", "a.obj"):
+        with pytest.raises(LimitError, match=r"80 vertices exceed the limit of 79 .*--max-vertices"):
+            read_mesh(tmp_path / name, max_vertices=79)
+        assert len(read_mesh(tmp_path / name, max_vertices=80).vertices) == 80
 
 
 def test_obj_faces_without_vt_keep_missing_texture_coordinates(tmp_path):

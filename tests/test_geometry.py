@@ -49,9 +49,24 @@ def test_tps_in_2d_interpolates_the_landmarks():
 
 
 def test_tps_refuses_degenerate_landmarks():
-    src = np.zeros((9, 3))
-    with pytest.raises(ValueError, match="degenerate"):
-        tps_fit(src, src)
+    rng = np.random.default_rng(8)
+    coincident = np.zeros((9, 3))
+    coplanar = np.c_[rng.uniform(-50, 50, (9, 2)), np.zeros(9)]  # all on z = 0: no 3-D warp
+    collinear = np.outer(np.linspace(-50, 50, 9), [1.0, 2.0, 0.5])
+    for src in (coincident, coplanar, collinear):
+        with pytest.raises(ValueError, match="degenerate"):
+            tps_fit(src, src + 1.0)
+
+
+def test_tps_of_landmarks_far_from_the_origin_is_the_same_warp():
+    """A scanner's world frame 20 m away: the same warp as at the origin, shifted."""
+    rng = np.random.default_rng(9)
+    src = rng.uniform(-50, 50, (9, 3))
+    dst = src + rng.normal(0, 5, (9, 3))
+    pts = rng.uniform(-60, 60, (200, 3))
+    far = np.array([20000.0, -15000.0, 8000.0])
+    near = tps_apply(tps_fit(src, dst), pts)
+    assert np.abs(tps_apply(tps_fit(src + far, dst + far), pts + far) - far - near).max() < 1e-6
 
 
 def test_rigid_fit_recovers_pose_and_never_reflects():
@@ -155,3 +170,13 @@ def test_close_holes_fills_inner_loops_consistently():
     assert len(np.unique(e, axis=0)) == len(e)
     assert (meshops.face_normals(V, new)[:, 2] > 0).all() == (meshops.face_normals(V, F)[:, 2] > 0).all()
     assert len(meshops.close_holes(grid_mesh()[1], V)) == 0
+
+
+def test_close_holes_leaves_the_outer_border_and_large_holes_open():
+    V, F = grid_mesh(hole=(15, 10, 8))  # a hole more than half as long as the outer border
+    outer = meshops.boundary_labels(V, F) == meshops.OUTER_BORDER
+    assert len(meshops.close_holes(F, V)) == 0
+    small = meshops.close_holes(F, V, max_share=1.0)  # allowed: the hole closes, the border not
+    labels = meshops.boundary_labels(V, np.r_[F, small])
+    assert len(small) > 0 and (labels[outer] == meshops.OUTER_BORDER).all()
+    assert not (labels == meshops.HOLE_BORDER).any()
