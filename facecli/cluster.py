@@ -146,18 +146,18 @@ def run(client, tasks, token, retries=2, progress=None):
         futures[t.key] = client.submit(run_command, list(t.args), *[futures[d] for d in t.deps],
                                        key=f"facecli-{t.key}-{token}", retries=retries,
                                        pure=False)
-        args[futures[t.key].key] = list(t.args)
+        args[futures[t.key].key] = (t.key, list(t.args))
     done, failed = 0, None
     for fut in as_completed(list(futures.values())):
         try:
             res = fut.result()
         except Exception as e:  # noqa: BLE001 - the cluster gave up on the task (e.g. KilledWorker)
-            res = {"args": args[fut.key], "code": 1,
+            res = {"args": args[fut.key][1], "code": 1,
                    "stderr": f"facecli build: the cluster gave up on the task: "
                              f"{type(e).__name__}: {' '.join(str(e).split())}"}
         done += 1
         if res["code"] not in (0, None) and failed is None:
-            failed = res
+            failed = {**res, "task": args[fut.key][0]}
             client.cancel(list(futures.values()))
             break
         if progress is not None:

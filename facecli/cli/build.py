@@ -90,7 +90,7 @@ def build(data, out, template, scheduler, workers, until, retries, **stage_opts)
         if local is not None:
             local.close()
     if failed is not None:  # the failed command's own error line and exit code
-        error = FaceCliError(f"{cluster.message(failed)} (in task {' '.join(failed['args'][:2])})")
+        error = FaceCliError(f"{cluster.message(failed)} (task {failed['task']})")
         error.exit_code = failed["code"]
         raise error
     workers_note = f"scheduler {scheduler}" if scheduler else "a local cluster"
