@@ -1,8 +1,9 @@
 """Shared fixtures: small synthetic meshes and faces for behaviour tests, the offscreen OpenGL
 and Xvfb fixtures of the rendering and viewer tests, full pipeline builds for the accuracy
 regressions (sample_data always; ../shared/data/simpop_dev when it exists), and the `build`
-marker: every test that runs make or a whole pipeline build (directly or through a fixture) is
-marked `build` here, so `make test-fast` (`pytest -m "not build"`) leaves it out."""
+marker: every test that runs make or a whole pipeline build (directly or through a fixture),
+and the few measured slow ones listed here, are marked `build`, so that `make test-fast`
+(`pytest -m "not build"`) leaves them out."""
 
 import os
 import shutil
@@ -317,7 +318,36 @@ def needs_build(item):
     return runs_make(getattr(item, "function", None))
 
 
+# Tests measured slow (--durations on this 2-core machine: several seconds each) that are no
+# builds, marked `build` too so that `make test-fast` stays the edit-run loop; `make test` runs
+# them. Owners: put @pytest.mark.build on the test (or fixture's tests) and drop the line here.
+SLOW_TESTS = frozenset({
+    "test_autolandmark.py::test_rigid_start_recovers_the_pose_under_every_axis_rotation_and_mirror_lookalike",
+    "test_simulate.py::test_coarse_scans_with_small_textures_are_simulated",
+    "test_simulate.py::test_same_seed_writes_identical_files_another_seed_differs",
+    "test_hostile_scans.py::test_rgba_texture_alpha_does_not_change_the_colours",
+    "test_hostile_scans.py::test_ascii_ply_is_parsed_in_bulk_and_matches_binary",
+    "test_hostile_scans.py::test_non_ascii_names_work_in_the_c_locale",
+    "test_export.py::test_bfm_file_reads_back_as_scalismo_faces_reads_it",
+    "test_figure_framing.py::test_render_figures_with_the_template_landmarks",
+    "test_figure_framing.py::test_render_registration_reports_the_landmark_residuals",
+    "test_landmark_files.py::test_slicer_files_with_default_labels_and_title_case_import",
+    "test_scale.py::test_streamed_align_and_pca_give_the_in_memory_model_to_float32_precision",
+})
+# module -> fixtures whose setup takes several seconds: every test using one is slow
+SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_register_invariance.py": {"base"},
+                 "test_export.py": {"small"}}
+
+
+def is_slow(item):
+    """Whether `item` is listed in SLOW_TESTS (any parametrization) or uses a SLOW_FIXTURES."""
+    module = Path(str(item.fspath)).name
+    name = getattr(item, "originalname", None) or item.name.split("[")[0]
+    return (f"{module}::{name}" in SLOW_TESTS
+            or bool(SLOW_FIXTURES.get(module, set()) & set(getattr(item, "fixturenames", ()))))
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if needs_build(item) and not item.get_closest_marker("build"):
+        if (needs_build(item) or is_slow(item)) and not item.get_closest_marker("build"):
             item.add_marker(pytest.mark.build)

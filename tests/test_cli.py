@@ -84,6 +84,7 @@ def test_register_onto_itself_is_the_identity_and_flags_nothing(patch_scan):
     assert "moved them mean 0.00 mm" in res.stderr
 
 
+@pytest.mark.build  # slow (several seconds): make test runs it, make test-fast not
 def test_register_onto_a_smaller_scan_with_a_hole_flags_border_and_hole(tmp_path):
     V, F, uv = curved_patch()
     L = patch_landmarks(V, uv)

@@ -90,3 +90,22 @@ def _neither(tmp_path):
 def test_runs_make_sees_calls_commands_and_fixture_names():
     assert runs_make(_calls) and runs_make(_nested) and runs_make(_by_name)
     assert not runs_make(_neither) and not runs_make(len)
+
+
+class _Item:
+    """What is_slow reads of a collected test."""
+
+    def __init__(self, module, name, fixtures=()):
+        self.fspath, self.name, self.originalname = f"/x/tests/{module}", name, name.split("[")[0]
+        self.fixturenames = list(fixtures)
+
+
+def test_listed_slow_tests_and_tests_of_slow_fixtures_are_slow():
+    from conftest import SLOW_FIXTURES, SLOW_TESTS, is_slow
+
+    module, name = sorted(SLOW_TESTS)[0].split("::")
+    assert is_slow(_Item(module, name)) and is_slow(_Item(module, f"{name}[a-b]"))
+    assert not is_slow(_Item(module, name + "_too")) and not is_slow(_Item("test_other.py", name))
+    module, fixtures = sorted(SLOW_FIXTURES.items())[0]
+    assert is_slow(_Item(module, "test_any", ["tmp_path", *fixtures]))
+    assert not is_slow(_Item("test_other.py", "test_any", fixtures))

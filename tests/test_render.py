@@ -206,6 +206,7 @@ def test_registration_distances_see_offsets_and_cut_corners():
 # ------------------------------------------------------------------------------------- CLI
 
 @pytest.mark.usefixtures("gl")
+@pytest.mark.build  # slow (several seconds): make test runs it, make test-fast not
 def test_render_modes_and_figures_write_textured_sheets_and_placeholders(model_files, tmp_path):
     out = tmp_path / "modes.png"
     res = run_cli("render", "modes", model_files / "textured.npz", "-o", out, "--modes", 2)
@@ -229,6 +230,7 @@ def test_render_modes_and_figures_write_textured_sheets_and_placeholders(model_f
 
 
 @pytest.mark.usefixtures("gl")
+@pytest.mark.build  # slow (several seconds): make test runs it, make test-fast not
 def test_render_mesh_and_registration_show_the_texture_and_invalid_vertices(toy_scan, tmp_path):
     out = tmp_path / "mesh.png"
     res = run_cli("render", "mesh", toy_scan / "scan.ply", "--landmarks",

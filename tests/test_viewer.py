@@ -96,6 +96,7 @@ SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.usefixtures("gl")
+@pytest.mark.build  # slow (several seconds): make test runs it, make test-fast not
 def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, tmp_path):
     res = subprocess.run([sys.executable, "-c", SCRIPT, str(model_path), str(tmp_path)],
                          capture_output=True, text=True, env=display_env(display), timeout=120)
@@ -118,6 +119,7 @@ def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, t
 
 
 @pytest.mark.usefixtures("gl")
+@pytest.mark.build  # slow (several seconds): make test runs it, make test-fast not
 def test_view_screenshots_follow_the_sliders_and_show_a_mesh_texture(display, model_path, tmp_path):
     env = display_env(display)
     a, b = tmp_path / "a.png", tmp_path / "b.png"
