@@ -6,6 +6,7 @@ OUT ?= build
 CLEAN_OPTS ?=
 ANNOTATE_OPTS ?=
 REGISTER_OPTS ?=
+PRUNE_OPTS ?=
 TEXWARP_OPTS ?=
 ALIGN_OPTS ?=
 PCA_OPTS ?=
@@ -94,12 +95,35 @@ NAMES :=
 TEMPLATE :=
 endif
 
+# --- colour: a textured model, or a shape-only one -------------------------------------------
+# Every scan carries colour (a texture image, or vertex colours) or none does: then the model is
+# shape only (no $(OUT)/textures, no texture or combined model); a mix is an error naming the
+# scans without colour. CLEAN_OPTS=--no-texture asks for shape only. Which it is, check-data
+# --colour writes into COLOUR_FILE (facecli's fixed text, never a dataset's): an included
+# makefile, so make writes it first (after creating .venv) and reads it on a restart.
+NO_TEXTURE := $(filter --no-texture,$(CLEAN_OPTS))
+COLOUR_FILE := $(OUT)/.colour.mk
+BUILD_GOALS := $(filter-out clean test test-fast lint bench sample-data venv check-data,\
+  $(or $(MAKECMDGOALS),all))
+COLOUR := shape
+ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
+ifeq ($(NO_TEXTURE),)
+include $(COLOUR_FILE)
+ifeq ($(filter textured shape,$(COLOUR)),)
+$(error $(COLOUR_FILE): COLOUR='$(COLOUR)', want textured or shape: remove the file)
+endif
+endif
+endif
+$(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(DATA)/scans/$n.ply $(DATA)/scans/$n.obj)) | $(STAMP)
+	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) --colour $@ $(filter --allow-outside,$(CLEAN_OPTS)) -q
+TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
+
 .DELETE_ON_ERROR:
 .PHONY: all test test-fast lint bench sample-data clean venv check-data
 
 # naming every per-scan file keeps make from treating them as intermediate (and deleting them)
 PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
-  $(NAMES:%=$(OUT)/landmarks/%.json) $(NAMES:%=$(OUT)/textures/%.exr)
+  $(NAMES:%=$(OUT)/landmarks/%.json) $(TEXTURES)
 
 FIGURES := $(addprefix $(OUT)/figures/,$(foreach k,modes variance,$(foreach p,combined shape texture,$(k)_$(p).png)))
 REGISTRATION_FIGURES := $(NAMES:%=$(OUT)/figures/registration_%.png)
@@ -160,7 +184,7 @@ $(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).jso
 # --- all scans: prune the template from every registration, then crop each (cheap) ---------
 $(OUT)/template/template.ply $(OUT)/template/template.json &: $(NAMES:%=$(OUT)/full/%.ply)
 	$(FACECLI) prune $^ --template $(OUT)/clean/$(TEMPLATE).ply \
-	  --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/template/template.ply
+	  --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/template/template.ply $(PRUNE_OPTS)
 
 $(OUT)/registered/%.ply: $(OUT)/full/%.ply $(OUT)/template/template.ply
 	$(FACECLI) crop $< --template $(OUT)/template/template.ply -o $@
@@ -169,8 +193,13 @@ $(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registe
 	$(FACECLI) texwarp $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json --template $(OUT)/template/template.ply \
 	  --registered $(OUT)/registered/$*.ply -o $@ $(TEXWARP_OPTS)
 
-$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/textures/%.exr)
-	$(FACECLI) align $(NAMES:%=$(OUT)/registered/%.ply) --textures $(OUT)/textures -o $@ $(ALIGN_OPTS)
+# with colour: each scan's texture in the template's texture space; without: a shape-only model
+SHAPE_ONLY := make: no scan carries colour$(if $(NO_TEXTURE), (CLEAN_OPTS has --no-texture)): a \
+  shape-only model (no textures$(COMMA) no texture or combined model)
+$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(TEXTURES)
+	$(if $(TEXTURES),,@echo "$(SHAPE_ONLY)")
+	$(FACECLI) align $(NAMES:%=$(OUT)/registered/%.ply) $(if $(TEXTURES),--textures $(OUT)/textures) \
+	  -o $@ $(ALIGN_OPTS)
 
 $(OUT)/model.npz: $(OUT)/aligned.npz
 	$(FACECLI) pca $< -o $@ $(PCA_OPTS)
@@ -218,7 +247,7 @@ sample-data: $(STAMP)
 # removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)
 # (DATA: refused above), or holds files a build does not write
 BUILD_ENTRIES := clean landmarks full template registered textures figures synth aligned.npz \
-  model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.%
+  model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.% .colour.mk ..colour.%
 ifneq ($(filter clean,$(MAKECMDGOALS)),)
 CLEAN_REFUSED := $(strip $(if $(filter /,$(call real_path,$(OUT))),it is the root folder,\
   $(if $(call inside,$(OUT),$(CURDIR)),it holds this repository $(CURDIR),\

@@ -55,8 +55,9 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
                                      max_edge=max_edge)
     except InputError as e:
         raise InputError(f"{scan}: {e}") from None
-    if mesh.texture is None and not no_texture:
-        warn(f"facecli clean: warning: {scan} references no texture; cleaning the shape only")
+    if mesh.texture is None and mesh.colors is None and not no_texture:
+        warn(f"facecli clean: warning: {scan} references no texture and has no vertex colours; "
+             "cleaning the shape only")
     options = {"smooth_steps": smooth_steps, "min_component": min_component,
                "max_edge": max_edge, "no_texture": no_texture, "units": units}
     prov = record("clean", options, [scan, mesh.texture])
@@ -189,22 +190,34 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
               help="The full (cleaned) template mesh the registrations were made with.")
 @click.option("--template-landmarks", required=True, type=opt.PathArg,
               help="Its canonical landmark JSON.")
+# geometry.flatten.TEXTURE_SIZE (spelled out: the command line imports no numpy; a test pins it)
+@click.option("--texture-size", type=opt.Size(), default="800x400", show_default=True,
+              help="WxH of the texture space facecli makes when the template's own texture "
+                   "coordinates cannot be it (colour on its vertices, an atlas with seams), "
+                   "and of the image of its colour beside the pruned template when it has no "
+                   "texture image of its own.")
+@opt.max_texels()
 @opt.output("Pruned template PLY; its landmarks go beside it as .json.")
 @stage
-def prune(registrations, template, template_landmarks, output):
+def prune(registrations, template, template_landmarks, texture_size, max_texels, output):
     """Prune the template to the extent present in every scan.
 
     Template points that any registration put on its scan's outer border go; points over a
     hole stay (flagged per scan). The pruned template keeps the template's texture
-    coordinates (the model's texture space; its texture image is copied beside it and fixes
-    the texture size) and records each vertex's index in the full template as the property
-    `full_index`.
+    coordinates when it has them on every kept vertex, one per vertex (the model's texture
+    space; its texture image is copied beside it and fixes the texture size). A template whose
+    colour is on its vertices, or in an atlas with seams, gets a texture space facecli makes
+    (a seam-free harmonic flattening onto [0, 1]², --texture-size), its colour drawn into an
+    image beside it; a template without colour, none (a shape-only model). Each vertex's
+    index in the full template is recorded as the property `full_index`.
     """
     import numpy as np
 
     from facecli.formats.atomic import write_bytes
+    from facecli.formats.images import read_image, write_image
     from facecli.formats.landmarks import write_landmarks_json
     from facecli.provenance import record
+    from facecli.stages.prune import has_colour, texture_in_space
     from facecli.stages.prune import prune as prune_template
 
     tmesh = read_scan(template)
@@ -220,22 +233,36 @@ def prune(registrations, template, template_landmarks, output):
         ups.append(provenance_of(reg))
     tl = read_landmark_json(template_landmarks)
     try:
-        pruned, snapped = prune_template(tmesh, np.stack(borders), tl["points"])
+        pruned, snapped, space = prune_template(tmesh, np.stack(borders), tl["points"])
     except InputError as e:
         raise InputError(f"{template}: {e}") from None
     except LandmarkError as e:
         raise LandmarkError(f"{template_landmarks}: pruning cut off a landmark: {e}") from None
-    prov = record("prune", {}, [template, template_landmarks, *registrations], ups)
+    own_image = space == "template" and tmesh.texture is not None
+    options = {} if own_image or space is None else {"texture_size": list(texture_size)}
+    prov = record("prune", options, [template, template_landmarks, *registrations], ups)
     write_landmarks_json(output.with_suffix(".json"), snapped["points"],
                          triangle=snapped["triangle"], barycentric=snapped["barycentric"],
                          uv=snapped["uv"], provenance=prov)
-    texture_name = None
-    if tmesh.texture is not None:  # the template's texture defines the model's texture size
+    texture_name, note = None, "no colour: no texture space (a shape-only model)"
+    if own_image:  # the template's texture defines the model's texture size
         texture_name = output.stem + tmesh.texture.suffix
         write_bytes(output.with_name(texture_name), tmesh.texture.read_bytes())
+        note = "its own texture space"
+    elif space is not None and has_colour(tmesh):
+        image = (read_image(tmesh.texture, max_texels, linear=True, rgb=True)
+                 if tmesh.texture is not None else None)
+        texture_name = output.stem + ".png"
+        write_image(output.with_name(texture_name),
+                    texture_in_space(pruned, tmesh, image, texture_size))
+        note = (f"{'a texture space made for it' if space == 'made' else 'its own texture space'}"
+                f" ({texture_size[0]}x{texture_size[1]}, colour from its "
+                f"{'texture' if tmesh.texture is not None else 'vertices'})")
+    elif space is not None:
+        note = "its own texture coordinates, no colour"
     write_mesh(output, pruned, prov, texture_name)
     return (f"prune: kept {len(pruned.vertices)} of {len(tmesh.vertices)} template points "
-            f"({len(pruned.faces)} faces) present in all {len(registrations)} scans")
+            f"({len(pruned.faces)} faces) present in all {len(registrations)} scans; {note}")
 
 
 @click.command()
@@ -284,8 +311,11 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
             max_texels, output):
     """Warp the texture of (cleaned) SCAN into the template's texture space.
 
-    Texels the scan cannot supply (holes, missing texture coordinates, surface hidden in the
-    scan's own texture image, samples that would blend in the image's background) get alpha 0.
+    The scan's colour comes from its texture image (through every face corner's texture
+    coordinate: an atlas's seams stay sharp) or, without one, from its vertex colours
+    (interpolated over its triangles; --method dense). Texels the scan cannot supply (holes,
+    missing texture coordinates, surface hidden in the scan's own texture image, samples that
+    would blend in the image's background) get alpha 0.
     """
     import numpy as np
 
@@ -294,16 +324,22 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     from facecli.stages.texwarp import warp_texture
 
     tmesh, smesh = read_scan(template), read_scan(scan)
-    if smesh.texture is None or smesh.uv is None:
-        raise InputError(f"{scan}: has no texture to warp")
+    if (smesh.texture is None or smesh.uv is None) and smesh.colors is None:
+        raise InputError(f"{scan}: has no colour to warp (no texture image, no vertex colours)")
     if tmesh.uv is None:
-        raise InputError(f"{template}: the template has no texture coordinates")
+        raise InputError(f"{template}: the template has no texture coordinates (a shape-only "
+                         "template: its scan has no colour)")
     if size is None and tmesh.texture is None:
         raise FaceCliError("the template has no texture image: give --size WxH")
     size = size or image_size(tmesh.texture)
     if max(size) > max_texels:
         raise FaceCliError(f"--size {size[0]}x{size[1]}: each side must be 1..{max_texels}")
-    image = read_image(smesh.texture, max_texels, linear=True, rgb=True)
+    image = None  # the colour on the scan's vertices
+    if smesh.texture is not None and smesh.uv is not None:
+        image = read_image(smesh.texture, max_texels, linear=True, rgb=True)
+    elif method == "tps":
+        raise InputError(f"{scan}: its colour is on its vertices: --method tps needs a texture "
+                         "map (use --method dense)")
     inputs, reg, tuv, suv = [scan, scan_landmarks, template], None, None, None
     if method == "dense":
         if registered is None:

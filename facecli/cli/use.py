@@ -160,16 +160,29 @@ def project(model_path, registered, texture, output, json_path):
 @click.argument("data", type=opt.FolderArg)
 @click.option("--template", default="",
               help="The template NAME (default: DATA/template.txt, else the first scan by name).")
+@click.option("--colour", "colour_file", type=opt.PathArg,
+              help="Also check that every scan carries colour (a texture image with texture "
+                   "coordinates, or vertex colours) or none does, and write FILE for the "
+                   "Makefile: `COLOUR := textured` or `COLOUR := shape`.")
 @stage
-def check_data(data, template):
+def check_data(data, template, colour_file):
     """Check dataset folder DATA before a build: every scan (scans/NAME.ply or .obj, not both)
     has one landmark file (landmarks/NAME.pp, .csv, .json, .fcsv or .mrk.json) and vice versa, and the
-    template is one of the scans. The Makefile's check-data target runs it."""
+    template is one of the scans. The Makefile's check-data target runs it. With --colour, a
+    dataset that mixes scans with and without colour is an error naming those without."""
     from facecli.formats.dataset import check_dataset
 
     found = check_dataset(data, template or None)
+    note = ""
+    if colour_file is not None:
+        from facecli.formats.atomic import write_text
+        from facecli.formats.mesh import dataset_colour
+
+        colour = dataset_colour(found["scans"])
+        write_text(colour_file, f"COLOUR := {colour}\n")
+        note = "; every scan carries colour" if colour == "textured" else "; no scan carries colour"
     return (f"check-data: {data}: {len(found['names'])} scans with landmarks, "
-            f"template {found['template']}")
+            f"template {found['template']}" + note)
 
 
 @click.command()

@@ -1,7 +1,9 @@
-"""Triangle meshes with per-vertex texture coordinates: PLY (ASCII and binary) and OBJ(+MTL).
+"""Triangle meshes with texture coordinates and vertex colours: PLY (ASCII and binary) and OBJ(+MTL).
 
 Texture coordinates follow the OBJ/PLY convention (u to the right, v up; v = 0 is the bottom
-image row); a vertex without one has NaN in both. Units are whatever the file holds (mm).
+image row); a vertex without one has NaN in both. One per vertex (Mesh.uv), and where a mesh has
+seams (an OBJ atlas: several `vt` per vertex; a PLY's per-face `texcoord`) one per face corner
+as well (Mesh.faces_uv, uv_table). Units are whatever the file holds (mm).
 """
 
 import codecs
@@ -39,6 +41,14 @@ class Mesh:
     atlas: for an OBJ whose materials use several textures (read with `atlas=True`), how they
     pack into one image: {"size": (W, H), "regions": [(texture Path, (x, y, w, h)), …]} in
     texels from the top left (images.compose_atlas makes it); uv already points into it.
+    colors: (n, 3) float64 per-vertex colour, sRGB-encoded in [0, 1] (PLY red/green/blue, uchar
+    as /255; OBJ `v x y z r g b`), or None. A scan with colours and no texture image carries its
+    colour on its vertices.
+    faces_uv, uv_table: per-corner texture coordinates, set only when the mesh has seams (a
+    vertex whose corners have different texture coordinates, an OBJ atlas): corner c of face f
+    has uv_table[faces_uv[f, c]]; faces_uv (m, 3) int64, uv_table (t, 2) float64 (NaN where
+    missing). `uv` then holds one of each vertex's corners (the last in the file), for callers
+    that want one per vertex; corner_uv() gives every corner's.
     """
 
     vertices: np.ndarray
@@ -48,6 +58,68 @@ class Mesh:
     props: dict = field(default_factory=dict)
     comments: list = field(default_factory=list)
     atlas: dict | None = None
+    colors: np.ndarray | None = None
+    faces_uv: np.ndarray | None = None
+    uv_table: np.ndarray | None = None
+
+    @property
+    def has_seams(self):
+        """Whether some vertex has corners with different texture coordinates."""
+        return self.faces_uv is not None
+
+    def corner_uv(self):
+        """Texture coordinates (m, 3, 2) of every face corner (NaN where missing), or None."""
+        if self.faces_uv is not None:
+            return self.uv_table[self.faces_uv]
+        return None if self.uv is None else self.uv[self.faces]
+
+    def uv_mesh(self):
+        """The mesh in texture space: (uv points (t, 2), faces (m, 3) into them, vertex (t,) int64
+        = the mesh vertex of each uv point), or None without texture coordinates. Without seams
+        the uv points are the vertices' own (t = n)."""
+        if self.faces_uv is None:
+            return None if self.uv is None else (self.uv, self.faces,
+                                                  np.arange(len(self.vertices)))
+        vertex = np.zeros(len(self.uv_table), np.int64)
+        vertex[self.faces_uv.ravel()] = self.faces.ravel()
+        return self.uv_table, self.faces_uv, vertex
+
+    def unwelded(self):
+        """This mesh with its seams cut open: one vertex per distinct (vertex, texture
+        coordinate), so per-vertex uv describe every corner (for renderers and writers that
+        take one uv per vertex). Returns (Mesh, vertex (n',) int64: each new vertex's index
+        here). Without seams: (self, arange(n))."""
+        tm = self.uv_mesh()
+        if self.faces_uv is None:
+            return self, np.arange(len(self.vertices))
+        uv, faces, vertex = tm
+        props = {k: np.asarray(v)[vertex] for k, v in self.props.items()}
+        colors = None if self.colors is None else self.colors[vertex]
+        return Mesh(self.vertices[vertex], faces, uv.copy(), self.texture, props,
+                    list(self.comments), self.atlas, colors), vertex
+
+
+def corner_texcoords(faces, corners, n):
+    """Per-vertex and per-corner texture coordinates from every face corner's.
+
+    faces (m, 3) int64, corners (m, 3, 2) float64 texture coordinates (NaN where a corner has
+    none), n vertices. A corner without one takes its vertex's (the last corner's that has
+    one). Returns (uv (n, 2): the last corner's per vertex, NaN where none; faces_uv (m, 3)
+    and uv_table (t, 2) when some vertex's corners differ (seams), else None, None).
+    """
+    flat_f = faces.ravel()
+    flat_c = corners.reshape(-1, 2)
+    ok = np.isfinite(flat_c).all(axis=1)
+    uv = np.full((n, 2), np.nan)
+    uv[flat_f[ok]] = flat_c[ok]  # a vertex with several corners keeps the last
+    filled = np.where(ok[:, None], flat_c, uv[flat_f])
+    if not (ok & (filled != uv[flat_f]).any(axis=1)).any():
+        return uv, None, None
+    key = np.c_[flat_f.astype(np.float64), np.nan_to_num(filled, nan=np.inf)]
+    table, index = np.unique(key, axis=0, return_inverse=True)
+    uv_table = table[:, 1:].copy()
+    uv_table[~np.isfinite(uv_table)] = np.nan
+    return uv, index.reshape(-1, 3).astype(np.int64), uv_table
 
 
 def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_VERTICES,
@@ -77,12 +149,68 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
     _validate(path, mesh)
     if no_texture:
-        mesh.texture, mesh.atlas = None, None
+        mesh.texture, mesh.atlas, mesh.colors = None, None, None
     elif isinstance(texname, Path):  # OBJ: resolved through its MTL already
         mesh.texture = texname
     elif texname is not None:
         mesh.texture = resolve_texture(path, texname, allow_outside)
     return mesh
+
+
+def scan_colour(path, allow_outside=False):
+    """Where scan file `path` keeps its colour, as `facecli clean` would keep it: "texture" (a
+    texture image it references, with texture coordinates), "vertex" (per-vertex colours), or
+    None (shape only). A PLY is judged by its header; an OBJ is read. Raises what read_mesh
+    raises (a referenced texture that is missing, a broken file)."""
+    path = Path(path)
+    if path.suffix.lower() != ".ply":
+        mesh = read_mesh(path, allow_outside=allow_outside)
+        if mesh.texture is not None and mesh.uv is not None:
+            return "texture"
+        return "vertex" if mesh.colors is not None else None
+    try:
+        with open(path, "rb") as f:
+            head = f.read(65536)
+            while _end_of_header(head) is None and len(head) < MAX_HEADER_BYTES:
+                more = f.read(65536)
+                if not more:
+                    break
+                head += more
+        _, elements, comments, _ = _parse_ply_header(head)
+    except (ValueError, IndexError, KeyError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: malformed PLY file ({_reason(e)})") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+    props = {name: {p[0] for p in ps} for name, _, ps in elements}
+    vert, face = props.get("vertex", set()), props.get("face", set())
+    texname = None
+    for c in comments:
+        w = c.split(None, 1)
+        if len(w) == 2 and w[0].lower() == "texturefile":
+            texname = w[1].strip()
+    has_uv = any(a in vert and b in vert for a, b in UV_NAMES) or "texcoord" in face
+    if texname is not None and has_uv:
+        resolve_texture(path, texname, allow_outside)
+        return "texture"
+    return "vertex" if any(all(c in vert for c in names) for names in COLOR_NAMES) else None
+
+
+def dataset_colour(paths, allow_outside=False):
+    """Whether a dataset's scans (paths: {NAME: scan file}) carry colour: "textured" when every
+    one does (scan_colour), "shape" when none does. Raises InputError naming the scans without
+    colour when some have it and some do not."""
+    kinds = {name: scan_colour(p, allow_outside) for name, p in sorted(paths.items())}
+    without = [paths[n] for n, k in kinds.items() if k is None]
+    if not without:
+        return "textured"
+    if len(without) == len(kinds):
+        return "shape"
+    listed = ", ".join(str(p) for p in without[:5]) + (f" and {len(without) - 5} more"
+                                                        if len(without) > 5 else "")
+    raise InputError(f"{len(without)} of {len(kinds)} scans carry no colour (no texture image "
+                     f"with texture coordinates, no vertex colours): {listed}; a model needs "
+                     "colour on every scan, or on none (clean with --no-texture, e.g. "
+                     "CLEAN_OPTS=--no-texture, for a shape-only model)")
 
 
 def _reason(e):
@@ -139,8 +267,9 @@ def _validate(path, mesh):
     if F.min() < 0 or F.max() >= len(V):
         raise InputError(f"{path}: face indices out of range (0..{len(V) - 1}): "
                          f"min {int(F.min())}, max {int(F.max())}")
-    if mesh.uv is not None:
-        uv = mesh.uv
+    for uv in (mesh.uv, mesh.uv_table):
+        if uv is None:
+            continue
         missing = ~np.isfinite(uv).all(axis=1)
         uv[missing] = np.nan
         out = ~missing & ((uv < -1e-6) | (uv > 1 + 1e-6)).any(axis=1)
@@ -150,6 +279,11 @@ def _validate(path, mesh):
         # a few outside the image (scanner rows beyond the texture): no colour there, so missing
         uv[out] = np.nan
         np.clip(uv, 0.0, 1.0, out=uv)
+    if mesh.faces_uv is not None and len(mesh.faces_uv) != len(F):
+        raise InputError(f"{path}: {len(mesh.faces_uv)} faces with texture coordinates, "
+                         f"{len(F)} faces")
+    if mesh.colors is not None and not np.isfinite(mesh.colors).all():
+        raise InputError(f"{path}: vertex colours with NaN or infinite values")
 
 
 def _check_count(path, n, max_vertices, faces=0):
@@ -188,6 +322,8 @@ def _read_ply(path, max_vertices):
     if "vertex" not in tables:
         raise ValueError("no vertex element")
     vert = tables["vertex"]
+    types = {name: {p[0]: p[1] for p in props if p[1] != "list"} for name, _, props in elements}
+    faces_uv = uv_table = None
     for c in "xyz":
         if c not in vert:
             raise ValueError(f"no vertex property {c!r}")
@@ -197,6 +333,7 @@ def _read_ply(path, max_vertices):
         if a in vert and b in vert:
             uv = np.stack([vert.pop(a), vert.pop(b)], axis=1).astype(np.float64)
             break
+    colors = _ply_colors(vert, types.get("vertex", {}))
     face = tables.get("face", {})
     polys = face.get("vertex_indices", face.get("vertex_index"))
     F = np.zeros((0, 3), np.int64)
@@ -208,17 +345,42 @@ def _read_ply(path, max_vertices):
             raise ValueError("a face index is not an integer")
         F = _fan(counts, flat.astype(np.int64))
         wedge = face.get("texcoord")
-        if uv is None and wedge is not None:
+        if wedge is not None and (counts == 3).all() and (wedge[0] == 6).all():
+            # one (u, v) per triangle corner (MeshLab's wedge texture coordinates)
+            vuv, faces_uv, uv_table = corner_texcoords(F, wedge[1].reshape(-1, 3, 2), len(V))
+            uv = vuv if uv is None else uv
+        elif uv is None and wedge is not None:
             uv = np.full((len(V), 2), np.nan)
-            if (counts == 3).all() and (wedge[0] == 6).all():  # one (u, v) per triangle corner
-                uv[F.ravel()] = wedge[1].reshape(-1, 2)
     texname = None
     for c in comments:
         w = c.split(None, 1)
         if len(w) == 2 and w[0].lower() == "texturefile":
             texname = w[1].strip()
     props = {k: v.astype(np.float64) for k, v in vert.items() if isinstance(v, np.ndarray)}
-    return Mesh(V, F, uv, None, props, comments), texname
+    return Mesh(V, F, uv, None, props, comments, colors=colors, faces_uv=faces_uv,
+                uv_table=uv_table), texname
+
+
+COLOR_NAMES = (("red", "green", "blue"), ("diffuse_red", "diffuse_green", "diffuse_blue"),
+               ("r", "g", "b"))
+
+
+def _ply_colors(vert, types):
+    """Per-vertex colours (n, 3) float64 in [0, 1] from a PLY vertex table (the properties are
+    removed from it; alpha dropped), or None. Integer types are scaled by their maximum (uchar:
+    /255); floats are taken as given in [0, 1]. types: {property: numpy type code}."""
+    for names in COLOR_NAMES:
+        if all(c in vert for c in names):
+            alpha = {"red": "alpha", "diffuse_red": "diffuse_alpha", "r": "a"}[names[0]]
+            vert.pop(alpha, None)
+            rgb = np.stack([vert.pop(c) for c in names], axis=1).astype(np.float64)
+            t = np.dtype(types.get(names[0], "f8"))
+            if t.kind in "iu":
+                rgb = rgb / float(np.iinfo(t).max)
+            elif np.nanmax(rgb, initial=0.0) > 1.0:  # floats in 0..255 (some writers' habit)
+                rgb = rgb / 255.0
+            return np.clip(rgb, 0.0, 1.0)
+    return None
 
 
 def _end_of_header(head):
@@ -522,8 +684,10 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
 
     Vertices as double (float when `single`, as scanners write them) x, y, z; texture_u/texture_v
     (NaN where missing) when `mesh.uv` is set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
-    `border` or `boundary`, else double); `texture_name` as a `comment TextureFile` line (a bare file name,
-    UTF-8).
+    `border` or `boundary`, else double); `mesh.colors` as uchar red/green/blue (sRGB, as
+    MeshLab writes them); with seams (`mesh.faces_uv`) every corner's texture coordinate as the
+    face list `texcoord` (float, u v per corner, as MeshLab writes wedge texture coordinates);
+    `texture_name` as a `comment TextureFile` line (a bare file name, UTF-8).
     """
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.int64)
@@ -533,15 +697,25 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
     if mesh.uv is not None:
         fields += [("texture_u", real), ("texture_v", real)]
         cols += [mesh.uv[:, 0], mesh.uv[:, 1]]
+    if mesh.colors is not None:
+        rgb = np.round(np.clip(np.asarray(mesh.colors, np.float64), 0.0, 1.0) * 255.0)
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        cols += [rgb[:, 0], rgb[:, 1], rgb[:, 2]]
     for k, v in mesh.props.items():
         fields.append((k, "u1" if k in UCHAR_PROPS else "<f8"))
         cols.append(np.asarray(v))
     vert = np.empty(len(V), np.dtype(fields))
     for (k, _), c in zip(fields, cols):
         vert[k] = c
-    face = np.empty(len(F), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+    face_fields = [("n", "u1"), ("i", "<i4", (3,))]
+    if mesh.faces_uv is not None:
+        face_fields += [("nt", "u1"), ("t", "<f4", (6,))]
+    face = np.empty(len(F), np.dtype(face_fields))
     face["n"] = 3
     face["i"] = F
+    if mesh.faces_uv is not None:
+        face["nt"] = 6
+        face["t"] = mesh.uv_table[mesh.faces_uv].reshape(-1, 6)
     head = ["ply", "format binary_little_endian 1.0"]
     if texture_name:
         head.append(f"comment TextureFile {texture_name}")
@@ -551,7 +725,10 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
     head.append(f"element vertex {len(V)}")
     names = {"u1": "uchar", "<f4": "float", "<f8": "double"}
     head += [f"property {names[t]} {k}" for k, t in fields]
-    head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    head += [f"element face {len(F)}", "property list uchar int vertex_indices"]
+    if mesh.faces_uv is not None:
+        head.append("property list uchar float texcoord")
+    head.append("end_header")
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             # names are UTF-8; a name that came from the file system in an ASCII locale holds
@@ -613,7 +790,7 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
     _check_count(path, len(v_rows), max_vertices, len(f_rows))
     if not v_rows:
         raise ValueError("no vertices (no 'v' lines)")
-    V = _rows_to_array(v_rows, 3, "v")
+    V, colors = _rows_to_array(v_rows, 3, "v", extra=True)
     del v_rows
     VT = _rows_to_array(vt_rows, 2, "vt") if vt_rows else np.zeros((0, 2))
     del vt_rows
@@ -637,12 +814,11 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
     face_material = np.repeat(np.array([-1 if r[3] is None else r[3] for r in runs], np.int64),
                               per_face)
     material = np.repeat(face_material, counts - 2)  # per triangle
-    uv = None
+    uv = faces_uv = uv_table = None
     if nt:
-        uv = np.full((n, 2), np.nan)
-        ok = (T >= 0) & (F >= 0) & (F < n)
-        uv[F[ok]] = VT[T[ok]]  # a vertex with several vt (a seam) keeps the last
-    mesh = Mesh(V, F, uv, None, {})
+        # every corner's vt (a vertex with several, on a seam, keeps them all: Mesh.faces_uv)
+        uv, faces_uv, uv_table = corner_texcoords(F, _corners(VT, T), n)
+    mesh = Mesh(V, F, uv, None, {}, colors=colors, faces_uv=faces_uv, uv_table=uv_table)
     if not mtllib or no_texture:
         return mesh, None
     mtl = _resolve_referenced(path, mtllib, allow_outside, what="material (mtllib)")
@@ -672,6 +848,15 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
 
 
 MISSING = np.iinfo(np.int64).min  # a corner without a vt index
+
+
+def _corners(VT, T):
+    """Texture coordinates (m, 3, 2) of the corners whose vt indices are T (m, 3) (−1: none,
+    NaN) in the table VT (t, 2)."""
+    out = np.full((*T.shape, 2), np.nan)
+    ok = T >= 0
+    out[ok] = VT[T[ok]]
+    return out
 
 
 def _parse_faces(rows):
@@ -723,9 +908,10 @@ def _parse_faces(rows):
     return np.array(counts, np.int64), np.array(vi, np.int64), np.array(ti, np.int64)
 
 
-def _rows_to_array(rows, k, key="v"):
-    """`v`/`vt` rows (bytes after the key) as an (n, k) float64 array (extra numbers, e.g.
-    vertex colours, dropped)."""
+def _rows_to_array(rows, k, key="v", extra=False):
+    """`v`/`vt` rows (bytes after the key) as an (n, k) float64 array (extra numbers dropped).
+    With `extra`, returns (array, colours (n, 3) in [0, 1] or None): the colours of `v x y z r
+    g b` rows (MeshLab's and photogrammetry tools' vertex colours), when every row has them."""
     text = b"\n".join(rows)
     numbers, complete = _numbers(text)
     first = len(rows[0].split())
@@ -735,14 +921,23 @@ def _rows_to_array(rows, k, key="v"):
         token = np.flatnonzero(~sep & np.r_[True, sep[:-1]])
         per_row = np.bincount(np.searchsorted(np.flatnonzero(a == 10), token), minlength=len(rows))
         if (per_row == first).all():
-            return numbers.reshape(len(rows), first)[:, :k].copy()
+            table = numbers.reshape(len(rows), first)
+            if not extra:
+                return table[:, :k].copy()
+            colors = None
+            if first == k + 3:  # x y z r g b
+                colors = table[:, k:k + 3].copy()
+                if np.nanmax(colors, initial=0.0) > 1.0:
+                    colors = colors / 255.0
+                colors = np.clip(colors, 0.0, 1.0)
+            return table[:, :k].copy(), colors
     out = np.empty((len(rows), k))
     for i, r in enumerate(rows):
         w = r.split()[:k]
         if len(w) < k:
             raise ValueError(f"'{key}' line {i + 1} has {len(w)} numbers, want {k}")
         out[i] = [float(x) for x in w]
-    return out
+    return (out, None) if extra else out
 
 
 def _mtl_maps(mtl):
@@ -795,8 +990,8 @@ ATLAS_GAP = 4  # texels between two packed textures: bilinear samples never blee
 def _pack_atlas(mesh, T, material, VT, textures, material_index):
     """Stack the textures of an OBJ's materials into one atlas (top to bottom, in order of
     use, ATLAS_GAP rows apart, padded on the right to the widest) and move every corner's
-    texture coordinate into its material's region; mesh.uv is rebuilt from them (a vertex
-    shared by two materials keeps the last, like a seam). Corners of materials without a
+    texture coordinate into its material's region; mesh.uv, faces_uv and uv_table are rebuilt
+    from them (a vertex shared by two materials is a seam). Corners of materials without a
     texture lose their texture coordinate. Returns the atlas description (Mesh.atlas)."""
     from facecli.formats.images import image_size
 
@@ -810,13 +1005,14 @@ def _pack_atlas(mesh, T, material, VT, textures, material_index):
         for m in ms:
             tri_texture[material == material_index[m]] = k
         y += h + ATLAS_GAP
-    uv = np.full((len(mesh.vertices), 2), np.nan)
+    corners = np.full((*T.shape, 2), np.nan)
     for k, (_, (x0, y0, w, h)) in enumerate(regions):
         sel = (tri_texture == k)[:, None] & (T >= 0)
         corner_uv = VT[T[sel]]
         # pixel (x, y from the top) in the region -> the same texel in the atlas
         u = (x0 + corner_uv[:, 0] * w) / W
         v = 1.0 - (y0 + (1.0 - corner_uv[:, 1]) * h) / H
-        uv[mesh.faces[sel]] = np.stack([u, v], axis=1)
-    mesh.uv = uv
+        corners[sel] = np.stack([u, v], axis=1)
+    mesh.uv, mesh.faces_uv, mesh.uv_table = corner_texcoords(mesh.faces, corners,
+                                                             len(mesh.vertices))
     return {"size": (W, H), "regions": regions}

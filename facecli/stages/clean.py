@@ -4,7 +4,7 @@ surface (Taubin smoothing) and fill in missing texture coordinates from their ne
 import numpy as np
 
 from facecli.errors import InputError
-from facecli.formats.mesh import Mesh
+from facecli.formats.mesh import Mesh, corner_texcoords
 from facecli.geometry import meshops
 
 MIN_VERTICES = 1000
@@ -20,7 +20,9 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     spikes and bridges scanner junk makes).
     The cleaned mesh carries the per-vertex property `boundary` (meshops.boundary_labels: 0
     interior, 1 outer border, 2 hole rim). Texture coordinates missing after cleaning are filled by harmonic (linear) interpolation
-    from the neighbours over the mesh. Raises InputError when nothing face-like is left.
+    from the neighbours over the mesh. Vertex colours (mesh.colors) and, on a mesh with seams,
+    every face corner's texture coordinate (mesh.faces_uv) follow the vertices and faces kept.
+    Raises InputError when nothing face-like is left.
     """
     V, F = mesh.vertices, mesh.faces
     uv = mesh.uv
@@ -40,6 +42,8 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
         merged_uv[inverse[order]] = uv[order]
         uv = merged_uv
     V, F = V[first], inverse[F]
+    colors = None if mesh.colors is None else mesh.colors[first]
+    face_kept = np.arange(len(F))  # which input face each face is (per-corner uv follow it)
     # degenerate and duplicate faces
     degenerate = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
     area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
@@ -51,6 +55,7 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     dup[uniq] = False
     report["removed_faces"] = int((degenerate | dup).sum())
     F = F[~(degenerate | dup)]
+    face_kept = face_kept[~(degenerate | dup)]
     if len(F) == 0:
         raise InputError("nothing is left of the mesh after removing degenerate faces")
     # tiny components (scanner junk)
@@ -60,10 +65,12 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     keep = sizes[face_comp] >= min_component * sizes.max()
     report["removed_components"] = int((sizes > 0).sum() - len(np.unique(face_comp[keep])))
     F = F[keep]
+    face_kept = face_kept[keep]
     used, F = meshops.remove_unreferenced(V, F)
     report["removed_vertices"] = len(V) - len(used)
     V = V[used]
     uv = uv[used] if uv is not None else None
+    colors = colors[used] if colors is not None else None
     if len(V) < MIN_VERTICES:
         raise InputError(f"only {len(V)} vertices left after cleaning (a face scan has at least "
                          f"{MIN_VERTICES})")
@@ -76,10 +83,20 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
             uv = None
         else:
             uv = np.clip(meshops.harmonic_fill(F, uv, known), 0.0, 1.0)
+    faces_uv = uv_table = None
+    if uv is not None and (mesh.faces_uv is not None or report["merged_vertices"]):
+        # seams (in the file, or made by merging the copies of a vertex a scanner wrote once
+        # per texture coordinate): every kept face keeps its corners' texture coordinates; a
+        # corner without one takes its vertex's filled one
+        corners = (mesh.uv_table[mesh.faces_uv[face_kept]] if mesh.faces_uv is not None
+                   else mesh.uv[mesh.faces[face_kept]])
+        corners = np.where(np.isfinite(corners).all(-1, keepdims=True), corners, uv[F])
+        _, faces_uv, uv_table = corner_texcoords(F, corners, len(V))
     report["vertices_out"], report["faces_out"] = len(V), len(F)
     boundary = meshops.boundary_labels(V, F)
     report["holes"] = int(_count_loops(F, boundary == meshops.HOLE_BORDER))
-    return Mesh(V, F, uv, mesh.texture, {"boundary": boundary}), report
+    return Mesh(V, F, uv, mesh.texture, {"boundary": boundary}, colors=colors,
+                faces_uv=faces_uv, uv_table=uv_table), report
 
 
 def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):

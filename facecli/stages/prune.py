@@ -4,6 +4,7 @@ import numpy as np
 
 from facecli.errors import InputError
 from facecli.geometry import meshops
+from facecli.geometry.flatten import TEXTURE_SIZE, flatten  # noqa: F401 (a made space's W × H)
 
 
 def prune_template(vertices, faces, border):
@@ -28,25 +29,78 @@ def prune_template(vertices, faces, border):
     return kept, np.concatenate([F, meshops.close_holes(F, vertices[kept])])
 
 
+
+
+def has_colour(mesh):
+    """Whether a scan Mesh carries colour: a texture image with texture coordinates, or
+    per-vertex colours."""
+    return mesh.colors is not None or (mesh.texture is not None and mesh.uv is not None)
+
+
+def _own_texture_space(template, kept):
+    """Whether the template's own texture coordinates can be the model's texture space on the
+    kept vertices (n',): present on each, and one per vertex there (no seam among the faces
+    between kept vertices)."""
+    if template.uv is None or not np.isfinite(template.uv[kept]).all():
+        return False
+    if template.faces_uv is None:
+        return True
+    inside = np.zeros(len(template.vertices), bool)
+    inside[kept] = True
+    sel = inside[template.faces].all(axis=1)
+    corners = template.uv_table[template.faces_uv[sel]]
+    return bool(np.allclose(corners, template.uv[template.faces[sel]], atol=1e-9))
+
+
 def prune(template, borders, landmarks):
     """The pruned template and its landmarks.
 
-    template: the full (cleaned) template Mesh, with texture coordinates on every vertex it
-    keeps; borders (k, n) bool from the k registrations (see prune_template); landmarks (9, 3)
-    mm on the full template. Returns (pruned Mesh: the kept vertices, faces and uv, with
-    property full_index (n',) = each vertex's index in the full template; the landmarks snapped
-    onto it, a dict as stages.annotate.snap_landmarks returns). Raises InputError without
-    texture coordinates, LandmarkError when pruning cut off a landmark.
+    template: the full (cleaned) template Mesh; borders (k, n) bool from the k registrations
+    (see prune_template); landmarks (9, 3) mm on the full template. Returns (pruned Mesh: the
+    kept vertices and faces, with property full_index (n',) = each vertex's index in the full
+    template; the landmarks snapped onto it, a dict as stages.annotate.snap_landmarks returns;
+    space: what its texture coordinates (pruned.uv) are). space is "template" when the
+    template's own texture coordinates are on every kept vertex without seams (they stay the
+    model's texture space), "made" when the template carries colour (has_colour) but no such
+    coordinates (vertex colours, an atlas with seams): then pruned.uv is a seam-free flattening
+    of the pruned template (geometry.flatten) that texture_in_space fills, and None for a
+    template without colour (a shape-only model; pruned.uv None). Pruning itself never needs
+    texture coordinates. Raises LandmarkError when pruning cut off a landmark, InputError when a
+    texture space must be made and the pruned template is not a disc.
     """
     from facecli.formats.mesh import Mesh
     from facecli.stages.annotate import snap_landmarks
 
     kept, faces = prune_template(template.vertices, template.faces, borders)
-    if template.uv is None or not np.isfinite(template.uv[kept]).all():
-        raise InputError("the template needs texture coordinates on every vertex")
-    pruned = Mesh(template.vertices[kept], faces, template.uv[kept], None,
-                  {"full_index": kept.astype(np.float64)})
-    return pruned, snap_landmarks(landmarks, pruned)
+    V = template.vertices[kept]
+    if _own_texture_space(template, kept):
+        uv, space = template.uv[kept], "template"
+    elif has_colour(template):
+        uv, space = flatten(V, faces, landmarks), "made"
+    else:
+        uv, space = None, None
+    pruned = Mesh(V, faces, uv, None, {"full_index": kept.astype(np.float64)})
+    return pruned, snap_landmarks(landmarks, pruned), space
+
+
+def texture_in_space(pruned, template, image, size):
+    """The template's own colour in the pruned template's texture space (prune's made one),
+    for the image beside template.ply: RGBA (H, W, 4) float32, sRGB-encoded colour, alpha = the
+    texels the template supplies.
+
+    pruned: the pruned Mesh (uv, property full_index); template: the full template Mesh, its
+    colour in `image` (h, w, 3) linear RGB through its texture coordinates, or on its vertices
+    (image None); size (W, H).
+    """
+    from facecli.formats.images import linear_to_srgb
+    from facecli.formats.mesh import Mesh
+    from facecli.stages.texwarp import warp_texture
+
+    itself = Mesh(pruned.vertices, pruned.faces, None, None,
+                  {"valid": np.ones(len(pruned.vertices))})
+    out, _ = warp_texture(pruned, template, image, size, "dense", itself)
+    out[:, :, :3] = linear_to_srgb(out[:, :, :3])
+    return out
 
 
 def crop(registration, pruned):

@@ -9,6 +9,11 @@ Both crop to the template's texture mask (the texels its triangles cover, inside
 boundary loop) and flag texels they cannot trust: no scan surface there (holes, missing texture
 coordinates), a point the scan's texture does not show (hidden behind a more outward surface of
 a cylindrical texture), or a sample that would blend in the image's background.
+
+A scan's colour may live in a texture image (per-vertex texture coordinates, or per-corner ones
+on an atlas with seams: Mesh.faces_uv) or on its vertices (Mesh.colors, no image): `dense` then
+interpolates the vertex colours barycentrically at each texel's point on the scan's triangles,
+in linear light.
 """
 
 import numpy as np
@@ -44,7 +49,7 @@ def scan_coverage(scan, image_shape):
 
     scan: cleaned Mesh with uv (NaN where unknown); image_shape (h, w). Returns dict:
     covered (h, w) bool, texels whose centre some scan triangle covers, eroded by one texel so
-    that bilinear samples never reach the background; depth (h, w) float64 radial depth of the
+    that bilinear samples never reach the background; hit (h, w) bool, the same not eroded; depth (h, w) float64 radial depth of the
     outermost surface (NaN outside, or None without a cylindrical fit); cylinder (fit_cylinder's
     dict). An image of more than BAND_TEXELS texels is rasterized in bands of rows, so memory
     beyond the two (h, w) results stays bounded.
@@ -53,36 +58,47 @@ def scan_coverage(scan, image_shape):
 
     h, w = image_shape[:2]
     cyl = fit_cylinder(scan.vertices, scan.uv)
-    vdepth = radial_depth(cyl, scan.vertices) if cyl is not None else None
+    uv_points, uv_faces, vertex = scan.uv_mesh()  # per corner on an atlas with seams
+    vdepth = radial_depth(cyl, scan.vertices)[vertex] if cyl is not None else None
     covered = np.zeros((h, w), bool)
     depth = None if vdepth is None else np.full((h, w), np.nan)
-    for r0, r1, uv, faces in _bands(scan, w, h):
+    for r0, r1, uv, faces in _bands(uv_points, uv_faces, w, h):
         tri, bary = rasterize(uv, faces, w, r1 - r0, vdepth)
         hit = tri >= 0
         covered[r0:r1] = hit
         if depth is not None:
             depth[r0:r1][hit] = (vdepth[faces[tri[hit]]] * bary[hit]).sum(1)
         del tri, bary
-    return {"covered": binary_erosion(covered, np.ones((3, 3), bool)), "depth": depth,
-            "cylinder": cyl}
+    return {"covered": binary_erosion(covered, np.ones((3, 3), bool)), "hit": covered,
+            "depth": depth, "cylinder": cyl}
 
 
-def _bands(scan, w, h):
+def _bands(uv, faces, w, h):
     """(first row, end row, uv, faces) for each band of rows of a w × h scan texture, each an
-    image of its own: uv moved so that rows r0..r1 of the texture are its rows, and only the
-    faces that reach the band. A texture of at most BAND_TEXELS texels is one band, as is."""
+    image of its own: uv (t, 2) moved so that rows r0..r1 of the texture are its rows, and only
+    the faces (m, 3) into uv that reach the band. A texture of at most BAND_TEXELS texels is one
+    band, as is."""
     rows = max(1, BAND_TEXELS // w)
     if rows >= h:
-        yield 0, h, scan.uv, scan.faces
+        yield 0, h, uv, faces
         return
-    y = (1.0 - scan.uv[:, 1]) * h  # pixel rows of the vertices (raster.uv_to_pixel's)
-    fy = y[scan.faces]
+    y = (1.0 - uv[:, 1]) * h  # pixel rows of the uv points (raster.uv_to_pixel's)
+    fy = y[faces]
     top, bottom = fy.min(axis=1), fy.max(axis=1)  # NaN for a face with a missing corner
     del fy
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         sel = (bottom >= r0 - 1) & (top <= r1 + 1)
-        yield r0, r1, np.stack([scan.uv[:, 0], 1.0 - (y - r0) / (r1 - r0)], axis=1), scan.faces[sel]
+        yield r0, r1, np.stack([uv[:, 0], 1.0 - (y - r0) / (r1 - r0)], axis=1), faces[sel]
+
+
+def scan_uv_at(scan, triangle, bary):
+    """Texture coordinates (q, 2) of points on a scan's triangles (q,) at barycentric (q, 3):
+    through every corner's own texture coordinate (an atlas's seams stay sharp); NaN where a
+    corner has none."""
+    corners = (scan.uv_table[scan.faces_uv[triangle]] if scan.faces_uv is not None
+               else scan.uv[scan.faces[triangle]])
+    return np.einsum("qk,qkd->qd", bary, corners)
 
 
 def warp_dense(template_faces, texel_triangle, texel_bary, registered, valid, scan, image,
@@ -91,23 +107,59 @@ def warp_dense(template_faces, texel_triangle, texel_bary, registered, valid, sc
 
     template_faces (m, 3); texel_triangle (q,), texel_bary (q, 3) from template_texels;
     registered (n, 3) the template's points on the scan (scan frame), valid (n,) bool;
-    scan: the cleaned Mesh (with uv); image (h, w, 3) linear RGB; coverage: scan_coverage.
-    Returns (rgb (q, 3) linear, ok (q,) bool, where (q, 3) the scan surface point each texel's
-    colour came from, mm).
+    scan: the cleaned Mesh (with uv, per corner where it has seams); image (h, w, 3) linear
+    RGB; coverage: scan_coverage. With image None, the colour is the scan's vertex colours
+    (scan.colors, sRGB-encoded), decoded to linear light and interpolated over its triangles
+    (coverage unused). Returns (rgb (q, 3) linear, ok (q,) bool, where (q, 3) the scan surface
+    point each texel's colour came from, mm).
     """
     corners = template_faces[texel_triangle]
     points = np.einsum("qk,qkd->qd", texel_bary, registered[corners])
     _, stri, where, sbary = closest_points(scan.vertices, scan.faces, points)
-    suv = interpolate(scan.uv, scan.faces, stri, sbary)
+    if image is None:
+        from facecli.formats.images import srgb_to_linear
+
+        colour = srgb_to_linear(scan.colors).astype(np.float64)
+        rgb = interpolate(colour, scan.faces, stri, sbary).astype(np.float32)
+        return rgb, valid[corners].all(1), where
+    suv = scan_uv_at(scan, stri, sbary)
     ok = valid[corners].all(1) & np.isfinite(suv).all(1)
     suv = np.where(ok[:, None], suv, 0.5)
     rgb, taps = sample_bilinear(image, suv)
-    ok &= coverage["covered"].ravel()[taps].all(1)
+    inside = coverage["covered"].ravel()[taps].all(1)
+    shown = None
     if coverage["depth"] is not None:
         # NaN (no surface) in a tap makes `shown` NaN and the test False: hidden (no copy)
-        shown, _ = sample_bilinear(coverage["depth"][:, :, None], suv)
-        ok &= radial_depth(coverage["cylinder"], where) >= shown[:, 0] - hidden_tolerance
+        shown = sample_bilinear(coverage["depth"][:, :, None], suv)[0][:, 0]
+    if scan.faces_uv is not None:
+        # an atlas: a chart's edge (a seam) runs through the face, and the texels along it
+        # have taps outside their chart; take the nearest texel of the chart instead
+        edge = ok & ~inside
+        tap = _nearest_hit(suv[edge], taps[edge], coverage["hit"])
+        got = tap >= 0
+        idx = np.flatnonzero(edge)[got]
+        rgb[idx] = image.reshape(-1, image.shape[2])[tap[got]]
+        inside[idx] = True
+        if shown is not None:
+            shown[idx] = coverage["depth"].ravel()[tap[got]]
+    ok &= inside
+    if shown is not None:
+        ok &= radial_depth(coverage["cylinder"], where) >= shown - hidden_tolerance
     return rgb, ok, where
+
+
+def _nearest_hit(uv, taps, hit):
+    """For samples at uv (p, 2) with bilinear taps (p, 4) (flat texel indices) into an image
+    whose texels `hit` (h, w) a scan triangle covers: the covered tap nearest each sample, or
+    −1 where none is covered."""
+    h, w = hit.shape
+    xy = np.stack([uv[:, 0] * w, (1.0 - uv[:, 1]) * h], axis=1)  # raster.uv_to_pixel
+    centre = np.stack([taps % w + 0.5, taps // w + 0.5], axis=-1)  # (p, 4, 2)
+    d = ((centre - xy[:, None, :]) ** 2).sum(-1)
+    d[~hit.ravel()[taps]] = np.inf
+    best = np.argmin(d, axis=1)
+    return np.where(np.isfinite(d.min(axis=1, initial=np.inf)),
+                    np.take_along_axis(taps, best[:, None], 1)[:, 0], -1)
 
 
 def warp_tps(template_uv_texels, template_landmark_uv, scan_landmark_uv, image, coverage):
@@ -133,7 +185,8 @@ def warp_texture(template, scan, image, size, method="dense", registered=None,
     """A scan's texture in the template's texture space, as texwarp writes it.
 
     template: the pruned template Mesh (its uv define the texture space); scan: the cleaned
-    scan Mesh with uv; image (h, w, 3) its texture, linear RGB; size (W, H). method 'dense'
+    scan Mesh with uv; image (h, w, 3) its texture, linear RGB, or None for a scan whose colour
+    is on its vertices (scan.colors; 'dense' only); size (W, H). method 'dense'
     needs `registered`, the scan's registration Mesh (template topology, property `valid`);
     'tps' needs the landmarks' texture coordinates (9, 2) on template and scan. Returns (RGBA
     (H, W, 4) float32: linear RGB, alpha 1 where the scan supplies the texel, else 0 (and
@@ -143,9 +196,15 @@ def warp_texture(template, scan, image, size, method="dense", registered=None,
     from facecli.errors import InputError
 
     width, height = size
+    if template.uv is None:
+        raise InputError("the template has no texture coordinates (a shape-only template)")
+    if image is None and (scan.colors is None or method != "dense"):
+        raise InputError("the scan has no texture image" + (
+            "" if scan.colors is None else " (its colour is on its vertices: --method dense "
+                                           "warps it, tps needs a texture map)"))
     mask, ttri, tbary = template_texels(template.vertices, template.faces, template.uv, width,
                                         height)
-    coverage = scan_coverage(scan, image.shape)
+    coverage = scan_coverage(scan, image.shape) if image is not None else None
     if method == "dense":
         if len(registered.vertices) != len(template.vertices):
             raise InputError(f"{len(registered.vertices)} vertices, the template has "
