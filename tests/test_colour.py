@@ -491,3 +491,33 @@ def test_prune_texture_size_option_defaults_to_the_librarys_size():
 
     (param,) = [p for p in prune.params if p.name == "texture_size"]
     assert param.type.convert(param.default, param, None) == TEXTURE_SIZE
+
+
+def test_clean_never_fills_texture_coordinates_across_a_seam():
+    """An atlas whose two charts sit swapped in the image, with a patch of faces without
+    texture coordinates on the seam: clean fills the patch over the mesh, which knows no
+    charts; a face it would stretch across the atlas loses its texture coordinates (texwarp then
+    flags its texels) instead of showing the wrong part of the image. The rest keep theirs."""
+    from facecli.formats.mesh import corner_texcoords
+    from facecli.stages.clean import clean_scan
+
+    V, F, uv = curved_patch(40, 32)
+    centre = uv[F].mean(1)
+    right = centre[:, 0] > 0.5
+    corners = uv[F] + np.where(right, -0.5, 0.5)[:, None, None] * [1.0, 0.0]
+    patch = (np.abs(centre[:, 0] - 0.5) < 0.06) & (np.abs(centre[:, 1] - 0.5) < 0.1)
+    corners[patch] = np.nan  # faces without vt
+    vuv, faces_uv, uv_table = corner_texcoords(F, corners, len(V), fill=False)  # as OBJ reads
+    assert np.isnan(vuv).any() and faces_uv is not None
+    cleaned, report = clean_scan(Mesh(V, F, vuv, None, faces_uv=faces_uv, uv_table=uv_table),
+                                 smooth_steps=0)
+    assert report["filled_uv"] > 0 and cleaned.has_seams
+    c = cleaned.corner_uv()
+    have = np.isfinite(c).all(axis=(1, 2))
+    assert 0 < (~have).sum() < patch.sum() + 40  # the stretched faces, not the mesh
+    P = cleaned.vertices[cleaned.faces]
+    area = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+    uv_area = 0.5 * np.abs(_signed_areas(c.reshape(-1, 2), np.arange(3 * len(c)).reshape(-1, 3)))
+    ratio = uv_area[have] / area[have]
+    assert ratio.max() < 9 * np.median(ratio)  # no face keeps a texture stretched over the atlas
+    np.testing.assert_allclose(c[~patch & have], corners[~patch & have])  # the others as read

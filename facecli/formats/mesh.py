@@ -99,20 +99,22 @@ class Mesh:
                     list(self.comments), self.atlas, colors), vertex
 
 
-def corner_texcoords(faces, corners, n):
+def corner_texcoords(faces, corners, n, fill=True):
     """Per-vertex and per-corner texture coordinates from every face corner's.
 
     faces (m, 3) int64, corners (m, 3, 2) float64 texture coordinates (NaN where a corner has
-    none), n vertices. A corner without one takes its vertex's (the last corner's that has
-    one). Returns (uv (n, 2): the last corner's per vertex, NaN where none; faces_uv (m, 3)
-    and uv_table (t, 2) when some vertex's corners differ (seams), else None, None).
+    none), n vertices. With `fill`, a corner without one takes its vertex's (the last corner's
+    that has one); without, it stays missing (an OBJ face without vt, a PLY's NaN: only where
+    the mesh has seams, since without them the per-vertex uv are all there is). Returns (uv
+    (n, 2): the last corner's per vertex, NaN where none; faces_uv (m, 3) and uv_table (t, 2)
+    when some vertex's corners differ (seams), else None, None).
     """
     flat_f = faces.ravel()
     flat_c = corners.reshape(-1, 2)
     ok = np.isfinite(flat_c).all(axis=1)
     uv = np.full((n, 2), np.nan)
     uv[flat_f[ok]] = flat_c[ok]  # a vertex with several corners keeps the last
-    filled = np.where(ok[:, None], flat_c, uv[flat_f])
+    filled = np.where(ok[:, None], flat_c, uv[flat_f] if fill else np.nan)
     if not (ok & (filled != uv[flat_f]).any(axis=1)).any():
         return uv, None, None
     key = np.c_[flat_f.astype(np.float64), np.nan_to_num(filled, nan=np.inf)]
@@ -347,7 +349,8 @@ def _read_ply(path, max_vertices):
         wedge = face.get("texcoord")
         if wedge is not None and (counts == 3).all() and (wedge[0] == 6).all():
             # one (u, v) per triangle corner (MeshLab's wedge texture coordinates)
-            vuv, faces_uv, uv_table = corner_texcoords(F, wedge[1].reshape(-1, 3, 2), len(V))
+            vuv, faces_uv, uv_table = corner_texcoords(F, wedge[1].reshape(-1, 3, 2), len(V),
+                                                       fill=False)
             uv = vuv if uv is None else uv
         elif uv is None and wedge is not None:
             uv = np.full((len(V), 2), np.nan)
@@ -817,7 +820,7 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
     uv = faces_uv = uv_table = None
     if nt:
         # every corner's vt (a vertex with several, on a seam, keeps them all: Mesh.faces_uv)
-        uv, faces_uv, uv_table = corner_texcoords(F, _corners(VT, T), n)
+        uv, faces_uv, uv_table = corner_texcoords(F, _corners(VT, T), n, fill=False)
     mesh = Mesh(V, F, uv, None, {}, colors=colors, faces_uv=faces_uv, uv_table=uv_table)
     if not mtllib or no_texture:
         return mesh, None
@@ -1014,5 +1017,5 @@ def _pack_atlas(mesh, T, material, VT, textures, material_index):
         v = 1.0 - (y0 + (1.0 - corner_uv[:, 1]) * h) / H
         corners[sel] = np.stack([u, v], axis=1)
     mesh.uv, mesh.faces_uv, mesh.uv_table = corner_texcoords(mesh.faces, corners,
-                                                             len(mesh.vertices))
+                                                             len(mesh.vertices), fill=False)
     return {"size": (W, H), "regions": regions}

@@ -90,13 +90,45 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
         # corner without one takes its vertex's filled one
         corners = (mesh.uv_table[mesh.faces_uv[face_kept]] if mesh.faces_uv is not None
                    else mesh.uv[mesh.faces[face_kept]])
-        corners = np.where(np.isfinite(corners).all(-1, keepdims=True), corners, uv[F])
+        given = np.isfinite(corners).all(-1)
+        corners = np.where(given[..., None], corners, uv[F])
         _, faces_uv, uv_table = corner_texcoords(F, corners, len(V))
+        filled = ~given.all(axis=1) | (~known)[F].any(axis=1)  # faces with a corner filled
+        if faces_uv is not None and filled.any():
+            faces_uv, uv_table = _unfill_across_seams(V, F, faces_uv, uv_table, filled)
     report["vertices_out"], report["faces_out"] = len(V), len(F)
     boundary = meshops.boundary_labels(V, F)
     report["holes"] = int(_count_loops(F, boundary == meshops.HOLE_BORDER))
     return Mesh(V, F, uv, mesh.texture, {"boundary": boundary}, colors=colors,
                 faces_uv=faces_uv, uv_table=uv_table), report
+
+
+SEAM_STRETCH = 9.0  # a face's uv area per mm² this many times the median's: across a seam
+
+
+def _unfill_across_seams(V, F, faces_uv, uv_table, filled):
+    """On a mesh with seams, texture coordinates filled over the mesh (harmonic_fill, which
+    knows no charts) next to a seam can blend two charts into a triangle stretched across the
+    atlas (as can a face without texture coordinates between two charts, whose corners take
+    their vertices'): its colours would be invented. Faces with a filled corner whose texture area per
+    surface area exceeds SEAM_STRETCH times the median lose their corners' texture
+    coordinates (a NaN row of the table), so texwarp flags their texels instead.
+    V (n, 3), F (m, 3), faces_uv (m, 3), uv_table (t, 2), filled (m,) bool: the faces with a
+    corner filled. Returns (faces_uv, uv_table)."""
+    c = uv_table[faces_uv]
+    uv_area = 0.5 * np.abs((c[:, 1, 0] - c[:, 0, 0]) * (c[:, 2, 1] - c[:, 0, 1])
+                           - (c[:, 2, 0] - c[:, 0, 0]) * (c[:, 1, 1] - c[:, 0, 1]))
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    ratio = uv_area / np.maximum(area, 1e-12)
+    touched = filled
+    if touched.all():
+        return faces_uv, uv_table
+    bad = touched & (ratio > SEAM_STRETCH * np.median(ratio[~touched]))
+    if not bad.any():
+        return faces_uv, uv_table
+    faces_uv = faces_uv.copy()
+    faces_uv[bad] = len(uv_table)
+    return faces_uv, np.vstack([uv_table, [[np.nan, np.nan]]])
 
 
 def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
