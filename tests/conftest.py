@@ -331,11 +331,12 @@ SLOW_TESTS = frozenset({
     "test_export.py::test_bfm_file_reads_back_as_scalismo_faces_reads_it",
     "test_figure_framing.py::test_render_figures_with_the_template_landmarks",
     "test_figure_framing.py::test_render_registration_reports_the_landmark_residuals",
+    "test_figure_framing.py::test_registration_figure_lists_the_landmark_residuals",
     "test_landmark_files.py::test_slicer_files_with_default_labels_and_title_case_import",
     "test_scale.py::test_streamed_align_and_pca_give_the_in_memory_model_to_float32_precision",
 })
 # module -> fixtures whose setup takes several seconds: every test using one is slow
-SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_register_invariance.py": {"base"},
+SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_register_invariance.py": {"pair"},
                  "test_export.py": {"small"}}
 
 

@@ -54,6 +54,17 @@ def test_face_frame_recovers_the_pose_from_landmarks_uv_or_shape():
         assert R[1] @ truth[1] > 0.95, R
 
 
+@pytest.mark.parametrize("pose", [(0, 0, 0), (0, 180, 0), (180, 0, 0), (0, 90, 0), (37, -140, 75)])
+def test_landmark_frame_faces_the_nose_and_is_never_mirrored_in_any_pose(pose):
+    from facecli.render import landmark_frame
+
+    V, F, uv, L, Rp = toy_face(pose=pose)
+    R = landmark_frame(L).rotation()
+    truth = Rp.T  # rows: the face's right, up and out directions
+    assert R[2] @ truth[2] > 0.97 and R[1] @ truth[1] > 0.95 and R[0] @ truth[0] > 0.95, R
+    assert np.linalg.det(R) > 0
+
+
 def test_face_frame_ignores_missing_or_degenerate_uv():
     from facecli.render import face_frame
 
