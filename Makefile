@@ -231,7 +231,7 @@ test: lint
 
 # the fast core (no make, no pipeline builds): the edit-run loop, under a minute
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not build"
+	$(PY) -m pytest -q -m "not build" -n 2
 
 lint: $(STAMP)
 	$(PY) -m ruff check facecli tests bench scripts

@@ -9,11 +9,12 @@ import json
 
 import numpy as np
 import pytest
-from conftest import SAMPLE, SIMPOP, run_cli
 
 from facecli.errors import LandmarkError
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
 from facecli.stages import annotate as an
+
+from conftest import SAMPLE, SIMPOP, run_cli
 
 MIRROR = [an.MIRRORED_NAMES.get(n, n) for n in LANDMARK_NAMES]
 SCANS = ("face01",)

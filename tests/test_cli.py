@@ -4,9 +4,10 @@ import json
 
 import numpy as np
 import pytest
-from conftest import MESHMONK, ROOT, curved_patch, patch_landmarks, run_cli
 
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
+
+from conftest import MESHMONK, ROOT, curved_patch, patch_landmarks, run_cli
 
 
 def assert_user_error(res, code, text, *absent):

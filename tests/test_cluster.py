@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT
 from facecli.formats.archive import load_npz
 from facecli.formats.build import Build
+
+from conftest import ROOT
 
 DASK = str(Path(sys.executable).parent / "dask")
 SAMPLE = ROOT / "sample_data"

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import curved_patch
 
 from facecli.formats.images import read_image, write_image
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
+
+from conftest import curved_patch
 
 # ------------------------------------------------------------------------- EXR colour space
 

@@ -17,13 +17,14 @@ import zipfile
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import curved_patch, patch_landmarks
 
 from facecli.cli import main
 from facecli.formats.archive import load_npz, save_npz
 from facecli.formats.images import write_image
 from facecli.formats.landmarks import LANDMARK_NAMES
 from facecli.formats.mesh import Mesh, write_ply
+
+from conftest import curved_patch, patch_landmarks
 
 RUNNER = CliRunner()
 

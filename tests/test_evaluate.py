@@ -14,12 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, make, run_cli
 
 from facecli.evaluate import measures as ev
 from facecli.evaluate import registration, report
 from facecli.geometry.pca import pca
 from facecli.model import build_combined_model
+
+from conftest import ROOT, make, run_cli
 
 BASELINES = Path(__file__).parent / "baselines" / "evaluation_sample.json"
 

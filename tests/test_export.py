@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from conftest import one_line_error, rotation, run_cli, toy_face
 
 BASELINE = Path("/tmp/base/model.npz")  # a sample_data build, when one is lying around

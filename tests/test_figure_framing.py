@@ -13,12 +13,13 @@ import json
 
 import numpy as np
 import pytest
-from conftest import SAMPLE, covered, one_line_error, run_cli
 from scipy.spatial.transform import Rotation
 
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import read_landmarks, write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
+
+from conftest import SAMPLE, covered, one_line_error, run_cli
 
 pytestmark = pytest.mark.usefixtures("gl")
 
@@ -318,10 +319,10 @@ def test_render_registration_reports_the_landmark_residuals(files, tmp_path):
 def test_meshmonk_template_in_any_pose_shows_front_and_profile():
     """The issue's case: MeshMonk's Template.obj (its own UV layout, which turned the face about
     130° and showed its back) in a random pose, drawn with a marker texture in that layout."""
-    from conftest import MESHMONK
-
     from facecli.figures import mesh_figure
     from facecli.formats.mesh import read_mesh
+
+    from conftest import MESHMONK
 
     path = MESHMONK / "Template.obj"
     if not path.is_file():

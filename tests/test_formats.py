@@ -4,13 +4,14 @@ import json
 
 import numpy as np
 import pytest
-from conftest import MESHMONK, SIMPOP, curved_patch
 
 from facecli.errors import InputError, LandmarkError, LimitError
 from facecli.formats.archive import load_npz, save_npz
 from facecli.formats.images import linear_to_srgb, read_image, srgb_to_linear, write_image
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks, write_pp
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
+
+from conftest import MESHMONK, SIMPOP, curved_patch
 
 POINTS = np.arange(27, dtype=float).reshape(9, 3) * 1.5
 

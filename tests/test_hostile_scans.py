@@ -12,12 +12,13 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from conftest import ROOT, curved_patch, patch_landmarks, run_cli
 
 from facecli.errors import InputError
 from facecli.formats.images import compose_atlas, image_size, read_image, write_image
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.geometry.raster import sample_bilinear
+
+from conftest import ROOT, curved_patch, patch_landmarks, run_cli
 
 LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_left",
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")

@@ -7,10 +7,11 @@ import json
 
 import numpy as np
 import pytest
-from conftest import SAMPLE, run_cli
 
 from facecli.errors import LandmarkError
 from facecli.formats.landmarks import LANDMARK_NAMES, load_landmarks, name_key, read_landmarks, write_pp
+
+from conftest import SAMPLE, run_cli
 
 RNG = np.random.default_rng(7)
 POINTS = RNG.normal(0, 40, (9, 3)).round(4)

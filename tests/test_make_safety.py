@@ -11,10 +11,11 @@ import re
 import subprocess
 
 import pytest
-from make_support import ROOT, make_env
 
 from facecli.errors import InputError
 from facecli.formats.dataset import check_dataset
+
+from make_support import ROOT, make_env
 
 pytestmark = pytest.mark.build
 

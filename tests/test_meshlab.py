@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import curved_patch
 
 from facecli import provenance as pv
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
+
+from conftest import curved_patch
 
 HEADER_BOUND = 10_000  # characters of provenance in a PLY header, whatever the record
 

@@ -17,7 +17,7 @@ def out(request):
     return request.getfixturevalue(request.param)
 
 
-def test_variance_spectrum_is_sane(out):
+def test_shape_modes_are_orthonormal_descending_sample_variances_to_the_kept_fraction(out):
     model = load_npz(out / "model.npz", "model")
     k = len(model["names"])
     var = model["shape_variance"]
@@ -80,11 +80,11 @@ def test_synth_random_and_params(out, tmp_path):
     assert np.allclose(read_mesh(tmp_path / "p.ply").vertices, read_mesh(tmp_path / "q.ply").vertices)
 
 
-def test_synth_errors(out, tmp_path):
+def test_synth_refuses_a_mode_the_model_lacks_and_parameters_that_are_not_numbers(out, tmp_path):
     res = run_cli("synth", out / "model.npz", "--mode", 99, "-o", tmp_path / "x.ply")
     assert res.returncode == 1 and "modes 1.." in res.stderr and not (tmp_path / "x.ply").exists()
     res = run_cli("synth", out / "model.npz", "--params", "a,b", "-o", tmp_path / "x.ply")
-    assert res.returncode == 1 and "comma-separated" in res.stderr
+    assert res.returncode == 2 and "comma-separated" in res.stderr  # a usage error (click)
 
 
 def test_model_records_its_provenance(out):

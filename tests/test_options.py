@@ -3,11 +3,12 @@ seeds, sizes, a stack with no variation, texwarp's PNG preview given to project.
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from facecli.formats.archive import save_npz
 from facecli.formats.mesh import Mesh, write_ply
 from facecli.model import AppearanceModel, build_model
+
+from conftest import run_cli
 
 
 def _aligned(k=6, n=40, rng=None, identical=False):

@@ -6,11 +6,12 @@ same registered vertices. On two cleaned sample_data scans, with the refinement 
 
 import numpy as np
 import pytest
-from conftest import SAMPLE, run_cli
 
 from facecli.formats.landmarks import read_landmarks_json
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.stages.register import register
+
+from conftest import SAMPLE, run_cli
 
 FAR = np.array([-20_000.0, 10_000.0, 20_000.0])  # mm: a scanner's world frame, 20 m off
 REFINE = 2  # two iterations, at the second and the third stiffness level

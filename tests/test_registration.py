@@ -10,11 +10,12 @@ The bounds below leave ~10-15 % for platform differences, not for regressions.
 
 import numpy as np
 import pytest
-from conftest import SAMPLE, SIMPOP, run_cli
-from oracles import build_correspondence_errors
 
 from facecli.formats.mesh import read_mesh
 from facecli.synthetic.groundtruth import correspondence_error, load_gt
+
+from conftest import SAMPLE, SIMPOP, run_cli
+from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
 BOUNDS = {"simpop": (1.8, 2.6), "sample": (1.8, 2.6)}

@@ -15,7 +15,6 @@ import re
 
 import numpy as np
 import pytest
-from conftest import ROOT, curved_patch, patch_landmarks
 from defusedxml.ElementTree import ParseError
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
@@ -27,6 +26,8 @@ from facecli.formats.atomic import all_or_nothing, atomic_path, write_text
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks, read_landmarks_json
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
+
+from conftest import ROOT, curved_patch, patch_landmarks
 
 FAST = settings(max_examples=100, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,

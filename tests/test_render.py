@@ -6,12 +6,13 @@ seconds; the offscreen OpenGL context (EGL, Mesa's software renderer) is made on
 
 import numpy as np
 import pytest
-from conftest import covered, fake_model, one_line_error, run_cli, toy_face
-from oracles import coverage_center
 
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
+
+from conftest import covered, fake_model, one_line_error, run_cli, toy_face
+from oracles import coverage_center
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ verbatim in spirit: whole (k, d) float64 arrays, numpy QR, lstsq gain/offset fit
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from facecli.formats.archive import RowStream, load_npz, save_npz
 from facecli.formats.images import linear_to_srgb, write_image
@@ -16,6 +15,8 @@ from facecli.geometry.layout import to_paper_layout
 from facecli.geometry.pca import basis_blocks, pca_columns
 from facecli.geometry.procrustes import generalized_procrustes
 from facecli.outofcore import ColumnStore
+
+from conftest import run_cli
 
 # ------------------------------------------------------------------ the in-memory oracle
 

@@ -7,13 +7,14 @@ import json
 import igl
 import numpy as np
 import pytest
-from conftest import ROOT, run_cli
 
 from facecli.formats.images import read_image
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
 from facecli.formats.mesh import read_mesh
 from facecli.geometry.closest import interpolate
 from facecli.synthetic.scans import BACKGROUND, simulate_dataset
+
+from conftest import ROOT, run_cli
 
 SMALL = {"n_vertices": 4000, "tex_size": (200, 100)}
 # key: (dtype kind + itemsize, shape with None = scan-dependent), as in the simpop sidecars

@@ -2,14 +2,15 @@
 
 import numpy as np
 import pytest
-from conftest import SAMPLE, SIMPOP, run_cli
-from oracles import evaluate_texture
 
 from facecli.formats.archive import load_npz
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
 from facecli.geometry.layout import from_paper_layout
 from facecli.stages.align import align_textures
+
+from conftest import SAMPLE, SIMPOP, run_cli
+from oracles import evaluate_texture
 
 # measured (docs/accuracy.md): mean error in grey levels over valid texels after a per-channel
 # gain/offset — sample dense 3.99, tps 5.21; simpop dense 4.84, tps 6.94 (these four scans);

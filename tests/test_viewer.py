@@ -13,10 +13,11 @@ import textwrap
 
 import numpy as np
 import pytest
-from conftest import covered, display_env, fake_model, one_line_error, run_cli, toy_face
 
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
+
+from conftest import covered, display_env, fake_model, one_line_error, run_cli, toy_face
 
 # ----------------------------------------------------------------------- state, no window
 
