@@ -7,8 +7,7 @@ outputs; heavy libraries are imported inside the commands, so start-up stays fas
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.files import (provenance_of, read_landmark_json, read_scan, upstream,
-                               write_mesh)
+from facecli.cli.files import provenance_of, read_landmark_json, read_scan, upstream, write_mesh
 from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 
@@ -38,7 +37,7 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     coordinates by linear interpolation from the neighbours over the mesh.
     """
     from facecli.formats.atomic import write_bytes
-    from facecli.formats.images import read_image
+    from facecli.formats.images import check_image
     from facecli.provenance import record
     from facecli.stages.annotate import UNITS
     from facecli.stages.clean import clean_scan
@@ -49,7 +48,7 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     if hint := _units_hint(mesh.vertices):
         warn(f"facecli clean: warning: {scan}: {hint}")
     if mesh.texture is not None:
-        read_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
+        check_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
     try:
         cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, min_component=min_component,
                                      max_edge=max_edge)

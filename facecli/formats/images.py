@@ -10,9 +10,7 @@ import numpy as np
 
 from facecli.errors import InputError, LimitError, OutputError
 from facecli.formats.atomic import atomic_path
-
-MAX_TEXELS = 16384
-
+from facecli.limits import MAX_TEXELS  # noqa: F401  (the readers' default)
 
 CHUNK_VALUES = 1 << 24  # values decoded at a time: memory beyond the output stays ~64 MB
 

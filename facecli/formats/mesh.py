@@ -16,8 +16,8 @@ import numpy as np
 
 from facecli.errors import InputError, LimitError, OutputError
 from facecli.formats.atomic import atomic_path
+from facecli.limits import MAX_VERTICES  # noqa: F401  (the reader's default)
 
-MAX_VERTICES = 5_000_000
 MAX_HEADER_BYTES = 16 << 20  # a PLY header longer than this is refused
 FACES_PER_VERTEX = 4  # a face scan has about 2 triangles per vertex; more faces is refused
 
