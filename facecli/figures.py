@@ -221,11 +221,12 @@ def variance_plot(model, part, width=1000, height=600, source=""):
 # ------------------------------------------------------------------------------------ meshes
 
 def mesh_figure(vertices, faces, uv=None, texture=None, landmarks=None, title="",
-                panel=(560, 640), frame=None):
+                panel=(560, 640), frame=None, colors=None):
     """Front and profile views of one mesh with its texture, optionally its landmarks.
 
-    vertices (n, 3) mm, faces (m, 3); uv (n, 2) and texture (H, W, 3|4) sRGB, or None (a
-    neutral skin colour); landmarks (9, 3) in facecli's order, drawn as numbered spheres.
+    vertices (n, 3) mm, faces (m, 3); uv (n, 2) and texture (H, W, 3|4) sRGB, or per-vertex
+    colors (n, 3) sRGB in [0, 1], or neither (a neutral skin colour); landmarks (9, 3) in
+    facecli's order, drawn as numbered spheres.
     Returns (H, W, 3) float32.
     """
     import matplotlib.patheffects as pe
@@ -234,7 +235,8 @@ def mesh_figure(vertices, faces, uv=None, texture=None, landmarks=None, title=""
     V = np.asarray(vertices, np.float64)
     frame = frame or R.face_frame(V, uv, landmarks)
     pw, ph = panel
-    surf = R.Surface(V, faces, uv if texture is not None else None, texture)
+    surf = R.Surface(V, faces, uv if texture is not None else None, texture,
+                     colors if texture is None else None)
     layers = [surf]
     colors = None
     if landmarks is not None:
@@ -295,11 +297,12 @@ REG_LANDMARK_COLOR = (1.0, 1.0, 1.0)
 
 def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan_uv=None,
                         scan_texture=None, valid=None, max_distance=None, title="",
-                        panel=(440, 500), scan_landmarks=None, reg_landmarks=None):
+                        panel=(440, 500), scan_landmarks=None, reg_landmarks=None,
+                        scan_colors=None):
     """The registered template over the scan, coloured by the point-to-surface distance.
 
     reg_vertices (n, 3), reg_faces (m, 3): the registration (in the scan's frame); scan
-    vertices/faces/uv/texture as in mesh_figure; valid (n,) bool or None (points flagged not
+    vertices/faces/uv/texture (or per-vertex scan_colors) as in mesh_figure; valid (n,) bool or None (points flagged not
     valid are drawn blue). Colour scale 0..max_distance mm (default: the 99th percentile,
     at least 0.5 mm). Left: the scan with its texture; right: the template coloured by distance,
     over the scan in grey; front and profile rows, framed by scan_landmarks (9, 3) mm (the
@@ -328,7 +331,7 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     frame = R.face_frame(SV, landmarks=SL)
     pw, ph = panel
     scan_tex = R.Surface(SV, scan_faces, scan_uv if scan_texture is not None else None,
-                         scan_texture)
+                         scan_texture, scan_colors if scan_texture is None else None)
     scan_grey = R.Surface(SV, scan_faces, color=(0.72, 0.72, 0.72))
     reg = R.Surface(RV, reg_faces, colors=colors, depth_bias=2e-4)
     marks = []

@@ -344,3 +344,23 @@ def test_meshmonk_template_in_any_pose_shows_front_and_profile():
     img = mesh_figure(V @ Q.T + 500.0, F, uv, tex, panel=(pw, ph))
     assert_front(img[70:70 + ph, :pw], "MeshMonk front")
     assert_profile(img[70:70 + ph, pw:2 * pw], "MeshMonk profile")
+
+
+@pytest.mark.usefixtures("gl")
+def test_render_mesh_draws_a_vertex_coloured_scan_in_its_own_colours(tmp_path):
+    """A PLY whose colour lives on its vertices (no texture image) is drawn in those colours,
+    not in the neutral skin colour of an uncoloured mesh."""
+    from conftest import curved_patch
+
+    V, F, _ = curved_patch()
+    red = np.tile([0.9, 0.1, 0.1], (len(V), 1))
+    write_ply(tmp_path / "red.ply", Mesh(V, F, colors=red))
+    write_ply(tmp_path / "plain.ply", Mesh(V, F))
+    for name in ("red", "plain"):
+        res = run_cli("render", "mesh", tmp_path / f"{name}.ply", "-o", tmp_path / f"{name}.png")
+        assert res.returncode == 0, res.stderr
+    img = read_image(tmp_path / "red.png")[..., :3]
+    reddish = (img[..., 0] > 0.45) & (img[..., 1] < 0.2) & (img[..., 2] < 0.2)
+    plain = read_image(tmp_path / "plain.png")[..., :3]
+    assert reddish.sum() > 2000, reddish.sum()
+    assert ((plain[..., 0] > 0.45) & (plain[..., 1] < 0.2) & (plain[..., 2] < 0.2)).sum() < 50

@@ -46,6 +46,7 @@ def read_mesh_and_texture(path, no_texture=False, allow_outside=False):
     from facecli.formats.mesh import read_mesh
 
     mesh = read_mesh(path, no_texture=no_texture, allow_outside=allow_outside)
+    mesh = mesh.unwelded()[0]  # an atlas's seams cut open: every corner keeps its uv
     texture = (read_image(mesh.texture, rgb=True)
                if mesh.texture is not None and mesh.uv is not None else None)
     return mesh, texture
@@ -188,7 +189,8 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
     _png(output)
     mesh, texture = read_mesh_and_texture(mesh_path, no_texture, allow_outside)
     points = read_landmarks(landmarks) if landmarks is not None else None
-    image = mesh_figure(mesh.vertices, mesh.faces, mesh.uv, texture, points, title=mesh_path.name)
+    image = mesh_figure(mesh.vertices, mesh.faces, mesh.uv, texture, points, title=mesh_path.name,
+                        colors=None if no_texture else mesh.colors)
     return f"render mesh: {mesh_path} -> {_write(output, image)}"
 
 
@@ -234,7 +236,8 @@ def render_registration(registered, scan, output, max_distance, landmarks_path, 
                                     texture, valid, max_distance,
                                     title=f"registration check: {_short(registered)} on "
                                           f"{_short(scan)}",
-                                    scan_landmarks=scan_lm, reg_landmarks=reg_lm)
+                                    scan_landmarks=scan_lm, reg_landmarks=reg_lm,
+                                    scan_colors=mesh.colors)
     lms = ""
     if "residuals" in st:
         worst = int(np.argmax(st["residuals"]))
