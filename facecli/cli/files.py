@@ -73,3 +73,80 @@ def write_faces(model, outputs, shapes, textures, prov):
             write_image(path.with_suffix(".png"), img)
             name = path.with_suffix(".png").name
         write_mesh(path, Mesh(pts, model.faces, model.uv), prov, name)
+
+
+def read_registrations(paths):
+    """Registrations in one topology, read one file at a time as align sweeps them
+    (facecli.outofcore.Lazy: memory does not grow with the number of scans).
+
+    Returns (the first Mesh, shapes: k × (n, 3) mm, valid: k × (n,) bool, ups: {i: the
+    provenance record of registration i}, filled as they are read). Reading one that is not in
+    the first's topology raises InputError naming it.
+    """
+    import functools
+
+    import numpy as np
+
+    from facecli.errors import InputError
+    from facecli.outofcore import Lazy
+
+    first = read_scan(paths[0], no_texture=True)
+    n, ups = len(first.vertices), {}
+
+    @functools.lru_cache(maxsize=1)
+    def mesh(i):
+        m = first if i == 0 else read_scan(paths[i], no_texture=True)
+        if len(m.vertices) != n or not np.array_equal(m.faces, first.faces):
+            raise InputError(f"{paths[i]}: not in the topology of {paths[0]} "
+                             f"({len(m.vertices)} vertices, want {n})")
+        ups[i] = provenance_of(m)
+        return m
+
+    shapes = Lazy(len(paths), lambda i: mesh(i).vertices)
+    valid = Lazy(len(paths), lambda i: mesh(i).props.get("valid", np.ones(n)) > 0)
+    return first, shapes, valid, ups
+
+
+def read_textures(paths):
+    """texwarp's EXRs, one at a time (Lazy k × (H, W, 4)), and their provenance records.
+    Raises InputError for a missing one, or one not RGBA of the first's size."""
+    from facecli.errors import InputError
+    from facecli.formats.images import read_image, read_metadata
+    from facecli.outofcore import Lazy
+    from facecli.provenance import EXR_PROVENANCE
+
+    for p in paths:
+        if not p.is_file():
+            raise InputError(f"{p}: no warped texture for {p.stem} (run texwarp)")
+    size = read_image(paths[0]).shape
+
+    def image(i):
+        im = read_image(paths[i])
+        if im.shape != size or im.shape[2] != 4:
+            raise InputError(f"{paths[i]}: the textures must all be RGBA of one size "
+                             f"({im.shape[1]}x{im.shape[0]}x{im.shape[2]}, "
+                             f"{paths[0].name} is {size[1]}x{size[0]}x{size[2]})")
+        return im
+
+    records = [json.loads(r) for r in (read_metadata(p, EXR_PROVENANCE) for p in paths) if r]
+    return Lazy(len(paths), image), records
+
+
+def read_borders(paths, template, n):
+    """The `border` flags (k, n) bool of registrations against `template` (n vertices), and
+    their provenance records; InputError names a file that is not such a registration."""
+    import numpy as np
+
+    from facecli.errors import InputError
+
+    borders, ups = [], []
+    for p in paths:
+        reg = read_scan(p, no_texture=True)
+        if len(reg.vertices) != n or "border" not in reg.props:
+            why = ("no per-vertex 'border' property: not an output of `facecli register`"
+                   if "border" not in reg.props else
+                   f"{len(reg.vertices)} vertices, the template has {n}")
+            raise InputError(f"{p}: not a registration of {template} ({why})")
+        borders.append(reg.props["border"] > 0)
+        ups.append(provenance_of(reg))
+    return np.stack(borders), ups

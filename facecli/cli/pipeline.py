@@ -210,8 +210,8 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     image beside it; a template without colour, none (a shape-only model). Each vertex's
     index in the full template is recorded as the property `full_index`.
     """
-    import numpy as np
 
+    from facecli.cli.files import read_borders
     from facecli.formats.atomic import write_bytes
     from facecli.formats.images import read_image, write_image
     from facecli.formats.landmarks import write_landmarks_json
@@ -220,26 +220,18 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     from facecli.stages.prune import prune as prune_template
 
     tmesh = read_scan(template)
-    borders, ups = [], [provenance_of(tmesh)]
-    for p in registrations:
-        reg = read_scan(p, no_texture=True)
-        if len(reg.vertices) != len(tmesh.vertices) or "border" not in reg.props:
-            why = ("no per-vertex 'border' property: not an output of `facecli register`"
-                   if "border" not in reg.props else
-                   f"{len(reg.vertices)} vertices, the template has {len(tmesh.vertices)}")
-            raise InputError(f"{p}: not a registration of {template} ({why})")
-        borders.append(reg.props["border"] > 0)
-        ups.append(provenance_of(reg))
+    borders, ups = read_borders(registrations, template, len(tmesh.vertices))
     tl = read_landmark_json(template_landmarks)
     try:
-        pruned, snapped, space = prune_template(tmesh, np.stack(borders), tl["points"])
+        pruned, snapped, space = prune_template(tmesh, borders, tl["points"])
     except InputError as e:
         raise InputError(f"{template}: {e}") from None
     except LandmarkError as e:
         raise LandmarkError(f"{template_landmarks}: pruning cut off a landmark: {e}") from None
     own_image = space == "template" and tmesh.texture is not None
     options = {} if own_image or space is None else {"texture_size": list(texture_size)}
-    prov = record("prune", options, [template, template_landmarks, *registrations], ups)
+    prov = record("prune", options, [template, template_landmarks, *registrations],
+                  [provenance_of(tmesh), *ups])
     write_landmarks_json(output.with_suffix(".json"), snapped["points"],
                          triangle=snapped["triangle"], barycentric=snapped["barycentric"],
                          uv=snapped["uv"], provenance=prov)
@@ -377,54 +369,22 @@ def align(registered, output, scale, texture_dir, min_coverage):
 
     Points and texels flagged not valid are missing data: they carry no weight in the fits.
     """
-    import functools
-    import json
-
     import numpy as np
 
+    from facecli.cli.files import read_registrations, read_textures
     from facecli.formats.archive import save_npz
-    from facecli.formats.images import read_image, read_metadata
-    from facecli.outofcore import Lazy
-    from facecli.provenance import EXR_PROVENANCE, record, to_json
+    from facecli.provenance import record, to_json
     from facecli.stages.align import align as align_stack
 
     if len(registered) < 2:
         raise FaceCliError("align needs at least two registered shapes")
-    # one scan's files at a time (facecli.outofcore.Lazy): memory does not grow with the scans
-    first = read_scan(registered[0], no_texture=True)
+    first, shapes, valid, ups = read_registrations(registered)
     n, k = len(first.vertices), len(registered)
-    ups = {}
-
-    @functools.lru_cache(maxsize=1)
-    def mesh(i):
-        m = first if i == 0 else read_scan(registered[i], no_texture=True)
-        if len(m.vertices) != n or not np.array_equal(m.faces, first.faces):
-            raise InputError(f"{registered[i]}: not in the topology of {registered[0]} "
-                             f"({len(m.vertices)} vertices, want {n})")
-        ups[i] = provenance_of(m)
-        return m
-
-    shapes = Lazy(k, lambda i: mesh(i).vertices)
-    valid = Lazy(k, lambda i: mesh(i).props.get("valid", np.ones(n)) > 0)
     uv = first.uv if first.uv is not None else np.zeros((n, 2))
     images, paths, records = None, [], []
     if texture_dir is not None:
         paths = [texture_dir / f"{p.stem}.exr" for p in registered]
-        for p in paths:
-            if not p.is_file():
-                raise InputError(f"{p}: no warped texture for {p.stem} (run texwarp)")
-        size = read_image(paths[0]).shape
-
-        def image(i):
-            im = read_image(paths[i])
-            if im.shape != size or im.shape[2] != 4:
-                raise InputError(f"{paths[i]}: the textures must all be RGBA of one size "
-                                 f"({im.shape[1]}x{im.shape[0]}x{im.shape[2]}, "
-                                 f"{paths[0].name} is {size[1]}x{size[0]}x{size[2]})")
-            return im
-
-        images = Lazy(k, image)
-        records = [json.loads(r) for r in (read_metadata(p, EXR_PROVENANCE) for p in paths) if r]
+        images, records = read_textures(paths)
     arrays, report = align_stack(shapes, valid, first.faces, uv,
                                  np.array([p.stem for p in registered]),
                                  scale=scale, images=images, min_coverage=min_coverage)
