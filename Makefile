@@ -5,6 +5,7 @@ DATA ?= sample_data
 OUT ?= build
 CLEAN_OPTS ?=
 ANNOTATE_OPTS ?=
+AUTO_OPTS ?=
 REGISTER_OPTS ?=
 PRUNE_OPTS ?=
 TEXWARP_OPTS ?=
@@ -83,17 +84,22 @@ else
 TEMPLATE := $(or $(TEMPLATE_LINE),$(firstword $(NAMES)))
 endif
 
-# every scan file gave a NAME, each has a landmark file, the template is one of them: else
-# check-data says what is wrong, and make keeps every name out of the recipes
+# every scan file gave a NAME, the template is one of them and has a landmark file (the other
+# scans may go without: landmark-auto finds theirs): else check-data says what is wrong, and
+# make keeps every name out of the recipes
 missing_landmarks = $(strip $(foreach n,$(NAMES),$(if $(wildcard $(LANDMARK_SUFFIXES:%=$(DATA)/landmarks/$n%)),,$n)))
 DATA_PROBLEM := $(strip $(if $(or $(filter-out $(words $(SCAN_FILES)),$(words $(NAMES))),\
-  $(if $(NAMES),,none),$(call missing_landmarks),$(filter-out 1,$(words $(TEMPLATE))),\
+  $(if $(NAMES),,none),$(filter $(TEMPLATE),$(call missing_landmarks)),$(filter-out 1,$(words $(TEMPLATE))),\
   $(filter-out $(NAMES),$(TEMPLATE))),$(DATA): scan file names make cannot use (letters$(COMMA)\
-  digits$(COMMA) . _ - only)$(COMMA) or no scans$(COMMA) a scan without landmarks or no template scan))
+  digits$(COMMA) . _ - only)$(COMMA) or no scans$(COMMA) a template without landmarks or no template scan))
 ifneq ($(DATA_PROBLEM),)
 NAMES :=
 TEMPLATE :=
 endif
+# the scans without a landmark file (landmark-auto), and the annotated ones besides the template
+AUTO_NAMES := $(call missing_landmarks)
+ANNOTATED := $(filter-out $(AUTO_NAMES) $(TEMPLATE),$(NAMES))
+PRIOR := $(OUT)/template/landmark_prior.json
 
 # --- colour: a textured model, or a shape-only one -------------------------------------------
 # Every scan carries colour (a texture image, or vertex colours) or none does: then the model is
@@ -173,6 +179,17 @@ $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply
 	$(LANDMARK_RULE)
+
+# scans without a landmark file: where the template and every annotated scan put the nine
+# landmarks on the template (one step over the annotated scans), then each such scan's own
+# from a registration without landmarks (docs/method.md, "Landmarks found automatically")
+$(PRIOR): $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
+    $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json)
+	$(FACECLI) landmark-prior $^ -o $@
+$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply \
+    $(OUT)/clean/$(TEMPLATE).ply $(PRIOR)
+	$(FACECLI) landmark-auto $< --template $(OUT)/clean/$(TEMPLATE).ply --prior $(PRIOR) \
+	  -o $@ $(AUTO_OPTS)
 
 # every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
 # (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration)

@@ -243,3 +243,37 @@ def test_simpop_dev_with_five_annotated_scans_gets_landmarks_and_correspondence_
     assert errors.mean() < 2.0, errors.round(2)
     assert (errors > 5.0).mean() < 0.02, errors.round(2)
     assert dense[0] <= 1.10 * dense[1], dense
+
+
+def test_make_finds_the_landmarks_of_scans_without_a_landmark_file(tmp_path):
+    """sample_data with only face01 (the template) and face02 annotated: make plans one
+    landmark-prior over both and a landmark-auto for each of the 13 others (face03's then feed
+    its registration); without the template's landmark file make refuses, naming the problem."""
+    import subprocess
+
+    data = tmp_path / "data"
+    (data / "landmarks").mkdir(parents=True)
+    (data / "scans").symlink_to(SAMPLE / "scans")
+    (data / "template.txt").write_text("face01\n")
+    for n in ("face01", "face02"):
+        (data / "landmarks" / f"{n}.pp").symlink_to(SAMPLE / "landmarks" / f"{n}.pp")
+    out = tmp_path / "out"
+    r = subprocess.run(["make", "-n", "all", f"DATA={data}", f"OUT={out}"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.replace("\\\n", " ").splitlines()
+    prior = [ln for ln in lines if " landmark-prior " in ln]
+    auto = [ln for ln in lines if " landmark-auto " in ln]
+    assert len(prior) == 1 and len(auto) == 13
+    assert prior[0].split()[2:6] == [f"{out}/clean/face01.ply", f"{out}/landmarks/face01.json",
+                                     f"{out}/clean/face02.ply", f"{out}/landmarks/face02.json"]
+    face03 = next(ln for ln in auto if f"{out}/clean/face03.ply" in ln)
+    assert f"-o {out}/landmarks/face03.json" in face03
+    assert not any("annotate-import" in ln and "face03" in ln for ln in lines)
+    assert lines.index(face03) < next(i for i, ln in enumerate(lines)
+                                       if " register " in ln and "clean/face03.ply" in ln)
+    (data / "landmarks" / "face01.pp").unlink()
+    r = subprocess.run(["make", "all", f"DATA={data}", f"OUT={tmp_path / 'out2'}"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode != 0
+    assert "face01.ply: no landmarks" in r.stderr and "template scan must be annotated" in r.stderr

@@ -450,8 +450,9 @@ CASES = [
     # --- dataset folders ----------------------------------------------------------------------
     ("data-no-scans-folder", _check_data({"landmarks/a.csv": "0,0,0\n"}), 3, ["no scans/ folder"]),
     ("data-no-scans", _check_data({"scans/readme.txt": "x"}), 3, ["no scans (.ply or .obj)"]),
-    ("data-scan-without-landmarks", _check_data({"scans/a.ply": "", "scans/b.ply": "",
-                                                 "landmarks/a.pp": ""}), 3, ["b.ply: no landmarks"]),
+    ("data-template-without-landmarks", _check_data({"scans/a.ply": "", "scans/b.ply": "",
+                                                    "landmarks/b.pp": ""}), 3,
+     ["a.ply: no landmarks", "the template scan must be annotated"]),
     ("data-landmarks-without-scan", _check_data({"scans/a.ply": "", "landmarks/a.pp": "",
                                                  "landmarks/z.csv": ""}), 3,
      ["z.csv: landmarks without a scan"]),

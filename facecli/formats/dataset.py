@@ -92,9 +92,10 @@ def check_dataset(folder, template=None):
     """Check dataset folder `folder` (a Path) the way the Makefile will use it.
 
     template: the template NAME (None or "": DATA/template.txt, else the first scan by name).
-    Returns {"names": sorted scan NAMEs, "scans": {NAME: Path}, "landmarks": {NAME: Path},
-    "template": NAME}. Raises InputError listing every problem (a NAME with both a .ply and an
-    .obj scan, a scan without landmarks or landmarks without a scan, several landmark files for
+    Returns {"names": sorted scan NAMEs, "scans": {NAME: Path}, "landmarks": {NAME: Path} (the
+    scans without a landmark file get theirs from landmark-auto), "template": NAME}. Raises
+    InputError listing every problem (a NAME with both a .ply and an .obj scan, a template
+    without landmarks, landmarks without a scan, several landmark files for
     one NAME, a template that is not a scan, a file name or template.txt line the Makefile
     cannot use safely), one line.
     """
@@ -127,10 +128,6 @@ def check_dataset(folder, template=None):
             reported.add(name)
         else:
             landmarks[name] = paths[0]
-    for name, p in scans.items():
-        if name not in landmarks and name not in reported:
-            problems.append(f"{p}: no landmarks (want {lm_dir}/{name}.pp, .csv, .json, "
-                            f".mrk.json or .fcsv)")
     names = sorted(scans)
     if not template:
         template_file = folder / "template.txt"
@@ -153,6 +150,10 @@ def check_dataset(folder, template=None):
         problems.append(f"template '{template}'{origin} is not a scan in {scans_dir} "
                         f"(scans: {', '.join(names[:MAX_LISTED])}"
                         f"{', …' if len(names) > MAX_LISTED else ''})")
+    elif template is not None and template not in landmarks and template not in reported:
+        # the other scans may go without: landmark-auto finds their landmarks
+        problems.append(f"{scans[template]}: no landmarks (want {lm_dir}/{template}.pp, .csv, "
+                        f".json, .mrk.json or .fcsv): the template scan must be annotated")
     if problems:
         more = len(problems) - MAX_LISTED
         raise InputError(f"{_shown(folder)}: " + "; ".join(problems[:MAX_LISTED]) +

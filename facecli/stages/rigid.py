@@ -22,13 +22,16 @@ from facecli.geometry.procrustes import rigid_fit
 # scan's border, or a normal more than 60° off) count as capped
 CAP_MM = 5.0
 NORMAL_COS = 0.5
-SAMPLE_MM = 10.0           # spacing of the template sample of the coarse search
+SAMPLE_MM = 15.0           # spacing of the template sample of the coarse search
 FINE_SAMPLE_MM = 4.0       # and of the final refinement
 TARGET_MM = 3.0            # spacing of the scan sample of the coarse search
 FINE_TARGET_MM = 1.5       # and of the final refinement
-COARSE_ITERATIONS = 8
+COARSE_ITERATIONS = 5
+SEEDS = 64                 # most template-sized pieces of a scan tried (a bust has many)
 FINE_ITERATIONS = 30
-KEEP = 4                   # candidates refined after the coarse search
+KEEP = 6                   # candidates refined after the coarse search
+POINT_WEIGHT = 0.3         # affine_icp: weight of the point-to-point term beside point-to-plane
+ANISOTROPY = 1.5           # affine_icp: the most a face's proportions differ from the template's
 MARGIN_MM = 15.0           # face_region: kept beyond the template's extent
 
 
@@ -66,13 +69,13 @@ def principal_frame(points):
 
 def candidate_poses(source, target, radius):
     """Candidate rigid poses (R (c, 3, 3), t (c, 3)) placing `source` (p, 3) on `target`
-    (q, 3): for the whole target and for every target piece within `radius` mm of a seed (the
-    target's farthest-point seeds, spaced about `radius`), the 24 rotations mapping the
+    (q, 3): for the whole target and for every target piece within `radius` mm of a seed (up
+    to SEEDS farthest-point seeds, spaced about `radius` / 2), the 24 rotations mapping the
     source's principal axes onto the piece's (every sign and order: mirror-symmetric faces
     have look-alike poses), centroid onto centroid."""
     cs, As = principal_frame(source)
     pieces = [target]
-    for seed in _farthest_points(target, radius):
+    for seed in _farthest_points(target, radius / 2, SEEDS):
         piece = target[np.linalg.norm(target - seed, axis=1) < radius]
         if len(piece) >= max(10, 0.2 * len(source)):
             pieces.append(piece)
@@ -172,14 +175,15 @@ def rigid_icp(points, normals, target, R, t, iterations, scale=False, bound=40.0
 
 
 def pose_search(template_vertices, template_faces, target_vertices, target_faces,
-                target_labels=None, scale=False):
+                target_labels=None, scale=True):
     """Place the template on a scan in any pose, without landmarks.
 
     template_vertices (n, 3), template_faces (m, 3); target_vertices (q, 3), target_faces
     (r, 3), target_labels (q,) boundary labels (computed when None). Every candidate_poses
     candidate gets COARSE_ITERATIONS of trimmed ICP (a SAMPLE_MM sample of the template onto a
     TARGET_MM sample of the scan); the KEEP best distinct ones (more than 10° apart) get
-    FINE_ITERATIONS (FINE_SAMPLE_MM onto FINE_TARGET_MM; with `scale`, a similarity fit).
+    FINE_ITERATIONS (FINE_SAMPLE_MM onto FINE_TARGET_MM; with `scale`, the default, a
+    similarity fit: faces differ in size).
 
     Returns a dict: R (3, 3), s, t (3,) with the posed template s R x + t, the winner;
     residual (robust_residual, mm) of the winner; poses, every refined pose as (residual, R,
@@ -252,11 +256,38 @@ def submesh(vertices, faces, keep):
     return used, F
 
 
+def _plane_fit(P1, C, N, point_weight=POINT_WEIGHT):
+    """The affine map M (4, 3), X = P1 M, minimising Σ ((X − C)·N)² + w² |X − C|² over pairs:
+    P1 (k, 4) homogeneous points, C (k, 3) partners, N (k, 3) their unit normals. The
+    point-to-plane term lets the template slide along the surface (no pull towards the
+    target's interior at its border); the small point-to-point term w keeps it determined."""
+    k = len(P1)
+    plane = (P1[:, :, None] * N[:, None, :]).reshape(k, 12)
+    rhs = (N * C).sum(1)
+    point = np.zeros((3 * k, 12))
+    for j in range(3):
+        point[j::3, j::3] = P1 * point_weight
+    A = np.vstack([plane, point])
+    y = np.concatenate([rhs, (C * point_weight).ravel()])
+    return np.linalg.lstsq(A, y, rcond=None)[0].reshape(4, 3)
+
+
+def _bounded(A):
+    """A (3, 3) with its singular values clamped to [1/ANISOTROPY, ANISOTROPY] times their
+    geometric mean, and a rotation part without reflection."""
+    U, S, Vt = np.linalg.svd(A)
+    if np.linalg.det(U @ Vt) < 0:
+        U[:, -1] = -U[:, -1]
+    g = float(np.exp(np.log(np.maximum(S, 1e-12)).mean()))
+    return U @ np.diag(np.clip(S, g / ANISOTROPY, g * ANISOTROPY)) @ Vt
+
+
 def affine_icp(points, normals, target, A, b, iterations, bound=20.0, tol=1e-4):
     """Trimmed affine ICP of points (p, 3) with normals (p, 3) onto a Target from the map
     x -> A x + b (A (3, 3), b (3,)): a face's height, width and depth differ from the
-    template's by different factors, which a similarity cannot take up. Pairs as in rigid_icp.
-    Returns (A, b, residual)."""
+    template's by different factors, which a similarity cannot take up. Pairs as in rigid_icp;
+    A's stretches stay within ANISOTROPY of their geometric mean and it never mirrors, so the
+    template cannot be flattened onto a wall or a chest. Returns (A, b, residual)."""
     P1 = np.hstack([points, np.ones((len(points), 1))])
     prev = np.inf
     for _ in range(iterations):
@@ -268,8 +299,9 @@ def affine_icp(points, normals, target, A, b, iterations, bound=20.0, tol=1e-4):
         if ok.sum() < 12:
             break
         keep = ok & (d <= max(3.0 * np.median(d[ok]), CAP_MM))
-        M, *_ = np.linalg.lstsq(P1[keep], C[keep], rcond=None)
-        A, b = M[:3].T, M[3]
+        M = _plane_fit(P1[keep], C[keep], target.normals[target.tree.query(C[keep])[1]])
+        A = _bounded(M[:3].T)
+        b = M[3]
         res = robust_residual(plane, ok)
         if abs(prev - res) < tol:
             break
