@@ -277,3 +277,23 @@ def test_make_finds_the_landmarks_of_scans_without_a_landmark_file(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode != 0
     assert "face01.ply: no landmarks" in r.stderr and "template scan must be annotated" in r.stderr
+
+
+@pytest.mark.build
+def test_landmark_prior_leaves_out_an_annotation_its_surface_disagrees_with():
+    """face03 annotated with nose_tip and nose_bridge swapped: registered without its
+    landmarks, those two lie far from where face01 and face02 put them on the template, and the
+    prior leaves out exactly them."""
+    from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
+
+    template, _ = _scan("face01")
+    TV, TF = template.vertices, template.faces
+    _, tri, _, bary = closest_points(TV, TF, read_landmarks(SAMPLE / "landmarks" / "face01.pp"))
+    swapped = read_landmarks(SAMPLE / "landmarks" / "face03.pp")
+    a, b = LANDMARK_NAMES.index("nose_tip"), LANDMARK_NAMES.index("nose_bridge")
+    swapped[[a, b]] = swapped[[b, a]]
+    annotated = [(_scan("face02")[0], read_landmarks(SAMPLE / "landmarks" / "face02.pp")),
+                 (_scan("face03")[0], swapped)]
+    prior = al.landmark_prior(TV, TF, tri, bary, annotated)
+    left_out = {(int(i), LANDMARK_NAMES[j]) for i, j in zip(*np.nonzero(~prior["use"]))}
+    assert left_out == {(2, "nose_tip"), (2, "nose_bridge")}, prior["disagreement"].round(1)

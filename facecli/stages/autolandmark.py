@@ -109,7 +109,8 @@ def landmark_prior(template_vertices, template_faces, template_triangle, templat
     Returns a dict: triangle (k, 9), barycentric (k, 9, 3) with k = 1 + len(annotated), the
     template first; use (k, 9) bool, False for a landmark farther than OUTLIER_MM from the
     median of the k on the template (an annotation its surface disagrees with: swapped,
-    misplaced), which auto_landmarks leaves out; disagreement (k, 9) mm those distances;
+    misplaced; with k ≥ 3, else all True: two cannot tell which is wrong), which
+    auto_landmarks leaves out; disagreement (k, 9) mm those distances;
     fit (k,) mm each annotated scan's registration residual (0 for the template).
     """
     TV = np.asarray(template_vertices, np.float64)
