@@ -200,7 +200,10 @@ def test_clean_refuses_the_root_and_the_repository(tmp_path, out):
     """Dry runs: were the refusal missing, make -n only prints the `rm -rf`."""
     data = _dataset(tmp_path / "data")
     res = _make("-n", "clean", f"OUT={out}", f"DATA={data}")
-    assert res.returncode == 2 and "refusing to delete" in res.stderr, res.stderr
+    # refused either way; where the checkout itself lies under the temporary folder (a CI
+    # clone in /tmp), OUT=.. or OUT=/tmp also holds DATA and the overlap check speaks first
+    assert res.returncode == 2, res.stderr
+    assert "refusing to delete" in res.stderr or "overlap" in res.stderr, res.stderr
     assert "rm -rf" not in res.stdout
 
 
