@@ -72,7 +72,8 @@ def pipeline(data, out, dataset, opts, until="all"):
     """The tasks of `make all` for a checked dataset (formats.dataset.check_dataset's dict).
 
     data, out: Paths (absolute, as the workers see them); opts: dict stage -> option string
-    (clean, annotate, register, texwarp, align, pca, evaluate: the Makefile's *_OPTS);
+    (clean, annotate, auto, register, texwarp, align, pca, evaluate: the Makefile's *_OPTS;
+    scans without a landmark file get make's landmark-prior / landmark-auto tasks);
     until: "model" stops at model.npz (no synth, figures or evaluation). Returns the tasks in
     an order where each comes after those it waits for.
     """
@@ -86,12 +87,28 @@ def pipeline(data, out, dataset, opts, until="all"):
                           tuple(str(p) for p in outputs)))
         return key
 
+    marked = dataset["landmarks"]
     for n in names:
         add(f"clean-{n}", ["clean", dataset["scans"][n], "-o", b.clean(n), *o.get("clean", [])],
             outputs=[b.clean(n)])
-        add(f"landmarks-{n}", ["annotate-import", dataset["landmarks"][n], "--mesh", b.clean(n),
-                               "-o", b.landmarks(n), *o.get("annotate", [])],
-            [f"clean-{n}"], [b.landmarks(n)])
+    for n in names:
+        if n in marked:
+            add(f"landmarks-{n}", ["annotate-import", marked[n], "--mesh", b.clean(n),
+                                   "-o", b.landmarks(n), *o.get("annotate", [])],
+                [f"clean-{n}"], [b.landmarks(n)])
+    auto = [n for n in names if n not in marked]
+    if auto:  # make's landmark-prior over the annotated scans, then landmark-auto per scan
+        prior = b.out / "template" / "landmark_prior.json"
+        annotated = [n for n in names if n in marked and n != template]
+        add("landmark-prior", ["landmark-prior", b.clean(template), b.landmarks(template),
+                               *[p for n in annotated for p in (b.clean(n), b.landmarks(n))],
+                               "-o", prior],
+            [f"{s}-{n}" for n in [template, *annotated] for s in ("clean", "landmarks")],
+            [prior])
+        for n in auto:
+            add(f"landmarks-{n}", ["landmark-auto", b.clean(n), "--template", b.clean(template),
+                                   "--prior", prior, "-o", b.landmarks(n), *o.get("auto", [])],
+                [f"clean-{n}", f"clean-{template}", "landmark-prior"], [b.landmarks(n)])
     reg_opts = o.get("register", [])
     for n in names:
         add(f"register-{n}", ["register", b.clean(template), b.landmarks(template), b.clean(n),

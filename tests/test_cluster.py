@@ -22,9 +22,9 @@ DASK = str(Path(sys.executable).parent / "dask")
 SAMPLE = ROOT / "sample_data"
 
 
-def _make_commands(out, *variables):
+def _make_commands(out, *variables, data=SAMPLE):
     """The facecli commands `make -n all` would run (argv after `facecli`), as tuples."""
-    res = subprocess.run(["make", "-n", "--no-print-directory", "all", f"DATA={SAMPLE}",
+    res = subprocess.run(["make", "-n", "--no-print-directory", "all", f"DATA={data}",
                           f"OUT={out}", *variables], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     text = res.stdout.replace("\\\n", " ")
@@ -71,6 +71,27 @@ def test_a_task_reports_a_bad_input_as_its_result_and_skips_after_a_failed_one(t
     assert skipped["code"] is None and skipped["stderr"] == ""
     ok = run_command(["--version"])
     assert ok["code"] == 0
+
+
+def test_build_finds_landmarks_as_make_does_for_scans_without_a_landmark_file(tmp_path):
+    import shutil
+
+    from facecli.cluster import pipeline
+    from facecli.formats.dataset import check_dataset
+
+    data = tmp_path / "data"
+    (data / "scans").mkdir(parents=True)
+    (data / "landmarks").mkdir()
+    for n in ("face01", "face02", "face03", "face04"):
+        for f in (SAMPLE / "scans").glob(f"{n}.*"):
+            shutil.copy(f, data / "scans")
+        if n != "face03":  # face03 gets make's landmark-prior + landmark-auto
+            shutil.copy(SAMPLE / "landmarks" / f"{n}.pp", data / "landmarks")
+    out = tmp_path / "out"
+    want = _make_commands(out, "AUTO_OPTS=--max-rms 9", data=data)
+    tasks = pipeline(data, out, check_dataset(data), {"auto": "--max-rms 9"})
+    assert {t.args for t in tasks} == want
+    assert any(t.args[0] == "landmark-auto" for t in tasks)
 
 
 distributed = pytest.importorskip("distributed")

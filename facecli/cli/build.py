@@ -6,13 +6,14 @@ from facecli.cli import options as opt
 from facecli.cli.runner import say, stage
 from facecli.errors import FaceCliError
 
-STAGE_OPTIONS = ("clean", "annotate", "register", "texwarp", "align", "pca", "evaluate")
+STAGE_OPTIONS = ("clean", "annotate", "auto", "register", "texwarp", "align", "pca", "evaluate")
+COMMANDS = {"annotate": "annotate-import", "auto": "landmark-auto"}
 
 
 def _stage_options(func):
     for name in reversed(STAGE_OPTIONS):
         func = click.option(f"--{name}-opts", default="", metavar='"..."',
-                            help=f"Options passed to every `facecli {name if name != 'annotate' else 'annotate-import'}` "
+                            help=f"Options passed to every `facecli {COMMANDS.get(name, name)}` "
                                  f"(make's {name.upper()}_OPTS).")(func)
     return func
 
