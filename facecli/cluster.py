@@ -68,14 +68,15 @@ def refine_default(register_opts):
         else ["--refine", "20"]
 
 
-def pipeline(data, out, dataset, opts, until="all"):
+def pipeline(data, out, dataset, opts, until="all", textured=True):
     """The tasks of `make all` for a checked dataset (formats.dataset.check_dataset's dict).
 
     data, out: Paths (absolute, as the workers see them); opts: dict stage -> option string
     (clean, annotate, auto, register, texwarp, align, pca, evaluate: the Makefile's *_OPTS;
     scans without a landmark file get make's landmark-prior / landmark-auto tasks);
-    until: "model" stops at model.npz (no synth, figures or evaluation). Returns the tasks in
-    an order where each comes after those it waits for.
+    until: "model" stops at model.npz (no synth, figures or evaluation); textured: False for a
+    dataset whose scans carry no colour (make's shape-only model: no texwarp, align without
+    --textures). Returns the tasks in an order where each comes after those it waits for.
     """
     b = Build(out)
     o = {k: shlex.split(v or "") for k, v in opts.items()}
@@ -122,13 +123,17 @@ def pipeline(data, out, dataset, opts, until="all"):
     for n in names:
         add(f"crop-{n}", ["crop", b.full(n), "--template", b.template, "-o", b.registered(n)],
             [f"register-{n}", "prune"], [b.registered(n)])
+        if not textured:
+            continue
         add(f"texwarp-{n}", ["texwarp", b.clean(n), b.landmarks(n), "--template", b.template,
                              "--registered", b.registered(n), "-o", b.texture(n),
                              *o.get("texwarp", [])],
             [f"clean-{n}", f"landmarks-{n}", f"crop-{n}", "prune"], [b.texture(n)])
-    add("align", ["align", *[b.registered(n) for n in names], "--textures", b.out / "textures",
-                  "-o", b.aligned, *o.get("align", [])],
-        [f"crop-{n}" for n in names] + [f"texwarp-{n}" for n in names], [b.aligned])
+    textures = ["--textures", b.out / "textures"] if textured else []
+    add("align", ["align", *[b.registered(n) for n in names], *textures, "-o", b.aligned,
+                  *o.get("align", [])],
+        [f"crop-{n}" for n in names] + [f"texwarp-{n}" for n in names if textured],
+        [b.aligned])
     add("pca", ["pca", b.aligned, "-o", b.model, *o.get("pca", [])], ["align"],
         [b.model, b.out / "model.csv"])
     if until == "model":

@@ -54,6 +54,9 @@ def test_build_runs_the_commands_make_runs(tmp_path):
         assert set(t.deps) <= set(keys[:i]), t.key
     default = pipeline(SAMPLE, out, check_dataset(SAMPLE), {})
     assert {t.args for t in default} == _make_commands(out)  # make's --refine 20 default
+    shape_only = pipeline(SAMPLE, out, check_dataset(SAMPLE), {"clean": "--no-texture"},
+                          textured=False)  # no texwarp, align without --textures
+    assert {t.args for t in shape_only} == _make_commands(out, "CLEAN_OPTS=--no-texture")
 
 
 def test_a_task_reports_a_bad_input_as_its_result_and_skips_after_a_failed_one(tmp_path):

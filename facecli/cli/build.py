@@ -63,7 +63,16 @@ def build(data, out, template, scheduler, workers, until, retries, **stage_opts)
                            "the dataset and the dataset outside it")
     dataset = check_dataset(data, template)
     opts = {k: stage_opts[f"{k}_opts"] for k in STAGE_OPTIONS}
-    tasks = cluster.pipeline(data, out, dataset, opts, until)
+    from facecli.formats.mesh import dataset_colour
+
+    # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
+    no_texture = "--no-texture" in opts["clean"].split()
+    textured = not no_texture and dataset_colour(dataset["scans"]) == "textured"
+    if not textured:
+        say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
+                                                      if no_texture else "") +
+            ": a shape-only model (no textures, no texture or combined model)")
+    tasks = cluster.pipeline(data, out, dataset, opts, until, textured)
     local = None
     try:
         if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
