@@ -297,3 +297,23 @@ def test_landmark_prior_leaves_out_an_annotation_its_surface_disagrees_with():
     prior = al.landmark_prior(TV, TF, tri, bary, annotated)
     left_out = {(int(i), LANDMARK_NAMES[j]) for i, j in zip(*np.nonzero(~prior["use"]))}
     assert left_out == {(2, "nose_tip"), (2, "nose_bridge")}, prior["disagreement"].round(1)
+
+
+def test_register_refuses_landmarks_whose_warp_folds_the_template():
+    """face02's landmarks with mouth_left and mouth_right exchanged turn over 14 % of the
+    template's triangles in the TPS warp: register refuses them, saying so; its own landmarks
+    turn over none."""
+    from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
+    from facecli.geometry.tps import tps_apply, tps_fit
+    from facecli.stages.register import folded_share, register
+
+    template, _ = _scan("face01")
+    scan, _ = _scan("face02")
+    tl = read_landmarks(SAMPLE / "landmarks" / "face01.pp")
+    sl = read_landmarks(SAMPLE / "landmarks" / "face02.pp")
+    warped = tps_apply(tps_fit(tl, sl), template.vertices)
+    assert folded_share(template.vertices, warped, template.faces) == 0.0
+    a, b = LANDMARK_NAMES.index("mouth_left"), LANDMARK_NAMES.index("mouth_right")
+    sl[[a, b]] = sl[[b, a]]
+    with pytest.raises(ValueError, match="folds the template: 1[0-9].[0-9] %"):
+        register(template.vertices, template.faces, tl, scan, sl)

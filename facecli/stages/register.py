@@ -9,6 +9,18 @@ from facecli.geometry.tps import tps_apply, tps_fit
 from facecli.stages.annotate import check_landmarks
 
 ON_SURFACE_MM = 1e-4
+MAX_FOLDED = 0.01  # share of the template's triangles a landmark warp may turn over
+
+
+def folded_share(template_vertices, warped, faces):
+    """The share of triangles (m, 3) that turn over from the template (n, 3) to its warp
+    (n, 3), after a rigid fit of the warp onto the template: 0 for a smooth warp."""
+    from facecli.geometry.procrustes import rigid_fit
+
+    R, _, _ = rigid_fit(warped, template_vertices)
+    turned = (meshops.face_normals(warped @ R.T, faces)
+              * meshops.face_normals(np.asarray(template_vertices, np.float64), faces)).sum(1) < 0
+    return float(turned.mean()) if len(turned) else 0.0
 
 
 def register(template_vertices, template_faces, template_landmarks, target, target_landmarks,
@@ -32,7 +44,8 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
       moved (n,) mm     how far the closest-point step moved each warped point.
 
     Raises ValueError when either landmark set cannot be a face's (annotate.check_landmarks,
-    the checks that do not depend on the labels) or the warp is degenerate. The result does not
+    the checks that do not depend on the labels), the warp is degenerate, or it folds the
+    template (more than MAX_FOLDED of its triangles turn over: folded_share). The result does not
     depend on the meshes' triangle winding (refine_warp orients the normals it compares).
     """
     for which, points in (("the template's", template_landmarks), ("the scan's", target_landmarks)):
@@ -42,6 +55,11 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
             raise ValueError(f"{which} landmarks: {e}") from None
     tps = tps_fit(template_landmarks, target_landmarks)
     warped = tps_apply(tps, template_vertices)
+    folded = folded_share(template_vertices, warped, template_faces)
+    if folded > MAX_FOLDED:
+        raise ValueError(f"the warp through the landmarks folds the template: {100 * folded:.1f} % "
+                         "of its triangles turn over (a face's landmarks give none: swapped or "
+                         "misplaced landmarks?)")
     tree = surface_tree(target.vertices, target.faces)
     labels = target.props.get("boundary")
     labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
