@@ -99,7 +99,7 @@ def pipeline(data, out, dataset, opts, until="all", textured=True):
                 [f"clean-{n}"], [b.landmarks(n)])
     auto = [n for n in names if n not in marked]
     if auto:  # make's landmark-prior over the annotated scans, then landmark-auto per scan
-        prior = b.out / "template" / "landmark_prior.json"
+        prior = b.landmark_prior
         annotated = [n for n in names if n in marked and n != template]
         add("landmark-prior", ["landmark-prior", b.clean(template), b.landmarks(template),
                                *[p for n in annotated for p in (b.clean(n), b.landmarks(n))],

@@ -264,3 +264,12 @@ def test_canonical_json_triangles_follow_the_names_as_the_points_do(tmp_path):
     got = read_landmarks_json(tmp_path / "l.json")
     assert np.array_equal(got["points"], POINTS) and np.array_equal(got["triangle"], tri)
     assert np.array_equal(got["barycentric"], bary) and np.array_equal(got["uv"], uv)
+
+
+def test_imported_landmarks_say_they_are_manual(scan, tmp_path):
+    """The contract: imported files say "source": "manual" (landmark-auto's say "auto")."""
+    mesh, points = scan
+    res = annotate(csv_file(tmp_path / "a.csv", LANDMARK_NAMES, points), mesh, tmp_path / "o.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "o.json").read_text())
+    assert doc["source"] == "manual" and "confidence" not in doc

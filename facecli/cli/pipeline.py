@@ -129,7 +129,8 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
                                       "left_right": left_right}, [landmarks, mesh_path],
                   [mesh_prov])
     write_landmarks_json(output, snapped["points"], triangle=snapped["triangle"],
-                         barycentric=snapped["barycentric"], uv=snapped["uv"], provenance=prov)
+                         barycentric=snapped["barycentric"], uv=snapped["uv"], provenance=prov,
+                         source="manual")
     d = snapped["distance"]
     return (f"annotate-import: {landmarks.name}: 9 landmarks, snapped by mean {d.mean():.2f} mm, "
             f"max {d.max():.2f} mm")

@@ -6,6 +6,7 @@ writes a build folder asks a `Build` for its paths.
     OUT/clean/NAME.ply          cleaned scans           OUT/landmarks/NAME.json  their landmarks
     OUT/full/NAME.ply           registrations against the full template
     OUT/template/template.ply   the pruned template     OUT/template/template.json its landmarks
+    OUT/template/landmark_prior.json   the annotated scans' landmarks on the full template
     OUT/registered/NAME.ply     registrations cropped to the pruned template
     OUT/textures/NAME.exr       warped textures         OUT/aligned.npz, OUT/model.npz
     OUT/figures/                figures                 OUT/evaluation.json
@@ -49,6 +50,11 @@ class Build:
     @property
     def template_landmarks(self):
         return self.out / "template" / "template.json"
+
+    @property
+    def landmark_prior(self):
+        """Where the annotated scans put the landmarks on the full template (landmark-prior)."""
+        return self.out / "template" / "landmark_prior.json"
 
     @property
     def aligned(self):
