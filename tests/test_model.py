@@ -4,12 +4,13 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from facecli.formats.archive import load_npz
 from facecli.formats.mesh import read_mesh
 from facecli.geometry.layout import from_paper_layout, to_paper_layout
 from facecli.geometry.pca import pca
+
+from conftest import run_cli
 
 
 @pytest.fixture(params=["simpop_build", "sample_build"])
