@@ -125,7 +125,7 @@ $(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(DATA)/scans/$n.ply $(DATA)/sca
 TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
 
 .DELETE_ON_ERROR:
-.PHONY: all test test-fast lint bench sample-data clean venv check-data
+.PHONY: all test test-fast lint bench bench-scale sample-data clean venv check-data
 
 # naming every per-scan file keeps make from treating them as intermediate (and deleting them)
 PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
@@ -255,6 +255,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench.py --data $(DATA)
+
+# peak memory and time of align and pca on simulated studies of N faces (docs/scale.md)
+bench-scale: $(OUT)/aligned.npz | $(STAMP)
+	$(PY) bench/bench_scale.py --source $(OUT) --sizes 50,400
 
 sample-data: $(STAMP)
 	rm -rf sample_data.new
