@@ -199,9 +199,15 @@ def scan_colour(path, allow_outside=False):
 
 def dataset_colour(paths, allow_outside=False):
     """Whether a dataset's scans (paths: {NAME: scan file}) carry colour: "textured" when every
-    one does (scan_colour), "shape" when none does. Raises InputError naming the scans without
-    colour when some have it and some do not."""
-    kinds = {name: scan_colour(p, allow_outside) for name, p in sorted(paths.items())}
+    one does (scan_colour), "shape" when none does; scans that cannot be read do not count (the
+    build stops at their `clean`, with its own line). Raises InputError naming the scans
+    without colour when some have it and some do not."""
+    kinds = {}
+    for name, p in sorted(paths.items()):
+        try:
+            kinds[name] = scan_colour(p, allow_outside)
+        except InputError:
+            continue  # a broken scan: its own `facecli clean` says what is wrong with it
     without = [paths[n] for n, k in kinds.items() if k is None]
     if not without:
         return "textured"
