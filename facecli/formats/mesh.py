@@ -172,13 +172,7 @@ def scan_colour(path, allow_outside=False):
         return "vertex" if mesh.colors is not None else None
     try:
         with open(path, "rb") as f:
-            head = f.read(65536)
-            while _end_of_header(head) is None and len(head) < MAX_HEADER_BYTES:
-                more = f.read(65536)
-                if not more:
-                    break
-                head += more
-        _, elements, comments, _ = _parse_ply_header(head)
+            _, elements, comments, _ = _parse_ply_header(_read_head(f))
     except (ValueError, IndexError, KeyError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: malformed PLY file ({_reason(e)})") from None
     except OSError as e:
@@ -309,15 +303,21 @@ PLY_NEEDED = ("vertex", "face")  # other elements (range_grid, edge, material, â
 FACE_LISTS = ("vertex_indices", "vertex_index", "texcoord")
 
 
+def _read_head(f):
+    """The bytes of an open PLY file up to and including its header (at most
+    MAX_HEADER_BYTES, read in 64 kB blocks; the body may follow in the same bytes)."""
+    head = f.read(65536)
+    while _end_of_header(head) is None and len(head) < MAX_HEADER_BYTES:
+        more = f.read(65536)
+        if not more:
+            break
+        head += more
+    return head
+
+
 def _read_ply(path, max_vertices):
     with open(path, "rb") as f:
-        head = f.read(65536)
-        while _end_of_header(head) is None and len(head) < MAX_HEADER_BYTES:
-            more = f.read(65536)
-            if not more:
-                break
-            head += more
-        fmt, elements, comments, start = _parse_ply_header(head)
+        fmt, elements, comments, start = _parse_ply_header(_read_head(f))
         counts = {name: n for name, n, _ in elements}
         _check_count(path, counts.get("vertex", 0), max_vertices, counts.get("face", 0))
         f.seek(start)
