@@ -213,10 +213,10 @@ $(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registe
 # with colour: each scan's texture in the template's texture space; without: a shape-only model
 SHAPE_ONLY := make: no scan carries colour$(if $(NO_TEXTURE), (CLEAN_OPTS has --no-texture)): a \
   shape-only model (no textures$(COMMA) no texture or combined model)
-$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(TEXTURES)
+$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(TEXTURES) $(OUT)/template/template.ply
 	$(if $(TEXTURES),,@echo "$(SHAPE_ONLY)")
 	$(FACECLI) align $(NAMES:%=$(OUT)/registered/%.ply) $(if $(TEXTURES),--textures $(OUT)/textures) \
-	  -o $@ $(ALIGN_OPTS)
+	  --template $(OUT)/template/template.ply -o $@ $(ALIGN_OPTS)
 
 $(OUT)/model.npz: $(OUT)/aligned.npz
 	$(FACECLI) pca $< -o $@ $(PCA_OPTS)

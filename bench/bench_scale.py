@@ -48,7 +48,7 @@ def simulate(source, n_faces, out, seed=0):
                                            valid.astype(float))
     images = np.stack([read_image(src.texture(n)) for n in names])  # (k0, H, W, 4) linear
     rng = np.random.default_rng(seed)
-    faces, uv = meshes[0].faces, meshes[0].uv
+    faces = meshes[0].faces
     for j in range(n_faces):
         pick = rng.choice(k0, 3, replace=False)
         w = rng.dirichlet(np.ones(3))
@@ -63,7 +63,7 @@ def simulate(source, n_faces, out, seed=0):
         shape = shape @ rot.T + rng.normal(0, 10, 3)
         name = f"sim{j:05d}"
         write_ply(Path(out, "registered", f"{name}.ply"),
-                  Mesh(shape, faces, uv, None, {"valid": valid[top].astype(np.uint8)}))
+                  Mesh(shape, faces, None, None, {"valid": valid[top].astype(np.uint8)}))
         rgb = np.einsum("i,ihwc->hwc", w, images[pick, :, :, :3])
         rgb = rgb * rng.uniform(0.85, 1.15, 3) + rng.uniform(-0.03, 0.03, 3)
         rgb = np.clip(rgb + rng.normal(0, 0.005, rgb.shape), 0.0, 1.0)
@@ -109,6 +109,7 @@ def main():
             print(f"N = {n}: simulated in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
             regs = sorted(str(p) for p in (study / "registered").glob("*.ply"))
             steps = [("align", [*facecli, "align", *regs, "--textures", str(study / "textures"),
+                                "--template", str(Path(args.source, "template", "template.ply")),
                                 "-q", "-o", str(study / "aligned.npz")]),
                      ("pca", [*facecli, "pca", str(study / "aligned.npz"), "-q",
                               "-o", str(study / "model.npz")])]

@@ -130,9 +130,9 @@ def pipeline(data, out, dataset, opts, until="all", textured=True):
                              *o.get("texwarp", [])],
             [f"clean-{n}", f"landmarks-{n}", f"crop-{n}", "prune"], [b.texture(n)])
     textures = ["--textures", b.out / "textures"] if textured else []
-    add("align", ["align", *[b.registered(n) for n in names], *textures, "-o", b.aligned,
-                  *o.get("align", [])],
-        [f"crop-{n}" for n in names] + [f"texwarp-{n}" for n in names if textured],
+    add("align", ["align", *[b.registered(n) for n in names], *textures, "--template",
+                  b.template, "-o", b.aligned, *o.get("align", [])],
+        [f"crop-{n}" for n in names] + [f"texwarp-{n}" for n in names if textured] + ["prune"],
         [b.aligned])
     add("pca", ["pca", b.aligned, "-o", b.model, *o.get("pca", [])], ["align"],
         [b.model, b.out / "model.csv"])

@@ -94,7 +94,7 @@ def good(tmp_path_factory):
                    d / "template/template.ply", "--registered", d / "registered" / f"{n}.ply",
                    "-o", d / "textures" / f"{n}.exr")]
     steps += [("align", d / "registered/scan.ply", d / "registered/shifted.ply", "--textures",
-               d / "textures", "-o", d / "aligned.npz"),
+               d / "textures", "--template", d / "template/template.ply", "-o", d / "aligned.npz"),
               ("pca", d / "aligned.npz", "-o", d / "model.npz")]
     for args in steps:
         res = cli(*args)
@@ -514,6 +514,16 @@ CASES = [
                                            ["align", g / "registered/scan.ply", t / "s.ply",
                                             "-o", t / "a.npz"], [t / "a.npz"]), 3,
      ["not in the topology of"]),
+    ("align-textures-without-texture-space", lambda g, t: (
+        ["align", g / "registered/scan.ply", g / "registered/shifted.ply", "--textures",
+         g / "textures", "-o", t / "a.npz"], [t / "a.npz"]), 3,
+     ["scan.ply: no texture coordinates", "give --template"]),
+    ("align-template-of-another-topology", lambda g, t: (_small_mesh(t / "s.ply") or
+                                                         ["align", g / "registered/scan.ply",
+                                                          g / "registered/shifted.ply",
+                                                          "--template", t / "s.ply",
+                                                          "-o", t / "a.npz"], [t / "a.npz"]), 3,
+     ["s.ply: not the template of"]),
     ("synth-sd-without-mode", lambda g, t: (["synth", g / "model.npz", "--sd", "2", "-o", t / "f.ply"],
                                             [t / "f.ply"]), 1, ["--sd needs --mode"]),
     ("project-wrong-vertex-count", lambda g, t: (_small_mesh(t / "s.ply") or

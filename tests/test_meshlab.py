@@ -146,3 +146,7 @@ def test_every_ply_of_a_make_all_build_opens_in_meshlab(sample_build):
         mesh = read_mesh(p)
         assert pv.from_ply_comments(mesh.comments), f"{p}: no provenance record"
         assert _meshlab_vertices(p) == len(mesh.vertices), p
+        # texture coordinates come with the texture they index, beside the file
+        names = [line.split(" ", 2)[2] for line in header if line.startswith("comment TextureFile ")]
+        if any(line.startswith("property") and line.endswith(" texture_u") for line in header):
+            assert names and (p.parent / names[0]).is_file(), f"{p}: texture_u without a TextureFile"

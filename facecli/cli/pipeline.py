@@ -176,7 +176,7 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
                    sl["provenance"]])
     props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8),
              "moved": reg["moved"]}
-    write_mesh(output, Mesh(reg["vertices"], tmesh.faces, tmesh.uv, None, props), prov)
+    write_mesh(output, Mesh(reg["vertices"], tmesh.faces, None, None, props), prov)
     moved = reg["moved"][reg["valid"]]
     return (f"register: {scan.name}: {len(moved)} of {len(reg['valid'])} points valid, "
             + (f"refined in {refine} iterations, " if refine else "") +
@@ -360,15 +360,20 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
               help="Also remove size (full Procrustes). By default size is kept.")
 @click.option("--textures", "texture_dir", type=opt.FolderArg,
               help="Folder of warped textures NAME.exr (from texwarp), one per registered NAME.")
+@click.option("--template", type=opt.PathArg,
+              help="The pruned template (from `facecli prune`): its texture coordinates are the "
+                   "model's texture space (needed with --textures).")
 @click.option("--min-coverage", default=0.5, show_default=True, type=opt.Finite(0, 1),
               help="Keep texels valid in at least this fraction of the scans; the others leave "
                    "the model's texture mask.")
 @stage
-def align(registered, output, scale, texture_dir, min_coverage):
+def align(registered, output, scale, texture_dir, template, min_coverage):
     """Align registered shapes by generalized partial Procrustes (rotation + translation) and,
     with --textures, their textures by a 1-D Procrustes (intensity and colour balance removed).
 
     Points and texels flagged not valid are missing data: they carry no weight in the fits.
+    The model's faces and texture coordinates come from --template (else from the first
+    registration).
     """
     import numpy as np
 
@@ -381,7 +386,17 @@ def align(registered, output, scale, texture_dir, min_coverage):
         raise FaceCliError("align needs at least two registered shapes")
     first, shapes, valid, ups = read_registrations(registered)
     n, k = len(first.vertices), len(registered)
-    uv = first.uv if first.uv is not None else np.zeros((n, 2))
+    inputs, uv = list(registered), first.uv
+    if template is not None:
+        space = read_scan(template, no_texture=True)
+        if len(space.vertices) != n or not np.array_equal(space.faces, first.faces):
+            raise InputError(f"{template}: not the template of {registered[0]} "
+                             f"({len(space.vertices)} vertices, want {n})")
+        inputs, uv = [*registered, template], space.uv
+    if uv is None and texture_dir is not None:
+        raise InputError(f"{template or registered[0]}: no texture coordinates, so no texture "
+                         "space for --textures (give --template, the pruned template.ply)")
+    uv = uv if uv is not None else np.zeros((n, 2))
     images, paths, records = None, [], []
     if texture_dir is not None:
         paths = [texture_dir / f"{p.stem}.exr" for p in registered]
@@ -390,7 +405,7 @@ def align(registered, output, scale, texture_dir, min_coverage):
                                  np.array([p.stem for p in registered]),
                                  scale=scale, images=images, min_coverage=min_coverage)
     prov = record("align", {"scale": scale, "textures": texture_dir is not None,
-                            "min_coverage": min_coverage}, [*registered, *paths],
+                            "min_coverage": min_coverage}, [*inputs, *paths],
                   [ups[i] for i in range(k)] + records)
     save_npz(output, "aligned", {**arrays, "provenance": np.array(to_json(prov))})
     note = ""

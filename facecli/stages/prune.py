@@ -108,8 +108,9 @@ def crop(registration, pruned):
 
     registration: Mesh in the full template's topology with per-vertex `valid` (and `moved`);
     pruned: the pruned template Mesh (property full_index). Returns the Mesh in the pruned
-    topology: vertices (n', 3), pruned.faces, pruned.uv, props valid (and moved). Raises
-    InputError when the two do not belong together.
+    topology: vertices (n', 3), pruned.faces, props valid (and moved); no texture coordinates
+    (the model's texture space is the pruned template's). Raises InputError when the two do not
+    belong together.
     """
     from facecli.formats.mesh import Mesh
 
@@ -119,4 +120,4 @@ def crop(registration, pruned):
     if idx.max() >= len(registration.vertices) or "valid" not in registration.props:
         raise InputError("not a registration against this template's full version")
     props = {k: registration.props[k][idx] for k in ("valid", "moved") if k in registration.props}
-    return Mesh(registration.vertices[idx], pruned.faces, pruned.uv, None, props)
+    return Mesh(registration.vertices[idx], pruned.faces, None, None, props)
