@@ -17,6 +17,12 @@ LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_lef
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
 INVALID_COLOR = (0.15, 0.45, 0.95)
 DISTANCE_CMAP = "YlOrRd"
+# top of the registration figures' colour scale, mm: one fixed scale, so that every scan's
+# figure (each drawn in its own process) shows the same distance in the same colour. About a
+# scanner's point spacing: a registration whose points lie on the scan stays pale, one that
+# cuts corners by more than a point spacing shows red (beyond it: the darkest red, and the
+# colourbar's arrow)
+DISTANCE_SCALE_MM = 1.0
 
 
 # ------------------------------------------------------------------------------- composition
@@ -296,22 +302,23 @@ REG_LANDMARK_COLOR = (1.0, 1.0, 1.0)
 
 
 def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan_uv=None,
-                        scan_texture=None, valid=None, max_distance=None, title="",
+                        scan_texture=None, valid=None, max_distance=DISTANCE_SCALE_MM, title="",
                         panel=(440, 500), scan_landmarks=None, reg_landmarks=None,
                         scan_colors=None):
     """The registered template over the scan, coloured by the point-to-surface distance.
 
     reg_vertices (n, 3), reg_faces (m, 3): the registration (in the scan's frame); scan
     vertices/faces/uv/texture (or per-vertex scan_colors) as in mesh_figure; valid (n,) bool or None (points flagged not
-    valid are drawn blue). Colour scale 0..max_distance mm (default: the 99th percentile,
-    at least 0.5 mm). Left: the scan with its texture; right: the template coloured by distance,
+    valid are drawn blue). Colour scale 0..max_distance mm (distance_colors: the same
+    on every figure unless the caller varies it). Left: the scan with its texture; right: the template coloured by distance,
     over the scan in grey; front and profile rows, framed by scan_landmarks (9, 3) mm (the
     scan's own, facecli's order) when given, else by the scan's shape.
     reg_landmarks (9, 3) mm: where the registration puts the template's landmarks (landmarks_on
     with the template's triangles); with both, the nine landmark residuals |scan − reg| are
     drawn (the scan's landmarks black, the registration's white, numbered) and listed.
-    Returns (image (H, W, 3) float32, stats dict: mean, p95, max mm, n, invalid; with both
-    landmark sets also residuals (9,) mm, residual_mean, residual_max).
+    Returns (image (H, W, 3) float32, stats dict: mean, p95, max mm, n, invalid, scale (the
+    colour scale's top, mm), above (points beyond it); with both landmark sets also
+    residuals (9,) mm, residual_mean, residual_max).
     """
     import matplotlib.patheffects as pe
     from matplotlib import cm, colormaps
@@ -321,11 +328,8 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     SV = np.asarray(scan_vertices, np.float64)
     d = registration_distances(RV, reg_faces, SV, scan_faces)
     valid = np.ones(len(RV), bool) if valid is None else np.asarray(valid, bool)
-    if max_distance is None:
-        max_distance = _nice_ceil(max(np.percentile(d, 99), 0.5))
+    colors = distance_colors(d, max_distance, valid)
     cmap = colormaps[DISTANCE_CMAP]
-    colors = cmap(np.clip(d / max_distance, 0, 1))[:, :3]
-    colors[~valid] = INVALID_COLOR
     SL = None if scan_landmarks is None else np.asarray(scan_landmarks, np.float64)
     RL = None if reg_landmarks is None else np.asarray(reg_landmarks, np.float64)
     frame = R.face_frame(SV, landmarks=SL)
@@ -341,7 +345,8 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
             sv, sf, _ = R.icospheres(pts, radius)
             marks.append(R.Surface(sv, sf, color=color, depth_bias=4e-4))
     stats = {"n": int(len(d)), "mean": float(d.mean()), "p95": float(np.percentile(d, 95)),
-             "max": float(d.max()), "invalid": int((~valid).sum())}
+             "max": float(d.max()), "invalid": int((~valid).sum()),
+             "scale": float(max_distance), "above": int((d > max_distance).sum())}
     residuals = None
     if SL is not None and RL is not None:
         residuals = np.linalg.norm(SL - RL, axis=1)
@@ -371,7 +376,7 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     ax = c.axes(left + 2 * pw + 30, top + 40, 22, 2 * ph - 160)
     c.fig.colorbar(cm.ScalarMappable(Normalize(0, max_distance), cmap), cax=ax,
                    extend="max" if d.max() > max_distance else "neither")
-    ax.set_ylabel("distance (mm)", fontsize=13)
+    ax.set_ylabel(f"distance (mm), fixed scale 0–{max_distance:g} mm", fontsize=13)
     ax.tick_params(labelsize=11)
     bx, by = left + 2 * pw + 30, top + 2 * ph - 90
     c.fig.add_artist(_swatch(c, bx, by, INVALID_COLOR))
@@ -393,6 +398,20 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
            "registered template and the scan; grey: scan outside the template", size=11,
            color="0.45")
     return c.array(), stats
+
+
+def distance_colors(distances, max_distance=DISTANCE_SCALE_MM, valid=None):
+    """RGB colours (n, 3) in [0, 1] of distances (n,) mm on the fixed scale 0..max_distance mm
+    (DISTANCE_CMAP; beyond it the top colour); points not valid (valid (n,) bool False) in
+    INVALID_COLOR. A distance's colour depends on nothing else: the same mm is the same colour
+    on every scan's figure."""
+    from matplotlib import colormaps
+
+    d = np.asarray(distances, np.float64)
+    colors = colormaps[DISTANCE_CMAP](np.clip(d / max_distance, 0, 1))[:, :3]
+    if valid is not None:
+        colors[~np.asarray(valid, bool)] = INVALID_COLOR
+    return colors
 
 
 def _swatch(c, x, y, color, size=22):
@@ -418,15 +437,6 @@ def _missing(model, part, source):
     has = model.parts()
     return (f"no {part} model in this file\n{source + ' holds ' if source else 'it holds '}"
             f"{' and '.join(f'the {p} model' for p in has) if has else 'no model'}")
-
-
-def _nice_ceil(x):
-    """The smallest of 1, 2, 2.5, 5 × 10^k that is ≥ x."""
-    e = 10 ** np.floor(np.log10(x))
-    for f in (1, 2, 2.5, 5, 10):
-        if f * e >= x - 1e-12:
-            return float(f * e)
-    return float(10 * e)
 
 
 # ------------------------------------------------------------------------- evaluation plots

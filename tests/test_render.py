@@ -11,7 +11,7 @@ from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
 
-from conftest import covered, fake_model, one_line_error, run_cli, toy_face
+from conftest import covered, curved_patch, fake_model, one_line_error, run_cli, toy_face
 from oracles import coverage_center
 
 
@@ -265,6 +265,54 @@ def test_render_mesh_and_registration_show_the_texture_and_invalid_vertices(toy_
     assert "not valid" in res.stderr
     img = read_image(out)
     assert img.shape[1] >= 800 and covered(img).any()
+
+
+@pytest.mark.usefixtures("gl")
+@pytest.mark.build  # slow (two renders in their own processes): make test runs it
+def test_registration_figures_of_two_scans_show_the_same_mm_in_the_same_colour(tmp_path):
+    """Each scan's registration figure is drawn in its own process (one make rule per scan):
+    on the fixed colour scale, a registration 0.3 mm off everywhere and one 0.3 mm off but
+    4 mm in a patch show the 0.3 mm part in the same colours (a per-scan scale, e.g. to the
+    99th percentile, would draw it pale on one and orange on the other)."""
+    from facecli.figures import DISTANCE_SCALE_MM, distance_colors
+
+    V, F, uv = curved_patch()  # a cylinder about the axis x = 0, z = -60 (r = 80 mm)
+    normal = (V - [0.0, V[:, 1].mean(), -60.0]) * [1.0, 0.0, 1.0] / 80.0
+    normal[:, 1] = 0.0
+    write_ply(tmp_path / "scan.ply", Mesh(V, F, None))
+    # the 4 mm patch lies inside the front view's bounds, so both figures frame alike
+    patch = (uv[:, 0] > 0.75) & (uv[:, 0] < 0.9) & (uv[:, 1] > 0.3) & (uv[:, 1] < 0.7)
+    images = {}
+    for name, off in (("near", np.full(len(V), 0.3)), ("far", np.where(patch, 4.0, 0.3))):
+        write_ply(tmp_path / f"{name}.ply", Mesh(V + off[:, None] * normal, F, None))
+        res = run_cli("render", "registration", tmp_path / f"{name}.ply", tmp_path / "scan.ply",
+                      "-o", tmp_path / f"{name}.png")
+        assert res.returncode == 0, res.stderr
+        assert f"beyond the colour scale's {DISTANCE_SCALE_MM:g} mm" in res.stderr, res.stderr
+        assert ("(0 beyond" in res.stderr) == (name == "near"), res.stderr
+        images[name] = read_image(tmp_path / f"{name}.png")[..., :3]
+    near, far = images["near"], images["far"]
+    assert near.shape == far.shape
+    # the registration's front view: right of the scan column, in the first row
+    left, top, pw, ph = 110, 110, 440, 500  # registration_figure's layout
+    a = near[top:top + ph, left + pw:left + 2 * pw]
+    b = far[top:top + ph, left + pw:left + 2 * pw]
+    drawn = covered(a)
+    assert drawn.mean() > 0.3
+    same = (np.abs(a - b).max(2) < 0.02)[drawn]
+    assert same.mean() > 0.8, same.mean()  # all but the 4 mm patch and its rim
+    # and that colour is 0.3 mm's on the fixed scale (shaded: compare hues, not values)
+    want = distance_colors([0.3])[0]
+    got = np.median(a[drawn], axis=0)
+    assert np.abs(got / got.max() - want / want.max()).max() < 0.12, (got, want)
+
+
+def test_render_registration_colour_scale_defaults_to_the_figures_fixed_scale():
+    from facecli.cli.render import render_registration
+    from facecli.figures import DISTANCE_SCALE_MM
+
+    (param,) = [p for p in render_registration.params if p.name == "max_distance"]
+    assert param.default == DISTANCE_SCALE_MM
 
 
 def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp_path):

@@ -198,8 +198,11 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
 @click.argument("registered", type=PathArg)
 @click.argument("scan", type=PathArg)
 @click.option("-o", "--output", required=True, type=PathArg, help="The image (PNG).")
-@click.option("--max-distance", type=click.FloatRange(0, None, min_open=True),
-              help="Top of the colour scale in mm (default: the 99th percentile, at least 0.5).")
+# figures.DISTANCE_SCALE_MM (spelled out: the command line imports no numpy; a test pins it)
+@click.option("--max-distance", default=1.0, show_default=True,
+              type=click.FloatRange(0, None, min_open=True),
+              help="Top of the colour scale in mm: one fixed scale, so that the same distance "
+                   "has the same colour on every scan's figure.")
 @click.option("--landmarks", "landmarks_path", type=PathArg,
               help="SCAN's own landmarks (OUT/landmarks/NAME.json, or any landmark file): they "
                    "frame the views and are drawn.")
@@ -245,4 +248,5 @@ def render_registration(registered, scan, output, max_distance, landmarks_path, 
                f"{st['residual_max']:.2f} mm ({LANDMARK_NAMES[worst]})")
     return (f"render registration: {_short(registered)} on {_short(scan)}: distance mean "
             f"{st['mean']:.2f} mm, p95 {st['p95']:.2f} mm, max {st['max']:.2f} mm, "
-            f"{st['invalid']} not valid{lms} -> {_write(output, image)}")
+            f"{st['invalid']} not valid ({st['above']} beyond the colour scale's "
+            f"{st['scale']:g} mm){lms} -> {_write(output, image)}")
