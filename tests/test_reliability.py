@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from facecli.errors import InputError, LandmarkError, LimitError
 from facecli.formats import landmarks as lm
 from facecli.formats.archive import load_npz, save_npz
-from facecli.formats.atomic import all_or_nothing, atomic_path, write_text
+from facecli.formats.atomic import all_or_nothing, atomic_path, keep_identical, write_text
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks, read_landmarks_json
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
@@ -1001,6 +1001,23 @@ def test_all_or_nothing_removes_what_the_failing_block_wrote(tmp_path):
     with all_or_nothing() as written:
         write_text(tmp_path / "c.txt", "c")
     assert written == [tmp_path / "c.txt"] and (tmp_path / "c.txt").read_text() == "c"
+
+
+def test_keep_identical_leaves_a_file_with_the_same_bytes_untouched(tmp_path):
+    """Inside keep_identical() the same bytes keep the file (and its mtime, which make reads);
+    other bytes replace it; outside it every write replaces the file."""
+    path = tmp_path / "t.txt"
+    write_text(path, "same")
+    os.utime(path, ns=(10**18, 10**18))
+    with keep_identical():
+        write_text(path, "same")
+    assert path.stat().st_mtime_ns == 10**18 and sorted(tmp_path.iterdir()) == [path]
+    with keep_identical():
+        write_text(path, "other")
+    assert path.read_text() == "other" and path.stat().st_mtime_ns != 10**18
+    os.utime(path, ns=(10**18, 10**18))
+    write_text(path, "other")
+    assert path.stat().st_mtime_ns != 10**18
 
 
 def test_atomic_outputs_get_the_umask_permissions(tmp_path):

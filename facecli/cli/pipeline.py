@@ -209,11 +209,12 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     colour is on its vertices, or in an atlas with seams, gets a texture space facecli makes
     (a seam-free harmonic flattening onto [0, 1]², --texture-size), its colour drawn into an
     image beside it; a template without colour, none (a shape-only model). Each vertex's
-    index in the full template is recorded as the property `full_index`.
+    index in the full template is recorded as the property `full_index`. An output whose
+    bytes would not change is left as it is (same mtime: make rebuilds nothing after it).
     """
 
     from facecli.cli.files import read_borders
-    from facecli.formats.atomic import write_bytes
+    from facecli.formats.atomic import keep_identical, write_bytes
     from facecli.formats.images import read_image, write_image
     from facecli.formats.landmarks import write_landmarks_json
     from facecli.provenance import record
@@ -233,26 +234,27 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     options = {} if own_image or space is None else {"texture_size": list(texture_size)}
     prov = record("prune", options, [template, template_landmarks, *registrations],
                   [provenance_of(tmesh), *ups])
-    write_landmarks_json(output.with_suffix(".json"), snapped["points"],
-                         triangle=snapped["triangle"], barycentric=snapped["barycentric"],
-                         uv=snapped["uv"], provenance=prov)
-    texture_name, note = None, "no colour: no texture space (a shape-only model)"
-    if own_image:  # the template's texture defines the model's texture size
-        texture_name = output.stem + tmesh.texture.suffix
-        write_bytes(output.with_name(texture_name), tmesh.texture.read_bytes())
-        note = "its own texture space"
-    elif space is not None and has_colour(tmesh):
-        image = (read_image(tmesh.texture, max_texels, linear=True, rgb=True)
-                 if tmesh.texture is not None else None)
-        texture_name = output.stem + ".png"
-        write_image(output.with_name(texture_name),
-                    texture_in_space(pruned, tmesh, image, texture_size))
-        note = (f"{'a texture space made for it' if space == 'made' else 'its own texture space'}"
-                f" ({texture_size[0]}x{texture_size[1]}, colour from its "
-                f"{'texture' if tmesh.texture is not None else 'vertices'})")
-    elif space is not None:
-        note = "its own texture coordinates, no colour"
-    write_mesh(output, pruned, prov, texture_name)
+    with keep_identical():  # same bytes, same file: make rebuilds nothing after it
+        write_landmarks_json(output.with_suffix(".json"), snapped["points"],
+                             triangle=snapped["triangle"], barycentric=snapped["barycentric"],
+                             uv=snapped["uv"], provenance=prov)
+        texture_name, note = None, "no colour: no texture space (a shape-only model)"
+        if own_image:  # the template's texture defines the model's texture size
+            texture_name = output.stem + tmesh.texture.suffix
+            write_bytes(output.with_name(texture_name), tmesh.texture.read_bytes())
+            note = "its own texture space"
+        elif space is not None and has_colour(tmesh):
+            image = (read_image(tmesh.texture, max_texels, linear=True, rgb=True)
+                     if tmesh.texture is not None else None)
+            texture_name = output.stem + ".png"
+            write_image(output.with_name(texture_name),
+                        texture_in_space(pruned, tmesh, image, texture_size))
+            note = (f"{'a texture space made for it' if space == 'made' else 'its own texture space'}"
+                    f" ({texture_size[0]}x{texture_size[1]}, colour from its "
+                    f"{'texture' if tmesh.texture is not None else 'vertices'})")
+        elif space is not None:
+            note = "its own texture coordinates, no colour"
+        write_mesh(output, pruned, prov, texture_name)
     return (f"prune: kept {len(pruned.vertices)} of {len(tmesh.vertices)} template points "
             f"({len(pruned.faces)} faces) present in all {len(registrations)} scans; {note}")
 

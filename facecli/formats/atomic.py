@@ -9,15 +9,20 @@ Commands that write several files (clean: PLY + texture; texwarp: EXR + PNG; pru
 texture; pca: NPZ + CSV; synth: several faces) run inside `all_or_nothing()`: if the command
 fails or is interrupted after some of its files were renamed into place, those are removed
 again, so a failed command leaves none of its outputs behind.
+
+Inside `keep_identical()` (prune), a file whose new bytes equal the existing file's is left as
+it was, mtime and all, so that make does not rebuild what depends on it (docs/makefile.md).
 """
 
 import contextlib
+import filecmp
 import os
 import tempfile
 from pathlib import Path
 
 _transactions = []  # stack of lists: the final paths written inside each all_or_nothing()
 _live = set()  # temporary files being written right now
+_keep = []  # non-empty inside keep_identical()
 
 
 @contextlib.contextmanager
@@ -25,7 +30,8 @@ def atomic_path(path):
     """Yield a temporary path beside `path`; on success rename it to `path`, on failure delete it.
 
     The temporary name (`.STEM.XXXX.tmpSUFFIX`) keeps the suffix, so writers that look at the
-    extension work.
+    extension work. Inside keep_identical(), an existing `path` with the same bytes is kept and
+    the temporary file removed.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -39,7 +45,10 @@ def atomic_path(path):
         os.chmod(tmp, 0o666 & ~_umask())
         if _transactions:
             _transactions[-1].append(path)  # before the rename: a kill in between still undoes it
-        os.replace(tmp, path)
+        if _keep and path.is_file() and filecmp.cmp(tmp, path, shallow=False):
+            os.unlink(tmp)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):
@@ -86,6 +95,17 @@ def all_or_nothing():
             if _transactions[i] is written:
                 del _transactions[i]
                 break
+
+
+@contextlib.contextmanager
+def keep_identical():
+    """Within the block, atomic writes leave an existing file untouched (same mtime) when the
+    new bytes are identical to it."""
+    _keep.append(True)
+    try:
+        yield
+    finally:
+        _keep.pop()
 
 
 def write_bytes(path, data):
