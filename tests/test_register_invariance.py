@@ -85,3 +85,25 @@ def test_register_accepts_a_template_in_a_world_frame(pair, tmp_path):
     want = register(t.vertices, t.faces, tl, read_mesh(d / "face02.ply", no_texture=True),
                     read_landmarks_json(d / "face02.json")["points"])
     assert np.abs(reg.vertices - want["vertices"]).max() < 1e-6
+
+
+def test_register_reports_the_cpu_time_of_each_step_covering_the_whole_call(pair):
+    """The timing hook `make bench` prints: every step by name, the refine levels that ran
+    (with their parts, "refine: …", inside them), and the top-level steps add up to the call."""
+    import time
+
+    t, tl, s, sl, _ = pair
+    start = time.process_time()
+    timings = register(t.vertices, t.faces, tl, s, sl, refine=REFINE)["timings"]
+    total = time.process_time() - start
+    for step in ("landmark checks", "TPS warp", "fold check", "scan tree and labels",
+                 "closest points", "valid/border flags", "hole fill",
+                 "refine: forward closest points", "refine: backward closest points",
+                 "refine: smoothing solves"):
+        assert timings[step] >= 0, step
+    levels = [k for k in timings if k.startswith("refine level")]
+    assert [k.split(" (")[0] for k in levels] == ["refine level 2", "refine level 3"]
+    top = sum(v for k, v in timings.items() if not k.startswith("refine:"))
+    assert 0.8 * total <= top <= total + 1e-6
+    assert sum(v for k, v in timings.items() if k.startswith("refine:")) \
+        <= sum(timings[k] for k in levels) + 1e-6

@@ -7,6 +7,7 @@ from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points, surface_tree
 from facecli.geometry.tps import tps_apply, tps_fit
 from facecli.stages.annotate import check_landmarks
+from facecli.timing import Steps
 
 ON_SURFACE_MM = 1e-4
 MAX_FOLDED = 0.01  # share of the template's triangles a landmark warp may turn over
@@ -41,49 +42,65 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
                         keeps a finite estimate (the warp plus the neighbours' harmonic-filled
                         projection offset) and is missing data for align and pca;
       border (n,) bool  the closest point lies on the target's outer border (pruning uses it);
-      moved (n,) mm     how far the closest-point step moved each warped point.
+      moved (n,) mm     how far the closest-point step moved each warped point;
+      timings           {step: CPU s} of each step (the landmark checks, the TPS warp, the fold
+                        check, the scan's tree and labels, each refine level and, within them,
+                        "refine: …" parts, the closest points, the valid/border flags, the hole
+                        fill): a light hook for `make bench`, not part of the registration.
 
     Raises ValueError when either landmark set cannot be a face's (annotate.check_landmarks,
     the checks that do not depend on the labels), the warp is degenerate, or it folds the
     template (more than MAX_FOLDED of its triangles turn over: folded_share). The result does not
     depend on the meshes' triangle winding (refine_warp orients the normals it compares).
     """
-    for which, points in (("the template's", template_landmarks), ("the scan's", target_landmarks)):
-        try:
-            check_landmarks(points, "ignore")
-        except LandmarkError as e:
-            raise ValueError(f"{which} landmarks: {e}") from None
-    tps = tps_fit(template_landmarks, target_landmarks)
-    warped = tps_apply(tps, template_vertices)
-    folded = folded_share(template_vertices, warped, template_faces)
+    step = Steps()
+    with step("landmark checks"):
+        for which, points in (("the template's", template_landmarks), ("the scan's", target_landmarks)):
+            try:
+                check_landmarks(points, "ignore")
+            except LandmarkError as e:
+                raise ValueError(f"{which} landmarks: {e}") from None
+    with step("TPS warp"):
+        tps = tps_fit(template_landmarks, target_landmarks)
+        warped = tps_apply(tps, template_vertices)
+    with step("fold check"):
+        folded = folded_share(template_vertices, warped, template_faces)
     if folded > MAX_FOLDED:
         raise ValueError(f"the warp through the landmarks folds the template: {100 * folded:.1f} % "
                          "of its triangles turn over (a face's landmarks give none: swapped or "
                          "misplaced landmarks?)")
-    tree = surface_tree(target.vertices, target.faces)
-    labels = target.props.get("boundary")
-    labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
-              else labels.astype(np.int8))
+    with step("scan tree and labels"):
+        tree = surface_tree(target.vertices, target.faces)
+        labels = target.props.get("boundary")
+        labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
+                  else labels.astype(np.int8))
     if refine > 0:
         if template_labels is None:
-            template_labels = meshops.boundary_labels(template_vertices, template_faces)
-        warped = refine_warp(warped, template_faces, template_labels, target, labels, tree, refine)
-    moved, tri, closest, bary = closest_points(target.vertices, target.faces, warped, tree)
-    # a point already on the surface (e.g. the template registered onto itself) stays valid
-    # even at the border; one pulled onto a border or a hole rim lies beyond the scanned surface
-    where = meshops.point_boundary_label(target.faces, labels, tri, bary)
-    where[moved < ON_SURFACE_MM] = meshops.INTERIOR
-    valid = where == meshops.INTERIOR
-    border = where == meshops.OUTER_BORDER
-    # points over a hole: the warp plus the projection offset of their neighbours, filled in
-    # harmonically (border points keep their closest point; pruning removes them anyway)
-    offset = meshops.harmonic_fill(template_faces, closest - warped, valid | border)
-    vertices = np.where(valid[:, None], closest, warped + offset)
-    return {"vertices": vertices, "valid": valid, "border": border, "moved": moved}
+            with step("template labels"):
+                template_labels = meshops.boundary_labels(template_vertices, template_faces)
+        warped = refine_warp(warped, template_faces, template_labels, target, labels, tree, refine,
+                             steps=step)
+    with step("closest points"):
+        moved, tri, closest, bary = closest_points(target.vertices, target.faces, warped, tree)
+    with step("valid/border flags"):
+        # a point already on the surface (e.g. the template registered onto itself) stays valid
+        # even at the border; one pulled onto a border or a hole rim lies beyond the scanned
+        # surface
+        where = meshops.point_boundary_label(target.faces, labels, tri, bary)
+        where[moved < ON_SURFACE_MM] = meshops.INTERIOR
+        valid = where == meshops.INTERIOR
+        border = where == meshops.OUTER_BORDER
+    with step("hole fill"):
+        # points over a hole: the warp plus the projection offset of their neighbours, filled in
+        # harmonically (border points keep their closest point; pruning removes them anyway)
+        offset = meshops.harmonic_fill(template_faces, closest - warped, valid | border)
+        vertices = np.where(valid[:, None], closest, warped + offset)
+    return {"vertices": vertices, "valid": valid, "border": border, "moved": moved,
+            "timings": step.seconds}
 
 
 def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
-                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5):
+                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5, steps=None):
     """Regularized non-rigid ICP: move the warped template X (n, 3) onto the target surface.
 
     Each iteration pulls every template point towards its closest point on the target
@@ -95,44 +112,58 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     and added. α falls from
     stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
     template edges) in `levels` steps: coarse alignment first, finer detail later.
-    Returns the moved vertices (n, 3).
+    Returns the moved vertices (n, 3). steps: an optional facecli.timing.Steps that gets the
+    CPU time of each level ("refine level k (α …)") and of its parts ("refine: …").
     """
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
+    step = steps if steps is not None else Steps()
     n = len(X)
     V, F = target.vertices, target.faces
-    L = meshops.uniform_laplacian(faces, n).tocsc()
-    target_normals = meshops.vertex_normals(V, F)
-    target_face_normals = meshops.face_normals(V, F)
+    with step("refine set-up"):
+        L = meshops.uniform_laplacian(faces, n).tocsc()
+        target_normals = meshops.vertex_normals(V, F)
+        target_face_normals = meshops.face_normals(V, F)
+        sample = np.flatnonzero(target_labels == meshops.INTERIOR)[::2]
     oriented = False
-    sample = np.flatnonzero(target_labels == meshops.INTERIOR)[::2]
     per_level = np.diff(np.linspace(0, iterations, levels + 1).round().astype(int))
-    for alpha, count in zip(np.geomspace(*stiffness, levels), per_level):
+    for level, (alpha, count) in enumerate(zip(np.geomspace(*stiffness, levels), per_level), 1):
         if count == 0:
             continue
-        smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc())
-        for _ in range(count):
-            _, tri, C, bary = closest_points(V, F, X, tree)
-            normals = meshops.vertex_normals(X, faces)
-            if not oriented:  # the first closest points tell how the two meshes are wound
-                oriented = True
-                if _winding_agreement(normals, target_face_normals[tri]) < 0:
-                    target_normals, target_face_normals = -target_normals, -target_face_normals
-            w = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
-                 & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)).astype(float)
-            pull = (C - X) * w[:, None]
-            _, btri, B, bbary = closest_points(X, faces, V[sample])
-            wb = ((meshops.point_boundary_label(faces, labels, btri, bbary) == meshops.INTERIOR)
-                  & ((meshops.face_normals(X, faces)[btri] * target_normals[sample]).sum(1)
-                     > max_angle_cos))
-            push = (V[sample] - B) * wb[:, None]
-            for k in range(3):
-                idx, wk = faces[btri, k], bbary[:, k] * wb
-                w = w + np.bincount(idx, wk, n)
-                for c in range(3):
-                    pull[:, c] += np.bincount(idx, wk * push[:, c], n)
-            X = X + smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
+        with step(f"refine level {level} (α {alpha:.0f}, {count} iterations)"):
+            with step("refine: smoothing factor"):
+                smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc())
+            for _ in range(count):
+                with step("refine: forward closest points"):
+                    _, tri, C, bary = closest_points(V, F, X, tree)
+                with step("refine: forward weights"):
+                    normals = meshops.vertex_normals(X, faces)
+                    if not oriented:  # the first closest points tell how the meshes are wound
+                        oriented = True
+                        if _winding_agreement(normals, target_face_normals[tri]) < 0:
+                            target_normals = -target_normals
+                            target_face_normals = -target_face_normals
+                    w = ((meshops.point_boundary_label(F, target_labels, tri, bary)
+                          == meshops.INTERIOR)
+                         & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)
+                         ).astype(float)
+                    pull = (C - X) * w[:, None]
+                with step("refine: backward closest points"):
+                    _, btri, B, bbary = closest_points(X, faces, V[sample])
+                with step("refine: backward weights"):
+                    wb = ((meshops.point_boundary_label(faces, labels, btri, bbary)
+                           == meshops.INTERIOR)
+                          & ((meshops.face_normals(X, faces)[btri] * target_normals[sample]).sum(1)
+                             > max_angle_cos))
+                    push = (V[sample] - B) * wb[:, None]
+                    for k in range(3):
+                        idx, wk = faces[btri, k], bbary[:, k] * wb
+                        w = w + np.bincount(idx, wk, n)
+                        for c in range(3):
+                            pull[:, c] += np.bincount(idx, wk * push[:, c], n)
+                with step("refine: smoothing solves"):
+                    X = X + smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
     return X
 
 
