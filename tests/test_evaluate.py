@@ -232,7 +232,8 @@ def test_evaluate_build_measures_every_part_a_build_has():
     steps = []
     rep = report.evaluate_build(aligned, model, None, "no registrations here", build="B",
                                 samples=10, progress=steps.append)
-    assert steps == ["shape model of 6 faces", "texture model", "combined model", "registrations"]
+    assert steps == ["shape model of 6 faces", "texture model", "combined model", "registrations",
+                     "outliers"]
     assert rep["build"] == "B" and rep["names"] == [f"s{i}" for i in range(6)]
     for part in report.PARTS:
         assert rep[part]["available"] and rep[part]["note"] is None, part

@@ -41,7 +41,9 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
     combined models against the number of modes M; the closest-point step's displacements,
     the share of template points on scan borders and in holes, the evenness of the registered
     point distribution (edge lengths, flipped triangles) and, when DATA has ground truth, the
-    true correspondence error. Writes one JSON, a PNG per curve and prints a table.
+    true correspondence error; the outlier scans (registration residual or distance from the
+    model of the others far from the rest's). Writes one JSON, a PNG per curve and prints a
+    table.
     """
     from facecli.evaluate import evaluate_build, table, to_json
     from facecli.evaluate.report import MisfitError

@@ -23,6 +23,12 @@ from facecli.evaluate.measures import (
     specificity,
     training_data,
 )
+from facecli.evaluate.outliers import (
+    MAHALANOBIS_ALPHA,
+    find_outliers,
+    loo_mahalanobis,
+    mahalanobis_threshold,
+)
 from facecli.evaluate.registration import empty_registration, evaluate_registrations
 
 PARTS = ("shape", "texture", "combined")
@@ -98,7 +104,50 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
     step("registrations")
     report["registration"] = (empty_registration(registration_note) if registrations is None
                               else evaluate_registrations(**registrations))
+    step("outliers")
+    report["outliers"] = outlier_report(names, report, shapes, textures)
     return report
+
+
+def outlier_report(names, report, shapes, textures=None):
+    """The `outliers` block (facecli.evaluate.outliers.find_outliers) of a report's registration
+    and shape/texture blocks: each scan's mean closest-point step and true error (not the
+    template's: its registration is the template), its leave-one-out reconstruction error by
+    all k − 2 modes of the model of the others (what no combination of the other faces
+    explains) and its Mahalanobis distance from that model over the part's modes_90 modes (at
+    most (k − 1) // 2: the F test of few others over many modes has too heavy a tail to see
+    anything; how extreme it is along the model's main modes). shapes, textures: the
+    completed training vectors (k, 3p) or None."""
+    k = len(names)
+    measures = {}
+    reg = report["registration"]
+    if reg["available"]:
+        per = reg["per_scan"]
+        for key, what in (("closest_point_step", "mean closest-point step of the registration"),
+                          ("ground_truth", "mean true correspondence error")):
+            if any(key in per.get(n, {}) for n in names):
+                vals = [per[n][key]["mean"] if n != reg["template"] and key in per.get(n, {})
+                        else None for n in names]
+                measures[key] = {"values": [np.nan if v is None else v for v in vals],
+                                 "unit": "mm", "what": what}
+    for part, data in (("shape", shapes), ("texture", textures)):
+        b = report[part]
+        m = min(b.get("modes_90") or 0, (k - 1) // 2) if b["available"] else 0
+        if data is None or m < 1:
+            continue
+        rows = b["generalization"]["per_example"]
+        measures[f"{part}_reconstruction"] = {
+            "values": [np.nan if r[k - 3] is None else r[k - 3] for r in rows],
+            "unit": b["units"]["distance"],
+            "what": f"{part} reconstruction error by the model of the others ({k - 2} modes)"}
+        measures[f"{part}_mahalanobis"] = {
+            "values": loo_mahalanobis(data, m), "unit": "s.d.",
+            "what": f"{part} Mahalanobis distance from the model of the others ({m} modes)",
+            "threshold": mahalanobis_threshold(k, m),
+            "rule": f"F({m}, {k - 1 - m}) quantile 1 − {MAHALANOBIS_ALPHA:g}/{k}: a normal "
+                    f"population of {k} gives one this far with probability "
+                    f"{MAHALANOBIS_ALPHA:g}"}
+    return find_outliers(names, measures)
 
 
 def _training(data, valid, model, part):
@@ -306,6 +355,7 @@ def table(report):
     r = report["registration"]
     if not r["available"]:
         rows.append(f"registration: ({r['note']})")
+        rows.append(outlier_line(report.get("outliers")))
         return "\n".join(rows)
     bits = []
     c = r.get("closest_point_step")
@@ -325,4 +375,16 @@ def table(report):
         bits.append(f"true error {gt['mean']:.2f} mm (p95 {gt['p95']:.2f})")
     rows.append(f"registration ({r['pooled_scans']} scans, template {r['template']}): "
                 + "; ".join(bits))
+    rows.append(outlier_line(report.get("outliers")))
     return "\n".join(rows)
+
+
+def outlier_line(block):
+    """'outliers: none …' or 'outliers: NAME (why); …' of an outliers block."""
+    if not block:
+        return "outliers: (not tested)"
+    if block["note"]:
+        return f"outliers: ({block['note']})"
+    if not block["scans"]:
+        return f"outliers: none (by {', '.join(block['measures']).replace('_', ' ')})"
+    return "outliers: " + "; ".join(f"{e['name']} ({e['why']})" for e in block["scans"])
