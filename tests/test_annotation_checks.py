@@ -1,8 +1,10 @@
 """Annotation checks (issue 9 item 3, issue 12): a landmark file with two landmarks swapped, a
 mirrored one, one in centimetres, and landmark sets that cannot be a face's (all on the midline,
 a flat textured plane) are each refused by `facecli annotate-import` with one line naming the
-problem and the landmarks; `--left-right swap` is suggested for a true mirror relabelling only.
-Through the CLI on cleaned sample_data scans; the exhaustive label permutations on the library."""
+problem and the landmarks; `--left-right swap` is suggested for a true mirror relabelling only
+(never to a file already imported with it). Through the CLI on cleaned sample_data scans, through
+`make all` on a small simulated dataset (the three mistakes; build tests, ~30 s together); the
+exhaustive label permutations on the library."""
 
 import itertools
 import json
@@ -14,7 +16,7 @@ from facecli.errors import LandmarkError
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
 from facecli.stages import annotate as an
 
-from conftest import SAMPLE, SIMPOP, run_cli
+from conftest import ROOT, SAMPLE, SIMPOP, run_cli
 
 MIRROR = [an.MIRRORED_NAMES.get(n, n) for n in LANDMARK_NAMES]
 SCANS = ("face01",)
@@ -141,6 +143,15 @@ def test_a_mirrored_file_is_caught_and_the_advised_swap_imports_it_right(scans, 
         assert np.abs(np.subtract(got, want)).max() < 1e-6
 
 
+def test_a_right_file_imported_with_left_right_swap_is_told_it_was_right(scans, tmp_path):
+    mesh, points = scans["face01"]
+    path = csv_file(tmp_path / "r.csv", points, LANDMARK_NAMES)
+    line = refusal(annotate(path, mesh, tmp_path / "o.json", "--left-right", "swap"),
+                   tmp_path / "o.json")
+    assert f"{path}: relabelling every left as right made these landmarks a mirror image" in line
+    assert "--left-right swap" not in line and "default --left-right check" in line, line
+
+
 def test_a_file_in_centimetres_is_caught(scans, tmp_path):
     mesh, points = scans["face01"]
     path = csv_file(tmp_path / "cm.csv", points / 10.0, LANDMARK_NAMES)
@@ -165,9 +176,18 @@ def test_left_right_swap_is_suggested_only_for_a_true_mirror_relabelling():
             with pytest.raises(LandmarkError) as e:
                 an.check_landmarks(relabelled(P, names))
             assert "--left-right swap" not in str(e.value), (f, names)
+            # imported with --left-right swap: relabelled first, never told to swap (again)
+            with pytest.raises(LandmarkError) as e:
+                an.check_landmarks(an.swap_left_right(relabelled(P, names)), "swap")
+            assert "--left-right swap" not in str(e.value), (f, names)
         with pytest.raises(LandmarkError, match="--left-right swap"):
             an.check_landmarks(relabelled(P, MIRROR))
         an.check_landmarks(an.swap_left_right(relabelled(P, MIRROR)))
+        # a right file imported with --left-right swap: told that it was right
+        with pytest.raises(LandmarkError, match="the file already labels left and right from "
+                                                "the observer's point of view") as e:
+            an.check_landmarks(an.swap_left_right(P), "swap")
+        assert "--left-right swap" not in str(e.value) and "--left-right check" in str(e.value)
 
 
 def test_each_exchange_of_two_labels_is_named_as_that_exchange():
@@ -281,3 +301,72 @@ def test_a_face_without_left_right_spread_is_refused():
         with pytest.raises(LandmarkError, match="not a face's landmarks: the outer eye corners "
                                                 "are [0-9.]+ mm apart left to right"):
             an.check_landmarks(P, "ignore")
+
+
+# ------------------------------------------------------------------- the same through make
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    """A simulated dataset of three small scans (face01 the template)."""
+    data = tmp_path_factory.mktemp("annot_make") / "data"
+    res = run_cli("simulate", data, "--scans", 3, "--vertices", 2000, "--texture-size", "64x32",
+                  "--seed", 5, "-q")
+    assert res.returncode == 0, res.stderr
+    return data
+
+
+def make_all_failing(data, out, *extra):
+    """`make -j2 all` that must fail: (its stderr, the lines naming facecli errors)."""
+    import subprocess
+
+    from make_support import make_env
+
+    res = subprocess.run(["make", "-j2", "all", f"DATA={data}", f"OUT={out}", *extra], cwd=ROOT,
+                         env=make_env(), capture_output=True, text=True)
+    assert res.returncode != 0, res.stdout[-2000:]
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]
+    return res.stderr, [ln for ln in res.stderr.splitlines() if ": error: " in ln]
+
+
+MISTAKES = {
+    # the issue's file: nose_tip and nose_bridge swapped, header-less
+    "swapped": (lambda P: (exchanged(P, "nose_tip", "nose_bridge"), None),
+                "nose_tip and nose_bridge are swapped ("),
+    "mirrored": (lambda P: (P, MIRROR), "left and right are swapped: "),
+    "centimetres": (lambda P: (P / 10.0, LANDMARK_NAMES), "the file looks like centimetres"),
+}
+
+
+@pytest.mark.build
+@pytest.mark.parametrize("mistake", list(MISTAKES))
+def test_make_all_stops_at_a_landmark_file_with_the_mistake_named(small_dataset, tmp_path, mistake):
+    import shutil
+
+    data, out = tmp_path / "data", tmp_path / "out"
+    shutil.copytree(small_dataset, data)
+    pp = data / "landmarks/face02.pp"
+    points, names = MISTAKES[mistake][0](read_landmarks(pp))
+    pp.unlink()
+    bad = csv_file(data / "landmarks/face02.csv", points, names)
+    stderr, errors = make_all_failing(data, out)
+    assert len(errors) == 1, stderr[-2000:]
+    line = errors[0]
+    assert line.startswith(f"facecli annotate-import: error: {bad}: "), line
+    assert MISTAKES[mistake][1] in line, line
+    assert ("--left-right swap" in line) == (mistake == "mirrored"), line
+    assert not (out / "landmarks/face02.json").exists()
+    assert not (out / "model.npz").exists()
+
+
+@pytest.mark.build
+def test_make_all_with_left_right_swap_on_right_files_says_they_were_right(small_dataset,
+                                                                          tmp_path):
+    """ANNOTATE_OPTS applies to every file: on files that label left and right as facecli
+    does, the advice is to drop the option, never to swap."""
+    out = tmp_path / "out"
+    stderr, errors = make_all_failing(small_dataset, out, "ANNOTATE_OPTS=--left-right swap")
+    assert errors, stderr[-2000:]
+    for line in errors:
+        assert line.startswith(f"facecli annotate-import: error: {small_dataset}/landmarks/"), line
+        assert "already labels left and right" in line and "--left-right swap" not in line, line
+    assert not list((out / "landmarks").glob("*.json"))

@@ -289,8 +289,10 @@ def check_landmarks(points, left_right="check"):
 
     left_right "check" (or "swap", already applied by the caller) checks the labels too and
     diagnoses: a mirror-image annotation (left for right throughout: the only case that
-    suggests --left-right swap, and only when the relabelled file is a plausible face), or two
-    landmarks swapped (the one exchange of two labels that makes the file a plausible face).
+    suggests --left-right swap, and only when the relabelled file is a plausible face; with
+    "swap", the points were relabelled already and a mirror image means the file was right: then
+    the advice is the default, check), or two landmarks swapped (the one exchange of two labels
+    that makes the file a plausible face).
     "ignore" checks only what does not depend on the labels (face_problems(labels=False)).
     """
     P = np.asarray(points, np.float64)
@@ -302,7 +304,14 @@ def check_landmarks(points, left_right="check"):
     problems = face_problems(P)
     if not problems:
         return
-    if len(face_problems(P, labels=False)) == 0 and not face_problems(swap_left_right(P)):
+    mirror = len(face_problems(P, labels=False)) == 0 and not face_problems(swap_left_right(P))
+    if mirror and left_right == "swap":  # the caller relabelled a file that was right
+        raise LandmarkError(
+            "relabelling every left as right made these landmarks a mirror image of a face's "
+            "(left_eye_*, mouth_left on the observer's right): the file already labels left "
+            "and right from the observer's point of view, as facecli does; import it with the "
+            "default --left-right check")
+    if mirror:
         raise LandmarkError(
             "left and right are swapped: left_eye_*, mouth_left lie on the observer's right "
             "(the nose tip stands out away from the observer in the frame their labels give: a "
