@@ -100,6 +100,8 @@ endif
 AUTO_NAMES := $(call missing_landmarks)
 ANNOTATED := $(filter-out $(AUTO_NAMES) $(TEMPLATE),$(NAMES))
 PRIOR := $(OUT)/template/landmark_prior.json
+PRIOR_RAN := $(OUT)/template/.landmark_prior
+PRUNED := $(OUT)/template/.pruned
 
 # --- colour: a textured model, or a shape-only one -------------------------------------------
 # Every scan carries colour (a texture image, or vertex colours) or none does: then the model is
@@ -124,8 +126,27 @@ $(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(DATA)/scans/$n.ply $(DATA)/sca
 	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) --colour $@ $(filter --allow-outside,$(CLEAN_OPTS)) -q
 TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
 
+# --- options are inputs ---------------------------------------------------------------------
+# Each stage's option string, and TEMPLATE, lives in OUT/.opts/VAR, a prerequisite of that
+# stage's targets: the file is rewritten (and what follows rebuilt) only when its text differs
+# from the variable's. The text is the variable's own, unexpanded ($(value)), newlines encoded
+# as ^n; printf writes it as one single-quoted word, so nothing in it runs or names a file.
+OPTS := $(OUT)/.opts
+OPT_VARS := CLEAN_OPTS ANNOTATE_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS \
+  PCA_OPTS EVALUATE_OPTS TEMPLATE
+opt_text = $(subst $(NEWLINE),^n,$(subst ^,^c,$(if $(filter TEMPLATE,$1),$(TEMPLATE),$(value $1))))
+opt_same = $(and $(findstring x$1x,x$2x),$(findstring x$2x,x$1x))
+ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
+OPTS_CHANGED := $(foreach v,$(OPT_VARS),$(if $(wildcard $(OPTS)/$v),$(if $(call opt_same,$(call \
+  opt_text,$v),$(file <$(OPTS)/$v)),,$v)))
+endif
+$(OPT_VARS:%=$(OPTS)/%): | check-data
+	@mkdir -p $(OPTS) && printf '%s\n' '$(subst ','\'',$(call opt_text,$(@F)))' > $@
+$(OPTS_CHANGED:%=$(OPTS)/%): FORCE
+FORCE:
+
 .DELETE_ON_ERROR:
-.PHONY: all test test-fast lint bench bench-scale sample-data clean venv check-data
+.PHONY: all test test-fast lint bench bench-scale sample-data clean venv check-data FORCE
 
 # naming every per-scan file keeps make from treating them as intermediate (and deleting them)
 PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
@@ -142,8 +163,8 @@ all: $(PER_SCAN) $(OUT)/model.npz $(SYNTH) $(FIGURES) $(REGISTRATION_FIGURES) \
 
 # nothing runs before check-data has passed: the per-scan chains start with it (clean), and so
 # do the steps over all scans (which, without scans, would run on nothing)
-$(OUT)/template/template.ply $(OUT)/template/template.json $(OUT)/aligned.npz $(OUT)/model.npz \
-  $(SYNTH) $(FIGURES) $(OUT)/evaluation.json: | check-data
+$(OUT)/template/template.ply $(OUT)/template/template.json $(PRUNED) $(OUT)/aligned.npz \
+  $(OUT)/model.npz $(SYNTH) $(FIGURES) $(OUT)/evaluation.json: | check-data
 
 venv: $(STAMP)
 
@@ -163,62 +184,78 @@ check-data: | $(STAMP)
 	$(if $(DATA_PROBLEM),@echo "make: $(DATA_PROBLEM)" >&2; exit 2)
 
 # --- per scan ------------------------------------------------------------------------------
-$(OUT)/clean/%.ply: $(DATA)/scans/%.ply | check-data
+$(OUT)/clean/%.ply: $(DATA)/scans/%.ply $(OPTS)/CLEAN_OPTS | check-data
 	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
-$(OUT)/clean/%.ply: $(DATA)/scans/%.obj | check-data
+$(OUT)/clean/%.ply: $(DATA)/scans/%.obj $(OPTS)/CLEAN_OPTS | check-data
 	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
 
 LANDMARK_RULE = $(FACECLI) annotate-import $< --mesh $(word 2,$^) -o $@ $(ANNOTATE_OPTS)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
 	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.csv $(OUT)/clean/%.ply
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.csv $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
 	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.mrk.json $(OUT)/clean/%.ply
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.mrk.json $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
 	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
 	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply
+$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
 	$(LANDMARK_RULE)
 
 # scans without a landmark file: where the template and every annotated scan put the nine
 # landmarks on the template (one step over the annotated scans), then each such scan's own
 # from a registration without landmarks (docs/method.md, "Landmarks found automatically")
-$(PRIOR): $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
-    $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json)
-	$(FACECLI) landmark-prior $^ -o $@
+# (landmark-prior leaves the prior as it is when its bytes would not change: PRIOR_RAN, as
+# PRUNED below, records that it ran, and the scans without landmarks follow the prior's time)
+$(PRIOR_RAN): $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
+    $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) $(OPTS)/TEMPLATE \
+    $(if $(wildcard $(PRIOR)),,FORCE)
+	$(FACECLI) landmark-prior $(filter-out $(OPTS)/% FORCE,$^) -o $(PRIOR)
+	@touch $@
+$(PRIOR): $(PRIOR_RAN) ;$(if ,$(MAKE))
 $(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply \
-    $(OUT)/clean/$(TEMPLATE).ply $(PRIOR)
+    $(OUT)/clean/$(TEMPLATE).ply $(PRIOR) $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE
 	$(FACECLI) landmark-auto $< --template $(OUT)/clean/$(TEMPLATE).ply --prior $(PRIOR) \
 	  -o $@ $(AUTO_OPTS)
 
 # every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
 # (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration)
 REFINE := $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20)
-$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json
+$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply \
+    $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE
 	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
 	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REFINE) $(REGISTER_OPTS)
 
 # --- all scans: prune the template from every registration, then crop each (cheap) ---------
-$(OUT)/template/template.ply $(OUT)/template/template.json &: $(NAMES:%=$(OUT)/full/%.ply)
-	$(FACECLI) prune $^ --template $(OUT)/clean/$(TEMPLATE).ply \
+# prune leaves template.ply and .json as they are when their bytes would not change, so the
+# stamp PRUNED records that it ran; make looks at the two files' own times after their empty
+# recipe (`$$(if ,$$(MAKE))` expands to nothing, and makes make -n, which cannot know whether
+# prune would change them, look at their times too: it shows prune alone), and rebuilds the
+# crops, texture warps and figures only when they changed. A missing file re-runs prune.
+$(PRUNED): $(NAMES:%=$(OUT)/full/%.ply) $(OPTS)/PRUNE_OPTS $(OPTS)/TEMPLATE \
+    $(if $(filter 2,$(words $(wildcard $(OUT)/template/template.ply $(OUT)/template/template.json))),,FORCE)
+	$(FACECLI) prune $(NAMES:%=$(OUT)/full/%.ply) --template $(OUT)/clean/$(TEMPLATE).ply \
 	  --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/template/template.ply $(PRUNE_OPTS)
+	@touch $@
+$(OUT)/template/template.ply $(OUT)/template/template.json &: $(PRUNED) ;$(if ,$(MAKE))
 
 $(OUT)/registered/%.ply: $(OUT)/full/%.ply $(OUT)/template/template.ply
 	$(FACECLI) crop $< --template $(OUT)/template/template.ply -o $@
 
-$(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registered/%.ply $(OUT)/template/template.ply
+$(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registered/%.ply \
+    $(OUT)/template/template.ply $(OPTS)/TEXWARP_OPTS
 	$(FACECLI) texwarp $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json --template $(OUT)/template/template.ply \
 	  --registered $(OUT)/registered/$*.ply -o $@ $(TEXWARP_OPTS)
 
 # with colour: each scan's texture in the template's texture space; without: a shape-only model
 SHAPE_ONLY := make: no scan carries colour$(if $(NO_TEXTURE), (CLEAN_OPTS has --no-texture)): a \
   shape-only model (no textures$(COMMA) no texture or combined model)
-$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(TEXTURES) $(OUT)/template/template.ply
+$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(TEXTURES) $(OUT)/template/template.ply \
+    $(OPTS)/ALIGN_OPTS
 	$(if $(TEXTURES),,@echo "$(SHAPE_ONLY)")
 	$(FACECLI) align $(NAMES:%=$(OUT)/registered/%.ply) $(if $(TEXTURES),--textures $(OUT)/textures) \
 	  --template $(OUT)/template/template.ply -o $@ $(ALIGN_OPTS)
 
-$(OUT)/model.npz: $(OUT)/aligned.npz
+$(OUT)/model.npz: $(OUT)/aligned.npz $(OPTS)/PCA_OPTS
 	$(FACECLI) pca $< -o $@ $(PCA_OPTS)
 
 # the mean face and the first three modes at -3 and +3 standard deviations
@@ -239,7 +276,8 @@ $(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply $(
 
 # model and registration measures; plots in $(OUT)/figures/evaluation_*.png
 $(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/template.ply \
-    $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/full/%.ply) $(wildcard $(NAMES:%=$(DATA)/gt/%_gt.npz))
+    $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/full/%.ply) $(wildcard $(NAMES:%=$(DATA)/gt/%_gt.npz)) \
+    $(OPTS)/EVALUATE_OPTS
 	$(FACECLI) evaluate $(OUT) --data $(DATA) -o $@ $(EVALUATE_OPTS)
 
 # --- development ---------------------------------------------------------------------------
@@ -268,7 +306,7 @@ sample-data: $(STAMP)
 # removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)
 # (DATA: refused above), or holds files a build does not write
 BUILD_ENTRIES := clean landmarks full template registered textures figures synth aligned.npz \
-  model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.% .colour.mk ..colour.%
+  model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.% .colour.mk ..colour.% .opts
 ifneq ($(filter clean,$(MAKECMDGOALS)),)
 CLEAN_REFUSED := $(strip $(if $(filter /,$(call real_path,$(OUT))),it is the root folder,\
   $(if $(call inside,$(OUT),$(CURDIR)),it holds this repository $(CURDIR),\

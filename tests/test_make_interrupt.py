@@ -44,8 +44,9 @@ def test_killed_make_resumes_to_identical_results(tmp_path_factory):
             code, sent = _run_until(data, out, trigger, sig)
             assert sent and code != 0, f"make was not interrupted by {sig.name} (exit {code})"
             # hidden files are temporary ones, but for the Makefile's own .colour.mk (an output)
+            # and its stamps of the steps that keep unchanged files (docs/makefile.md)
             leftovers = [p for p in tree(out) if os.path.basename(p).startswith(".")
-                         and os.path.basename(p) != ".colour.mk"]
+                         and os.path.basename(p) not in (".colour.mk", ".pruned", ".landmark_prior")]
             assert not leftovers, f"temporary files left after {sig.name}: {leftovers}"
         res = subprocess.run(make_command(data, out, 2), cwd=ROOT, env=make_env(),
                              capture_output=True, text=True)

@@ -147,7 +147,8 @@ def test_paths_make_cannot_use_are_refused_before_anything_runs(tmp_path, var, b
 
 def _build_like(folder):
     """A folder laid out as a build (what clean may delete)."""
-    for f in ("clean/face01.ply", "registered/face01.ply", "model.npz", "figures/modes_shape.png"):
+    for f in ("clean/face01.ply", "registered/face01.ply", "model.npz", "figures/modes_shape.png",
+              ".opts/REGISTER_OPTS", "template/.pruned"):
         (folder / f).parent.mkdir(parents=True, exist_ok=True)
         (folder / f).write_bytes(b"x")
     return folder

@@ -255,3 +255,82 @@ def test_pca_of_a_stack_with_nan_texels_is_one_line_naming_the_file(tmp_path):
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert "bad.npz" in res.stderr and "NaN" in res.stderr and len(res.stderr.splitlines()) == 1
     assert not (tmp_path / "m.npz").exists() and not (tmp_path / "m.csv").exists()
+
+
+def test_observed_entry_fits_are_lstsqs_minimum_norm_even_when_a_mode_is_unobserved():
+    from facecli.geometry.pca import _fit_observed_columns, _modes, _sweep, fit_observed
+    from facecli.outofcore import ArrayColumns
+
+    rng = np.random.default_rng(5)
+    k, d = 14, 400
+    X = rng.normal(size=(k, 3)) @ rng.normal(size=(3, d))  # rank 4 in all: 4 modes
+    X[:, :30] += 4 * rng.normal(size=(k, 1)) * rng.normal(size=30)  # a mode living on 30 columns
+    missing = rng.random((k, d)) < 0.05
+    missing[0, :30] = True  # example 0 sees none of it: its normal matrix is singular
+    missing[1] = False
+    store, miss = ArrayColumns(X.copy(), block_cols=48), ArrayColumns(missing, block_cols=48)
+    mean, G, sumsq, _ = _sweep(store)
+    coef, _, _ = _modes(G, sumsq, d, 0.999)
+    basis = (X - mean).T @ coef
+    Bm = basis[missing[0]]
+    assert np.linalg.svd(np.eye(coef.shape[1]) - Bm.T @ Bm, compute_uv=False).min() < 1e-10
+    rows = np.flatnonzero(missing.any(1))
+    fits, missed = _fit_observed_columns(store, miss, mean, coef, G, rows)
+    missed.close()
+    want = np.array([fit_observed(basis, mean, X[i], missing[i]) for i in rows])
+    assert _relative(fits, want) < 1e-8
+
+
+_LAUNCH = ("import os, subprocess, sys\n"
+           "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL)\n"
+           "_, status, usage = os.wait4(p.pid, 0)\n"
+           "print(os.waitstatus_to_exitcode(status), usage.ru_maxrss)\n")
+
+
+def _peak_mb(cmd, env):
+    """Peak resident memory (MB) of one subprocess, the kernel's (wait4). A small launcher
+    starts it: a process forked from this one would start from this one's high-water mark."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _LAUNCH, *cmd], env=env, capture_output=True,
+                         text=True)
+    code, kib = res.stdout.split()
+    assert code == "0", res.stderr
+    return int(kib) / 1024
+
+
+def _aligned_stack(path, k, q, seed=0):
+    """An aligned.npz of k faces (1 200 points, q texels), rank-4 variation plus noise, 0.5 %
+    missing points and texels."""
+    rng = np.random.default_rng(seed)
+    uv, faces = _grid()
+    n = len(uv)
+    shapes = rng.normal(size=(k, 4)) @ rng.normal(size=(4, 3 * n)) + rng.normal(0, .01, (k, 3 * n))
+    tex = 0.5 + 0.05 * rng.normal(size=(k, 4)) @ rng.normal(size=(4, 3 * q)).astype(np.float32)
+    tex += rng.normal(0, 1e-3, tex.shape).astype(np.float32)
+    side = int(np.ceil(np.sqrt(q)))
+    mask = np.zeros(side * side, bool)
+    mask[:q] = True
+    save_npz(path, "aligned", {
+        "names": np.array([f"f{i:03d}" for i in range(k)]), "shapes": shapes,
+        "valid": rng.random((k, n)) > 0.005, "mean_shape": shapes.mean(0), "faces": faces,
+        "uv": uv, "scaled": np.array(False), "textures": tex.astype(np.float32),
+        "texture_valid": rng.random((k, q)) > 0.005, "mean_texture": tex.mean(0).astype(float),
+        "texture_mask": mask.reshape(side, side)})
+
+
+def test_pca_peak_memory_does_not_grow_with_the_number_of_faces(tmp_path):
+    import os
+    import sys
+
+    q = 60_000  # 3q = 180 000 texture values a face: 16 more faces are 23 MB as float64
+    env = {**os.environ, "FACECLI_BLOCK_MB": "2"}
+    peaks = {}
+    for k in (16, 32):
+        _aligned_stack(tmp_path / f"a{k}.npz", k, q)
+        peaks[k] = _peak_mb([sys.executable, "-m", "facecli", "pca", str(tmp_path / f"a{k}.npz"),
+                             "-q", "-o", str(tmp_path / f"m{k}.npz")], env)
+    model = load_npz(tmp_path / "m32.npz", "model")
+    assert model["texture_basis"].shape[1] < 31  # the EM imputation ran at both sizes
+    assert peaks[32] - peaks[16] < 8, peaks

@@ -45,8 +45,10 @@ def landmark_prior(template, template_landmarks, annotated, output, iterations):
     ANNOTATED are pairs SCAN.ply SCAN.json of the other annotated (cleaned) scans, possibly
     none. Each is registered without its landmarks, and its nine landmarks are carried back
     onto the template; an annotation more than 10 mm from the others' consensus is left out
-    with a warning (swapped or misplaced landmarks).
+    with a warning (swapped or misplaced landmarks). A prior whose bytes would not change is
+    left as it is (same mtime: make re-runs no landmark-auto for it).
     """
+    from facecli.formats.atomic import keep_identical
     from facecli.formats.landmarks import LANDMARK_NAMES
     from facecli.formats.prior import write_prior
     from facecli.provenance import record
@@ -67,7 +69,8 @@ def landmark_prior(template, template_landmarks, annotated, output, iterations):
     inputs = [template, template_landmarks] + list(annotated)
     ups = [provenance_of(tmesh), tl["provenance"]] + [provenance_of(m) for m, _ in scans]
     prov = record("landmark-prior", {"iterations": iterations}, inputs, ups)
-    write_prior(output, names, len(tmesh.faces), prior, prov)
+    with keep_identical():
+        write_prior(output, names, len(tmesh.faces), prior, prov)
     return (f"landmark-prior: {len(names)} annotated scans located on {template.name} "
             f"({int((~prior['use']).sum())} landmarks left out); registration fit mean "
             f"{prior['fit'][1:].mean() if len(names) > 1 else 0.0:.2f} mm")

@@ -53,8 +53,10 @@ def pca_columns(store, missing=None, variance_fraction=0.98, em_iterations=100, 
         coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
         if coef.shape[1] >= k - 1 or not incomplete.any():
             break  # every example is fitted exactly: the observed entries leave the rest free
-        fits = _fit_observed_columns(store, missing, mean, coef, np.flatnonzero(incomplete))
-        mean, G, sumsq, change = _fill(store, missing, mean, coef, fits, G, sumsq)
+        fits, missed = _fit_observed_columns(store, missing, mean, coef, G,
+                                             np.flatnonzero(incomplete))
+        mean, G, sumsq, change = _fill(store, missed, mean, fits, G, sumsq)
+        missed.close()
         if change < tol:
             break
     coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
@@ -86,9 +88,10 @@ def _sweep(store):
     return mean, G, sumsq, 0.0
 
 
-def _fill(store, missing, mean, coef, fits, G, sumsq):
-    """Set each incomplete example's missing entries to mean + basis · its parameters (`fits`:
-    dict example -> (m,); the basis from the blocks as they were) and write the blocks back.
+def _fill(store, missed, mean, fits, G, sumsq):
+    """Set each incomplete example's missing entries to mean + basis · its parameters (`fits`
+    (len(missed.rows), m); the basis rows of `missed`, from the blocks as they were) and write
+    the blocks back.
 
     The Gram matrix is updated, not recomputed: with Δ the (sparse) change of the data and
     Δc = Δ − 1 Δ̄ᵀ its centred form, G' = G + Xc Δcᵀ + Δc Xcᵀ + Δc Δcᵀ, O(k × missing) work
@@ -97,25 +100,17 @@ def _fill(store, missing, mean, coef, fits, G, sumsq):
 
     k = store.k
     mean, G = mean.copy(), G.copy()
-    rows = np.array(sorted(fits), int)
-    P = np.array([fits[i] for i in rows])
+    rows = missed.rows
     rounded = np.issubdtype(store.dtype, np.floating) and store.dtype != np.float64
     change = 0.0
-    for b in range(store.n_blocks):
+    for b, hit, Bh, (r, c) in missed.blocks():
         cols = store.columns(b)
-        mis = missing.read(b)[rows]
-        hit = np.flatnonzero(mis.any(0))  # the block's columns where something is filled
-        if not len(hit):
-            continue
         X = store.read(b).astype(np.float64)
-        Xc = X[:, hit] - mean[cols][hit]
-        fill = mean[cols][hit] + P @ (Xc.T @ coef).T  # (len(rows), len(hit))
+        fill = mean[cols][hit[c]] + _rowdots(Bh, c, fits, r)
         if rounded:
             fill = fill.astype(store.dtype).astype(np.float64)  # as it will be stored
-        r, c = np.nonzero(mis[:, hit])
-        delta = fill[r, c] - X[rows[r], hit[c]]
-        if not len(delta):
-            continue
+        Xc = X[:, hit] - mean[cols][hit]
+        delta = fill - X[rows[r], hit[c]]
         change = max(change, float(np.abs(delta).max()))
         D = sparse.csr_matrix((delta, (rows[r], c)), shape=(k, len(hit)))
         dbar = np.asarray(D.sum(0)).ravel() / k
@@ -132,26 +127,120 @@ def _fill(store, missing, mean, coef, fits, G, sumsq):
     return mean, G, sumsq, change
 
 
-def _fit_observed_columns(store, missing, mean, coef, rows):
-    """fit_observed for each example in `rows` over the blocks: dict example -> (m,)."""
-    m = coef.shape[1]
-    group = max(1, block_bytes() // (8 * m * m))  # normal matrices held at once
-    out = {}
-    for g0 in range(0, len(rows), group):
-        sel = rows[g0:g0 + group]
-        V, N = np.zeros((len(sel), m)), np.zeros((len(sel), m, m))
-        for b in range(store.n_blocks):
-            cols = store.columns(b)
-            Xc = store.read(b).astype(np.float64) - mean[cols]
-            mis = missing.read(b)[sel]
-            B = Xc.T @ coef  # (db, m) basis rows
-            V += np.where(mis, 0.0, Xc[sel]) @ B
-            for j in np.flatnonzero(mis.any(1)):
-                Bm = B[mis[j]]
-                N[j] += Bm.T @ Bm
-        for j, i in enumerate(sel):
-            out[int(i)] = np.linalg.lstsq(np.eye(m) - N[j], V[j], rcond=1e-10)[0]
+def _rowdots(B, c, P, r):
+    """(len(c),) dot products B[c[e]] · P[r[e]] of basis rows B (h, m) and parameter rows
+    P (n, m), a bounded run of entries at a time."""
+    out = np.empty(len(c))
+    step = max(1, block_bytes() // (16 * max(B.shape[1], 1)))
+    for a in range(0, len(c), step):
+        out[a:a + step] = np.einsum("ij,ij->i", B[c[a:a + step]], P[r[a:a + step]])
     return out
+
+
+class _MissedRows:
+    """The basis rows (d, m) at the columns where some incomplete example misses an entry, block
+    by block in a scratch file, with where those examples miss: what the observed-entry fits and
+    the fill need, never more than a block in memory.
+
+    rows: the incomplete examples (n,); per block b: hit (h,) the block's columns that some
+    example misses, and the missing entries as (example among rows (e,), column among hit (e,)),
+    kept in a second scratch file (int32)."""
+
+    def __init__(self, store, missing, rows, mean, coef):
+        from scipy import sparse
+
+        from facecli.outofcore import RowStore
+
+        self.rows, self.m = rows, coef.shape[1]
+        self.index = []  # (block, hit, first basis row, first entry, entries)
+        nb = ne = 0
+        for b in range(store.n_blocks):
+            mis = missing.read(b)[rows]
+            hit = np.flatnonzero(mis.any(0))
+            if len(hit):
+                n = int(np.count_nonzero(mis[:, hit]))
+                self.index.append((b, hit, nb, ne, n))
+                nb, ne = nb + len(hit), ne + n
+        self.basis = RowStore(max(nb, 1), (self.m,), np.float64)
+        self.entries = RowStore(max(ne, 1), (2,), np.int32)
+        #: Σ over each example's missing entries of (x − x̄) times the basis row: (n, m)
+        self.missing_part = np.zeros((len(rows), self.m))
+        for b, hit, b0, e0, _ in self.index:
+            r, c = np.nonzero(missing.read(b)[rows][:, hit])
+            self.entries.write(e0, np.c_[r, c])
+            cols = store.columns(b)
+            Xc = store.read(b)[:, hit].astype(np.float64) - mean[cols][hit]
+            Bh = Xc.T @ coef
+            self.basis.write(b0, Bh)
+            self.missing_part += sparse.csr_matrix(
+                (Xc[rows[r], c], (r, c)), shape=(len(rows), len(hit))) @ Bh
+
+    def blocks(self):
+        """(block, hit (h,), basis rows (h, m), (examples (e,), columns among hit (e,)))."""
+        for b, hit, b0, e0, n in self.index:
+            rc = self.entries.read(e0, e0 + n)
+            yield b, hit, self.basis.read(b0, b0 + len(hit)), (rc[:, 0], rc[:, 1])
+
+    def gram_product(self, P, active):
+        """Σ over each active example's missing entries of Bm_iᵀ (Bm_i p_i): (len(active), m)
+        for parameter rows P (len(active), m); active: indices among rows (sorted)."""
+        from scipy import sparse
+
+        where = np.full(len(self.rows), -1)
+        where[active] = np.arange(len(active))
+        out = np.zeros((len(active), self.m))
+        for _, hit, Bh, (r, c) in self.blocks():
+            a = where[r]
+            keep = a >= 0
+            a, c = a[keep], c[keep]
+            if not len(a):
+                continue
+            w = _rowdots(Bh, c, P, a)
+            out += sparse.csr_matrix((w, (a, c)), shape=(len(active), len(hit))) @ Bh
+        return out
+
+    def close(self):
+        self.basis.close()
+        self.entries.close()
+
+
+def _fit_observed_columns(store, missing, mean, coef, G, rows, rtol=1e-11):
+    """fit_observed for each example in `rows` over the blocks: (fits (len(rows), m), the
+    _MissedRows of the basis, for the fill).
+
+    Example i's normal equations (I − Bm_iᵀ Bm_i) b = Bᵀ r_i (Bm_i: the basis rows of its
+    missing entries, r_i its residual with the missing entries zeroed) are solved by conjugate
+    gradients from b = 0, every example in step: a step costs one sweep over the basis rows of
+    the missed columns, O(missing entries × m), and no m × m matrix is ever formed (that cost
+    O(missing entries × m²)). From b = 0 CG stays in the range of the normal matrix, so a
+    singular one gets the minimum-norm solution, as lstsq does. The right-hand sides come from
+    the Gram matrix: Bᵀ(x_i − x̄) over every entry is (G coef)_i, less the missing entries' part.
+    Stops when an example's residual is below `rtol` of its right-hand side (or after 3m + 20
+    steps)."""
+    m = coef.shape[1]
+    missed = _MissedRows(store, missing, rows, mean, coef)
+    V = (G @ coef)[rows] - missed.missing_part
+    fits = np.zeros_like(V)
+    res, p = V.copy(), V.copy()
+    rs = np.einsum("ij,ij->i", res, res)
+    goal = rtol ** 2 * rs
+    active = np.flatnonzero(rs > goal)
+    for _ in range(3 * m + 20):
+        if not len(active):
+            break
+        pa = p[active]
+        q = pa - missed.gram_product(pa, active)
+        pq = np.einsum("ij,ij->i", pa, q)
+        ok = pq > 0  # pq = 0: p lies in the normal matrix's null space (b = 0 there)
+        alpha = np.where(ok, rs[active] / np.where(ok, pq, 1.0), 0.0)
+        fits[active] += alpha[:, None] * pa
+        res[active] -= alpha[:, None] * q
+        new = np.einsum("ij,ij->i", res[active], res[active])
+        beta = new / rs[active]
+        rs[active] = new
+        p[active] = res[active] + beta[:, None] * pa
+        active = active[ok & (new > goal[active])]
+    return fits, missed
 
 
 def _modes(G, sumsq, d, variance_fraction):
