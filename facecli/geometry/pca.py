@@ -36,10 +36,12 @@ def pca_columns(store, missing=None, variance_fraction=0.98, em_iterations=100, 
 
     store: a facecli.outofcore ColumnStore or ArrayColumns (k, n_blocks, read(b) -> (k, db),
     write(b, block)); missing: the same over a bool matrix, or None. The imputed values are
-    written back into `store`. Memory: one block, the k × k Gram matrix and O(d) vectors.
-    Each EM iteration is two sweeps: the observed-entry fits, then the fill, which updates
-    the Gram matrix by the (sparse) change rather than recomputing it. Returns dict: mean (d,), coef (k, m) with basis = (X − mean)ᵀ coef
-    (basis_blocks writes it), variance (m,), params (k, m), total_variance.
+    written back into `store`. Memory: one block, the k × k Gram matrix and O(d + k·m)
+    vectors. Each EM iteration: the basis rows at the missed columns, the observed-entry fits
+    (_fit_observed_columns: conjugate gradients over those rows), then the fill, which updates
+    the Gram matrix by the (sparse) change rather than recomputing it. Returns dict: mean (d,),
+    coef (k, m) with basis = (X − mean)ᵀ coef (basis_blocks writes it), variance (m,),
+    params (k, m), total_variance.
     """
     k = store.k
     if k < 2:
