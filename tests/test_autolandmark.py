@@ -317,3 +317,40 @@ def test_register_refuses_landmarks_whose_warp_folds_the_template():
     sl[[a, b]] = sl[[b, a]]
     with pytest.raises(ValueError, match="folds the template: 1[0-9].[0-9] %"):
         register(template.vertices, template.faces, tl, scan, sl)
+
+
+def test_register_refuses_landmarks_whose_warp_leaves_the_template_off_the_scan():
+    """face02's landmarks turned 45° about their centre in the face's plane and snapped back
+    onto the surface: a plausible face's set that folds nothing, but the warp through it leaves
+    the template floating 3 mm (3 % of the face's size) off the scan, where its own landmarks
+    leave it 0.8 mm (0.8 %): register refuses them, naming the gap; after refine_warp the
+    closest-point step could not tell (the refinement pulls any warp onto the surface)."""
+    from facecli.formats.landmarks import read_landmarks
+    from facecli.geometry import meshops
+    from facecli.geometry.tps import tps_apply, tps_fit
+    from facecli.stages import annotate as an
+    from facecli.stages.register import MAX_WARP_GAP, register, warp_gap
+
+    template, _ = _scan("face01")
+    scan, _ = _scan("face02")
+    tl = read_landmarks(SAMPLE / "landmarks" / "face01.pp")
+    sl = read_landmarks(SAMPLE / "landmarks" / "face02.pp")
+    labels = meshops.boundary_labels(scan.vertices, scan.faces)
+    size = an.face_size(sl)[0]
+    good = warp_gap(tps_apply(tps_fit(tl, sl), template.vertices), scan, labels)
+    assert good < 0.4 * MAX_WARP_GAP * size
+    register(template.vertices, template.faces, tl, scan, sl)
+    # a scan covering less than the template (the face alone) too: the template's points
+    # beyond its border do not count
+    face = Mesh(scan.vertices, scan.faces[np.linalg.norm(
+        scan.vertices[scan.faces].mean(1) - sl.mean(0), axis=1) < 0.5 * size])
+    register(template.vertices, template.faces, tl, face, sl)
+    right, up, forward, _, centre = an.face_frame(sl)
+    a = np.radians(45.0)
+    R = (np.cos(a) * np.eye(3) + np.sin(a) * (np.outer(up, right) - np.outer(right, up))
+         + (1 - np.cos(a)) * np.outer(forward, forward))
+    turned = closest_points(scan.vertices, scan.faces, centre + (sl - centre) @ R.T)[2]
+    an.check_landmarks(turned, "ignore")  # still a face's shape
+    with pytest.raises(ValueError, match=r"the warp through the landmarks leaves the template "
+                                         r"3\.[0-9] mm off the scan's surface \(median; 3\.[0-9] %"):
+        register(template.vertices, template.faces, tl, scan, turned)

@@ -96,7 +96,7 @@ def test_register_reports_the_cpu_time_of_each_step_covering_the_whole_call(pair
     start = time.process_time()
     timings = register(t.vertices, t.faces, tl, s, sl, refine=REFINE)["timings"]
     total = time.process_time() - start
-    for step in ("landmark checks", "TPS warp", "fold check", "scan tree and labels",
+    for step in ("landmark checks", "TPS warp", "fold check", "scan tree and labels", "warp gap check",
                  "closest points", "valid/border flags", "hole fill",
                  "refine: forward closest points", "refine: backward closest points",
                  "refine: smoothing solves"):

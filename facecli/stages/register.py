@@ -6,11 +6,14 @@ from facecli.errors import LandmarkError
 from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points, surface_tree
 from facecli.geometry.tps import tps_apply, tps_fit
-from facecli.stages.annotate import check_landmarks
+from facecli.stages.annotate import check_landmarks, face_size
 from facecli.timing import Steps
 
 ON_SURFACE_MM = 1e-4
 MAX_FOLDED = 0.01  # share of the template's triangles a landmark warp may turn over
+# the median distance from the scan's surface a landmark warp may leave the template at, as a
+# share of the face's size (annotate.face_size of the scan's landmarks): see warp_gap
+MAX_WARP_GAP = 0.025
 
 
 def folded_share(template_vertices, warped, faces):
@@ -22,6 +25,22 @@ def folded_share(template_vertices, warped, faces):
     turned = (meshops.face_normals(warped @ R.T, faces)
               * meshops.face_normals(np.asarray(template_vertices, np.float64), faces)).sum(1) < 0
     return float(turned.mean()) if len(turned) else 0.0
+
+
+def warp_gap(warped, target, labels, tree=None):
+    """The median distance (mm) from the warped template's points (n, 3) to the surface of
+    `target` (a Mesh with boundary labels (N,) int8, and its surface_tree), over the points
+    whose closest point lies inside the scanned surface (not on a border or hole rim: there the
+    template reaches beyond the scan); inf when none does.
+
+    Through a face's own landmarks the thin-plate spline leaves the template within about 1 %
+    of the face's size of the scan (the shape nine landmarks do not fix: cheeks, forehead,
+    nose); through misplaced landmarks it leaves it floating off the face. The closest-point
+    step after refine_warp cannot tell: the refinement pulls any warp onto the surface.
+    """
+    d, tri, _, bary = closest_points(target.vertices, target.faces, warped, tree)
+    inside = meshops.point_boundary_label(target.faces, labels, tri, bary) == meshops.INTERIOR
+    return float(np.median(d[inside])) if inside.any() else float("inf")
 
 
 def register(template_vertices, template_faces, template_landmarks, target, target_landmarks,
@@ -49,8 +68,9 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
                         fill): a light hook for `make bench`, not part of the registration.
 
     Raises ValueError when either landmark set cannot be a face's (annotate.check_landmarks,
-    the checks that do not depend on the labels), the warp is degenerate, or it folds the
-    template (more than MAX_FOLDED of its triangles turn over: folded_share). The result does not
+    the checks that do not depend on the labels), the warp is degenerate, it folds the
+    template (more than MAX_FOLDED of its triangles turn over: folded_share), or it leaves the
+    template off the scan (warp_gap above MAX_WARP_GAP of the face's size). The result does not
     depend on the meshes' triangle winding (refine_warp orients the normals it compares).
     """
     step = Steps()
@@ -74,6 +94,13 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
         labels = target.props.get("boundary")
         labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
                   else labels.astype(np.int8))
+    with step("warp gap check"):
+        gap, size = warp_gap(warped, target, labels, tree), face_size(target_landmarks)[0]
+    if not gap <= MAX_WARP_GAP * size:
+        raise ValueError(f"the warp through the landmarks leaves the template {gap:.1f} mm off the "
+                         f"scan's surface (median; {100 * gap / size:.1f} % of the face's "
+                         f"{size:.0f} mm size, a face's landmarks keep it within "
+                         f"{100 * MAX_WARP_GAP:g} %): misplaced landmarks, or another scan's?")
     if refine > 0:
         if template_labels is None:
             with step("template labels"):
