@@ -1,6 +1,7 @@
 """Test-only oracles: the true correspondence error of a whole build, the true texture error of a
 warped texture (against the simulator's ground-truth albedo), the covered part of a rendered
-image. They read files, which the library's measures never do; only the tests use them.
+image (these read files, which the library's measures never do), and an in-memory generalized
+Procrustes analysis (what align streams). Only the tests use them.
 """
 
 from pathlib import Path
@@ -12,6 +13,7 @@ from facecli.formats.build import Build
 from facecli.formats.images import linear_to_srgb, read_image
 from facecli.formats.mesh import read_mesh
 from facecli.geometry.closest import interpolate
+from facecli.geometry.procrustes import rigid_fit
 from facecli.geometry.raster import rasterize, sample_bilinear
 from facecli.synthetic.groundtruth import correspondence_error, load_gt, sidecar_path, source_locations
 
@@ -87,3 +89,44 @@ def coverage_center(image, threshold=0.5):
     if len(xs) == 0:
         return None
     return (xs.mean(), ys.mean()), (xs.min(), ys.min(), xs.max(), ys.max())
+
+
+def generalized_procrustes(shapes, weights=None, scale=False, tol=1e-9, max_iter=100):
+    """Generalized (partial by default) Procrustes analysis of k shapes held in memory: the
+    oracle of facecli.stages.align.align_shapes, which streams them.
+
+    shapes: (k, n, 3) mm; weights: (k, n) in [0, 1] (0 = missing point) or None.
+    Each shape is rotated and translated (and scaled when `scale`) onto the evolving mean.
+    The mean is kept in the frame of the first shape; with `scale` its centroid size is
+    pinned to the inputs' mean centroid size. Returns (aligned (k, n, 3), mean (n, 3),
+    transforms: list of (R, s, t) with aligned_i = s R shape_i + t).
+    """
+    shapes = np.asarray(shapes, np.float64)
+    k, n, _ = shapes.shape
+    w = np.ones((k, n)) if weights is None else np.asarray(weights, np.float64)
+    mean = shapes[0].copy()
+    size0 = None
+    if scale:
+        sizes = [np.sqrt(((s - s.mean(0)) ** 2).sum()) for s in shapes]
+        size0 = float(np.mean(sizes))
+    aligned = shapes.copy()
+    transforms = [(np.eye(3), 1.0, np.zeros(3))] * k
+    prev = np.inf
+    for _ in range(max_iter):
+        transforms = [rigid_fit(shapes[i], mean, w[i], scale) for i in range(k)]
+        aligned = np.stack([s * shapes[i] @ R.T + t for i, (R, s, t) in enumerate(transforms)])
+        wsum = w.sum(0)
+        new_mean = (aligned * w[:, :, None]).sum(0) / np.maximum(wsum, 1e-12)[:, None]
+        new_mean[wsum == 0] = aligned[:, wsum == 0].mean(0)
+        if scale:
+            c = new_mean.mean(0)
+            new_mean = c + (new_mean - c) * size0 / np.sqrt(((new_mean - c) ** 2).sum())
+        change = np.sqrt(((new_mean - mean) ** 2).sum(1).mean())
+        mean = new_mean
+        if change < tol or abs(prev - change) < tol * 1e-3:
+            break
+        prev = change
+    # the returned transforms are the fits onto the returned mean
+    transforms = [rigid_fit(shapes[i], mean, w[i], scale) for i in range(k)]
+    aligned = np.stack([s * shapes[i] @ R.T + t for i, (R, s, t) in enumerate(transforms)])
+    return aligned, mean, transforms

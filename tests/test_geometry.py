@@ -5,8 +5,10 @@ import pytest
 
 from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points
-from facecli.geometry.procrustes import generalized_procrustes, rigid_fit
+from facecli.geometry.layout import from_paper_layout
+from facecli.geometry.procrustes import rigid_fit
 from facecli.geometry.tps import tps_apply, tps_fit
+from facecli.stages.align import align_shapes
 
 
 def grid_mesh(nx=30, ny=20, hole=None):
@@ -87,12 +89,19 @@ def test_rigid_fit_with_scale_recovers_the_scale():
     assert s == pytest.approx(1.3)
 
 
+def _gpa(shapes, valid=None, scale=False):
+    """align's generalized Procrustes: (aligned (k, n, 3), mean (n, 3), scales (k,))."""
+    valid = np.ones(shapes.shape[:2], bool) if valid is None else valid
+    out = align_shapes(shapes, valid, scale=scale)
+    return from_paper_layout(out["aligned"].read()), out["mean"], out["scales"]
+
+
 def test_generalized_procrustes_removes_pose_keeps_size():
     rng = np.random.default_rng(5)
     base = rng.normal(0, 30, (300, 3))
     shapes = np.stack([(base * (1 + 0.05 * i)) @ random_rotation(rng).T + rng.normal(0, 20, 3)
                        for i in range(5)])
-    aligned, mean, tr = generalized_procrustes(shapes)
+    aligned, mean, _ = _gpa(shapes)
     sizes = [np.sqrt(((a - a.mean(0)) ** 2).sum()) for a in aligned]
     inputs = [np.sqrt(((s - s.mean(0)) ** 2).sum()) for s in shapes]
     assert np.allclose(sizes, inputs)
@@ -100,18 +109,18 @@ def test_generalized_procrustes_removes_pose_keeps_size():
     for i in range(1, 5):
         R, s, _ = rigid_fit(aligned[0], aligned[i], scale=True)
         assert np.allclose(R, np.eye(3), atol=1e-6)
-    _, _, tr_s = generalized_procrustes(shapes, scale=True)
-    assert not np.allclose([s for _, s, _ in tr_s], 1.0)
+    _, _, scales = _gpa(shapes, scale=True)
+    assert not np.allclose(scales, 1.0)
 
 
 def test_generalized_procrustes_ignores_missing_points():
     rng = np.random.default_rng(6)
     base = rng.normal(0, 30, (200, 3))
     shapes = np.stack([base @ random_rotation(rng).T for _ in range(4)])
-    w = np.ones((4, 200))
+    valid = np.ones((4, 200), bool)
     shapes[2, :20] += 500.0  # garbage where flagged missing
-    w[2, :20] = 0
-    aligned, _, _ = generalized_procrustes(shapes, w)
+    valid[2, :20] = False
+    aligned, _, _ = _gpa(shapes, valid)
     assert np.abs(aligned[2, 20:] - aligned[0, 20:]).max() < 1e-6
 
 

@@ -13,10 +13,10 @@ from facecli.formats.images import linear_to_srgb, write_image
 from facecli.formats.mesh import Mesh, write_ply
 from facecli.geometry.layout import to_paper_layout
 from facecli.geometry.pca import basis_blocks, pca_columns
-from facecli.geometry.procrustes import generalized_procrustes
 from facecli.outofcore import ColumnStore
 
 from conftest import run_cli
+from oracles import generalized_procrustes
 
 # ------------------------------------------------------------------ the in-memory oracle
 
