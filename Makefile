@@ -292,7 +292,7 @@ lint: $(STAMP)
 	$(PY) -m ruff check facecli tests bench scripts
 
 bench: $(STAMP)
-	$(PY) bench/bench.py --data $(DATA)
+	$(PY) bench/bench.py --data $(DATA) --out $(OUT)
 
 # peak memory and time of align and pca on simulated studies of N faces (docs/scale.md)
 bench-scale: $(OUT)/aligned.npz | $(STAMP)

@@ -1,10 +1,14 @@
-"""`make bench`: wall time and peak memory of every stage, per scan, as a table.
+"""`make bench`: CPU time, wall time and peak memory of every stage, per scan, as a table.
 
 Each stage runs as a whole `facecli` process (imports included), the way make runs it, on the
-files of a build of DATA (made first when missing); outputs go to a temporary folder. Per-scan
-stages run on every scan (or --scans of them) and report the median; the register row is also
-compared with bench/bare_register.py, the issue's yardstick (read, TPS, libigl closest point,
-write; nothing else).
+files of a build of DATA in OUT (made first when missing); outputs go to a temporary folder.
+CPU is the child's user + system time and peak memory its ru_maxrss (os.wait4), so the numbers
+hold on a busy machine better than wall time does. Per-scan stages run on --scans scans and
+report the median (peak: the largest); the per-scan chain is the sum of the stages make runs
+for one scan (clean, the landmarks, register --refine 20, crop, texwarp, the registration
+figure). The register row is also compared with bench/bare_register.py, the issue's yardstick
+(read, TPS, libigl closest point, write; nothing else), and the registration's own steps are
+timed in this process (the `timings` register returns).
 """
 
 import argparse
@@ -21,16 +25,43 @@ VENV = ROOT / ".venv" / "bin"
 
 
 def run(cmd):
-    """Run cmd; returns (wall seconds, peak RSS MiB of the child). Fails loudly on error."""
+    """Run cmd; returns (wall s, CPU s (user + system), peak RSS MiB) of the child. Fails loudly
+    on error."""
     start = time.perf_counter()
     proc = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = proc.stderr.read().decode()  # before waiting: a full pipe would block the child
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
-    err = proc.stderr.read().decode()
     proc.stderr.close()
     if os.waitstatus_to_exitcode(status) != 0:
         sys.exit(f"bench: {' '.join(map(str, cmd))} failed:\n{err}")
-    return wall, usage.ru_maxrss / 1024.0
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0
+
+
+def register_steps(out, template, names):
+    """The median CPU s of each step of `register --refine 20` (the library's `timings`) over
+    the scans `names` of the build `out`, in this process: {step: s}."""
+    from facecli.cli.files import read_landmark_json
+    from facecli.formats.mesh import read_mesh
+    from facecli.stages.register import register
+
+    tmesh = read_mesh(out / "clean" / f"{template}.ply", no_texture=True)
+    labels = tmesh.props.get("boundary")
+    tl = read_landmark_json(out / "landmarks" / f"{template}.json")["points"]
+    steps = {}
+    for n in names:
+        scan = read_mesh(out / "clean" / f"{n}.ply", no_texture=True)
+        sl = read_landmark_json(out / "landmarks" / f"{n}.json")["points"]
+        start = time.process_time()
+        reg = register(tmesh.vertices, tmesh.faces, tl, scan, sl, refine=20,
+                       template_labels=None if labels is None else labels.astype("int8"))
+        for step, t in {**reg.get("timings", {}), "total": time.process_time() - start}.items():
+            steps.setdefault(step, []).append(t)
+    return {step: statistics.median(t) for step, t in steps.items()}
+
+
+# the per-scan stages make runs for one scan, by their rows below (landmarks: one of the two)
+CHAIN = ("clean", "register --refine 20 (make)", "crop", "texwarp (dense)", "render registration")
 
 
 def main():
@@ -38,75 +69,99 @@ def main():
     ap.add_argument("--data", default="sample_data")
     ap.add_argument("--out", default="build", help="an existing build of DATA (made if missing)")
     ap.add_argument("--scans", type=int, default=5, help="per-scan stages: time this many scans")
+    ap.add_argument("--per-scan-only", action="store_true",
+                    help="skip the steps over all scans and the leave-one-out timing")
     args = ap.parse_args()
     data, out = (ROOT / args.data).resolve(), (ROOT / args.out).resolve()
     if not (out / "model.npz").exists():
         subprocess.run(["make", "-j2", "all", f"DATA={data}", f"OUT={out}"], cwd=ROOT, check=True)
-    names = sorted(p.stem for p in (out / "registered").glob("*.ply"))[: args.scans]
-    template = (data / "template.txt").read_text().strip() if (data / "template.txt").exists() else names[0]
+    template = (data / "template.txt").read_text().strip() if (data / "template.txt").exists() else None
+    all_names = sorted(p.stem for p in (out / "registered").glob("*.ply"))
+    template = template or all_names[0]
+    names = [n for n in all_names if n != template][: args.scans]
     fc = VENV / "facecli"
     scans = {p.stem: p for p in (data / "scans").iterdir() if p.suffix in (".ply", ".obj")}
+    clean, lms = out / "clean", out / "landmarks"
+    tpl, tlm = clean / f"{template}.ply", lms / f"{template}.json"
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        # landmark-auto needs a prior: the build's, else one from the template and two scans
+        prior = out / "template" / "landmark_prior.json"
+        if not prior.exists():
+            prior = tmp / "landmark_prior.json"
+            helpers = [n for n in all_names if n not in names and n != template][:2]
+            t, c, m = run([fc, "landmark-prior", tpl, tlm,
+                           *[f for n in helpers for f in (clean / f"{n}.ply", lms / f"{n}.json")],
+                           "-o", prior, "-q"])
+            rows.append(("landmark-prior", f"{len(helpers) + 1} scans", t, c, m))
         per_scan = {
             "clean": lambda n: [fc, "clean", scans[n], "-o", tmp / f"{n}.ply", "-q"],
             "annotate-import": lambda n: [fc, "annotate-import",
                                           next((data / "landmarks").glob(f"{n}.*")), "--mesh",
-                                          out / "clean" / f"{n}.ply", "-o", tmp / f"{n}.json", "-q"],
-            "register": lambda n: [fc, "register", out / "clean" / f"{template}.ply",
-                                   out / "landmarks" / f"{template}.json", out / "clean" / f"{n}.ply",
-                                   out / "landmarks" / f"{n}.json", "-o", tmp / f"{n}_r.ply", "-q"],
-            "register --refine 20 (make)": lambda n: [fc, "register", out / "clean" / f"{template}.ply",
-                                                     out / "landmarks" / f"{template}.json",
-                                                     out / "clean" / f"{n}.ply",
-                                                     out / "landmarks" / f"{n}.json", "--refine", "20",
+                                          clean / f"{n}.ply", "-o", tmp / f"{n}.json", "-q"],
+            "landmark-auto": lambda n: [fc, "landmark-auto", clean / f"{n}.ply", "--template", tpl,
+                                        "--prior", prior, "-o", tmp / f"{n}_a.json", "-q"],
+            "register": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
+                                   "-o", tmp / f"{n}_r.ply", "-q"],
+            "register --refine 20 (make)": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply",
+                                                     lms / f"{n}.json", "--refine", "20",
                                                      "-o", tmp / f"{n}_rr.ply", "-q"],
             "register (bare yardstick)": lambda n: [VENV / "python", ROOT / "bench" / "bare_register.py",
-                                                    out / "clean" / f"{template}.ply",
-                                                    out / "landmarks" / f"{template}.json",
-                                                    out / "clean" / f"{n}.ply",
-                                                    out / "landmarks" / f"{n}.json", tmp / f"{n}_b.ply"],
+                                                    tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
+                                                    tmp / f"{n}_b.ply"],
             "crop": lambda n: [fc, "crop", out / "full" / f"{n}.ply", "--template",
                                out / "template" / "template.ply", "-o", tmp / f"{n}_c.ply", "-q"],
-            "texwarp (dense)": lambda n: [fc, "texwarp", out / "clean" / f"{n}.ply",
-                                          out / "landmarks" / f"{n}.json", "--template",
-                                          out / "template" / "template.ply", "--registered",
-                                          out / "registered" / f"{n}.ply", "-o", tmp / f"{n}.exr", "-q"],
-            "texwarp (tps)": lambda n: [fc, "texwarp", out / "clean" / f"{n}.ply",
-                                        out / "landmarks" / f"{n}.json", "--template",
-                                        out / "template" / "template.ply", "--method", "tps",
-                                        "-o", tmp / f"{n}_t.exr", "-q"],
-            "render registration": lambda n: [fc, "render", "registration", out / "registered" / f"{n}.ply",
-                                              out / "clean" / f"{n}.ply", "-o", tmp / f"{n}.png", "-q"],
+            "texwarp (dense)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
+                                          "--template", out / "template" / "template.ply",
+                                          "--registered", out / "registered" / f"{n}.ply",
+                                          "-o", tmp / f"{n}.exr", "-q"],
+            "texwarp (tps)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
+                                        "--template", out / "template" / "template.ply",
+                                        "--method", "tps", "-o", tmp / f"{n}_t.exr", "-q"],
+            "render registration": lambda n: [fc, "render", "registration",
+                                              out / "registered" / f"{n}.ply", clean / f"{n}.ply",
+                                              "--landmarks", lms / f"{n}.json",
+                                              "--template-landmarks", out / "template" / "template.json",
+                                              "-o", tmp / f"{n}.png", "-q"],
         }
+        per = {}
         for stage, cmd in per_scan.items():
             times = [run(cmd(n)) for n in names]
-            rows.append((stage, "per scan", statistics.median(t for t, _ in times),
-                         max(m for _, m in times)))
+            per[stage] = tuple(statistics.median(t[i] for t in times) for i in range(2)) + (
+                max(t[2] for t in times),)
+            rows.append((stage, "per scan", *per[stage]))
+        for landmarks in ("annotate-import", "landmark-auto"):
+            chain = [per[s] for s in (CHAIN[0], landmarks, *CHAIN[1:])]
+            rows.append((f"per-scan chain ({landmarks})", "per scan", sum(c[0] for c in chain),
+                         sum(c[1] for c in chain), max(c[2] for c in chain)))
         all_reg = sorted((out / "registered").glob("*.ply"))
         whole = {
-            "prune": [fc, "prune", *sorted((out / "full").glob("*.ply")), "--template",
-                      out / "clean" / f"{template}.ply", "--template-landmarks",
-                      out / "landmarks" / f"{template}.json", "-o", tmp / "t" / "template.ply", "-q"],
-            "align": [fc, "align", *all_reg, "--textures", out / "textures", "-o", tmp / "aligned.npz", "-q"],
+            "prune": [fc, "prune", *sorted((out / "full").glob("*.ply")), "--template", tpl,
+                      "--template-landmarks", tlm, "-o", tmp / "t" / "template.ply", "-q"],
+            "align": [fc, "align", *all_reg, "--textures", out / "textures", "--template",
+                      out / "template" / "template.ply", "-o", tmp / "aligned.npz", "-q"],
             "pca": [fc, "pca", out / "aligned.npz", "-o", tmp / "model.npz", "-q"],
             "synth (3 modes ±3 s.d.)": [fc, "synth", out / "model.npz", "--modes", "3", "-o", tmp / "s.ply", "-q"],
             "render figures": [fc, "render", "figures", out / "model.npz", "-o", tmp / "fig", "-q"],
             "evaluate": [fc, "evaluate", out, "--data", data, "-o", tmp / "evaluation.json", "-q"],
         }
-        for stage, cmd in whole.items():
-            t, m = run(cmd)
-            rows.append((stage, f"all {len(all_reg)} scans", t, m))
-    reg = next(r for r in rows if r[0] == "register")[2]
-    bare = next(r for r in rows if r[0] == "register (bare yardstick)")[2]
+        for stage, cmd in ({} if args.per_scan_only else whole).items():
+            rows.append((stage, f"all {len(all_reg)} scans", *run(cmd)))
     print(f"facecli bench on {args.data} ({len(names)} of the scans for per-scan stages; "
-          f"{os.cpu_count()} cores)\n")
-    print(f"| {'stage':<28} | {'runs on':<14} | {'wall s':>7} | {'peak MiB':>8} |")
-    print(f"|{'-' * 30}|{'-' * 16}|{'-' * 9}|{'-' * 10}|")
-    for stage, what, t, m in rows:
-        print(f"| {stage:<28} | {what:<14} | {t:7.2f} | {m:8.0f} |")
-    print(f"\nregister / bare yardstick: {reg / bare:.2f}x (bound 1.5x)")
+          f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f})\n")
+    print(f"| {'stage':<36} | {'runs on':<14} | {'CPU s':>6} | {'wall s':>7} | {'peak MiB':>8} |")
+    print(f"|{'-' * 38}|{'-' * 16}|{'-' * 8}|{'-' * 9}|{'-' * 10}|")
+    for stage, what, t, c, m in rows:
+        print(f"| {stage:<36} | {what:<14} | {c:6.2f} | {t:7.2f} | {m:8.0f} |")
+    reg, bare = per["register"][1], per["register (bare yardstick)"][1]
+    print(f"\nregister / bare yardstick (CPU): {reg / bare:.2f}x (bound 1.5x)")
+    steps = register_steps(out, template, names)
+    print(f"\nregister --refine 20, CPU s per step (median over {len(names)} scans, in-process):")
+    for step, t in steps.items():
+        print(f"  {step:<52} {t:6.3f}")
+    if args.per_scan_only:
+        return
     sys.path.insert(0, str(ROOT / "bench"))
     from bench_evaluate import time_leave_one_out
 
