@@ -630,7 +630,10 @@ def test_left_right_swap_option_relabels(good, tmp_path):
         (good / "lm/scan.json").read_bytes().split(b'"provenance"')[0]
     res = cli("annotate-import", good / "scan.csv", "--mesh", good / "clean/scan.ply", "-o",
               tmp_path / "x.json", "--left-right", "swap")
-    assert_refused(res, 4, ["left and right are swapped"], [tmp_path / "x.json"])
+    # a right file relabelled: told it was right, never to swap
+    assert_refused(res, 4, ["the file already labels left and right from the observer's point "
+                            "of view", "default --left-right check"], [tmp_path / "x.json"])
+    assert "--left-right swap" not in res.stderr
     res = cli("annotate-import", tmp_path / "s.csv", "--mesh", good / "clean/scan.ply", "-o",
               tmp_path / "y.json", "--left-right", "ignore")
     assert res.exit_code == 0, res.stderr
