@@ -144,6 +144,36 @@ def test_boundary_labels_tell_outer_border_from_hole():
     assert (labels == meshops.HOLE_BORDER).sum() > 8
 
 
+def test_boundary_labels_find_each_pieces_outer_border_and_every_hole():
+    V, F = grid_mesh(hole=(15, 10, 3))
+    W, G = grid_mesh(12, 12, hole=(6, 6, 2))  # a second, smaller piece beside the first
+    labels = meshops.boundary_labels(np.r_[V, W + [40, 0, 0]], np.r_[F, G + len(V)])
+    for (P, c, r), lab in (((V, (15, 10), 4), labels[:len(V)]),
+                           ((W, (6, 6), 3), labels[len(V):])):
+        n = int(P[:, 0].max()), int(P[:, 1].max())
+        outer = (P[:, 0] == 0) | (P[:, 0] == n[0]) | (P[:, 1] == 0) | (P[:, 1] == n[1])
+        assert (lab[outer] == meshops.OUTER_BORDER).all()
+        assert (lab[~outer] != meshops.OUTER_BORDER).all()
+        hole = lab == meshops.HOLE_BORDER
+        assert hole.sum() > 8 and (hole <= (np.hypot(P[:, 0] - c[0], P[:, 1] - c[1]) < r)).all()
+
+
+def test_vertex_normals_sum_face_normals_in_face_order_then_normalize():
+    """The same floating-point sums as adding each face's area vector to its corners, corner
+    0 of every face first, then corner 1, then 2 (what the registration was measured with)."""
+    rng = np.random.default_rng(3)
+    V, F = grid_mesh(9, 7)
+    V = V + rng.normal(0, 0.3, V.shape)
+    F = F[rng.permutation(len(F))]
+    N = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    want = np.zeros_like(V)
+    for k in range(3):
+        for f in range(len(F)):
+            want[F[f, k]] += N[f]
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    assert np.array_equal(meshops.vertex_normals(V, F), want)
+
+
 def test_point_boundary_label_on_edges_and_vertices():
     V, F = grid_mesh()
     labels = meshops.boundary_labels(V, F)
@@ -189,3 +219,16 @@ def test_close_holes_leaves_the_outer_border_and_large_holes_open():
     labels = meshops.boundary_labels(V, np.r_[F, small])
     assert len(small) > 0 and (labels[outer] == meshops.OUTER_BORDER).all()
     assert not (labels == meshops.HOLE_BORDER).any()
+
+
+def test_scan_coverage_erodes_by_one_texel_like_a_3x3_binary_erosion():
+    """texwarp's erosion (no scipy.ndimage to import) is scipy's, image edges included."""
+    from scipy.ndimage import binary_erosion
+
+    from facecli.stages.texwarp import _erode
+
+    rng = np.random.default_rng(5)
+    for shape in [(40, 70), (3, 3), (2, 9), (1, 1), (9, 1)]:
+        for p in (0.6, 0.97, 1.0):
+            mask = rng.random(shape) < p
+            assert np.array_equal(_erode(mask), binary_erosion(mask, np.ones((3, 3), bool)))

@@ -60,10 +60,9 @@ def boundary_labels(vertices, faces):
     be = boundary_edges(faces)
     if len(be) == 0:
         return labels
-    from scipy.sparse.csgraph import connected_components
-
-    g = sp.coo_matrix((np.ones(len(be)), (be[:, 0], be[:, 1])), shape=(n, n))
-    _, loop = connected_components(g, directed=False)
+    # the loops are the components of the boundary edges, each edge a degenerate triangle
+    # (libigl: no scipy.sparse.csgraph to import)
+    loop = components(be[:, [0, 1, 1]], n)
     length = np.linalg.norm(vertices[be[:, 0]] - vertices[be[:, 1]], axis=1)
     loop_len = np.bincount(loop[be[:, 0]], weights=length, minlength=n)
     piece = components(faces, n)
@@ -167,9 +166,9 @@ def vertex_normals(vertices, faces):
     """(n, 3) area-weighted unit vertex normals."""
     T = vertices[faces]
     N = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
-    VN = np.zeros_like(vertices, dtype=np.float64)
-    for k in range(3):
-        np.add.at(VN, faces[:, k], N)
+    # bincount adds in the order np.add.at over k = 0, 1, 2 would (the same sums), faster
+    idx = np.asarray(faces, np.int64).T.ravel()
+    VN = np.stack([np.bincount(idx, np.tile(N[:, c], 3), len(vertices)) for c in range(3)], 1)
     L = np.linalg.norm(VN, axis=1, keepdims=True)
     return np.divide(VN, L, out=np.zeros_like(VN), where=L > 0)
 

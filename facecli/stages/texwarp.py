@@ -54,8 +54,6 @@ def scan_coverage(scan, image_shape):
     dict). An image of more than BAND_TEXELS texels is rasterized in bands of rows, so memory
     beyond the two (h, w) results stays bounded.
     """
-    from scipy.ndimage import binary_erosion
-
     h, w = image_shape[:2]
     cyl = fit_cylinder(scan.vertices, scan.uv)
     uv_points, uv_faces, vertex = scan.uv_mesh()  # per corner on an atlas with seams
@@ -69,8 +67,21 @@ def scan_coverage(scan, image_shape):
         if depth is not None:
             depth[r0:r1][hit] = (vdepth[faces[tri[hit]]] * bary[hit]).sum(1)
         del tri, bary
-    return {"covered": binary_erosion(covered, np.ones((3, 3), bool)), "hit": covered,
+    return {"covered": _erode(covered), "hit": covered,
             "depth": depth, "cylinder": cyl}
+
+
+def _erode(mask):
+    """mask (h, w) bool eroded by one texel: True where the texel and its eight neighbours are
+    (outside the image counts as False; scipy.ndimage.binary_erosion with a 3 × 3 square)."""
+    out = np.zeros_like(mask, bool)
+    if mask.shape[0] > 2 and mask.shape[1] > 2:
+        inner = mask[1:-1, 1:-1].copy()
+        for dy in range(3):
+            for dx in range(3):
+                inner &= mask[dy:dy + mask.shape[0] - 2, dx:dx + mask.shape[1] - 2]
+        out[1:-1, 1:-1] = inner
+    return out
 
 
 def _bands(uv, faces, w, h):
