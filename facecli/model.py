@@ -50,8 +50,16 @@ class PCAModel:
         return float(self.variance.sum() / self.total_variance) if self.total_variance > 0 else 1.0
 
     def instance(self, b):
-        """Examples (p, d) from parameters b (p, m) in model units."""
-        return self.mean + np.atleast_2d(b) @ self.basis.T
+        """Examples (p, d) from parameters b (p, m) in model units. A basis read by runs of rows
+        (an archive NpzMember, AppearanceModel.load(lazy=True)) is never held whole."""
+        b = np.atleast_2d(b)
+        if isinstance(self.basis, np.ndarray):
+            return self.mean + b @ self.basis.T
+        out, i = np.empty((len(b), len(self.mean))), 0
+        for run in self.basis.runs():
+            out[:, i:i + len(run)] = self.mean[i:i + len(run)] + b @ run.T
+            i += len(run)
+        return out
 
     def parameters(self, mode=None, sd=None, values=None):
         """One parameter vector (1, m) in model units: mode `mode` (from 1) at `sd` standard
@@ -351,7 +359,7 @@ class AppearanceModel:
         def part(name):
             if f"{name}_variance" not in a:
                 return None
-            d = len(a[f"{name}_basis"])
+            d = a[f"{name}_basis"].shape[0]
             return PCAModel(a.get(f"{name}_mean", np.zeros(d)), a[f"{name}_basis"],
                             a[f"{name}_variance"], a.get(f"{name}_params"),
                             float(a.get(f"{name}_total_variance", a[f"{name}_variance"].sum())))
@@ -369,11 +377,14 @@ class AppearanceModel:
                    provenance=str(a["provenance"]) if "provenance" in a else None)
 
     @classmethod
-    def load(cls, path):
-        """Read model.npz; raises InputError when it is not one."""
+    def load(cls, path, lazy=False):
+        """Read model.npz; raises InputError when it is not one. lazy: the shape and texture
+        bases stay in the file, read by runs of rows when used (PCAModel.instance only), so
+        memory does not grow with the number of modes (synth)."""
         from facecli.formats.archive import load_npz
 
-        return cls.from_arrays(load_npz(path, "model", REQUIRED_KEYS))
+        bases = ("shape_basis", "texture_basis") if lazy else ()
+        return cls.from_arrays(load_npz(path, "model", REQUIRED_KEYS, lazy=bases))
 
     def save(self, path):
         from facecli.formats.archive import save_npz

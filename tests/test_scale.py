@@ -334,3 +334,54 @@ def test_pca_peak_memory_does_not_grow_with_the_number_of_faces(tmp_path):
     model = load_npz(tmp_path / "m32.npz", "model")
     assert model["texture_basis"].shape[1] < 31  # the EM imputation ran at both sizes
     assert peaks[32] - peaks[16] < 8, peaks
+
+
+def _model_file(path, m, q=60_000, k=10, seed=0):
+    """A model.npz of 1 200 points and q texels whose texture model has m modes."""
+    from facecli.model import AppearanceModel, PCAModel
+
+    rng = np.random.default_rng(seed)
+    uv, faces = _grid()
+    n = len(uv)
+    side = int(np.ceil(np.sqrt(q)))
+    mask = np.zeros(side * side, bool)
+    mask[:q] = True
+
+    def part(d, modes, mean):
+        basis = np.linalg.qr(rng.normal(size=(d, modes)))[0]
+        var = np.linspace(2.0, 1.0, modes) * (1e-3 if mean is not None and mean.mean() < 1 else 1)
+        return PCAModel(np.zeros(d) if mean is None else mean, basis, var,
+                        rng.normal(size=(k, modes)) * np.sqrt(var), float(var.sum()))
+
+    shape = part(3 * n, 4, np.c_[uv * 100, np.zeros(n)].T.ravel())
+    texture = part(3 * q, m, np.full(3 * q, 0.5))
+    AppearanceModel(shape=shape, faces=faces, uv=uv, names=np.array([f"f{i}" for i in range(k)]),
+                    texture=texture, combined=part(4 + m, 3, None), shape_weight=0.01,
+                    texture_mask=mask.reshape(side, side), shape_reference=shape.mean,
+                    texture_reference=texture.mean).save(path)
+
+
+def test_synth_reads_the_bases_by_runs_and_gives_the_faces_of_the_whole_model(tmp_path,
+                                                                              monkeypatch):
+    import os
+    import sys
+
+    from facecli.model import AppearanceModel
+
+    _model_file(tmp_path / "m.npz", 8, q=5000)
+    monkeypatch.setenv("FACECLI_BLOCK_MB", "0.05")  # many runs of rows
+    whole, lazy = AppearanceModel.load(tmp_path / "m.npz"), \
+        AppearanceModel.load(tmp_path / "m.npz", lazy=True)
+    c = whole.combined.sample(4, seed=1)
+    for a, b in zip(whole.synthesize("combined", c), lazy.synthesize("combined", c)):
+        assert np.array_equal(a, b)
+    # peak memory: 56 more texture modes are 80 MB of basis, none of which synth holds
+    env = {**os.environ, "FACECLI_BLOCK_MB": "2"}
+    peaks = {}
+    for m in (8, 64):
+        _model_file(tmp_path / f"m{m}.npz", m)
+        peaks[m] = _peak_mb([sys.executable, "-m", "facecli", "synth", str(tmp_path / f"m{m}.npz"),
+                             "--random", "2", "-q", "-o", str(tmp_path / f"s{m}" / "face.ply")],
+                            env)
+    assert (tmp_path / "s64" / "face_002.ply").is_file()
+    assert peaks[64] - peaks[8] < 20, peaks

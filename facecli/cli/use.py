@@ -43,7 +43,7 @@ def synth(model_path, output, part, mode, sd, values, shape_values, texture_valu
         raise FaceCliError("choose one of --mode, --modes, --params, --bs/--bt and --random")
     if sd is not None and mode is None and first_modes is None:
         raise FaceCliError("--sd needs --mode or --modes")
-    model = AppearanceModel.load(model_path)
+    model = AppearanceModel.load(model_path, lazy=True)  # bases read by runs: bounded memory
     part = part or model.parts()[0]
     if part not in model.parts():
         raise FaceCliError(f"{model_path}: has no {part} model (has: {', '.join(model.parts())})")
