@@ -375,6 +375,9 @@ def test_evaluate_writes_json_plots_and_table(tiny_build, tmp_path):
     for part in ("shape", "texture", "combined"):
         assert any(line.startswith(f"{part} ") and "%" in line for line in table), res.stderr
     assert any(line.startswith("registration (3 scans") for line in table), res.stderr
+    # four scans are too few to call one far from the rest
+    assert rep["outliers"]["scans"] == [] and "fewer than 5 scans" in rep["outliers"]["note"]
+    assert table[-1] == f"outliers: ({rep['outliers']['note']})", table
     # -q: nothing but errors
     quiet = _evaluate(out, "-o", tmp_path / "q.json", "--samples", 5, "-q")
     assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == ""

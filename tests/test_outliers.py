@@ -68,6 +68,19 @@ def test_leave_one_out_mahalanobis_matches_rebuilding_the_model_without_each_exa
             assert got[i] == pytest.approx(np.sqrt((b ** 2 / var).sum()), rel=1e-6), (modes, i)
 
 
+def test_mahalanobis_threshold_has_its_stated_false_alarm_rate():
+    """Normal populations of 12 in three dimensions, all three modes (the F law is exact
+    there): a scan exceeds the threshold at level alpha with probability alpha / k."""
+    rng = np.random.default_rng(7)
+    k, alpha, runs = 12, 0.5, 250  # a large alpha: enough exceedances to count
+    thr = ol.mahalanobis_threshold(k, 3, alpha)
+    hits = sum(int((ol.loo_mahalanobis(rng.normal(size=(k, 3)) * [5.0, 2.0, 1.0], 3)
+                    > thr).sum()) for _ in range(runs))
+    want = runs * k * alpha / k
+    assert abs(hits - want) < 4 * np.sqrt(want), (hits, want)
+    assert ol.mahalanobis_threshold(4, 1) is None and ol.mahalanobis_threshold(12, 10) is None
+
+
 def _population(rng, k=14, p=400):
     """k face-like shapes (k, 3p) mm: a mean surface plus four modes of a few mm (the first a
     size change of about 4 %, as in faces), in the paper's layout (all x, then y, then z)."""

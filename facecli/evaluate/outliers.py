@@ -10,8 +10,8 @@ the median: twice the typical value, so that values a tight cluster separates by
 hundredths of a millimetre are not called far, nor the natural right tail of a distance
 (measured: the largest leave-one-out reconstruction error of a clean build is 1.7× the median
 on sample_data, 2.05× on simpop_dev, where the MAD term is the larger, and up to 1.8× in 60
-simulated normal populations of 14). It needs at least MIN_SCANS values. Only large values count: a scan fitting
-better than the rest is no outlier.
+simulated normal populations of 14). It needs at least MIN_SCANS values. Only large values
+count: a scan fitting better than the rest is no outlier.
 
 The leave-one-out Mahalanobis distance has a known distribution instead, with tails far
 heavier than a normal's when the others are few (their covariance is itself an estimate):
