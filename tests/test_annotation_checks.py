@@ -236,6 +236,34 @@ def test_register_refuses_midline_landmarks(scans, tmp_path):
     assert not (tmp_path / "r.ply").exists()
 
 
+def test_register_refuses_landmarks_turned_off_the_face(scans, tmp_path):
+    """face01's landmarks turned 45° in the face's plane and snapped back onto it: every
+    landmark check passes and the warp folds nothing, but it leaves the template off the
+    scan: register says so in one line naming the scan's landmark file, and writes nothing."""
+    from facecli.formats.mesh import read_mesh
+    from facecli.geometry.closest import closest_points
+
+    mesh, points = scans["face01"]
+    good = tmp_path / "good.json"
+    assert annotate(csv_file(tmp_path / "g.csv", points), mesh, good).returncode == 0
+    P = np.array(json.loads(good.read_text())["points"])
+    right, up, forward, _, centre = an.face_frame(P)
+    a = np.radians(45.0)
+    R = (np.cos(a) * np.eye(3) + np.sin(a) * (np.outer(up, right) - np.outer(right, up))
+         + (1 - np.cos(a)) * np.outer(forward, forward))
+    M = read_mesh(mesh, no_texture=True)
+    turned = closest_points(M.vertices, M.faces, centre + (P - centre) @ R.T)[2]
+    bad = tmp_path / "turned.json"
+    bad.write_text(json.dumps({"names": list(LANDMARK_NAMES), "points": turned.tolist()}))
+    res = run_cli("register", mesh, good, mesh, bad, "-o", tmp_path / "r.ply")
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode != 0 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0].startswith(f"facecli register: error: {bad}: the warp through the landmarks "
+                               "leaves the template "), lines[0]
+    assert not (tmp_path / "r.ply").exists()
+    assert run_cli("register", mesh, good, mesh, good, "-o", tmp_path / "ok.ply").returncode == 0
+
+
 @pytest.fixture(scope="module")
 def plane(tmp_path_factory, scans):
     """A textured flat plane (200 × 240 mm, 2 mm grid) cleaned, and face-sized landmarks on it
