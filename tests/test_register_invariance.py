@@ -107,3 +107,22 @@ def test_register_reports_the_cpu_time_of_each_step_covering_the_whole_call(pair
     assert 0.8 * total <= top <= total + 1e-6
     assert sum(v for k, v in timings.items() if k.startswith("refine:")) \
         <= sum(timings[k] for k in levels) + 1e-6
+
+
+@pytest.mark.parametrize("refine", [0, REFINE])
+def test_register_queries_the_scan_once_per_iteration_and_once_for_the_closest_point_step(
+        pair, monkeypatch, refine):
+    """The warp's closest points serve the warp gap check and the first iteration (or, without
+    refinement, the closest-point step): no query is made twice."""
+    import facecli.stages.register as reg
+
+    t, tl, s, sl, _ = pair
+    calls, query = [], reg.closest_points
+
+    def counted(vertices, *args, **kwargs):
+        calls.append(vertices is s.vertices)
+        return query(vertices, *args, **kwargs)
+
+    monkeypatch.setattr(reg, "closest_points", counted)
+    register(t.vertices, t.faces, tl, s, sl, refine=refine)
+    assert sum(calls) == refine + 1

@@ -27,7 +27,7 @@ def folded_share(template_vertices, warped, faces):
     return float(turned.mean()) if len(turned) else 0.0
 
 
-def warp_gap(warped, target, labels, tree=None):
+def warp_gap(warped, target, labels, tree=None, closest=None):
     """The median distance (mm) from the warped template's points (n, 3) to the surface of
     `target` (a Mesh with boundary labels (N,) int8, and its surface_tree), over the points
     whose closest point lies inside the scanned surface (not on a border or hole rim: there the
@@ -37,8 +37,10 @@ def warp_gap(warped, target, labels, tree=None):
     of the face's size of the scan (the shape nine landmarks do not fix: cheeks, forehead,
     nose); through misplaced landmarks it leaves it floating off the face. The closest-point
     step after refine_warp cannot tell: the refinement pulls any warp onto the surface.
+    closest: closest_points(target's vertices and faces, warped) when the caller has it.
     """
-    d, tri, _, bary = closest_points(target.vertices, target.faces, warped, tree)
+    d, tri, _, bary = (closest if closest is not None
+                       else closest_points(target.vertices, target.faces, warped, tree))
     inside = meshops.point_boundary_label(target.faces, labels, tri, bary) == meshops.INTERIOR
     return float(np.median(d[inside])) if inside.any() else float("inf")
 
@@ -95,7 +97,10 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
         labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
                   else labels.astype(np.int8))
     with step("warp gap check"):
-        gap, size = warp_gap(warped, target, labels, tree), face_size(target_landmarks)[0]
+        # the warp's closest points, computed once: the gap check's, then the first refine
+        # iteration's (or, without refine, the closest-point step's)
+        first = closest_points(target.vertices, target.faces, warped, tree)
+        gap, size = warp_gap(warped, target, labels, closest=first), face_size(target_landmarks)[0]
     if not gap <= MAX_WARP_GAP * size:
         raise ValueError(f"the warp through the landmarks leaves the template {gap:.1f} mm off the "
                          f"scan's surface (median; {100 * gap / size:.1f} % of the face's "
@@ -106,9 +111,10 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
             with step("template labels"):
                 template_labels = meshops.boundary_labels(template_vertices, template_faces)
         warped = refine_warp(warped, template_faces, template_labels, target, labels, tree, refine,
-                             steps=step)
+                             steps=step, first=first)
     with step("closest points"):
-        moved, tri, closest, bary = closest_points(target.vertices, target.faces, warped, tree)
+        moved, tri, closest, bary = (first if refine == 0 else
+                                     closest_points(target.vertices, target.faces, warped, tree))
     with step("valid/border flags"):
         # a point already on the surface (e.g. the template registered onto itself) stays valid
         # even at the border; one pulled onto a border or a hole rim lies beyond the scanned
@@ -127,7 +133,7 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
 
 
 def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
-                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5, steps=None):
+                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5, steps=None, first=None):
     """Regularized non-rigid ICP: move the warped template X (n, 3) onto the target surface.
 
     Each iteration pulls every template point towards its closest point on the target
@@ -140,7 +146,8 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
     template edges) in `levels` steps: coarse alignment first, finer detail later.
     Returns the moved vertices (n, 3). steps: an optional facecli.timing.Steps that gets the
-    CPU time of each level ("refine level k (α …)") and of its parts ("refine: …").
+    CPU time of each level ("refine level k (α …)") and of its parts ("refine: …"); first: the
+    result of closest_points(target's vertices and faces, X) when the caller has it.
     """
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
@@ -163,7 +170,9 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                 smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc())
             for _ in range(count):
                 with step("refine: forward closest points"):
-                    _, tri, C, bary = closest_points(V, F, X, tree)
+                    _, tri, C, bary = (first if first is not None
+                                       else closest_points(V, F, X, tree))
+                    first = None
                 with step("refine: forward weights"):
                     normals = meshops.vertex_normals(X, faces)
                     if not oriented:  # the first closest points tell how the meshes are wound
