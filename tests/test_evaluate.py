@@ -375,6 +375,8 @@ def test_evaluate_writes_json_plots_and_table(tiny_build, tmp_path):
     for part in ("shape", "texture", "combined"):
         assert any(line.startswith(f"{part} ") and "%" in line for line in table), res.stderr
     assert any(line.startswith("registration (3 scans") for line in table), res.stderr
+    assert all(0 < reg["per_scan"][n]["landmark_warp_gap"] < 0.025 for n in names if n != template)
+    assert "landmark_warp_gap" not in reg["per_scan"][template]
     # four scans are too few to call one far from the rest
     assert rep["outliers"]["scans"] == [] and "fewer than 5 scans" in rep["outliers"]["note"]
     assert table[-1] == f"outliers: ({rep['outliers']['note']})", table

@@ -151,13 +151,40 @@ def test_evaluate_build_lists_outliers_of_every_part_and_registration():
     json.loads(report.to_json(rep))
     # registration residuals: one scan's closest-point step far above the others'
     names = [str(n) for n in aligned["names"]]
-    per = {n: {"closest_point_step": {"mean": 0.08 + 0.005 * i}} for i, n in enumerate(names)}
+    per = {n: {"closest_point_step": {"mean": 0.08 + 0.005 * i},
+               "landmark_warp_gap": 0.006 + 0.0005 * i} for i, n in enumerate(names)}
     per["s03"]["closest_point_step"]["mean"] = 0.9
+    per["s05"]["landmark_warp_gap"] = 0.02  # a scan whose landmarks are off
     rep["registration"] = {"available": True, "template": "s00", "per_scan": per}
     block = report.outlier_report(names, rep, aligned["shapes"], aligned["textures"])
     step = [e for e in block["scans"] if e["measure"] == "closest_point_step"]
     assert [e["name"] for e in step] == ["s03"] and step[0]["value"] == 0.9
     assert block["measures"]["closest_point_step"]["count"] == 7  # the template left out
+    gap = [e for e in block["scans"] if e["measure"] == "landmark_warp_gap"]
+    assert [e["name"] for e in gap] == ["s05"] and gap[0]["value"] == pytest.approx(2.0)
+    assert gap[0]["unit"] == "% of the face's size"
+
+
+def test_landmark_warp_gap_of_a_face_own_landmarks_and_of_landmarks_turned_off_it():
+    """The measure behind `landmark_warp_gap`: face02 with its own landmarks about 0.8 % of
+    its size, with them turned 20° in the face's plane (snapped back onto it) several times
+    more — while the closest-point step after refinement would not tell the two apart."""
+    from facecli.evaluate.registration import landmark_warp_gap
+    from facecli.geometry.closest import closest_points
+    from facecli.stages import annotate as an
+
+    template = read_mesh(SAMPLE / "scans/face01.ply", no_texture=True)
+    scan = read_mesh(SAMPLE / "scans/face02.ply", no_texture=True)
+    tl = read_landmarks(SAMPLE / "landmarks/face01.pp")
+    sl = read_landmarks(SAMPLE / "landmarks/face02.pp")
+    own = landmark_warp_gap(template.vertices, tl, scan, sl)
+    assert 0.002 < own < 0.012
+    right, up, forward, _, centre = an.face_frame(sl)
+    a = np.radians(20.0)
+    R = (np.cos(a) * np.eye(3) + np.sin(a) * (np.outer(up, right) - np.outer(right, up))
+         + (1 - np.cos(a)) * np.outer(forward, forward))
+    turned = closest_points(scan.vertices, scan.faces, centre + (sl - centre) @ R.T)[2]
+    assert landmark_warp_gap(template.vertices, tl, scan, turned) > 2.0 * own
 
 
 # ------------------------------------------------------------------------ through make

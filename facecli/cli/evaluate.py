@@ -108,6 +108,7 @@ def _registrations(build, names, data):
         if full is not None and {"valid", "border"} <= set(full.props):
             scans[name]["full_valid"] = full.props["valid"] > 0
             scans[name]["full_border"] = full.props["border"] > 0
+    _warp_gaps(build, template.vertices, scans)
     truth, truth_note = None, None
     if data is None:
         truth_note = "no --data given: no true correspondence error"
@@ -120,6 +121,27 @@ def _registrations(build, names, data):
             truth_note = f"{data / 'gt'}: unusable ground truth ({e})"
     return {"template_vertices": template.vertices, "faces": template.faces, "scans": scans,
             "truth": truth, "truth_note": truth_note}, None
+
+
+def _warp_gaps(build, pruned_vertices, scans):
+    """scans[NAME]["warp_gap"] (facecli.evaluate.registration.landmark_warp_gap) of every scan
+    but the template, from the cleaned scans and their landmark JSON; scans whose files are
+    gone are left without."""
+    from facecli.cli.files import read_landmark_json
+    from facecli.evaluate.registration import landmark_warp_gap, template_scan
+    from facecli.formats.mesh import read_mesh
+
+    tname = template_scan(pruned_vertices, {n: s["vertices"] for n, s in scans.items()})
+    paths = {n: (build.clean(n), build.landmarks(n)) for n in scans}
+    if not all(p.is_file() for p in paths[tname]):
+        return
+    template = read_mesh(paths[tname][0], no_texture=True)
+    tl = read_landmark_json(paths[tname][1])["points"]
+    for name, (mesh, lm) in paths.items():
+        if name != tname and mesh.is_file() and lm.is_file():
+            scans[name]["warp_gap"] = landmark_warp_gap(
+                template.vertices, tl, read_mesh(mesh, no_texture=True),
+                read_landmark_json(lm)["points"])
 
 
 @contextlib.contextmanager

@@ -1,5 +1,6 @@
 """Registration measures of a build: how far the closest-point step moved the warped template,
-the shares of template points on scan borders and over holes, how evenly each registration
+how far the warp through the landmarks alone leaves it off the scan (landmark_warp_gap), the
+shares of template points on scan borders and over holes, how evenly each registration
 distributes the template's points and, with ground truth, the true correspondence error.
 
 Plain functions on arrays (no printing, no files); lengths in mm. The JSON layout of the
@@ -58,14 +59,38 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
             "flipped": flipped, "flipped_share": flipped / len(F)}
 
 
+def landmark_warp_gap(template_vertices, template_landmarks, scan, scan_landmarks):
+    """How far the thin-plate spline through the landmarks alone leaves the (full, cleaned)
+    template off a scan, as a share of the face's size: register's warp gap
+    (facecli.stages.register.warp_gap: the median distance of the warped template points that
+    lie over the scanned surface) over annotate.face_size of the scan's landmarks. About 0.01
+    for a face's own landmarks, more for misplaced ones, which the closest-point step after
+    register's refinement does not show.
+
+    template_vertices (N, 3), template_landmarks and scan_landmarks (9, 3) mm; scan a Mesh
+    (its `boundary` property, from clean, used when present).
+    """
+    from facecli.geometry import meshops
+    from facecli.geometry.tps import tps_apply, tps_fit
+    from facecli.stages.annotate import face_size
+    from facecli.stages.register import warp_gap
+
+    labels = scan.props.get("boundary")
+    labels = (meshops.boundary_labels(scan.vertices, scan.faces) if labels is None
+              else np.asarray(labels).astype(np.int8))
+    warped = tps_apply(tps_fit(template_landmarks, scan_landmarks), template_vertices)
+    return warp_gap(warped, scan, labels) / face_size(scan_landmarks)[0]
+
+
 def registration_report(template_vertices, faces, scans, template_name=None):
     """Registration measures of a build, as a JSON-ready dict.
 
     template_vertices (n, 3), faces (m, 3): the pruned template. scans: {NAME: dict} with
     vertices (n, 3) the registration (pruned), valid (n,) bool, and optionally moved (n,) mm the
     closest-point step of the pruned template's points, full_valid / full_border (N,) bool
-    the flags of the registration against the full template, gt_error (n,) mm and gt_counted
-    (n,) bool the true correspondence error. template_name: the scan the template was cut
+    the flags of the registration against the full template, warp_gap (landmark_warp_gap),
+    gt_error (n,) mm and gt_counted (n,) bool the true correspondence error. template_name:
+    the scan the template was cut
     from (excluded from pooled figures: its registration is the template itself).
     Layout: docs/evaluation.md.
     """
@@ -78,6 +103,8 @@ def registration_report(template_vertices, faces, scans, template_name=None):
         e = {"missing_share": float((~valid).mean())}
         if s.get("moved") is not None:
             e["closest_point_step"] = distribution(np.asarray(s["moved"])[valid])
+        if s.get("warp_gap") is not None:
+            e["landmark_warp_gap"] = float(s["warp_gap"])
         if s.get("full_valid") is not None:
             fv, fb = np.asarray(s["full_valid"], bool), np.asarray(s["full_border"], bool)
             e["border_share"] = float(fb.mean())
@@ -104,6 +131,7 @@ def registration_report(template_vertices, faces, scans, template_name=None):
     moved = [np.asarray(scans[n]["moved"])[np.asarray(scans[n]["valid"], bool)]
              for n in pooled if scans[n].get("moved") is not None]
     out["closest_point_step"] = distribution(np.concatenate(moved)) if moved else None
+    out["landmark_warp_gap"] = spread(pooled_values("landmark_warp_gap"))
     out["missing_share"] = spread(pooled_values("missing_share"))
     out["border_share"] = spread(pooled_values("border_share"))
     out["hole_share"] = spread(pooled_values("hole_share"))

@@ -111,8 +111,8 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
 
 def outlier_report(names, report, shapes, textures=None):
     """The `outliers` block (facecli.evaluate.outliers.find_outliers) of a report's registration
-    and shape/texture blocks: each scan's mean closest-point step and true error (not the
-    template's: its registration is the template), its leave-one-out reconstruction error by
+    and shape/texture blocks: each scan's mean closest-point step, landmark warp gap and true
+    error (not the template's: its registration is the template), its leave-one-out reconstruction error by
     all k − 2 modes of the model of the others (what no combination of the other faces
     explains) and its Mahalanobis distance from that model over the part's modes_90 modes (at
     most (k − 1) // 2: the F test of few others over many modes has too heavy a tail to see
@@ -130,6 +130,14 @@ def outlier_report(names, report, shapes, textures=None):
                         else None for n in names]
                 measures[key] = {"values": [np.nan if v is None else v for v in vals],
                                  "unit": "mm", "what": what}
+        if any("landmark_warp_gap" in per.get(n, {}) for n in names):
+            measures["landmark_warp_gap"] = {
+                "values": [100 * per[n]["landmark_warp_gap"]
+                           if n != reg["template"] and "landmark_warp_gap" in per.get(n, {})
+                           else np.nan for n in names],
+                "unit": "% of the face's size",
+                "what": "median gap between the scan and the template warped through the "
+                        "landmarks"}
     for part, data in (("shape", shapes), ("texture", textures)):
         b = report[part]
         m = min(b.get("modes_90") or 0, (k - 1) // 2) if b["available"] else 0
