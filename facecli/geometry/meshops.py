@@ -1,13 +1,18 @@
-"""Mesh operations on (vertices (n, 3), faces (m, 3)) arrays: topology, boundaries, Laplacians."""
+"""Mesh operations on (vertices (n, 3), faces (m, 3)) arrays: topology, boundaries, Laplacians.
+
+scipy.sparse is imported by the functions that build sparse matrices only, so that a stage
+that needs none of them (crop) does not pay for it.
+"""
 
 import numpy as np
-import scipy.sparse as sp
 
 INTERIOR, OUTER_BORDER, HOLE_BORDER = 0, 1, 2
 
 
 def adjacency(faces, n):
     """Symmetric (n, n) sparse 0/1 vertex adjacency matrix of a triangle mesh."""
+    import scipy.sparse as sp
+
     i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
     j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
     A = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
@@ -17,6 +22,8 @@ def adjacency(faces, n):
 
 def uniform_laplacian(faces, n):
     """(n, n) sparse uniform graph Laplacian L = D − A (positive semi-definite)."""
+    import scipy.sparse as sp
+
     A = adjacency(faces, n)
     return sp.diags(np.asarray(A.sum(1)).ravel()) - A
 

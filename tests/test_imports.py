@@ -1,0 +1,98 @@
+"""Every make step is a process of its own, so what a stage imports is paid once per scan: the
+command line and each per-scan stage import only the heavy libraries they use (issue 10,
+throughput). On a small textured patch, one process per command."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from facecli.formats.images import write_image
+from facecli.formats.landmarks import LANDMARK_NAMES
+from facecli.formats.mesh import Mesh, write_ply
+
+from conftest import curved_patch, patch_landmarks, run_cli
+
+HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy.optimize",
+         "scipy.ndimage", "igl", "pymeshlab", "OpenImageIO", "matplotlib", "moderngl", "h5py",
+         "dask")
+# run facecli with argv, then print which of HEAVY the process had imported
+PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nfrom facecli.__main__ import run\n"
+         "try:\n    run()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+         f"print('imported:', *(m for m in {HEAVY!r} if m in sys.modules))\n")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A textured patch and a shifted copy, cleaned, landmarked, registered, pruned, cropped."""
+    d = tmp_path_factory.mktemp("imports")
+    V, F, uv = curved_patch()
+    yy, xx = np.mgrid[0:64, 0:128] / 64.0
+    L = patch_landmarks(V, uv)
+    for n, shift in (("scan", 0.0), ("shifted", np.array([4.0, -2.0, 1.0]))):
+        write_ply(d / f"{n}.ply", Mesh(V + shift, F, uv), texture_name=f"{n}.png")
+        write_image(d / f"{n}.png", np.dstack([xx / 2, yy, 0.5 + 0.2 * np.sin(8 * xx) * yy]))
+        (d / f"{n}.csv").write_text("name,x,y,z\n" + "\n".join(
+            f"{m},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for m, p in zip(LANDMARK_NAMES, L + shift)) + "\n")
+    steps = []
+    for n in ("scan", "shifted"):
+        steps += [("clean", d / f"{n}.ply", "-o", d / f"clean/{n}.ply", "--smooth-steps", "0"),
+                  ("annotate-import", d / f"{n}.csv", "--mesh", d / f"clean/{n}.ply",
+                   "-o", d / f"lm/{n}.json"),
+                  ("register", d / "clean/scan.ply", d / "lm/scan.json", d / f"clean/{n}.ply",
+                   d / f"lm/{n}.json", "-o", d / f"full/{n}.ply", "--refine", "2")]
+    steps += [("prune", d / "full/scan.ply", d / "full/shifted.ply", "--template",
+               d / "clean/scan.ply", "--template-landmarks", d / "lm/scan.json",
+               "-o", d / "template/template.ply"),
+              ("crop", d / "full/shifted.ply", "--template", d / "template/template.ply",
+               "-o", d / "registered/shifted.ply")]
+    for args in steps:
+        res = run_cli(*args, "-q")
+        assert res.returncode == 0, (args[0], res.stderr)
+    return d
+
+
+def imported(*args):
+    """The HEAVY modules a `facecli ARGS` process imports."""
+    res = subprocess.run([sys.executable, "-c", PROBE, *map(str, args)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    return set(res.stdout.rsplit("imported:", 1)[1].split())
+
+
+GRAPHICS = {"matplotlib", "moderngl"}
+STAGES = {  # command: what its process must not import
+    "clean": GRAPHICS | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+                         "scipy.sparse.linalg", "h5py", "dask"},
+    "annotate-import": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
+                                   "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
+    "register": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
+                            "scipy.sparse.csgraph", "h5py", "dask"},
+    "crop": GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
+    "texwarp": GRAPHICS | {"pymeshlab", "scipy.ndimage", "scipy.sparse.csgraph", "h5py", "dask"},
+}
+
+
+def test_the_command_line_and_its_help_import_no_heavy_library():
+    for args in (("--help",), ("register", "--help"), ("texwarp", "--help")):
+        assert imported(*args) == set(), args
+
+
+@pytest.mark.parametrize("command", list(STAGES))
+def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command):
+    d = files
+    args = {
+        "clean": (d / "scan.ply", "-o", tmp_path / "c.ply", "--smooth-steps", "1"),
+        "annotate-import": (d / "scan.csv", "--mesh", d / "clean/scan.ply", "-o", tmp_path / "l.json"),
+        "register": (d / "clean/scan.ply", d / "lm/scan.json", d / "clean/shifted.ply",
+                     d / "lm/shifted.json", "-o", tmp_path / "r.ply", "--refine", "2"),
+        "crop": (d / "full/shifted.ply", "--template", d / "template/template.ply",
+                 "-o", tmp_path / "c.ply"),
+        "texwarp": (d / "clean/shifted.ply", d / "lm/shifted.json", "--template",
+                    d / "template/template.ply", "--registered", d / "registered/shifted.ply",
+                    "-o", tmp_path / "t.exr"),
+    }[command]
+    got = imported(command, *args, "-q")
+    assert "numpy" in got  # the probe sees the stage's imports
+    assert not got & STAGES[command], sorted(got & STAGES[command])
