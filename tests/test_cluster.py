@@ -17,6 +17,7 @@ from facecli.formats.archive import load_npz
 from facecli.formats.build import Build
 
 from conftest import ROOT
+from make_support import reference_build, small_dataset
 
 DASK = str(Path(sys.executable).parent / "dask")
 SAMPLE = ROOT / "sample_data"
@@ -140,8 +141,8 @@ def dask_cluster(tmp_path):
                 p.kill()
 
 
-def _build(address, out, **kw):
-    return subprocess.Popen([sys.executable, "-m", "facecli", "build", str(ROOT / "sample_data"),
+def _build(address, out, data=SAMPLE, **kw):
+    return subprocess.Popen([sys.executable, "-m", "facecli", "build", str(data),
                              str(out), "--scheduler", address, "--until", "model"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
@@ -180,17 +181,19 @@ def test_build_on_a_dask_cluster_gives_makes_model(dask_cluster, sample_build, t
 
 
 @pytest.mark.build
-def test_build_survives_a_worker_killed_mid_build(dask_cluster, sample_build, tmp_path):
+def test_build_survives_a_worker_killed_mid_build(dask_cluster, tmp_path_factory, tmp_path):
+    # the small simulated dataset of the make tests (3 scans) and its `make all` build
+    data, (reference, _) = small_dataset(tmp_path_factory), reference_build(tmp_path_factory)
     address, workers = dask_cluster
     out = tmp_path / "out"
-    proc = _build(address, out)
+    proc = _build(address, out, data)
     deadline = time.monotonic() + 600
-    while len(Build(out).names("full")) < 3:  # registrations under way on both workers
+    while not Build(out).names("clean"):  # the per-scan tasks under way on both workers
         assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
-        time.sleep(0.2)
+        time.sleep(0.05)
     os.kill(workers[0].pid, signal.SIGKILL)
     workers[0].wait(timeout=30)
     _, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err
-    _assert_complete_layout(out, Build(sample_build).names())
-    _assert_same_model(out / "model.npz", sample_build / "model.npz")
+    _assert_complete_layout(out, Build(reference).names())
+    _assert_same_model(out / "model.npz", reference / "model.npz")
