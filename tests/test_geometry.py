@@ -172,6 +172,10 @@ def test_vertex_normals_sum_face_normals_in_face_order_then_normalize():
             want[F[f, k]] += N[f]
     want /= np.linalg.norm(want, axis=1, keepdims=True)
     assert np.array_equal(meshops.vertex_normals(V, F), want)
+    both = meshops.normals(V, F)  # the refinement's one pass: the same two arrays
+    assert np.array_equal(both[0], want)
+    assert np.array_equal(both[1], N / np.linalg.norm(N, axis=1, keepdims=True))
+    assert np.array_equal(both[1], meshops.face_normals(V, F))
 
 
 def test_point_boundary_label_on_edges_and_vertices():

@@ -163,21 +163,38 @@ def edge_lengths(vertices, faces):
 
 def face_normals(vertices, faces):
     """(m, 3) unit face normals (zero for degenerate faces)."""
-    T = vertices[faces]
-    N = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
-    L = np.linalg.norm(N, axis=1, keepdims=True)
-    return np.divide(N, L, out=np.zeros_like(N), where=L > 0)
+    return _unit(_area_vectors(vertices, faces))
 
 
 def vertex_normals(vertices, faces):
     """(n, 3) area-weighted unit vertex normals."""
+    return _unit(_corner_sums(_area_vectors(vertices, faces), faces, len(vertices)))
+
+
+def normals(vertices, faces):
+    """(vertex_normals (n, 3), face_normals (m, 3)), the same arrays, from one pass over the
+    triangles."""
+    N = _area_vectors(vertices, faces)
+    return _unit(_corner_sums(N, faces, len(vertices))), _unit(N)
+
+
+def _area_vectors(vertices, faces):
+    """(m, 3) twice each triangle's area times its unit normal."""
     T = vertices[faces]
-    N = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
-    # bincount adds in the order np.add.at over k = 0, 1, 2 would (the same sums), faster
+    return np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+
+
+def _corner_sums(N, faces, n):
+    """(n, 3) the sum of N (m, 3) over each vertex's faces: bincount adds in the order np.add.at
+    over corners k = 0, 1, 2 would (the same sums), faster."""
     idx = np.asarray(faces, np.int64).T.ravel()
-    VN = np.stack([np.bincount(idx, np.tile(N[:, c], 3), len(vertices)) for c in range(3)], 1)
-    L = np.linalg.norm(VN, axis=1, keepdims=True)
-    return np.divide(VN, L, out=np.zeros_like(VN), where=L > 0)
+    return np.stack([np.bincount(idx, np.tile(N[:, c], 3), n) for c in range(3)], 1)
+
+
+def _unit(N):
+    """Rows of N (k, 3) scaled to unit length (zero rows stay zero)."""
+    L = np.linalg.norm(N, axis=1, keepdims=True)
+    return np.divide(N, L, out=np.zeros_like(N), where=L > 0)
 
 
 def close_holes(faces, vertices, max_share=0.5):

@@ -174,7 +174,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                                        else closest_points(V, F, X, tree))
                     first = None
                 with step("refine: forward weights"):
-                    normals = meshops.vertex_normals(X, faces)
+                    normals, face_normals = meshops.normals(X, faces)
                     if not oriented:  # the first closest points tell how the meshes are wound
                         oriented = True
                         if _winding_agreement(normals, target_face_normals[tri]) < 0:
@@ -190,7 +190,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                 with step("refine: backward weights"):
                     wb = ((meshops.point_boundary_label(faces, labels, btri, bbary)
                            == meshops.INTERIOR)
-                          & ((meshops.face_normals(X, faces)[btri] * target_normals[sample]).sum(1)
+                          & ((face_normals[btri] * target_normals[sample]).sum(1)
                              > max_angle_cos))
                     push = (V[sample] - B) * wb[:, None]
                     for k in range(3):
