@@ -45,25 +45,27 @@ def rasterize(uv, faces, width, height, depth=None):
     for k in np.unique(size_class):
         sel = np.flatnonzero((size_class == k) & (span > 0))
         s = 1 << int(k)
-        ox, oy = np.meshgrid(np.arange(s), np.arange(s))
-        ox, oy = ox.ravel()[None], oy.ravel()[None]
+        o = np.arange(s)
         for chunk in np.array_split(sel, max(1, len(sel) * s * s // 2_000_000 + 1)):
             if len(chunk) == 0:
                 continue
-            x = lo[chunk, 0, None] + ox  # (c, s*s) texel columns
-            y = lo[chunk, 1, None] + oy
+            x = lo[chunk, 0, None] + o  # (c, s) texel columns, rows of each box
+            y = lo[chunk, 1, None] + o
             cx, cy = x + 0.5, y + 0.5
             c = coef[chunk]
-            l1 = c[:, 0, 0, None] * cx + c[:, 0, 1, None] * cy + c[:, 0, 2, None]
-            l2 = c[:, 1, 0, None] * cx + c[:, 1, 1, None] * cy + c[:, 1, 2, None]
+            # (c, s rows, s columns), each λ summed as c0·x + c1·y + c2 in that order
+            l1 = ((c[:, 0, 0, None] * cx)[:, None, :] + (c[:, 0, 1, None] * cy)[:, :, None]
+                  + c[:, 0, 2, None, None])
+            l2 = ((c[:, 1, 0, None] * cx)[:, None, :] + (c[:, 1, 1, None] * cy)[:, :, None]
+                  + c[:, 1, 2, None, None])
             l0 = 1.0 - l1 - l2
             eps = -1e-9
             inside = ((l0 >= eps) & (l1 >= eps) & (l2 >= eps)
-                      & (x <= hi[chunk, 0, None]) & (y <= hi[chunk, 1, None]))
-            r, q = np.nonzero(inside)
-            pix.append(y[r, q] * width + x[r, q])
+                      & (x <= hi[chunk, 0, None])[:, None, :] & (y <= hi[chunk, 1, None])[:, :, None])
+            r, qy, qx = np.nonzero(inside)
+            pix.append(y[r, qy] * width + x[r, qx])
             tri.append(chunk[r])
-            bary.append(np.stack([l0[r, q], l1[r, q], l2[r, q]], axis=1))
+            bary.append(np.stack([l0[r, qy, qx], l1[r, qy, qx], l2[r, qy, qx]], axis=1))
     triangle = np.full(height * width, -1, np.int64)
     barycentric = np.zeros((height * width, 3))
     if pix:
