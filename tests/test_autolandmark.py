@@ -200,46 +200,60 @@ def test_landmark_auto_finds_a_sample_scans_landmarks_and_refuses_unsure_ones(tm
 
 
 @pytest.mark.build
+def _simpop_cleaned(name):
+    """A simpop_dev scan as read (the pipeline's clean smooths; the method is the same)."""
+    path = SIMPOP / "scans" / f"{name}.ply"
+    return read_mesh(path if path.exists() else path.with_suffix(".obj"), no_texture=True)
+
+
+def _simpop_manual(name):
+    from facecli.formats.landmarks import read_landmarks
+    return read_landmarks(next((SIMPOP / "landmarks").glob(f"{name}.*")))
+
+
+def _simpop_auto_and_manual(name, template_name, tl, prior):
+    """One scan of the simpop_dev test: (its automatic landmarks' errors (9,) mm, [dense
+    correspondence error through the automatic landmarks, through the manual ones] mm)."""
+    from facecli.stages.register import register
+    from facecli.synthetic.groundtruth import correspondence_error
+
+    template, scan = _simpop_cleaned(template_name), _simpop_cleaned(name)
+    TV, TF = template.vertices, template.faces
+    gt_t = load_gt(SIMPOP / "gt" / f"{template_name}_gt.npz", required=())
+    gt = load_gt(SIMPOP / "gt" / f"{name}_gt.npz", required=())
+    reg = al.register_free(TV, TF, scan)
+    auto = al.auto_landmarks(reg["vertices"], TF, reg["residual"], prior["triangle"],
+                             prior["barycentric"], scan, prior["use"])
+    dense = []
+    for lm in (auto["points"], _simpop_manual(name)):
+        r = register(TV, TF, tl, scan, lm, refine=20)
+        e, counted = correspondence_error(TV, r["vertices"], gt_t, gt)
+        dense.append(e[counted].mean())
+    return np.linalg.norm(auto["points"] - gt["landmarks_gt_posed"], axis=1), dense
+
+
 @pytest.mark.skipif(not SIMPOP.is_dir(), reason="needs ../shared/data/simpop_dev")
 def test_simpop_dev_with_five_annotated_scans_gets_landmarks_and_correspondence_right():
     """simpop_dev with only the template and four more scans annotated: the other seven
     scans' automatic landmarks are within 2 mm of the truth on average, under 2 % of them more
     than 5 mm off; registered through them (TPS + 20 refinement iterations, the pipeline's
-    registration), their dense correspondence error is within 10 % of the manual landmarks'."""
-    from facecli.stages.register import register
-    from facecli.synthetic.groundtruth import correspondence_error
-
-    def cleaned(name):  # the scans as read (the pipeline's clean smooths; the method is the same)
-        path = SIMPOP / "scans" / f"{name}.ply"
-        return read_mesh(path if path.exists() else path.with_suffix(".obj"), no_texture=True)
-
-    def manual(name):
-        from facecli.formats.landmarks import read_landmarks
-        return read_landmarks(next((SIMPOP / "landmarks").glob(f"{name}.*")))
+    registration), their dense correspondence error is within 10 % of the manual landmarks'.
+    The seven scans run in two processes (the machine's two cores)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
     names = [f"simpop{i:02d}" for i in range(1, 13)]
-    template = cleaned(names[0])
+    template = _simpop_cleaned(names[0])
     TV, TF = template.vertices, template.faces
-    gts = {n: load_gt(SIMPOP / "gt" / f"{n}_gt.npz", required=()) for n in names}
-    tl = manual(names[0])
+    tl = _simpop_manual(names[0])
     _, ttri, _, tbary = closest_points(TV, TF, tl)
     prior = al.landmark_prior(TV, TF, ttri, tbary,
-                              [(cleaned(n), manual(n)) for n in names[1:5]])
-    errors, ratio = [], []
-    for n in names[5:]:
-        scan = cleaned(n)
-        reg = al.register_free(TV, TF, scan)
-        auto = al.auto_landmarks(reg["vertices"], TF, reg["residual"], prior["triangle"],
-                                 prior["barycentric"], scan, prior["use"])
-        errors.append(np.linalg.norm(auto["points"] - gts[n]["landmarks_gt_posed"], axis=1))
-        dense = []
-        for lm in (auto["points"], manual(n)):
-            r = register(TV, TF, tl, scan, lm, refine=20)
-            e, counted = correspondence_error(TV, r["vertices"], gts[names[0]], gts[n])
-            dense.append(e[counted].mean())
-        ratio.append(dense)
-    errors = np.concatenate(errors)
-    dense = np.asarray(ratio).mean(0)
+                              [(_simpop_cleaned(n), _simpop_manual(n)) for n in names[1:5]])
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(_simpop_auto_and_manual, names[5:], [names[0]] * 7, [tl] * 7,
+                                [prior] * 7))
+    errors = np.concatenate([r[0] for r in results])
+    dense = np.asarray([r[1] for r in results]).mean(0)
     assert errors.mean() < 2.0, errors.round(2)
     assert (errors > 5.0).mean() < 0.02, errors.round(2)
     assert dense[0] <= 1.10 * dense[1], dense
