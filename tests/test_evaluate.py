@@ -446,6 +446,13 @@ def test_evaluate_bad_input_one_line_no_output(tiny_build, tmp_path):
     res = _evaluate(broken, "-o", target)
     assert res.returncode == 3 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert "model.npz" in res.stderr and not target.exists()
+    # a NaN in the textures, found as the stack is read by runs
+    z = dict(np.load(out / "aligned.npz", allow_pickle=False))
+    z["textures"][1, 5] = np.nan
+    np.savez(broken / "aligned.npz", **z)
+    res = _evaluate(broken, "-o", target, "-q")  # -q: no progress lines before the error
+    assert res.returncode == 3 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "'textures' has NaN" in res.stderr and not target.exists()
     # a corrupt model file
     (broken / "model.npz").write_bytes(b"not a zip")
     res = _evaluate(broken, "-o", target)
@@ -454,7 +461,8 @@ def test_evaluate_bad_input_one_line_no_output(tiny_build, tmp_path):
 
 
 @pytest.mark.parametrize("option", [["--seed", "-1"], ["--seed", "1.5"], ["--samples", "1"],
-                                    ["--max-points", "10"], ["--samples", "nan"]])
+                                    ["--max-points", "10"], ["--samples", "nan"],
+                                    ["--folds", "-1"], ["--dense-modes", "x"]])
 def test_evaluate_bad_option_values_are_usage_errors_before_anything_is_read(tmp_path, option):
     target = tmp_path / "x" / "evaluation.json"
     res = _evaluate(tmp_path / "no-such-build", "-o", target, *option)

@@ -14,7 +14,7 @@ import click
 from facecli.cli import options as opt
 from facecli.cli.runner import say, stage
 from facecli.errors import InputError
-from facecli.limits import MAX_POINTS
+from facecli.limits import DENSE_MODES, MAX_FOLDS, MAX_POINTS
 
 
 @click.command()
@@ -33,8 +33,15 @@ from facecli.limits import MAX_POINTS
               type=click.IntRange(100, None),
               help="Specificity distances of parts with more points (texels) use a fixed "
                    "random subset of this many.")
+@click.option("--folds", default=MAX_FOLDS, show_default=True, type=click.IntRange(0, None),
+              help="Generalization leaves out at most this many faces (a seeded subset of "
+                   "larger studies; every face at M = k − 2); 0: every face.")
+@click.option("--dense-modes", default=DENSE_MODES, show_default=True,
+              type=click.IntRange(0, None),
+              help="Generalization and specificity at every M up to this, above it on a "
+                   "geometric grid (and at M90 and the model's modes); 0: every M.")
 @stage
-def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
+def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, folds, dense_modes):
     """Evaluate the model and the registrations of build OUT_DIR.
 
     Compactness, generalization (leave-one-out) and specificity of the shape, texture and
@@ -60,8 +67,9 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         raise InputError(f"{data}: no such dataset folder")
     output = output or build.evaluation
     figures_dir = figures_dir or output.parent / "figures"
-    aligned = load_npz(build.aligned, "aligned", ("names", "shapes", "valid"))
-    model = AppearanceModel.load(build.model)
+    aligned = load_npz(build.aligned, "aligned", ("names", "shapes", "valid"),
+                       lazy=("shapes", "valid", "textures", "texture_valid"))  # read by runs
+    model = AppearanceModel.load(build.model, lazy=True)  # bases read by runs
     names = [str(n) for n in aligned["names"]]
     if names != [str(n) for n in model.names]:
         raise InputError(f"{build.model}: built from other scans than {build.aligned}")
@@ -70,6 +78,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points):
         with _single_threaded_blas():
             report = evaluate_build(aligned, model, registrations, note, build=out_dir,
                                     samples=samples, seed=seed, max_points=max_points,
+                                    folds=folds, dense_modes=dense_modes,
                                     progress=lambda step: say(f"evaluate: {step} ..."))
     except MisfitError as e:
         raise InputError(f"{build.aligned}: {e}") from None

@@ -4,10 +4,14 @@ writes to OUT/evaluation.json (layout: docs/evaluation.md).
 
     measures.py       compactness, generalization, specificity (scalismo's ModelMetrics)
     search.py         mean per-point distances; the exact, bounded nearest-example search
+    stream.py         a part's training data, read once by runs into scratch files and swept
+                      block by block of points (bounded memory, docs/scale.md)
+    outliers.py       the outlier scans: robust thresholds, leave-one-out Mahalanobis distance
     registration.py   closest-point step, border and hole shares, uniformity, true error
     report.py         evaluate_build: the report from the build's arrays; its JSON and table
 
-Arrays in, dicts out; nothing here prints or touches files.
+Arrays (or archive members read by runs) in, dicts out; nothing here prints or writes files
+(stream.py keeps unlinked scratch files in TMPDIR).
 """
 
 __all__ = ["evaluate_build", "table", "to_json"]

@@ -17,34 +17,39 @@ works in, and canonical mode signs; and as a second implementation it checks the
 (tests/test_evaluate.py compares the two to 1e-10).
 
 Leave-one-out without rebuilding: the k × k Gram matrix G = Z Zᵀ of the centred data
-Z = X − x̄ is formed once (k²·d work). The model without example i is the eigen-decomposition
-of the (k−1) × (k−1) centred sub-Gram H G_AA H (A = the other examples, H the centring
-matrix): basis Φ = Y_Aᵀ U Λ^-1/2 with Y_A = H Z_A, so the left-out example's parameters are
-b = Λ^-1/2 Uᵀ H (G_Ai − G_AA 1/(k−1)), and its reconstruction residual with M modes is a
-combination Zᵀ α of the training rows with a k-vector α computed in k-space. Only the final
-distances touch d-space (one (k−2) × k by k × d product per left-out example).
+Z = X − x̄ is formed once (k²·d work), block by block of points (facecli.evaluate.stream: the
+data are read once into scratch files and never held whole). The model without example i is
+the eigen-decomposition of the (k−1) × (k−1) centred sub-Gram H G_AA H (A = the other
+examples, H the centring matrix): basis Φ = Y_Aᵀ U Λ^-1/2 with Y_A = H Z_A, so the left-out
+example's parameters are b = Λ^-1/2 Uᵀ H (G_Ai − G_AA 1/(k−1)), and its reconstruction
+residual with M modes is a combination Zᵀ α of the training rows with a k-vector α computed in
+k-space. Only the final distances touch d-space: one sweep of the blocks for all the α rows.
+
+Large studies: all k folds × all k − 1 mode counts would be O(k³·d). `fold_subset` (at most
+MAX_FOLDS left-out examples, seeded) and `mode_grid` (every M up to DENSE_MODES, then a
+geometric grid, plus M90 and the model's own mode count) bound the work to about
+(folds × grid + k) × k × d; M = k − 2 is evaluated for every fold (the outlier test's
+reconstruction error). Small studies (k ≤ MAX_FOLDS, k − 1 ≤ DENSE_MODES) are computed
+exactly as before. Lists stay indexed by M = 1…k−1, NaN where not evaluated.
 
 Specificity: N random parameter vectors are drawn (seeded) from the model's Gaussian; the
 draws are nested in M (draw n for M modes is the first M coordinates of one standard-normal
 vector of the full model, scaled by the modes' standard deviations), so the curve is smooth in
-M. The nearest training example of each sample is found exactly by facecli.evaluate.search.
+M, and a grid of M evaluates exactly the draws the full computation does at those M. The
+nearest training example of each sample is found exactly by facecli.evaluate.search.
 Above `max_points` points (default 30 000: a texture of 10⁵–10⁶ texels) the distances of
 specificity are evaluated on a fixed random subset of that many points (seeded): an unbiased
 estimate of the mean per-point distance (measured on sample_data's 114 620 texels: 0.5 % per
-distance, 0.1–0.25 % on S(M), about half its standard error at 1 000 samples). Those d-space
+distance, 0.1–0.25 % on S(M), about half its standard error at 1 000 samples). The data at
+those points and the sampled directions there live in disk-backed arrays; those d-space
 distances are computed in float32 by default (relative error ~1e-7, half the cost).
 """
 
 import numpy as np
 
-from facecli.evaluate.search import (
-    evaluation_points,
-    nearest,
-    point_weights,
-    residual_distances,
-    search_space,
-)
-from facecli.limits import MAX_POINTS  # noqa: F401  (specificity's default)
+from facecli.evaluate.search import SearchPart, evaluation_points, nearest
+from facecli.evaluate.stream import PartData, directions
+from facecli.limits import DENSE_MODES, MAX_FOLDS, MAX_POINTS, MODE_STEP
 
 GREY_LEVELS = 255.0
 MODE_TOL = 1e-10  # modes with variance below this share of the total are numerically zero
@@ -150,27 +155,29 @@ def modes_for_share(share, fraction=0.9):
 # --------------------------------------------------------------------- leave-one-out models
 
 
-def leave_one_out(gram):
-    """The k leave-one-out models of a centred Gram matrix, each in k-space.
+def fold_model(gram, i):
+    """The leave-one-out model without example i of a centred Gram matrix, in k-space.
 
-    gram: (k, k) Z Zᵀ of the centred data. Returns a list of k dicts (one per left-out i):
-    others (k−1,) indices, U (k−1, r) eigenvectors and lam (r,) eigenvalues of the others'
-    centred Gram (r ≤ k − 2, variances lam / (k − 2)), b (r,) the left-out example's parameters
-    in that model, and params (k−1, r) = U √lam the others' parameters.
+    gram: (k, k) Z Zᵀ of the centred data. Returns dict: others (k−1,) indices, U (k−1, r)
+    eigenvectors and lam (r,) eigenvalues of the others' centred Gram (r ≤ k − 2, variances
+    lam / (k − 2)), b (r,) the left-out example's parameters in that model, and params
+    (k−1, r) = U √lam the others' parameters.
     """
     G = np.asarray(gram, np.float64)
     k = len(G)
-    folds = []
-    for i in range(k):
-        A = np.delete(np.arange(k), i)
-        GAA = G[np.ix_(A, A)]
-        C = GAA - GAA.mean(0) - GAA.mean(1)[:, None] + GAA.mean()
-        U, lam = _modes(C, k - 2)
-        g = G[A, i] - GAA.mean(1)   # Z_A (z_i − mean Z_A)
-        g = g - g.mean()            # H …: Y_A r with Y_A = H Z_A
-        b = (U.T @ g) / np.sqrt(lam)
-        folds.append({"others": A, "U": U, "lam": lam, "b": b, "params": U * np.sqrt(lam)})
-    return folds
+    A = np.delete(np.arange(k), i)
+    GAA = G[np.ix_(A, A)]
+    C = GAA - GAA.mean(0) - GAA.mean(1)[:, None] + GAA.mean()
+    U, lam = _modes(C, k - 2)
+    g = G[A, i] - GAA.mean(1)   # Z_A (z_i − mean Z_A)
+    g = g - g.mean()            # H …: Y_A r with Y_A = H Z_A
+    b = (U.T @ g) / np.sqrt(lam)
+    return {"others": A, "U": U, "lam": lam, "b": b, "params": U * np.sqrt(lam)}
+
+
+def leave_one_out(gram):
+    """The k leave-one-out models (fold_model) of a centred Gram matrix (k, k), as a list."""
+    return [fold_model(gram, i) for i in range(len(gram))]
 
 
 def _alpha(k, i, others, V):
@@ -182,15 +189,66 @@ def _alpha(k, i, others, V):
     return alpha
 
 
-def generalization(data, valid=None, scale=1.0):
+def mode_grid(n, dense=DENSE_MODES, extra=()):
+    """The numbers of modes M (sorted, 1…n) a measure is evaluated at: every M when dense is
+    None or 0 or at least n; else every M ≤ dense, then a geometric grid (ratio MODE_STEP) up to
+    n, n itself and the members of `extra` (e.g. M90, the model's modes) in 1…n."""
+    if not dense or dense >= n:
+        return np.arange(1, n + 1)
+    grid = set(range(1, dense + 1)) | {n}
+    x = float(dense)
+    while x < n:
+        x *= MODE_STEP
+        grid.add(min(n, int(round(x))))
+    grid |= {int(e) for e in extra if e is not None and 1 <= int(e) <= n}
+    return np.array(sorted(grid))
+
+
+def fold_subset(k, folds=MAX_FOLDS, seed=0):
+    """The left-out examples (sorted indices) generalization averages over: all k when folds is
+    None or 0 or at least k, else a random subset of `folds` of them (seeded)."""
+    if not folds or folds >= k:
+        return np.arange(k)
+    return np.sort(np.random.default_rng([seed, 2]).choice(k, int(folds), replace=False))
+
+
+def _part(data, valid=None):
+    """data as a stream.PartData (an array is taken as completed training vectors)."""
+    return data if isinstance(data, PartData) else PartData(np.asarray(data, np.float64), valid)
+
+
+def part_modes(data, valid=None):
+    """The principal modes of a part in k-space (cached on the PartData): U (k, r) unit
+    eigenvectors of the centred Gram matrix with the canonical signs of the d-space basis
+    Φ = Zᵀ U Λ^-1/2 (which is never formed), lam (r,), variance lam / (k − 1), params U √lam
+    (k, r), total_variance, mean (3p,). Equal to principal_modes' (up to rounding)."""
+    pd = _part(data, valid)
+    if getattr(pd, "_modes", None) is None:
+        scan = pd.scan()
+        G = scan["gram"]
+        k = len(G)
+        U, lam = _modes(G, k - 1)
+        U = U * pd.basis_signs(U / np.sqrt(lam))
+        pd._modes = {"U": U, "lam": lam, "variance": lam / (k - 1), "params": U * np.sqrt(lam),
+                     "total_variance": float(np.trace(G)) / (k - 1), "mean": scan["mean"]}
+    return pd._modes
+
+
+def _measured(errors, folds, grid):
+    return _summary(errors) | {"folds": np.asarray(folds), "modes": np.asarray(grid)}
+
+
+def generalization(data, valid=None, scale=1.0, folds=None, grid=None, all_folds=()):
     """Generalization G(M), M = 1…k−1, by leave-one-out, keeping the Procrustes frame.
 
-    data: (k, 3p) completed training vectors (see training_data) in the model's frame;
-    valid: (k, p) bool or None; scale: distance unit factor (1 for mm, GREY_LEVELS for
-    texture in [0, 1]). For each example i the model of the other k − 1 (at most k − 2 modes)
-    reconstructs x_i from its projection b = Φᵀ(x_i − x̄_A) on the first M modes, and the error
-    is the mean per-point distance to x_i over its valid points (its missing entries hold the
-    imputed values; they are projected but never counted).
+    data: (k, 3p) completed training vectors (see training_data) in the model's frame, or a
+    stream.PartData; valid: (k, p) bool or None; scale: distance unit factor (1 for mm,
+    GREY_LEVELS for texture in [0, 1]). For each example i the model of the other k − 1 (at most
+    k − 2 modes) reconstructs x_i from its projection b = Φᵀ(x_i − x̄_A) on the first M modes,
+    and the error is the mean per-point distance to x_i over its valid points (its missing
+    entries hold the imputed values; they are projected but never counted). folds: the
+    left-out examples (indices; None: all k) and grid: the M evaluated (None: all); all_folds:
+    M evaluated for every example besides.
 
     The Procrustes frame is kept rather than re-aligned without example i: at the generalized
     Procrustes optimum each example's deviation from the mean has no first-order rigid
@@ -200,21 +258,35 @@ def generalization(data, valid=None, scale=1.0):
     sample_data: re-running the generalized Procrustes alignment per fold and fitting the
     left-out face to that fold's mean changes G(M) by at most 0.02 % for any example.)
 
-    Returns dict: mean (k−1,), se (k−1,) standard error over the k examples, errors (k, k−1);
-    NaN where the left-out model has fewer than M modes (always at M = k − 1).
+    Returns dict: mean (k−1,), se (k−1,) standard error over the examples evaluated, errors
+    (k, k−1), folds, modes (the M of grid); NaN where not evaluated or where the left-out
+    model has fewer than M modes (always at M = k − 1).
     """
-    _, Z, G = _centred(data)
-    k, d = Z.shape
-    W = point_weights(np.ones((k, d // 3), bool) if valid is None else valid)
-    errors = np.full((k, k - 1), np.nan)
-    for i, f in enumerate(leave_one_out(G)):
-        r = len(f["lam"])
-        if r == 0:
+    pd = _part(data, valid)
+    G = pd.scan()["gram"]
+    k = len(G)
+    folds = np.arange(k) if folds is None else np.asarray(folds)
+    grid = np.arange(1, k) if grid is None else np.asarray(grid)
+    chosen = np.zeros(k, bool)
+    chosen[folds] = True
+    rows, fold, M = [], [], []
+    for i in range(k):
+        want = np.union1d(grid if chosen[i] else [], all_folds).astype(int)
+        if not want.size:
+            continue
+        f = fold_model(G, i)
+        want = want[(want >= 1) & (want <= len(f["lam"]))]
+        if not want.size:
             continue
         C = f["U"] * (f["b"] / np.sqrt(f["lam"]))    # (k−1, r): mode m's term of U Λ^-1/2 b
-        V = np.cumsum(C, axis=1).T                    # (r, k−1): M = 1…r
-        errors[i, :r] = scale * residual_distances(_alpha(k, i, f["others"], V), Z, W[i])
-    return _summary(errors) | {"errors": errors}
+        rows.append(_alpha(k, i, f["others"], np.cumsum(C, axis=1).T[want - 1]))
+        fold.append(np.full(len(want), i))
+        M.append(want)
+    errors = np.full((k, k - 1), np.nan)
+    if rows:
+        fold, M = np.concatenate(fold), np.concatenate(M)
+        errors[fold, M - 1] = scale * pd.residual_distances([np.vstack(rows)], [fold])[0]
+    return _measured(errors, folds, grid) | {"errors": errors}
 
 
 def _summary(errors):
@@ -231,96 +303,145 @@ def _summary(errors):
 
 
 def combined_generalization(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
-                            shape_valid=None, texture_valid=None, texture_scale=GREY_LEVELS):
+                            shape_valid=None, texture_valid=None, texture_scale=GREY_LEVELS,
+                            folds=None, grid=None):
     """Generalization of the combined model, M = 1…k−1, by leave-one-out.
 
-    shape_data (k, 3n) mm and texture_data (k, 3q) completed training vectors; shape_weight r
-    of b = [r·bs; bt]; shape_modes/texture_modes: the numbers of shape and texture modes the
-    combined model is built on (those of model.npz). For each example i: the shape and texture
-    models of the other examples (by the Gram matrix, truncated to those mode counts), the
-    combined PCA of their parameters [r·bs; bt], the left-out example's parameters (its
-    projections onto both models) projected onto the first M combined modes, and its shape and
-    texture rebuilt from them (s = s̄ + Φs bs/r, t = t̄ + Φt bt). The Procrustes frame and r
-    are kept (see generalization).
+    shape_data (k, 3n) mm and texture_data (k, 3q) completed training vectors (or
+    stream.PartData); shape_weight r of b = [r·bs; bt]; shape_modes/texture_modes: the numbers
+    of shape and texture modes the combined model is built on (those of model.npz). For each
+    example i: the shape and texture models of the other examples (by the Gram matrix,
+    truncated to those mode counts), the combined PCA of their parameters [r·bs; bt], the
+    left-out example's parameters (its projections onto both models) projected onto the first
+    M combined modes, and its shape and texture rebuilt from them (s = s̄ + Φs bs/r,
+    t = t̄ + Φt bt). The Procrustes frame and r are kept (see generalization). folds, grid: as
+    for generalization.
 
     Returns dict: shape {mean, se, errors (k, k−1)} in mm and texture {…} in grey levels
-    (texture_scale), NaN where the left-out combined model has fewer than M modes.
+    (texture_scale), folds, modes; NaN where not evaluated or where the left-out combined
+    model has fewer than M modes.
     """
-    _, Zs, Gs = _centred(shape_data)
-    _, Zt, Gt = _centred(texture_data)
-    k = len(Zs)
-    Ws = point_weights(np.ones((k, Zs.shape[1] // 3), bool) if shape_valid is None else shape_valid)
-    Wt = point_weights(np.ones((k, Zt.shape[1] // 3), bool) if texture_valid is None else texture_valid)
+    ps, pt = _part(shape_data, shape_valid), _part(texture_data, texture_valid)
+    Gs, Gt = ps.scan()["gram"], pt.scan()["gram"]
+    k = len(Gs)
+    folds = np.arange(k) if folds is None else np.asarray(folds)
+    grid = np.arange(1, k) if grid is None else np.asarray(grid)
     r = float(shape_weight)
-    err_s = np.full((k, k - 1), np.nan)
-    err_t = np.full((k, k - 1), np.nan)
-    for i, (fs, ft) in enumerate(zip(leave_one_out(Gs), leave_one_out(Gt))):
+    rows_s, rows_t, fold, M = [], [], [], []
+    for i in folds:
+        fs, ft = fold_model(Gs, i), fold_model(Gt, i)
         ms, mt = min(shape_modes, len(fs["lam"])), min(texture_modes, len(ft["lam"]))
         B = np.hstack([r * fs["params"][:, :ms], ft["params"][:, :mt]])
         if B.shape[1] == 0:
             continue
         Uc, lam_c = _modes(B @ B.T, k - 2)
-        if len(lam_c) == 0:
+        want = grid[grid <= len(lam_c)]
+        if not want.size:
             continue
         Vc = B.T @ (Uc / np.sqrt(lam_c))              # (ms + mt, mc) combined basis
         c = Vc.T @ np.r_[r * fs["b"][:ms], ft["b"][:mt]]
-        bhat = np.cumsum(Vc * c, axis=1).T            # (mc, ms + mt): M = 1…mc
-        mc = len(lam_c)
+        bhat = np.cumsum(Vc * c, axis=1).T[want - 1]  # (len(want), ms + mt)
         Vs = (bhat[:, :ms] / r) @ (fs["U"][:, :ms] / np.sqrt(fs["lam"][:ms])).T
         Vt = bhat[:, ms:] @ (ft["U"][:, :mt] / np.sqrt(ft["lam"][:mt])).T
-        err_s[i, :mc] = residual_distances(_alpha(k, i, fs["others"], Vs), Zs, Ws[i])
-        alpha_t = _alpha(k, i, ft["others"], Vt)
-        err_t[i, :mc] = texture_scale * residual_distances(alpha_t, Zt, Wt[i])
+        rows_s.append(_alpha(k, i, fs["others"], Vs))
+        rows_t.append(_alpha(k, i, ft["others"], Vt))
+        fold.append(np.full(len(want), i))
+        M.append(want)
+    err_s = np.full((k, k - 1), np.nan)
+    err_t = np.full((k, k - 1), np.nan)
+    if fold:
+        fold, M = np.concatenate(fold), np.concatenate(M)
+        err_s[fold, M - 1] = ps.residual_distances([np.vstack(rows_s)], [fold])[0]
+        err_t[fold, M - 1] = texture_scale * pt.residual_distances([np.vstack(rows_t)], [fold])[0]
     return {"shape": _summary(err_s) | {"errors": err_s},
-            "texture": _summary(err_t) | {"errors": err_t}}
+            "texture": _summary(err_t) | {"errors": err_t}, "folds": folds, "modes": grid}
 
 
 def _draws(samples, modes, seed):
     return np.random.default_rng(seed).standard_normal((samples, modes))
 
 
-def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MAX_POINTS,
-                positions=None, chunk=100, dtype=np.float32, modes=None):
-    """Specificity S(M), M = 1…k−1: distance from random model instances to the nearest
-    training example.
+def _search_part(pd, points, positions, dtype):
+    """The SearchPart of a PartData at evaluation points (sorted indices)."""
+    sub = next(s for s in pd.scan([points], dtype)["subsets"]
+               if np.array_equal(s["points"], points))
+    pos = None if positions is None else np.asarray(positions, np.float64)[points]
+    return sub, SearchPart(sub["Z"], sub["valid"], sub["gram"], pos, dtype)
 
-    data: (k, 3p) completed training vectors; valid: (k, p) bool or None. The model is
-    principal_modes(data) (its first modes are the pipeline's model). Draw n for M modes is
-    x̄ + Σ_{m≤M} z_nm √λm φm with z = default_rng(seed).standard_normal((samples, r)); its
-    distance to training example j is the mean per-point distance over j's valid points (× scale);
-    the minimum over j is found exactly (facecli.evaluate.search). max_points: above this many
-    points, distances use a fixed random subset of that many (seeded by `seed`); positions:
-    optional (p, dim) point positions (mean shape vertices, texel coordinates) that make the
-    search's patches spatial (faster, same result); dtype: of the d-space distance
-    evaluations (float64 for bit-level checks); modes: principal_modes(data), when the caller
-    has it already.
 
-    Returns dict: mean (k−1,), se (k−1,) standard error over the samples, distances
-    (samples, k−1), points (the number of points evaluated), evaluated (exact distance
-    evaluations done, ≥ samples·(k−1)); NaN beyond the model's modes.
+def sample_distances(parts, weights, variance, grid, samples, seed, chunk=100):
+    """Distances from random model instances to their nearest training example (exact).
+
+    parts: per model part (SearchPart, D (R, 3m) the sampled modes at its evaluated points,
+    T (R, k) the same as combinations of the example rows: D = T Z); weights: per-part factors
+    of the nearest-example criterion; variance (R,) of the sampled modes; grid: the M
+    evaluated. Draw n for M modes is Σ_{m≤M} z_nm √variance_m D_m with
+    z = default_rng(seed).standard_normal((samples, R)) (nested in M).
+    Returns (per-part distances (samples, k − 1) NaN where not evaluated, exact evaluations).
     """
-    X = np.asarray(data, np.float64)
-    k, d = X.shape
-    modes = principal_modes(X) if modes is None else modes
-    r = len(modes["variance"])
-    rng = np.random.default_rng([seed, 1])
-    pts = evaluation_points(d // 3, max_points, rng)
-    S = search_space(modes, X, valid, pts, positions, dtype)
-    z = _draws(samples, r, seed)
-    sd = np.sqrt(modes["variance"])
-    dist = np.full((samples, k - 1), np.nan)
+    from facecli.outofcore import release
+
+    R = len(variance)
+    k = parts[0][0].k
+    z = _draws(samples, R, seed)
+    sd = np.sqrt(variance)
+    out = [np.full((samples, k - 1), np.nan) for _ in parts]
+    Ms = [int(M) for M in grid if 1 <= M <= R]
+    for S, D, _ in parts:
+        S.set_directions(D)
     evaluated = 0
     for a in range(0, samples, chunk):
         c = min(chunk, samples - a)
-        B = np.zeros((c, r))
-        V = np.empty((c, 3 * S["m"]), S["basis_t"].dtype)
-        for M in range(1, r + 1):
-            B[:, M - 1] = z[a:a + c, M - 1] * sd[M - 1]
-            np.matmul(B[:, :M].astype(V.dtype), S["basis_t"][:M], out=V)
-            parts, n = nearest([S], [1.0], [B], [V])
-            dist[a:a + c, M - 1] = scale * parts[0]
+        V = [np.zeros((c, 3 * S.m), S.dtype) for S, _, _ in parts]
+        prev = 0
+        for M in Ms:
+            C = z[a:a + c, :M] * sd[:M]
+            for (S, D, _), Vp in zip(parts, V):
+                Vp += C[:, prev:M].astype(S.dtype) @ np.asarray(D[prev:M], S.dtype)
+                release(D)
+            prev = M
+            d, n = nearest([S for S, _, _ in parts], weights, C,
+                           [C @ T[:M] for _, _, T in parts], V)
+            for o, dp in zip(out, d):
+                o[a:a + c, M - 1] = dp
             evaluated += n
-    return _summary(dist) | {"distances": dist, "points": len(pts), "evaluated": evaluated}
+    return out, evaluated
+
+
+def specificity(data, valid=None, samples=1000, seed=0, scale=1.0, max_points=MAX_POINTS,
+                positions=None, chunk=100, dtype=np.float32, modes=None, grid=None):
+    """Specificity S(M), M = 1…k−1: distance from random model instances to the nearest
+    training example.
+
+    data: (k, 3p) completed training vectors or a stream.PartData; valid: (k, p) bool or None.
+    The model is the data's principal modes (part_modes; its first modes are the pipeline's
+    model). Draw n for M modes is x̄ + Σ_{m≤M} z_nm √λm φm with
+    z = default_rng(seed).standard_normal((samples, r)); its distance to training example j is
+    the mean per-point distance over j's valid points (× scale); the minimum over j is found
+    exactly (facecli.evaluate.search). max_points: above this many points, distances use a
+    fixed random subset of that many (seeded by `seed`); positions: optional (p, dim) point
+    positions (mean shape vertices, texel coordinates) that make the search's patches spatial
+    (faster, same result); dtype: of the d-space distance evaluations (float64 for bit-level
+    checks); modes: part_modes(data), when the caller has it already; grid: the M evaluated
+    (None: all).
+
+    Returns dict: mean (k−1,), se (k−1,) standard error over the samples, distances
+    (samples, k−1), points (the number of points evaluated), evaluated (exact distance
+    evaluations done, ≥ samples × evaluated M), modes; NaN beyond the model's modes and off
+    the grid.
+    """
+    pd = _part(data, valid)
+    m = part_modes(pd) if modes is None else modes
+    k = pd.k
+    grid = np.arange(1, k) if grid is None else np.asarray(grid)
+    pts = evaluation_points(pd.p, max_points, np.random.default_rng([seed, 1]))
+    sub, S = _search_part(pd, pts, positions, dtype)
+    T = (m["U"] / np.sqrt(m["lam"])).T
+    (dist,), evaluated = sample_distances([(S, directions(sub["Z"], T, dtype), T)], [1.0],
+                                          m["variance"], grid, samples, seed, chunk)
+    dist = scale * dist
+    return _summary(dist) | {"distances": dist, "points": len(pts), "evaluated": evaluated,
+                             "modes": grid}
 
 
 def combined_modes(shape_modes, texture_modes, shape_weight, shape_count, texture_count):
@@ -347,59 +468,43 @@ def combined_modes(shape_modes, texture_modes, shape_weight, shape_count, textur
 def combined_specificity(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                          shape_valid=None, texture_valid=None, samples=1000, seed=0,
                          texture_scale=GREY_LEVELS, max_points=MAX_POINTS, shape_positions=None,
-                         texture_positions=None, chunk=100, dtype=np.float32, principal=None):
+                         texture_positions=None, chunk=100, dtype=np.float32, principal=None,
+                         grid=None):
     """Specificity of the combined model, M = 1…rc.
 
     Samples c = z·√λc on the first M combined modes (z as in specificity) give b = Φc c, shape
     s̄ + Φs bs/r and texture t̄ + Φt bt. The nearest training face minimises r·Ds + Dt — the
     shape distance (mm) put into texture units by the model's own shape weight r, the weighting
     the combined model is built with — and both parts of that face's distance are reported.
-    principal: (principal_modes(shape_data), principal_modes(texture_data)), when the caller has
-    them already. Other arguments as for specificity.
+    principal: (part_modes of the shape, of the texture data), when the caller has them. Other
+    arguments as for specificity.
 
     Returns dict: shape {mean, se, distances (samples, k−1)} mm, texture {…} grey levels,
-    points {shape, texture}, evaluated.
+    points {shape, texture}, evaluated, modes.
     """
-    Xs = np.asarray(shape_data, np.float64)
-    Xt = np.asarray(texture_data, np.float64)
-    k = len(Xs)
-    ms_modes, mt_modes = principal or (principal_modes(Xs), principal_modes(Xt))
+    ps, pt = _part(shape_data, shape_valid), _part(texture_data, texture_valid)
+    k = ps.k
+    ms_modes, mt_modes = principal or (part_modes(ps), part_modes(pt))
     comb = combined_modes(ms_modes, mt_modes, shape_weight, shape_modes, texture_modes)
     ms, mt = comb["ms"], comb["mt"]
     rs, rt, rc = len(ms_modes["variance"]), len(mt_modes["variance"]), len(comb["variance"])
+    grid = np.arange(1, k) if grid is None else np.asarray(grid)
     rng = np.random.default_rng([seed, 1])
-    Ss = search_space(ms_modes, Xs, shape_valid, evaluation_points(Xs.shape[1] // 3, max_points, rng),
-                shape_positions, dtype)
-    St = search_space(mt_modes, Xt, texture_valid, evaluation_points(Xt.shape[1] // 3, max_points, rng),
-                texture_positions, dtype)
-    z = _draws(samples, rc, seed)
-    sd = np.sqrt(comb["variance"])
     r = float(shape_weight)
-    dist_s = np.full((samples, k - 1), np.nan)
-    dist_t = np.full((samples, k - 1), np.nan)
-    evaluated = 0
-    # combined mode M in each part's coordinates and at its evaluated points
-    dir_s = np.zeros((rc, rs))
-    dir_t = np.zeros((rc, rt))
-    dir_s[:, :ms] = comb["basis"][:ms].T / r
-    dir_t[:, :mt] = comb["basis"][ms:].T
-    pts_s = (dir_s @ Ss["basis_t"]).astype(Ss["basis_t"].dtype)
-    pts_t = (dir_t @ St["basis_t"]).astype(St["basis_t"].dtype)
-    for a in range(0, samples, chunk):
-        c = min(chunk, samples - a)
-        Vs = np.empty((c, 3 * Ss["m"]), pts_s.dtype)
-        Vt = np.empty((c, 3 * St["m"]), pts_t.dtype)
-        for M in range(1, rc + 1):
-            C = z[a:a + c, :M] * sd[:M]
-            Bs, Bt = C @ dir_s[:M], C @ dir_t[:M]
-            np.matmul(C.astype(Vs.dtype), pts_s[:M], out=Vs)
-            np.matmul(C.astype(Vt.dtype), pts_t[:M], out=Vt)
-            parts, n = nearest([Ss, St], [r, 1.0], [Bs, Bt], [Vs, Vt])
-            dist_s[a:a + c, M - 1] = parts[0]
-            dist_t[a:a + c, M - 1] = texture_scale * parts[1]
-            evaluated += n
+    parts = []
+    # combined mode M in each part's coordinates, then as combinations of the example rows
+    for pd, modes, positions, lo, hi, count, w in (
+            (ps, ms_modes, shape_positions, 0, ms, rs, 1 / r),
+            (pt, mt_modes, texture_positions, ms, ms + mt, rt, 1.0)):
+        direction = np.zeros((rc, count))
+        direction[:, :hi - lo] = comb["basis"][lo:hi].T * w
+        sub, S = _search_part(pd, evaluation_points(pd.p, max_points, rng), positions, dtype)
+        T = direction @ (modes["U"] / np.sqrt(modes["lam"])).T
+        parts.append((S, directions(sub["Z"], T, dtype), T))
+    (dist_s, dist_t), evaluated = sample_distances(parts, [r, 1.0], comb["variance"], grid,
+                                                   samples, seed, chunk)
+    dist_t = texture_scale * dist_t
     return {"shape": _summary(dist_s) | {"distances": dist_s},
             "texture": _summary(dist_t) | {"distances": dist_t},
-            "points": {"shape": Ss["m"], "texture": St["m"]}, "evaluated": evaluated}
-
-
+            "points": {"shape": parts[0][0].m, "texture": parts[1][0].m},
+            "evaluated": evaluated, "modes": grid}

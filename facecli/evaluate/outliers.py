@@ -25,7 +25,7 @@ Plain functions on arrays (no printing, no files).
 
 import numpy as np
 
-from facecli.evaluate.measures import _centred, leave_one_out
+from facecli.evaluate.measures import _centred, fold_model
 
 OUTLIER_Z = 3.5
 OUTLIER_RATIO = 2.0
@@ -59,16 +59,18 @@ def mahalanobis_threshold(k, modes, alpha=MAHALANOBIS_ALPHA):
     return float(np.sqrt(q * (n + 1) * (n - 1) * p / (n * (n - p))))
 
 
-def loo_mahalanobis(data, modes):
+def loo_mahalanobis(data, modes, gram=None):
     """Each example's Mahalanobis distance (k,) from the model of the other k − 1, over that
     model's first `modes` modes (in its standard deviations): D_i = √(Σ_m b_m² / σ_m²), b the
     left-out example's parameters, σ_m² the others' variances. The model an example helped
     build cannot measure it (with all k − 1 modes every in-sample distance is the same), hence
-    leave-one-out. data: (k, d) completed training vectors."""
-    _, _, G = _centred(data)
+    leave-one-out. data: (k, d) completed training vectors, or None and gram: their centred
+    Gram matrix (k, k)."""
+    G = _centred(data)[2] if gram is None else np.asarray(gram, np.float64)
     k = len(G)
     out = np.full(k, np.nan)
-    for i, f in enumerate(leave_one_out(G)):
+    for i in range(k):
+        f = fold_model(G, i)
         m = min(int(modes), len(f["lam"]))
         if m > 0:  # b in data units; the others' variances lam / (k − 2)
             out[i] = float(np.sqrt((f["b"][:m] ** 2 * (k - 2) / f["lam"][:m]).sum()))

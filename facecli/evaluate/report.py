@@ -17,11 +17,12 @@ from facecli.evaluate.measures import (
     combined_modes,
     combined_specificity,
     compactness,
+    fold_subset,
     generalization,
+    mode_grid,
     modes_for_share,
-    principal_modes,
+    part_modes,
     specificity,
-    training_data,
 )
 from facecli.evaluate.outliers import (
     MAHALANOBIS_ALPHA,
@@ -30,25 +31,27 @@ from facecli.evaluate.outliers import (
     mahalanobis_threshold,
 )
 from facecli.evaluate.registration import empty_registration, evaluate_registrations
+from facecli.evaluate.search import evaluation_points
+from facecli.evaluate.stream import MisfitError, PartData
+from facecli.limits import DENSE_MODES, MAX_FOLDS
 
 PARTS = ("shape", "texture", "combined")
 
 
-class MisfitError(ValueError):
-    """The aligned vectors do not fit the model they are said to have built (or are too few)."""
-
-
 def evaluate_build(aligned, model, registrations=None, registration_note=None, *, build="",
-                   samples=1000, seed=0, max_points=MAX_POINTS, progress=None):
+                   samples=1000, seed=0, max_points=MAX_POINTS, folds=MAX_FOLDS,
+                   dense_modes=DENSE_MODES, progress=None):
     """Every measure of a build: the evaluation report, a JSON-ready dict (to_json).
 
     aligned: the arrays of aligned.npz (names (k,), shapes (k, 3n) mm, valid (k, n) bool;
-    textures (k, 3q), texture_valid (k, q), texture_mask (H, W) when the build is textured);
-    model: the facecli.model.AppearanceModel built from them; registrations:
+    textures (k, 3q), texture_valid (k, q), texture_mask (H, W) when the build is textured),
+    the large ones as arrays or as archive members read by runs (load_npz(lazy=…)); model: the
+    facecli.model.AppearanceModel built from them (its bases may be lazy too); registrations:
     the keyword arguments of evaluate_registrations (template_vertices, faces, scans, truth,
     truth_note), or None and registration_note says why there are none; build: the build's
-    name in the report; samples, seed, max_points: of specificity; progress: called with a
-    short phrase before each part (e.g. "texture model"), or None.
+    name in the report; samples, seed, max_points: of specificity; folds, dense_modes: the
+    left-out faces of generalization and the M evaluated (fold_subset, mode_grid; 0: all);
+    progress: called with a short phrase before each part (e.g. "texture model"), or None.
     Raises MisfitError when the aligned vectors do not fit the model.
     """
     def step(message):
@@ -59,34 +62,42 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
     k = len(names)
     if k < 3:
         raise MisfitError(f"{k} examples; evaluation needs at least 3")
-    opts = {"samples": samples, "seed": seed, "max_points": max_points}
+    opts = {"samples": samples, "seed": seed, "max_points": max_points, "folds": folds,
+            "dense_modes": dense_modes}
 
     step(f"shape model of {k} faces")
     shapes = _training(aligned["shapes"], aligned["valid"], model, "shape")
-    mean_points = shapes.mean(0).reshape(3, -1).T
+    textured = model.texture is not None and "textures" in aligned
+    textures = _training(aligned["textures"], aligned.get("texture_valid"), model, "texture") \
+        if textured else None
+    # the evaluation points of every specificity (combined: shape's, then texture's draw)
+    def points(part, rng):
+        return evaluation_points(part.p, max_points, rng)
+
+    combined_rng = np.random.default_rng([seed, 1])
+    shapes.scan([points(shapes, combined_rng)])
+    if textures is not None:
+        textures.scan([points(textures, np.random.default_rng([seed, 1])),
+                       points(textures, combined_rng)])
+    mean_points = shapes.scan()["mean"].reshape(3, -1).T
     report = {"format": "facecli-evaluation", "version": 1, "build": str(build),
               "examples": k, "names": names}
-    shape_principal = principal_modes(shapes)
-    report["shape"] = part_report(shapes, aligned["valid"],
-                                  model_modes=model.shape.n_modes,
-                                  positions=mean_points, modes=shape_principal, **opts)
+    report["shape"] = part_report(shapes, model_modes=model.shape.n_modes,
+                                  positions=mean_points, **opts)
     _note_mismatch(report["shape"], shapes, model, "shape")
 
-    textures = tvalid = texels = texture_principal = None
+    texels = None
     if model.texture is None:
         report["texture"] = empty_part("model.npz has no texture model")
-    elif "textures" not in aligned:
+    elif textures is None:
         report["texture"] = empty_part("aligned.npz has no textures")
     else:
         step("texture model")
-        tvalid = aligned.get("texture_valid")
-        textures = _training(aligned["textures"], tvalid, model, "texture")
-        texels = _texel_positions(aligned, model, textures.shape[1] // 3)
-        texture_principal = principal_modes(textures)
-        report["texture"] = part_report(textures, tvalid, scale=GREY_LEVELS,
+        texels = _texel_positions(aligned, model, textures.p)
+        report["texture"] = part_report(textures, scale=GREY_LEVELS,
                                         units=("grey levels", "(sRGB value)²"),
                                         model_modes=model.texture.n_modes,
-                                        positions=texels, modes=texture_principal, **opts)
+                                        positions=texels, **opts)
         _note_mismatch(report["texture"], textures, model, "texture")
 
     if model.combined is None:
@@ -97,9 +108,8 @@ def evaluate_build(aligned, model, registrations=None, registration_note=None, *
         step("combined model")
         report["combined"] = combined_report(
             shapes, textures, model.shape_weight, model.shape.n_modes,
-            model.texture.n_modes, aligned["valid"], tvalid,
-            model_modes=model.combined.n_modes, shape_positions=mean_points,
-            texture_positions=texels, principal=(shape_principal, texture_principal), **opts)
+            model.texture.n_modes, model_modes=model.combined.n_modes,
+            shape_positions=mean_points, texture_positions=texels, **opts)
 
     step("registrations")
     report["registration"] = (empty_registration(registration_note) if registrations is None
@@ -117,7 +127,7 @@ def outlier_report(names, report, shapes, textures=None):
     explains) and its Mahalanobis distance from that model over the part's modes_90 modes (at
     most (k − 1) // 2: the F test of few others over many modes has too heavy a tail to see
     anything; how extreme it is along the model's main modes). shapes, textures: the
-    completed training vectors (k, 3p) or None."""
+    completed training vectors (k, 3p) or stream.PartData, or None."""
     k = len(names)
     measures = {}
     reg = report["registration"]
@@ -144,12 +154,14 @@ def outlier_report(names, report, shapes, textures=None):
         if data is None or m < 1:
             continue
         rows = b["generalization"]["per_example"]
+        gram = data.scan()["gram"] if isinstance(data, PartData) else None
         measures[f"{part}_reconstruction"] = {
             "values": [np.nan if r[k - 3] is None else r[k - 3] for r in rows],
             "unit": b["units"]["distance"],
             "what": f"{part} reconstruction error by the model of the others ({k - 2} modes)"}
         measures[f"{part}_mahalanobis"] = {
-            "values": loo_mahalanobis(data, m), "unit": "s.d.",
+            "values": loo_mahalanobis(None if gram is not None else data, m, gram=gram),
+            "unit": "s.d.",
             "what": f"{part} Mahalanobis distance from the model of the others ({m} modes)",
             "threshold": mahalanobis_threshold(k, m),
             "rule": f"F({m}, {k - 1 - m}) quantile 1 − {MAHALANOBIS_ALPHA:g}/{k}: a normal "
@@ -159,23 +171,22 @@ def outlier_report(names, report, shapes, textures=None):
 
 
 def _training(data, valid, model, part):
-    """The completed training vectors (k, 3p) of one part (training_data), after checking that
-    the aligned vectors fit the model."""
-    data = np.asarray(data, np.float64)
-    shape_ok = data.ndim == 2 and data.shape[1] % 3 == 0
-    if not shape_ok or (valid is not None and valid.shape != (len(data), data.shape[1] // 3)):
-        raise MisfitError(f"{part} vectors {data.shape} and valid mask "
-                         f"{None if valid is None else valid.shape} do not fit")
-    if not np.isfinite(data).all():
-        raise MisfitError(f"{part} vectors hold non-finite values")
+    """The training vectors of one part as a stream.PartData (completed as the model fills
+    missing data), after checking that the aligned vectors fit the model. data, valid: arrays
+    or archive members."""
+    shape = tuple(data.shape)
+    if len(shape) != 2 or shape[1] % 3 or \
+            (valid is not None and tuple(valid.shape) != (shape[0], shape[1] // 3)):
+        raise MisfitError(f"{part} vectors {shape} and valid mask "
+                         f"{None if valid is None else tuple(valid.shape)} do not fit")
     pm = model.part(part)
-    if pm.mean.shape != (data.shape[1],):
-        raise MisfitError(f"{part} vectors of length {data.shape[1]}, the model's have "
+    if pm.mean.shape != (shape[1],):
+        raise MisfitError(f"{part} vectors of length {shape[1]}, the model's have "
                          f"{pm.mean.shape[0]}")
-    if pm.params is None or pm.params.shape[0] != len(data):
-        raise MisfitError(f"{len(data)} {part} vectors, the model has "
+    if pm.params is None or pm.params.shape[0] != shape[0]:
+        raise MisfitError(f"{shape[0]} {part} vectors, the model has "
                          f"{'no' if pm.params is None else pm.params.shape[0]} training faces")
-    return training_data(data, valid, pm.mean, pm.basis, pm.params)
+    return PartData(data, valid, (pm.mean, pm.basis, pm.params), part)
 
 
 def _texel_positions(aligned, model, q):
@@ -190,8 +201,8 @@ def _texel_positions(aligned, model, q):
 
 def _note_mismatch(block, data, model, part):
     """Note when model.npz's mean is not the mean of the training data (a stale model)."""
-    diff = float(np.abs(data.mean(0) - model.part(part).mean).max())
-    spread = float(np.sqrt(max(block["total_variance"], 0.0) / data.shape[1]))
+    diff = float(np.abs(data.scan()["mean"] - model.part(part).mean).max())
+    spread = float(np.sqrt(max(block["total_variance"], 0.0) / data.d))
     if diff > 1e-2 * max(spread, 1e-12):
         block["note"] = (f"model.npz's {part} mean differs from the training data's by up to "
                          f"{diff:.3g}: the measures describe the model rebuilt from aligned.npz")
@@ -221,61 +232,79 @@ def empty_part(note):
             "specificity": {"mean": [], "se": []}}
 
 
+def _evaluated(block, measure):
+    """The keys of a measure's block that say where it was evaluated."""
+    out = {"modes_evaluated": [int(M) for M in measure["modes"]]}
+    if "folds" in measure:
+        out["folds"] = int(len(measure["folds"]))
+    return block | out
+
+
 def part_report(data, valid=None, *, scale=1.0, units=("mm", "mm²"), model_modes=None,
-                samples=1000, seed=0, max_points=MAX_POINTS, positions=None, modes=None):
+                samples=1000, seed=0, max_points=MAX_POINTS, positions=None,
+                folds=MAX_FOLDS, dense_modes=DENSE_MODES):
     """Every model measure of one part (shape or texture) as a JSON-ready dict.
 
-    data: (k, 3p) completed training vectors (training_data); valid (k, p); scale and units:
-    the distance factor and (distance, variance) unit names; model_modes: the modes the
-    pipeline's model keeps (reported); modes: principal_modes(data) when the caller has it.
-    Lists are indexed by M = 1…k−1 (docs/evaluation.md).
+    data: (k, 3p) completed training vectors (training_data) or a stream.PartData; valid
+    (k, p); scale and units: the distance factor and (distance, variance) unit names;
+    model_modes: the modes the pipeline's model keeps (reported); folds, dense_modes: see
+    evaluate_build. Lists are indexed by M = 1…k−1 (docs/evaluation.md).
     """
-    X = np.asarray(data, np.float64)
-    k = len(X)
-    modes = principal_modes(X) if modes is None else modes
+    pd = data if isinstance(data, PartData) else PartData(np.asarray(data, np.float64), valid)
+    k = pd.k
+    modes = part_modes(pd)
     c, share = compactness(modes["variance"], modes["total_variance"])
-    gen = generalization(X, valid, scale)
-    spe = specificity(X, valid, samples, seed, scale, max_points, positions=positions,
-                      modes=modes)
     n = k - 1
+    m90 = modes_for_share(share, 0.9)
+    grid = mode_grid(n, dense_modes, (m90, model_modes, k - 2))
+    gen = generalization(pd, scale=scale, folds=fold_subset(k, folds, seed), grid=grid,
+                         all_folds=(k - 2,))
+    spe = specificity(pd, samples=samples, seed=seed, scale=scale, max_points=max_points,
+                      positions=positions, modes=modes, grid=grid)
     return {
         "available": True, "note": None,
         "units": {"distance": units[0], "variance": units[1]},
-        "examples": k, "points": X.shape[1] // 3,
+        "examples": k, "points": pd.p,
         "model_modes": None if model_modes is None else int(model_modes),
         "modes": list(range(1, n + 1)),
         "variance": _list(_pad(modes["variance"], n)),
         "total_variance": modes["total_variance"],
         "compactness": _list(_pad(c, n)),
         "compactness_share": _list(_pad(share, n)),
-        "modes_90": modes_for_share(share, 0.9),
-        "generalization": {"mean": _list(gen["mean"]), "se": _list(gen["se"]),
-                           "per_example": _list(gen["errors"])},
-        "specificity": {"mean": _list(spe["mean"]), "se": _list(spe["se"]), "samples": samples,
-                        "seed": seed, "points": spe["points"]},
+        "modes_90": m90,
+        "generalization": _evaluated({"mean": _list(gen["mean"]), "se": _list(gen["se"]),
+                                      "per_example": _list(gen["errors"])}, gen),
+        "specificity": _evaluated({"mean": _list(spe["mean"]), "se": _list(spe["se"]),
+                                   "samples": samples, "seed": seed, "points": spe["points"]},
+                                  spe),
     }
 
 
 def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture_modes,
                     shape_valid=None, texture_valid=None, *, model_modes=None, samples=1000,
                     seed=0, max_points=MAX_POINTS, shape_positions=None, texture_positions=None,
-                    principal=None):
+                    folds=MAX_FOLDS, dense_modes=DENSE_MODES):
     """Every measure of the combined model as a JSON-ready dict; generalization and
-    specificity entries are [shape (mm), texture (grey levels)] pairs. principal: the
-    principal_modes of shape_data and texture_data, when the caller has them."""
-    Xs = np.asarray(shape_data, np.float64)
-    Xt = np.asarray(texture_data, np.float64)
-    k = len(Xs)
+    specificity entries are [shape (mm), texture (grey levels)] pairs. shape_data,
+    texture_data: completed training vectors or stream.PartData."""
+    ps = shape_data if isinstance(shape_data, PartData) else \
+        PartData(np.asarray(shape_data, np.float64), shape_valid)
+    pt = texture_data if isinstance(texture_data, PartData) else \
+        PartData(np.asarray(texture_data, np.float64), texture_valid)
+    k = ps.k
     n = k - 1
-    principal = principal or (principal_modes(Xs), principal_modes(Xt))
+    principal = (part_modes(ps), part_modes(pt))
     comb = combined_modes(*principal, shape_weight, shape_modes, texture_modes)
     c, share = compactness(comb["variance"], comb["total_variance"])
-    gen = combined_generalization(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
-                                  texture_valid)
-    spe = combined_specificity(Xs, Xt, shape_weight, shape_modes, texture_modes, shape_valid,
-                               texture_valid, samples, seed, max_points=max_points,
+    m90 = modes_for_share(share, 0.9)
+    grid = mode_grid(n, dense_modes, (m90, model_modes))
+    gen = combined_generalization(ps, pt, shape_weight, shape_modes, texture_modes,
+                                  folds=fold_subset(k, folds, seed), grid=grid)
+    spe = combined_specificity(ps, pt, shape_weight, shape_modes, texture_modes,
+                               samples=samples, seed=seed, max_points=max_points,
                                shape_positions=shape_positions,
-                               texture_positions=texture_positions, principal=principal)
+                               texture_positions=texture_positions, principal=principal,
+                               grid=grid)
 
     def pairs(block, key):  # [shape, texture] per M; null where the M-mode model is undefined
         rows = _list(np.stack([block["shape"][key], block["texture"][key]], 1))
@@ -293,10 +322,11 @@ def combined_report(shape_data, texture_data, shape_weight, shape_modes, texture
         "total_variance": comb["total_variance"],
         "compactness": _list(_pad(c, n)),
         "compactness_share": _list(_pad(share, n)),
-        "modes_90": modes_for_share(share, 0.9),
-        "generalization": {"mean": pairs(gen, "mean"), "se": pairs(gen, "se")},
-        "specificity": {"mean": pairs(spe, "mean"), "se": pairs(spe, "se"), "samples": samples,
-                        "seed": seed, "points": spe["points"]},
+        "modes_90": m90,
+        "generalization": _evaluated({"mean": pairs(gen, "mean"), "se": pairs(gen, "se")}, gen),
+        "specificity": _evaluated({"mean": pairs(spe, "mean"), "se": pairs(spe, "se"),
+                                   "samples": samples, "seed": seed, "points": spe["points"]},
+                                  spe),
     }
 
 

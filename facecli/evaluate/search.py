@@ -6,21 +6,33 @@ for texture). A distance between two vectors is the mean per-point Euclidean dis
 valid points of the reference vector (Styner et al. 2003): `mean_point_distance` with the
 per-point weights of `point_weights`.
 
-The search (`search_space`, `nearest`) finds the nearest of k training examples to each random
+The search (`SearchPart`, `nearest`) finds the nearest of k training examples to each random
 model instance exactly — with respect to the very distance that is reported — without
-computing all k distances in d-space: the candidate nearest by RMS distance (exact and cheap in
-k-space: an r × r quadratic form per example) is evaluated first; every other example is then
-ruled out by a lower bound from patch means — for points grouped into spatial patches, the mean
-of the norms over a patch is at least the norm of the mean difference, tight for smooth
-difference fields and cheap in k-space — at a coarse (128 patches) and then a fine (2 048
-patches) level, and only the survivors are evaluated in full (about 1.1 evaluations per sample
-for shape, 3 for the noisier textures). Plain functions on arrays: no printing, no files.
+computing all k distances: the candidate nearest by RMS distance over all evaluated points
+(exact and cheap in k-space, from the k × k Gram matrix of the evaluated columns) is evaluated
+first; every other example j is then ruled out by a lower bound from patch sums — for the
+points of a spatial patch valid in j, the sum of the difference norms is at least the norm of
+the summed differences, and that sum is the sample's sum over the whole patch minus its part
+at j's missing points, itself at most (j's missing points in the patch) × (the sample's largest
+norm in the patch) — at a coarse (128 patches) and then a fine (2 048 patches) level, and only
+the survivors are evaluated in full. Everything kept per example is O(patches) (the patch sums
+of its own data, its missing counts); the examples' data at the evaluated points stay in a
+disk-backed array and are read one example at a time, so memory does not grow with k beyond
+k × patches. Plain functions on arrays: no printing, no files.
 """
 
 import numpy as np
 
-CHUNK_ELEMENTS = 4_000_000  # float64 elements per d-space block (32 MB)
 COARSE_PATCHES, FINE_PATCHES = 128, 2048
+
+
+def _chunk():
+    """Elements of one temporary block: facecli.outofcore.block_bytes() as float64 (4 M by
+    default)."""
+    from facecli.outofcore import block_bytes
+
+    return block_bytes() // 8
+
 
 def mean_point_distance(residuals, weights):
     """Mean per-point Euclidean distance of residual vectors.
@@ -42,18 +54,6 @@ def point_weights(valid):
     v = np.asarray(valid, np.float64)
     n = v.sum(1, keepdims=True)
     return np.divide(v, n, out=np.zeros_like(v), where=n > 0)
-
-
-def residual_distances(alpha, Z, weights):
-    """Mean point distances (r,) of the residuals alpha @ Z (alpha (r, k)), chunked in d-space."""
-    out = np.empty(len(alpha))
-    step = max(1, CHUNK_ELEMENTS // max(Z.shape[1], 1))
-    for a in range(0, len(alpha), step):
-        out[a:a + step] = mean_point_distance(alpha[a:a + step] @ Z, weights)
-    return out
-
-
-# ----------------------------------------------------------------------- nearest-example search
 
 
 def point_groups(points, count):
@@ -85,148 +85,6 @@ def _groups(positions, points, count):
     return point_groups(np.asarray(positions, np.float64)[points], count)
 
 
-def _patch_means(basis3, params, valid, lab):
-    """Per-example patch means of the basis rows over the valid points (the lower bound's
-    operators): F (k, r, 3g), q (k, 3g) the patch means of x_j − x̄, wg (k, g) patch weights."""
-    import scipy.sparse as sp
-
-    k, m = valid.shape
-    r = basis3.shape[2]
-    g = int(lab.max()) + 1
-    flat = basis3.transpose(1, 0, 2).reshape(m, 3 * r)
-    F = np.zeros((k, r, 3 * g))
-    wg = np.zeros((k, g))
-    for j in range(k):
-        vj = valid[j].astype(np.float64)
-        cnt = np.bincount(lab, weights=vj, minlength=g)
-        avg = sp.csr_matrix((vj / np.maximum(cnt, 1)[lab], (lab, np.arange(m))), shape=(g, m))
-        F[j] = (avg @ flat).reshape(g, 3, r).transpose(2, 1, 0).reshape(r, 3 * g)
-        wg[j] = cnt / max(cnt.sum(), 1.0)
-    q = np.einsum("jr,jrc->jc", params, F)
-    return {"F": F, "q": q, "wg": wg, "g": g,
-            "F_all": np.ascontiguousarray(F.transpose(1, 0, 2).reshape(r, k * 3 * g)),
-            "q_all": q.ravel()}
-
-
-def search_space(modes, data, valid, points, positions=None, dtype=np.float32):
-    """Precomputed arrays of one model part for the nearest-example search.
-
-    modes: {basis (d, r), params (k, r)} of the part's principal modes (measures.principal_modes
-    of data (k, d)); valid: (k, p) bool or None; points: the (m,) evaluated point indices;
-    positions: optional (p, dim) point positions (mean shape vertices, texel coordinates) for
-    spatial patches; dtype: of the exact d-space distances (float32 halves their cost at ~1e-7
-    relative error). Returns a dict of arrays for nearest.
-    """
-    k, d = data.shape
-    p = d // 3
-    r = modes["basis"].shape[1]
-    m = len(points)
-    cols = np.concatenate([points, points + p, points + 2 * p])
-    basis3 = modes["basis"][cols].reshape(3, m, r)
-    valid = np.ones((k, p), bool) if valid is None else np.asarray(valid, bool)
-    W = point_weights(valid[:, points])                               # (k, m)
-    # exact mean squared point distance of sample b to example j: (b − p_j)ᵀ K_j (b − p_j)
-    basis_t = np.ascontiguousarray(basis3.reshape(3 * m, r).T)
-    K = np.stack([(basis_t * np.tile(W[j], 3)) @ basis_t.T for j in range(k)])
-    P = modes["params"]
-    levels = [_patch_means(basis3, P, valid[:, points], _groups(positions, points, n))
-              for n in (COARSE_PATCHES, FINE_PATCHES)]
-    return {"basis_t": basis_t.astype(dtype), "examples": (P @ basis_t).astype(dtype),
-            "params": P, "W": W.astype(dtype), "K": K,
-            "KP": np.einsum("jrs,js->jr", K, P), "PKP": np.einsum("jr,jr->j", P,
-                                                                    np.einsum("jrs,js->jr", K, P)),
-            "coarse": levels[0], "fine": levels[1], "m": m}
-
-
-def _rms(S, B):
-    """(c, k) exact root-mean-square point distances of samples B (c, r) to every example."""
-    k, r, _ = S["K"].shape
-    BK = (B @ S["K"].transpose(1, 0, 2).reshape(r, k * r)).reshape(len(B), k, r)
-    sq = (BK * B[:, None, :]).sum(2) - 2 * B @ S["KP"].T + S["PKP"]
-    return np.sqrt(np.maximum(sq, 0.0))
-
-
-def _bounds(L, B, ns=None, js=None):
-    """Lower bounds of mean point distances from patch means (level L of search_space): for every
-    sample × example (c, k), or for the pairs (ns, js) only."""
-    g = L["g"]
-
-    def norms(T, j):
-        sq = T[:, :g] ** 2 + T[:, g:2 * g] ** 2 + T[:, 2 * g:] ** 2
-        return np.sqrt(sq) @ L["wg"][j]
-
-    k = len(L["F"])
-    used = np.flatnonzero(np.any(B != 0, axis=0))
-    u = int(used[-1]) + 1 if used.size else 0  # modes beyond u carry no weight in any sample
-    B = B[:, :u]
-    if ns is None:
-        T = (B @ L["F_all"][:u] - L["q_all"]).reshape(len(B), k, 3, g)
-        sq = T[:, :, 0] ** 2 + T[:, :, 1] ** 2 + T[:, :, 2] ** 2
-        return np.einsum("ckg,kg->ck", np.sqrt(sq), L["wg"])
-    out = np.empty(len(ns))
-    for j in np.unique(js):
-        rows = np.flatnonzero(js == j)
-        out[rows] = norms(B[ns[rows]] @ L["F"][j][:u] - L["q"][j], j)
-    return out
-
-
-def _exact(S, vecs, ns, js):
-    """Exact mean point distances (len(ns),) of samples vecs[ns] to examples js.
-
-    vecs: (c, 3m) the samples minus the mean at the evaluated points (dtype of S)."""
-    out = np.empty(len(ns))
-    step = max(1, CHUNK_ELEMENTS // max(3 * S["m"], 1))
-    order = np.argsort(js, kind="stable")
-    bounds = np.r_[0, np.flatnonzero(np.diff(js[order])) + 1, len(js)]
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        j = js[order[lo]]
-        for a in range(lo, hi, step):
-            sel = order[a:min(a + step, hi)]
-            out[sel] = mean_point_distance(vecs[ns[sel]] - S["examples"][j], S["W"][j])
-    return out
-
-
-def nearest(spaces, weights, coeffs, vecs):
-    """Exact nearest training example of each sample under Σ_parts weight·distance.
-
-    spaces: list of search_space results; weights: per-part factors; coeffs: per-part (c, r) sample
-    coefficients, vecs: per-part (c, 3m) the same samples at the evaluated points (minus the
-    mean). The first candidate is the nearest by RMS distance (cheap, exact); every
-    other example is ruled out by a coarse patch bound, else by a fine one (a lower bound at
-    or above the first candidate's distance cannot win), else evaluated.
-    Returns per-part distances (n_parts, c) to the nearest example and the number of exact
-    evaluations.
-    """
-    c = len(coeffs[0])
-    ar = np.arange(c)
-    w = np.asarray(weights, np.float64)
-
-    def exact(ns, js):
-        parts = np.array([_exact(S, V, ns, js) for S, V in zip(spaces, vecs)])
-        return w @ parts, parts
-
-    first = np.argmin(sum(wi * _rms(S, B) for S, wi, B in zip(spaces, w, coeffs)), axis=1)
-    best, best_parts = exact(ar, first)
-    evaluated = c
-    coarse = sum(wi * _bounds(S["coarse"], B) for S, wi, B in zip(spaces, w, coeffs))
-    coarse[ar, first] = np.inf
-    ns, js = np.nonzero(coarse < best[:, None])
-    if ns.size:
-        fine = sum(wi * _bounds(S["fine"], B, ns, js) for S, wi, B in zip(spaces, w, coeffs))
-        keep = fine < best[ns]
-        ns, js = ns[keep], js[keep]
-        if ns.size:  # one round for every survivor: few enough, and far fewer calls
-            total, parts = exact(ns, js)
-            evaluated += ns.size
-            order = np.lexsort((total, ns))
-            first_of = order[np.r_[True, np.diff(ns[order]) != 0]]
-            rows = ns[first_of]
-            better = total[first_of] < best[rows]
-            best[rows[better]] = total[first_of][better]
-            best_parts[:, rows[better]] = parts[:, first_of[better]]
-    return best_parts, evaluated
-
-
 def evaluation_points(p, max_points, rng):
     """The (m,) sorted point indices distances are evaluated on: all p points, or a random
     subset of max_points of them (drawn from rng) when there are more."""
@@ -235,3 +93,196 @@ def evaluation_points(p, max_points, rng):
     return np.sort(rng.choice(p, int(max_points), replace=False))
 
 
+# ----------------------------------------------------------------------- nearest-example search
+
+
+class _Level:
+    """Patch operators of one level: points sorted by patch (order, starts), per-example patch
+    sums of the example's own valid data E (k, 3, g), missing counts miss (k, g); the points
+    some example misses, sorted by patch (q_order, q_starts, q_patch), for the samples'
+    largest norms; DA (R, 3, g) the patch sums of the sampled directions (set_directions)."""
+
+    def __init__(self, labels, k, dtype, ever_missing):
+        self.order = np.argsort(labels, kind="stable")
+        lab = labels[self.order]
+        self.starts = np.r_[0, np.flatnonzero(np.diff(lab)) + 1]
+        self.g = len(self.starts)
+        self.E = np.zeros((k, 3, self.g), dtype)
+        self.miss = np.zeros((k, self.g), dtype)
+        patch = np.empty(len(labels), np.int64)
+        patch[self.order] = np.cumsum(np.r_[0, np.diff(lab) != 0])  # 0…g−1 by sorted label
+        q = np.flatnonzero(ever_missing)
+        self.q_order = q[np.argsort(patch[q], kind="stable")]
+        qp = patch[self.q_order]
+        self.q_starts = np.r_[0, np.flatnonzero(np.diff(qp)) + 1].astype(np.int64)
+        self.q_patch = qp[self.q_starts] if qp.size else np.zeros(0, np.int64)
+        self.DA = None
+
+    def add(self, j, x, valid):
+        """Example j's terms from its data x (3m,) and valid points (m,)."""
+        x = x.reshape(3, -1) * valid
+        self.E[j] = np.add.reduceat(x[:, self.order], self.starts, axis=1)
+        self.miss[j] = np.add.reduceat(~valid[self.order], self.starts)
+
+    def sums(self, rows):
+        """Patch sums (n, 3, g) of rows (n, 3m)."""
+        return np.add.reduceat(rows.reshape(len(rows), 3, -1)[:, :, self.order], self.starts,
+                               axis=2)
+
+    def sample_terms(self, C, V):
+        """Patch sums S (c, 3, g) and largest point norms X (c, g) over the points some
+        example misses (0 elsewhere) of samples V (c, 3m) = C DA[:M] (C (c, M))."""
+        c, M = C.shape
+        S = (C @ self.DA[:M].reshape(M, -1)).reshape(c, 3, self.g)
+        X = np.zeros((c, self.g))
+        if self.q_order.size:
+            m = V.shape[1] // 3
+            sq = V[:, :m] ** 2
+            sq += V[:, m:2 * m] ** 2
+            sq += V[:, 2 * m:] ** 2
+            X[:, self.q_patch] = np.sqrt(np.maximum.reduceat(sq[:, self.q_order], self.q_starts,
+                                                             axis=1))
+        return S, X
+
+
+class SearchPart:
+    """One model part's arrays for the nearest-example search.
+
+    examples: (k, 3m) array-like of the examples' centred data x_j − x̄ at the evaluated points
+    (a disk-backed np.memmap is read one row at a time); valid: (k, m) bool; gram: (k, k) the
+    Gram matrix of those rows; positions: optional (m, dim) point positions for spatial patches
+    (else runs of consecutive points); dtype: of the exact distances (float32 halves their cost
+    at ~1e-7 relative error).
+    """
+
+    def __init__(self, examples, valid, gram, positions=None, dtype=np.float32):
+        from facecli.outofcore import release
+
+        self.examples, self.dtype = examples, np.dtype(dtype)
+        self.valid = np.asarray(valid, bool)
+        self.k, self.m = self.valid.shape
+        self.count = self.valid.sum(1).astype(np.float64)           # n_j
+        self.gram = np.asarray(gram, np.float64)
+        pts = np.arange(self.m)
+        pos = None if positions is None else np.asarray(positions, np.float64)
+        ever = ~self.valid.all(0)
+        self.levels = [_Level(_groups(pos, pts, n), self.k, self.dtype, ever)
+                       for n in (COARSE_PATCHES, FINE_PATCHES)]
+        for j in range(self.k):
+            x = self.row(j)
+            for L in self.levels:
+                L.add(j, x, self.valid[j])
+            if j % 32 == 31:
+                release(examples)
+        release(examples)
+
+    def set_directions(self, D):
+        """Patch sums of the sampled directions D (R, 3m) (disk-backed: read by runs)."""
+        from facecli.outofcore import release
+
+        step = max(1, _chunk() // max(3 * self.m, 1))
+        for L in self.levels:
+            L.DA = np.concatenate([L.sums(np.asarray(D[a:a + step], np.float64))
+                                   for a in range(0, len(D), step)]) if len(D) else \
+                np.zeros((0, 3, L.g))
+            release(D)
+
+    def row(self, j):
+        """Example j's data at the evaluated points (3m,) in the search's dtype."""
+        return np.asarray(self.examples[j], self.dtype)
+
+    def weights(self, j):
+        return (self.valid[j] / max(self.count[j], 1.0)).astype(self.dtype)
+
+    def rms(self, beta):
+        """(c, k) RMS distances over all evaluated points (the first candidate's criterion) of
+        samples β Z (β (c, k) coefficients of the example rows)."""
+        BG = beta @ self.gram
+        sq = (BG * beta).sum(1)[:, None] - 2 * BG + np.diag(self.gram)
+        return np.sqrt(np.maximum(sq, 0.0) / max(self.m, 1))
+
+    def bounds(self, level, terms, ns, js):
+        """Lower bounds (len(ns),) of the distances of samples ns to examples js from the
+        patch terms of level `level` (sample_terms of the samples)."""
+        L, (S, X) = self.levels[level], terms
+        out = np.empty(len(ns))
+        step = max(1, _chunk() // (3 * L.g))
+        for a in range(0, len(ns), step):
+            n, j = ns[a:a + step], js[a:a + step]
+            T = np.sqrt(((S[n] - L.E[j]) ** 2).sum(1)) - L.miss[j] * X[n]
+            out[a:a + step] = np.maximum(T, 0).sum(1) / np.maximum(self.count[j], 1.0)
+        return out
+
+    def all_bounds(self, level, terms):
+        """(c, k) lower bounds of every sample × example at level `level`."""
+        L, (S, X) = self.levels[level], terms
+        c = len(S)
+        out = np.empty((c, self.k))
+        step = max(1, _chunk() // max(3 * L.g * c, 1))
+        for a in range(0, self.k, step):
+            E, miss = L.E[a:a + step], L.miss[a:a + step]
+            T = np.sqrt(((S[:, None] - E[None]) ** 2).sum(2)) - miss[None] * X[:, None]
+            out[:, a:a + step] = np.maximum(T, 0).sum(2) / np.maximum(self.count[a:a + step], 1.0)
+        return out
+
+    def exact(self, V, ns, js):
+        """Exact mean point distances (len(ns),) of samples V[ns] (V (c, 3m): samples minus
+        the mean at the evaluated points) to examples js."""
+        from facecli.outofcore import release
+
+        out = np.empty(len(ns))
+        order = np.argsort(js, kind="stable")
+        cuts = np.r_[0, np.flatnonzero(np.diff(js[order])) + 1, len(js)]
+        step = max(1, _chunk() // max(3 * self.m, 1))
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            j = js[order[lo]]
+            x, w = self.row(j), self.weights(j)
+            for a in range(lo, hi, step):
+                sel = order[a:min(a + step, hi)]
+                out[sel] = mean_point_distance(V[ns[sel]] - x, w)
+        release(self.examples)
+        return out
+
+
+def nearest(parts, weights, coeffs, betas, vecs):
+    """Exact nearest training example of each sample under Σ_parts weight·distance.
+
+    parts: list of SearchPart (set_directions D done); weights: per-part factors; coeffs:
+    (c, M) the samples' coefficients of the first M directions; betas: per-part (c, k) the
+    samples as combinations of the example rows (sample − mean = β Z); vecs: per-part (c, 3m)
+    the samples at the evaluated points (minus the mean): V = coeffs D[:M]. The first candidate is the nearest by
+    RMS distance (cheap, exact); every other example is ruled out by a coarse patch bound,
+    else by a fine one (a lower bound at or above the first candidate's distance cannot win),
+    else evaluated. Returns per-part distances (n_parts, c) to the nearest example and the
+    number of exact evaluations.
+    """
+    c = len(betas[0])
+    ar = np.arange(c)
+    w = np.asarray(weights, np.float64)
+    slack = 1 - max(1e-12 if S.dtype == np.float64 else 1e-5 for S in parts)  # rounding
+
+    def exact(ns, js):
+        d = np.array([S.exact(V, ns, js) for S, V in zip(parts, vecs)])
+        return w @ d, d
+
+    first = np.argmin(sum(wi * S.rms(b) for S, wi, b in zip(parts, w, betas)), axis=1)
+    best, best_parts = exact(ar, first)
+    evaluated = c
+    terms = [[L.sample_terms(coeffs, V) for L in S.levels] for S, V in zip(parts, vecs)]
+    coarse = sum(wi * S.all_bounds(0, t[0]) for S, wi, t in zip(parts, w, terms))
+    coarse[ar, first] = np.inf
+    ns, js = np.nonzero(coarse * slack < best[:, None])
+    if ns.size:
+        fine = sum(wi * S.bounds(1, t[1], ns, js) for S, wi, t in zip(parts, w, terms))
+        keep = fine * slack < best[ns]
+        ns, js = ns[keep], js[keep]
+        if ns.size:  # one round for every survivor: few enough, and far fewer calls
+            total, d = exact(ns, js)
+            evaluated += ns.size
+            order = np.lexsort((total, ns))
+            first_of = order[np.r_[True, np.diff(ns[order]) != 0]]
+            rows = ns[first_of]
+            better = total[first_of] < best[rows]
+            best[rows[better]] = total[first_of][better]
+            best_parts[:, rows[better]] = d[:, first_of[better]]
+    return best_parts, evaluated
