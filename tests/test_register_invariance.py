@@ -14,7 +14,7 @@ from facecli.stages.register import register
 from conftest import SAMPLE, run_cli
 
 FAR = np.array([-20_000.0, 10_000.0, 20_000.0])  # mm: a scanner's world frame, 20 m off
-REFINE = 2  # two iterations, at the second and the third stiffness level
+REFINE = 8  # two iterations per stiffness level: the accelerated steps run too
 
 
 @pytest.fixture(scope="module")
@@ -99,10 +99,10 @@ def test_register_reports_the_cpu_time_of_each_step_covering_the_whole_call(pair
     for step in ("landmark checks", "TPS warp", "fold check", "scan tree and labels", "warp gap check",
                  "closest points", "valid/border flags", "hole fill",
                  "refine: forward closest points", "refine: backward closest points",
-                 "refine: smoothing solves"):
+                 "refine: smoothing solves", "refine: acceleration"):
         assert timings[step] >= 0, step
     levels = [k for k in timings if k.startswith("refine level")]
-    assert [k.split(" (")[0] for k in levels] == ["refine level 2", "refine level 3"]
+    assert [k.split(" (")[0] for k in levels] == [f"refine level {i}" for i in (1, 2, 3, 4)]
     top = sum(v for k, v in timings.items() if not k.startswith("refine:"))
     assert 0.8 * total <= top <= total + 1e-6
     assert sum(v for k, v in timings.items() if k.startswith("refine:")) \

@@ -3,8 +3,9 @@
 Measured (docs/accuracy.md), mean over every counted template point:
 - the paper's TPS + closest point (`register --refine 0`) against the full template on
   simpop_dev (template simpop01): 2.12 mm; the issue's bound is 2.6 mm;
-- the pipeline's default (`make all`: TPS, 20 iterations of regularized non-rigid ICP, closest
-  point; pruned template): 1.61 mm on simpop_dev, about 1.5 mm on sample_data.
+- the pipeline's default (`make all`: TPS, 20 Anderson-accelerated iterations of regularized
+  non-rigid ICP, closest point; pruned template): 1.44 mm on simpop_dev (worst scan 2.00),
+  1.40 mm on sample_data (1.99); plain iterations gave 1.61 and 1.56 mm.
 The bounds below leave ~10-15 % for platform differences, not for regressions.
 """
 
@@ -18,7 +19,7 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (1.8, 2.6), "sample": (1.8, 2.6)}
+BOUNDS = {"simpop": (1.55, 2.3), "sample": (1.55, 2.3)}
 
 
 def _names(data):

@@ -14,6 +14,7 @@ MAX_FOLDED = 0.01  # share of the template's triangles a landmark warp may turn 
 # the median distance from the scan's surface a landmark warp may leave the template at, as a
 # share of the face's size (annotate.face_size of the scan's landmarks): see warp_gap
 MAX_WARP_GAP = 0.025
+ANDERSON = 5  # refine_warp: the depth of the Anderson acceleration (0: plain iterations)
 
 
 def folded_share(template_vertices, warped, faces):
@@ -46,7 +47,7 @@ def warp_gap(warped, target, labels, tree=None, closest=None):
 
 
 def register(template_vertices, template_faces, template_landmarks, target, target_landmarks,
-             refine=0, template_labels=None):
+             refine=0, template_labels=None, anderson=ANDERSON):
     """Register the template onto `target` (a Mesh) by the paper's method.
 
     The target's per-vertex `boundary` property (from clean) is used when present.
@@ -54,8 +55,9 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
     (vertices (n, 3), faces (m, 3), landmarks (9, 3)) onto the target (landmarks (9, 3)); every
     warped point is then replaced by its closest point on the target surface. With `refine` > 0,
     that many iterations of a regularized non-rigid ICP (see refine_warp) move the warped
-    template onto the target surface before the closest-point step; template_labels (n,)
-    are the template's boundary labels (computed when None).
+    template onto the target surface before the closest-point step, Anderson-accelerated to
+    depth `anderson` (0: plain iterations); template_labels (n,) are the template's boundary
+    labels (computed when None).
 
     Returns a dict:
       vertices (n, 3)   registered points in the target's frame, all finite;
@@ -111,7 +113,7 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
             with step("template labels"):
                 template_labels = meshops.boundary_labels(template_vertices, template_faces)
         warped = refine_warp(warped, template_faces, template_labels, target, labels, tree, refine,
-                             steps=step, first=first)
+                             steps=step, first=first, anderson=anderson)
     with step("closest points"):
         moved, tri, closest, bary = (first if refine == 0 else
                                      closest_points(target.vertices, target.faces, warped, tree))
@@ -133,7 +135,8 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
 
 
 def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
-                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5, steps=None, first=None):
+                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5, steps=None, first=None,
+                anderson=ANDERSON):
     """Regularized non-rigid ICP: move the warped template X (n, 3) onto the target surface.
 
     Each iteration pulls every template point towards its closest point on the target
@@ -145,6 +148,14 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     and added. α falls from
     stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
     template edges) in `levels` steps: coarse alignment first, finer detail later.
+    Within a level the iterations are a fixed-point iteration X ← X + step(X), and Anderson
+    acceleration (depth `anderson`, 0 = off; Walker & Ni 2011, as Yao et al. 2020 use it for
+    non-rigid ICP) extrapolates from the last steps: the point where a combination of them
+    would vanish. Plain steps converge slowly along the surface (the closest points say
+    little about sliding); the extrapolation gets 20 iterations about as far as 80 plain ones
+    (docs/accuracy.md). Safeguard: when an accelerated step leaves the mean squared pull
+    (forward and backward pairs) larger than before it, it is undone — the plain step is
+    taken from the point before it and the history is cleared.
     Returns the moved vertices (n, 3). steps: an optional facecli.timing.Steps that gets the
     CPU time of each level ("refine level k (α …)") and of its parts ("refine: …"); first: the
     result of closest_points(target's vertices and faces, X) when the caller has it.
@@ -162,44 +173,70 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
         sample = np.flatnonzero(target_labels == meshops.INTERIOR)[::2]
     oriented = False
     per_level = np.diff(np.linspace(0, iterations, levels + 1).round().astype(int))
+
+    def pulls(X, first=None):
+        """The forward and backward pull of X: (pull (n, 3), weight (n,), energy), energy the
+        mean squared length of the counted pairs' pulls (mm²)."""
+        nonlocal oriented, target_normals, target_face_normals
+        with step("refine: forward closest points"):
+            _, tri, C, bary = first if first is not None else closest_points(V, F, X, tree)
+        with step("refine: forward weights"):
+            normals, face_normals = meshops.normals(X, faces)
+            if not oriented:  # the first closest points tell how the meshes are wound
+                oriented = True
+                if _winding_agreement(normals, target_face_normals[tri]) < 0:
+                    target_normals = -target_normals
+                    target_face_normals = -target_face_normals
+            w = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
+                 & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)).astype(float)
+            pull = (C - X) * w[:, None]
+        with step("refine: backward closest points"):
+            _, btri, B, bbary = closest_points(X, faces, V[sample])
+        with step("refine: backward weights"):
+            wb = ((meshops.point_boundary_label(faces, labels, btri, bbary) == meshops.INTERIOR)
+                  & ((face_normals[btri] * target_normals[sample]).sum(1) > max_angle_cos))
+            push = (V[sample] - B) * wb[:, None]
+            energy = (((pull ** 2).sum() + (push ** 2).sum())
+                      / max(float(w.sum() + wb.sum()), 1.0))
+            for k in range(3):
+                idx, wk = faces[btri, k], bbary[:, k] * wb
+                w = w + np.bincount(idx, wk, n)
+                for c in range(3):
+                    pull[:, c] += np.bincount(idx, wk * push[:, c], n)
+        return pull, w, energy
+
     for level, (alpha, count) in enumerate(zip(np.geomspace(*stiffness, levels), per_level), 1):
         if count == 0:
             continue
         with step(f"refine level {level} (α {alpha:.0f}, {count} iterations)"):
             with step("refine: smoothing factor"):
                 smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc())
+            steps_f, points_g = [], []   # Anderson history: the steps f and the points X + f
+            plain = energy_before = None
             for _ in range(count):
-                with step("refine: forward closest points"):
-                    _, tri, C, bary = (first if first is not None
-                                       else closest_points(V, F, X, tree))
-                    first = None
-                with step("refine: forward weights"):
-                    normals, face_normals = meshops.normals(X, faces)
-                    if not oriented:  # the first closest points tell how the meshes are wound
-                        oriented = True
-                        if _winding_agreement(normals, target_face_normals[tri]) < 0:
-                            target_normals = -target_normals
-                            target_face_normals = -target_face_normals
-                    w = ((meshops.point_boundary_label(F, target_labels, tri, bary)
-                          == meshops.INTERIOR)
-                         & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)
-                         ).astype(float)
-                    pull = (C - X) * w[:, None]
-                with step("refine: backward closest points"):
-                    _, btri, B, bbary = closest_points(X, faces, V[sample])
-                with step("refine: backward weights"):
-                    wb = ((meshops.point_boundary_label(faces, labels, btri, bbary)
-                           == meshops.INTERIOR)
-                          & ((face_normals[btri] * target_normals[sample]).sum(1)
-                             > max_angle_cos))
-                    push = (V[sample] - B) * wb[:, None]
-                    for k in range(3):
-                        idx, wk = faces[btri, k], bbary[:, k] * wb
-                        w = w + np.bincount(idx, wk, n)
-                        for c in range(3):
-                            pull[:, c] += np.bincount(idx, wk * push[:, c], n)
+                pull, w, energy = pulls(X, first)
+                first = None
+                if plain is not None and energy > energy_before:
+                    # the accelerated step made things worse: take the plain one instead
+                    X, steps_f, points_g = plain, [], []
+                    pull, w, energy = pulls(X)
                 with step("refine: smoothing solves"):
-                    X = X + smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
+                    f = smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
+                with step("refine: acceleration"):
+                    plain, energy_before = X + f, energy
+                    X = plain
+                    if anderson > 0:
+                        steps_f = (steps_f + [f.ravel()])[-anderson - 1:]
+                        points_g = (points_g + [plain.ravel()])[-anderson - 1:]
+                    if len(steps_f) > 1:
+                        dF = np.diff(steps_f, axis=0)          # (h, 3n) step differences
+                        dG = np.diff(points_g, axis=0)
+                        M = dF @ dF.T
+                        gamma = np.linalg.solve(M + 1e-10 * np.trace(M) * np.eye(len(M)),
+                                                dF @ f.ravel())
+                        X = (plain.ravel() - gamma @ dG).reshape(-1, 3)
+                    else:
+                        plain = None   # a plain step: nothing to undo
     return X
 
 
