@@ -12,6 +12,9 @@ TEXWARP_OPTS ?=
 ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
+# how many annotated scans (the first by name, besides the template) give the template's
+# consensus landmarks (a first registration pass each); 0: the template's manual landmarks
+CONSENSUS_SCANS ?= 20
 PYTHON ?= python3
 # what creating .venv does about the Debian packages rendering needs: install (as root, when
 # missing), check (only say what is missing) or skip
@@ -99,6 +102,16 @@ endif
 # the scans without a landmark file (landmark-auto), and the annotated ones besides the template
 AUTO_NAMES := $(call missing_landmarks)
 ANNOTATED := $(filter-out $(AUTO_NAMES) $(TEMPLATE),$(NAMES))
+strip_digits = $(if $1,$(call strip_digits_,$1,0 1 2 3 4 5 6 7 8 9))
+strip_digits_ = $(if $2,$(call strip_digits_,$(subst $(firstword $2),,$1),$(wordlist 2,10,$2)),$1)
+ifneq ($(words $(CONSENSUS_SCANS))x$(call strip_digits,$(CONSENSUS_SCANS)),1x)
+$(error CONSENSUS_SCANS='$(CONSENSUS_SCANS)': want a number of scans (0: no consensus))
+endif
+CONSENSUS_NAMES := $(if $(filter-out 0 00 000,$(CONSENSUS_SCANS)),$(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED)))
+CONSENSUS := $(OUT)/template/consensus_landmarks.json
+CONSENSUS_RAN := $(OUT)/template/.consensus
+# the template's landmarks every registration warps from: the consensus, or the manual ones
+TEMPLATE_LM := $(if $(CONSENSUS_NAMES),$(CONSENSUS),$(OUT)/landmarks/$(TEMPLATE).json)
 PRIOR := $(OUT)/template/landmark_prior.json
 PRIOR_RAN := $(OUT)/template/.landmark_prior
 PRUNED := $(OUT)/template/.pruned
@@ -133,7 +146,7 @@ TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
 # as ^n; printf writes it as one single-quoted word, so nothing in it runs or names a file.
 OPTS := $(OUT)/.opts
 OPT_VARS := CLEAN_OPTS ANNOTATE_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS \
-  PCA_OPTS EVALUATE_OPTS TEMPLATE
+  PCA_OPTS EVALUATE_OPTS TEMPLATE CONSENSUS_SCANS
 opt_text = $(subst $(NEWLINE),^n,$(subst ^,^c,$(if $(filter TEMPLATE,$1),$(TEMPLATE),$(value $1))))
 opt_same = $(and $(findstring x$1x,x$2x),$(findstring x$2x,x$1x))
 ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
@@ -150,6 +163,7 @@ FORCE:
 
 # naming every per-scan file keeps make from treating them as intermediate (and deleting them)
 PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
+  $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply) \
   $(NAMES:%=$(OUT)/landmarks/%.json) $(TEXTURES)
 
 FIGURES := $(addprefix $(OUT)/figures/,$(foreach k,modes variance,$(foreach p,combined shape texture,$(k)_$(p).png)))
@@ -163,7 +177,7 @@ all: $(PER_SCAN) $(OUT)/model.npz $(SYNTH) $(FIGURES) $(REGISTRATION_FIGURES) \
 
 # nothing runs before check-data has passed: the per-scan chains start with it (clean), and so
 # do the steps over all scans (which, without scans, would run on nothing)
-$(OUT)/template/template.ply $(OUT)/template/template.json $(PRUNED) $(OUT)/aligned.npz \
+$(OUT)/template/template.ply $(OUT)/template/template.json $(PRUNED) $(CONSENSUS_RAN) $(OUT)/aligned.npz \
   $(OUT)/model.npz $(SYNTH) $(FIGURES) $(OUT)/evaluation.json: | check-data
 
 venv: $(STAMP)
@@ -218,12 +232,29 @@ $(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%
 	  -o $@ $(AUTO_OPTS)
 
 # every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
-# (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration)
+# (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration).
+# A first pass registers the consensus scans with the template's manual landmarks;
+# landmark-consensus puts the template's landmarks where those scans' own lie on it (left as it
+# is when its bytes would not change: CONSENSUS_RAN records that it ran), and every scan is
+# registered from those (docs/method.md, "Consensus template landmarks"); the template onto
+# itself from those on both sides (the identity).
 REFINE := $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20)
-$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply \
-    $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE
+$(CONSENSUS_NAMES:%=$(OUT)/first/%.ply): $(OUT)/first/%.ply: $(OUT)/clean/$(TEMPLATE).ply \
+    $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json \
+    $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE
 	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
 	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REFINE) $(REGISTER_OPTS)
+$(CONSENSUS_RAN): $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
+    $(foreach n,$(CONSENSUS_NAMES),$(OUT)/first/$n.ply $(OUT)/landmarks/$n.json) \
+    $(OPTS)/CONSENSUS_SCANS $(if $(wildcard $(CONSENSUS)),,FORCE)
+	$(FACECLI) landmark-consensus $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
+	  $(foreach n,$(CONSENSUS_NAMES),$(OUT)/first/$n.ply $(OUT)/landmarks/$n.json) -o $(CONSENSUS)
+	@touch $@
+$(CONSENSUS): $(CONSENSUS_RAN) ;$(if ,$(MAKE))
+$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(TEMPLATE_LM) $(OUT)/clean/%.ply \
+    $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS
+	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(TEMPLATE_LM) $(OUT)/clean/$*.ply \
+	  $(if $(filter $*,$(TEMPLATE)),$(TEMPLATE_LM),$(OUT)/landmarks/$*.json) -o $@ $(REFINE) $(REGISTER_OPTS)
 
 # --- all scans: prune the template from every registration, then crop each (cheap) ---------
 # prune leaves template.ply and .json as they are when their bytes would not change, so the
@@ -234,7 +265,7 @@ $(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).jso
 $(PRUNED): $(NAMES:%=$(OUT)/full/%.ply) $(OPTS)/PRUNE_OPTS $(OPTS)/TEMPLATE \
     $(if $(filter 2,$(words $(wildcard $(OUT)/template/template.ply $(OUT)/template/template.json))),,FORCE)
 	$(FACECLI) prune $(NAMES:%=$(OUT)/full/%.ply) --template $(OUT)/clean/$(TEMPLATE).ply \
-	  --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/template/template.ply $(PRUNE_OPTS)
+	  --template-landmarks $(TEMPLATE_LM) -o $(OUT)/template/template.ply $(PRUNE_OPTS)
 	@touch $@
 $(OUT)/template/template.ply $(OUT)/template/template.json &: $(PRUNED) ;$(if ,$(MAKE))
 
@@ -305,7 +336,7 @@ sample-data: $(STAMP)
 
 # removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)
 # (DATA: refused above), or holds files a build does not write
-BUILD_ENTRIES := clean landmarks full template registered textures figures synth aligned.npz \
+BUILD_ENTRIES := clean landmarks first full template registered textures figures synth aligned.npz \
   model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.% .colour.mk ..colour.% .opts
 ifneq ($(filter clean,$(MAKECMDGOALS)),)
 CLEAN_REFUSED := $(strip $(if $(filter /,$(call real_path,$(OUT))),it is the root folder,\

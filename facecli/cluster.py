@@ -1,7 +1,7 @@
 """The pipeline of `make all` as a Dask task graph (`facecli build`).
 
-Each per-scan stage (clean, annotate-import, register, crop, texwarp, and the registration
-figure) is one task per scan; prune, align, pca (and synth, figures, evaluate) are one task
+Each per-scan stage (clean, annotate-import, register and its first pass, crop, texwarp, and
+the registration figure) is one task per scan; landmark-consensus, prune, align, pca (and synth, figures, evaluate) are one task
 each, depending on the tasks whose outputs they read. A task runs the facecli command itself,
 in the worker's process (run_command): the same code, options and outputs as the Makefile's
 recipes, the same OUT layout (facecli.formats.build.Build), the imports paid once per worker
@@ -68,7 +68,11 @@ def refine_default(register_opts):
         else ["--refine", "20"]
 
 
-def pipeline(data, out, dataset, opts, until="all", textured=True):
+CONSENSUS_SCANS = 20  # make's CONSENSUS_SCANS default (tests/test_cluster.py checks they agree)
+
+
+def pipeline(data, out, dataset, opts, until="all", textured=True,
+             consensus_scans=CONSENSUS_SCANS):
     """The tasks of `make all` for a checked dataset (formats.dataset.check_dataset's dict).
 
     data, out: Paths (absolute, as the workers see them); opts: dict stage -> option string
@@ -76,7 +80,8 @@ def pipeline(data, out, dataset, opts, until="all", textured=True):
     scans without a landmark file get make's landmark-prior / landmark-auto tasks);
     until: "model" stops at model.npz (no synth, figures or evaluation); textured: False for a
     dataset whose scans carry no colour (make's shape-only model: no texwarp, align without
-    --textures). Returns the tasks in an order where each comes after those it waits for.
+    --textures); consensus_scans: make's CONSENSUS_SCANS (0: the template's manual landmarks).
+    Returns the tasks in an order where each comes after those it waits for.
     """
     b = Build(out)
     o = {k: shlex.split(v or "") for k, v in opts.items()}
@@ -111,15 +116,32 @@ def pipeline(data, out, dataset, opts, until="all", textured=True):
                                    "--prior", prior, "-o", b.landmarks(n), *o.get("auto", [])],
                 [f"clean-{n}", f"clean-{template}", "landmark-prior"], [b.landmarks(n)])
     reg_opts = o.get("register", [])
-    for n in names:
-        add(f"register-{n}", ["register", b.clean(template), b.landmarks(template), b.clean(n),
-                              b.landmarks(n), "-o", b.full(n), *refine_default(reg_opts),
-                              *reg_opts],
+    refine = [*refine_default(reg_opts), *reg_opts]
+    # make's consensus: a first pass over the first consensus_scans annotated scans, then the
+    # template's landmarks where those scans' own lie on it
+    first = [n for n in names if n in marked and n != template][:consensus_scans]
+    template_lm, template_lm_task = b.landmarks(template), f"landmarks-{template}"
+    for n in first:
+        add(f"first-{n}", ["register", b.clean(template), b.landmarks(template), b.clean(n),
+                           b.landmarks(n), "-o", b.first(n), *refine],
             sorted({f"clean-{template}", f"landmarks-{template}", f"clean-{n}",
-                    f"landmarks-{n}"}), [b.full(n)])
+                    f"landmarks-{n}"}), [b.first(n)])
+    if first:
+        template_lm, template_lm_task = b.consensus_landmarks, "consensus"
+        add("consensus", ["landmark-consensus", b.clean(template), b.landmarks(template),
+                          *[p for n in first for p in (b.first(n), b.landmarks(n))],
+                          "-o", template_lm],
+            [f"clean-{template}", f"landmarks-{template}", *[f"first-{n}" for n in first],
+             *[f"landmarks-{n}" for n in first]], [template_lm])
+    for n in names:
+        lm, lm_task = (template_lm, template_lm_task) if n == template else \
+            (b.landmarks(n), f"landmarks-{n}")
+        add(f"register-{n}", ["register", b.clean(template), template_lm, b.clean(n), lm,
+                              "-o", b.full(n), *refine],
+            sorted({f"clean-{template}", template_lm_task, f"clean-{n}", lm_task}), [b.full(n)])
     add("prune", ["prune", *[b.full(n) for n in names], "--template", b.clean(template),
-                  "--template-landmarks", b.landmarks(template), "-o", b.template],
-        [f"register-{n}" for n in names], [b.template, b.template_landmarks])
+                  "--template-landmarks", template_lm, "-o", b.template],
+        [f"register-{n}" for n in names] + [template_lm_task], [b.template, b.template_landmarks])
     for n in names:
         add(f"crop-{n}", ["crop", b.full(n), "--template", b.template, "-o", b.registered(n)],
             [f"register-{n}", "prune"], [b.registered(n)])

@@ -3,10 +3,12 @@
 Measured (docs/accuracy.md), mean over every counted template point:
 - the paper's TPS + closest point (`register --refine 0`) against the full template on
   simpop_dev (template simpop01): 2.12 mm; the issue's bound is 2.6 mm;
-- the pipeline's default (`make all`: TPS, 20 Anderson-accelerated iterations of regularized
-  non-rigid ICP, closest point; pruned template): 1.44 mm on simpop_dev (worst scan 2.00),
-  1.40 mm on sample_data (1.99); plain iterations gave 1.61 and 1.56 mm.
-The bounds below leave ~10-15 % for platform differences, not for regressions.
+- the pipeline's default (`make all`: consensus template landmarks, TPS, 20 Anderson-
+  accelerated iterations of regularized non-rigid ICP, closest point; pruned template):
+  1.35 mm on simpop_dev (worst scan 2.09), 1.30 mm on sample_data (1.85); without the
+  consensus 1.44 and 1.40 mm, with plain iterations too 1.61 and 1.56 mm.
+The bounds below leave ~5 % for platform differences, not for regressions (each fails without
+the consensus or without the acceleration).
 """
 
 import numpy as np
@@ -19,7 +21,7 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (1.55, 2.3), "sample": (1.55, 2.3)}
+BOUNDS = {"simpop": (1.42, 2.2), "sample": (1.37, 1.95)}
 
 
 def _names(data):

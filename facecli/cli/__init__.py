@@ -10,7 +10,7 @@ evaluate.py and export.py.
 import click
 
 from facecli import __version__
-from facecli.cli.auto import landmark_auto, landmark_prior
+from facecli.cli.auto import landmark_auto, landmark_consensus, landmark_prior
 from facecli.cli.build import build
 from facecli.cli.evaluate import evaluate
 from facecli.cli.export import export
@@ -25,7 +25,8 @@ from facecli.cli.view import view
 def main():
     """Build a statistical 3-D appearance model of the face from textured scans.
 
-    Stages: clean → annotate-import → register → prune → crop → texwarp → align → pca → synth;
+    Stages: clean → annotate-import (or landmark-prior → landmark-auto) → register (a first
+    pass, landmark-consensus, then every scan) → prune → crop → texwarp → align → pca → synth;
     `check-data` validates a dataset folder. The Makefile wires them into a pipeline; see
     README.md and docs/ (docs/errors.md: every error and the exit codes).
     """
@@ -33,6 +34,6 @@ def main():
 
 for _command in (clean, annotate_import, register, prune, crop, texwarp, align, pca_command,
                  synth, project, check_data, simulate, render, view, evaluate, export, build,
-                 landmark_prior, landmark_auto):
+                 landmark_prior, landmark_auto, landmark_consensus):
     main.add_command(_command)
 

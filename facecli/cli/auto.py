@@ -1,6 +1,7 @@
-"""Landmarks found automatically: landmark-prior (where the annotated scans put the nine
-landmarks on the template) and landmark-auto (a scan without a landmark file gets its nine from
-a registration without landmarks and that prior)."""
+"""Landmarks found from other scans: landmark-prior (where the annotated scans put the nine
+landmarks on the template), landmark-auto (a scan without a landmark file gets its nine from
+a registration without landmarks and that prior) and landmark-consensus (the template's own
+landmarks where a first registration pass puts the annotated scans')."""
 
 import click
 
@@ -74,6 +75,66 @@ def landmark_prior(template, template_landmarks, annotated, output, iterations):
     return (f"landmark-prior: {len(names)} annotated scans located on {template.name} "
             f"({int((~prior['use']).sum())} landmarks left out); registration fit mean "
             f"{prior['fit'][1:].mean() if len(names) > 1 else 0.0:.2f} mm")
+
+
+@click.command("landmark-consensus")
+@click.argument("template", type=opt.PathArg)
+@click.argument("template_landmarks", type=opt.PathArg)
+@click.argument("registered", nargs=-1, type=opt.PathArg)
+@opt.output("Landmark JSON of the template (\"source\": \"consensus\"), for register.")
+@stage
+def landmark_consensus(template, template_landmarks, registered, output):
+    """The template's landmarks where the annotated scans' own lie on it (docs/method.md).
+
+    TEMPLATE is the cleaned template scan and TEMPLATE_LANDMARKS its manual landmark JSON;
+    REGISTERED are pairs REGISTRATION.ply SCAN.json: the template registered onto an annotated
+    scan (register's output, full template topology) and that scan's landmark JSON. Each
+    scan's landmarks are carried back onto the template through its registration; their mean
+    with the template's own (leaving out any more than 10 mm from the others, with a warning)
+    is written. With no pairs the template's landmarks are written unchanged. A file whose
+    bytes would not change is left as it is (make re-registers nothing for it).
+    """
+    from facecli.formats.atomic import keep_identical
+    from facecli.formats.landmarks import LANDMARK_NAMES, write_landmarks_json
+    from facecli.geometry.closest import interpolate
+    from facecli.provenance import record
+    from facecli.stages.consensus import consensus_landmarks
+
+    if len(registered) % 2:
+        raise click.BadParameter("want pairs REGISTRATION.ply SCAN.json", param_hint="REGISTERED")
+    tmesh = read_scan(template, no_texture=True)
+    tl = read_landmark_json(template_landmarks)
+    pairs = list(zip(registered[::2], registered[1::2]))
+    regs = []
+    for reg_path, lm_path in pairs:
+        reg = read_scan(reg_path, no_texture=True)
+        if len(reg.vertices) != len(tmesh.vertices) or reg.faces.shape != tmesh.faces.shape \
+                or (reg.faces != tmesh.faces).any():
+            raise InputError(f"{reg_path}: not a registration in the topology of {template} "
+                             f"({len(reg.vertices)} vertices, the template has "
+                             f"{len(tmesh.vertices)})")
+        regs.append((reg, read_landmark_json(lm_path)))
+    out = consensus_landmarks(tmesh.vertices, tmesh.faces, tl["points"],
+                              [(r.vertices, lm["points"]) for r, lm in regs])
+    sources = [template_landmarks] + [j for _, j in pairs]
+    for i, j in zip(*(~out["use"]).nonzero()):
+        warn(f"facecli landmark-consensus: warning: {sources[i]}: {LANDMARK_NAMES[j]} lies "
+             f"more than 10 mm from where the other scans put it on the template: left out "
+             "(swapped or misplaced?)")
+    uv = (interpolate(tmesh.uv, tmesh.faces, out["triangle"], out["barycentric"])
+          if tmesh.uv is not None else None)
+    prov = record("landmark-consensus", {}, [template, template_landmarks, *registered],
+                  [provenance_of(tmesh), tl["provenance"]]
+                  + [u for r, lm in regs for u in (provenance_of(r), lm["provenance"])])
+    with keep_identical():
+        write_landmarks_json(output, out["points"], triangle=out["triangle"],
+                             barycentric=out["barycentric"], uv=uv, provenance=prov,
+                             source="consensus", confidence=out["spread"])
+    worst = int(out["shift"].argmax())
+    return (f"landmark-consensus: {template.name}'s landmarks from {len(pairs) + 1} annotated "
+            f"scans: moved {out['shift'].mean():.2f} mm on average from the manual ones "
+            f"(most: {LANDMARK_NAMES[worst]} {out['shift'][worst]:.2f} mm), spread "
+            f"{out['spread'].mean():.2f} mm")
 
 
 @click.command("landmark-auto")

@@ -30,11 +30,15 @@ def _stage_options(func):
               help="Worker processes of the local cluster (default: the CPU count).")
 @click.option("--until", type=click.Choice(["model", "all"]), default="all", show_default=True,
               help="model: stop at model.npz (no synth faces, figures or evaluation).")
+@click.option("--consensus-scans", default=20, show_default=True, type=click.IntRange(0, None),
+              help="How many annotated scans (the first by name) give the template's consensus "
+                   "landmarks (make's CONSENSUS_SCANS; 0: the template's manual ones).")
 @click.option("--retries", default=2, show_default=True, type=click.IntRange(0, 100),
               help="Re-run a task this many times when it fails other than by a bad input.")
 @_stage_options
 @stage(atomic=False)
-def build(data, out, template, scheduler, workers, until, retries, **stage_opts):
+def build(data, out, template, scheduler, workers, until, consensus_scans, retries,
+          **stage_opts):
     """Build the model from dataset DATA into OUT on a Dask cluster, as `make all DATA=… OUT=…`
     does on one machine: the same commands, options and OUT layout.
 
@@ -72,7 +76,7 @@ def build(data, out, template, scheduler, workers, until, retries, **stage_opts)
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
                                                       if no_texture else "") +
             ": a shape-only model (no textures, no texture or combined model)")
-    tasks = cluster.pipeline(data, out, dataset, opts, until, textured)
+    tasks = cluster.pipeline(data, out, dataset, opts, until, textured, consensus_scans)
     local = None
     try:
         if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file

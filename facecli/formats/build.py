@@ -4,9 +4,11 @@ The Makefile writes the same layout (docs/makefile.md); everything in Python tha
 writes a build folder asks a `Build` for its paths.
 
     OUT/clean/NAME.ply          cleaned scans           OUT/landmarks/NAME.json  their landmarks
+    OUT/first/NAME.ply          first-pass registrations of the consensus scans
     OUT/full/NAME.ply           registrations against the full template
     OUT/template/template.ply   the pruned template     OUT/template/template.json its landmarks
     OUT/template/landmark_prior.json   the annotated scans' landmarks on the full template
+    OUT/template/consensus_landmarks.json   the full template's consensus landmarks
     OUT/registered/NAME.ply     registrations cropped to the pruned template
     OUT/textures/NAME.exr       warped textures         OUT/aligned.npz, OUT/model.npz
     OUT/figures/                figures                 OUT/evaluation.json
@@ -16,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 # the sub-folders of a build whose file names are scan NAMEs (provenance names inputs by them)
-SCAN_FOLDERS = ("clean", "landmarks", "full", "registered", "textures")
+SCAN_FOLDERS = ("clean", "landmarks", "first", "full", "registered", "textures")
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,10 @@ class Build:
 
     def landmarks(self, name):
         return self.out / "landmarks" / f"{name}.json"
+
+    def first(self, name):
+        """The first-pass registration of a consensus scan (manual template landmarks)."""
+        return self.out / "first" / f"{name}.ply"
 
     def full(self, name):
         return self.out / "full" / f"{name}.ply"
@@ -55,6 +61,11 @@ class Build:
     def landmark_prior(self):
         """Where the annotated scans put the landmarks on the full template (landmark-prior)."""
         return self.out / "template" / "landmark_prior.json"
+
+    @property
+    def consensus_landmarks(self):
+        """The full template's landmarks from the annotated scans (landmark-consensus)."""
+        return self.out / "template" / "consensus_landmarks.json"
 
     @property
     def aligned(self):
