@@ -46,3 +46,23 @@ def test_accelerated_refinement_gets_closer_to_the_true_correspondence(pair):
     print(f"plain {plain:.3f} mm, accelerated {accelerated:.3f} mm")
     assert accelerated <= plain - 0.15
     assert np.isfinite(reg["vertices"]).all() and reg["valid"].mean() > 0.9
+
+
+
+def test_a_mesh_refined_onto_itself_stays_where_it_is():
+    """Every step is exactly zero (each point is its own closest point, integer coordinates):
+    the acceleration has nothing to extrapolate from and must not solve with a zero matrix
+    (it raised LinAlgError before)."""
+    from facecli.formats.mesh import Mesh
+    from facecli.geometry import meshops
+    from facecli.geometry.closest import surface_tree
+    from facecli.stages.register import refine_warp
+
+    n = 30
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    F = np.r_[np.c_[a, a + 1, a + n], np.c_[a + 1, a + n + 1, a + n]]
+    labels = meshops.boundary_labels(V, F)
+    X = refine_warp(V.copy(), F, labels, Mesh(V, F), labels, surface_tree(V, F), 8, anderson=5)
+    assert np.abs(X - V).max() == 0.0

@@ -232,12 +232,16 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                     if anderson > 0:
                         steps_f = (steps_f + [f.ravel()])[-anderson - 1:]
                         points_g = (points_g + [plain.ravel()])[-anderson - 1:]
+                    gamma = None
                     if len(steps_f) > 1:
                         dF = np.diff(steps_f, axis=0)          # (h, 3n) step differences
-                        dG = np.diff(points_g, axis=0)
                         M = dF @ dF.T
-                        gamma = np.linalg.solve(M + 1e-10 * np.trace(M) * np.eye(len(M)),
-                                                dF @ f.ravel())
+                        scale = np.trace(M)
+                        if scale > 1e-24 * len(X):   # the steps still change: extrapolate
+                            gamma = np.linalg.solve(M + 1e-10 * scale * np.eye(len(M)),
+                                                    dF @ f.ravel())
+                    if gamma is not None and np.isfinite(gamma).all():
+                        dG = np.diff(points_g, axis=0)
                         X = (plain.ravel() - gamma @ dG).reshape(-1, 3)
                     else:
                         plain = None   # a plain step: nothing to undo
