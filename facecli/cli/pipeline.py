@@ -144,8 +144,9 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
 @opt.output("Registered PLY in template topology, in SCAN's frame.")
 @click.option("--refine", default=0, show_default=True, type=click.IntRange(0, 500),
               help="Iterations of a regularized non-rigid ICP between the TPS warp and the "
-                   "closest-point step (0: the paper's method). About 20 reduce the error by "
-                   "~15-20 % on simulated scans, at ~0.1 s each.")
+                   "closest-point step (0: the paper's method), Anderson-accelerated. 20 (make "
+                   "all's) reduce the error by about a third on simulated scans, at ~0.15 s "
+                   "each.")
 @stage
 def register(template, template_landmarks, scan, scan_landmarks, output, refine):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
