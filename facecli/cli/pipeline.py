@@ -145,7 +145,7 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
 @click.option("--refine", default=0, show_default=True, type=click.IntRange(0, 500),
               help="Iterations of a regularized non-rigid ICP between the TPS warp and the "
                    "closest-point step (0: the paper's method), Anderson-accelerated. 20 (make "
-                   "all's) reduce the error by about a third on simulated scans, at ~0.15 s "
+                   "all's) reduce the error by over a quarter on simulated scans, at ~0.15 s "
                    "each.")
 @stage
 def register(template, template_landmarks, scan, scan_landmarks, output, refine):
