@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from facecli.formats.landmarks import write_landmarks_json
+from facecli.formats.landmarks import read_landmarks_json, write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
 from facecli.geometry.closest import closest_points
 from facecli.stages.consensus import consensus_landmarks
@@ -103,6 +103,9 @@ def test_landmark_consensus_writes_the_library_result(tmp_path):
     want = consensus_landmarks(V, F, manual, scans)
     assert np.abs(np.array(doc["points"]) - want["points"]).max() < 1e-5
     assert doc["source"] == "consensus" and doc["triangle"] == want["triangle"].tolist()
+    # a template without texture coordinates: uv null, and register reads the file
+    assert doc["uv"] == [[None, None]] * 9
+    assert np.abs(read_landmarks_json(out)["points"] - want["points"]).max() < 1e-5
     mtime = out.stat().st_mtime_ns
     assert run_cli("landmark-consensus", tmp_path / "template.ply", tmp_path / "template.json",
                    *args, "-o", out).returncode == 0

@@ -46,7 +46,8 @@ def test_killed_make_resumes_to_identical_results(tmp_path_factory):
             # hidden files are temporary ones, but for the Makefile's own .colour.mk (an output)
             # and its stamps of the steps that keep unchanged files (docs/makefile.md)
             leftovers = [p for p in tree(out) if os.path.basename(p).startswith(".")
-                         and os.path.basename(p) not in (".colour.mk", ".pruned", ".landmark_prior")]
+                         and os.path.basename(p) not in (".colour.mk", ".pruned", ".landmark_prior",
+                                                         ".consensus")]
             assert not leftovers, f"temporary files left after {sig.name}: {leftovers}"
         res = subprocess.run(make_command(data, out, 2), cwd=ROOT, env=make_env(),
                              capture_output=True, text=True)

@@ -94,6 +94,8 @@ def landmark_consensus(template, template_landmarks, registered, output):
     is written. With no pairs the template's landmarks are written unchanged. A file whose
     bytes would not change is left as it is (make re-registers nothing for it).
     """
+    import numpy as np
+
     from facecli.formats.atomic import keep_identical
     from facecli.formats.landmarks import LANDMARK_NAMES, write_landmarks_json
     from facecli.geometry.closest import interpolate
@@ -122,7 +124,7 @@ def landmark_consensus(template, template_landmarks, registered, output):
              f"more than 10 mm from where the other scans put it on the template: left out "
              "(swapped or misplaced?)")
     uv = (interpolate(tmesh.uv, tmesh.faces, out["triangle"], out["barycentric"])
-          if tmesh.uv is not None else None)
+          if tmesh.uv is not None else np.full((9, 2), np.nan))
     prov = record("landmark-consensus", {}, [template, template_landmarks, *registered],
                   [provenance_of(tmesh), tl["provenance"]]
                   + [u for r, lm in regs for u in (provenance_of(r), lm["provenance"])])
