@@ -3,7 +3,7 @@ grows.
 
     python bench/bench_scale.py [--source OUT] [--sizes 50,400] [--work DIR] [--keep]
                                 [--steps align,pca,evaluate,synth] [--memory-limit MB]
-                                [--cpu-limit S]
+                                [--cpu-limit S] [--evaluate-opts "--folds 0 ..."]
 
 A study of N faces is simulated from a finished build (default `build`, what `make all`
 writes from sample_data): its registered faces, superimposed, are mixed at random (Dirichlet
@@ -129,6 +129,9 @@ def main():
                     help="stop a step whose resident memory passes this")
     ap.add_argument("--cpu-limit", type=int, default=3600, metavar="S",
                     help="stop a step after this much CPU time")
+    ap.add_argument("--evaluate-opts", default="",
+                    help="options of `facecli evaluate` (e.g. \"--folds 0 --dense-modes 0\": the "
+                         "exact computation)")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     wanted = args.steps.split(",")
@@ -154,7 +157,8 @@ def main():
                      "pca": [*facecli, "pca", str(study / "aligned.npz"), "-q",
                              "-o", str(study / "model.npz")],
                      "evaluate": [*facecli, "evaluate", str(study), "-q",
-                                  "-o", str(study / "evaluation.json")],
+                                  "-o", str(study / "evaluation.json"),
+                                  *args.evaluate_opts.split()],
                      "synth": [*facecli, "synth", str(study / "model.npz"), "--random", "5",
                                "-q", "-o", str(study / "synth" / "face.ply")]}
             for step in wanted:

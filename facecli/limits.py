@@ -6,6 +6,6 @@ MAX_TEXELS = 16384  # texels of a texture image's longer side
 MAX_DISTANCE_MM = 10.0  # a landmark's distance from the mesh surface
 UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}  # millimetres per length unit
 MAX_POINTS = 30_000  # evaluate: specificity distances above this many points use a random subset
-MAX_FOLDS = 40  # evaluate: generalization averages over a seeded subset of this many left-out faces
+MAX_FOLDS = 100  # evaluate: generalization averages over a seeded subset of this many left-out faces
 DENSE_MODES = 20  # evaluate: every M up to this many modes, then a geometric grid (MODE_STEP)
 MODE_STEP = 1.25
