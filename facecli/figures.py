@@ -458,6 +458,14 @@ def _floats(values):
     return np.array([np.nan if v is None else v for v in values], float)
 
 
+def _evaluated(M, mean, se):
+    """The points (M, mean, se) where the measure was evaluated (mean not NaN): a large study's
+    evaluation leaves the mode counts off its grid null, and the line joins the grid."""
+    M, mean, se = np.asarray(M, float), np.asarray(mean, float), np.asarray(se, float)
+    ok = np.isfinite(mean)
+    return M[ok], mean[ok], np.where(np.isfinite(se[ok]), se[ok], 0.0)
+
+
 def evaluation_figures(report):
     """The plots of an evaluation report (facecli.evaluate.evaluate_build): compactness,
     generalization and specificity against the number of modes M, one panel per model part.
@@ -490,13 +498,16 @@ def evaluation_figures(report):
                     return np.array([[np.nan] * 2 if v is None else
                                      [np.nan if x is None else x for x in v] for v in values], float)
                 arr, err = cols(mean), cols(se)
-                ax.errorbar(M, arr[:, 0], err[:, 0], fmt="o-", ms=3, capsize=2, color="C0")
+                ax.errorbar(*_evaluated(M, arr[:, 0], err[:, 0]), fmt="o-", ms=3, capsize=2,
+                            color="C0")
                 ax.set_ylabel("shape part (mm)", color="C0")
                 ax2 = ax.twinx()
-                ax2.errorbar(M, arr[:, 1], err[:, 1], fmt="s-", ms=3, capsize=2, color="C3")
+                ax2.errorbar(*_evaluated(M, arr[:, 1], err[:, 1]), fmt="s-", ms=3, capsize=2,
+                             color="C3")
                 ax2.set_ylabel("texture part (grey levels)", color="C3")
             else:
-                ax.errorbar(M, _floats(mean), _floats(se), fmt="o-", ms=3, capsize=2)
+                ax.errorbar(*_evaluated(M, _floats(mean), _floats(se)), fmt="o-", ms=3,
+                            capsize=2)
                 ax.set_ylabel(f"mean distance ({b['units']['distance']})")
             ax.set(xlabel="modes M", title=f"{measure.capitalize()}: {p}")
         if not parts:

@@ -277,6 +277,12 @@ def test_evaluation_figures_draw_every_measured_part():
     shape_only = {k: v for k, v in aligned.items() if not k.startswith("texture")}
     figs = evaluation_figures(report.evaluate_build(shape_only, model, None, "", samples=10))
     assert [ax.get_title() for ax in figs["specificity"].axes] == ["Specificity: shape"]
+    # a large study's grid: the mode counts not evaluated are null, and the line joins the rest
+    gen = rep["shape"]["generalization"]
+    gen["mean"][2:4] = [None, None]
+    line = evaluation_figures(rep)["generalization"].axes[0].get_lines()[0]
+    want = [m for m, v in zip(rep["shape"]["modes"], gen["mean"]) if v is not None]
+    assert list(line.get_xdata()) == want and np.isfinite(line.get_ydata()).all()
 
 
 # ------------------------------------------------------------------------ registration measures
