@@ -13,8 +13,10 @@ ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
 # how many annotated scans (the first by name, besides the template) give the template's
-# consensus landmarks (a first registration pass each); 0: the template's manual landmarks
-CONSENSUS_SCANS ?= 20
+# consensus landmarks (a first registration pass each; 20 is a good choice: about 7 % less
+# error, docs/accuracy.md); 0, the default: the template's manual landmarks, so that editing
+# one scan re-registers only that scan (design.md)
+CONSENSUS_SCANS ?= 0
 PYTHON ?= python3
 # what creating .venv does about the Debian packages rendering needs: install (as root, when
 # missing), check (only say what is missing) or skip
@@ -233,7 +235,8 @@ $(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%
 
 # every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
 # (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration).
-# A first pass registers the consensus scans with the template's manual landmarks;
+# With CONSENSUS_SCANS, a first pass registers the consensus scans with the template's manual
+# landmarks;
 # landmark-consensus puts the template's landmarks where those scans' own lie on it (left as it
 # is when its bytes would not change: CONSENSUS_RAN records that it ran), and every scan is
 # registered from those (docs/method.md, "Consensus template landmarks"); the template onto

@@ -68,7 +68,7 @@ def refine_default(register_opts):
         else ["--refine", "20"]
 
 
-CONSENSUS_SCANS = 20  # make's CONSENSUS_SCANS default (tests/test_cluster.py checks they agree)
+CONSENSUS_SCANS = 0  # make's CONSENSUS_SCANS default (tests/test_cluster.py checks they agree)
 
 
 def pipeline(data, out, dataset, opts, until="all", textured=True,

@@ -55,11 +55,12 @@ def test_build_runs_the_commands_make_runs(tmp_path):
         assert set(t.deps) <= set(keys[:i]), t.key
     default = pipeline(SAMPLE, out, check_dataset(SAMPLE), {})
     assert {t.args for t in default} == _make_commands(out)  # make's --refine 20 default
-    assert any(t.args[0] == "landmark-consensus" for t in default)
-    for n in (0, 3):  # make's CONSENSUS_SCANS: no first pass, or the first three scans
-        fewer = pipeline(SAMPLE, out, check_dataset(SAMPLE), {}, consensus_scans=n)
-        assert {t.args for t in fewer} == _make_commands(out, f"CONSENSUS_SCANS={n}")
-        assert sum(t.args[0] == "register" for t in fewer) == 15 + n
+    assert not any(t.args[0] == "landmark-consensus" for t in default)
+    for n in (3, 20):  # make's CONSENSUS_SCANS: a first pass over the first n annotated scans
+        more = pipeline(SAMPLE, out, check_dataset(SAMPLE), {}, consensus_scans=n)
+        assert {t.args for t in more} == _make_commands(out, f"CONSENSUS_SCANS={n}")
+        assert sum(t.args[0] == "register" for t in more) == 15 + min(n, 14)
+        assert sum(t.args[0] == "landmark-consensus" for t in more) == 1
     shape_only = pipeline(SAMPLE, out, check_dataset(SAMPLE), {"clean": "--no-texture"},
                           textured=False)  # no texwarp, align without --textures
     assert {t.args for t in shape_only} == _make_commands(out, "CLEAN_OPTS=--no-texture")

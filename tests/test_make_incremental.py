@@ -5,9 +5,8 @@ over all scans, one texture warp; a finished build runs nothing; the option stam
 OUT/.opts cannot run what they hold.
 
 One build of the small simulated dataset of make_support, face03 without a landmark file (so
-landmark-prior and landmark-auto are in the chain; face02, the one annotated scan besides the
-template, is registered twice: its first pass gives the consensus landmarks), shared by the
-tests of this file; each leaves it up to date again.
+landmark-prior and landmark-auto are in the chain), shared by the tests of this file; each
+leaves it up to date again.
 """
 
 import os
@@ -28,7 +27,7 @@ ALL_SCANS = Counter({("align", None): 1, ("pca", None): 1, ("synth", None): 2,
                      ("render figures", None): 1, ("evaluate", None): 1})
 
 
-# face02's first registration pass and the template's consensus landmarks from it
+# with CONSENSUS_SCANS: face02's first registration pass and the consensus landmarks from it
 FIRST = Counter({("register", "face02"): 1, ("landmark-consensus", None): 1})
 
 
@@ -79,24 +78,21 @@ def _assert_up_to_date(data, out):
     ("CLEAN_OPTS=--smooth-steps 3",
      _per_scan(("clean", "register"), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
      + _per_scan(("landmark-auto",), NAMES[2:]) + Counter({("landmark-prior", None): 1,
-                                                           ("prune", None): 1}) + FIRST
-     + _after_prune(NAMES)),
-    # (make -n cannot know whether landmark-prior, landmark-consensus and prune change their
-    # files, and shows nothing that follows from them alone: a real run follows their bytes,
-    # below; so face03, whose own landmarks come from the prior, shows no registration here)
+                                                           ("prune", None): 1}) + _after_prune(NAMES)),
+    # (make -n cannot know whether landmark-prior and prune change their files, and shows
+    # nothing that follows from them alone: a real run follows their bytes, below)
     ("ANNOTATE_OPTS=--max-distance 9",
-     _per_scan(("register", "annotate-import"), NAMES[:2]) + FIRST
-     + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES[:2])),
+     _per_scan(("register",), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
+     + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES)),
     ("AUTO_OPTS=--max-rms 9",  # the scan without landmarks alone, then the steps over all
      _per_scan(("landmark-auto", "register"), NAMES[2:]) + Counter({("prune", None): 1})
      + _after_prune(NAMES[2:])),
     ("REGISTER_OPTS=--refine 5",
-     _per_scan(("register",), NAMES) + FIRST + Counter({("prune", None): 1}) + _after_prune(NAMES)),
-    ("CONSENSUS_SCANS=0",  # no first pass: every scan from the template's manual landmarks
      _per_scan(("register",), NAMES) + Counter({("prune", None): 1}) + _after_prune(NAMES)),
+    ("CONSENSUS_SCANS=1",  # face02's first pass, the consensus, every scan from it
+     _per_scan(("register",), NAMES) + FIRST + Counter({("prune", None): 1}) + _after_prune(NAMES)),
     ("TEMPLATE=face02",  # no clean or landmark import: they do not depend on the template
      _per_scan(("register",), NAMES) + _per_scan(("landmark-auto",), NAMES[2:])
-     + Counter({("register", "face01"): 1, ("landmark-consensus", None): 1})
      + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES)),
     # (test_a_prune_that_writes_the_same_bytes_rebuilds_nothing_after_it)
     ("PRUNE_OPTS=--texture-size 64x32", Counter({("prune", None): 1})),
@@ -112,22 +108,21 @@ def test_an_option_change_rebuilds_its_stage_and_what_follows_it_and_nothing_bef
     assert _run(data, out, variable, dry=True) == stages
     name, value = variable.split("=", 1)
     # the default's text given explicitly is no change
-    default = {"TEMPLATE": "face01", "CONSENSUS_SCANS": "20"}.get(name, "")
+    default = {"TEMPLATE": "face01", "CONSENSUS_SCANS": "0"}.get(name, "")
     assert _run(data, out, f"{name}={default}", dry=True) == Counter()
 
 
 def test_touching_one_scan_reruns_its_chain_and_the_steps_over_all_scans(built):
-    """Its clean, landmark import, registrations (its first pass too), crop, texture warp and
-    figure; the prior, the consensus and prune (over all scans), which write the same bytes and
-    so leave the other scans' chains alone; align and what follows. A second make all runs
-    nothing."""
+    """Its clean, landmark import, registration, crop, texture warp and figure; the prior and
+    prune (over all scans), which write the same bytes and so leave the other scans' chains
+    alone; align and what follows. A second make all runs nothing."""
     data, out = built
     _assert_up_to_date(data, out)
     template = out / "template" / "template.ply"
     before = template.stat().st_mtime_ns
     (data / "scans" / "face02.ply").touch()
     ran = _run(data, out)
-    assert ran == (_per_scan(("clean", "annotate-import", "register"), ["face02"]) + FIRST
+    assert ran == (_per_scan(("clean", "annotate-import", "register"), ["face02"])
                    + Counter({("landmark-prior", None): 1, ("prune", None): 1})
                    + _after_prune(["face02"])), ran
     assert ran[("texwarp", "face02")] == 1 and template.stat().st_mtime_ns == before
@@ -165,3 +160,24 @@ def test_an_option_stamp_holds_its_text_and_runs_nothing_in_it(built, tmp_path):
         _run(data, out, f"PCA_OPTS={text}", goal=str(stamp))
         assert stamp.stat().st_mtime_ns == 10**18, f"{text!r}: the same text rewrote the stamp"
     assert sorted(p.name for p in out.iterdir()) == [".colour.mk", ".opts"]
+
+
+def test_with_consensus_touching_a_consensus_scan_reruns_only_its_chain(built):
+    """CONSENSUS_SCANS=1: touching face02 (the consensus scan) re-runs its first pass and its
+    registration, and the consensus, which writes the same bytes: the other scans' chains stay
+    as they are. The default (no consensus) is rebuilt afterwards."""
+    data, out = built
+    _assert_up_to_date(data, out)
+    on = "CONSENSUS_SCANS=1"
+    assert _run(data, out, on)[("landmark-consensus", None)] == 1
+    consensus = out / "template" / "consensus_landmarks.json"
+    before = consensus.stat().st_mtime_ns
+    (data / "scans" / "face02.ply").touch()
+    ran = _run(data, out, on)
+    assert ran == (_per_scan(("clean", "annotate-import", "register"), ["face02"]) + FIRST
+                   + Counter({("landmark-prior", None): 1, ("prune", None): 1})
+                   + _after_prune(["face02"])), ran
+    assert consensus.stat().st_mtime_ns == before
+    assert _run(data, out, on) == Counter()
+    _run(data, out)
+    _assert_up_to_date(data, out)

@@ -3,12 +3,12 @@
 Measured (docs/accuracy.md), mean over every counted template point:
 - the paper's TPS + closest point (`register --refine 0`) against the full template on
   simpop_dev (template simpop01): 2.12 mm; the issue's bound is 2.6 mm;
-- the pipeline's default (`make all`: consensus template landmarks, TPS, 20 Anderson-
-  accelerated iterations of regularized non-rigid ICP, closest point; pruned template):
-  1.35 mm on simpop_dev (worst scan 2.09), 1.30 mm on sample_data (1.85); without the
-  consensus 1.44 and 1.40 mm, with plain iterations too 1.61 and 1.56 mm.
+- the pipeline's default (`make all`: TPS, 20 Anderson-accelerated iterations of regularized
+  non-rigid ICP, closest point; pruned template): 1.44 mm on simpop_dev (worst scan 2.00),
+  1.40 mm on sample_data (1.99); with plain iterations 1.61 and 1.56 mm; with consensus
+  template landmarks (CONSENSUS_SCANS=20) 1.35 and 1.30 mm.
 The bounds below leave ~5 % for platform differences, not for regressions (each fails without
-the consensus or without the acceleration).
+the acceleration).
 """
 
 import numpy as np
@@ -21,7 +21,7 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (1.42, 2.2), "sample": (1.37, 1.95)}
+BOUNDS = {"simpop": (1.50, 2.15), "sample": (1.47, 2.1)}
 
 
 def _names(data):
@@ -92,3 +92,41 @@ def test_template_pruned_to_the_common_extent(build):
 def _template_name(data):
     t = data / "template.txt"
     return t.read_text().strip() if t.exists() else _names(data)[0]
+
+
+@pytest.mark.skipif(not (SIMPOP / "scans").is_dir(), reason="simpop_dev is not here")
+def test_consensus_template_landmarks_cut_the_error_on_simpop(simpop_build, tmp_path):
+    """make all's CONSENSUS_SCANS on simpop_dev, from the default build: the template's
+    landmarks where its eleven registrations put the scans' own (landmark-consensus) are closer
+    to the exact ones than the manual ones (measured 0.97 against 1.29 mm), and registering from
+    them cuts the error of simpop03, 06 and 12 (full template: 1.63 -> 1.48 mm)."""
+    from facecli.cli.files import read_landmark_json
+    from facecli.stages.register import register
+
+    out = simpop_build
+    names = _names(SIMPOP)[1:]
+    consensus = tmp_path / "consensus.json"
+    res = run_cli("landmark-consensus", out / "clean/simpop01.ply", out / "landmarks/simpop01.json",
+                  *[p for n in names for p in (out / f"full/{n}.ply", out / f"landmarks/{n}.json")],
+                  "-o", consensus, "-q")
+    assert res.returncode == 0, res.stderr
+    gt_t = load_gt(SIMPOP / "gt" / "simpop01_gt.npz")
+    exact = gt_t["landmarks_gt_posed"]
+    manual = read_landmark_json(out / "landmarks/simpop01.json")["points"]
+    landmarks = read_landmark_json(consensus)["points"]
+    off = np.linalg.norm(landmarks - exact, axis=1).mean()
+    assert off <= 1.1 and off <= np.linalg.norm(manual - exact, axis=1).mean() - 0.2
+    template = read_mesh(out / "clean" / "simpop01.ply", no_texture=True)
+    before, after = [], []
+    for name in ("simpop03", "simpop06", "simpop12"):
+        scan = read_mesh(out / "clean" / f"{name}.ply", no_texture=True)
+        gt = load_gt(SIMPOP / "gt" / f"{name}_gt.npz")
+        reg = register(template.vertices, template.faces, landmarks, scan,
+                       read_landmark_json(out / f"landmarks/{name}.json")["points"], refine=20,
+                       template_labels=template.props["boundary"].astype(np.int8))["vertices"]
+        for got, errors in ((read_mesh(out / f"full/{name}.ply", no_texture=True).vertices, before),
+                            (reg, after)):
+            e, c = correspondence_error(template.vertices, got, gt_t, gt)
+            errors.append(float(e[c].mean()))
+    print(f"consensus landmarks {off:.2f} mm off; {np.mean(before):.3f} -> {np.mean(after):.3f} mm")
+    assert np.mean(after) <= np.mean(before) - 0.07

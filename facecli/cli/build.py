@@ -30,9 +30,9 @@ def _stage_options(func):
               help="Worker processes of the local cluster (default: the CPU count).")
 @click.option("--until", type=click.Choice(["model", "all"]), default="all", show_default=True,
               help="model: stop at model.npz (no synth faces, figures or evaluation).")
-@click.option("--consensus-scans", default=20, show_default=True, type=click.IntRange(0, None),
+@click.option("--consensus-scans", default=0, show_default=True, type=click.IntRange(0, None),
               help="How many annotated scans (the first by name) give the template's consensus "
-                   "landmarks (make's CONSENSUS_SCANS; 0: the template's manual ones).")
+                   "landmarks (make's CONSENSUS_SCANS, e.g. 20; 0: the template's manual ones).")
 @click.option("--retries", default=2, show_default=True, type=click.IntRange(0, 100),
               help="Re-run a task this many times when it fails other than by a bad input.")
 @_stage_options
