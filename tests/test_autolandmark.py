@@ -254,6 +254,9 @@ def test_simpop_dev_with_five_annotated_scans_gets_landmarks_and_correspondence_
                                 [prior] * 7))
     errors = np.concatenate([r[0] for r in results])
     dense = np.asarray([r[1] for r in results]).mean(0)
+    print(f"automatic landmarks: mean {errors.mean():.2f} mm, max {errors.max():.2f} mm, "
+          f"{100 * (errors > 5.0).mean():.1f} % over 5 mm; dense correspondence of those scans "
+          f"{dense[0]:.3f} mm (manual landmarks {dense[1]:.3f} mm)")
     assert errors.mean() < 2.0, errors.round(2)
     assert (errors > 5.0).mean() < 0.02, errors.round(2)
     assert dense[0] <= 1.10 * dense[1], dense
