@@ -57,6 +57,24 @@ def curved_patch(nx=50, ny=40, hole=None, rng=None):
     return V, F, uv
 
 
+def cleaned_sample_scans(folder, names):
+    """Clean sample_data scans `names` and import their landmarks into `folder` (through the
+    CLI, as make does); returns [Mesh, landmark points (9, 3), Mesh, …] in that order."""
+    from facecli.formats.landmarks import read_landmarks_json
+    from facecli.formats.mesh import read_mesh
+
+    out = []
+    for name in names:
+        for args in (("clean", SAMPLE / f"scans/{name}.ply", "-o", folder / f"{name}.ply"),
+                     ("annotate-import", SAMPLE / f"landmarks/{name}.pp", "--mesh",
+                      folder / f"{name}.ply", "-o", folder / f"{name}.json")):
+            res = run_cli(*args, "-q")
+            assert res.returncode == 0, res.stderr
+        out += [read_mesh(folder / f"{name}.ply", no_texture=True),
+                read_landmarks_json(folder / f"{name}.json")["points"]]
+    return out
+
+
 def patch_landmarks(V, uv):
     """Nine well-spread landmark points on a curved_patch (the vertices nearest fixed uv)."""
     targets = np.array([[0.5, 0.1], [0.3, 0.3], [0.7, 0.3], [0.5, 0.5], [0.2, 0.7], [0.4, 0.7],

@@ -2,7 +2,7 @@
 where the annotated scans' own landmarks lie on the template cancels the template's annotation
 error; an annotation far from the others is left out; bad input is a one-line error.
 
-The meshes are a smooth synthetic face-sized bump; each "registration" is the template moved
+The meshes are conftest's curved patch (160 × 80 mm); each "registration" is the template moved
 rigidly onto its scan (a perfect registration), so where a scan's landmarks lie on the template
 is exactly known: its true landmarks plus its annotation noise."""
 
@@ -15,35 +15,18 @@ from facecli.formats.mesh import Mesh, write_ply
 from facecli.geometry.closest import closest_points
 from facecli.stages.consensus import consensus_landmarks
 
-from conftest import run_cli
+from conftest import curved_patch, rotation, run_cli
 
 NOISE_MM = 1.2
-
-
-def bump(n=50, size=120.0):
-    """A (n·n, 3) height field over a size × size mm square and its faces."""
-    x, y = np.meshgrid(np.linspace(-size / 2, size / 2, n), np.linspace(-size / 2, size / 2, n))
-    z = 40.0 * np.exp(-(x ** 2 + y ** 2) / (2 * 35.0 ** 2))
-    V = np.c_[x.ravel(), y.ravel(), z.ravel()]
-    i = np.arange(n - 1)
-    a = (i[:, None] * n + i[None, :]).ravel()
-    F = np.r_[np.c_[a, a + 1, a + n], np.c_[a + 1, a + n + 1, a + n]]
-    return V, F
-
-
-def rotation(rng):
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
 
 
 def population(k, seed=0):
     """Template (V, F), true landmarks (9, 3) on it, its manual landmarks (true + noise, on the
     surface), and k (registration vertices, scan landmarks) pairs, each scan rigidly moved."""
     rng = np.random.default_rng(seed)
-    V, F = bump()
-    true = closest_points(V, F, np.c_[rng.uniform(-40, 40, (9, 2)), np.zeros(9)]
-                          + [0, 0, 60])[2]
+    V, F, _ = curved_patch()
+    true = closest_points(V, F, np.c_[rng.uniform(-50, 50, 9), rng.uniform(-30, 30, 9),
+                                      np.full(9, 30.0)])[2]
 
     def annotate(points):
         noisy = points + rng.normal(0, NOISE_MM / np.sqrt(2), (9, 3)) * [1, 1, 0]
@@ -51,7 +34,7 @@ def population(k, seed=0):
 
     scans = []
     for _ in range(k):
-        R, t = rotation(rng), rng.uniform(-300, 300, 3)
+        R, t = rotation(*rng.uniform(-180, 180, 3)), rng.uniform(-300, 300, 3)
         scans.append((V @ R.T + t, annotate(true) @ R.T + t))
     return V, F, true, annotate(true), scans
 
@@ -113,8 +96,8 @@ def test_landmark_consensus_writes_the_library_result(tmp_path):
 
 
 def test_landmark_consensus_refuses_bad_input_in_one_line(tmp_path):
-    V, F, manual, scans, args = _files(tmp_path, k=2)
-    write_ply(tmp_path / "other.ply", Mesh(V[:-1], F[:-200]))
+    args = _files(tmp_path, k=2)[-1]
+    write_ply(tmp_path / "other.ply", Mesh(*curved_patch(30, 20)[:2]))
     out = tmp_path / "c.json"
     for bad, word in ((args[:3], "pairs"), ([tmp_path / "other.ply", args[1]], "topology"),
                       ([tmp_path / "missing.ply", args[1]], "missing.ply")):

@@ -11,7 +11,7 @@ from facecli.formats.landmarks import read_landmarks_json
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.stages.register import register
 
-from conftest import SAMPLE, run_cli
+from conftest import SAMPLE, cleaned_sample_scans, run_cli
 
 FAR = np.array([-20_000.0, 10_000.0, 20_000.0])  # mm: a scanner's world frame, 20 m off
 REFINE = 8  # two iterations per stiffness level: the accelerated steps run too
@@ -23,15 +23,7 @@ def pair(tmp_path_factory):
     if not (SAMPLE / "scans").is_dir():
         pytest.skip("sample_data is missing")
     d = tmp_path_factory.mktemp("inv")
-    out = []
-    for name in ("face01", "face02"):
-        for args in (("clean", SAMPLE / f"scans/{name}.ply", "-o", d / f"{name}.ply"),
-                     ("annotate-import", SAMPLE / f"landmarks/{name}.pp", "--mesh", d / f"{name}.ply",
-                      "-o", d / f"{name}.json")):
-            res = run_cli(*args, "-q")
-            assert res.returncode == 0, res.stderr
-        out += [read_mesh(d / f"{name}.ply", no_texture=True),
-                read_landmarks_json(d / f"{name}.json")["points"]]
+    out = cleaned_sample_scans(d, ("face01", "face02"))
     return (*out, d)
 
 
