@@ -13,8 +13,8 @@ ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
 # how many annotated scans (the first by name, besides the template) give the template's
-# consensus landmarks (a first registration pass each; 20 is a good choice: about 7 % less
-# error, docs/accuracy.md); 0, the default: the template's manual landmarks, so that editing
+# consensus landmarks (a first registration pass each; 20 is a good choice: 6-7 % less error,
+# docs/accuracy.md); 0, the default: the template's manual landmarks, so that editing
 # one scan re-registers only that scan (design.md)
 CONSENSUS_SCANS ?= 0
 PYTHON ?= python3
@@ -109,7 +109,7 @@ strip_digits_ = $(if $2,$(call strip_digits_,$(subst $(firstword $2),,$1),$(word
 ifneq ($(words $(CONSENSUS_SCANS))x$(call strip_digits,$(CONSENSUS_SCANS)),1x)
 $(error CONSENSUS_SCANS='$(CONSENSUS_SCANS)': want a number of scans (0: no consensus))
 endif
-CONSENSUS_NAMES := $(if $(filter-out 0 00 000,$(CONSENSUS_SCANS)),$(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED)))
+CONSENSUS_NAMES := $(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED))
 CONSENSUS := $(OUT)/template/consensus_landmarks.json
 CONSENSUS_RAN := $(OUT)/template/.consensus
 # the template's landmarks every registration warps from: the consensus, or the manual ones
@@ -236,11 +236,10 @@ $(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%
 # every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
 # (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration).
 # With CONSENSUS_SCANS, a first pass registers the consensus scans with the template's manual
-# landmarks;
-# landmark-consensus puts the template's landmarks where those scans' own lie on it (left as it
-# is when its bytes would not change: CONSENSUS_RAN records that it ran), and every scan is
-# registered from those (docs/method.md, "Consensus template landmarks"); the template onto
-# itself from those on both sides (the identity).
+# landmarks; landmark-consensus puts the template's landmarks where those scans' own lie on it
+# (left as it is when its bytes would not change: CONSENSUS_RAN records that it ran), and every
+# scan is registered from those (docs/method.md, "Consensus template landmarks"); the template
+# onto itself from those on both sides (the identity).
 REFINE := $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20)
 $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply): $(OUT)/first/%.ply: $(OUT)/clean/$(TEMPLATE).ply \
     $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json \

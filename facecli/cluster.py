@@ -1,12 +1,12 @@
 """The pipeline of `make all` as a Dask task graph (`facecli build`).
 
 Each per-scan stage (clean, annotate-import, register and its first pass, crop, texwarp, and
-the registration figure) is one task per scan; landmark-consensus, prune, align, pca (and synth, figures, evaluate) are one task
-each, depending on the tasks whose outputs they read. A task runs the facecli command itself,
-in the worker's process (run_command): the same code, options and outputs as the Makefile's
-recipes, the same OUT layout (facecli.formats.build.Build), the imports paid once per worker
-instead of once per command. align and pca stream their inputs (docs/scale.md), so the steps
-over all scans run out of core on one worker.
+the registration figure) is one task per scan; landmark-consensus, prune, align, pca (and
+synth, figures, evaluate) are one task each, depending on the tasks whose outputs they read.
+A task runs the facecli command itself, in the worker's process (run_command): the same code,
+options and outputs as the Makefile's recipes, the same OUT layout (facecli.formats.build.Build),
+the imports paid once per worker instead of once per command. align and pca stream their
+inputs (docs/scale.md), so the steps over all scans run out of core on one worker.
 
 Every output is written atomically by its command (facecli.formats.atomic), so a worker that
 dies mid-task leaves at most a hidden temporary file, never a half-written output; the
