@@ -141,7 +141,8 @@ def pipeline(data, out, dataset, opts, until="all", textured=True,
             sorted({f"clean-{template}", template_lm_task, f"clean-{n}", lm_task}), [b.full(n)])
     add("prune", ["prune", *[b.full(n) for n in names], "--template", b.clean(template),
                   "--template-landmarks", template_lm, "-o", b.template],
-        [f"register-{n}" for n in names] + [template_lm_task], [b.template, b.template_landmarks])
+        [f"register-{n}" for n in names] + [template_lm_task],
+        [b.template, b.template_landmarks, b.template.with_suffix(".texels.npz")])  # texels_path
     for n in names:
         add(f"crop-{n}", ["crop", b.full(n), "--template", b.template, "-o", b.registered(n)],
             [f"register-{n}", "prune"], [b.registered(n)])

@@ -135,7 +135,8 @@ def test_a_prune_that_writes_the_same_bytes_rebuilds_nothing_after_it(built):
     option text, quotes and all, is kept in OUT/.opts so that the same again runs nothing."""
     data, out = built
     _assert_up_to_date(data, out)
-    files = [out / "template" / f for f in ("template.ply", "template.json")]
+    files = [out / "template" / f for f in ("template.ply", "template.json",
+                                            "template.texels.npz")]
     before = [f.stat().st_mtime_ns for f in files]
     opts = "PRUNE_OPTS=--texture-size '64x32'"
     assert _run(data, out, opts) == Counter({("prune", None): 1})

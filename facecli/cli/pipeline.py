@@ -210,17 +210,20 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     colour is on its vertices, or in an atlas with seams, gets a texture space facecli makes
     (a seam-free harmonic flattening onto [0, 1]², --texture-size), its colour drawn into an
     image beside it; a template without colour, none (a shape-only model). Each vertex's
-    index in the full template is recorded as the property `full_index`. An output whose
-    bytes would not change is left as it is (same mtime: make rebuilds nothing after it).
+    index in the full template is recorded as the property `full_index`. With a texture
+    image, texwarp's texture space at its size goes beside the PLY as .texels.npz (computed
+    once here instead of in every texwarp). An output whose bytes would not change is left as
+    it is (same mtime: make rebuilds nothing after it).
     """
 
     from facecli.cli.files import read_borders
     from facecli.formats.atomic import keep_identical, write_bytes
-    from facecli.formats.images import read_image, write_image
+    from facecli.formats.images import image_size, read_image, write_image
     from facecli.formats.landmarks import write_landmarks_json
     from facecli.provenance import record
     from facecli.stages.prune import has_colour, texture_in_space
     from facecli.stages.prune import prune as prune_template
+    from facecli.stages.texwarp import template_texels, texels_bytes, texels_key, texels_path
 
     tmesh = read_scan(template)
     borders, ups = read_borders(registrations, template, len(tmesh.vertices))
@@ -256,6 +259,12 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
         elif space is not None:
             note = "its own texture coordinates, no colour"
         write_mesh(output, pruned, prov, texture_name)
+        written = read_scan(output)  # texwarp's texture space, as texwarp reads the template
+        if written.uv is not None and written.texture is not None:
+            size = image_size(written.texture)  # texwarp's default size
+            write_bytes(texels_path(output), texels_bytes(
+                texels_key(output.read_bytes(), size),
+                *template_texels(written.vertices, written.faces, written.uv, *size)))
     return (f"prune: kept {len(pruned.vertices)} of {len(tmesh.vertices)} template points "
             f"({len(pruned.faces)} faces) present in all {len(registrations)} scans; {note}")
 
@@ -310,13 +319,15 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     coordinate: an atlas's seams stay sharp) or, without one, from its vertex colours
     (interpolated over its triangles; --method dense). Texels the scan cannot supply (holes,
     missing texture coordinates, surface hidden in the scan's own texture image, samples that
-    would blend in the image's background) get alpha 0.
+    would blend in the image's background) get alpha 0. The template's texture space is read
+    from the .texels.npz prune writes beside it when that is this template's at this size
+    (its key: the template's bytes), else computed.
     """
     import numpy as np
 
     from facecli.formats.images import image_size, linear_to_srgb, read_image, write_image
     from facecli.provenance import EXR_PROVENANCE, record, to_json
-    from facecli.stages.texwarp import warp_texture
+    from facecli.stages.texwarp import read_texels, texels_key, texels_path, warp_texture
 
     tmesh, smesh = read_scan(template), read_scan(scan)
     if (smesh.texture is None or smesh.uv is None) and smesh.colors is None:
@@ -344,8 +355,11 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     else:
         tuv = read_landmark_json(template_landmarks or template.with_suffix(".json"))["uv"]
         suv = read_landmark_json(scan_landmarks)["uv"]
+    # the texture space prune kept beside the template, if it is this template's at this size
+    texels = read_texels(texels_path(template), texels_key(template.read_bytes(), size), size,
+                         len(tmesh.faces))
     try:
-        out, mask = warp_texture(tmesh, smesh, image, size, method, reg, tuv, suv)
+        out, mask = warp_texture(tmesh, smesh, image, size, method, reg, tuv, suv, texels)
     except InputError as e:
         raise InputError(f"{registered if method == 'dense' else scan_landmarks}: {e}") from None
     prov = record("texwarp", {"method": method, "size": list(size)}, inputs,
@@ -353,7 +367,8 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     write_image(output.with_suffix(".png"), np.dstack([linear_to_srgb(out[:, :, :3]), out[:, :, 3]]))
     write_image(output, out, metadata={EXR_PROVENANCE: to_json(prov)})
     return (f"texwarp: {scan.name}: {int((out[:, :, 3] > 0).sum())} of {int(mask.sum())} texels "
-            f"valid ({method}, {size[0]}x{size[1]})")
+            f"valid ({method}, {size[0]}x{size[1]}; texture space "
+            f"{'computed' if texels is None else 'from ' + texels_path(template).name})")
 
 
 @click.command()

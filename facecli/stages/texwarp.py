@@ -41,6 +41,66 @@ def template_texels(vertices, faces, uv, width, height):
     return mask, tri[mask], bary[mask]
 
 
+# --- the texture space, computed once per template -----------------------------------------
+# template_texels is the same for every scan: prune writes it beside the pruned template
+# (TEMPLATE.texels.npz) and texwarp reads it back when its key matches (else computes it).
+# TEXELS_VERSION is part of the key: change it whenever template_texels would give other arrays.
+TEXELS_VERSION = 1
+TEXELS_SUFFIX = ".texels.npz"
+
+
+def texels_path(template_path):
+    """Where the texture space of the template PLY `template_path` is kept: beside it."""
+    return template_path.with_suffix(TEXELS_SUFFIX)
+
+
+def texels_key(template_bytes, size):
+    """The texture space's identity (sha256 hex): the template PLY's bytes, size (W, H) and
+    TEXELS_VERSION. Another template, a changed one or another size has another key."""
+    import hashlib
+
+    h = hashlib.sha256(f"facecli texels {TEXELS_VERSION} {size[0]}x{size[1]}\n".encode())
+    h.update(template_bytes)
+    return h.hexdigest()
+
+
+def texels_bytes(key, mask, triangle, bary):
+    """template_texels' arrays (mask (H, W) bool, triangle (q,), bary (q, 3) float64) and their
+    key as the bytes of an .npz (no pickles; the same texture space gives the same bytes, so
+    prune can leave an unchanged file as it is)."""
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, key=np.array(key), mask=np.asarray(mask, bool),
+             triangle=np.asarray(triangle, np.int32), barycentric=np.asarray(bary, np.float64))
+    return buf.getvalue()
+
+
+def read_texels(path, key, size, n_faces):
+    """The texture space kept at `path` if it is the one of `key` (texels_key), size (W, H) and
+    a template of n_faces faces: (mask (H, W) bool, triangle (q,) int64, bary (q, 3) float64);
+    None when the file is missing, unreadable, of another key or not well formed (the caller
+    computes it then). Reads arrays only (no pickles)."""
+    import zipfile
+
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy
+            return None
+        with z:
+            if set(z.files) != {"key", "mask", "triangle", "barycentric"} or str(z["key"]) != key:
+                return None
+            mask, tri, bary = z["mask"], z["triangle"], z["barycentric"]
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+    q = int(mask.sum()) if mask.dtype == bool else -1
+    if (mask.dtype != bool or mask.shape != (size[1], size[0]) or tri.shape != (q,)
+            or tri.dtype != np.int32 or bary.shape != (q, 3) or bary.dtype != np.float64
+            or (q and (tri.min() < 0 or tri.max() >= n_faces))):
+        return None
+    return mask, tri.astype(np.int64), bary
+
+
 BAND_TEXELS = 1 << 22  # a large scan texture is rasterized this many texels at a time
 
 
@@ -192,14 +252,16 @@ def texel_coordinates(mask):
 
 
 def warp_texture(template, scan, image, size, method="dense", registered=None,
-                 template_landmark_uv=None, scan_landmark_uv=None):
+                 template_landmark_uv=None, scan_landmark_uv=None, texels=None):
     """A scan's texture in the template's texture space, as texwarp writes it.
 
     template: the pruned template Mesh (its uv define the texture space); scan: the cleaned
     scan Mesh with uv; image (h, w, 3) its texture, linear RGB, or None for a scan whose colour
     is on its vertices (scan.colors; 'dense' only); size (W, H). method 'dense'
     needs `registered`, the scan's registration Mesh (template topology, property `valid`);
-    'tps' needs the landmarks' texture coordinates (9, 2) on template and scan. Returns (RGBA
+    'tps' needs the landmarks' texture coordinates (9, 2) on template and scan; texels: the
+    template's texture space at `size` (template_texels' three arrays, e.g. read_texels'), or
+    None to compute it. Returns (RGBA
     (H, W, 4) float32: linear RGB, alpha 1 where the scan supplies the texel, else 0 (and
     black); the template's texture mask (H, W) bool). Raises InputError when the inputs do not
     belong together.
@@ -213,8 +275,8 @@ def warp_texture(template, scan, image, size, method="dense", registered=None,
         raise InputError("the scan has no texture image" + (
             "" if scan.colors is None else " (its colour is on its vertices: --method dense "
                                            "warps it, tps needs a texture map)"))
-    mask, ttri, tbary = template_texels(template.vertices, template.faces, template.uv, width,
-                                        height)
+    mask, ttri, tbary = texels or template_texels(template.vertices, template.faces, template.uv,
+                                                  width, height)
     coverage = scan_coverage(scan, image.shape) if image is not None else None
     if method == "dense":
         if len(registered.vertices) != len(template.vertices):
