@@ -236,3 +236,69 @@ def test_scan_coverage_erodes_by_one_texel_like_a_3x3_binary_erosion():
         for p in (0.6, 0.97, 1.0):
             mask = rng.random(shape) < p
             assert np.array_equal(_erode(mask), binary_erosion(mask, np.ones((3, 3), bool)))
+
+
+def _robust_problems():
+    """(residual function, start) pairs: a circle through points with outliers (angles as in
+    the cylinder fit), from near and from far, and an exponential decay with outliers."""
+    rng = np.random.default_rng(7)
+    t = np.linspace(0, 3, 400)
+    a = rng.uniform(-1.2, 1.2, 300)
+    P = np.c_[5 + 40 * np.cos(a), -3 + 40 * np.sin(a)] + rng.normal(0, 0.05, (300, 2))
+    P[:15] += rng.normal(0, 4, (15, 2))
+    u = a / 2.4
+
+    def circle(p):
+        d = P - p[:2]
+        theta = np.arctan2(d[:, 1], d[:, 0])
+        return (np.angle(np.exp(1j * (theta - p[3]))) + p[3] - p[3]) / p[2] - u
+
+    y = 3 * np.exp(-1.3 * t) + 0.5 + rng.normal(0, 0.01, t.size)
+    y[::37] += 2.0
+
+    def decay(p):
+        return p[0] * np.exp(-p[1] * t) + p[2] - y
+
+    y2 = 0.2 * np.exp(-1.3 * t) + 0.5 + rng.normal(0, 0.01, t.size)
+    y2[::37] += 2.0
+
+    def root_decay(p):  # NaN where p[0] < 0: steps there are refused, the region shrinks
+        with np.errstate(invalid="ignore"):
+            return np.sqrt(p[0]) * np.exp(-p[1] * t) + p[2] - y2
+
+    return [(circle, np.array([0.0, 0.0, 2.0, 0.1])), (circle, np.array([30.0, 20.0, 1.0, 1.0])),
+            (decay, np.array([1.0, 0.1, 0.0])), (decay, np.array([10.0, 5.0, -3.0])),
+            (root_decay, np.array([0.3, 3.0, 2.0]))]
+
+
+@pytest.mark.parametrize("problem", range(5))
+def test_soft_l1_least_squares_is_scipys_least_squares_step_for_step(problem):
+    """With scipy's SVD the same x to the bit (the same steps, trust regions and stops); with
+    numpy's (the default: no scipy.linalg import) the same to the solver's tolerance."""
+    import scipy.linalg
+    from scipy.optimize import least_squares
+
+    from facecli.geometry.lsq import soft_l1_least_squares
+
+    fun, x0 = _robust_problems()[problem]
+    for f_scale, max_nfev in ((0.01, 100), (0.5, 100), (0.01, 3)):
+        want = least_squares(fun, x0, loss="soft_l1", f_scale=f_scale, max_nfev=max_nfev)
+        got = soft_l1_least_squares(fun, x0, f_scale, max_nfev, svd=scipy.linalg.svd)
+        assert np.array_equal(got, want.x), (f_scale, max_nfev, got - want.x)
+        near = soft_l1_least_squares(fun, x0, f_scale, max_nfev)
+        assert np.allclose(near, want.x, rtol=1e-5, atol=1e-5), (near - want.x)
+
+
+def test_fit_cylinder_fits_a_cylindrical_texture_map():
+    """curved_patch (noisy): u grows linearly with the angle about an axis along y. (Seen from
+    any point of the arc's circle the angle grows linearly too, by the inscribed angle theorem:
+    the axis point is not pinned down; its direction and the fit are.)"""
+    from facecli.geometry.projection import fit_cylinder
+
+    from conftest import curved_patch
+
+    V, _, uv = curved_patch(rng=np.random.default_rng(3))
+    cyl = fit_cylinder(V, uv)
+    assert abs(abs(cyl["axis"][1]) - 1) < 1e-4
+    assert cyl["rms_v"] < 2e-3
+    assert cyl["rms_u"] < 7e-4  # 6.6e-4; the grid search's start alone leaves 7.3e-4

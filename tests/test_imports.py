@@ -70,7 +70,8 @@ STAGES = {  # command: what its process must not import
     "register": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
                             "scipy.sparse.csgraph", "h5py", "dask"},
     "crop": GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
-    "texwarp": GRAPHICS | {"pymeshlab", "scipy.ndimage", "scipy.sparse.csgraph", "h5py", "dask"},
+    "texwarp": GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+                           "h5py", "dask"},
 }
 
 

@@ -7,6 +7,8 @@ outermost surface along its ray. Knowing the axis tells which surface points the
 
 import numpy as np
 
+from facecli.geometry.lsq import soft_l1_least_squares
+
 
 def fit_cylinder(vertices, uv):
     """Fit u = c0 + c1·θ, v = d0 + d1·h to a scan's vertices (n, 3) mm and uv (n, 2) (NaN skipped).
@@ -15,8 +17,6 @@ def fit_cylinder(vertices, uv):
     Returns dict(axis (3,), point (3,), rms_u, rms_v) — rms in texture units — or None when there
     are too few texture coordinates.
     """
-    from scipy.optimize import least_squares
-
     ok = np.isfinite(uv).all(1)
     V, UV = vertices[ok], uv[ok]
     if len(V) < 50:
@@ -64,9 +64,9 @@ def fit_cylinder(vertices, uv):
         theta = np.angle(np.exp(1j * (theta - p[3]))) + p[3]  # unwrap about β
         return (theta - p[3]) / p[2] - u
 
-    sol = least_squares(resid, best[1], loss="soft_l1", f_scale=0.01, max_nfev=100)
-    centre = origin + sol.x[0] * e1 + sol.x[1] * e2
-    rms_u = float(np.sqrt(np.mean(resid(sol.x) ** 2)))
+    x = soft_l1_least_squares(resid, best[1], f_scale=0.01, max_nfev=100)
+    centre = origin + x[0] * e1 + x[1] * e2
+    rms_u = float(np.sqrt(np.mean(resid(x) ** 2)))
     return {"axis": axis, "point": centre, "rms_u": rms_u, "rms_v": rms_v}
 
 
