@@ -18,7 +18,6 @@ in linear light.
 
 import numpy as np
 
-from facecli.geometry.closest import closest_points, interpolate
 from facecli.geometry.projection import fit_cylinder, radial_depth
 from facecli.geometry.raster import rasterize, sample_bilinear, texel_uv
 from facecli.geometry.tps import tps_apply, tps_fit
@@ -184,6 +183,8 @@ def warp_dense(template_faces, texel_triangle, texel_bary, registered, valid, sc
     (coverage unused). Returns (rgb (q, 3) linear, ok (q,) bool, where (q, 3) the scan surface
     point each texel's colour came from, mm).
     """
+    from facecli.geometry.closest import closest_points, interpolate  # igl: not for prune
+
     corners = template_faces[texel_triangle]
     points = np.einsum("qk,qkd->qd", texel_bary, registered[corners])
     _, stri, where, sbary = closest_points(scan.vertices, scan.faces, points)
