@@ -146,7 +146,22 @@ def test_a_file_that_is_not_a_texture_space_is_never_trusted(built, tmp_path):
             np.savez(f, **arrays)
         return path
 
+    def huge():  # a header claiming 10¹² texels, with a few bytes of data
+        import io
+        import zipfile
+
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": "|b1", "fortran_order": False,
+                                                      "shape": (10 ** 6, 10 ** 6)})
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr("key.npy", _npy(np.array(key)))
+            z.writestr("mask.npy", header.getvalue() + b"\x01" * 64)
+            z.writestr("triangle.npy", _npy(tri.astype(np.int32)))
+            z.writestr("barycentric.npy", _npy(bary))
+        return path
+
     cases = {
+        "a huge header": huge,
         "garbage": lambda: (path.write_bytes(b"PK\x03\x04 not a zip"), path)[1],
         "npy": lambda: (np.save(path, mask), path)[1],
         "pickle": lambda: (path.write_bytes(pickle.dumps({"key": key, "mask": Payload()})),
@@ -171,6 +186,14 @@ def test_a_file_that_is_not_a_texture_space_is_never_trusted(built, tmp_path):
     # the same arrays, well formed, are read (the checks above are not all that is read)
     assert read_texels(npz(key=np.array(key), mask=mask, triangle=tri.astype(np.int32),
                            barycentric=bary), key, SIZE, n_faces) is not None
+
+
+def _npy(a):
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
 
 
 def test_the_texture_space_file_has_the_same_bytes_for_the_same_template(built):

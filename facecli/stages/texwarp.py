@@ -90,8 +90,8 @@ def read_texels(path, key, size, n_faces):
             if set(z.files) != {"key", "mask", "triangle", "barycentric"} or str(z["key"]) != key:
                 return None
             mask, tri, bary = z["mask"], z["triangle"], z["barycentric"]
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
-        return None
+    except (OSError, ValueError, EOFError, MemoryError, zipfile.BadZipFile):
+        return None  # MemoryError: a header that claims more texels than there is memory
     q = int(mask.sum()) if mask.dtype == bool else -1
     if (mask.dtype != bool or mask.shape != (size[1], size[0]) or tri.shape != (q,)
             or tri.dtype != np.int32 or bary.shape != (q, 3) or bary.dtype != np.float64
