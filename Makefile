@@ -274,6 +274,9 @@ $(OUT)/template/template.ply $(OUT)/template/template.json &: $(PRUNED) ;$(if ,$
 $(OUT)/registered/%.ply: $(OUT)/full/%.ply $(OUT)/template/template.ply
 	$(FACECLI) crop $< --template $(OUT)/template/template.ply -o $@
 
+# texwarp reads the template's texture space that prune writes beside it (template.texels.npz,
+# keyed by template.ply's bytes) and computes it when the key does not match: no prerequisite,
+# as it changes only with template.ply
 $(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registered/%.ply \
     $(OUT)/template/template.ply $(OPTS)/TEXWARP_OPTS
 	$(FACECLI) texwarp $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json --template $(OUT)/template/template.ply \
