@@ -13,7 +13,7 @@ ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
 # how many annotated scans (the first by name, besides the template) give the template's
-# consensus landmarks (a first registration pass each; 20 is a good choice: 6-7 % less error,
+# consensus landmarks (a first registration pass each; 20 is a good choice: 3 % less error,
 # docs/accuracy.md); 0, the default: the template's manual landmarks, so that editing
 # one scan re-registers only that scan (design.md)
 CONSENSUS_SCANS ?= 0

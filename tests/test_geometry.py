@@ -172,10 +172,12 @@ def test_vertex_normals_sum_face_normals_in_face_order_then_normalize():
             want[F[f, k]] += N[f]
     want /= np.linalg.norm(want, axis=1, keepdims=True)
     assert np.array_equal(meshops.vertex_normals(V, F), want)
-    both = meshops.normals(V, F)  # the refinement's one pass: the same two arrays
-    assert np.array_equal(both[0], want)
-    assert np.array_equal(both[1], N / np.linalg.norm(N, axis=1, keepdims=True))
-    assert np.array_equal(both[1], meshops.face_normals(V, F))
+    # the refinement's repeated normals of one topology: the same two arrays to rounding
+    both = meshops.normals_on(F, len(V))(V)
+    assert np.abs(both[0] - want).max() < 1e-12
+    assert np.abs(both[1] - N / np.linalg.norm(N, axis=1, keepdims=True)).max() < 1e-12
+    assert np.abs(both[1] - meshops.face_normals(V, F)).max() < 1e-12
+    assert np.abs(meshops.normals_on(F, len(V))(V * 2.0)[0] - want).max() < 1e-12
 
 
 def test_point_boundary_label_on_edges_and_vertices():

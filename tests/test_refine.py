@@ -1,8 +1,8 @@
 """The refinement's Anderson acceleration (register.refine_warp): in the same iterations it
 gets a registration measurably closer to the true correspondence than plain iterations
 (anderson=0), and it stays put where there is nothing to move. face01 -> face02 of sample_data, full
-template, against the simulator's ground truth (measured: 20 iterations 1.92 mm plain,
-1.67 mm accelerated)."""
+template, against the simulator's ground truth (measured: 20 iterations 1.78 mm plain,
+1.62 mm accelerated)."""
 
 import numpy as np
 import pytest

@@ -14,7 +14,7 @@ from facecli.stages.register import register
 from conftest import SAMPLE, cleaned_sample_scans, run_cli
 
 FAR = np.array([-20_000.0, 10_000.0, 20_000.0])  # mm: a scanner's world frame, 20 m off
-REFINE = 8  # two iterations per stiffness level: the accelerated steps run too
+REFINE = 8  # 6, 4, 2 and 2 iterations per stiffness level: the accelerated steps run too
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,8 @@ def test_register_reports_the_cpu_time_of_each_step_covering_the_whole_call(pair
 def test_register_queries_the_scan_once_per_iteration_and_once_for_the_closest_point_step(
         pair, monkeypatch, refine):
     """The warp's closest points serve the warp gap check and the first iteration (or, without
-    refinement, the closest-point step): no query is made twice."""
+    refinement, the closest-point step): no query is made twice. `--refine 8` runs 6, 4, 2 and
+    2 iterations (the coarse levels get more: refine_schedule)."""
     import facecli.stages.register as reg
 
     t, tl, s, sl, _ = pair
@@ -117,4 +118,4 @@ def test_register_queries_the_scan_once_per_iteration_and_once_for_the_closest_p
 
     monkeypatch.setattr(reg, "closest_points", counted)
     register(t.vertices, t.faces, tl, s, sl, refine=refine)
-    assert sum(calls) == refine + 1
+    assert sum(calls) == reg.refine_schedule(refine)[2].sum() + 1 == {0: 1, 8: 15}[refine]

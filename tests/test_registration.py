@@ -4,11 +4,13 @@ Measured (docs/accuracy.md), mean over every counted template point:
 - the paper's TPS + closest point (`register --refine 0`) against the full template on
   simpop_dev (template simpop01): 2.12 mm; the issue's bound is 2.6 mm;
 - the pipeline's default (`make all`: TPS, 20 Anderson-accelerated iterations of regularized
-  non-rigid ICP, closest point; pruned template): 1.44 mm on simpop_dev (worst scan 2.00),
-  1.40 mm on sample_data (1.99); with plain iterations 1.61 and 1.56 mm; with consensus
-  template landmarks (CONSENSUS_SCANS=20) 1.35 and 1.30 mm.
-The bounds below leave ~5 % for platform differences, not for regressions (each fails without
-the acceleration).
+  non-rigid ICP with sampled coarse levels, closest point; pruned template): 1.36 mm on
+  simpop_dev (worst scan 2.00), 1.34 mm on sample_data (1.88); with the four levels' 5
+  iterations each and every point pulled at every level 1.44 and 1.40 mm, with plain
+  iterations 1.61 and 1.56 mm; with consensus template landmarks (CONSENSUS_SCANS=20) 1.32 mm
+  on simpop_dev.
+The bounds below leave ~3 % for platform differences, not for regressions (each fails with
+equal iterations per level, and without the acceleration).
 """
 
 import numpy as np
@@ -21,7 +23,7 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (1.50, 2.15), "sample": (1.47, 2.1)}
+BOUNDS = {"simpop": (1.41, 2.1), "sample": (1.38, 1.98)}
 
 
 def _names(data):
@@ -98,8 +100,8 @@ def _template_name(data):
 def test_consensus_template_landmarks_cut_the_error_on_simpop(simpop_build, tmp_path):
     """make all's CONSENSUS_SCANS on simpop_dev, from the default build: the template's
     landmarks where its eleven registrations put the scans' own (landmark-consensus) are closer
-    to the exact ones than the manual ones (measured 0.97 against 1.29 mm), and registering from
-    them cuts the error of simpop03, 06 and 12 (full template: 1.63 -> 1.48 mm)."""
+    to the exact ones than the manual ones (measured 0.91 against 1.29 mm), and registering from
+    them cuts the error of simpop03, 06 and 12 (full template: 1.55 -> 1.44 mm)."""
     from facecli.cli.files import read_landmark_json
     from facecli.stages.register import register
 

@@ -144,9 +144,9 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
 @opt.output("Registered PLY in template topology, in SCAN's frame.")
 @click.option("--refine", default=0, show_default=True, type=click.IntRange(0, 500),
               help="Iterations of a regularized non-rigid ICP between the TPS warp and the "
-                   "closest-point step (0: the paper's method), Anderson-accelerated. 20 (make "
-                   "all's) reduce the error by over a quarter on simulated scans, at ~0.15 s "
-                   "each.")
+                   "closest-point step (0: the paper's method), Anderson-accelerated; the "
+                   "coarse levels run 3x and 2x more, cheaper iterations (20: 15, 10, 5, 5). 20 "
+                   "(make all's) cut the error by almost a third on simulated scans, in ~3 s.")
 @stage
 def register(template, template_landmarks, scan, scan_landmarks, output, refine):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.

@@ -15,6 +15,8 @@ MAX_FOLDED = 0.01  # share of the template's triangles a landmark warp may turn 
 # share of the face's size (annotate.face_size of the scan's landmarks): see warp_gap
 MAX_WARP_GAP = 0.025
 ANDERSON = 5  # refine_warp: the depth of the Anderson acceleration (0: plain iterations)
+STIFFNESS = (3000.0, 30.0)  # refine_warp: α of the first and the last level (graph-edge²)
+LEVELS = 4  # refine_warp: stiffness levels
 
 
 def folded_share(template_vertices, warped, faces):
@@ -134,20 +136,41 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
             "timings": step.seconds}
 
 
+def refine_schedule(iterations, stiffness=STIFFNESS, levels=LEVELS):
+    """refine_warp's levels, coarse to fine: (α (levels,), k (levels,) int: every k-th template
+    point is pulled, iterations (levels,) int). `iterations` are spread evenly over the levels;
+    the j-th coarse level (k > 2) from the last one gets (j + 1) times its share."""
+    alphas = np.geomspace(*stiffness, levels)
+    strides = np.maximum(np.rint(np.sqrt(alphas / stiffness[1])), 1).astype(int)
+    coarse = strides > 2
+    counts = np.diff(np.linspace(0, iterations, levels + 1).round().astype(int))
+    return alphas, strides, counts * (1 + np.where(coarse, np.cumsum(coarse[::-1])[::-1], 0))
+
+
 def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
-                stiffness=(3000.0, 30.0), levels=4, max_angle_cos=0.5, steps=None, first=None,
+                stiffness=STIFFNESS, levels=LEVELS, max_angle_cos=0.5, steps=None, first=None,
                 anderson=ANDERSON):
     """Regularized non-rigid ICP: move the warped template X (n, 3) onto the target surface.
 
-    Each iteration pulls every template point towards its closest point on the target
-    (forward) and pulls the template surface towards every second target vertex (backward, so
+    Each iteration pulls template points towards their closest points on the target (forward)
+    and, at the fine levels, pulls the template surface towards target vertices (backward, so
     the target's features — nose, lips, chin — attract the template), ignoring pairs that land
     on a border or whose normals differ by more than 60° (the target's normals are first
     oriented like the template's, so neither mesh's winding matters: _winding_agreement); the
     weighted pull field is smoothed over the template, (I + α L)⁻¹ with L the graph Laplacian,
-    and added. α falls from
-    stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
-    template edges) in `levels` steps: coarse alignment first, finer detail later.
+    and added. α falls from stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing
+    radius of about √α template edges) in `levels` steps: coarse alignment first, finer detail
+    later.
+    Coarse to fine: a level pulls every k-th point, k = round(√(α / stiffness[1])) (a fixed
+    random subset, so no vertex order matters: every 10th, 5th, 2nd, every point for the
+    default four levels), as a smoothing radius of √α edges averages the pulls over thousands
+    of points anyway; the backward pulls (from every 2k-th interior target vertex) join where
+    k ≤ 2, as they only matter for detail (docs/accuracy.md measures both). A level's
+    iterations are then cheap where k > 2 (no tree of the moving template to rebuild), and
+    those coarse levels, whose slow sliding along the surface limits the accuracy, get more:
+    `iterations` are spread evenly over the levels, and the j-th coarse level from the last
+    one gets (j + 1) times its share (15, 10, 5, 5 for 20 iterations and four levels:
+    refine_schedule).
     Within a level the iterations are a fixed-point iteration X ← X + step(X), and Anderson
     acceleration (depth `anderson`, 0 = off; Walker & Ni 2011, as Yao et al. 2020 use it for
     non-rigid ICP) extrapolates from the last steps: the point where a combination of them
@@ -168,28 +191,40 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     V, F = target.vertices, target.faces
     with step("refine set-up"):
         L = meshops.uniform_laplacian(faces, n).tocsc()
+        template_normals = meshops.normals_on(faces, n)
         target_normals = meshops.vertex_normals(V, F)
         target_face_normals = meshops.face_normals(V, F)
-        sample = np.flatnonzero(target_labels == meshops.INTERIOR)[::2]
+        interior = np.flatnonzero(target_labels == meshops.INTERIOR)
+        # fixed random orders: a level's subset is a prefix (nested, independent of vertex order)
+        rng = np.random.default_rng(0)
+        order, target_order = rng.permutation(n), rng.permutation(interior)
     oriented = False
-    per_level = np.diff(np.linspace(0, iterations, levels + 1).round().astype(int))
+    alphas, strides, per_level = refine_schedule(iterations, stiffness, levels)
 
-    def pulls(X, first=None):
-        """The forward and backward pull of X: (pull (n, 3), weight (n,), energy), energy the
-        mean squared length of the counted pairs' pulls (mm²)."""
+    def pulls(X, points, sample, first=None):
+        """The forward pull of X's `points` (indices) and the backward pull of the target's
+        vertices `sample` (indices; none: no backward pull): (pull (n, 3), weight (n,),
+        energy), energy the mean squared length of the counted pairs' pulls (mm²)."""
         nonlocal oriented, target_normals, target_face_normals
         with step("refine: forward closest points"):
-            _, tri, C, bary = first if first is not None else closest_points(V, F, X, tree)
+            if first is not None:
+                _, tri, C, bary = (a[points] for a in first)
+            else:
+                _, tri, C, bary = closest_points(V, F, X[points], tree)
         with step("refine: forward weights"):
-            normals, face_normals = meshops.normals(X, faces)
+            normals, face_normals = template_normals(X)
             if not oriented:  # the first closest points tell how the meshes are wound
                 oriented = True
-                if _winding_agreement(normals, target_face_normals[tri]) < 0:
+                if _winding_agreement(normals[points], target_face_normals[tri]) < 0:
                     target_normals = -target_normals
                     target_face_normals = -target_face_normals
-            w = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
-                 & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos)).astype(float)
-            pull = (C - X) * w[:, None]
+            ok = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
+                  & ((normals[points] * target_face_normals[tri]).sum(1) > max_angle_cos))
+            w, pull = np.zeros(n), np.zeros((n, 3))
+            w[points] = ok
+            pull[points] = (C - X[points]) * ok[:, None]
+        if len(sample) == 0:
+            return pull, w, (pull ** 2).sum() / max(float(w.sum()), 1.0)
         with step("refine: backward closest points"):
             _, btri, B, bbary = closest_points(X, faces, V[sample])
         with step("refine: backward weights"):
@@ -198,34 +233,39 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
             push = (V[sample] - B) * wb[:, None]
             energy = (((pull ** 2).sum() + (push ** 2).sum())
                       / max(float(w.sum() + wb.sum()), 1.0))
-            for k in range(3):
-                idx, wk = faces[btri, k], bbary[:, k] * wb
+            for corner in range(3):
+                idx, wk = faces[btri, corner], bbary[:, corner] * wb
                 w = w + np.bincount(idx, wk, n)
                 for c in range(3):
                     pull[:, c] += np.bincount(idx, wk * push[:, c], n)
         return pull, w, energy
 
-    for level, (alpha, count) in enumerate(zip(np.geomspace(*stiffness, levels), per_level), 1):
+    for level, (alpha, k, count) in enumerate(zip(alphas, strides, per_level), 1):
         if count == 0:
             continue
-        with step(f"refine level {level} (α {alpha:.0f}, {count} iterations)"):
+        points = np.arange(n) if k == 1 else np.sort(order[:-(-n // k)])
+        sample = (np.sort(target_order[:-(-len(interior) // (2 * k))]) if k <= 2
+                  else interior[:0])
+        with step(f"refine level {level} (α {alpha:.0f}, every {k}, {count} iterations)"):
             with step("refine: smoothing factor"):
                 # symmetric positive definite: a symmetric ordering, no pivoting (SuperLU's
-                # symmetric mode): 1.6x less fill than the default, and faster to solve with
+                # symmetric mode): 1.6x less fill than the default, and faster to solve with;
+                # panel size 4 and no relaxed supernodes factor it 1.5x faster here
                 smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc(),
                               permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                              options={"SymmetricMode": True})
+                              options={"SymmetricMode": True}, relax=1, panel_size=4)
             steps_f, points_g = [], []   # Anderson history: the steps f and the points X + f
             plain = energy_before = None
             for _ in range(count):
-                pull, w, energy = pulls(X, first)
+                pull, w, energy = pulls(X, points, sample, first)
                 first = None
                 if plain is not None and energy > energy_before:
                     # the accelerated step made things worse: take the plain one instead
                     X, steps_f, points_g = plain, [], []
-                    pull, w, energy = pulls(X)
+                    pull, w, energy = pulls(X, points, sample)
                 with step("refine: smoothing solves"):
-                    f = smooth.solve(pull) / np.maximum(smooth.solve(w), 1e-6)[:, None]
+                    smoothed = smooth.solve(np.column_stack([pull, w]))
+                    f = smoothed[:, :3] / np.maximum(smoothed[:, 3], 1e-6)[:, None]
                 with step("refine: acceleration"):
                     plain, energy_before = X + f, energy
                     X = plain
