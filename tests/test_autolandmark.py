@@ -199,7 +199,6 @@ def test_landmark_auto_finds_a_sample_scans_landmarks_and_refuses_unsure_ones(tm
     assert not bad.exists()
 
 
-@pytest.mark.build
 def _simpop_cleaned(name):
     """A simpop_dev scan as read (the pipeline's clean smooths; the method is the same)."""
     path = SIMPOP / "scans" / f"{name}.ply"
@@ -232,6 +231,7 @@ def _simpop_auto_and_manual(name, template_name, tl, prior):
     return np.linalg.norm(auto["points"] - gt["landmarks_gt_posed"], axis=1), dense
 
 
+@pytest.mark.build
 @pytest.mark.skipif(not SIMPOP.is_dir(), reason="needs ../shared/data/simpop_dev")
 def test_simpop_dev_with_five_annotated_scans_gets_landmarks_and_correspondence_right():
     """simpop_dev with only the template and four more scans annotated: the other seven

@@ -109,3 +109,17 @@ def test_listed_slow_tests_and_tests_of_slow_fixtures_are_slow():
     module, fixtures = sorted(SLOW_FIXTURES.items())[0]
     assert is_slow(_Item(module, "test_any", ["tmp_path", *fixtures]))
     assert not is_slow(_Item("test_other.py", "test_any", fixtures))
+
+
+def test_every_mark_decorates_a_test():
+    """A `@pytest.mark.…` on a helper instead of the test below it (a helper inserted between
+    them) marks nothing: the test loses its `build` mark and `make test-fast` runs it."""
+    import ast
+
+    misplaced = []
+    for path in sorted(HERE.glob("test_*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and not node.name.startswith("test"):
+                misplaced += [f"{path.name}::{node.name}" for d in node.decorator_list
+                              if ast.unparse(d).startswith("pytest.mark.")]
+    assert not misplaced, misplaced
