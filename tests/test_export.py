@@ -4,14 +4,12 @@ pymeshlab; every face compared with what `facecli synth` writes."""
 
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from conftest import one_line_error, rotation, run_cli, toy_face
 
-BASELINE = Path("/tmp/base/model.npz")  # a sample_data build, when one is lying around
 K = 6  # faces in the small model
 
 
@@ -391,14 +389,10 @@ def test_export_refuses_in_one_line_and_writes_nothing(small, tmp_path, args, mo
 
 # ------------------------------------------------------------------- the sample_data model
 
-@pytest.mark.build
-def test_sample_model_exports_reconstruct_synth(request, tmp_path):
+def test_sample_model_exports_reconstruct_synth(sample_build, tmp_path):
     import h5py
 
-    if BASELINE.is_file():
-        model = BASELINE
-    else:
-        model = request.getfixturevalue("sample_build") / "model.npz"
+    model = sample_build / "model.npz"
     with h5py.File(export(model, tmp_path / "s.h5", "--format", "statismo"), "r") as f:
         check_numbers_and_strings(f)
         assert version(f) == (0, 9)
