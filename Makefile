@@ -314,8 +314,9 @@ $(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/temp
 	$(FACECLI) evaluate $(OUT) --data $(DATA) -o $@ $(EVALUATE_OPTS)
 
 # --- development ---------------------------------------------------------------------------
+# on both cores: each module's tests on one worker, the long ones first (tests/conftest.py)
 test: lint
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder
 
 # the fast core (no make, no pipeline builds): the edit-run loop, under a minute
 test-fast: $(STAMP)

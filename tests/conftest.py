@@ -3,8 +3,14 @@ and Xvfb fixtures of the rendering and viewer tests, full pipeline builds for th
 regressions (sample_data always; ../shared/data/simpop_dev when it exists), and the `build`
 marker: every test that runs make or a whole pipeline build (directly or through a fixture),
 and the few measured slow ones listed here, are marked `build`, so that `make test-fast`
-(`pytest -m "not build"`) leaves them out."""
+(`pytest -m "not build"`) leaves them out.
 
+Under pytest-xdist (`make test` runs on both cores) the whole builds are made once per run, by
+whichever worker asks first (`made_once`: a file lock in the folder the workers share), and the
+tests of one module run on one worker (`xdist_group`), so that a module's fixtures are made once."""
+
+import contextlib
+import fcntl
 import os
 import shutil
 import subprocess
@@ -98,24 +104,60 @@ def patch_scan(tmp_path):
     return tmp_path
 
 
+def shared_root(tmp_path_factory):
+    """The temporary folder all pytest-xdist workers of this run share (the parent of each
+    worker's basetemp), or the basetemp itself when pytest runs alone."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def file_lock(path):
+    """Hold an exclusive lock on `path` (created when missing): other processes wait."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def made_once(tmp_path_factory, name, create):
+    """shared_root/`name`, made by `create(folder)` once per test run: by the first worker that
+    asks, the others waiting for it; a failure fails every test that asks (with its message)
+    instead of repeating it."""
+    root = shared_root(tmp_path_factory)
+    folder, done, failed = root / name, root / f"{name}.done", root / f"{name}.failed"
+    with file_lock(root / f"{name}.lock"):
+        if failed.exists():
+            pytest.fail(f"{name} failed in another test: {failed.read_text()}", pytrace=False)
+        if not done.exists():
+            try:
+                folder.mkdir()
+                create(folder)
+            except BaseException as e:
+                failed.write_text(f"{type(e).__name__}: {e}"[-3000:])
+                raise
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def sample_build(tmp_path_factory):
-    """`make all` on sample_data into a temporary OUT."""
+    """`make all` on sample_data into a temporary OUT (once per run, shared by the workers)."""
     if not (SAMPLE / "scans").is_dir():
         pytest.skip("sample_data is missing")
-    out = tmp_path_factory.mktemp("sample_build")
-    make("all", SAMPLE, out)
-    return out
+    return made_once(tmp_path_factory, "sample_build", lambda out: make("all", SAMPLE, out))
 
 
 @pytest.fixture(scope="session")
 def simpop_build(tmp_path_factory):
-    """The model of ../shared/data/simpop_dev (template simpop01) in a temporary OUT, by make."""
+    """The model of ../shared/data/simpop_dev (template simpop01) in a temporary OUT, by make
+    (once per run, shared by the workers); no figures: not tested here."""
     if not (SIMPOP / "scans").is_dir():
         pytest.skip("../shared/data/simpop_dev is not here")
-    out = tmp_path_factory.mktemp("simpop_build")
-    make(str(out / "model.npz"), SIMPOP, out, "TEMPLATE=simpop01")  # no figures: not tested here
-    return out
+    return made_once(tmp_path_factory, "simpop_build",
+                     lambda out: make(str(out / "model.npz"), SIMPOP, out, "TEMPLATE=simpop01"))
 
 
 # -------------------------------------------------------------- rendering and the viewer
@@ -366,7 +408,36 @@ def is_slow(item):
             or bool(SLOW_FIXTURES.get(module, set()) & set(getattr(item, "fixturenames", ()))))
 
 
+# ------------------------------------------------------------- both cores (pytest-xdist)
+
+# `make test` runs pytest -n 2 --dist loadgroup --no-loadscope-reorder: each xdist_group runs on
+# one worker, in the order of the collected tests. A test's group is its module (so that each
+# module fixture is made once), but for the long tests named here, which use no module fixture:
+# each is a group alone. Under xdist the groups of FIRST start first, in that order (the
+# longest first, measured with --durations: what starts last should be short, so that both
+# workers finish together); the rest follow in collection order.
+SIMPOP_AUTO = "test_autolandmark.py::test_simpop_dev_with_five_annotated_scans_gets_landmarks_and_correspondence_right"
+ALONE = frozenset({SIMPOP_AUTO})
+FIRST = ("test_cluster", SIMPOP_AUTO, "test_model", "test_colour", "test_make_incremental")
+
+
+def xdist_group(item):
+    """The pytest-xdist group of a collected test: its own xdist_group mark's, else
+    `module.py::name` for the ALONE tests, else the module's name without .py."""
+    mark = item.get_closest_marker("xdist_group")
+    if mark is not None:
+        return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+    module = Path(str(item.fspath)).name
+    name = f"{module}::{getattr(item, 'originalname', None) or item.name.split('[')[0]}"
+    return name if name in ALONE else module.removesuffix(".py")
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if (needs_build(item) or is_slow(item)) and not item.get_closest_marker("build"):
             item.add_marker(pytest.mark.build)
+        if not item.get_closest_marker("xdist_group"):
+            item.add_marker(pytest.mark.xdist_group(xdist_group(item)))
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        rank = {g: i for i, g in enumerate(FIRST)}
+        items.sort(key=lambda item: rank.get(xdist_group(item), len(rank)))

@@ -2,15 +2,20 @@
 simulated dataset, `make all` builds of it, and byte-for-byte comparison of two builds.
 
 The dataset and the uninterrupted `make -j2 all` reference build are made once per test
-session and shared by both files (memoized here, in tmp_path_factory's folder); each test
-builds again at the reference's OUT path and removes its build when done.
+run and shared by the files that use them, across pytest-xdist workers too (conftest.made_once);
+each test builds again at the reference's OUT path, holding it alone (`reference_out`), and
+removes its build when done.
 """
 
+import contextlib
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from conftest import file_lock, made_once
 
 ROOT = Path(__file__).resolve().parents[1]
 FACECLI = ROOT / ".venv" / "bin" / "facecli"
@@ -19,21 +24,18 @@ FACECLI = ROOT / ".venv" / "bin" / "facecli"
 # so pruning and the model have something to do), 3000 vertices, a 100×50 texture
 DATASET_ARGS = ("-n", "3", "--vertices", "3000", "--texture-size", "100x50", "--seed", "7")
 
-_cache = {}
-
 
 def facecli_command():
     return [str(FACECLI)] if FACECLI.exists() else [sys.executable, "-m", "facecli"]
 
 
 def small_dataset(tmp_path_factory):
-    """The simulated dataset folder (made once per session)."""
-    if "data" not in _cache:
-        data = tmp_path_factory.mktemp("make_small") / "data"
-        subprocess.run([*facecli_command(), "simulate", str(data), *DATASET_ARGS, "-q"],
+    """The simulated dataset folder (made once per run)."""
+    def simulate(base):
+        subprocess.run([*facecli_command(), "simulate", str(base / "data"), *DATASET_ARGS, "-q"],
                        check=True, cwd=ROOT)
-        _cache["data"] = data
-    return _cache["data"]
+
+    return made_once(tmp_path_factory, "make_small", simulate) / "data"
 
 
 def make_command(data, out, jobs):
@@ -57,17 +59,30 @@ def build(data, out, jobs=2):
 
 def reference_build(tmp_path_factory):
     """(reference, out): an uninterrupted `make -j2 all` of the small dataset, made once per
-    session at path `out` and then renamed to `reference`; the tests build again at `out`
-    (free again when they return), because a few outputs name the build folder they were made
-    in (evaluation.json's "build", the source line of the figures) and so differ between two
-    OUT paths by design."""
-    if "reference" not in _cache:
-        data = small_dataset(tmp_path_factory)
-        base = tmp_path_factory.mktemp("make_builds")
+    run at path `out` and then renamed to `reference`; the tests build again at `out`
+    (`reference_out`), because a few outputs name the build folder they were made in
+    (evaluation.json's "build", the source line of the figures) and so differ between two OUT
+    paths by design."""
+    data = small_dataset(tmp_path_factory)
+
+    def reference(base):
         build(data, base / "out", jobs=2)
         (base / "out").rename(base / "reference")
-        _cache["reference"] = (base / "reference", base / "out")
-    return _cache["reference"]
+
+    base = made_once(tmp_path_factory, "make_builds", reference)
+    return base / "reference", base / "out"
+
+
+@contextlib.contextmanager
+def reference_out(tmp_path_factory):
+    """(reference, out) of reference_build, with `out` this test's alone (another test that
+    asks waits) and removed afterwards."""
+    reference, out = reference_build(tmp_path_factory)
+    with file_lock(out.parent / "out.lock"):
+        try:
+            yield reference, out
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
 
 
 def tree(out):

@@ -4,19 +4,23 @@ names (PLY/NPZ provenance records input files by folder/name and sha256, NPZ mem
 fixed date, EXR a fixed DateTime). Both builds use the same OUT path, as rebuilding `build/`
 does: evaluation.json and the figures name the build folder they were made from."""
 
-import shutil
 import subprocess
 
-from make_support import ROOT, assert_same_build, build, make_env, reference_build, small_dataset
+from make_support import (
+    ROOT,
+    assert_same_build,
+    build,
+    make_env,
+    reference_build,
+    reference_out,
+    small_dataset,
+)
 
 
 def test_make_j1_gives_the_bytes_of_make_j2(tmp_path_factory):
-    reference, out = reference_build(tmp_path_factory)  # make -j2, uninterrupted
-    try:
+    with reference_out(tmp_path_factory) as (reference, out):  # make -j2, uninterrupted
         build(small_dataset(tmp_path_factory), out, jobs=1)
         assert_same_build(reference, out)
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
 
 
 def test_an_up_to_date_build_has_nothing_to_run_but_check_data(tmp_path_factory):

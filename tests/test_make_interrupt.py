@@ -3,12 +3,11 @@ group, as a terminal or a CI runner does) leaves no temporary or partial file be
 re-running make finishes with every output byte-identical to an uninterrupted build's."""
 
 import os
-import shutil
 import signal
 import subprocess
 import time
 
-from make_support import ROOT, assert_same_build, make_command, make_env, reference_build, small_dataset, tree
+from make_support import ROOT, assert_same_build, make_command, make_env, reference_out, small_dataset, tree
 
 
 def _run_until(data, out, trigger, sig, timeout=300):
@@ -36,8 +35,7 @@ def _run_until(data, out, trigger, sig, timeout=300):
 
 def test_killed_make_resumes_to_identical_results(tmp_path_factory):
     data = small_dataset(tmp_path_factory)
-    reference, out = reference_build(tmp_path_factory)
-    try:
+    with reference_out(tmp_path_factory) as (reference, out):
         # SIGTERM while the first registrations run, SIGINT while textures are warped
         for trigger, sig in (("landmarks/*.json", signal.SIGTERM),
                              ("textures/*.exr", signal.SIGINT)):
@@ -53,5 +51,3 @@ def test_killed_make_resumes_to_identical_results(tmp_path_factory):
                              capture_output=True, text=True)
         assert res.returncode == 0, res.stderr[-3000:]
         assert_same_build(reference, out)
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
