@@ -4,13 +4,10 @@ Reads the build through facecli.formats.build.Build, calls facecli.evaluate.eval
 writes the JSON (docs/evaluation.md) and the plots of facecli.figures.evaluation_figures.
 """
 
-import contextlib
-import glob
-import os
-import sys
 
 import click
 
+from facecli.blas import one_blas_thread
 from facecli.cli import options as opt
 from facecli.cli.runner import say, stage
 from facecli.errors import InputError
@@ -75,7 +72,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, fold
         raise InputError(f"{build.model}: built from other scans than {build.aligned}")
     registrations, note = _registrations(build, names, data)
     try:
-        with _single_threaded_blas():
+        with one_blas_thread():
             report = evaluate_build(aligned, model, registrations, note, build=out_dir,
                                     samples=samples, seed=seed, max_points=max_points,
                                     folds=folds, dense_modes=dense_modes,
@@ -153,37 +150,3 @@ def _warp_gaps(build, pruned_vertices, scans):
                 read_landmark_json(lm)["points"])
 
 
-@contextlib.contextmanager
-def _single_threaded_blas():
-    """One OpenBLAS thread while the evaluation runs, unless the user chose
-    (OPENBLAS_NUM_THREADS): it makes thousands of small matrix products, which threads slow
-    down (3× on a shared 2-core machine), and its figures then do not depend on the machine's
-    core count. Uses the setter of the OpenBLAS bundled with numpy (a numpy without one keeps
-    its threads); the previous count comes back afterwards (a host process, e.g. a Dask worker
-    running commands in-process, keeps its own)."""
-    import ctypes
-
-    lib = None
-    if "OPENBLAS_NUM_THREADS" not in os.environ:
-        root = os.path.dirname(os.path.dirname(sys.modules["numpy"].__file__))
-        for path in (glob.glob(os.path.join(root, "numpy.libs", "*openblas*"))
-                     + glob.glob(os.path.join(root, "numpy", ".dylibs", "*openblas*"))):
-            lib = ctypes.CDLL(path)
-            names = [(f"{p}openblas_set_num_threads{s}", f"{p}openblas_get_num_threads{s}")
-                     for p in ("scipy_", "") for s in ("64_", "")]
-            found = [(getattr(lib, a), getattr(lib, b)) for a, b in names
-                     if hasattr(lib, a) and hasattr(lib, b)]
-            if found:
-                set_threads, get_threads = found[0]
-                break
-        else:
-            lib = None
-    if lib is None:
-        yield
-        return
-    before = get_threads()
-    set_threads(1)
-    try:
-        yield
-    finally:
-        set_threads(before)

@@ -27,7 +27,7 @@ from facecli.errors import FaceCliError, InputError, LandmarkError
 @opt.max_texels()
 @opt.units("mm", "The scan's length unit; it is converted to mm. annotate-import reads this "
                  "from the cleaned PLY and converts the landmarks alike.")
-@stage
+@stage(one_thread=True)
 def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
           max_vertices, max_texels, units):
     """Clean a raw scan (PLY or OBJ+MTL) into OUTPUT.ply (+ its texture beside it).
@@ -100,7 +100,7 @@ def _units_hint(vertices):
                    "swap: relabel them left for right first (a file annotated from the "
                    "subject's point of view); ignore: skip the label checks (the face's "
                    "shape is still checked).")
-@stage
+@stage(one_thread=True)
 def annotate_import(landmarks, mesh_path, output, max_distance, units, left_right):
     """Import a landmark file (.pp, .csv, .json, .mrk.json, .fcsv) onto MESH as canonical JSON.
 
@@ -147,7 +147,7 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
                    "closest-point step (0: the paper's method), Anderson-accelerated; the "
                    "coarse levels run 3x and 2x more, cheaper iterations (20: 15, 10, 5, 5). 20 "
                    "(make all's) cut the error by almost a third on simulated scans, in ~3 s.")
-@stage
+@stage(one_thread=True)
 def register(template, template_landmarks, scan, scan_landmarks, output, refine):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
 
@@ -199,7 +199,7 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
                    "texture image of its own.")
 @opt.max_texels()
 @opt.output("Pruned template PLY; its landmarks go beside it as .json.")
-@stage
+@stage(one_thread=True)
 def prune(registrations, template, template_landmarks, texture_size, max_texels, output):
     """Prune the template to the extent present in every scan.
 
@@ -274,7 +274,7 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
 @click.option("--template", required=True, type=opt.PathArg,
               help="The pruned template (from `facecli prune`).")
 @opt.output("The registration cropped to the pruned template.")
-@stage
+@stage(one_thread=True)
 def crop(registration, template, output):
     """Crop a registration against the full template to the pruned template's vertices."""
     from facecli.provenance import record
@@ -310,7 +310,7 @@ def crop(registration, template, output):
               help="Texture size WxH (default: the template's texture image size).")
 @opt.max_texels()
 @opt.output("Warped texture: EXR (float, linear RGB, alpha = mask); a PNG preview beside it.")
-@stage
+@stage(one_thread=True)
 def texwarp(scan, scan_landmarks, template, template_landmarks, registered, method, size,
             max_texels, output):
     """Warp the texture of (cleaned) SCAN into the template's texture space.

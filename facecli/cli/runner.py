@@ -37,16 +37,17 @@ def warn(message):
     click.echo(message, err=True)
 
 
-def stage(func=None, *, atomic=True):
+def stage(func=None, *, atomic=True, one_thread=False):
     """Decorate a command: -q option, one-line errors with their exit codes, timing.
 
     With atomic (the default) the command runs inside facecli.formats.atomic.all_or_nothing():
     when it fails or is interrupted, the outputs it had written are removed again (the viewer,
-    which saves files on request while it runs, is not atomic). The command returns its report
-    line (or None). Exit codes: facecli.errors.
+    which saves files on request while it runs, is not atomic). With one_thread (the per-scan
+    stages) it runs with one OpenBLAS thread (facecli.blas.one_blas_thread). The command
+    returns its report line (or None). Exit codes: facecli.errors.
     """
     if func is None:
-        return functools.partial(stage, atomic=atomic)
+        return functools.partial(stage, atomic=atomic, one_thread=one_thread)
 
     @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
     @functools.wraps(func)
@@ -57,6 +58,10 @@ def stage(func=None, *, atomic=True):
         name = _command_name(func)
         _quiet[0] = quiet
         group = all_or_nothing() if atomic else contextlib.nullcontext()
+        if one_thread:
+            from facecli.blas import one_blas_thread
+
+            group = _both(group, one_blas_thread())
         previous = _install_signal_handlers(name)
         try:
             try:
@@ -99,6 +104,12 @@ def stage(func=None, *, atomic=True):
             say(f"{message} [{time.perf_counter() - start:.2f} s]")
 
     return wrapper
+
+
+@contextlib.contextmanager
+def _both(first, second):
+    with first, second:
+        yield
 
 
 def _command_name(func):
