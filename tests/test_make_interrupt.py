@@ -10,13 +10,23 @@ import time
 from make_support import ROOT, assert_same_build, make_command, make_env, reference_out, small_dataset, tree
 
 
+def _terminal_signals():
+    """In make's process before it starts: SIGINT and SIGTERM at their defaults, as under a
+    terminal. A shell that starts `make test` in the background without job control (`cmd &` in
+    a script) hands every process below it SIGINT ignored, and make keeps a signal ignored that
+    was ignored when it started: it would finish the build whenever no facecli process happened
+    to be running when the signal came."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _run_until(data, out, trigger, sig, timeout=300):
     """Start `make -j2 all`; when a file matching glob `trigger` appears under OUT (the build
     is then in the middle of the next stages), send `sig` to make's process group. Returns
     make's exit code and whether the signal was sent before make finished."""
     proc = subprocess.Popen(make_command(data, out, 2), cwd=ROOT, env=make_env(),
                             start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_terminal_signals)
     start, sent = time.monotonic(), False
     while proc.poll() is None and time.monotonic() - start < timeout:
         if list(out.glob(trigger)):
