@@ -51,7 +51,7 @@ def test_the_per_scan_stages_run_with_one_thread_and_the_all_scan_steps_keep_the
         yield
 
     monkeypatch.setattr(blas, "one_blas_thread", recording)
-    with CliRunner().isolated_filesystem(temp_dir=tmp_path):
-        result = CliRunner().invoke(main, args)
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(main, args)
     assert result.exit_code != 0  # missing inputs: a one-line error, but the stage ran
     assert bool(entered) == one_thread, result.output
