@@ -394,9 +394,15 @@ SLOW_TESTS = frozenset({
     "test_figure_framing.py::test_registration_figure_lists_the_landmark_residuals",
     "test_landmark_files.py::test_slicer_files_with_default_labels_and_title_case_import",
     "test_scale.py::test_streamed_align_and_pca_give_the_in_memory_model_to_float32_precision",
+    # measured 8-13 s each (make test-fast took 75 s idle with them)
+    "test_scale.py::test_synth_reads_the_bases_by_runs_and_gives_the_faces_of_the_whole_model",
+    "test_annotation_checks.py::test_left_right_swap_is_suggested_only_for_a_true_mirror_relabelling",
+    "test_scale.py::test_pca_peak_memory_does_not_grow_with_the_number_of_faces",
+    "test_evaluate_scale.py::test_memory_does_not_grow_with_the_number_of_examples",
 })
 # module -> fixtures whose setup takes several seconds: every test using one is slow
 SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_register_invariance.py": {"pair"},
+                 "test_refine.py": {"pair"},
                  "test_export.py": {"small"}}
 
 
