@@ -4,8 +4,8 @@ evaluate makes thousands of small matrix products, which threads slow down (3× 
 2-core machine), and its figures then do not depend on the machine's core count. The per-scan
 stages (clean, annotate-import, register, prune, crop, texwarp, the registration figure, the
 landmark commands) run side by side under `make -j` or on Dask workers: their small products
-gain nothing from a second thread, whose busy-waiting cost register 0.7 s of CPU per scan
-(3.80 -> 3.13 s, the same wall time; docs/accuracy.md).
+gain nothing from a second thread, whose busy-waiting cost register 0.5 s of CPU per scan
+(3.80 -> 3.29 s, the same wall time; docs/accuracy.md).
 """
 
 import contextlib

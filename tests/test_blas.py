@@ -14,23 +14,24 @@ def _counts():
     return [get() for _, get in blas._openblas_setters()]
 
 
-def test_one_blas_thread_inside_the_block_and_the_counts_back_after(monkeypatch):
-    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+@pytest.fixture
+def two_threads():
+    """Every bundled OpenBLAS set to two threads (skips without one)."""
     if not blas._openblas_setters():
         pytest.skip("no bundled OpenBLAS")
     for set_threads, _ in blas._openblas_setters():
         set_threads(2)
+
+
+def test_one_blas_thread_inside_the_block_and_the_counts_back_after(monkeypatch, two_threads):
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     with blas.one_blas_thread():
         assert _counts() == [1] * len(_counts())
     assert _counts() == [2] * len(_counts())
 
 
-def test_the_users_choice_of_threads_is_left_alone(monkeypatch):
+def test_the_users_choice_of_threads_is_left_alone(monkeypatch, two_threads):
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
-    if not blas._openblas_setters():
-        pytest.skip("no bundled OpenBLAS")
-    for set_threads, _ in blas._openblas_setters():
-        set_threads(2)
     with blas.one_blas_thread():
         assert _counts() == [2] * len(_counts())
 

@@ -21,7 +21,6 @@ from facecli.stages import rigid
 ITERATIONS = 30            # non-rigid ICP iterations of register_free
 AFFINE_ITERATIONS = 30     # affine ICP iterations before them
 AMBIGUOUS = 1.15           # a second pose this close (residual ratio) is followed through too
-STIFFNESS = (3000.0, 30.0)
 DEFAULT_SPREAD_MM = 2.0    # a landmark's spread when only the template is annotated
 MAX_CONFIDENCE_MM = 5.0    # auto_landmarks: a landmark less sure than this is an error
 OUTLIER_MM = 10.0          # landmark_prior: an annotation this far from the others is left out
@@ -35,7 +34,7 @@ def register_free(template_vertices, template_faces, target, template_labels=Non
     template_vertices (n, 3), template_faces (m, 3), template_labels (n,) boundary labels
     (computed when None). The rigid start (rigid.pose_search, with scale) places the template;
     the scan is cut to the face region it covers (rigid.face_region); an affine ICP takes up
-    the face's proportions; register.refine_warp (`iterations`, stiffness STIFFNESS) moves
+    the face's proportions; register.refine_warp (`iterations`, its default stiffness) moves
     the template onto the region. When another pose more than 30° away fits almost as well
     (residual within AMBIGUOUS of the best), both are followed through and the one whose
     registration fits the scan better wins.
@@ -81,8 +80,7 @@ def _register_from(TV, TF, template_labels, target, A, b, iterations, margin):
                                rigid.Target.of_mesh(face.vertices, face.faces, face_labels),
                                A, b, AFFINE_ITERATIONS)
     tree = surface_tree(face.vertices, face.faces)
-    X = refine_warp(TV @ A.T + b, TF, template_labels, face, face_labels, tree, iterations,
-                    stiffness=STIFFNESS)
+    X = refine_warp(TV @ A.T + b, TF, template_labels, face, face_labels, tree, iterations)
     d, tri, _, bary = closest_points(face.vertices, face.faces, X, tree)
     inside = meshops.point_boundary_label(face.faces, face_labels, tri, bary) == meshops.INTERIOR
     return {"vertices": X, "residual": d, "fit": rigid.robust_residual(d, inside),
