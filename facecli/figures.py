@@ -3,8 +3,11 @@
 Each function takes arrays (or a facecli.model.AppearanceModel) and returns an
 image (H, W, 3) float32 sRGB in [0, 1], row 0 at the top, on a white background; none of them
 reads or writes files or prints. Faces are drawn by facecli.render (offscreen OpenGL), text and
-plots by matplotlib (Agg). The evaluation plots (evaluation_figures: compactness,
-generalization, specificity) are matplotlib Figures instead, for the caller to save.
+plots by matplotlib (Agg), except in the registration figure: it is drawn once per scan, each in
+its own process, so it and distance_colors compose with Pillow (_Picture, _colorbar: the same
+layout, DejaVu Sans text, YlOrRd scale and colour bar) and import no matplotlib, whose import
+alone took 0.4 s of the process's CPU (issue 10). The evaluation plots (evaluation_figures:
+compactness, generalization, specificity) are matplotlib Figures instead, for the caller to save.
 """
 
 import numpy as np
@@ -17,6 +20,10 @@ LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_lef
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
 INVALID_COLOR = (0.15, 0.45, 0.95)
 DISTANCE_CMAP = "YlOrRd"
+# matplotlib's YlOrRd: ColorBrewer's nine colours, interpolated linearly into 256 levels
+# (distance_cmap draws it without matplotlib; tests/test_figures_pillow.py compares the two)
+YLORRD = ("#ffffcc", "#ffeda0", "#fed976", "#feb24c", "#fd8d3c", "#fc4e2a", "#e31a1c",
+          "#bd0026", "#800026")
 # top of the registration figures' colour scale, mm: one fixed scale, so that every scan's
 # figure (each drawn in its own process) shows the same distance in the same colour. About a
 # scanner's point spacing: a registration whose points lie on the scan stays pale, one that
@@ -60,6 +67,114 @@ class _Canvas:
         self.fig.canvas.draw()
         rgba = np.asarray(self.fig.canvas.buffer_rgba())
         return rgba[:, :, :3].astype(np.float32) / 255.0
+
+
+class _Picture:
+    """An RGB image of an exact pixel size drawn by Pillow, addressed in pixels from the
+    top-left like _Canvas (text sizes in points at DPI, DejaVu Sans as matplotlib's). The
+    registration figure, drawn once per scan in its own process, uses it: Pillow imports in a
+    few ms, matplotlib in about 0.4 s."""
+
+    def __init__(self, width, height):
+        from PIL import Image, ImageDraw
+
+        self.w, self.h = int(width), int(height)
+        self.im = Image.new("RGB", (self.w, self.h), "white")
+        self.draw = ImageDraw.Draw(self.im)
+
+    def image(self, x, y, img):
+        """Paste image (h, w, 3|4) float in [0, 1] with its top-left corner at pixel (x, y), 1:1
+        (truncated to 8 bits as matplotlib's figimage does)."""
+        from PIL import Image
+
+        rgb = (np.clip(np.asarray(img, np.float32)[:, :, :3], 0, 1) * 255).astype(np.uint8)
+        self.im.paste(Image.fromarray(np.ascontiguousarray(rgb), "RGB"), (int(x), int(y)))
+
+    def text(self, x, y, s, size=14, ha="center", va="center", color="black", weight="normal",
+             rotation=0, stroke=0.0):
+        """Text at (x, y) aligned as matplotlib's ha/va; rotation 0 or 90 (reading upwards);
+        stroke: a white outline, its width in points (matplotlib's withStroke linewidth)."""
+        font = _font(size, weight == "bold")
+        fill = _rgb255(color)
+        # matplotlib aligns the box from the line's descent to its ascent (ink, at least those of
+        # "lp"), and ha the advance width; Pillow's anchors are the font's: place the baseline
+        asc, desc = _extent(font, s)
+        drop = {"top": asc, "center": (asc - desc) / 2, "bottom": -desc, "baseline": 0.0,
+                "center_baseline": asc / 2}[va]
+        h = {"left": "l", "center": "m", "right": "r"}[ha]
+        if rotation == 0:
+            self.draw.text((x, y + drop), s, font=font, fill=fill, anchor=h + "s",
+                           stroke_width=stroke * DPI / 72 / 2, stroke_fill="white")
+            return
+        from PIL import Image, ImageDraw
+
+        assert rotation == 90, rotation
+        w = font.getlength(s)
+        pad = 2
+        mask = Image.new("L", (int(np.ceil(w)) + 2 * pad, int(np.ceil(asc + desc)) + 2 * pad))
+        ImageDraw.Draw(mask).text((pad, pad + asc), s, font=font, fill=255, anchor="ls")
+        mask = mask.transpose(Image.Transpose.ROTATE_90)  # counter-clockwise: reads upwards
+        # the rotated box: asc + desc wide (its left edge the ascent), w high
+        x0 = {"left": x, "center": x - (asc + desc) / 2, "right": x - asc - desc}[ha]
+        y0 = {"top": y, "center": y - w / 2, "bottom": y - w}[va]
+        self.im.paste(fill, (round(x0 - pad), round(y0 - (mask.height - pad - w))), mask)
+
+    def array(self):
+        return np.asarray(self.im, np.float32) / 255.0
+
+
+def _font_file(bold=False):
+    """DejaVu Sans (regular or bold): the TTF matplotlib ships and draws its text in, found
+    without importing matplotlib; '' when there is no matplotlib."""
+    import importlib.util
+    import os
+
+    spec = importlib.util.find_spec("matplotlib")
+    if spec is None or not spec.submodule_search_locations:
+        return ""
+    return os.path.join(spec.submodule_search_locations[0], "mpl-data", "fonts", "ttf",
+                        "DejaVuSans-Bold.ttf" if bold else "DejaVuSans.ttf")
+
+
+_FONTS = {}
+
+
+def _font(size, bold=False):
+    """The Pillow font of `size` points at DPI (size * DPI / 72 px, as matplotlib sizes text):
+    DejaVu Sans, or Pillow's own default font when its file is missing."""
+    from PIL import ImageFont
+
+    key = (float(size), bool(bold))
+    if key not in _FONTS:
+        px = size * DPI / 72
+        try:
+            _FONTS[key] = ImageFont.truetype(_font_file(bold), px,
+                                             layout_engine=ImageFont.Layout.BASIC)
+        except OSError:
+            _FONTS[key] = ImageFont.load_default(px)
+    return _FONTS[key]
+
+
+def _extent(font, s):
+    """The ascent and descent (px, ink) of text s, at least those of "lp": what matplotlib
+    aligns a line of text by."""
+    _, t, _, b = font.getbbox(s, anchor="ls")
+    _, t0, _, b0 = font.getbbox("lp", anchor="ls")
+    return float(max(-t, -t0)), float(max(b, b0))
+
+
+def _rgb255(color):
+    """A colour as matplotlib spells them here ('black', 'white', '0.3' grey, '#b2182b', or
+    an RGB(A) tuple in [0, 1]) as an 8-bit RGB tuple."""
+    if isinstance(color, str):
+        named = {"black": (0, 0, 0), "white": (255, 255, 255)}
+        if color in named:
+            return named[color]
+        if color.startswith("#"):
+            return tuple(int(color[i:i + 2], 16) for i in (1, 3, 5))
+        g = round(float(color) * 255)
+        return (g, g, g)
+    return tuple(round(float(v) * 255) for v in tuple(color)[:3])
 
 
 def placeholder(title, message, width=1000, height=420):
@@ -320,16 +435,11 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     colour scale's top, mm), above (points beyond it); with both landmark sets also
     residuals (9,) mm, residual_mean, residual_max).
     """
-    import matplotlib.patheffects as pe
-    from matplotlib import cm, colormaps
-    from matplotlib.colors import Normalize
-
     RV = np.asarray(reg_vertices, np.float64)
     SV = np.asarray(scan_vertices, np.float64)
     d = registration_distances(RV, reg_faces, SV, scan_faces)
     valid = np.ones(len(RV), bool) if valid is None else np.asarray(valid, bool)
     colors = distance_colors(d, max_distance, valid)
-    cmap = colormaps[DISTANCE_CMAP]
     SL = None if scan_landmarks is None else np.asarray(scan_landmarks, np.float64)
     RL = None if reg_landmarks is None else np.asarray(reg_landmarks, np.float64)
     frame = R.face_frame(SV, landmarks=SL)
@@ -355,7 +465,7 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     left, top, bar_w = 110, 110, 190
     foot = 60 + (84 if residuals is not None else 0)
     width, height = left + 2 * pw + bar_w, top + 2 * ph + foot
-    c = _Canvas(width, height)
+    c = _Picture(width, height)
     c.text(width / 2, 26, title or "registration check", size=18, weight="bold")
     c.text(width / 2, 54, f"{stats['n']} template points: two-sided distance to the scan, mean "
            f"{stats['mean']:.2f} mm, p95 {stats['p95']:.2f} mm, max {stats['max']:.2f} mm; "
@@ -371,15 +481,12 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
         if residuals is not None and view == "front":
             for i, (x, y) in enumerate(cam.project(SL, pw, ph)):
                 c.text(left + pw + x + 8, top + y - 8, str(i + 1), size=11, weight="bold",
-                       ha="left", color="0.1",
-                       path_effects=[pe.withStroke(linewidth=3, foreground="white")])
-    ax = c.axes(left + 2 * pw + 30, top + 40, 22, 2 * ph - 160)
-    c.fig.colorbar(cm.ScalarMappable(Normalize(0, max_distance), cmap), cax=ax,
-                   extend="max" if d.max() > max_distance else "neither")
-    ax.set_ylabel(f"distance (mm), fixed scale 0–{max_distance:g} mm", fontsize=13)
-    ax.tick_params(labelsize=11)
+                       ha="left", color="0.1", stroke=3)
+    _colorbar(c, left + 2 * pw + 30, top + 40, 22, 2 * ph - 160, max_distance,
+              f"distance (mm), fixed scale 0–{max_distance:g} mm", d.max() > max_distance)
     bx, by = left + 2 * pw + 30, top + 2 * ph - 90
-    c.fig.add_artist(_swatch(c, bx, by, INVALID_COLOR))
+    c.draw.rectangle([bx, by, bx + 22, by + 22], fill=_rgb255(INVALID_COLOR),
+                     outline=_rgb255("0.3"))
     c.text(bx + 30, by + 11, "not valid", size=12, ha="left")
     c.text(bx + 30, by + 31, "(over a hole)", size=10, ha="left", color="0.4")
     y0 = top + 2 * ph
@@ -405,20 +512,93 @@ def distance_colors(distances, max_distance=DISTANCE_SCALE_MM, valid=None):
     (DISTANCE_CMAP; beyond it the top colour); points not valid (valid (n,) bool False) in
     INVALID_COLOR. A distance's colour depends on nothing else: the same mm is the same colour
     on every scan's figure."""
-    from matplotlib import colormaps
-
     d = np.asarray(distances, np.float64)
-    colors = colormaps[DISTANCE_CMAP](np.clip(d / max_distance, 0, 1))[:, :3]
+    colors = distance_cmap(np.clip(d / max_distance, 0, 1))
     if valid is not None:
         colors[~np.asarray(valid, bool)] = INVALID_COLOR
     return colors
 
 
-def _swatch(c, x, y, color, size=22):
-    from matplotlib.patches import Rectangle
+def _distance_lut():
+    anchors = np.array([_rgb255(h) for h in YLORRD], np.float64) / 255
+    x, t = np.linspace(0, 1, len(anchors)), np.linspace(0, 1, 256)
+    return np.stack([np.interp(t, x, anchors[:, k]) for k in range(3)], axis=1)
 
-    return Rectangle((x / c.w, 1 - (y + size) / c.h), size / c.w, size / c.h,
-                     transform=c.fig.transFigure, facecolor=color, edgecolor="0.3")
+
+_DISTANCE_LUT = _distance_lut()
+
+
+def distance_cmap(x):
+    """DISTANCE_CMAP's RGB colours (..., 3) in [0, 1] of values x in [0, 1] (below: the first
+    colour, above: the last; NaN: black), as matplotlib's colormaps["YlOrRd"](x)[..., :3]
+    gives them (its 256-level table, level floor(256 x)) without importing matplotlib."""
+    x = np.asarray(x, np.float64)
+    bad = np.isnan(x)
+    level = np.clip(np.floor(np.where(bad, 0, x) * 256), 0, 255).astype(np.intp)
+    rgb = _DISTANCE_LUT[level]
+    rgb[bad] = 0.0
+    return rgb
+
+
+def _ticks(vmax, nbins=9):
+    """The ticks on 0..vmax that matplotlib's colour bar puts there (MaxNLocator: steps 1, 2,
+    2.5, 5, 10 times a power of ten, at most nbins + 1 ticks; 9 bins for a long bar), and their
+    labels as its ScalarFormatter writes them (one number of decimals for all)."""
+    import math
+
+    raw = vmax / nbins
+    scale = 10.0 ** math.floor(math.log10(raw))
+    step = next(k * scale for k in (0.1, 0.2, 0.25, 0.5, 1, 2, 2.5, 5, 10, 20)
+                if k * scale >= raw * (1 - 1e-10))
+    ticks = np.arange(0, vmax + step * 1e-9, step)
+    ticks = ticks[ticks <= vmax * (1 + 1e-10)]
+    locs = np.append(ticks, [0.0, vmax])
+    oom = math.floor(math.log10(np.ptp(locs)))
+    decimals = max(0, 3 - oom)
+    while decimals >= 0 and np.abs(locs - np.round(locs, decimals)).max() < 1e-3 * 10.0 ** oom:
+        decimals -= 1
+    return ticks, [f"{t:.{decimals + 1}f}" for t in ticks]
+
+
+def _colorbar(c, x, y, w, h, vmax, label, extend_max):
+    """matplotlib's vertical colour bar of DISTANCE_CMAP on 0..vmax in the pixel box (x, y, w, h)
+    of a _Picture: ticks and labels on the right, the label beside them reading upwards; with
+    extend_max the bar is 1/1.05 of the box and a triangle in the top colour (matplotlib's
+    'extend max', extendfrac 0.05) fills the rest."""
+    from PIL import Image, ImageDraw
+
+    bar_h = h / 1.05 if extend_max else h
+    top, bottom = y + h - bar_h, y + h
+    rows = np.arange(int(np.floor(top)), int(np.ceil(bottom)))
+    v = (bottom - (rows + 0.5)) / bar_h
+    strip = np.round(distance_cmap(np.clip(v, 0, 1)) * 255).astype(np.uint8)  # as Agg rounds
+    c.im.paste(Image.fromarray(np.ascontiguousarray(np.repeat(strip[:, None], w, axis=1)), "RGB"),
+               (x, int(rows[0])))
+    black = (0, 0, 0)
+    c.draw.line([(x - 1, top), (x - 1, bottom)], fill=black)
+    c.draw.line([(x + w, top), (x + w, bottom)], fill=black)
+    c.draw.line([(x - 1, bottom), (x + w, bottom)], fill=black)
+    if not extend_max:
+        c.draw.line([(x - 1, top - 1), (x + w, top - 1)], fill=black)
+    else:  # the triangle, drawn 4x larger and scaled down (anti-aliased edges)
+        k, x0, y0 = 4, x - 3, y - 3
+        tri = Image.new("RGBA", ((w + 6) * k, int(np.ceil(top - y0 + 1)) * k), (255, 255, 255, 0))
+        pts = [((x - 0.5 - x0) * k, (top - y0) * k), ((x + w / 2 - x0) * k, (y - y0) * k),
+               ((x + w + 0.5 - x0) * k, (top - y0) * k)]
+        g = ImageDraw.Draw(tri)
+        g.polygon(pts, fill=_rgb255(distance_cmap(1.0)) + (255,))  # the 'over' colour
+        g.line(pts, fill=black + (255,), width=k, joint="curve")
+        tri = tri.resize((tri.width // k, tri.height // k), Image.Resampling.BOX)
+        c.im.paste(tri, (x0, y0), tri)
+    ticks, labels = _ticks(vmax)
+    font = _font(11)
+    right = x + w
+    for t, s in zip(ticks, labels):
+        ty = round(bottom - t / vmax * bar_h)
+        c.draw.line([(x + w, ty), (x + w + 4, ty)], fill=black)  # 3.5 pt out
+        c.text(x + w + 4.9 + 4.9, ty, s, size=11, ha="left", va="center_baseline")  # 3.5 pt pad
+        right = max(right, x + w + 9.8 + font.getlength(s))
+    c.text(right + 5.6, (top + bottom) / 2, label, size=13, ha="left", rotation=90)  # 4 pt pad
 
 
 # ----------------------------------------------------------------------------------- helpers

@@ -72,6 +72,10 @@ STAGES = {  # command: what its process must not import
     "crop": GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
     "texwarp": GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
                            "h5py", "dask"},
+    # the registration figure: offscreen OpenGL for the faces, Pillow for the rest (matplotlib
+    # alone was 0.4 s of its import time)
+    "render registration": {"matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage",
+                            "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
 }
 
 
@@ -81,8 +85,10 @@ def test_the_command_line_and_its_help_import_no_heavy_library():
 
 
 @pytest.mark.parametrize("command", list(STAGES))
-def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command):
+def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command, request):
     d = files
+    if command.startswith("render"):
+        request.getfixturevalue("gl")  # skips without offscreen OpenGL
     args = {
         "clean": (d / "scan.ply", "-o", tmp_path / "c.ply", "--smooth-steps", "1"),
         "annotate-import": (d / "scan.csv", "--mesh", d / "clean/scan.ply", "-o", tmp_path / "l.json"),
@@ -93,7 +99,10 @@ def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command)
         "texwarp": (d / "clean/shifted.ply", d / "lm/shifted.json", "--template",
                     d / "template/template.ply", "--registered", d / "registered/shifted.ply",
                     "-o", tmp_path / "t.exr"),
+        "render registration": (d / "registered/shifted.ply", d / "clean/shifted.ply",
+                                "--landmarks", d / "lm/shifted.json", "--template-landmarks",
+                                d / "template/template.json", "-o", tmp_path / "r.png"),
     }[command]
-    got = imported(command, *args, "-q")
+    got = imported(*command.split(), *args, "-q")
     assert "numpy" in got  # the probe sees the stage's imports
     assert not got & STAGES[command], sorted(got & STAGES[command])

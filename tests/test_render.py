@@ -315,6 +315,80 @@ def test_render_registration_colour_scale_defaults_to_the_figures_fixed_scale():
     assert param.default == DISTANCE_SCALE_MM
 
 
+def test_distance_colours_are_matplotlibs_ylorrd_without_matplotlib():
+    """The registration figure draws without matplotlib (its import was 0.4 s of each scan's
+    figure): figures.distance_cmap is YlOrRd's 256-level table, the same colours."""
+    from matplotlib import colormaps
+
+    from facecli.figures import DISTANCE_CMAP, distance_cmap, distance_colors
+
+    cmap = colormaps[DISTANCE_CMAP]
+    x = np.concatenate([np.linspace(0, 1, 100_001), np.arange(257) / 256,
+                        np.nextafter(np.arange(1, 257) / 256, 0),
+                        np.random.default_rng(0).random(10_000), [0.0, 1.0]])
+    diff = np.abs(distance_cmap(x) - cmap(x)[:, :3])
+    assert diff.max() <= 1e-9, diff.max()  # well inside 1/255
+    d = np.array([-1.0, 0.0, 0.3, 0.999, 1.0, 2.0, 7.5, np.inf])
+    for scale in (1.0, 2.0, 0.25):
+        want = cmap(np.clip(d / scale, 0, 1))[:, :3]
+        assert np.abs(distance_colors(d, scale) - want).max() <= 1e-9
+    assert np.array_equal(distance_cmap([np.nan]), cmap([np.nan])[:, :3])  # black
+
+
+@pytest.mark.parametrize("vmax", [1.0, 0.5, 2.0, 1.5, 3.0, 0.3, 0.25, 5.0, 0.7, 10.0, 0.05])
+def test_registration_colour_bar_has_matplotlibs_ticks_and_labels(vmax):
+    """The colour bar's ticks and their labels are those matplotlib's colorbar gives the same
+    bar (22 x 800 px at DPI 100, 11 pt labels) on 0..vmax mm."""
+    from matplotlib import cm
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    from facecli.figures import _ticks
+
+    fig = Figure(figsize=(11.8, 12.54), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes([1020 / 1180, 1 - 990 / 1254, 22 / 1180, 840 / 1254])
+    cb = fig.colorbar(cm.ScalarMappable(Normalize(0, vmax), "YlOrRd"), cax=ax, extend="max")
+    ax.tick_params(labelsize=11)
+    fig.canvas.draw()
+    want = [(t, lab.get_text()) for t, lab in zip(cb.get_ticks(), ax.get_yticklabels())
+            if -1e-12 <= t <= vmax * (1 + 1e-12)]
+    ticks, labels = _ticks(vmax)
+    assert [(round(t, 9), s) for t, s in zip(ticks, labels)] == \
+        [(round(t, 9), s) for t, s in want]
+
+
+@pytest.mark.usefixtures("gl")
+@pytest.mark.parametrize("beyond", [False, True])
+def test_registration_figure_colour_bar_shows_the_scale_and_its_arrow(beyond):
+    """The colour bar (Pillow) at registration_figure's layout: the box right of the two panel
+    columns, 22 px wide, 1.0 mm at the top, 0 at the bottom, in distance_colors' colours; the
+    triangle above it ('extend max') only when some distance is beyond the scale."""
+    from facecli.figures import distance_colors, registration_figure
+
+    V, F, uv = curved_patch()
+    off = np.full(len(V), 0.2)
+    if beyond:
+        off[: len(V) // 50] = 3.0
+    img, st = registration_figure(V + [0.0, 0.0, 1.0] * off[:, None], F, V, F)
+    assert (st["above"] > 0) == beyond
+    left, top, pw, ph = 110, 110, 440, 500  # registration_figure's layout
+    x, y, w, h = left + 2 * pw + 30, top + 40, 22, 2 * ph - 160
+    bar_h = h / 1.05 if beyond else h
+    col = img[:, x + w // 2]
+    for v in (0.05, 0.3, 0.5, 0.8, 0.97):
+        row = int(y + h - v * bar_h)
+        assert np.abs(col[row] - distance_colors([v])[0]).max() < 2 / 255, (v, col[row])
+    arrow = col[y + 8:int(y + h - h / 1.05) - 2]  # the triangle, below its tip (or the bar)
+    top_colour = distance_colors([1.0])[0]
+    assert (np.abs(arrow - top_colour).max(1) < 2 / 255).all() == beyond
+    assert (col[y - 20:y - 2] > 0.99).all()  # the box's top: the tip, or the bar's top edge
+    assert (col[y - 1] < 0.2).all() == (not beyond)
+    assert (img[y:y + h, x + w + 12:x + w + 40] < 0.5).any()  # the tick labels
+    assert (img[top:top + 2 * ph, left + 2 * pw + 70:] < 0.5).any()  # the axis label
+
+
 def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp_path):
     bad = tmp_path / "notamodel.npz"
     np.savez(bad, x=np.zeros(3))
