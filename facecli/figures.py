@@ -21,7 +21,7 @@ LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_lef
 INVALID_COLOR = (0.15, 0.45, 0.95)
 DISTANCE_CMAP = "YlOrRd"
 # matplotlib's YlOrRd: ColorBrewer's nine colours, interpolated linearly into 256 levels
-# (distance_cmap draws it without matplotlib; tests/test_figures_pillow.py compares the two)
+# (distance_cmap draws it without matplotlib; tests/test_render.py compares the two)
 YLORRD = ("#ffffcc", "#ffeda0", "#fed976", "#feb24c", "#fd8d3c", "#fc4e2a", "#e31a1c",
           "#bd0026", "#800026")
 # top of the registration figures' colour scale, mm: one fixed scale, so that every scan's
