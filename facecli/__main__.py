@@ -5,6 +5,9 @@ def run():
     from facecli._process import become_facecli
 
     become_facecli()  # first: a Ctrl-C while the commands import gives no traceback
+    from facecli._imports import quiet_numpy_shim
+
+    quiet_numpy_shim()  # before anything imports scipy
     from facecli.cli import main
 
     main()

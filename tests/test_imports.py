@@ -16,7 +16,7 @@ from conftest import curved_patch, patch_landmarks, run_cli
 
 HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy.optimize",
          "scipy.ndimage", "igl", "pymeshlab", "OpenImageIO", "matplotlib", "moderngl", "h5py",
-         "dask")
+         "dask", "numpy.f2py", "numpy.testing")
 # run facecli with argv, then print which of HEAVY the process had imported
 PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nfrom facecli.__main__ import run\n"
          "try:\n    run()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
@@ -62,20 +62,24 @@ def imported(*args):
 
 
 GRAPHICS = {"matplotlib", "moderngl"}
+# scipy's array-API shim for numpy imports these when it copies numpy's namespace, unless
+# facecli._imports.quiet_numpy_shim runs first (0.1 s of every stage that imports scipy or igl)
+SHIM = {"numpy.f2py", "numpy.testing"}
 STAGES = {  # command: what its process must not import
-    "clean": GRAPHICS | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                         "scipy.sparse.linalg", "h5py", "dask"},
-    "annotate-import": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                                   "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
-    "register": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                            "scipy.sparse.csgraph", "h5py", "dask"},
-    "crop": GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
-    "texwarp": GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                           "h5py", "dask"},
+    "clean": GRAPHICS | SHIM | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+                                "scipy.sparse.linalg", "h5py", "dask"},
+    "annotate-import": GRAPHICS | SHIM | {"pymeshlab", "OpenImageIO", "scipy.optimize",
+                                          "scipy.ndimage", "scipy.sparse.csgraph",
+                                          "scipy.sparse.linalg", "h5py", "dask"},
+    "register": GRAPHICS | SHIM | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
+                                   "scipy.sparse.csgraph", "h5py", "dask"},
+    "crop": GRAPHICS | SHIM | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
+    "texwarp": GRAPHICS | SHIM | {"pymeshlab", "scipy.optimize", "scipy.ndimage",
+                                  "scipy.sparse.csgraph", "h5py", "dask"},
     # the registration figure: offscreen OpenGL for the faces, Pillow for the rest (matplotlib
     # alone was 0.4 s of its import time)
-    "render registration": {"matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage",
-                            "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
+    "render registration": SHIM | {"matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage",
+                                   "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
 }
 
 
@@ -106,3 +110,34 @@ def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command,
     got = imported(*command.split(), *args, "-q")
     assert "numpy" in got  # the probe sees the stage's imports
     assert not got & STAGES[command], sorted(got & STAGES[command])
+
+
+SHIM_PROBE = """import sys
+{setup}
+import numpy
+import scipy._lib.array_api_compat.numpy as c
+names = sorted(n for n in dir(numpy) if not n.startswith("_"))
+same = {{n: hasattr(c, n) and getattr(c, n) is getattr(numpy, n) for n in names}}
+print(repr(sorted(n for n, v in same.items() if v)))
+"""
+
+
+def test_the_quiet_numpy_shim_is_the_same_namespace():
+    """With quiet_numpy_shim, scipy's numpy shim gives every numpy name it gave without (the
+    submodules it did not import on first use), and does not import numpy.f2py or numpy.testing
+    while it copies."""
+    def run(setup):
+        res = subprocess.run([sys.executable, "-c", SHIM_PROBE.format(setup=setup)],
+                             capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        return res.stdout
+    plain = run("")
+    quiet = run("from facecli._imports import quiet_numpy_shim\nquiet_numpy_shim()")
+    assert quiet == plain
+    assert "'testing'" in quiet and "'f2py'" in quiet
+    res = subprocess.run([sys.executable, "-c", "from facecli._imports import quiet_numpy_shim\n"
+                          "quiet_numpy_shim()\nimport sys, scipy.sparse\n"
+                          "print(*sorted(m for m in ('numpy.f2py', 'numpy.testing') if m in sys.modules))"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == []
