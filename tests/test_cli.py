@@ -149,7 +149,8 @@ def _commands(group, path=()):
     """(command line words, click command) of every command and subcommand of `group`."""
     import click
 
-    for name, cmd in group.commands.items():
+    for name in group.list_commands(None):
+        cmd = group.get_command(None, name)
         yield (*path, name), cmd
         if isinstance(cmd, click.Group):
             yield from _commands(cmd, (*path, name))
@@ -161,7 +162,7 @@ def test_help_documents_every_command_and_option():
     import click
     from click.testing import CliRunner
 
-    from facecli.cli import main
+    from facecli.cli import all_commands, main
 
     commands = list(_commands(main))
     assert len(commands) >= 15
@@ -177,7 +178,9 @@ def test_help_documents_every_command_and_option():
     res = run_cli("--help")  # the real entry point lists them all
     assert res.returncode == 0
     listed = {line.split()[0] for line in res.stdout.split("Commands:")[1].splitlines() if line.strip()}
-    assert listed == set(main.commands), listed ^ set(main.commands)
+    top = all_commands()
+    assert listed == set(top), listed ^ set(top)
+    assert all(cmd.name == name for name, cmd in top.items()), top
     docs = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
-    for name in main.commands:  # the user documentation names every command
+    for name in top:  # the user documentation names every command
         assert f"facecli {name}" in docs or f"`{name}`" in docs, f"{name} is in no README/docs page"

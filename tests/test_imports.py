@@ -17,10 +17,13 @@ from conftest import curved_patch, patch_landmarks, run_cli
 HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy.optimize",
          "scipy.ndimage", "igl", "pymeshlab", "OpenImageIO", "matplotlib", "moderngl", "h5py",
          "dask", "numpy.f2py", "numpy.testing")
-# run facecli with argv, then print which of HEAVY the process had imported
+# the command line's modules: each command's module is imported only when it runs
+COMMAND_MODULES = tuple(f"facecli.cli.{m}" for m in ("pipeline", "use", "render", "view", "evaluate",
+                                                        "export", "build", "auto"))
+# run facecli with argv, then print which of HEAVY and COMMAND_MODULES the process had imported
 PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nfrom facecli.__main__ import run\n"
          "try:\n    run()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
-         f"print('imported:', *(m for m in {HEAVY!r} if m in sys.modules))\n")
+         f"print('imported:', *(m for m in {HEAVY + COMMAND_MODULES!r} if m in sys.modules))\n")
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,7 @@ def files(tmp_path_factory):
 
 
 def imported(*args):
-    """The HEAVY modules a `facecli ARGS` process imports."""
+    """The HEAVY and COMMAND_MODULES modules a `facecli ARGS` process imports."""
     res = subprocess.run([sys.executable, "-c", PROBE, *map(str, args)],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
@@ -65,27 +68,33 @@ GRAPHICS = {"matplotlib", "moderngl"}
 # scipy's array-API shim for numpy imports these when it copies numpy's namespace, unless
 # facecli._imports.quiet_numpy_shim runs first (0.1 s of every stage that imports scipy or igl)
 SHIM = {"numpy.f2py", "numpy.testing"}
+# and the other commands' modules (a per-scan stage's is pipeline.py, the figure's render.py)
+OTHERS = set(COMMAND_MODULES) - {"facecli.cli.pipeline"}
+NEVER = SHIM | OTHERS | {"h5py", "dask"}  # in no per-scan stage
 STAGES = {  # command: what its process must not import
-    "clean": GRAPHICS | SHIM | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                                "scipy.sparse.linalg", "h5py", "dask"},
-    "annotate-import": GRAPHICS | SHIM | {"pymeshlab", "OpenImageIO", "scipy.optimize",
-                                          "scipy.ndimage", "scipy.sparse.csgraph",
-                                          "scipy.sparse.linalg", "h5py", "dask"},
-    "register": GRAPHICS | SHIM | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                                   "scipy.sparse.csgraph", "h5py", "dask"},
-    "crop": GRAPHICS | SHIM | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
-    "texwarp": GRAPHICS | SHIM | {"pymeshlab", "scipy.optimize", "scipy.ndimage",
-                                  "scipy.sparse.csgraph", "h5py", "dask"},
+    "clean": NEVER | GRAPHICS | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+                                 "scipy.sparse.linalg"},
+    "annotate-import": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize",
+                                           "scipy.ndimage", "scipy.sparse.csgraph",
+                                           "scipy.sparse.linalg"},
+    "register": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
+                                    "scipy.sparse.csgraph"},
+    "crop": NEVER | GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO"},
+    "texwarp": NEVER | GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage",
+                                   "scipy.sparse.csgraph"},
     # the registration figure: offscreen OpenGL for the faces, Pillow for the rest (matplotlib
     # alone was 0.4 s of its import time)
-    "render registration": SHIM | {"matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage",
-                                   "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
+    "render registration": (NEVER - {"facecli.cli.render"}) | {
+        "matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+        "scipy.sparse.linalg"},
 }
 
 
 def test_the_command_line_and_its_help_import_no_heavy_library():
     for args in (("--help",), ("register", "--help"), ("texwarp", "--help")):
-        assert imported(*args) == set(), args
+        assert imported(*args) - set(COMMAND_MODULES) == set(), args
+    # a command imports its own module only (`--help` lists them all, so imports them all)
+    assert imported("texwarp", "--help") == {"facecli.cli.pipeline"}
 
 
 @pytest.mark.parametrize("command", list(STAGES))

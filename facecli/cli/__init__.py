@@ -7,20 +7,49 @@ pipeline.py (clean … pca), use.py (synth, project, check-data, simulate), rend
 evaluate.py and export.py.
 """
 
+import importlib
+
 import click
 
 from facecli import __version__
-from facecli.cli.auto import landmark_auto, landmark_consensus, landmark_prior
-from facecli.cli.build import build
-from facecli.cli.evaluate import evaluate
-from facecli.cli.export import export
-from facecli.cli.pipeline import align, annotate_import, clean, crop, pca_command, prune, register, texwarp
-from facecli.cli.render import render
-from facecli.cli.use import check_data, project, simulate, synth
-from facecli.cli.view import view
+
+# every command: (its module in facecli.cli, the click command's name there). A command's
+# module is imported when the command runs (or `--help` lists them all), so that a per-scan
+# stage's process does not import (nor, without bytecode caches, compile) the other commands'
+# modules (issue 10, throughput).
+COMMANDS = {
+    "clean": ("pipeline", "clean"), "annotate-import": ("pipeline", "annotate_import"),
+    "register": ("pipeline", "register"), "prune": ("pipeline", "prune"),
+    "crop": ("pipeline", "crop"), "texwarp": ("pipeline", "texwarp"),
+    "align": ("pipeline", "align"), "pca": ("pipeline", "pca_command"),
+    "synth": ("use", "synth"), "project": ("use", "project"),
+    "check-data": ("use", "check_data"), "simulate": ("use", "simulate"),
+    "render": ("render", "render"), "view": ("view", "view"), "evaluate": ("evaluate", "evaluate"),
+    "export": ("export", "export"), "build": ("build", "build"),
+    "landmark-prior": ("auto", "landmark_prior"), "landmark-auto": ("auto", "landmark_auto"),
+    "landmark-consensus": ("auto", "landmark_consensus"),
+}
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Commands(click.Group):
+    """A click group whose commands are imported by name, on first use."""
+
+    def list_commands(self, ctx):
+        return sorted(set(self.commands) | set(COMMANDS))
+
+    def get_command(self, ctx, name):
+        if name not in self.commands and name in COMMANDS:
+            module, attr = COMMANDS[name]
+            self.add_command(getattr(importlib.import_module(f"facecli.cli.{module}"), attr), name)
+        return super().get_command(ctx, name)
+
+
+def all_commands():
+    """{name: click command} of every command, imported."""
+    return {name: main.get_command(None, name) for name in main.list_commands(None)}
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="facecli")
 def main():
     """Build a statistical 3-D appearance model of the face from textured scans.
@@ -30,10 +59,3 @@ def main():
     `check-data` validates a dataset folder. The Makefile wires them into a pipeline; see
     README.md and docs/ (docs/errors.md: every error and the exit codes).
     """
-
-
-for _command in (clean, annotate_import, register, prune, crop, texwarp, align, pca_command,
-                 synth, project, check_data, simulate, render, view, evaluate, export, build,
-                 landmark_prior, landmark_auto, landmark_consensus):
-    main.add_command(_command)
-
