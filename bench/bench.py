@@ -6,7 +6,11 @@ CPU is the child's user + system time and peak memory its ru_maxrss (os.wait4), 
 hold on a busy machine better than wall time does. Per-scan stages run on --scans scans and
 report the median (peak: the largest); the per-scan chain is the sum of the stages make runs
 for one scan (clean, the landmarks, register --refine 20, crop, texwarp, the registration
-figure). The register row is also compared with bench/bare_register.py, the issue's yardstick
+figure); the warm-process row runs the same six commands for every scan in ONE child process,
+through facecli.cluster.run_command, as `facecli build`'s Dask workers do: imports are paid on
+the first scan, and the row is the median CPU per scan of the chain over the other scans (CPU:
+the child's time.process_time() around each scan's chain; peak: the child's ru_maxrss). The
+register row is also compared with bench/bare_register.py, the issue's yardstick
 (read, TPS, libigl closest point, write; nothing else), and the registration's own steps are
 timed in this process (the `timings` register returns).
 """
@@ -62,6 +66,37 @@ def register_steps(out, template, names):
 
 # the per-scan stages make runs for one scan, by their rows below (landmarks: one of the two)
 CHAIN = ("clean", "register --refine 20 (make)", "crop", "texwarp (dense)", "render registration")
+
+# the child of warm_chain: reads [[argv after `facecli`, ...] per scan] as JSON on stdin, runs
+# each scan's chain through facecli.cluster.run_command and prints [[wall s, CPU s] per scan]
+WARM = """
+import json, resource, sys, time
+from facecli.cluster import run_command
+times = []
+for chain in json.load(sys.stdin):
+    wall, cpu = time.perf_counter(), time.process_time()
+    for args in chain:
+        res = run_command(args)
+        if res["code"] != 0:
+            sys.exit("facecli " + " ".join(args) + " failed:\\n" + res["stderr"])
+    times.append([time.perf_counter() - wall, time.process_time() - cpu])
+print(json.dumps({"times": times, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def warm_chain(chains):
+    """Run the per-scan chains (a list, one per scan, of argv lists after `facecli`) in one
+    child process, as a `facecli build` worker runs them. Returns (wall s, CPU s) per scan and
+    the child's peak RSS MiB."""
+    import json
+
+    res = subprocess.run([VENV / "python", "-c", WARM], input=json.dumps(
+        [[[str(a) for a in args] for args in chain] for chain in chains]),
+        capture_output=True, text=True, cwd=ROOT)
+    if res.returncode != 0:
+        sys.exit(f"bench: the warm-process chain failed:\n{res.stderr}")
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    return out["times"], out["peak"] / 1024.0
 
 
 def main():
@@ -135,6 +170,15 @@ def main():
             chain = [per[s] for s in (CHAIN[0], landmarks, *CHAIN[1:])]
             rows.append((f"per-scan chain ({landmarks})", "per scan", sum(c[0] for c in chain),
                          sum(c[1] for c in chain), max(c[2] for c in chain)))
+        # the same chain (annotate-import) for every scan in one warm process; the first scan
+        # pays the imports and is left out
+        warm_stages = (CHAIN[0], "annotate-import", *CHAIN[1:])
+        times, peak = warm_chain([[per_scan[s](n)[1:] for s in warm_stages] for n in names])
+        if len(times) > 1:
+            rows.append(("per-scan chain in one warm process (as facecli build's workers run it)",
+                         f"per scan, {len(times) - 1} warm", statistics.median(t[0] for t in times[1:]),
+                         statistics.median(t[1] for t in times[1:]), peak))
+        first_warm = times[0][1]
         all_reg = sorted((out / "registered").glob("*.ply"))
         whole = {
             "prune": [fc, "prune", *sorted((out / "full").glob("*.ply")), "--template", tpl,
@@ -150,10 +194,12 @@ def main():
             rows.append((stage, f"all {len(all_reg)} scans", *run(cmd)))
     print(f"facecli bench on {args.data} ({len(names)} of the scans for per-scan stages; "
           f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f})\n")
-    print(f"| {'stage':<36} | {'runs on':<14} | {'CPU s':>6} | {'wall s':>7} | {'peak MiB':>8} |")
-    print(f"|{'-' * 38}|{'-' * 16}|{'-' * 8}|{'-' * 9}|{'-' * 10}|")
+    w, v = max(len(r[0]) for r in rows), max(14, *(len(r[1]) for r in rows))
+    print(f"| {'stage':<{w}} | {'runs on':<{v}} | {'CPU s':>6} | {'wall s':>7} | {'peak MiB':>8} |")
+    print(f"|{'-' * (w + 2)}|{'-' * (v + 2)}|{'-' * 8}|{'-' * 9}|{'-' * 10}|")
     for stage, what, t, c, m in rows:
-        print(f"| {stage:<36} | {what:<14} | {c:6.2f} | {t:7.2f} | {m:8.0f} |")
+        print(f"| {stage:<{w}} | {what:<{v}} | {c:6.2f} | {t:7.2f} | {m:8.0f} |")
+    print(f"\n(the warm process's first scan, imports included: {first_warm:.2f} s CPU)")
     reg, bare = per["register"][1], per["register (bare yardstick)"][1]
     print(f"\nregister / bare yardstick (CPU): {reg / bare:.2f}x (bound 1.5x)")
     steps = register_steps(out, template, names)
