@@ -16,11 +16,14 @@ from conftest import curved_patch, patch_landmarks, run_cli
 
 HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy.optimize",
          "scipy.ndimage", "igl", "pymeshlab", "OpenImageIO", "matplotlib", "moderngl", "h5py",
-         "dask")
-# run facecli with argv, then print which of HEAVY the process had imported
+         "dask", "numpy.f2py", "numpy.testing")
+# the command line's modules: each command's module is imported only when it runs
+COMMAND_MODULES = tuple(f"facecli.cli.{m}" for m in ("pipeline", "use", "render", "view", "evaluate",
+                                                        "export", "build", "auto"))
+# run facecli with argv, then print which of HEAVY and COMMAND_MODULES the process had imported
 PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nfrom facecli.__main__ import run\n"
          "try:\n    run()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
-         f"print('imported:', *(m for m in {HEAVY!r} if m in sys.modules))\n")
+         f"print('imported:', *(m for m in {HEAVY + COMMAND_MODULES!r} if m in sys.modules))\n")
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,7 @@ def files(tmp_path_factory):
 
 
 def imported(*args):
-    """The HEAVY modules a `facecli ARGS` process imports."""
+    """The HEAVY and COMMAND_MODULES modules a `facecli ARGS` process imports."""
     res = subprocess.run([sys.executable, "-c", PROBE, *map(str, args)],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
@@ -62,26 +65,36 @@ def imported(*args):
 
 
 GRAPHICS = {"matplotlib", "moderngl"}
+# scipy's array-API shim for numpy imports these when it copies numpy's namespace, unless
+# facecli._imports.quiet_numpy_shim runs first (0.1 s of every stage that imports scipy or igl)
+SHIM = {"numpy.f2py", "numpy.testing"}
+# and the other commands' modules (a per-scan stage's is pipeline.py, the figure's render.py)
+OTHERS = set(COMMAND_MODULES) - {"facecli.cli.pipeline"}
+NEVER = SHIM | OTHERS | {"h5py", "dask"}  # in no per-scan stage
 STAGES = {  # command: what its process must not import
-    "clean": GRAPHICS | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                         "scipy.sparse.linalg", "h5py", "dask"},
-    "annotate-import": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                                   "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
-    "register": GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                            "scipy.sparse.csgraph", "h5py", "dask"},
-    "crop": GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO", "h5py", "dask"},
-    "texwarp": GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                           "h5py", "dask"},
+    "clean": NEVER | GRAPHICS | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+                                 "scipy.sparse.linalg"},
+    "annotate-import": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize",
+                                           "scipy.ndimage", "scipy.sparse.csgraph",
+                                           "scipy.sparse.linalg"},
+    "register": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
+                                    "scipy.sparse.csgraph"},
+    "crop": NEVER | GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO"},
+    "texwarp": NEVER | GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage",
+                                   "scipy.sparse.csgraph"},
     # the registration figure: offscreen OpenGL for the faces, Pillow for the rest (matplotlib
     # alone was 0.4 s of its import time)
-    "render registration": {"matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage",
-                            "scipy.sparse.csgraph", "scipy.sparse.linalg", "h5py", "dask"},
+    "render registration": (NEVER - {"facecli.cli.render"}) | {
+        "matplotlib", "pymeshlab", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+        "scipy.sparse.linalg"},
 }
 
 
 def test_the_command_line_and_its_help_import_no_heavy_library():
     for args in (("--help",), ("register", "--help"), ("texwarp", "--help")):
-        assert imported(*args) == set(), args
+        assert imported(*args) - set(COMMAND_MODULES) == set(), args
+    # a command imports its own module only (`--help` lists them all, so imports them all)
+    assert imported("texwarp", "--help") == {"facecli.cli.pipeline"}
 
 
 @pytest.mark.parametrize("command", list(STAGES))
@@ -106,3 +119,34 @@ def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command,
     got = imported(*command.split(), *args, "-q")
     assert "numpy" in got  # the probe sees the stage's imports
     assert not got & STAGES[command], sorted(got & STAGES[command])
+
+
+SHIM_PROBE = """import sys
+{setup}
+import numpy
+import scipy._lib.array_api_compat.numpy as c
+names = sorted(n for n in dir(numpy) if not n.startswith("_"))
+same = {{n: hasattr(c, n) and getattr(c, n) is getattr(numpy, n) for n in names}}
+print(repr(sorted(n for n, v in same.items() if v)))
+"""
+
+
+def test_the_quiet_numpy_shim_is_the_same_namespace():
+    """With quiet_numpy_shim, scipy's numpy shim gives every numpy name it gave without (the
+    submodules it did not import on first use), and does not import numpy.f2py or numpy.testing
+    while it copies."""
+    def run(setup):
+        res = subprocess.run([sys.executable, "-c", SHIM_PROBE.format(setup=setup)],
+                             capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        return res.stdout
+    plain = run("")
+    quiet = run("from facecli._imports import quiet_numpy_shim\nquiet_numpy_shim()")
+    assert quiet == plain
+    assert "'testing'" in quiet and "'f2py'" in quiet
+    res = subprocess.run([sys.executable, "-c", "from facecli._imports import quiet_numpy_shim\n"
+                          "quiet_numpy_shim()\nimport sys, scipy.sparse\n"
+                          "print(*sorted(m for m in ('numpy.f2py', 'numpy.testing') if m in sys.modules))"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == []
