@@ -7,7 +7,7 @@ from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points
 from facecli.geometry.layout import from_paper_layout
 from facecli.geometry.procrustes import rigid_fit
-from facecli.geometry.tps import tps_apply, tps_fit
+from facecli.geometry.tps import tps_apply, tps_fit, tps_fit_within
 from facecli.stages.align import align_shapes
 
 
@@ -69,6 +69,47 @@ def test_tps_of_landmarks_far_from_the_origin_is_the_same_warp():
     far = np.array([20000.0, -15000.0, 8000.0])
     near = tps_apply(tps_fit(src, dst), pts)
     assert np.abs(tps_apply(tps_fit(src + far, dst + far), pts + far) - far - near).max() < 1e-6
+
+
+def _noisy_pairs(seed=1):
+    rng = np.random.default_rng(seed)
+    S = rng.normal(size=(9, 3)) * 40
+    return S, S @ (np.eye(3) * 1.05) + 3.0 + rng.normal(size=(9, 3)) * 2
+
+
+def test_smoothing_tps_reaches_the_asked_residual_and_no_closer():
+    """Catches: a bisection that returns the wrong end (residual above rms, or the exact
+    interpolant), a residual measured in the conditioned frame, and a spline that does not
+    smooth (the same as tps_fit)."""
+    S, D = _noisy_pairs()
+    affine_rms = np.sqrt(((np.c_[np.ones(9), S] @ np.linalg.lstsq(np.c_[np.ones(9), S], D,
+                                                                   rcond=None)[0] - D) ** 2
+                          ).sum(1).mean())
+    for rms in (0.5, 1.0, 0.8 * affine_rms):
+        tps = tps_fit_within(S, D, rms)
+        reached = np.sqrt(((tps_apply(tps, S) - D) ** 2).sum(1).mean())
+        assert reached == pytest.approx(tps["rms"]) and rms * 0.995 <= reached <= rms
+        assert 0 < tps["regularization"] < np.inf
+    # stiffer for a larger residual: less bending away from the landmarks
+    far = np.random.default_rng(2).normal(size=(200, 3)) * 40
+    bend = [np.abs(tps_apply(tps_fit_within(S, D, r), far)
+                   - tps_apply(tps_fit_within(S, D, 10 * affine_rms), far)).mean()
+            for r in (0.0, 0.5, 1.0)]
+    assert bend[0] > bend[1] > bend[2] > 0
+    # rms 0: the exact interpolant; beyond the affine fit's residual: the affine fit
+    assert np.allclose(tps_apply(tps_fit_within(S, D, 0.0), S), D, atol=1e-9)
+    wide = tps_fit_within(S, D, 2 * affine_rms)
+    assert wide["regularization"] == np.inf and wide["rms"] == pytest.approx(affine_rms, abs=1e-4)
+
+
+def test_smoothing_tps_is_the_same_warp_in_any_frame():
+    """Catches a regularization that is not carried through the conditioning: the landmarks
+    metres away from the origin (a scanner's frame) must give the same spline."""
+    S, D = _noisy_pairs(3)
+    shift = np.array([1500.0, -800.0, 2500.0])
+    a, b = tps_fit_within(S, D, 1.0), tps_fit_within(S + shift, D + shift, 1.0)
+    P = np.random.default_rng(4).normal(size=(50, 3)) * 40
+    assert np.allclose(tps_apply(a, P) + shift, tps_apply(b, P + shift), atol=1e-6)
 
 
 def test_rigid_fit_recovers_pose_and_never_reflects():

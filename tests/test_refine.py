@@ -54,3 +54,20 @@ def test_a_mesh_refined_onto_itself_stays_where_it_is():
     labels = meshops.boundary_labels(V, F)
     X = refine_warp(V.copy(), F, labels, Mesh(V, F), labels, surface_tree(V, F), 8, anderson=5)
     assert np.abs(X - V).max() == 0.0
+
+
+
+def test_register_refines_from_the_smoothing_warp_its_option_names(pair):
+    """Catches a CLI default that drifts from the library's LANDMARK_RMS (the command line
+    spells it out), a register that ignores landmark_rms (warp_rms 0), and one that smooths
+    the paper's method too (refine 0 must stay the exact interpolant)."""
+    from facecli.cli.pipeline import register as register_command
+    from facecli.stages.register import LANDMARK_RMS
+
+    (param,) = [p for p in register_command.params if p.name == "landmark_rms"]
+    assert param.default == LANDMARK_RMS
+    t, tl, s, sl = pair
+    for rms in (0.0, 0.7, 1.0):
+        assert register(t.vertices, t.faces, tl, s, sl, refine=1,
+                        landmark_rms=rms)["warp_rms"] == pytest.approx(rms, abs=0.005)
+    assert register(t.vertices, t.faces, tl, s, sl, refine=0, landmark_rms=1.0)["warp_rms"] == 0

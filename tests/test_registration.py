@@ -3,14 +3,14 @@
 Measured (docs/accuracy.md), mean over every counted template point:
 - the paper's TPS + closest point (`register --refine 0`) against the full template on
   simpop_dev (template simpop01): 2.12 mm; the issue's bound is 2.6 mm;
-- the pipeline's default (`make all`: TPS, 20 Anderson-accelerated iterations of regularized
-  non-rigid ICP with sampled coarse levels, closest point; pruned template): 1.36 mm on
-  simpop_dev (worst scan 2.00), 1.34 mm on sample_data (1.88); with the four levels' 5
-  iterations each and every point pulled at every level 1.44 and 1.40 mm, with plain
-  iterations 1.61 and 1.56 mm; with consensus template landmarks (CONSENSUS_SCANS=20) 1.32 mm
-  on simpop_dev.
-The bounds below leave ~3 % for platform differences, not for regressions (each fails with
-equal iterations per level, and without the acceleration).
+- the pipeline's default (`make all`: 20 Anderson-accelerated iterations of regularized
+  non-rigid ICP with sampled coarse levels, from the smoothest TPS within 1 mm RMS of the
+  landmark pairs, then closest point; pruned template): 1.297 mm on simpop_dev (worst scan
+  1.99), 1.312 mm on sample_data (1.93); from the exact TPS (`--landmark-rms 0`) 1.36 and
+  1.34 mm, with the four levels' 5 iterations each and every point pulled at every level
+  1.44 and 1.40 mm, with plain iterations 1.61 and 1.56 mm.
+simpop_dev's bound is the issue's 1.30 mm (the registrations are deterministic: one BLAS
+thread, pinned libraries); sample_data's leaves ~1.5 %. Each fails from the exact TPS.
 """
 
 import numpy as np
@@ -23,7 +23,7 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (1.41, 2.1), "sample": (1.38, 1.98)}
+BOUNDS = {"simpop": (1.30, 2.05), "sample": (1.33, 1.98)}
 
 
 def _names(data):
@@ -100,8 +100,10 @@ def _template_name(data):
 def test_consensus_template_landmarks_cut_the_error_on_simpop(simpop_build, tmp_path):
     """make all's CONSENSUS_SCANS on simpop_dev, from the default build: the template's
     landmarks where its eleven registrations put the scans' own (landmark-consensus) are closer
-    to the exact ones than the manual ones (measured 0.91 against 1.29 mm), and registering from
-    them cuts the error of simpop03, 06 and 12 (full template: 1.55 -> 1.44 mm)."""
+    to the exact ones than the manual ones (measured 0.67 against 1.29 mm), and, registered
+    from with the exact TPS (--landmark-rms 0), they cut the error of simpop03, 06 and 12
+    (full template: 1.55 -> 1.41 mm). (The default's smoothing warp takes out the same template noise
+    without the other scans: from it the consensus no longer helps, docs/accuracy.md.)"""
     from facecli.cli.files import read_landmark_json
     from facecli.stages.register import register
 
@@ -123,11 +125,11 @@ def test_consensus_template_landmarks_cut_the_error_on_simpop(simpop_build, tmp_
     for name in ("simpop03", "simpop06", "simpop12"):
         scan = read_mesh(out / "clean" / f"{name}.ply", no_texture=True)
         gt = load_gt(SIMPOP / "gt" / f"{name}_gt.npz")
-        reg = register(template.vertices, template.faces, landmarks, scan,
-                       read_landmark_json(out / f"landmarks/{name}.json")["points"], refine=20,
-                       template_labels=template.props["boundary"].astype(np.int8))["vertices"]
-        for got, errors in ((read_mesh(out / f"full/{name}.ply", no_texture=True).vertices, before),
-                            (reg, after)):
+        own = read_landmark_json(out / f"landmarks/{name}.json")["points"]
+        for template_landmarks, errors in ((manual, before), (landmarks, after)):
+            got = register(template.vertices, template.faces, template_landmarks, scan, own,
+                           refine=20, landmark_rms=0.0,
+                           template_labels=template.props["boundary"].astype(np.int8))["vertices"]
             e, c = correspondence_error(template.vertices, got, gt_t, gt)
             errors.append(float(e[c].mean()))
     print(f"consensus landmarks {off:.2f} mm off; {np.mean(before):.3f} -> {np.mean(after):.3f} mm")

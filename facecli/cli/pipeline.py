@@ -147,8 +147,15 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
                    "closest-point step (0: the paper's method), Anderson-accelerated; the "
                    "coarse levels run 3x and 2x more, cheaper iterations (20: 15, 10, 5, 5). 20 "
                    "(make all's) cut the error by almost a third on simulated scans, in ~3 s.")
+# stages.register.LANDMARK_RMS (spelled out: the command line imports no numpy; a test pins it)
+@click.option("--landmark-rms", default=1.0, show_default=True, type=click.FloatRange(0, 20),
+              metavar="MM",
+              help="With --refine: the refinement starts from the smoothest TPS warp that keeps "
+                   "the landmark pairs within this root-mean-square distance, as hand-placed "
+                   "landmarks are about a millimetre off (0: the exact interpolant, as the "
+                   "paper's method always uses).")
 @stage(one_thread=True)
-def register(template, template_landmarks, scan, scan_landmarks, output, refine):
+def register(template, template_landmarks, scan, scan_landmarks, output, refine, landmark_rms):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
 
     The output has the template's vertices and faces, placed on the scan, with per-vertex
@@ -167,12 +174,13 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
     labels = tmesh.props.get("boundary")
     try:
         reg = register_scan(tmesh.vertices, tmesh.faces, tl["points"], target, sl["points"],
-                            refine=refine,
+                            refine=refine, landmark_rms=landmark_rms,
                             template_labels=None if labels is None else labels.astype("int8"))
     except ValueError as e:
         which = template_landmarks if str(e).startswith("the template's") else scan_landmarks
         raise FaceCliError(f"{which}: {e}") from None
-    prov = record("register", {"refine": refine}, [template, template_landmarks, scan, scan_landmarks],
+    prov = record("register", {"refine": refine, "landmark_rms": landmark_rms if refine else 0.0},
+                  [template, template_landmarks, scan, scan_landmarks],
                   [provenance_of(tmesh), provenance_of(target), tl["provenance"],
                    sl["provenance"]])
     props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8),
@@ -180,7 +188,8 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine)
     write_mesh(output, Mesh(reg["vertices"], tmesh.faces, None, None, props), prov)
     moved = reg["moved"][reg["valid"]]
     return (f"register: {scan.name}: {len(moved)} of {len(reg['valid'])} points valid, "
-            + (f"refined in {refine} iterations, " if refine else "") +
+            + (f"refined in {refine} iterations from a warp {reg['warp_rms']:.2f} mm RMS off the "
+               "landmarks, " if refine else "") +
             f"{int(reg['border'].sum())} on the border; the closest-point step moved them "
             f"mean {moved.mean():.2f} mm, p95 {np.percentile(moved, 95):.2f} mm")
 

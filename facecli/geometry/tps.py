@@ -1,4 +1,5 @@
-"""Thin-plate splines in 2-D and 3-D (Bookstein): an exact interpolant through landmark pairs."""
+"""Thin-plate splines in 2-D and 3-D (Bookstein): an exact interpolant through landmark pairs,
+or a smoothing one that passes within a given distance of them (tps_fit_within)."""
 
 import numpy as np
 
@@ -60,3 +61,43 @@ def tps_apply(tps, points):
     S = (tps["centres"] - tps["shift"]) / tps["scale"]
     U = _kernel(np.linalg.norm(X[:, None] - S[None], axis=2), S.shape[1])
     return tps["affine"][0] + X @ tps["affine"][1:] + U @ tps["weights"]
+
+
+def tps_fit_within(source, target, rms):
+    """The smoothest TPS that maps `source` (k, d) within `rms` of `target` (k, d): tps_fit
+    with the largest regularization whose landmark residual |warp(source) − target| has a
+    root mean square (over the k landmarks, the points' units) of at most rms; the exact
+    interpolant when rms is 0, the affine least-squares fit when that one is already within
+    rms. Returns tps_fit's dict, with `regularization` (inf for the affine fit) and `rms` (the
+    residual reached) added.
+
+    Landmarks placed by hand are off by about a millimetre each (annotate.py): a spline forced
+    through both sets' errors bends the template to follow them (Morozov's discrepancy
+    principle: fit no closer than the data's noise). The residual grows with the
+    regularization, so a bisection on its logarithm finds it (to 0.1 %); the same rms gives a
+    stiffer spline where the landmark pairs need little bending and a softer one where the
+    faces differ more. Raises ValueError as tps_fit does.
+    """
+    exact = tps_fit(source, target)
+    if not rms > 0:
+        return {**exact, "regularization": 0.0, "rms": 0.0}
+    target = np.asarray(target, np.float64)
+
+    def fit(lam):
+        tps = tps_fit(source, target, lam)
+        return tps, float(np.sqrt(((tps_apply(tps, source) - target) ** 2).sum(1).mean()))
+
+    scale = exact["scale"]
+    stiff, reached = fit(1e5 * scale)  # the affine fit, to 1e-5 of the bending
+    if reached <= rms:
+        return {**stiff, "regularization": float("inf"), "rms": reached}
+    lo, hi = np.log(1e-6 * scale), np.log(1e5 * scale)
+    best = ({**exact, "regularization": 0.0, "rms": 0.0})
+    while hi - lo > 1e-3:
+        mid = (lo + hi) / 2
+        tps, reached = fit(float(np.exp(mid)))
+        if reached <= rms:
+            lo, best = mid, {**tps, "regularization": float(np.exp(mid)), "rms": reached}
+        else:
+            hi = mid
+    return best

@@ -5,7 +5,7 @@ import numpy as np
 from facecli.errors import LandmarkError
 from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points, surface_tree
-from facecli.geometry.tps import tps_apply, tps_fit
+from facecli.geometry.tps import tps_apply, tps_fit, tps_fit_within
 from facecli.stages.annotate import check_landmarks, face_size
 from facecli.timing import Steps
 
@@ -17,6 +17,11 @@ MAX_WARP_GAP = 0.025
 ANDERSON = 5  # refine_warp: the depth of the Anderson acceleration (0: plain iterations)
 STIFFNESS = (3000.0, 30.0)  # refine_warp: α of the first and the last level (graph-edge²)
 LEVELS = 4  # refine_warp: stiffness levels
+# register: the refinement starts from the smoothest TPS within this RMS (mm) of the landmark
+# pairs (geometry.tps.tps_fit_within), not from the exact interpolant: hand-placed landmarks
+# are about a millimetre off each, and a warp bent through both sets' errors slides the
+# template along the surface, which the refinement does not undo (docs/accuracy.md)
+LANDMARK_RMS = 1.0
 
 
 def folded_share(template_vertices, warped, faces):
@@ -49,7 +54,7 @@ def warp_gap(warped, target, labels, tree=None, closest=None):
 
 
 def register(template_vertices, template_faces, template_landmarks, target, target_landmarks,
-             refine=0, template_labels=None, anderson=ANDERSON):
+             refine=0, template_labels=None, anderson=ANDERSON, landmark_rms=LANDMARK_RMS):
     """Register the template onto `target` (a Mesh) by the paper's method.
 
     The target's per-vertex `boundary` property (from clean) is used when present.
@@ -58,8 +63,9 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
     warped point is then replaced by its closest point on the target surface. With `refine` > 0,
     that many iterations of a regularized non-rigid ICP (see refine_warp) move the warped
     template onto the target surface before the closest-point step, Anderson-accelerated to
-    depth `anderson` (0: plain iterations); template_labels (n,) are the template's boundary
-    labels (computed when None).
+    depth `anderson` (0: plain iterations), from the smoothest TPS that keeps the landmark
+    pairs within `landmark_rms` mm (root mean square; 0: the exact interpolant, as without
+    refinement); template_labels (n,) are the template's boundary labels (computed when None).
 
     Returns a dict:
       vertices (n, 3)   registered points in the target's frame, all finite;
@@ -68,6 +74,8 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
                         projection offset) and is missing data for align and pca;
       border (n,) bool  the closest point lies on the target's outer border (pruning uses it);
       moved (n,) mm     how far the closest-point step moved each warped point;
+      warp_rms          mm, the RMS landmark residual of the warp the refinement started from
+                        (0: the exact interpolant);
       timings           {step: CPU s} of each step (the landmark checks, the TPS warp, the fold
                         check, the scan's tree and labels, each refine level and, within them,
                         "refine: …" parts, the closest points, the valid/border flags, the hole
@@ -76,7 +84,8 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
     Raises ValueError when either landmark set cannot be a face's (annotate.check_landmarks,
     the checks that do not depend on the labels), the warp is degenerate, it folds the
     template (more than MAX_FOLDED of its triangles turn over: folded_share), or it leaves the
-    template off the scan (warp_gap above MAX_WARP_GAP of the face's size). The result does not
+    template off the scan (warp_gap above MAX_WARP_GAP of the face's size); these checks are
+    of the landmarks, so they look at the exact interpolant either way. The result does not
     depend on the meshes' triangle winding (refine_warp orients the normals it compares).
     """
     step = Steps()
@@ -110,10 +119,15 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
                          f"scan's surface (median; {100 * gap / size:.1f} % of the face's "
                          f"{size:.0f} mm size, a face's landmarks keep it within "
                          f"{100 * MAX_WARP_GAP:g} %): misplaced landmarks, or another scan's?")
+    warp_rms = 0.0
     if refine > 0:
         if template_labels is None:
             with step("template labels"):
                 template_labels = meshops.boundary_labels(template_vertices, template_faces)
+        if landmark_rms > 0:
+            with step("smoothing TPS warp"):
+                smooth = tps_fit_within(template_landmarks, target_landmarks, landmark_rms)
+                warped, first, warp_rms = tps_apply(smooth, template_vertices), None, smooth["rms"]
         warped = refine_warp(warped, template_faces, template_labels, target, labels, tree, refine,
                              steps=step, first=first, anderson=anderson)
     with step("closest points"):
@@ -133,7 +147,7 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
         offset = meshops.harmonic_fill(template_faces, closest - warped, valid | border)
         vertices = np.where(valid[:, None], closest, warped + offset)
     return {"vertices": vertices, "valid": valid, "border": border, "moved": moved,
-            "timings": step.seconds}
+            "warp_rms": warp_rms, "timings": step.seconds}
 
 
 def refine_schedule(iterations, stiffness=STIFFNESS, levels=LEVELS):
