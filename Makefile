@@ -13,9 +13,10 @@ ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
 # how many annotated scans (the first by name, besides the template) give the template's
-# consensus landmarks (a first registration pass each; 20 is a good choice: 3 % less error,
-# docs/accuracy.md); 0, the default: the template's manual landmarks, so that editing
-# one scan re-registers only that scan (design.md)
+# consensus landmarks (a first registration pass each; it cut the error by 3 % from the exact
+# TPS, and no longer helps since register's smoothing start: docs/accuracy.md); 0, the
+# default: the template's manual landmarks, so that editing one scan re-registers only that
+# scan (design.md)
 CONSENSUS_SCANS ?= 0
 PYTHON ?= python3
 # what creating .venv does about the Debian packages rendering needs: install (as root, when
