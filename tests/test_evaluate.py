@@ -304,6 +304,22 @@ def test_mesh_uniformity_of_a_stretched_and_a_folded_mesh():
     assert registration.mesh_uniformity(V, W, F, valid)["flipped"] == 0
 
 
+def test_mesh_uniformity_counts_collapsed_triangles_not_a_smaller_face():
+    """Catches a degenerate count that ignores the registration's size (a face a fifth of the
+    template's size is not degenerate) or misses a triangle collapsed onto a line."""
+    from conftest import curved_patch
+
+    V, F, _ = curved_patch(20, 15)
+    small = registration.mesh_uniformity(V, 0.2 * V, F)
+    assert small["degenerate"] == 0 and small["degenerate_share"] == 0
+    W = V.copy()
+    a, b, c = F[100]
+    W[c] = (W[a] + W[b]) / 2  # its third corner onto the opposite edge: zero area
+    collapsed = registration.mesh_uniformity(V, W, F)
+    assert collapsed["degenerate"] >= 1 and collapsed["degenerate_share"] == pytest.approx(
+        collapsed["degenerate"] / len(F))
+
+
 def test_registration_report_pools_all_but_the_template():
     from conftest import curved_patch
 

@@ -61,6 +61,15 @@ def test_pipeline_registration_error_against_ground_truth(build):
     assert max(means.values()) <= per_scan, means
     for n, (_, c) in results.items():
         assert c.mean() > 0.9, f"{n}: only {c.mean():.0%} of the template lies on the scan"
+    # the bounds on the triangles (measured: none flipped or degenerate on simpop_dev,
+    # one flipped triangle, 0.002 %, on sample_data)
+    from facecli.evaluate.registration import mesh_uniformity
+
+    template = read_mesh(out / "template" / "template.ply", no_texture=True)
+    for name in _names(data):
+        reg = read_mesh(out / "registered" / f"{name}.ply", no_texture=True)
+        u = mesh_uniformity(template.vertices, reg.vertices, template.faces, reg.props["valid"] > 0)
+        assert u["flipped_share"] <= 0.005 and u["degenerate_share"] <= 0.01, (name, u)
 
 
 @pytest.mark.skipif(not (SIMPOP / "scans").is_dir(), reason="simpop_dev is not here")

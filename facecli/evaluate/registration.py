@@ -23,6 +23,11 @@ def distribution(values):
             "p95": float(np.percentile(v, 95)), "max": float(v.max()), "count": int(v.size)}
 
 
+# a registered triangle is degenerate when it keeps less than this share of its template
+# triangle's area (the registration's overall size removed): collapsed onto a line or a point
+DEGENERATE_AREA = 0.1
+
+
 def mesh_uniformity(template_vertices, vertices, faces, valid=None):
     """How evenly a registration distributes the template's points, relative to the template.
 
@@ -31,7 +36,9 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
     lengths), template_edge_cv, edge_cv_ratio (1 = as even as the template), stretch_log_sd
     (s.d. of log(edge length / template edge length), global size removed), stretch_p5 and
     stretch_p95 (those ratios over their median), flipped (faces whose normal opposes the
-    template's after a rigid fit of the registration onto the template), flipped_share, faces.
+    template's after a rigid fit of the registration onto the template), flipped_share,
+    degenerate (faces left with less than DEGENERATE_AREA of their template area, relative to
+    the median area ratio: collapsed), degenerate_share, faces.
     """
     T = np.asarray(template_vertices, np.float64)
     V = np.asarray(vertices, np.float64)
@@ -41,7 +48,7 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
     if len(F) == 0:
         return {"faces": 0, "edge_cv": None, "template_edge_cv": None, "edge_cv_ratio": None,
                 "stretch_log_sd": None, "stretch_p5": None, "stretch_p95": None, "flipped": 0,
-                "flipped_share": None}
+                "flipped_share": None, "degenerate": 0, "degenerate_share": None}
     lt, lr = edge_lengths(T, F).ravel(), edge_lengths(V, F).ravel()
     cv_t, cv_r = float(lt.std() / lt.mean()), float(lr.std() / lr.mean())
     good = (lt > 0) & (lr > 0)
@@ -51,12 +58,23 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
     nr = face_normals(V @ R.T, F)
     nt = face_normals(T, F)
     flipped = int(((nr * nt).sum(1) < 0).sum())
+    area_t, area_r = _areas(T, F), _areas(V, F)
+    counted = area_t > 0
+    ratio = area_r[counted] / area_t[counted]
+    degenerate = int((ratio < DEGENERATE_AREA * np.median(ratio)).sum()) if ratio.size else 0
     return {"faces": int(len(F)), "edge_cv": cv_r, "template_edge_cv": cv_t,
             "edge_cv_ratio": cv_r / cv_t if cv_t > 0 else None,
             "stretch_log_sd": float(logs.std()),
             "stretch_p5": float(np.exp(np.percentile(logs, 5))),
             "stretch_p95": float(np.exp(np.percentile(logs, 95))),
-            "flipped": flipped, "flipped_share": flipped / len(F)}
+            "flipped": flipped, "flipped_share": flipped / len(F),
+            "degenerate": degenerate, "degenerate_share": degenerate / len(F)}
+
+
+def _areas(V, F):
+    """Triangle areas (m,) of vertices (n, 3), faces (m, 3)."""
+    T = V[F]
+    return 0.5 * np.linalg.norm(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]), axis=1)
 
 
 def landmark_warp_gap(template_vertices, template_landmarks, scan, scan_landmarks):
@@ -136,10 +154,11 @@ def registration_report(template_vertices, faces, scans, template_name=None):
     out["border_share"] = spread(pooled_values("border_share"))
     out["hole_share"] = spread(pooled_values("hole_share"))
     out["uniformity"] = {key: spread(pooled_values("uniformity", key)) for key in
-                         ("edge_cv_ratio", "stretch_log_sd", "flipped_share")}
+                         ("edge_cv_ratio", "stretch_log_sd", "flipped_share", "degenerate_share")}
     out["uniformity"]["template_edge_cv"] = (
         per_scan[names[0]]["uniformity"]["template_edge_cv"] if names else None)
     out["uniformity"]["flipped"] = int(sum(pooled_values("uniformity", "flipped")))
+    out["uniformity"]["degenerate"] = int(sum(pooled_values("uniformity", "degenerate")))
     gt = [(np.asarray(scans[n]["gt_error"]), np.asarray(scans[n]["gt_counted"], bool))
           for n in pooled if scans[n].get("gt_error") is not None]
     if gt:

@@ -408,6 +408,8 @@ def table(report):
         bits.append(f"edge CV ×{u['edge_cv_ratio']['mean']:.2f}")
     if u.get("flipped_share"):
         bits.append(f"flipped {100 * u['flipped_share']['mean']:.3f} %")
+    if u.get("degenerate_share"):
+        bits.append(f"degenerate {100 * u['degenerate_share']['mean']:.3f} %")
     gt = r.get("ground_truth")
     if gt and gt["mean"] is not None:
         bits.append(f"true error {gt['mean']:.2f} mm (p95 {gt['p95']:.2f})")
