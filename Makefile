@@ -184,6 +184,10 @@ $(OUT)/template/template.ply $(OUT)/template/template.json $(PRUNED) $(CONSENSUS
   $(OUT)/model.npz $(SYNTH) $(FIGURES) $(OUT)/evaluation.json: | check-data
 
 venv: $(STAMP)
+# facecli's own bytecode, written once: an editable install leaves it to the first import, and
+# where PYTHONDONTWRITEBYTECODE is set every process would compile facecli's modules again
+# (about 0.035 s each, 0.2 s per scan's chain); a module edited later is compiled in memory
+BYTECODE = $(PY) -m compileall -q facecli
 
 ifeq ($(filter install check skip,$(SYSTEM_DEPS)),)
 $(error SYSTEM_DEPS='$(SYSTEM_DEPS)': want install, check or skip)
@@ -193,6 +197,7 @@ $(STAMP): pyproject.toml constraints.txt scripts/system-deps.sh
 	$(if $(filter check,$(SYSTEM_DEPS)),-sh scripts/system-deps.sh --check)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test]'
+	$(BYTECODE)
 	touch $@
 
 # check-data reads DATA/template.txt itself (by make's rule); TEMPLATE only when given
@@ -330,6 +335,7 @@ lint: $(STAMP)
 	$(PY) -m ruff check facecli tests bench scripts
 
 bench: $(STAMP)
+	$(BYTECODE)
 	$(PY) bench/bench.py --data $(DATA) --out $(OUT)
 
 # peak memory and time of align and pca on simulated studies of N faces (docs/scale.md)
