@@ -22,7 +22,10 @@ def pair(tmp_path_factory):
 
 def true_error(pair, anderson, iterations=20):
     t, tl, s, sl = pair
-    reg = register(t.vertices, t.faces, tl, s, sl, refine=iterations, anderson=anderson)
+    # from the exact spline, as measured: the acceleration alone (the smoothing start is
+    # test_registration's, over whole datasets)
+    reg = register(t.vertices, t.faces, tl, s, sl, refine=iterations, anderson=anderson,
+                   landmark_rms=0.0)
     e, c = correspondence_error(t.vertices, reg["vertices"], load_gt(SAMPLE / "gt/face01_gt.npz"),
                                 load_gt(SAMPLE / "gt/face02_gt.npz"))
     return float(e[c].mean()), reg

@@ -101,12 +101,14 @@ def test_register_reports_the_cpu_time_of_each_step_covering_the_whole_call(pair
         <= sum(timings[k] for k in levels) + 1e-6
 
 
-@pytest.mark.parametrize("refine", [0, REFINE])
+@pytest.mark.parametrize("refine, landmark_rms", [(0, 1.0), (REFINE, 0.0), (REFINE, 1.0)])
 def test_register_queries_the_scan_once_per_iteration_and_once_for_the_closest_point_step(
-        pair, monkeypatch, refine):
-    """The warp's closest points serve the warp gap check and the first iteration (or, without
-    refinement, the closest-point step): no query is made twice. `--refine 8` runs 6, 4, 2 and
-    2 iterations (the coarse levels get more: refine_schedule)."""
+        pair, monkeypatch, refine, landmark_rms):
+    """The exact warp's closest points serve the warp gap check and, when the refinement starts
+    from that warp (landmark_rms 0), its first iteration, or, without refinement, the
+    closest-point step: no query is made twice. From the smoothing warp the first iteration
+    queries that warp (every 10th point). `--refine 8` runs 6, 4, 2 and 2 iterations (the
+    coarse levels get more: refine_schedule)."""
     import facecli.stages.register as reg
 
     t, tl, s, sl, _ = pair
@@ -117,5 +119,7 @@ def test_register_queries_the_scan_once_per_iteration_and_once_for_the_closest_p
         return query(vertices, *args, **kwargs)
 
     monkeypatch.setattr(reg, "closest_points", counted)
-    register(t.vertices, t.faces, tl, s, sl, refine=refine)
-    assert sum(calls) == reg.refine_schedule(refine)[2].sum() + 1 == {0: 1, 8: 15}[refine]
+    register(t.vertices, t.faces, tl, s, sl, refine=refine, landmark_rms=landmark_rms)
+    smoothing = refine > 0 and landmark_rms > 0
+    assert sum(calls) == reg.refine_schedule(refine)[2].sum() + 1 + smoothing \
+        == {0: 1, 8: 15 + smoothing}[refine]
