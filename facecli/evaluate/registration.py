@@ -9,7 +9,7 @@ registration block is in docs/evaluation.md.
 
 import numpy as np
 
-from facecli.geometry.meshops import edge_lengths, face_normals
+from facecli.geometry.meshops import edge_lengths, face_areas, face_normals
 from facecli.geometry.procrustes import rigid_fit
 from facecli.synthetic.groundtruth import correspondence_error
 
@@ -58,7 +58,7 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
     nr = face_normals(V @ R.T, F)
     nt = face_normals(T, F)
     flipped = int(((nr * nt).sum(1) < 0).sum())
-    area_t, area_r = _areas(T, F), _areas(V, F)
+    area_t, area_r = face_areas(T, F), face_areas(V, F)
     counted = area_t > 0
     ratio = area_r[counted] / area_t[counted]
     degenerate = int((ratio < DEGENERATE_AREA * np.median(ratio)).sum()) if ratio.size else 0
@@ -69,12 +69,6 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
             "stretch_p95": float(np.exp(np.percentile(logs, 95))),
             "flipped": flipped, "flipped_share": flipped / len(F),
             "degenerate": degenerate, "degenerate_share": degenerate / len(F)}
-
-
-def _areas(V, F):
-    """Triangle areas (m,) of vertices (n, 3), faces (m, 3)."""
-    T = V[F]
-    return 0.5 * np.linalg.norm(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]), axis=1)
 
 
 def landmark_warp_gap(template_vertices, template_landmarks, scan, scan_landmarks):

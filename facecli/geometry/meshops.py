@@ -195,6 +195,11 @@ def normals_on(faces, n):
     return normals
 
 
+def face_areas(vertices, faces):
+    """(m,) each triangle's area, in the vertices' units squared."""
+    return 0.5 * np.linalg.norm(_area_vectors(np.asarray(vertices, np.float64), faces), axis=1)
+
+
 def _area_vectors(vertices, faces):
     """(m, 3) twice each triangle's area times its unit normal."""
     T = vertices[faces]

@@ -46,8 +46,7 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     face_kept = np.arange(len(F))  # which input face each face is (per-corner uv follow it)
     # degenerate and duplicate faces
     degenerate = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
-    area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    degenerate |= area < 1e-12
+    degenerate |= 2 * meshops.face_areas(V, F) < 1e-12
     longest = meshops.edge_lengths(V, F).max(axis=1)
     degenerate |= longest > max_edge * np.median(longest[~degenerate]) if (~degenerate).any() else False
     _, uniq = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
@@ -118,7 +117,7 @@ def _unfill_across_seams(V, F, faces_uv, uv_table, filled):
     c = uv_table[faces_uv]
     uv_area = 0.5 * np.abs((c[:, 1, 0] - c[:, 0, 0]) * (c[:, 2, 1] - c[:, 0, 1])
                            - (c[:, 2, 0] - c[:, 0, 0]) * (c[:, 1, 1] - c[:, 0, 1]))
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    area = meshops.face_areas(V, F)
     ratio = uv_area / np.maximum(area, 1e-12)
     touched = filled
     if touched.all():
