@@ -210,40 +210,39 @@ def _simpop_manual(name):
     return read_landmarks(next((SIMPOP / "landmarks").glob(f"{name}.*")))
 
 
-def _simpop_auto_and_manual(name, template_name, tl, prior):
-    """One scan of the simpop_dev test: (its automatic landmarks' errors (9,) mm, [dense
-    correspondence error through the automatic landmarks, through the manual ones] mm)."""
+def _simpop_dense(template, template_name, scan, name, tl, landmarks):
+    """The dense correspondence error (mm) of simpop_dev scan `name` (its cleaned Mesh `scan`)
+    registered from the template (Mesh, landmarks tl) through `landmarks` (9, 3), as the
+    pipeline registers (TPS + 20 refinement iterations)."""
     from facecli.stages.register import register
     from facecli.synthetic.groundtruth import correspondence_error
 
+    r = register(template.vertices, template.faces, tl, scan, landmarks, refine=20)
+    e, counted = correspondence_error(
+        template.vertices, r["vertices"],
+        load_gt(SIMPOP / "gt" / f"{template_name}_gt.npz", required=()),
+        load_gt(SIMPOP / "gt" / f"{name}_gt.npz", required=()))
+    return float(e[counted].mean())
+
+
+def _simpop_auto_and_manual(name, template_name, tl, prior):
+    """One scan of the simpop_dev test: (its automatic landmarks' errors (9,) mm, [dense
+    correspondence error through the automatic landmarks, through the manual ones] mm)."""
     template, scan = _simpop_cleaned(template_name), _simpop_cleaned(name)
-    TV, TF = template.vertices, template.faces
-    gt_t = load_gt(SIMPOP / "gt" / f"{template_name}_gt.npz", required=())
     gt = load_gt(SIMPOP / "gt" / f"{name}_gt.npz", required=())
-    reg = al.register_free(TV, TF, scan)
-    auto = al.auto_landmarks(reg["vertices"], TF, reg["residual"], prior["triangle"],
-                             prior["barycentric"], scan, prior["use"])
-    dense = []
-    for lm in (auto["points"], _simpop_manual(name)):
-        r = register(TV, TF, tl, scan, lm, refine=20)
-        e, counted = correspondence_error(TV, r["vertices"], gt_t, gt)
-        dense.append(e[counted].mean())
+    reg = al.register_free(template.vertices, template.faces, scan)
+    auto = al.auto_landmarks(reg["vertices"], template.faces, reg["residual"],
+                             prior["triangle"], prior["barycentric"], scan, prior["use"])
+    dense = [_simpop_dense(template, template_name, scan, name, tl, lm)
+             for lm in (auto["points"], _simpop_manual(name))]
     return np.linalg.norm(auto["points"] - gt["landmarks_gt_posed"], axis=1), dense
 
 
 def _simpop_manual_dense(name, template_name, tl):
     """The dense correspondence error (mm) of an annotated simpop_dev scan registered through
     its manual landmarks (the same in both runs of the simpop_dev test)."""
-    from facecli.stages.register import register
-    from facecli.synthetic.groundtruth import correspondence_error
-
-    template, scan = _simpop_cleaned(template_name), _simpop_cleaned(name)
-    r = register(template.vertices, template.faces, tl, scan, _simpop_manual(name), refine=20)
-    e, counted = correspondence_error(
-        template.vertices, r["vertices"], load_gt(SIMPOP / "gt" / f"{template_name}_gt.npz",
-                                                  required=()),
-        load_gt(SIMPOP / "gt" / f"{name}_gt.npz", required=()))
-    return float(e[counted].mean())
+    return _simpop_dense(_simpop_cleaned(template_name), template_name, _simpop_cleaned(name),
+                         name, tl, _simpop_manual(name))
 
 
 @pytest.mark.build
