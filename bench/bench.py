@@ -44,7 +44,9 @@ def run(cmd):
 
 def register_steps(out, template, names):
     """The median CPU s of each step of `register --refine 20` (the library's `timings`) over
-    the scans `names` of the build `out`, in this process: {step: s}."""
+    the scans `names` of the build `out`, in this process, with one OpenBLAS thread as the
+    command runs it: {step: s}."""
+    from facecli.blas import one_blas_thread
     from facecli.cli.files import read_landmark_json
     from facecli.formats.mesh import read_mesh
     from facecli.stages.register import register
@@ -57,8 +59,9 @@ def register_steps(out, template, names):
         scan = read_mesh(out / "clean" / f"{n}.ply", no_texture=True)
         sl = read_landmark_json(out / "landmarks" / f"{n}.json")["points"]
         start = time.process_time()
-        reg = register(tmesh.vertices, tmesh.faces, tl, scan, sl, refine=20,
-                       template_labels=None if labels is None else labels.astype("int8"))
+        with one_blas_thread():
+            reg = register(tmesh.vertices, tmesh.faces, tl, scan, sl, refine=20,
+                           template_labels=None if labels is None else labels.astype("int8"))
         for step, t in {**reg.get("timings", {}), "total": time.process_time() - start}.items():
             steps.setdefault(step, []).append(t)
     return {step: statistics.median(t) for step, t in steps.items()}
