@@ -5,6 +5,11 @@ def run():
     from facecli._process import become_facecli
 
     become_facecli()  # first: a Ctrl-C while the commands import gives no traceback
+    import sys
+
+    from facecli.blas import one_thread_process
+
+    one_thread_process(sys.argv[1:])  # before numpy and scipy load OpenBLAS
     from facecli._imports import quiet_numpy_shim
 
     quiet_numpy_shim()  # before anything imports scipy

@@ -12,6 +12,27 @@ import contextlib
 import glob
 import os
 
+# the commands (argv after `facecli`) whose stage runs with one OpenBLAS thread (the
+# `stage(one_thread=True)` ones; a test holds the two lists equal): as a process of its own,
+# such a command starts with OPENBLAS_NUM_THREADS=1 (one_thread_process), because OpenBLAS
+# starts its threads when numpy and scipy load it, and their spinning there cost each stage's
+# process 0.1 s of CPU before one_blas_thread could stop them (crop 0.42 -> 0.28 s)
+ONE_THREAD_COMMANDS = (("clean",), ("annotate-import",), ("register",), ("prune",), ("crop",),
+                       ("texwarp",), ("landmark-prior",), ("landmark-auto",),
+                       ("landmark-consensus",), ("render", "registration"))
+
+
+def one_thread_process(argv, environ=os.environ):
+    """Before numpy is imported: for a command of ONE_THREAD_COMMANDS (argv: the words after
+    the program's name) set OPENBLAS_NUM_THREADS=1 in `environ`, unless the user chose a count
+    there; returns whether it did. one_blas_thread then leaves the count as it is."""
+    if "OPENBLAS_NUM_THREADS" in environ:
+        return False
+    if not any(tuple(argv[:len(c)]) == c for c in ONE_THREAD_COMMANDS):
+        return False
+    environ["OPENBLAS_NUM_THREADS"] = "1"
+    return True
+
 
 def _openblas_setters():
     """(set, get) thread-count functions of every OpenBLAS bundled with numpy and scipy (their

@@ -56,3 +56,50 @@ def test_the_per_scan_stages_run_with_one_thread_and_the_all_scan_steps_keep_the
     result = CliRunner().invoke(main, args)
     assert result.exit_code != 0  # missing inputs: a one-line error, but the stage ran
     assert bool(entered) == one_thread, result.output
+
+
+def _one_thread_commands(group, prefix=()):
+    """The argv prefixes of every command whose stage runs with one thread."""
+    import click
+
+    found = set()
+    for name in group.list_commands(None):
+        command = group.get_command(None, name)
+        if isinstance(command, click.Group):
+            found |= _one_thread_commands(command, prefix + (name,))
+        elif getattr(command.callback, "one_thread", False):
+            found.add(prefix + (name,))
+    return found
+
+
+def test_the_process_start_list_is_the_one_thread_stages():
+    # a stage made one_thread without its process starting with one thread (or the reverse)
+    assert set(blas.ONE_THREAD_COMMANDS) == _one_thread_commands(main)
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["crop", "a.ply"], "1"), (["render", "registration", "r.ply"], "1"),
+    (["render", "figures", "m.npz"], None), (["align", "a.ply"], None), (["build", "d", "o"], None),
+    ([], None),
+])
+def test_a_one_thread_stage_process_starts_with_one_openblas_thread(argv, expected):
+    environ = {}
+    assert blas.one_thread_process(argv, environ) == (expected is not None)
+    assert environ.get("OPENBLAS_NUM_THREADS") == expected
+    chosen = {"OPENBLAS_NUM_THREADS": "2"}
+    assert not blas.one_thread_process(argv, chosen) and chosen == {"OPENBLAS_NUM_THREADS": "2"}
+
+
+def test_the_program_sets_it_before_the_command_imports_numpy(tmp_path):
+    # the entry point not calling one_thread_process: OpenBLAS would start its threads
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, sys\nsys.argv = ['facecli', 'crop', '--help']\n"
+            "from facecli.__main__ import run\ntry:\n    run()\nexcept SystemExit:\n    pass\n"
+            "print('numpy' in sys.modules, os.environ.get('OPENBLAS_NUM_THREADS'))")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         cwd=tmp_path, check=True).stdout.split()
+    assert out[-2:] == ["False", "1"]

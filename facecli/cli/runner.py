@@ -103,6 +103,7 @@ def stage(func=None, *, atomic=True, one_thread=False):
         if message:
             say(f"{message} [{time.perf_counter() - start:.2f} s]")
 
+    wrapper.one_thread = one_thread  # facecli.blas.ONE_THREAD_COMMANDS lists these
     return wrapper
 
 
