@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from facecli.geometry import meshops
-from facecli.geometry.closest import closest_points
+from facecli.geometry.closest import NearVertexSearch, closest_on_triangles, closest_points
 from facecli.geometry.layout import from_paper_layout
 from facecli.geometry.procrustes import rigid_fit
 from facecli.geometry.tps import tps_apply, tps_fit, tps_fit_within
@@ -173,6 +173,47 @@ def test_closest_points_are_on_the_surface_not_at_vertices():
     assert np.allclose(C, np.c_[P[:, :2], np.zeros(500)], atol=1e-9)
     assert np.allclose(d, np.abs(P[:, 2]))
     assert np.allclose(np.einsum("pk,pkd->pd", bary, V[F[tri]]), C, atol=1e-9)
+
+
+def test_closest_on_triangles_is_the_closest_point_in_every_region():
+    # points around one triangle, in all seven regions (three corners, three edges, the
+    # inside), and off its plane; the exact closest point is libigl's on the one triangle
+    rng = np.random.default_rng(3)
+    for corners in (np.array([[0.0, 0, 0], [4, 0, 0], [1, 3, 0]]),       # acute
+                    np.array([[0.0, 0, 0], [9, 0, 0], [8, 0.5, 0.2]]),    # obtuse, thin
+                    np.array([[0.0, 0, 0], [2, 2, 2], [4, 4, 4]])):       # degenerate (a line)
+        P = rng.uniform(-4, 12, (4000, 3))
+        bary = closest_on_triangles(P.T, *(np.repeat(c[:, None], len(P), 1) for c in corners)).T
+        C = bary @ corners
+        d, _, C_true, _ = closest_points(corners, np.array([[0, 1, 2]]), P)
+        assert np.allclose(np.linalg.norm(P - C, axis=1), d, atol=1e-9)
+        if np.linalg.norm(np.cross(corners[1] - corners[0], corners[2] - corners[0])) > 1e-9:
+            assert np.allclose(C, C_true, atol=1e-9)
+        assert (bary >= -1e-12).all() and np.allclose(bary.sum(1), 1)
+
+
+def test_the_near_vertex_search_finds_the_surface_s_closest_points():
+    # a curved, irregular mesh and points up to a few edges off it (a harder case than a scan
+    # near its template, where 99.8 % are exact): the search around the nearest vertex gives
+    # libigl's closest point almost everywhere (95 % here), and never a point off the surface,
+    # closer than the closest or farther than that vertex
+    V, F = grid_mesh(40, 30)
+    rng = np.random.default_rng(5)
+    V[:, :2] += rng.uniform(-0.3, 0.3, (len(V), 2))
+    V[:, 2] = 0.05 * (V[:, 0] - 20) ** 2 + 2 * np.sin(V[:, 1] / 4)
+    P = V[rng.integers(0, len(V), 3000)] + rng.normal(0, 0.8, (3000, 3))
+    search = NearVertexSearch(F, len(V))
+    d, tri, C, bary = search(V, P)
+    d0, _, _, _ = closest_points(V, F, P)
+    assert (d >= d0 - 1e-9).all()
+    assert np.mean(d - d0 < 1e-9) > 0.93
+    assert (d <= np.linalg.norm(P[:, None] - V[None], axis=2).min(1) + 1e-9).all()
+    assert np.allclose(np.einsum("pk,pkd->pd", bary, V[F[tri]]), C, atol=1e-9)
+    assert np.allclose(np.linalg.norm(P - C, axis=1), d)
+    # the same search follows the vertices when they move (fixed topology)
+    moved = V + np.array([1.0, -2.0, 0.5])
+    d2, tri2, _, _ = search(moved, P + np.array([1.0, -2.0, 0.5]))
+    assert np.allclose(d2, d) and (tri2 == tri).mean() > 0.99
 
 
 def test_boundary_labels_tell_outer_border_from_hole():

@@ -16,7 +16,7 @@ from conftest import curved_patch, patch_landmarks, run_cli
 
 HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy.optimize",
          "scipy.ndimage", "igl", "pymeshlab", "OpenImageIO", "matplotlib", "moderngl", "h5py",
-         "dask", "numpy.f2py", "numpy.testing")
+         "dask", "numpy.f2py", "numpy.testing", "scipy.spatial", "scipy.spatial._ckdtree")
 # the command line's modules: each command's module is imported only when it runs
 COMMAND_MODULES = tuple(f"facecli.cli.{m}" for m in ("pipeline", "use", "render", "view", "evaluate",
                                                         "export", "build", "auto"))
@@ -77,8 +77,10 @@ STAGES = {  # command: what its process must not import
     "annotate-import": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize",
                                            "scipy.ndimage", "scipy.sparse.csgraph",
                                            "scipy.sparse.linalg"},
+    # the k-d tree of the refinement's backward pulls, without the scipy.spatial package (0.1 s:
+    # facecli._imports.kdtree_class)
     "register": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                                    "scipy.sparse.csgraph"},
+                                    "scipy.sparse.csgraph", "scipy.spatial"},
     "crop": NEVER | GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO"},
     "texwarp": NEVER | GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage",
                                    "scipy.sparse.csgraph"},
@@ -118,6 +120,8 @@ def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command,
     }[command]
     got = imported(*command.split(), *args, "-q")
     assert "numpy" in got  # the probe sees the stage's imports
+    if command == "register":
+        assert "scipy.spatial._ckdtree" in got  # the probe sees the backward pulls' k-d tree
     assert not got & STAGES[command], sorted(got & STAGES[command])
 
 
@@ -150,3 +154,16 @@ def test_the_quiet_numpy_shim_is_the_same_namespace():
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == []
+
+
+def test_the_kdtree_class_without_the_spatial_package_is_scipys():
+    """kdtree_class loads the compiled k-d tree alone; a later `import scipy.spatial` gives the
+    same class, and it finds what scipy.spatial's does."""
+    code = ("import sys\nfrom facecli._imports import kdtree_class\nK = kdtree_class()\n"
+            "alone = 'scipy.spatial' not in sys.modules\nimport numpy as np, scipy.spatial\n"
+            "P = np.random.default_rng(0).random((500, 3))\n"
+            "print(alone, K is scipy.spatial.cKDTree, (K(P).query(P[::7] + 0.01)[1] == "
+            "scipy.spatial.KDTree(P).query(P[::7] + 0.01)[1]).all())")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["True", "True", "True"]

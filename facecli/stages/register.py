@@ -4,7 +4,7 @@ import numpy as np
 
 from facecli.errors import LandmarkError
 from facecli.geometry import meshops
-from facecli.geometry.closest import closest_points, surface_tree
+from facecli.geometry.closest import NearVertexSearch, closest_points, surface_tree
 from facecli.geometry.tps import tps_apply, tps_fit, tps_fit_within
 from facecli.stages.annotate import check_landmarks, face_size
 from facecli.timing import Steps
@@ -179,9 +179,10 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     random subset, so no vertex order matters: every 10th, 5th, 2nd, every point for the
     default four levels), as a smoothing radius of √α edges averages the pulls over thousands
     of points anyway; the backward pulls (from every 2k-th interior target vertex) join where
-    k ≤ 2, as they only matter for detail (docs/accuracy.md measures both). A level's
-    iterations are then cheap where k > 2 (no tree of the moving template to rebuild), and
-    those coarse levels, whose slow sliding along the surface limits the accuracy, get more:
+    k ≤ 2, as they only matter for detail (docs/accuracy.md measures both; their closest
+    points on the moving template are found around its nearest vertex, closest.NearVertexSearch,
+    not with an AABB tree rebuilt every iteration). A level's iterations are then cheap where
+    k > 2, and those coarse levels, whose slow sliding along the surface limits the accuracy, get more:
     `iterations` are spread evenly over the levels, and the j-th coarse level from the last
     one gets (j + 1) times its share (15, 10, 5, 5 for 20 iterations and four levels:
     refine_schedule).
@@ -206,6 +207,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     with step("refine set-up"):
         L = meshops.uniform_laplacian(faces, n).tocsc()
         template_normals = meshops.normals_on(faces, n)
+        on_template = NearVertexSearch(faces, n)
         target_normals = meshops.vertex_normals(V, F)
         target_face_normals = meshops.face_normals(V, F)
         interior = np.flatnonzero(target_labels == meshops.INTERIOR)
@@ -240,7 +242,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
         if len(sample) == 0:
             return pull, w, (pull ** 2).sum() / max(float(w.sum()), 1.0)
         with step("refine: backward closest points"):
-            _, btri, B, bbary = closest_points(X, faces, V[sample])
+            _, btri, B, bbary = on_template(X, V[sample])
         with step("refine: backward weights"):
             wb = ((meshops.point_boundary_label(faces, labels, btri, bbary) == meshops.INTERIOR)
                   & ((face_normals[btri] * target_normals[sample]).sum(1) > max_angle_cos))
