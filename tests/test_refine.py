@@ -74,3 +74,26 @@ def test_register_refines_from_the_smoothing_warp_its_option_names(pair):
         assert register(t.vertices, t.faces, tl, s, sl, refine=1,
                         landmark_rms=rms)["warp_rms"] == pytest.approx(rms, abs=0.005)
     assert register(t.vertices, t.faces, tl, s, sl, refine=0, landmark_rms=1.0)["warp_rms"] == 0
+
+
+def test_a_process_factors_each_level_once_per_template(pair, monkeypatch):
+    """The smoothing factorizations depend on the template alone: a second registration onto
+    the same template reuses them (a `facecli build` worker registers many scans) with the
+    same result, and another template is factored anew."""
+    import scipy.sparse.linalg
+
+    import facecli.stages.register as reg_module
+
+    t, tl, s, sl = pair
+    calls = []
+    real = scipy.sparse.linalg.splu
+    monkeypatch.setattr(scipy.sparse.linalg, "splu", lambda *a, **k: calls.append(1) or real(*a, **k))
+    reg_module._FACTORS.clear()
+    first = register(t.vertices, t.faces, tl, s, sl, refine=4)
+    assert len(calls) == 4  # the four stiffness levels
+    again = register(t.vertices, t.faces, tl, s, sl, refine=4)
+    assert len(calls) == 4 and np.array_equal(first["vertices"], again["vertices"])
+    # another template (here: the same points, another triangulation) is factored again
+    flipped = t.faces[:, ::-1].copy()
+    register(t.vertices, flipped, tl, s, sl, refine=4)
+    assert len(calls) == 8 and len(reg_module._FACTORS) == 4

@@ -171,8 +171,8 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     the target's features — nose, lips, chin — attract the template), ignoring pairs that land
     on a border or whose normals differ by more than 60° (the target's normals are first
     oriented like the template's, so neither mesh's winding matters: _winding_agreement); the
-    weighted pull field is smoothed over the template, (I + α L)⁻¹ with L the graph Laplacian,
-    and added. α falls from stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing
+    weighted pull field is smoothed over the template, (I + α L)⁻¹ with L the graph Laplacian
+    (factored once per template and level in a process: smoothing_factor), and added. α falls from stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing
     radius of about √α template edges) in `levels` steps: coarse alignment first, finer detail
     later.
     Coarse to fine: a level pulls every k-th point, k = round(√(α / stiffness[1])) (a fixed
@@ -198,9 +198,6 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     CPU time of each level ("refine level k (α …)") and of its parts ("refine: …"); first: the
     result of closest_points(target's vertices and faces, X) when the caller has it.
     """
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
-
     step = steps if steps is not None else Steps()
     n = len(X)
     V, F = target.vertices, target.faces
@@ -264,12 +261,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                   else interior[:0])
         with step(f"refine level {level} (α {alpha:.0f}, every {k}, {count} iterations)"):
             with step("refine: smoothing factor"):
-                # symmetric positive definite: a symmetric ordering, no pivoting (SuperLU's
-                # symmetric mode): 1.6x less fill than the default, and faster to solve with;
-                # panel size 4 and no relaxed supernodes factor it 1.5x faster here
-                smooth = splu((sp.identity(n, format="csc") + alpha * L).tocsc(),
-                              permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                              options={"SymmetricMode": True}, relax=1, panel_size=4)
+                smooth = smoothing_factor(faces, n, alpha, L)
             steps_f, points_g = [], []   # Anderson history: the steps f and the points X + f
             plain = energy_before = None
             for _ in range(count):
@@ -302,6 +294,38 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                     else:
                         plain = None   # a plain step: nothing to undo
     return X
+
+
+# smoothing_factor's factorizations of the last template: {(faces' digest, n, α): SuperLU}
+_FACTORS = {}
+
+
+def smoothing_factor(faces, n, alpha, L=None):
+    """The sparse LU factorization of (I + α L) (n × n; L the uniform graph Laplacian of the
+    template's faces (m, 3)), as refine_warp smooths with it: it depends on the template alone,
+    so a process that registers many scans onto one template (a `facecli build` worker) factors
+    each level once (0.5 s of every registration after the first). The last template's levels
+    are kept (about 30 MB each for 30 000 points); another template replaces them.
+    L: the Laplacian when the caller has it."""
+    import hashlib
+
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    F = np.ascontiguousarray(faces, np.int64)
+    template = (hashlib.blake2b(F.tobytes(), digest_size=16).digest(), int(n))
+    key = template + (float(alpha),)
+    if key not in _FACTORS:
+        if any(k[:2] != template for k in _FACTORS):
+            _FACTORS.clear()
+        L = meshops.uniform_laplacian(F, n).tocsc() if L is None else L
+        # symmetric positive definite: a symmetric ordering, no pivoting (SuperLU's symmetric
+        # mode): 1.6x less fill than the default, and faster to solve with; panel size 4 and
+        # no relaxed supernodes factor it 1.5x faster here
+        _FACTORS[key] = splu((sp.identity(n, format="csc") + alpha * L).tocsc(),
+                             permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options={"SymmetricMode": True}, relax=1, panel_size=4)
+    return _FACTORS[key]
 
 
 def _winding_agreement(template_normals, target_normals):
