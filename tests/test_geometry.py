@@ -260,6 +260,10 @@ def test_vertex_normals_sum_face_normals_in_face_order_then_normalize():
     assert np.abs(both[1] - N / np.linalg.norm(N, axis=1, keepdims=True)).max() < 1e-12
     assert np.abs(both[1] - meshops.face_normals(V, F)).max() < 1e-12
     assert np.abs(meshops.normals_on(F, len(V))(V * 2.0)[0] - want).max() < 1e-12
+    # at some rows only (the refinement's coarse levels): those rows, bit for bit
+    rows = np.sort(rng.choice(len(V), 17, replace=False))
+    at, no_faces = meshops.normals_on(F, len(V), rows=rows)(V)
+    assert no_faces is None and np.array_equal(at, both[0][rows])
 
 
 def test_point_boundary_label_on_edges_and_vertices():

@@ -171,17 +171,23 @@ def vertex_normals(vertices, faces):
     return _unit(_corner_sums(_area_vectors(vertices, faces), faces, len(vertices)))
 
 
-def normals_on(faces, n):
+def normals_on(faces, n, rows=None):
     """For a mesh of fixed topology (faces (m, 3) over n vertices): a function vertices (n, 3)
     -> (vertex normals (n, 3), face normals (m, 3)), unit, area-weighted, as vertex_normals and
     face_normals give them (to rounding: the vertex sums go through a sparse incidence matrix
-    built once, and the cross product is written out, about 2.5× faster for repeated calls)."""
+    built once, and the cross product is written out, about 2.5× faster for repeated calls).
+    With rows (r,) vertex indices: vertex normals at those rows only (r, 3), from the faces
+    around them, and None for the face normals (bit for bit the full function's rows)."""
     import scipy.sparse as sp
 
     F = np.asarray(faces, np.int64)
-    a, b, c = (np.ascontiguousarray(F[:, k]) for k in range(3))
     incidence = sp.csr_matrix((np.ones(3 * len(F)), (F.T.ravel(), np.tile(np.arange(len(F)), 3))),
                               shape=(n, len(F)))
+    if rows is not None:
+        incidence = incidence[np.asarray(rows)]
+        around = np.flatnonzero(np.bincount(incidence.indices, minlength=len(F)))
+        incidence, F = incidence[:, around], F[around]
+    a, b, c = (np.ascontiguousarray(F[:, k]) for k in range(3))
 
     def normals(vertices):
         p = vertices[a]
@@ -190,7 +196,7 @@ def normals_on(faces, n):
         N[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
         N[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
         N[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-        return _unit(incidence @ N), _unit(N)
+        return _unit(incidence @ N), (_unit(N) if rows is None else None)
 
     return normals
 

@@ -203,7 +203,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     V, F = target.vertices, target.faces
     with step("refine set-up"):
         L = meshops.uniform_laplacian(faces, n).tocsc()
-        template_normals = meshops.normals_on(faces, n)
+        all_normals = meshops.normals_on(faces, n)
         on_template = NearVertexSearch(faces, n)
         target_normals = meshops.vertex_normals(V, F)
         target_face_normals = meshops.face_normals(V, F)
@@ -214,10 +214,12 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     oriented = False
     alphas, strides, per_level = refine_schedule(iterations, stiffness, levels)
 
-    def pulls(X, points, sample, first=None):
+    def pulls(X, points, sample, template_normals, first=None):
         """The forward pull of X's `points` (indices) and the backward pull of the target's
         vertices `sample` (indices; none: no backward pull): (pull (n, 3), weight (n,),
-        energy), energy the mean squared length of the counted pairs' pulls (mm²)."""
+        energy), energy the mean squared length of the counted pairs' pulls (mm²).
+        template_normals: X -> (vertex normals at `points`, face normals or, without the
+        backward pull, None)."""
         nonlocal oriented, target_normals, target_face_normals
         with step("refine: forward closest points"):
             if first is not None:
@@ -228,11 +230,11 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
             normals, face_normals = template_normals(X)
             if not oriented:  # the first closest points tell how the meshes are wound
                 oriented = True
-                if _winding_agreement(normals[points], target_face_normals[tri]) < 0:
+                if _winding_agreement(normals, target_face_normals[tri]) < 0:
                     target_normals = -target_normals
                     target_face_normals = -target_face_normals
             ok = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
-                  & ((normals[points] * target_face_normals[tri]).sum(1) > max_angle_cos))
+                  & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos))
             w, pull = np.zeros(n), np.zeros((n, 3))
             w[points] = ok
             pull[points] = (C - X[points]) * ok[:, None]
@@ -262,15 +264,21 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
         with step(f"refine level {level} (α {alpha:.0f}, every {k}, {count} iterations)"):
             with step("refine: smoothing factor"):
                 smooth = smoothing_factor(faces, n, alpha, L)
+            if len(sample):     # the backward pull needs every face's normal
+                def normals_at(X, full=all_normals, points=points):
+                    vertex, face = full(X)
+                    return vertex[points], face
+            else:               # the forward pull only the vertex normals at the points
+                normals_at = meshops.normals_on(faces, n, rows=points)
             steps_f, points_g = [], []   # Anderson history: the steps f and the points X + f
             plain = energy_before = None
             for _ in range(count):
-                pull, w, energy = pulls(X, points, sample, first)
+                pull, w, energy = pulls(X, points, sample, normals_at, first)
                 first = None
                 if plain is not None and energy > energy_before:
                     # the accelerated step made things worse: take the plain one instead
                     X, steps_f, points_g = plain, [], []
-                    pull, w, energy = pulls(X, points, sample)
+                    pull, w, energy = pulls(X, points, sample, normals_at)
                 with step("refine: smoothing solves"):
                     smoothed = smooth.solve(np.column_stack([pull, w]))
                     f = smoothed[:, :3] / np.maximum(smoothed[:, 3], 1e-6)[:, None]
