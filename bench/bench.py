@@ -44,11 +44,12 @@ def run(cmd):
 
 def register_steps(out, template, names):
     """The median CPU s of each step of `register --refine 20` (the library's `timings`) over
-    the scans `names` of the build `out`, in this process, with one OpenBLAS thread as the
-    command runs it: {step: s}."""
+    the scans `names` of the build `out`, in this process, with one OpenBLAS thread and its own
+    smoothing factorizations as the command runs it: {step: s}."""
     from facecli.blas import one_blas_thread
     from facecli.cli.files import read_landmark_json
     from facecli.formats.mesh import read_mesh
+    from facecli.stages import register as register_module
     from facecli.stages.register import register
 
     tmesh = read_mesh(out / "clean" / f"{template}.ply", no_texture=True)
@@ -58,6 +59,7 @@ def register_steps(out, template, names):
     for n in names:
         scan = read_mesh(out / "clean" / f"{n}.ply", no_texture=True)
         sl = read_landmark_json(out / "landmarks" / f"{n}.json")["points"]
+        register_module._FACTORS.clear()  # factored as in a register process of its own
         start = time.process_time()
         with one_blas_thread():
             reg = register(tmesh.vertices, tmesh.faces, tl, scan, sl, refine=20,
