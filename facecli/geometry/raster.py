@@ -33,27 +33,31 @@ def rasterize(uv, faces, width, height, depth=None):
     ok = np.isfinite(P).all(axis=(1, 2))
     tri_ids = np.flatnonzero(ok)
     P = P[ok]
-    lo = np.floor(P.min(axis=1) - 0.5).astype(np.int64)
-    hi = np.ceil(P.max(axis=1) - 0.5).astype(np.int64)
+    p0, p1, p2 = P[:, 0], P[:, 1], P[:, 2]  # (P.min(axis=1) is slower over the short axis)
+    lo = np.floor(np.minimum(np.minimum(p0, p1), p2) - 0.5).astype(np.int64)
+    hi = np.ceil(np.maximum(np.maximum(p0, p1), p2) - 0.5).astype(np.int64)
     lo = np.clip(lo, 0, [width - 1, height - 1])
     hi = np.clip(hi, -1, [width - 1, height - 1])
-    span = np.maximum(hi - lo + 1, 0).max(axis=1)
+    spans = np.maximum(hi - lo + 1, 0)  # (m, 2) texel columns, rows of each box
     coef = _barycentric_coefficients(P)  # (m, 2, 3): λ1, λ2 = coef @ (x, y, 1)
     pix, tri, bary = [], [], []
-    # group triangles by the size of their bounding box, vectorized within a group
-    size_class = np.ceil(np.log2(np.maximum(span, 1))).astype(np.int64)
-    for k in np.unique(size_class):
-        sel = np.flatnonzero((size_class == k) & (span > 0))
-        s = 1 << int(k)
-        o = np.arange(s)
-        for chunk in np.array_split(sel, max(1, len(sel) * s * s // 2_000_000 + 1)):
+    # group triangles by the size of their bounding box, columns × rows, each up to 8 as it is
+    # and larger ones rounded up to a power of two (class k: 2^(k−5)); vectorized within a group
+    k = np.where(spans <= 8, spans, 5 + np.ceil(np.log2(np.maximum(spans, 1))).astype(np.int64))
+    group = k[:, 0] * 64 + k[:, 1]
+    todo = np.flatnonzero((spans > 0).all(axis=1))
+    for g in np.flatnonzero(np.bincount(group[todo])):
+        sel = todo[group[todo] == g]
+        sx, sy = (int(v) if v <= 8 else 1 << int(v - 5) for v in k[sel[0]])
+        ox, oy = np.arange(sx), np.arange(sy)
+        for chunk in np.array_split(sel, len(sel) * sx * sy // 2_000_000 + 1):
             if len(chunk) == 0:
                 continue
-            x = lo[chunk, 0, None] + o  # (c, s) texel columns, rows of each box
-            y = lo[chunk, 1, None] + o
+            x = lo[chunk, 0, None] + ox  # (c, sx) texel columns, (c, sy) rows of each box
+            y = lo[chunk, 1, None] + oy
             cx, cy = x + 0.5, y + 0.5
             c = coef[chunk]
-            # (c, s rows, s columns), each λ summed as c0·x + c1·y + c2 in that order
+            # (c, sy rows, sx columns), each λ summed as c0·x + c1·y + c2 in that order
             l1 = ((c[:, 0, 0, None] * cx)[:, None, :] + (c[:, 0, 1, None] * cy)[:, :, None]
                   + c[:, 0, 2, None, None])
             l2 = ((c[:, 1, 0, None] * cx)[:, None, :] + (c[:, 1, 1, None] * cy)[:, :, None]
@@ -70,16 +74,24 @@ def rasterize(uv, faces, width, height, depth=None):
     barycentric = np.zeros((height * width, 3))
     if pix:
         pix, tri, bary = np.concatenate(pix), np.concatenate(tri), np.concatenate(bary)
-        if len(pix):
-            if depth is not None:
-                d = (np.asarray(depth, np.float64)[faces[tri_ids[tri]]] * bary).sum(1)
-                order = np.lexsort((-d, pix))
-            else:
-                order = np.lexsort((tri, pix))
-            pix, tri, bary = pix[order], tri[order], bary[order]
-            first = np.r_[True, pix[1:] != pix[:-1]]
-            triangle[pix[first]] = tri_ids[tri[first]]
-            barycentric[pix[first]] = bary[first]
+        # each texel's winner: the largest depth (a NaN loses), then the triangle of the
+        # smaller square box (side the next power of two of its longer side), then the lower
+        # index; without depth the lower index
+        win = np.ones(len(pix), bool)
+        rank = tri
+        if depth is not None and len(pix):
+            d = (np.asarray(depth, np.float64)[faces[tri_ids[tri]]] * bary).sum(1)
+            d[np.isnan(d)] = -np.inf
+            top = np.full(height * width, -np.inf)
+            np.maximum.at(top, pix, d)
+            win = d == top[pix]
+            side = np.ceil(np.log2(np.maximum(spans.max(axis=1), 1))).astype(np.int64)
+            rank = side[tri] * len(P) + tri
+        best = np.full(height * width, np.iinfo(np.int64).max)
+        np.minimum.at(best, pix[win], rank[win])
+        first = win & (rank == best[pix])
+        triangle[pix[first]] = tri_ids[tri[first]]
+        barycentric[pix[first]] = bary[first]
     return triangle.reshape(height, width), barycentric.reshape(height, width, 3)
 
 
