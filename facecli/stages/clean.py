@@ -132,16 +132,56 @@ def _unfill_across_seams(V, F, faces_uv, uv_table, filled):
 
 def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
     """Taubin λ|μ smoothing (pymeshlab) of (n, 3) vertices; topology and order unchanged."""
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(vertices, np.float64),
-                               face_matrix=np.ascontiguousarray(faces, np.int32)))
-    ms.apply_coord_taubin_smoothing(lambda_=lam, mu=mu, stepsmoothnum=steps)
+    meshlab = _meshlab()
+    ms = meshlab.MeshSet()
+    ms.add_mesh(meshlab.Mesh(vertex_matrix=np.ascontiguousarray(vertices, np.float64),
+                             face_matrix=np.ascontiguousarray(faces, np.int32)))
+    ms.apply_filter("apply_coord_taubin_smoothing", lambda_=lam, mu=mu, stepsmoothnum=steps)
     out = ms.current_mesh().vertex_matrix().astype(np.float64)
     if out.shape != vertices.shape:
         raise RuntimeError("pymeshlab changed the vertex count while smoothing")
     return out
+
+
+def _meshlab():
+    """pymeshlab's compiled module (MeshSet, Mesh) with the MeshLab plugin of the Taubin filter.
+
+    `import pymeshlab` loads all of MeshLab's ~60 plugins (0.1–0.2 s of clean's CPU) for the one
+    filter clean applies. In the facecli program's process (facecli._process.is_facecli), which
+    uses pymeshlab for nothing else, this loads the module pymeshlab.pmeshlab without the
+    package's __init__, and that one plugin; elsewhere (pytest, a notebook) the package, as a
+    pymeshlab imported after the one plugin would have none of its file formats.
+    """
+    import sys
+
+    from facecli import _process
+
+    if _LIGHT_MESHLAB:
+        return _LIGHT_MESHLAB[0]
+    import importlib.machinery
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("pymeshlab")
+    root = Path(spec.origin).parent if spec is not None and spec.origin else Path()
+    modules = [p for p in (root / f"pmeshlab{s}" for s in importlib.machinery.EXTENSION_SUFFIXES)
+               if p.is_file()]
+    plugins = sorted((root / "lib").glob("**/*filter_unsharp.*"))
+    if ("pymeshlab" in sys.modules or "pymeshlab.pmeshlab" in sys.modules
+            or not _process.is_facecli or not modules or not plugins):
+        import pymeshlab  # the package, all plugins
+
+        return pymeshlab
+    spec = importlib.util.spec_from_file_location("pymeshlab.pmeshlab", modules[0])
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    sys.modules[spec.name] = module
+    module.load_plugin(str(plugins[0]))
+    _LIGHT_MESHLAB.append(module)
+    return module
+
+
+_LIGHT_MESHLAB = []  # pymeshlab.pmeshlab with the one plugin, once _meshlab has loaded it
 
 
 def _count_loops(faces, on_loop):
