@@ -332,8 +332,6 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     from the .texels.npz prune writes beside it when that is this template's at this size
     (its key: the template's bytes), else computed.
     """
-    import numpy as np
-
     from facecli.formats.images import image_size, linear_to_srgb, read_image, write_image
     from facecli.provenance import EXR_PROVENANCE, record, to_json
     from facecli.stages.texwarp import read_texels, texels_key, texels_path, warp_texture
@@ -373,7 +371,9 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
         raise InputError(f"{registered if method == 'dense' else scan_landmarks}: {e}") from None
     prov = record("texwarp", {"method": method, "size": list(size)}, inputs,
                   [provenance_of(smesh), provenance_of(tmesh)])
-    write_image(output.with_suffix(".png"), np.dstack([linear_to_srgb(out[:, :, :3]), out[:, :, 3]]))
+    preview = out.copy()  # sRGB-encoded in the mask (outside it all is 0, which stays 0)
+    preview[mask, :3] = linear_to_srgb(out[mask, :3])
+    write_image(output.with_suffix(".png"), preview)
     write_image(output, out, metadata={EXR_PROVENANCE: to_json(prov)})
     return (f"texwarp: {scan.name}: {int((out[:, :, 3] > 0).sum())} of {int(mask.sum())} texels "
             f"valid ({method}, {size[0]}x{size[1]}; texture space "

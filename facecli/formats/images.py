@@ -86,14 +86,23 @@ def _decode(path, max_size, linear, rgb, keep):
         colour = 1 if nch < 3 else 3  # grey, grey + alpha; RGB, RGBA
         read = colour if rgb else nch  # channels decoded
         decode = linear and spec.format.basetype not in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+        # 8-bit sRGB is decoded through a table of its 256 values (the same floats)
+        table = _srgb_table(oiio) if keep and decode and spec.format.basetype == oiio.UINT8 else None
         out = np.empty((h, w, 3 if rgb else nch), np.float32) if keep else None
         step = max(1, CHUNK_VALUES // (w * read))
         for y0 in range(0, h, step):
             y1 = min(h, y0 + step)
-            band = inp.read_scanlines(0, 0, y0, y1, 0, 0, read, oiio.FLOAT)
+            band = inp.read_scanlines(0, 0, y0, y1, 0, 0, read,
+                                      oiio.FLOAT if table is None else oiio.UINT8)
             if band is None or np.size(band) != (y1 - y0) * w * read:
                 problem = _error(inp)
                 raise InputError(f"{path}: unreadable image data{f' ({problem})' if problem else ''}")
+            if table is not None:
+                codes = np.asarray(band).reshape(y1 - y0, w, read)
+                out[y0:y1, :, :colour if not rgb else 3] = table[1][codes[:, :, :colour]]
+                if not rgb:
+                    out[y0:y1, :, colour:] = table[0][codes[:, :, colour:]]
+                continue
             band = np.asarray(band, np.float32).reshape(y1 - y0, w, read)
             if not np.isfinite(band).all():
                 raise InputError(f"{path}: the image has NaN or infinite values")
@@ -107,6 +116,15 @@ def _decode(path, max_size, linear, rgb, keep):
     finally:
         inp.close()
     return out if keep else (w, h)
+
+
+def _srgb_table(oiio):
+    """(values (256,), linear (256,)) float32: the 8-bit values as OpenImageIO reads them as
+    float, and srgb_to_linear of them."""
+    buf = oiio.ImageBuf(oiio.ImageSpec(256, 1, 1, oiio.UINT8))
+    buf.set_pixels(oiio.ROI(0, 256, 0, 1), np.arange(256, dtype=np.uint8).reshape(1, 256, 1))
+    values = np.asarray(buf.get_pixels(oiio.FLOAT), np.float32).reshape(256)
+    return values, srgb_to_linear(values)
 
 
 def compose_atlas(atlas, max_size=MAX_TEXELS):
