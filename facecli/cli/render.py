@@ -16,7 +16,7 @@ def _png(output):
 def _write(output, image):
     from facecli.formats.images import write_image
 
-    write_image(output, image)
+    write_image(output, image, figure=True)
     return f"{output} ({image.shape[1]}×{image.shape[0]})"
 
 
@@ -160,10 +160,10 @@ def render_figures(model_path, folder, n_modes, sd, landmarks_path):
     lm = (template_landmarks(landmarks_path, model.faces, model_path)
           if landmarks_path is not None else None)
     for part in PARTS:
-        write_image(folder / f"modes_{part}.png",
-                    mode_sheet(model, part, n_modes, sd, source=str(model_path), landmarks=lm))
+        sheet = mode_sheet(model, part, n_modes, sd, source=str(model_path), landmarks=lm)
+        write_image(folder / f"modes_{part}.png", sheet, figure=True)
         write_image(folder / f"variance_{part}.png",
-                    variance_plot(model, part, source=str(model_path)))
+                    variance_plot(model, part, source=str(model_path)), figure=True)
     missing = [p for p in PARTS if p not in model.parts()]
     if missing:
         say(f"facecli render figures: warning: {model_path} has no {' or '.join(missing)} model; "

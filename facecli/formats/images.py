@@ -159,12 +159,19 @@ EXR_COLOR_SPACE = "lin_rec709_scene"
 REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
 
 
-def write_image(path, pixels, metadata=None):
+# PNG's Up filter alone at zlib level 4: what a figure (flat colours on white) is written with,
+# as small as libpng's default (each row's best of the five filters, level 6) within 3 % and in
+# a third of the time (a registration figure: 0.13 -> 0.045 s, 414 -> 425 kB)
+FIGURE_PNG = {"png:filter": 32, "png:compressionLevel": 4}
+
+
+def write_image(path, pixels, metadata=None, figure=False):
     """Write (H, W, C) float pixels, atomically: EXR as 32-bit float, else 8-bit (PNG).
 
     An EXR is linear light in Rec.709 primaries (D65 white) and says so: oiio:ColorSpace
     EXR_COLOR_SPACE and the chromaticities attribute REC709_CHROMATICITIES.
     metadata: optional {name: str} stored as string attributes in the file's header.
+    figure: a PNG is compressed as FIGURE_PNG says (the same pixels, written faster).
     """
     import OpenImageIO as oiio
 
@@ -186,7 +193,8 @@ def write_image(path, pixels, metadata=None):
         spec.attribute("oiio:ColorSpace", EXR_COLOR_SPACE)
         spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
     else:
-        spec.attribute("png:compressionLevel", 6)
+        for key, value in (FIGURE_PNG if figure else {"png:compressionLevel": 6}).items():
+            spec.attribute(key, value)
     for key, value in (metadata or {}).items():
         spec.attribute(key, str(value))
     with atomic_path(path) as tmp:
