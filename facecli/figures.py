@@ -444,16 +444,21 @@ def registration_figure(reg_vertices, reg_faces, scan_vertices, scan_faces, scan
     RL = None if reg_landmarks is None else np.asarray(reg_landmarks, np.float64)
     frame = R.face_frame(SV, landmarks=SL)
     pw, ph = panel
+    # each mesh's normals once, not once per layer and view
+    scan_normals = R.vertex_normals(SV, scan_faces)
     scan_tex = R.Surface(SV, scan_faces, scan_uv if scan_texture is not None else None,
-                         scan_texture, scan_colors if scan_texture is None else None)
-    scan_grey = R.Surface(SV, scan_faces, color=(0.72, 0.72, 0.72))
-    reg = R.Surface(RV, reg_faces, colors=colors, depth_bias=2e-4)
+                         scan_texture, scan_colors if scan_texture is None else None,
+                         normals=scan_normals)
+    scan_grey = R.Surface(SV, scan_faces, color=(0.72, 0.72, 0.72), normals=scan_normals)
+    reg = R.Surface(RV, reg_faces, colors=colors, depth_bias=2e-4,
+                    normals=R.vertex_normals(RV, reg_faces))
     marks = []
     radius = 0.008 * np.linalg.norm(np.ptp(SV, axis=0))
     for pts, color in ((SL, SCAN_LANDMARK_COLOR), (RL, REG_LANDMARK_COLOR)):
         if pts is not None:
             sv, sf, _ = R.icospheres(pts, radius)
-            marks.append(R.Surface(sv, sf, color=color, depth_bias=4e-4))
+            marks.append(R.Surface(sv, sf, color=color, depth_bias=4e-4,
+                                   normals=R.vertex_normals(sv, sf)))
     stats = {"n": int(len(d)), "mean": float(d.mean()), "p95": float(np.percentile(d, 95)),
              "max": float(d.max()), "invalid": int((~valid).sum()),
              "scale": float(max_distance), "above": int((d > max_distance).sum())}
