@@ -7,7 +7,7 @@ def run():
     become_facecli()  # first: a Ctrl-C while the commands import gives no traceback
     import sys
 
-    from facecli.blas import one_thread_process
+    from facecli.blas import one_thread_command, one_thread_process
 
     one_thread_process(sys.argv[1:])  # before numpy and scipy load OpenBLAS
     from facecli._imports import quiet_numpy_shim
@@ -15,7 +15,18 @@ def run():
     quiet_numpy_shim()  # before anything imports scipy
     from facecli.cli import main
 
-    main()
+    if not one_thread_command(sys.argv[1:]):
+        main()
+        return
+    # a per-scan stage: its outputs are written and closed when main() ends; the process then
+    # ends without the interpreter's tear-down (facecli._process.exit_now)
+    from facecli._process import exit_now
+
+    try:
+        main()
+    except SystemExit as e:
+        exit_now(e.code)
+    exit_now(0)
 
 
 if __name__ == "__main__":

@@ -26,12 +26,15 @@ def one_thread_process(argv, environ=os.environ):
     """Before numpy is imported: for a command of ONE_THREAD_COMMANDS (argv: the words after
     the program's name) set OPENBLAS_NUM_THREADS=1 in `environ`, unless the user chose a count
     there; returns whether it did. one_blas_thread then leaves the count as it is."""
-    if "OPENBLAS_NUM_THREADS" in environ:
-        return False
-    if not any(tuple(argv[:len(c)]) == c for c in ONE_THREAD_COMMANDS):
+    if "OPENBLAS_NUM_THREADS" in environ or not one_thread_command(argv):
         return False
     environ["OPENBLAS_NUM_THREADS"] = "1"
     return True
+
+
+def one_thread_command(argv):
+    """Whether argv (the words after the program's name) runs one of ONE_THREAD_COMMANDS."""
+    return any(tuple(argv[:len(c)]) == c for c in ONE_THREAD_COMMANDS)
 
 
 def _openblas_setters():

@@ -97,9 +97,54 @@ def test_the_program_sets_it_before_the_command_imports_numpy(tmp_path):
     import sys
 
     code = ("import os, sys\nsys.argv = ['facecli', 'crop', '--help']\n"
+            "import facecli._process as p\ndef stay(code):\n    raise SystemExit(code)\n"
+            "p.exit_now = stay\n"  # a per-scan stage's process ends in exit_now: stay to look
             "from facecli.__main__ import run\ntry:\n    run()\nexcept SystemExit:\n    pass\n"
             "print('numpy' in sys.modules, os.environ.get('OPENBLAS_NUM_THREADS'))")
     env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          cwd=tmp_path, check=True).stdout.split()
     assert out[-2:] == ["False", "1"]
+
+
+EXIT_PROBE = """import atexit, sys
+from facecli._process import exit_now
+atexit.register(lambda: print("torn down", flush=True))
+print("said", end="")  # unflushed: exit_now flushes it
+if {traced}:
+    sys.settrace(lambda *a: None)
+exit_now({code!r})
+"""
+
+
+@pytest.mark.parametrize("code, status, err", [(None, 0, ""), (0, 0, ""), (3, 3, ""),
+                                               ("a message", 1, "a message")])
+def test_a_per_scan_stage_ends_with_its_exit_status_and_its_output_flushed(code, status, err):
+    # exit_now losing the status, or the output still in its buffer: the make recipe or the
+    # user would see success for an error, or nothing
+    import os
+    import subprocess
+    import sys
+
+    buffered = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    for traced in (False, True):
+        res = subprocess.run([sys.executable, "-c", EXIT_PROBE.format(traced=traced, code=code)],
+                             capture_output=True, text=True, env=buffered)
+        assert res.returncode == status and res.stderr.strip() == err
+        # the interpreter's tear-down (atexit) is skipped, unless a tracer or profiler needs it
+        assert res.stdout == ("said" + ("torn down\n" if traced else ""))
+
+
+def test_the_program_skips_the_tear_down_only_for_the_per_scan_stages(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import atexit, sys\natexit.register(lambda: print('torn down'))\n"
+            "sys.argv = ['facecli'] + sys.argv[1:]\nfrom facecli.__main__ import run\nrun()\n")
+    for argv, torn in ((["crop", "--help"], False), (["align", "--help"], True),
+                       (["render", "registration", "--help"], False),
+                       (["render", "figures", "--help"], True)):
+        res = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True,
+                             text=True, cwd=tmp_path)
+        assert res.returncode == 0 and "Usage" in res.stdout, res.stderr
+        assert ("torn down" in res.stdout) == torn, argv

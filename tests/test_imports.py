@@ -21,7 +21,9 @@ HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy
 COMMAND_MODULES = tuple(f"facecli.cli.{m}" for m in ("pipeline", "use", "render", "view", "evaluate",
                                                         "export", "build", "auto"))
 # run facecli with argv, then print which of HEAVY and COMMAND_MODULES the process had imported
-PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nfrom facecli.__main__ import run\n"
+# (a per-scan stage's process ends in facecli._process.exit_now: the probe stays to look)
+PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nimport facecli._process as p\n"
+         "def stay(code):\n    raise SystemExit(code)\np.exit_now = stay\nfrom facecli.__main__ import run\n"
          "try:\n    run()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
          f"print('imported:', *(m for m in {HEAVY + COMMAND_MODULES!r} if m in sys.modules))\n")
 
