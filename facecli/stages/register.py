@@ -280,7 +280,9 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                     X, steps_f, points_g = plain, [], []
                     pull, w, energy = pulls(X, points, sample, normals_at)
                 with step("refine: smoothing solves"):
-                    smoothed = smooth.solve(np.column_stack([pull, w]))
+                    # single precision, as factored (smoothing_factor)
+                    smoothed = smooth.solve(np.column_stack([pull, w]).astype(np.float32))
+                    smoothed = smoothed.astype(np.float64)
                     f = smoothed[:, :3] / np.maximum(smoothed[:, 3], 1e-6)[:, None]
                 with step("refine: acceleration"):
                     plain, energy_before = X + f, energy
@@ -313,7 +315,11 @@ def smoothing_factor(faces, n, alpha, L=None):
     template's faces (m, 3)), as refine_warp smooths with it: it depends on the template alone,
     so a process that registers many scans onto one template (a `facecli build` worker) factors
     each level once (0.5 s of every registration after the first). The last template's levels
-    are kept (about 30 MB each for 30 000 points); another template replaces them.
+    are kept (about 15 MB each for 30 000 points); another template replaces them.
+    In single precision: the smoothed pulls to about 1e-4 of their size (a thousandth of a
+    millimetre), 30 % less factoring and 20 % less solving than double precision, and the
+    registration error the same to ±0.001 mm (sample_data 1.312 -> 1.311, simpop_dev 1.297 ->
+    1.298 mm).
     L: the Laplacian when the caller has it."""
     import hashlib
 
@@ -330,7 +336,7 @@ def smoothing_factor(faces, n, alpha, L=None):
         # symmetric positive definite: a symmetric ordering, no pivoting (SuperLU's symmetric
         # mode): 1.6x less fill than the default, and faster to solve with; panel size 4 and
         # no relaxed supernodes factor it 1.5x faster here
-        _FACTORS[key] = splu((sp.identity(n, format="csc") + alpha * L).tocsc(),
+        _FACTORS[key] = splu((sp.identity(n, format="csc") + alpha * L).tocsc().astype(np.float32),
                              permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                              options={"SymmetricMode": True}, relax=1, panel_size=4)
     return _FACTORS[key]
