@@ -373,7 +373,7 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
                   [provenance_of(smesh), provenance_of(tmesh)])
     preview = out.copy()  # sRGB-encoded in the mask (outside it all is 0, which stays 0)
     preview[mask, :3] = linear_to_srgb(out[mask, :3])
-    write_image(output.with_suffix(".png"), preview)
+    write_image(output.with_suffix(".png"), preview, figure=True)  # a picture to look at
     write_image(output, out, metadata={EXR_PROVENANCE: to_json(prov)})
     return (f"texwarp: {scan.name}: {int((out[:, :, 3] > 0).sum())} of {int(mask.sum())} texels "
             f"valid ({method}, {size[0]}x{size[1]}; texture space "

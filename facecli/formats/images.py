@@ -189,7 +189,9 @@ def write_image(path, pixels, metadata=None, figure=False):
     An EXR is linear light in Rec.709 primaries (D65 white) and says so: oiio:ColorSpace
     EXR_COLOR_SPACE and the chromaticities attribute REC709_CHROMATICITIES.
     metadata: optional {name: str} stored as string attributes in the file's header.
-    figure: a PNG is compressed as FIGURE_PNG says (the same pixels, written faster).
+    figure: a PNG is compressed as FIGURE_PNG says (the same pixels, written faster): for the
+    pictures to look at (figures, texwarp's preview of a texture: 0.10 -> 0.04 s, 151 -> 173 kB
+    for a 800x400 texture), not for images a stage reads back.
     """
     import OpenImageIO as oiio
 
