@@ -334,9 +334,19 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check facecli tests bench scripts
 
+# BASELINE=REF (a git commit, branch or tag): also the per-scan chain side by side with the code
+# at REF, in turn, three rounds (bench/chain_ab.py: a machine's speed drifts, so only runs side
+# by side compare)
+BASELINE ?=
+ifneq ($(strip $(BASELINE)),)
+ifeq ($(call safe_word,$(BASELINE)),)
+$(error BASELINE='$(BASELINE)': not a git commit, branch or tag name make can use safely)
+endif
+endif
 bench: $(STAMP)
 	$(BYTECODE)
 	$(PY) bench/bench.py --data $(DATA) --out $(OUT)
+	$(if $(strip $(BASELINE)),$(PY) bench/chain_ab.py --data $(DATA) --out $(OUT) --baseline $(BASELINE))
 
 # peak memory and time of align and pca on simulated studies of N faces (docs/scale.md)
 bench-scale: $(OUT)/aligned.npz | $(STAMP)
