@@ -236,3 +236,19 @@ def test_register_opts_refine_replaces_the_default_refinement(tmp_path):
         res = _make("-n", "all", f"DATA={data}", f"OUT={tmp_path / 'out'}", f"REGISTER_OPTS={opts}")
         lines = [ln for ln in res.stdout.splitlines() if "--refine" in ln]
         assert lines and all(ln.count("--refine") == 1 and want in ln for ln in lines), lines
+
+
+def test_make_bench_baseline_is_one_safe_git_name(tmp_path):
+    """BASELINE reaches a recipe (bench/chain_ab.py --baseline): one word of safe characters,
+    or make stops before anything runs."""
+    marker = tmp_path / "ran"
+    for bad in (f"main;touch {marker}", "a b", "-rf", "x|y"):
+        res = subprocess.run(["make", "-n", "bench", f"BASELINE={bad}"], cwd=ROOT,
+                             capture_output=True, text=True)
+        assert res.returncode != 0 and "BASELINE=" in res.stderr, (bad, res.stderr)
+    assert not marker.exists()
+    res = subprocess.run(["make", "-n", "bench", "BASELINE=887d244"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert res.returncode == 0 and "chain_ab.py" in res.stdout and "--baseline 887d244" in res.stdout
+    res = subprocess.run(["make", "-n", "bench"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0 and "chain_ab.py" not in res.stdout
