@@ -60,6 +60,7 @@ def register_steps(out, template, names):
         scan = read_mesh(out / "clean" / f"{n}.ply", no_texture=True)
         sl = read_landmark_json(out / "landmarks" / f"{n}.json")["points"]
         register_module._FACTORS.clear()  # factored as in a register process of its own
+        register_module._LAPLACIAN.clear()
         start = time.process_time()
         with one_blas_thread():
             reg = register(tmesh.vertices, tmesh.faces, tl, scan, sl, refine=20,

@@ -172,9 +172,9 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     on a border or whose normals differ by more than 60° (the target's normals are first
     oriented like the template's, so neither mesh's winding matters: _winding_agreement); the
     weighted pull field is smoothed over the template, (I + α L)⁻¹ with L the graph Laplacian
-    (factored once per template and level in a process: smoothing_factor), and added. α falls from stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing
-    radius of about √α template edges) in `levels` steps: coarse alignment first, finer detail
-    later.
+    (factored once per template and level in a process: smoothing_factor), and added. α falls
+    from stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
+    template edges) in `levels` steps: coarse alignment first, finer detail later.
     Coarse to fine: a level pulls every k-th point, k = round(√(α / stiffness[1])) (a fixed
     random subset, so no vertex order matters: every 10th, 5th, 2nd, every point for the
     default four levels), as a smoothing radius of √α edges averages the pulls over thousands
@@ -182,9 +182,9 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     k ≤ 2, as they only matter for detail (docs/accuracy.md measures both; their closest
     points on the moving template are found around its nearest vertex, closest.NearVertexSearch,
     not with an AABB tree rebuilt every iteration). A level's iterations are then cheap where
-    k > 2, and those coarse levels, whose slow sliding along the surface limits the accuracy, get more:
-    `iterations` are spread evenly over the levels, and the j-th coarse level from the last
-    one gets (j + 1) times its share (15, 10, 5, 5 for 20 iterations and four levels:
+    k > 2, and those coarse levels, whose slow sliding along the surface limits the accuracy,
+    get more: `iterations` are spread evenly over the levels, and the j-th coarse level from
+    the last one gets (j + 1) times its share (15, 10, 5, 5 for 20 iterations and four levels:
     refine_schedule).
     Within a level the iterations are a fixed-point iteration X ← X + step(X), and Anderson
     acceleration (depth `anderson`, 0 = off; Walker & Ni 2011, as Yao et al. 2020 use it for
@@ -202,7 +202,6 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     n = len(X)
     V, F = target.vertices, target.faces
     with step("refine set-up"):
-        L = meshops.uniform_laplacian(faces, n).tocsc()
         all_normals = meshops.normals_on(faces, n)
         on_template = NearVertexSearch(faces, n)
         target_normals = meshops.vertex_normals(V, F)
@@ -263,7 +262,7 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                   else interior[:0])
         with step(f"refine level {level} (α {alpha:.0f}, every {k}, {count} iterations)"):
             with step("refine: smoothing factor"):
-                smooth = smoothing_factor(faces, n, alpha, L)
+                smooth = smoothing_factor(faces, n, alpha)
             if len(sample):     # the backward pull needs every face's normal
                 def normals_at(X, full=all_normals, points=points):
                     vertex, face = full(X)
@@ -306,11 +305,13 @@ def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
     return X
 
 
-# smoothing_factor's factorizations of the last template: {(faces' digest, n, α): SuperLU}
+# smoothing_factor's factorizations of the last template, {(faces' digest, n, α): SuperLU}, and
+# its Laplacian, {(faces' digest, n): L}
 _FACTORS = {}
+_LAPLACIAN = {}
 
 
-def smoothing_factor(faces, n, alpha, L=None):
+def smoothing_factor(faces, n, alpha):
     """The sparse LU factorization of (I + α L) (n × n; L the uniform graph Laplacian of the
     template's faces (m, 3)), as refine_warp smooths with it: it depends on the template alone,
     so a process that registers many scans onto one template (a `facecli build` worker) factors
@@ -319,8 +320,7 @@ def smoothing_factor(faces, n, alpha, L=None):
     In single precision: the smoothed pulls to about 1e-4 of their size (a thousandth of a
     millimetre), 30 % less factoring and 20 % less solving than double precision, and the
     registration error the same to ±0.001 mm (sample_data 1.312 -> 1.311, simpop_dev 1.297 ->
-    1.298 mm).
-    L: the Laplacian when the caller has it."""
+    1.298 mm)."""
     import hashlib
 
     import scipy.sparse as sp
@@ -332,7 +332,10 @@ def smoothing_factor(faces, n, alpha, L=None):
     if key not in _FACTORS:
         if any(k[:2] != template for k in _FACTORS):
             _FACTORS.clear()
-        L = meshops.uniform_laplacian(F, n).tocsc() if L is None else L
+        if template not in _LAPLACIAN:
+            _LAPLACIAN.clear()
+            _LAPLACIAN[template] = meshops.uniform_laplacian(F, n).tocsc()
+        L = _LAPLACIAN[template]
         # symmetric positive definite: a symmetric ordering, no pivoting (SuperLU's symmetric
         # mode): 1.6x less fill than the default, and faster to solve with; panel size 4 and
         # no relaxed supernodes factor it 1.5x faster here
