@@ -84,29 +84,38 @@ def quiet_numpy_shim():
 KDTREE = "scipy.spatial._ckdtree"
 
 
+def load_extension(name, folder, stem):
+    """The compiled module `name` loaded from folder/stem<extension suffix> without importing
+    its package (whose __init__ may cost more than the module: kdtree_class, clean's
+    pymeshlab), registered in sys.modules under its own name; None when no such file exists."""
+    import importlib.machinery
+    import importlib.util
+    from pathlib import Path
+
+    found = [p for p in (Path(folder) / f"{stem}{s}" for s in importlib.machinery.EXTENSION_SUFFIXES)
+             if p.is_file()]
+    if not found:
+        return None
+    loader = importlib.machinery.ExtensionFileLoader(name, str(found[0]))
+    module = importlib.util.module_from_spec(importlib.util.spec_from_loader(name, loader))
+    loader.exec_module(module)
+    sys.modules[name] = module
+    return module
+
+
 def kdtree_class():
     """scipy's cKDTree, without importing the scipy.spatial package when it has not been
     imported: the package's __init__ imports qhull, Voronoi, the distance metrics and the
     rotations (scipy.spatial.transform), about 0.1 s, where register needs only the k-d tree
     (geometry.closest.NearVertexSearch). The compiled module is loaded from its file under its
-    own name, so a later `import scipy.spatial` reuses it (the same class); when the file is
-    not where scipy keeps it, the package is imported."""
+    own name (load_extension), so a later `import scipy.spatial` reuses it (the same class);
+    when the file is not where scipy keeps it, the package is imported."""
     if KDTREE not in sys.modules and "scipy.spatial" not in sys.modules:
-        import glob
-        import importlib.machinery
-        import importlib.util
         import os
 
         import scipy
 
-        found = glob.glob(os.path.join(os.path.dirname(scipy.__file__), "spatial", "_ckdtree.*"))
-        suffixes = tuple(importlib.machinery.EXTENSION_SUFFIXES)
-        found = [f for f in found if f.endswith(suffixes)]
-        if found:
-            loader = importlib.machinery.ExtensionFileLoader(KDTREE, found[0])
-            module = importlib.util.module_from_spec(importlib.util.spec_from_loader(KDTREE, loader))
-            loader.exec_module(module)
-            sys.modules[KDTREE] = module
+        load_extension(KDTREE, os.path.join(os.path.dirname(scipy.__file__), "spatial"), "_ckdtree")
     if KDTREE in sys.modules:
         return sys.modules[KDTREE].cKDTree
     from scipy.spatial import cKDTree

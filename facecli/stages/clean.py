@@ -152,30 +152,26 @@ def _meshlab():
     package's __init__, and that one plugin; elsewhere (pytest, a notebook) the package, as a
     pymeshlab imported after the one plugin would have none of its file formats.
     """
+    import importlib.util
     import sys
+    from pathlib import Path
 
     from facecli import _process
+    from facecli._imports import load_extension
 
     if _LIGHT_MESHLAB:
         return _LIGHT_MESHLAB[0]
-    import importlib.machinery
-    import importlib.util
-    from pathlib import Path
-
     spec = importlib.util.find_spec("pymeshlab")
     root = Path(spec.origin).parent if spec is not None and spec.origin else Path()
-    modules = [p for p in (root / f"pmeshlab{s}" for s in importlib.machinery.EXTENSION_SUFFIXES)
-               if p.is_file()]
     plugins = sorted((root / "lib").glob("**/*filter_unsharp.*"))
-    if ("pymeshlab" in sys.modules or "pymeshlab.pmeshlab" in sys.modules
-            or not _process.is_facecli or not modules or not plugins):
+    module = None
+    if ("pymeshlab" not in sys.modules and "pymeshlab.pmeshlab" not in sys.modules
+            and _process.is_facecli and plugins):
+        module = load_extension("pymeshlab.pmeshlab", root, "pmeshlab")
+    if module is None:
         import pymeshlab  # the package, all plugins
 
         return pymeshlab
-    spec = importlib.util.spec_from_file_location("pymeshlab.pmeshlab", modules[0])
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    sys.modules[spec.name] = module
     module.load_plugin(str(plugins[0]))
     _LIGHT_MESHLAB.append(module)
     return module
