@@ -70,6 +70,45 @@ def register_steps(out, template, names):
     return {step: statistics.median(t) for step, t in steps.items()}
 
 
+def per_scan_commands(data, out, template, tmp, prior=None):
+    """{stage: NAME -> argv} of every per-scan stage `make bench` times, on the build `out` of
+    `data` with its template scan `template`; outputs into tmp (prior: landmark-auto's)."""
+    fc = VENV / "facecli"
+    scans = {p.stem: p for p in (data / "scans").iterdir() if p.suffix in (".ply", ".obj")}
+    clean, lms = out / "clean", out / "landmarks"
+    tpl, tlm = clean / f"{template}.ply", lms / f"{template}.json"
+    return {
+        "clean": lambda n: [fc, "clean", scans[n], "-o", tmp / f"{n}.ply", "-q"],
+        "annotate-import": lambda n: [fc, "annotate-import",
+                                      next((data / "landmarks").glob(f"{n}.*")), "--mesh",
+                                      clean / f"{n}.ply", "-o", tmp / f"{n}.json", "-q"],
+        "landmark-auto": lambda n: [fc, "landmark-auto", clean / f"{n}.ply", "--template", tpl,
+                                    "--prior", prior, "-o", tmp / f"{n}_a.json", "-q"],
+        "register": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
+                               "-o", tmp / f"{n}_r.ply", "-q"],
+        "register --refine 20 (make)": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply",
+                                                 lms / f"{n}.json", "--refine", "20",
+                                                 "-o", tmp / f"{n}_rr.ply", "-q"],
+        "register (bare yardstick)": lambda n: [VENV / "python", ROOT / "bench" / "bare_register.py",
+                                                tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
+                                                tmp / f"{n}_b.ply"],
+        "crop": lambda n: [fc, "crop", out / "full" / f"{n}.ply", "--template",
+                           out / "template" / "template.ply", "-o", tmp / f"{n}_c.ply", "-q"],
+        "texwarp (dense)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
+                                      "--template", out / "template" / "template.ply",
+                                      "--registered", out / "registered" / f"{n}.ply",
+                                      "-o", tmp / f"{n}.exr", "-q"],
+        "texwarp (tps)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
+                                    "--template", out / "template" / "template.ply",
+                                    "--method", "tps", "-o", tmp / f"{n}_t.exr", "-q"],
+        "render registration": lambda n: [fc, "render", "registration",
+                                          out / "registered" / f"{n}.ply", clean / f"{n}.ply",
+                                          "--landmarks", lms / f"{n}.json",
+                                          "--template-landmarks", out / "template" / "template.json",
+                                          "-o", tmp / f"{n}.png", "-q"],
+    }
+
+
 # the per-scan stages make runs for one scan, by their rows below (landmarks: one of the two)
 CHAIN = ("clean", "register --refine 20 (make)", "crop", "texwarp (dense)", "render registration")
 
@@ -121,7 +160,6 @@ def main():
     template = template or all_names[0]
     names = [n for n in all_names if n != template][: args.scans]
     fc = VENV / "facecli"
-    scans = {p.stem: p for p in (data / "scans").iterdir() if p.suffix in (".ply", ".obj")}
     clean, lms = out / "clean", out / "landmarks"
     tpl, tlm = clean / f"{template}.ply", lms / f"{template}.json"
     rows = []
@@ -136,36 +174,7 @@ def main():
                            *[f for n in helpers for f in (clean / f"{n}.ply", lms / f"{n}.json")],
                            "-o", prior, "-q"])
             rows.append(("landmark-prior", f"{len(helpers) + 1} scans", t, c, m))
-        per_scan = {
-            "clean": lambda n: [fc, "clean", scans[n], "-o", tmp / f"{n}.ply", "-q"],
-            "annotate-import": lambda n: [fc, "annotate-import",
-                                          next((data / "landmarks").glob(f"{n}.*")), "--mesh",
-                                          clean / f"{n}.ply", "-o", tmp / f"{n}.json", "-q"],
-            "landmark-auto": lambda n: [fc, "landmark-auto", clean / f"{n}.ply", "--template", tpl,
-                                        "--prior", prior, "-o", tmp / f"{n}_a.json", "-q"],
-            "register": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
-                                   "-o", tmp / f"{n}_r.ply", "-q"],
-            "register --refine 20 (make)": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply",
-                                                     lms / f"{n}.json", "--refine", "20",
-                                                     "-o", tmp / f"{n}_rr.ply", "-q"],
-            "register (bare yardstick)": lambda n: [VENV / "python", ROOT / "bench" / "bare_register.py",
-                                                    tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
-                                                    tmp / f"{n}_b.ply"],
-            "crop": lambda n: [fc, "crop", out / "full" / f"{n}.ply", "--template",
-                               out / "template" / "template.ply", "-o", tmp / f"{n}_c.ply", "-q"],
-            "texwarp (dense)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
-                                          "--template", out / "template" / "template.ply",
-                                          "--registered", out / "registered" / f"{n}.ply",
-                                          "-o", tmp / f"{n}.exr", "-q"],
-            "texwarp (tps)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
-                                        "--template", out / "template" / "template.ply",
-                                        "--method", "tps", "-o", tmp / f"{n}_t.exr", "-q"],
-            "render registration": lambda n: [fc, "render", "registration",
-                                              out / "registered" / f"{n}.ply", clean / f"{n}.ply",
-                                              "--landmarks", lms / f"{n}.json",
-                                              "--template-landmarks", out / "template" / "template.json",
-                                              "-o", tmp / f"{n}.png", "-q"],
-        }
+        per_scan = per_scan_commands(data, out, template, tmp, prior)
         per = {}
         for stage, cmd in per_scan.items():
             times = [run(cmd(n)) for n in names]

@@ -17,32 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bench import ROOT, VENV, run
-
-
-def chain(data, out, template, name, tmp):
-    """{stage: argv} of the per-scan chain for scan `name` (outputs into tmp)."""
-    b, fc = Path(out), VENV / "facecli"
-    landmarks = next(p for p in sorted((data / "landmarks").glob(f"{name}.*")))
-    scan = next(p for p in sorted((data / "scans").glob(f"{name}.*")) if p.suffix in (".ply", ".obj"))
-    return {
-        "clean": [fc, "clean", scan, "-o", tmp / f"{name}.ply", "-q"],
-        "annotate-import": [fc, "annotate-import", landmarks, "--mesh", b / "clean" / f"{name}.ply",
-                            "-o", tmp / f"{name}.json", "-q"],
-        "register --refine 20": [fc, "register", b / "clean" / f"{template}.ply",
-                                 b / "landmarks" / f"{template}.json", b / "clean" / f"{name}.ply",
-                                 b / "landmarks" / f"{name}.json", "--refine", "20",
-                                 "-o", tmp / f"{name}_r.ply", "-q"],
-        "crop": [fc, "crop", b / "full" / f"{name}.ply", "--template", b / "template" / "template.ply",
-                 "-o", tmp / f"{name}_c.ply", "-q"],
-        "texwarp (dense)": [fc, "texwarp", b / "clean" / f"{name}.ply", b / "landmarks" / f"{name}.json",
-                            "--template", b / "template" / "template.ply",
-                            "--registered", b / "registered" / f"{name}.ply", "-o", tmp / f"{name}.exr", "-q"],
-        "render registration": [fc, "render", "registration", b / "registered" / f"{name}.ply",
-                                b / "clean" / f"{name}.ply", "--landmarks", b / "landmarks" / f"{name}.json",
-                                "--template-landmarks", b / "template" / "template.json",
-                                "-o", tmp / f"{name}.png", "-q"],
-    }
+from bench import CHAIN, ROOT, VENV, per_scan_commands, run
 
 
 def imports_from(code_root, cwd):
@@ -85,7 +60,8 @@ def main():
             for code_root in codes.values():
                 if imports_from(code_root, tmp) != (code_root / "facecli").resolve():
                     sys.exit(f"bench: PYTHONPATH={code_root} does not import its own facecli")
-            stages = chain(data, out, template, name, tmp)
+            commands = per_scan_commands(data, out, template, tmp)
+            stages = {s: commands[s](name) for s in (CHAIN[0], "annotate-import", *CHAIN[1:])}
             cpu = {code: {s: [] for s in stages} for code in codes}
             for _ in range(args.rounds):
                 for code, code_root in codes.items():
