@@ -34,6 +34,8 @@ def main():
     ap.add_argument("--out", default="build", help="a finished build of DATA")
     ap.add_argument("--baseline", required=True, help="a git commit, branch or tag")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--scan", help="the scan to run the chain on (default: the first that is "
+                                   "not the template)")
     args = ap.parse_args()
     data, out = (ROOT / args.data).resolve(), (ROOT / args.out).resolve()
     if not (out / "full").is_dir() or not (out / "template" / "template.ply").exists():
@@ -47,7 +49,9 @@ def main():
                 if (data / "template.txt").exists() else None)
     names = sorted(p.stem for p in (out / "registered").glob("*.ply"))
     template = template or names[0]
-    name = next(n for n in names if n != template)
+    name = args.scan or next(n for n in names if n != template)
+    if name not in names:
+        sys.exit(f"bench: --scan {name}: not a registered scan of {out}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         tree = tmp / "baseline"
