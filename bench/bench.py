@@ -42,6 +42,16 @@ def run(cmd):
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0
 
 
+def build_template(data, out):
+    """(the template scan's NAME, every registered NAME sorted) of the build `out` of `data`:
+    DATA/template.txt by the Makefile's rule (dataset.template_name), else the first name."""
+    from facecli.formats.dataset import template_name
+
+    names = sorted(p.stem for p in (out / "registered").glob("*.ply"))
+    text = (data / "template.txt").read_text(encoding="utf-8") if (data / "template.txt").exists() else ""
+    return template_name(text) or names[0], names
+
+
 def register_steps(out, template, names):
     """The median CPU s of each step of `register --refine 20` (the library's `timings`) over
     the scans `names` of the build `out`, in this process, with one OpenBLAS thread and its own
@@ -155,9 +165,7 @@ def main():
     data, out = (ROOT / args.data).resolve(), (ROOT / args.out).resolve()
     if not (out / "model.npz").exists():
         subprocess.run(["make", "-j2", "all", f"DATA={data}", f"OUT={out}"], cwd=ROOT, check=True)
-    template = (data / "template.txt").read_text().strip() if (data / "template.txt").exists() else None
-    all_names = sorted(p.stem for p in (out / "registered").glob("*.ply"))
-    template = template or all_names[0]
+    template, all_names = build_template(data, out)
     names = [n for n in all_names if n != template][: args.scans]
     fc = VENV / "facecli"
     clean, lms = out / "clean", out / "landmarks"

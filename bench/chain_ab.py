@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bench import CHAIN, ROOT, VENV, per_scan_commands, run
+from bench import CHAIN, ROOT, VENV, build_template, per_scan_commands, run
 
 
 def imports_from(code_root, cwd):
@@ -45,10 +45,7 @@ def main():
     if sha.returncode != 0:
         sys.exit(f"bench: BASELINE={args.baseline}: not a commit of this repository")
     sha = sha.stdout.strip()
-    template = ((data / "template.txt").read_text().split("#")[0].strip()
-                if (data / "template.txt").exists() else None)
-    names = sorted(p.stem for p in (out / "registered").glob("*.ply"))
-    template = template or names[0]
+    template, names = build_template(data, out)
     name = args.scan or next(n for n in names if n != template)
     if name not in names:
         sys.exit(f"bench: --scan {name}: not a registered scan of {out}")
