@@ -161,13 +161,14 @@ def _meshlab():
 
     if _LIGHT_MESHLAB:
         return _LIGHT_MESHLAB[0]
-    spec = importlib.util.find_spec("pymeshlab")
-    root = Path(spec.origin).parent if spec is not None and spec.origin else Path()
-    plugins = sorted((root / "lib").glob("**/*filter_unsharp.*"))
-    module = None
+    module = plugins = None
     if ("pymeshlab" not in sys.modules and "pymeshlab.pmeshlab" not in sys.modules
-            and _process.is_facecli and plugins):
-        module = load_extension("pymeshlab.pmeshlab", root, "pmeshlab")
+            and _process.is_facecli):
+        spec = importlib.util.find_spec("pymeshlab")
+        root = Path(spec.origin).parent if spec is not None and spec.origin else Path()
+        plugins = sorted((root / "lib").glob("**/*filter_unsharp.*"))
+        if plugins:
+            module = load_extension("pymeshlab.pmeshlab", root, "pmeshlab")
     if module is None:
         import pymeshlab  # the package, all plugins
 
