@@ -27,6 +27,11 @@ ifeq ($(filter grouped-target,$(.FEATURES)),)
 $(error facecli's Makefile needs GNU make 4.3 or later, this is $(MAKE_VERSION) (macOS: brew install make, then run gmake))
 endif
 
+# the pipeline's rules, written from facecli/plan.py (`make plan`): the scan and landmark file
+# suffixes, the stage option variables, PLAN_TARGETS_ (every output) and PLAN_RULES_ (the rules,
+# read below, once the names they use are known)
+include $(dir $(lastword $(MAKEFILE_LIST)))plan.mk
+
 VENV := .venv
 PY := $(VENV)/bin/python
 FACECLI := $(VENV)/bin/facecli
@@ -65,10 +70,9 @@ $(if $(or $(call inside,$(DATA),$(OUT)),$(call inside,$(OUT),$(DATA))),\
 
 # NAME of each scan file whose name is safe (a name with a space comes in pieces: none fits)
 scan_name = $(foreach n,$(call safe_word,$(basename $(notdir $1))),$(if $(filter \
-  $(DATA)/scans/$n.ply $(DATA)/scans/$n.obj,$1),$n))
-SCAN_FILES := $(wildcard $(DATA)/scans/*.ply $(DATA)/scans/*.obj)
+  $(SCAN_SUFFIXES:%=$(DATA)/scans/$n%),$1),$n))
+SCAN_FILES := $(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/*%))
 NAMES := $(sort $(foreach f,$(SCAN_FILES),$(call scan_name,$f)))
-LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
 
 # template.txt: its first line that is not empty once a leading byte-order mark, everything
 # from a '#' on and surrounding blanks are removed (dataset.template_name, the same rule).
@@ -102,8 +106,10 @@ ifneq ($(DATA_PROBLEM),)
 NAMES :=
 TEMPLATE :=
 endif
-# the scans without a landmark file (landmark-auto), and the annotated ones besides the template
+# the scans without a landmark file (landmark-auto), those with one, and the annotated ones
+# besides the template (facecli.plan.scan_sets: the same sets)
 AUTO_NAMES := $(call missing_landmarks)
+MARKED := $(filter-out $(AUTO_NAMES),$(NAMES))
 ANNOTATED := $(filter-out $(AUTO_NAMES) $(TEMPLATE),$(NAMES))
 strip_digits = $(if $1,$(call strip_digits_,$1,0 1 2 3 4 5 6 7 8 9))
 strip_digits_ = $(if $2,$(call strip_digits_,$(subst $(firstword $2),,$1),$(wordlist 2,10,$2)),$1)
@@ -111,13 +117,6 @@ ifneq ($(words $(CONSENSUS_SCANS))x$(call strip_digits,$(CONSENSUS_SCANS)),1x)
 $(error CONSENSUS_SCANS='$(CONSENSUS_SCANS)': want a number of scans (0: no consensus))
 endif
 CONSENSUS_NAMES := $(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED))
-CONSENSUS := $(OUT)/template/consensus_landmarks.json
-CONSENSUS_RAN := $(OUT)/template/.consensus
-# the template's landmarks every registration warps from: the consensus, or the manual ones
-TEMPLATE_LM := $(if $(CONSENSUS_NAMES),$(CONSENSUS),$(OUT)/landmarks/$(TEMPLATE).json)
-PRIOR := $(OUT)/template/landmark_prior.json
-PRIOR_RAN := $(OUT)/template/.landmark_prior
-PRUNED := $(OUT)/template/.pruned
 
 # --- colour: a textured model, or a shape-only one -------------------------------------------
 # Every scan carries colour (a texture image, or vertex colours) or none does: then the model is
@@ -127,7 +126,7 @@ PRUNED := $(OUT)/template/.pruned
 # makefile, so make writes it first (after creating .venv) and reads it on a restart.
 NO_TEXTURE := $(filter --no-texture,$(CLEAN_OPTS))
 COLOUR_FILE := $(OUT)/.colour.mk
-BUILD_GOALS := $(filter-out clean test test-fast lint bench sample-data venv check-data,\
+BUILD_GOALS := $(filter-out clean test test-fast lint bench sample-data venv check-data plan,\
   $(or $(MAKECMDGOALS),all))
 COLOUR := shape
 ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
@@ -138,9 +137,8 @@ $(error $(COLOUR_FILE): COLOUR='$(COLOUR)', want textured or shape: remove the f
 endif
 endif
 endif
-$(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(DATA)/scans/$n.ply $(DATA)/scans/$n.obj)) | $(STAMP)
+$(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/$n%))) | $(STAMP)
 	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) --colour $@ $(filter --allow-outside,$(CLEAN_OPTS)) -q
-TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
 
 # --- options are inputs ---------------------------------------------------------------------
 # Each stage's option string, and TEMPLATE, lives in OUT/.opts/VAR, a prerequisite of that
@@ -148,8 +146,7 @@ TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
 # from the variable's. The text is the variable's own, unexpanded ($(value)), newlines encoded
 # as ^n; printf writes it as one single-quoted word, so nothing in it runs or names a file.
 OPTS := $(OUT)/.opts
-OPT_VARS := CLEAN_OPTS ANNOTATE_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS \
-  PCA_OPTS EVALUATE_OPTS TEMPLATE CONSENSUS_SCANS
+OPT_VARS := $(PLAN_OPTION_VARS) TEMPLATE CONSENSUS_SCANS
 opt_text = $(subst $(NEWLINE),^n,$(subst ^,^c,$(if $(filter TEMPLATE,$1),$(TEMPLATE),$(value $1))))
 opt_same = $(and $(findstring x$1x,x$2x),$(findstring x$2x,x$1x))
 ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
@@ -162,26 +159,15 @@ $(OPTS_CHANGED:%=$(OPTS)/%): FORCE
 FORCE:
 
 .DELETE_ON_ERROR:
-.PHONY: all test test-fast lint bench bench-scale sample-data clean venv check-data FORCE
+.PHONY: all test test-fast lint bench bench-scale sample-data clean venv check-data plan FORCE
 
-# naming every per-scan file keeps make from treating them as intermediate (and deleting them)
-PER_SCAN := $(foreach d,clean full registered,$(NAMES:%=$(OUT)/$(d)/%.ply)) \
-  $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply) \
-  $(NAMES:%=$(OUT)/landmarks/%.json) $(TEXTURES)
+# every output of the plan; its rules, and the steps of a build run only after check-data passed
+all: $(strip $(PLAN_TARGETS_))
+$(eval $(value PLAN_RULES_))
 
-FIGURES := $(addprefix $(OUT)/figures/,$(foreach k,modes variance,$(foreach p,combined shape texture,$(k)_$(p).png)))
-REGISTRATION_FIGURES := $(NAMES:%=$(OUT)/figures/registration_%.png)
-
-# the mean face and mode 1 at -3 and +3 s.d. (modes 2 and 3 too, when the model has them)
-SYNTH := $(addprefix $(OUT)/synth/,mean.ply face_mode1_-3sd.ply face_mode1_+3sd.ply)
-
-all: $(PER_SCAN) $(OUT)/model.npz $(SYNTH) $(FIGURES) $(REGISTRATION_FIGURES) \
-  $(OUT)/evaluation.json
-
-# nothing runs before check-data has passed: the per-scan chains start with it (clean), and so
-# do the steps over all scans (which, without scans, would run on nothing)
-$(OUT)/template/template.ply $(OUT)/template/template.json $(PRUNED) $(CONSENSUS_RAN) $(OUT)/aligned.npz \
-  $(OUT)/model.npz $(SYNTH) $(FIGURES) $(OUT)/evaluation.json: | check-data
+# with colour: each scan's texture in the template's texture space; without: a shape-only model
+SHAPE_ONLY := make: no scan carries colour$(if $(NO_TEXTURE), (CLEAN_OPTS has --no-texture)): a \
+  shape-only model (no textures$(COMMA) no texture or combined model)
 
 venv: $(STAMP)
 # facecli's own bytecode, written once: an editable install leaves it to the first import, and
@@ -205,123 +191,6 @@ check-data: | $(STAMP)
 	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) -q
 	$(if $(DATA_PROBLEM),@echo "make: $(DATA_PROBLEM)" >&2; exit 2)
 
-# --- per scan ------------------------------------------------------------------------------
-$(OUT)/clean/%.ply: $(DATA)/scans/%.ply $(OPTS)/CLEAN_OPTS | check-data
-	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
-$(OUT)/clean/%.ply: $(DATA)/scans/%.obj $(OPTS)/CLEAN_OPTS | check-data
-	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
-
-LANDMARK_RULE = $(FACECLI) annotate-import $< --mesh $(word 2,$^) -o $@ $(ANNOTATE_OPTS)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
-	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.csv $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
-	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.mrk.json $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
-	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
-	$(LANDMARK_RULE)
-$(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS
-	$(LANDMARK_RULE)
-
-# scans without a landmark file: where the template and every annotated scan put the nine
-# landmarks on the template (one step over the annotated scans), then each such scan's own
-# from a registration without landmarks (docs/method.md, "Landmarks found automatically")
-# (landmark-prior leaves the prior as it is when its bytes would not change: PRIOR_RAN, as
-# PRUNED below, records that it ran, and the scans without landmarks follow the prior's time)
-$(PRIOR_RAN): $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
-    $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) $(OPTS)/TEMPLATE \
-    $(if $(wildcard $(PRIOR)),,FORCE)
-	$(FACECLI) landmark-prior $(filter-out $(OPTS)/% FORCE,$^) -o $(PRIOR)
-	@touch $@
-$(PRIOR): $(PRIOR_RAN) ;$(if ,$(MAKE))
-$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply \
-    $(OUT)/clean/$(TEMPLATE).ply $(PRIOR) $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE
-	$(FACECLI) landmark-auto $< --template $(OUT)/clean/$(TEMPLATE).ply --prior $(PRIOR) \
-	  -o $@ $(AUTO_OPTS)
-
-# every scan against the full (cleaned) template; the pipeline refines the paper's TPS warp
-# (docs/method.md) unless REGISTER_OPTS sets --refine ("--refine 0": the paper's registration).
-# With CONSENSUS_SCANS, a first pass registers the consensus scans with the template's manual
-# landmarks; landmark-consensus puts the template's landmarks where those scans' own lie on it
-# (left as it is when its bytes would not change: CONSENSUS_RAN records that it ran), and every
-# scan is registered from those (docs/method.md, "Consensus template landmarks"); the template
-# onto itself from those on both sides (the identity).
-REFINE := $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20)
-$(CONSENSUS_NAMES:%=$(OUT)/first/%.ply): $(OUT)/first/%.ply: $(OUT)/clean/$(TEMPLATE).ply \
-    $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json \
-    $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE
-	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
-	  $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json -o $@ $(REFINE) $(REGISTER_OPTS)
-$(CONSENSUS_RAN): $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
-    $(foreach n,$(CONSENSUS_NAMES),$(OUT)/first/$n.ply $(OUT)/landmarks/$n.json) \
-    $(OPTS)/CONSENSUS_SCANS $(if $(wildcard $(CONSENSUS)),,FORCE)
-	$(FACECLI) landmark-consensus $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json \
-	  $(foreach n,$(CONSENSUS_NAMES),$(OUT)/first/$n.ply $(OUT)/landmarks/$n.json) -o $(CONSENSUS)
-	@touch $@
-$(CONSENSUS): $(CONSENSUS_RAN) ;$(if ,$(MAKE))
-$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(TEMPLATE_LM) $(OUT)/clean/%.ply \
-    $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS
-	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(TEMPLATE_LM) $(OUT)/clean/$*.ply \
-	  $(if $(filter $*,$(TEMPLATE)),$(TEMPLATE_LM),$(OUT)/landmarks/$*.json) -o $@ $(REFINE) $(REGISTER_OPTS)
-
-# --- all scans: prune the template from every registration, then crop each (cheap) ---------
-# prune leaves template.ply and .json as they are when their bytes would not change, so the
-# stamp PRUNED records that it ran; make looks at the two files' own times after their empty
-# recipe (`$$(if ,$$(MAKE))` expands to nothing, and makes make -n, which cannot know whether
-# prune would change them, look at their times too: it shows prune alone), and rebuilds the
-# crops, texture warps and figures only when they changed. A missing file re-runs prune.
-$(PRUNED): $(NAMES:%=$(OUT)/full/%.ply) $(OPTS)/PRUNE_OPTS $(OPTS)/TEMPLATE \
-    $(if $(filter 2,$(words $(wildcard $(OUT)/template/template.ply $(OUT)/template/template.json))),,FORCE)
-	$(FACECLI) prune $(NAMES:%=$(OUT)/full/%.ply) --template $(OUT)/clean/$(TEMPLATE).ply \
-	  --template-landmarks $(TEMPLATE_LM) -o $(OUT)/template/template.ply $(PRUNE_OPTS)
-	@touch $@
-$(OUT)/template/template.ply $(OUT)/template/template.json &: $(PRUNED) ;$(if ,$(MAKE))
-
-$(OUT)/registered/%.ply: $(OUT)/full/%.ply $(OUT)/template/template.ply
-	$(FACECLI) crop $< --template $(OUT)/template/template.ply -o $@
-
-# texwarp reads the template's texture space that prune writes beside it (template.texels.npz,
-# keyed by template.ply's bytes) and computes it when the key does not match: no prerequisite,
-# as it changes only with template.ply
-$(OUT)/textures/%.exr: $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/registered/%.ply \
-    $(OUT)/template/template.ply $(OPTS)/TEXWARP_OPTS
-	$(FACECLI) texwarp $(OUT)/clean/$*.ply $(OUT)/landmarks/$*.json --template $(OUT)/template/template.ply \
-	  --registered $(OUT)/registered/$*.ply -o $@ $(TEXWARP_OPTS)
-
-# with colour: each scan's texture in the template's texture space; without: a shape-only model
-SHAPE_ONLY := make: no scan carries colour$(if $(NO_TEXTURE), (CLEAN_OPTS has --no-texture)): a \
-  shape-only model (no textures$(COMMA) no texture or combined model)
-$(OUT)/aligned.npz: $(NAMES:%=$(OUT)/registered/%.ply) $(TEXTURES) $(OUT)/template/template.ply \
-    $(OPTS)/ALIGN_OPTS
-	$(if $(TEXTURES),,@echo "$(SHAPE_ONLY)")
-	$(FACECLI) align $(NAMES:%=$(OUT)/registered/%.ply) $(if $(TEXTURES),--textures $(OUT)/textures) \
-	  --template $(OUT)/template/template.ply -o $@ $(ALIGN_OPTS)
-
-$(OUT)/model.npz: $(OUT)/aligned.npz $(OPTS)/PCA_OPTS
-	$(FACECLI) pca $< -o $@ $(PCA_OPTS)
-
-# the mean face and the first three modes at -3 and +3 standard deviations
-$(SYNTH) &: $(OUT)/model.npz
-	$(FACECLI) synth $< --modes 3 --sd 3 -o $(OUT)/synth/face.ply
-	$(FACECLI) synth $< -o $(OUT)/synth/mean.ply
-
-# --- figures: mode sheets, variance plots, one registration check per scan -------------------
-# framed by the template's landmarks (front and profile come from the face, not the mesh's axes)
-$(FIGURES) &: $(OUT)/model.npz $(OUT)/template/template.json
-	$(FACECLI) render figures $< --landmarks $(OUT)/template/template.json -o $(OUT)/figures
-
-# with each landmark's residual: the scan's own against where the registration puts the template's
-$(OUT)/figures/registration_%.png: $(OUT)/registered/%.ply $(OUT)/clean/%.ply $(OUT)/landmarks/%.json \
-    $(OUT)/template/template.json
-	$(FACECLI) render registration $(OUT)/registered/$*.ply $(OUT)/clean/$*.ply \
-	  --landmarks $(OUT)/landmarks/$*.json --template-landmarks $(OUT)/template/template.json -o $@
-
-# model and registration measures; plots in $(OUT)/figures/evaluation_*.png
-$(OUT)/evaluation.json: $(OUT)/model.npz $(OUT)/aligned.npz $(OUT)/template/template.ply \
-    $(NAMES:%=$(OUT)/registered/%.ply) $(NAMES:%=$(OUT)/full/%.ply) $(wildcard $(NAMES:%=$(DATA)/gt/%_gt.npz)) \
-    $(OPTS)/EVALUATE_OPTS
-	$(FACECLI) evaluate $(OUT) --data $(DATA) -o $@ $(EVALUATE_OPTS)
-
 # --- development ---------------------------------------------------------------------------
 # on both cores: each module's tests on one worker, the long ones first (tests/conftest.py)
 test: lint
@@ -333,6 +202,10 @@ test-fast: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check facecli tests bench scripts
+
+# plan.mk from facecli/plan.py (after a change to the plan; tests/test_plan.py checks it)
+plan: $(STAMP)
+	$(PY) -m facecli.plan > plan.mk.tmp && mv plan.mk.tmp plan.mk
 
 # BASELINE=REF (a git commit, branch or tag): also the per-scan chain side by side with the code
 # at REF, in turn, three rounds (bench/chain_ab.py: a machine's speed drifts, so only runs side

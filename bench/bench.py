@@ -80,53 +80,74 @@ def register_steps(out, template, names):
     return {step: statistics.median(t) for step, t in steps.items()}
 
 
-def per_scan_commands(data, out, template, tmp, prior=None):
-    """{stage: NAME -> argv} of every per-scan stage `make bench` times, on the build `out` of
-    `data` with its template scan `template`; outputs into tmp (prior: landmark-auto's)."""
-    fc = VENV / "facecli"
-    scans = {p.stem: p for p in (data / "scans").iterdir() if p.suffix in (".ply", ".obj")}
-    clean, lms = out / "clean", out / "landmarks"
-    tpl, tlm = clean / f"{template}.ply", lms / f"{template}.json"
-    return {
-        "clean": lambda n: [fc, "clean", scans[n], "-o", tmp / f"{n}.ply", "-q"],
-        "annotate-import": lambda n: [fc, "annotate-import",
-                                      next((data / "landmarks").glob(f"{n}.*")), "--mesh",
-                                      clean / f"{n}.ply", "-o", tmp / f"{n}.json", "-q"],
-        "landmark-auto": lambda n: [fc, "landmark-auto", clean / f"{n}.ply", "--template", tpl,
-                                    "--prior", prior, "-o", tmp / f"{n}_a.json", "-q"],
-        "register": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
-                               "-o", tmp / f"{n}_r.ply", "-q"],
-        "register --refine 20 (make)": lambda n: [fc, "register", tpl, tlm, clean / f"{n}.ply",
-                                                 lms / f"{n}.json", "--refine", "20",
-                                                 "-o", tmp / f"{n}_rr.ply", "-q"],
-        "register (bare yardstick)": lambda n: [VENV / "python", ROOT / "bench" / "bare_register.py",
-                                                tpl, tlm, clean / f"{n}.ply", lms / f"{n}.json",
-                                                tmp / f"{n}_b.ply"],
-        "crop": lambda n: [fc, "crop", out / "full" / f"{n}.ply", "--template",
-                           out / "template" / "template.ply", "-o", tmp / f"{n}_c.ply", "-q"],
-        "texwarp (dense)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
-                                      "--template", out / "template" / "template.ply",
-                                      "--registered", out / "registered" / f"{n}.ply",
-                                      "-o", tmp / f"{n}.exr", "-q"],
-        "texwarp (tps)": lambda n: [fc, "texwarp", clean / f"{n}.ply", lms / f"{n}.json",
-                                    "--template", out / "template" / "template.ply",
-                                    "--method", "tps", "-o", tmp / f"{n}_t.exr", "-q"],
-        "render registration": lambda n: [fc, "render", "registration",
-                                          out / "registered" / f"{n}.ply", clean / f"{n}.ply",
-                                          "--landmarks", lms / f"{n}.json",
-                                          "--template-landmarks", out / "template" / "template.json",
-                                          "-o", tmp / f"{n}.png", "-q"],
-    }
+def scan_tasks(data, out, template, name, opts=None, auto=False, stages=None):
+    """{stage key: facecli.plan.Task} of scan `name` in the plan of the build `out` of `data`
+    (auto: as a scan without a landmark file, landmark-auto instead of annotate-import)."""
+    from facecli import plan
+    from facecli.formats.dataset import check_dataset
+
+    dataset = check_dataset(data, template)
+    if auto:
+        dataset = {**dataset, "landmarks": {k: v for k, v in dataset["landmarks"].items()
+                                            if k != name}}
+    return {t.stage: t for t in plan.tasks(data, out, dataset, opts, stages=stages)
+            if t.scan == name}
 
 
-# the per-scan stages make runs for one scan, by their rows below (landmarks: one of the two)
-CHAIN = ("clean", "register --refine 20 (make)", "crop", "texwarp (dense)", "render registration")
+def _into(task, tmp, replace=None):
+    """task's argv after `facecli` with its outputs in tmp (and `replace`'s paths swapped)."""
+    swap = {p: str(tmp / f"{task.key}{Path(p).suffix}") for p in task.outputs}
+    swap.update({str(k): str(v) for k, v in (replace or {}).items()})
+    return [swap.get(a, a) for a in task.args]
+
+
+def per_scan_commands(data, out, template, tmp, prior=None, stages=None):
+    """{row: NAME -> argv} of every per-scan stage of the plan (facecli.plan: the commands make
+    runs for scan NAME, reading the build `out` of `data`, writing into tmp), by the plan's
+    stage keys, and the variants bench compares them with (prior: landmark-auto's)."""
+    from facecli.formats.build import Build
+
+    fc, b = VENV / "facecli", Build(out)
+
+    def row(stage, **kw):
+        return lambda n: [fc, *_into(scan_tasks(data, out, template, n, stages=stages, **kw)[stage],
+                                     tmp, {b.landmark_prior: prior}), "-q"]
+
+    rows = {key: row(key) for key in scan_tasks(data, out, template, _first_scan(data, template),
+                                                 stages=stages) if key != "first"}
+    rows["landmark-auto"] = row("landmark-auto", auto=True)
+    rows["register (--refine 0: the paper's)"] = row("register", opts={"REGISTER_OPTS": "--refine 0"})
+    rows["texwarp (--method tps)"] = row("texwarp", opts={"TEXWARP_OPTS": "--method tps"})
+
+    def bare(n):  # the yardstick: read, TPS, libigl closest point, write; the register's files
+        t = scan_tasks(data, out, template, n, stages=stages)["register"]
+        return [VENV / "python", ROOT / "bench" / "bare_register.py", *t.args[1:5],
+                tmp / f"{n}_bare.ply"]
+
+    rows["register (bare yardstick)"] = bare
+    return rows
+
+
+def _first_scan(data, template):
+    from facecli.formats.dataset import check_dataset
+
+    return next(n for n in check_dataset(data, template)["names"] if n != template)
+
+
+def chain(per_scan, auto=False, stages=None):
+    """The rows of the per-scan chain make runs for one scan (the per-scan stages of the plan
+    `stages`, default facecli.plan.PLAN, in order; auto: landmark-auto for annotate-import)."""
+    from facecli.plan import PLAN
+
+    keys = [s.key for s in (PLAN if stages is None else stages) if s.scans and s.key != "first"]
+    return [k for k in keys if k in per_scan and k != ("annotate-import" if auto else "landmark-auto")]
+
 
 # the child of warm_chain: reads [[argv after `facecli`, ...] per scan] as JSON on stdin, runs
 # each scan's chain through facecli.cluster.run_command and prints [[wall s, CPU s] per scan]
 WARM = """
 import json, resource, sys, time
-from facecli.cluster import run_command
+from facecli.cli.runner import run_command
 times = []
 for chain in json.load(sys.stdin):
     wall, cpu = time.perf_counter(), time.process_time()
@@ -189,14 +210,14 @@ def main():
             per[stage] = tuple(statistics.median(t[i] for t in times) for i in range(2)) + (
                 max(t[2] for t in times),)
             rows.append((stage, "per scan", *per[stage]))
-        for landmarks in ("annotate-import", "landmark-auto"):
-            chain = [per[s] for s in (CHAIN[0], landmarks, *CHAIN[1:])]
-            rows.append((f"per-scan chain ({landmarks})", "per scan", sum(c[0] for c in chain),
-                         sum(c[1] for c in chain), max(c[2] for c in chain)))
+        for auto in (False, True):
+            steps = [per[s] for s in chain(per_scan, auto)]
+            rows.append((f"per-scan chain ({'landmark-auto' if auto else 'annotate-import'})",
+                         "per scan", sum(c[0] for c in steps), sum(c[1] for c in steps),
+                         max(c[2] for c in steps)))
         # the same chain (annotate-import) for every scan in one warm process; the first scan
         # pays the imports and is left out
-        warm_stages = (CHAIN[0], "annotate-import", *CHAIN[1:])
-        times, peak = warm_chain([[per_scan[s](n)[1:] for s in warm_stages] for n in names])
+        times, peak = warm_chain([[per_scan[s](n)[1:] for s in chain(per_scan)] for n in names])
         if len(times) > 1:
             rows.append(("per-scan chain in one warm process (as facecli build's workers run it)",
                          f"per scan, {len(times) - 1} warm", statistics.median(t[0] for t in times[1:]),
@@ -223,7 +244,7 @@ def main():
     for stage, what, t, c, m in rows:
         print(f"| {stage:<{w}} | {what:<{v}} | {c:6.2f} | {t:7.2f} | {m:8.0f} |")
     print(f"\n(the warm process's first scan, imports included: {first_warm:.2f} s CPU)")
-    reg, bare = per["register"][1], per["register (bare yardstick)"][1]
+    reg, bare = per["register (--refine 0: the paper's)"][1], per["register (bare yardstick)"][1]
     print(f"\nregister / bare yardstick (CPU): {reg / bare:.2f}x (bound 1.5x)")
     steps = register_steps(out, template, names)
     print(f"\nregister --refine 20, CPU s per step (median over {len(names)} scans, in-process):")

@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bench import CHAIN, ROOT, VENV, build_template, per_scan_commands, run
+from bench import ROOT, VENV, build_template, chain, per_scan_commands, run
 
 
 def imports_from(code_root, cwd):
@@ -62,7 +62,7 @@ def main():
                 if imports_from(code_root, tmp) != (code_root / "facecli").resolve():
                     sys.exit(f"bench: PYTHONPATH={code_root} does not import its own facecli")
             commands = per_scan_commands(data, out, template, tmp)
-            stages = {s: commands[s](name) for s in (CHAIN[0], "annotate-import", *CHAIN[1:])}
+            stages = {s: commands[s](name) for s in chain(commands)}
             cpu = {code: {s: [] for s in stages} for code in codes}
             for _ in range(args.rounds):
                 for code, code_root in codes.items():

@@ -40,13 +40,14 @@ def _make_commands(out, *variables, data=SAMPLE):
 def test_build_runs_the_commands_make_runs(tmp_path):
     """The task graph is the Makefile's pipeline: the same commands, arguments and options
     (stage option strings passed through, make's --refine 20 default unless given)."""
-    from facecli.cluster import pipeline
     from facecli.formats.dataset import check_dataset
+    from facecli.plan import tasks as pipeline
 
     out = tmp_path / "out"
-    opts = {"register": "--refine 5", "align": "--scale", "pca": "--variance 0.9",
-            "texwarp": "--method tps", "clean": "--smooth-steps 3"}
-    want = _make_commands(out, *[f"{k.upper()}_OPTS={v}" for k, v in opts.items()])
+    opts = {"REGISTER_OPTS": "--refine 5", "ALIGN_OPTS": "--scale", "PCA_OPTS": "--variance 0.9",
+            "TEXWARP_OPTS": "--method tps", "CLEAN_OPTS": "--smooth-steps 3",
+            "PRUNE_OPTS": "--texture-size 400x200"}
+    want = _make_commands(out, *[f"{k}={v}" for k, v in opts.items()])
     tasks = pipeline(SAMPLE, out, check_dataset(SAMPLE), opts)
     got = {t.args for t in tasks}
     assert got == want
@@ -61,7 +62,7 @@ def test_build_runs_the_commands_make_runs(tmp_path):
         assert {t.args for t in more} == _make_commands(out, f"CONSENSUS_SCANS={n}")
         assert sum(t.args[0] == "register" for t in more) == 15 + min(n, 14)
         assert sum(t.args[0] == "landmark-consensus" for t in more) == 1
-    shape_only = pipeline(SAMPLE, out, check_dataset(SAMPLE), {"clean": "--no-texture"},
+    shape_only = pipeline(SAMPLE, out, check_dataset(SAMPLE), {"CLEAN_OPTS": "--no-texture"},
                           textured=False)  # no texwarp, align without --textures
     assert {t.args for t in shape_only} == _make_commands(out, "CLEAN_OPTS=--no-texture")
 
@@ -69,7 +70,8 @@ def test_build_runs_the_commands_make_runs(tmp_path):
 def test_a_task_reports_a_bad_input_as_its_result_and_skips_after_a_failed_one(tmp_path):
     """A bad input is the command's own one-line error and exit code, returned (so the
     scheduler does not retry it), the output absent; a task after a failed one does not run."""
-    from facecli.cluster import message, run_command
+    from facecli.cli.runner import run_command
+    from facecli.cluster import message
 
     bad = tmp_path / "scan.ply"
     bad.write_text("ply\nformat ascii 1.0\nend_header\n")
@@ -86,8 +88,8 @@ def test_a_task_reports_a_bad_input_as_its_result_and_skips_after_a_failed_one(t
 def test_build_finds_landmarks_as_make_does_for_scans_without_a_landmark_file(tmp_path):
     import shutil
 
-    from facecli.cluster import pipeline
     from facecli.formats.dataset import check_dataset
+    from facecli.plan import tasks as pipeline
 
     data = tmp_path / "data"
     (data / "scans").mkdir(parents=True)
@@ -99,7 +101,7 @@ def test_build_finds_landmarks_as_make_does_for_scans_without_a_landmark_file(tm
             shutil.copy(SAMPLE / "landmarks" / f"{n}.pp", data / "landmarks")
     out = tmp_path / "out"
     want = _make_commands(out, "AUTO_OPTS=--max-rms 9", data=data)
-    tasks = pipeline(data, out, check_dataset(data), {"auto": "--max-rms 9"})
+    tasks = pipeline(data, out, check_dataset(data), {"AUTO_OPTS": "--max-rms 9"})
     assert {t.args for t in tasks} == want
     assert any(t.args[0] == "landmark-auto" for t in tasks)
 

@@ -1,20 +1,26 @@
-"""facecli build: the pipeline of `make all` on a Dask cluster (facecli.cluster)."""
+"""facecli build: the plan of `make all` (facecli.plan) on a Dask cluster (facecli.cluster)."""
 
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.runner import say, stage
+from facecli.cli.runner import run_command, say, stage
 from facecli.errors import FaceCliError
+from facecli.plan import CONSENSUS_SCANS, OPTION_VARS, PLAN
 
-STAGE_OPTIONS = ("clean", "annotate", "auto", "register", "texwarp", "align", "pca", "evaluate")
-COMMANDS = {"annotate": "annotate-import", "auto": "landmark-auto"}
+
+def _option_name(var):
+    """--register-opts for make's REGISTER_OPTS."""
+    return "--" + var.lower().replace("_", "-")
 
 
 def _stage_options(func):
-    for name in reversed(STAGE_OPTIONS):
-        func = click.option(f"--{name}-opts", default="", metavar='"..."',
-                            help=f"Options passed to every `facecli {COMMANDS.get(name, name)}` "
-                                 f"(make's {name.upper()}_OPTS).")(func)
+    """An option of each of the plan's option variables, for the commands that take it."""
+    for var in reversed(OPTION_VARS):
+        commands = sorted({s.command[0] for s in PLAN if any(
+            getattr(t, "var", None) == var for t in s.command)})
+        func = click.option(_option_name(var), var, default="", metavar='"..."',
+                            help=f"Options passed to every `facecli {'/'.join(commands)}` "
+                                 f"(make's {var}).")(func)
     return func
 
 
@@ -30,14 +36,17 @@ def _stage_options(func):
               help="Worker processes of the local cluster (default: the CPU count).")
 @click.option("--until", type=click.Choice(["model", "all"]), default="all", show_default=True,
               help="model: stop at model.npz (no synth faces, figures or evaluation).")
-@click.option("--consensus-scans", default=0, show_default=True, type=click.IntRange(0, None),
+@click.option("--consensus-scans", default=CONSENSUS_SCANS, show_default=True, type=click.IntRange(0, None),
               help="How many annotated scans (the first by name) give the template's consensus "
                    "landmarks (make's CONSENSUS_SCANS, e.g. 20; 0: the template's manual ones).")
+@click.option("--dry-run", "-n", is_flag=True,
+              help="Print the commands the build would run, one per line in an order that "
+                   "runs (as `make -n all`), and run nothing.")
 @click.option("--retries", default=2, show_default=True, type=click.IntRange(0, 100),
               help="Re-run a task this many times when it fails other than by a bad input.")
 @_stage_options
 @stage(atomic=False)
-def build(data, out, template, scheduler, workers, until, consensus_scans, retries,
+def build(data, out, template, scheduler, workers, until, consensus_scans, dry_run, retries,
           **stage_opts):
     """Build the model from dataset DATA into OUT on a Dask cluster, as `make all DATA=… OUT=…`
     does on one machine: the same commands, options and OUT layout.
@@ -59,24 +68,30 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, retri
     except ModuleNotFoundError:
         raise FaceCliError("facecli build needs dask.distributed: pip install "
                            "'dask[distributed]'") from None
-    from facecli import cluster
+    from facecli import cluster, plan
 
     data, out = data.resolve(), out.resolve()
     if out == data or data in out.parents or out in data.parents:
         raise FaceCliError(f"OUT={out} and DATA={data} overlap: keep the build folder outside "
                            "the dataset and the dataset outside it")
     dataset = check_dataset(data, template)
-    opts = {k: stage_opts[f"{k}_opts"] for k in STAGE_OPTIONS}
+    opts = {var: stage_opts[var] for var in OPTION_VARS}
     from facecli.formats.mesh import dataset_colour
 
     # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
-    no_texture = "--no-texture" in opts["clean"].split()
+    no_texture = "--no-texture" in opts["CLEAN_OPTS"].split()
     textured = not no_texture and dataset_colour(dataset["scans"]) == "textured"
     if not textured:
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
                                                       if no_texture else "") +
             ": a shape-only model (no textures, no texture or combined model)")
-    tasks = cluster.pipeline(data, out, dataset, opts, until, textured, consensus_scans)
+    tasks = plan.tasks(data, out, dataset, opts, until, textured, consensus_scans)
+    if dry_run:
+        import shlex
+
+        for t in tasks:
+            click.echo(shlex.join(["facecli", *t.args]))
+        return None
     local = None
     try:
         if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
@@ -99,7 +114,8 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, retri
 
     try:
         with client:
-            failed, done = cluster.run(client, tasks, uuid.uuid4().hex[:8], retries, progress)
+            failed, done = cluster.run(client, tasks, run_command, uuid.uuid4().hex[:8], retries,
+                                       progress)
     finally:
         if local is not None:
             local.close()

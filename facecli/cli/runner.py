@@ -178,3 +178,33 @@ def _quiet_signals():
         for sig in QUIET_SIGNALS:
             if signal.getsignal(sig) in (_interrupt, signal.default_int_handler, signal.SIG_IGN):
                 signal.signal(sig, exit_quietly)
+
+
+_ONE_AT_A_TIME = threading.Lock()  # one command at a time per process: commands keep process state
+
+
+def run_command(args, *upstream):
+    """Run `facecli ARGS…` in this process and return {"args", "code", "stderr"} (a Dask
+    worker's task of `facecli build`, bench's warm process).
+
+    upstream: the results of the tasks this one waits for; if one of them failed, this one
+    does not run (code None). A command's own failure (a bad input: exit code ≠ 0) is a result,
+    not an exception, so that the scheduler does not retry it; anything else raises.
+    """
+    import io
+
+    if any(u is not None and u.get("code") != 0 for u in upstream):
+        return {"args": [str(a) for a in args], "code": None, "stderr": ""}
+    from facecli.cli import main
+
+    err = io.StringIO()
+    with _ONE_AT_A_TIME, contextlib.redirect_stderr(err):
+        try:
+            main.main(args=[str(a) for a in args], prog_name="facecli", standalone_mode=False)
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except click.ClickException as e:  # a usage error in an option string
+            e.show(file=err)
+            code = e.exit_code
+    return {"args": [str(a) for a in args], "code": code, "stderr": err.getvalue()}

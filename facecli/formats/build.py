@@ -47,11 +47,31 @@ class Build:
         return self.out / "registered" / f"{name}.ply"
 
     def texture(self, name):
-        return self.out / "textures" / f"{name}.exr"
+        return self.textures_dir / f"{name}.exr"
+
+    @property
+    def textures_dir(self):
+        return self.out / "textures"
+
+    def figure(self, file_name):
+        return self.figures / file_name
+
+    def registration_figure(self, name):
+        """The registration check of scan NAME (render registration)."""
+        return self.figures / f"registration_{name}.png"
+
+    def synth(self, file_name):
+        """A synthesized face of the build's model (OUT/synth/FILE)."""
+        return self.out / "synth" / file_name
 
     @property
     def template(self):
         return self.out / "template" / "template.ply"
+
+    @property
+    def texels(self):
+        """The pruned template's texture space (prune writes it beside the template)."""
+        return self.template.with_suffix(".texels.npz")
 
     @property
     def template_landmarks(self):
@@ -67,6 +87,20 @@ class Build:
         """The full template's landmarks from the annotated scans (landmark-consensus)."""
         return self.out / "template" / "consensus_landmarks.json"
 
+    # the stamps of the steps that leave their outputs untouched when their bytes would not
+    # change: they record that the step ran (the Makefile's keep-identical rules)
+    @property
+    def landmark_prior_ran(self):
+        return self.out / "template" / ".landmark_prior"
+
+    @property
+    def consensus_ran(self):
+        return self.out / "template" / ".consensus"
+
+    @property
+    def pruned_ran(self):
+        return self.out / "template" / ".pruned"
+
     @property
     def aligned(self):
         return self.out / "aligned.npz"
@@ -74,6 +108,11 @@ class Build:
     @property
     def model(self):
         return self.out / "model.npz"
+
+    @property
+    def model_table(self):
+        """Every face's parameters, as a CSV (pca writes it beside the model)."""
+        return self.out / "model.csv"
 
     @property
     def figures(self):
