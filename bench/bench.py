@@ -5,14 +5,15 @@ files of a build of DATA in OUT (made first when missing); outputs go to a tempo
 CPU is the child's user + system time and peak memory its ru_maxrss (os.wait4), so the numbers
 hold on a busy machine better than wall time does. Per-scan stages run on --scans scans and
 report the median (peak: the largest); the per-scan chain is the sum of the stages make runs
-for one scan (clean, the landmarks, register --refine 20, crop, texwarp, the registration
-figure); the warm-process row runs the same six commands for every scan in ONE child process,
-through facecli.cluster.run_command, as `facecli build`'s Dask workers do: imports are paid on
+for one scan (the plan's per-scan stages, facecli.plan: clean, the landmarks, register, crop,
+texwarp, the registration figure); the warm-process row runs the same commands for every scan
+in ONE child process,
+through facecli.cli.runner.run_command, as `facecli build`'s Dask workers do: imports are paid on
 the first scan, and the row is the median CPU per scan of the chain over the other scans (CPU:
 the child's time.process_time() around each scan's chain; peak: the child's ru_maxrss). The
-register row is also compared with bench/bare_register.py, the issue's yardstick
-(read, TPS, libigl closest point, write; nothing else), and the registration's own steps are
-timed in this process (the `timings` register returns).
+paper's registration (--refine 0) is also compared with bench/bare_register.py (read, TPS,
+libigl closest point, write; nothing else), and the registration's own steps are timed in this
+process (the `timings` register returns).
 """
 
 import argparse
@@ -144,7 +145,7 @@ def chain(per_scan, auto=False, stages=None):
 
 
 # the child of warm_chain: reads [[argv after `facecli`, ...] per scan] as JSON on stdin, runs
-# each scan's chain through facecli.cluster.run_command and prints [[wall s, CPU s] per scan]
+# each scan's chain through facecli.cli.runner.run_command and prints [[wall s, CPU s] per scan]
 WARM = """
 import json, resource, sys, time
 from facecli.cli.runner import run_command
