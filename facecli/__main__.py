@@ -10,9 +10,10 @@ def run():
     from facecli.blas import one_thread_command, one_thread_process
 
     one_thread_process(sys.argv[1:])  # before numpy and scipy load OpenBLAS
-    from facecli._imports import quiet_numpy_shim
+    from facecli import _imports
 
-    quiet_numpy_shim()  # before anything imports scipy
+    _imports.quiet_numpy_shim()  # before anything imports scipy
+    _imports.LIGHT_MESHLAB[0] = True  # this process uses pymeshlab for clean's one filter only
     from facecli.cli import main
 
     if not one_thread_command(sys.argv[1:]):

@@ -121,3 +121,40 @@ def kdtree_class():
     from scipy.spatial import cKDTree
 
     return cKDTree
+
+
+# the entry point's choice (facecli.__main__): load pymeshlab's compiled module and only the
+# plugins a command uses, in a process that uses pymeshlab for nothing else
+LIGHT_MESHLAB = [False]
+_light_meshlab = {}  # plugin -> pymeshlab.pmeshlab with that plugin loaded
+
+
+def meshlab_with_plugin(plugin):
+    """pymeshlab (MeshSet, Mesh) with the MeshLab plugin `plugin` (a file stem, e.g.
+    "filter_unsharp": Taubin smoothing).
+
+    `import pymeshlab` loads all of MeshLab's ~60 plugins (0.1–0.2 s) for the one filter clean
+    applies. Where the entry point allowed it (LIGHT_MESHLAB) and pymeshlab is not imported yet,
+    this loads the module pymeshlab.pmeshlab without the package's __init__, and that plugin;
+    elsewhere (pytest, a notebook) the package, as a pymeshlab imported after the one plugin
+    would have none of its file formats.
+    """
+    import importlib.util
+    from pathlib import Path
+
+    if plugin in _light_meshlab:
+        return _light_meshlab[plugin]
+    module = plugins = None
+    if LIGHT_MESHLAB[0] and "pymeshlab" not in sys.modules and "pymeshlab.pmeshlab" not in sys.modules:
+        spec = importlib.util.find_spec("pymeshlab")
+        root = Path(spec.origin).parent if spec is not None and spec.origin else Path()
+        plugins = sorted((root / "lib").glob(f"**/*{plugin}.*"))
+        if plugins:
+            module = load_extension("pymeshlab.pmeshlab", root, "pmeshlab")
+    if module is None:
+        import pymeshlab  # the package, all plugins
+
+        return pymeshlab
+    module.load_plugin(str(plugins[0]))
+    _light_meshlab[plugin] = module
+    return module

@@ -3,6 +3,7 @@ surface (Taubin smoothing) and fill in missing texture coordinates from their ne
 
 import numpy as np
 
+from facecli._imports import meshlab_with_plugin
 from facecli.errors import InputError
 from facecli.formats.mesh import Mesh, corner_texcoords
 from facecli.geometry import meshops
@@ -132,7 +133,7 @@ def _unfill_across_seams(V, F, faces_uv, uv_table, filled):
 
 def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
     """Taubin λ|μ smoothing (pymeshlab) of (n, 3) vertices; topology and order unchanged."""
-    meshlab = _meshlab()
+    meshlab = meshlab_with_plugin("filter_unsharp")
     ms = meshlab.MeshSet()
     ms.add_mesh(meshlab.Mesh(vertex_matrix=np.ascontiguousarray(vertices, np.float64),
                              face_matrix=np.ascontiguousarray(faces, np.int32)))
@@ -141,44 +142,6 @@ def taubin_smooth(vertices, faces, steps, lam=0.5, mu=-0.53):
     if out.shape != vertices.shape:
         raise RuntimeError("pymeshlab changed the vertex count while smoothing")
     return out
-
-
-def _meshlab():
-    """pymeshlab's compiled module (MeshSet, Mesh) with the MeshLab plugin of the Taubin filter.
-
-    `import pymeshlab` loads all of MeshLab's ~60 plugins (0.1–0.2 s of clean's CPU) for the one
-    filter clean applies. In the facecli program's process (facecli._process.is_facecli), which
-    uses pymeshlab for nothing else, this loads the module pymeshlab.pmeshlab without the
-    package's __init__, and that one plugin; elsewhere (pytest, a notebook) the package, as a
-    pymeshlab imported after the one plugin would have none of its file formats.
-    """
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    from facecli import _process
-    from facecli._imports import load_extension
-
-    if _LIGHT_MESHLAB:
-        return _LIGHT_MESHLAB[0]
-    module = plugins = None
-    if ("pymeshlab" not in sys.modules and "pymeshlab.pmeshlab" not in sys.modules
-            and _process.is_facecli):
-        spec = importlib.util.find_spec("pymeshlab")
-        root = Path(spec.origin).parent if spec is not None and spec.origin else Path()
-        plugins = sorted((root / "lib").glob("**/*filter_unsharp.*"))
-        if plugins:
-            module = load_extension("pymeshlab.pmeshlab", root, "pmeshlab")
-    if module is None:
-        import pymeshlab  # the package, all plugins
-
-        return pymeshlab
-    module.load_plugin(str(plugins[0]))
-    _LIGHT_MESHLAB.append(module)
-    return module
-
-
-_LIGHT_MESHLAB = []  # pymeshlab.pmeshlab with the one plugin, once _meshlab has loaded it
 
 
 def _count_loops(faces, on_loop):
