@@ -165,6 +165,12 @@ FORCE:
 all: $(strip $(PLAN_TARGETS_))
 $(eval $(value PLAN_RULES_))
 
+# any other file in OUT: check-data first (a dataset it refuses gets its one line, whichever
+# target was asked for), then a line of make's own instead of "No rule to make target"; rules
+# with a longer stem (the plan's) come first
+$(OUT)/%: | check-data
+	@echo "make: $@: not a file the build of DATA=$(DATA) makes (docs/makefile.md)" >&2; exit 2
+
 # with colour: each scan's texture in the template's texture space; without: a shape-only model
 SHAPE_ONLY := make: no scan carries colour$(if $(NO_TEXTURE), (CLEAN_OPTS has --no-texture)): a \
   shape-only model (no textures$(COMMA) no texture or combined model)

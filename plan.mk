@@ -49,7 +49,7 @@ $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply $(OPTS)/ANN
 # landmark-prior
 $(OUT)/template/.landmark_prior: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) $(OPTS)/TEMPLATE $(if $(filter 1,$(words $(wildcard $(OUT)/template/landmark_prior.json))),,FORCE) | check-data
 	$(FACECLI) landmark-prior $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) -o $(OUT)/template/landmark_prior.json
-	@touch $@
+	@touch $@ && for f in $^; do if [ "$$f" -nt $@ ]; then touch -r "$$f" $@; fi; done
 $(OUT)/template/landmark_prior.json &: $(OUT)/template/.landmark_prior ;$(if ,$(MAKE))
 
 # landmark-auto
@@ -63,7 +63,7 @@ $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply): $(OUT)/first/%.ply: $(OUT)/clean/$(TEMP
 # landmark-consensus
 $(OUT)/template/.consensus: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(CONSENSUS_NAMES),$(OUT)/first/$n.ply $(OUT)/landmarks/$n.json) $(OPTS)/CONSENSUS_SCANS $(if $(filter 1,$(words $(wildcard $(OUT)/template/consensus_landmarks.json))),,FORCE) | check-data
 	$(FACECLI) landmark-consensus $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(CONSENSUS_NAMES),$(OUT)/first/$n.ply $(OUT)/landmarks/$n.json) -o $(OUT)/template/consensus_landmarks.json
-	@touch $@
+	@touch $@ && for f in $^; do if [ "$$f" -nt $@ ]; then touch -r "$$f" $@; fi; done
 $(OUT)/template/consensus_landmarks.json &: $(OUT)/template/.consensus ;$(if ,$(MAKE))
 
 # register
@@ -73,7 +73,7 @@ $(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/t
 # prune
 $(OUT)/template/.pruned: $(foreach n,$(NAMES),$(OUT)/full/$n.ply) $(OPTS)/PRUNE_OPTS $(OPTS)/TEMPLATE $(if $(filter 2,$(words $(wildcard $(OUT)/template/template.ply $(OUT)/template/template.json))),,FORCE) | check-data
 	$(FACECLI) prune $(foreach n,$(NAMES),$(OUT)/full/$n.ply) --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) -o $(OUT)/template/template.ply $(PRUNE_OPTS)
-	@touch $@
+	@touch $@ && for f in $^; do if [ "$$f" -nt $@ ]; then touch -r "$$f" $@; fi; done
 $(OUT)/template/template.ply $(OUT)/template/template.json &: $(OUT)/template/.pruned ;$(if ,$(MAKE))
 
 # crop

@@ -425,13 +425,15 @@ def _rules(stage):
     if stage.keep is None:
         grouped = "&:" if len(stage.outputs) > 1 else ":"
         return [f"{outputs} {grouped} {prereqs} | check-data\n" + "\n".join(recipe)]
-    # the stamp records that the step ran; make looks at the outputs' own times after their
-    # empty recipe (`$(if ,$(MAKE))` expands to nothing and makes make -n, which cannot know
-    # whether the step would change them, look at their times too); a missing output re-runs it
+    # the stamp records that the step ran (dated no earlier than its newest prerequisite, which
+    # may be dated in the future); make looks at the outputs' own times after their empty
+    # recipe (`$(if ,$(MAKE))` expands to nothing and makes make -n, which cannot know whether
+    # the step would change them, look at their times too); a missing output re-runs it
     stamp = _make_word(stage.keep, None)
     n = len(stage.outputs)
+    touch = '@touch $@ && for f in $^; do if [ "$$f" -nt $@ ]; then touch -r "$$f" $@; fi; done'
     return [f"{stamp}: {prereqs} $(if $(filter {n},$(words $(wildcard {outputs}))),,FORCE) | check-data\n"
-            + "\n".join(recipe) + "\n\t@touch $@",
+            + "\n".join(recipe) + f"\n\t{touch}",
             f"{outputs} &: {stamp} ;$(if ,$(MAKE))"]
 
 

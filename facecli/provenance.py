@@ -18,6 +18,7 @@ as facecli always wrote it.
 
 import hashlib
 import json
+import os
 import re
 from pathlib import Path
 
@@ -30,6 +31,28 @@ PLY_INPUTS = 16  # inputs a PLY header lists by name
 MAX_PLY_RECORD = 8000  # characters of a PLY header's record JSON
 MAX_PLY_OPTIONS = 400  # characters of one stage's options in a PLY header (longer: a digest)
 _PART = re.compile(r"(\d+)/(\d+) (\S+)")
+
+
+_newest = [0]  # the newest mtime (ns since the epoch) of the inputs of the command running
+
+
+def note_inputs(paths):
+    """Remember the newest mtime of `paths` (files the command running reads): an output is
+    dated no earlier than its inputs (formats.atomic), so that make, which compares times, does
+    not rebuild it again when an input is dated in the future (a camera's clock)."""
+    for p in paths:
+        if p is not None:
+            _newest[0] = max(_newest[0], os.stat(p).st_mtime_ns)
+
+
+def newest_input():
+    """The newest mtime (ns) note_inputs has seen since forget_inputs (0: none)."""
+    return _newest[0]
+
+
+def forget_inputs():
+    """A new command starts (its inputs are its own)."""
+    _newest[0] = 0
 
 
 class Record(dict):

@@ -19,7 +19,7 @@ from facecli.limits import DENSE_MODES, MAX_FOLDS, MAX_POINTS
 @click.option("--data", type=opt.FolderArg,
               help="The dataset the build was made from; its gt/ sidecars, when present, give "
                    "the true correspondence error.")
-@click.option("-o", "--output", type=opt.PathArg,
+@click.option("-o", "--output", type=opt.OutputArg,
               help="Evaluation JSON [default: OUT_DIR/evaluation.json].")
 @click.option("--figures", "figures_dir", type=opt.FolderArg,
               help="Folder of the PNG plots [default: figures/ beside the JSON].")
@@ -56,6 +56,7 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, fold
     from facecli.formats.atomic import atomic_path, write_text
     from facecli.formats.build import Build
     from facecli.model import AppearanceModel
+    from facecli.provenance import note_inputs
 
     build = Build(out_dir)
     if not out_dir.is_dir():
@@ -71,6 +72,11 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, fold
     if names != [str(n) for n in model.names]:
         raise InputError(f"{build.model}: built from other scans than {build.aligned}")
     registrations, note = _registrations(build, names, data)
+    # the files it reads (its outputs are dated no earlier: provenance.note_inputs)
+    note_inputs([p for p in (build.model, build.aligned, build.template,
+                             *[build.registered(n) for n in names], *[build.full(n) for n in names],
+                             *([data / "gt" / f"{n}_gt.npz" for n in names] if data else []))
+                 if p.is_file()])
     try:
         with one_blas_thread():
             report = evaluate_build(aligned, model, registrations, note, build=out_dir,

@@ -10,8 +10,23 @@ from pathlib import Path
 import click
 
 from facecli.limits import MAX_DISTANCE_MM, MAX_TEXELS, MAX_VERTICES, UNITS
+from facecli.provenance import note_inputs
 
-PathArg = click.Path(dir_okay=False, path_type=Path)
+
+class InputPath(click.Path):
+    """A file the command reads: its mtime is noted (provenance.note_inputs), so that the
+    command's outputs are dated no earlier than it (formats.atomic; an input dated in the
+    future would otherwise have make rebuild them on every run)."""
+
+    def convert(self, value, param, ctx):
+        path = super().convert(value, param, ctx)
+        if path.is_file():
+            note_inputs([path])
+        return path
+
+
+PathArg = InputPath(dir_okay=False, path_type=Path)
+OutputArg = click.Path(dir_okay=False, path_type=Path)  # a file the command writes
 FolderArg = click.Path(file_okay=False, path_type=Path)
 PARTS = ("combined", "shape", "texture")
 
@@ -89,7 +104,7 @@ MAX_SD = 100.0  # standard deviations: beyond this a synthesized face is not a f
 
 def output(help):
     """The -o/--output option (a file)."""
-    return click.option("-o", "--output", required=True, type=PathArg, help=help)
+    return click.option("-o", "--output", required=True, type=OutputArg, help=help)
 
 
 def max_vertices():

@@ -3,7 +3,7 @@ checks). Each command reads, calls one function of facecli.figures and writes th
 
 import click
 
-from facecli.cli.options import PARTS, FolderArg, PathArg, Size
+from facecli.cli.options import PARTS, FolderArg, OutputArg, PathArg, Size
 from facecli.cli.runner import say, stage
 from facecli.errors import FaceCliError
 
@@ -96,7 +96,7 @@ _model_option = click.option(
 
 @render.command("modes")
 @click.argument("model_path", metavar="MODEL", type=PathArg)
-@click.option("-o", "--output", required=True, type=PathArg, help="The mode sheet (PNG).")
+@click.option("-o", "--output", required=True, type=OutputArg, help="The mode sheet (PNG).")
 @_model_option
 @click.option("--modes", "n_modes", default=3, show_default=True, type=click.IntRange(1, 20),
               help="How many modes (rows), from mode 1.")
@@ -125,7 +125,7 @@ def render_modes(model_path, output, part, n_modes, sd, panel, landmarks_path):
 
 @render.command("variance")
 @click.argument("model_path", metavar="MODEL", type=PathArg)
-@click.option("-o", "--output", required=True, type=PathArg, help="The plot (PNG).")
+@click.option("-o", "--output", required=True, type=OutputArg, help="The plot (PNG).")
 @_model_option
 @stage
 def render_variance(model_path, output, part):
@@ -173,7 +173,7 @@ def render_figures(model_path, folder, n_modes, sd, landmarks_path):
 
 @render.command("mesh")
 @click.argument("mesh_path", metavar="MESH", type=PathArg)
-@click.option("-o", "--output", required=True, type=PathArg, help="The image (PNG).")
+@click.option("-o", "--output", required=True, type=OutputArg, help="The image (PNG).")
 @click.option("--landmarks", type=PathArg,
               help="Landmarks to draw (.json, .pp, .csv or .fcsv), numbered in facecli's order.")
 @click.option("--no-texture", is_flag=True, help="Draw the shape only, in a neutral colour.")
@@ -197,7 +197,7 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
 @render.command("registration")
 @click.argument("registered", type=PathArg)
 @click.argument("scan", type=PathArg)
-@click.option("-o", "--output", required=True, type=PathArg, help="The image (PNG).")
+@click.option("-o", "--output", required=True, type=OutputArg, help="The image (PNG).")
 # figures.DISTANCE_SCALE_MM (spelled out: the command line imports no numpy; a test pins it)
 @click.option("--max-distance", default=1.0, show_default=True,
               type=click.FloatRange(0, None, min_open=True),

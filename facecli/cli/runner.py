@@ -21,6 +21,7 @@ import click
 from facecli import _process
 from facecli._process import QUIET_SIGNALS, exit_quietly
 from facecli.errors import INTERNAL_ERROR, FaceCliError, Interrupted, LimitError, OutputError
+from facecli.provenance import forget_inputs
 
 _quiet = [False]  # -q of the command running
 
@@ -199,6 +200,7 @@ def run_command(args, *upstream):
 
     err = io.StringIO()
     with _ONE_AT_A_TIME, contextlib.redirect_stderr(err):
+        forget_inputs()  # the inputs of the command before this one are not its own
         try:
             main.main(args=[str(a) for a in args], prog_name="facecli", standalone_mode=False)
             code = 0

@@ -4,7 +4,7 @@ import click
 
 from facecli.cli import options as opt
 from facecli.cli.files import model_record, read_scan, write_faces
-from facecli.cli.runner import stage
+from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError
 
 SD = opt.Finite(-opt.MAX_SD, opt.MAX_SD)
@@ -98,9 +98,9 @@ def _text(values):
 @click.argument("model_path", metavar="MODEL", type=opt.PathArg)
 @click.argument("registered", type=opt.PathArg)
 @click.argument("texture", required=False, type=opt.PathArg)
-@click.option("-o", "--output", type=opt.PathArg,
+@click.option("-o", "--output", type=opt.OutputArg,
               help="Also write the reconstruction (PLY + texture) here.")
-@click.option("--json", "json_path", type=opt.PathArg,
+@click.option("--json", "json_path", type=opt.OutputArg,
               help="Write the parameters and distances as JSON here (default: stdout).")
 @stage
 def project(model_path, registered, texture, output, json_path):
@@ -156,6 +156,20 @@ def project(model_path, registered, texture, output, json_path):
     return f"project: {registered.name}: Mahalanobis distance {res['mahalanobis']:.2f}"
 
 
+def _warn_future(scans):
+    """Warn about scans dated in the future; the colour file is dated like the newest."""
+    import time
+
+    from facecli.provenance import note_inputs
+
+    now = time.time()
+    future = sorted(p for p in scans if p.stat().st_mtime > now + 1)
+    if future:
+        warn(f"check-data: warning: {future[0]}{f' and {len(future) - 1} more' if len(future) > 1 else ''}"
+             f" dated in the future: their outputs are dated alike (make compares times)")
+    note_inputs(scans)
+
+
 @click.command("check-data")
 @click.argument("data", type=opt.FolderArg)
 @click.option("--template", default="",
@@ -179,6 +193,7 @@ def check_data(data, template, colour_file):
         from facecli.formats.mesh import dataset_colour
 
         colour = dataset_colour(found["scans"])
+        _warn_future(found["scans"].values())
         write_text(colour_file, f"COLOUR := {colour}\n")
         note = "; every scan carries colour" if colour == "textured" else "; no scan carries colour"
     return (f"check-data: {data}: {len(found['names'])} scans with landmarks, "

@@ -12,13 +12,20 @@ again, so a failed command leaves none of its outputs behind.
 
 Inside `keep_identical()` (prune), a file whose new bytes equal the existing file's is left as
 it was, mtime and all, so that make does not rebuild what depends on it (docs/makefile.md).
+
+An output is dated no earlier than the newest input its command recorded
+(provenance.note_inputs): a scan dated in the future gives outputs dated alike, which make then
+takes as up to date, instead of rebuilding them on every run.
 """
 
 import contextlib
 import filecmp
 import os
 import tempfile
+import time
 from pathlib import Path
+
+from facecli.provenance import newest_input
 
 _transactions = []  # stack of lists: the final paths written inside each all_or_nothing()
 _live = set()  # temporary files being written right now
@@ -49,6 +56,8 @@ def atomic_path(path):
             os.unlink(tmp)
         else:
             os.replace(tmp, path)
+            if newest_input() > time.time_ns():
+                os.utime(path, ns=(newest_input(), newest_input()))
     except BaseException:
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):

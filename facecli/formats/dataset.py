@@ -129,6 +129,14 @@ def check_dataset(folder, template=None):
         else:
             landmarks[name] = paths[0]
     names = sorted(scans)
+    # one output per NAME (OUT/clean/NAME.ply …): two NAMEs that differ only in case would be
+    # one file on a case-insensitive file system (macOS, Windows), each build overwriting the other
+    by_case = {}
+    for name in names:
+        by_case.setdefault(name.casefold(), []).append(name)
+    problems += [f"{scans[same[0]]} and {scans[same[1]]}: NAMEs that differ only in case (one "
+                 f"file on a case-insensitive file system): rename one"
+                 for same in by_case.values() if len(same) > 1]
     if not template:
         template_file = folder / "template.txt"
         text = None

@@ -52,9 +52,11 @@ def face_size(points):
     return (eyes + height) / 2.0, eyes, height
 
 
-def check_units(points, units="mm"):
+def check_units(points, units="mm", mesh_vertices=None):
     """Raise LandmarkError when (9, 3) landmarks, already converted from `units` to mm, do not
-    measure a face: the message names the unit the file most likely uses."""
+    measure a face: the message names the unit the file most likely uses, and the fix: the
+    landmark file's own --units when the mesh (mesh_vertices, (n, 3) mm) is face-sized in mm,
+    else the scan's too."""
     size, eyes, height = face_size(points)
     lo, hi = FACE_SIZE_MM
     if lo <= size <= hi:
@@ -66,11 +68,23 @@ def check_units(points, units="mm"):
                 f"{height / factor:.4g} from nose_bridge to chin")
     want = f"a face measures {lo:g}–{hi:g} mm (mean of the two)"
     if guess and guess[0] != units:
-        raise LandmarkError(f"{measured}, {want}: the file looks like {_unit_name(guess[0])}, "
-                            f"not {_unit_name(units)}; convert with --units {guess[0]} (and give "
-                            f"`facecli clean` the same --units)")
+        looks = f"{measured}, {want}: the file looks like {_unit_name(guess[0])}, not {_unit_name(units)}"
+        fix = f"--units {guess[0]}"
+        if mesh_vertices is not None and _scan_in_mm(mesh_vertices):
+            raise LandmarkError(f"{looks}, while its scan is in millimetres: convert the landmark "
+                                f"file alone with `facecli annotate-import {fix}` (make: "
+                                f"ANNOTATE_OPTS=\"{fix}\")")
+        raise LandmarkError(f"{looks}: convert with {fix}, and give `facecli clean` the same "
+                            f"(make: CLEAN_OPTS=\"{fix}\", which annotate-import follows)")
     raise LandmarkError(f"{measured} ({_unit_name(units)}), {want}: not a face in mm, cm or m "
                         "(wrong file, or landmarks at the wrong places?)")
+
+
+def _scan_in_mm(vertices):
+    """Whether a scan's (n, 3) vertices span what a face scan spans in mm (its largest extent
+    1.5–4 face sizes, a little more for a bust)."""
+    extent = float(np.ptp(np.asarray(vertices, np.float64), axis=0).max())
+    return FACE_SIZE_MM[0] <= extent <= 8 * FACE_SIZE_MM[1]
 
 
 def _unit_name(u):
@@ -136,7 +150,7 @@ def import_landmarks(points, mesh, units="mm", left_right="check", max_distance=
     Returns snap_landmarks' dict. Raises LandmarkError (one line, without the file name).
     """
     points = np.asarray(points, np.float64) * UNITS[units]
-    check_units(points, units)
+    check_units(points, units, mesh.vertices)
     if left_right == "swap":
         points = swap_left_right(points)
     check_landmarks(points, left_right)
