@@ -96,3 +96,17 @@ def test_landmarks_in_metres_on_a_millimetre_scan_name_metres_and_the_fix(tmp_pa
     assert "looks like metres" in res.stderr and "scan is in millimetres" in res.stderr
     assert "annotate-import --units m" in res.stderr and 'ANNOTATE_OPTS="--units m"' in res.stderr
     assert not (tmp_path / "lm.json").exists()
+
+
+def test_a_scan_named_like_an_option_is_refused_before_anything_runs(tmp_path_factory, tmp_path):
+    """A scan `-rf.ply` (first by name, so the template by make's rule): one line naming the
+    file and how to rename it, from check-data and from make (before: make's own "No rule to
+    make target 'clean/.ply'", naming neither)."""
+    data = tmp_path / "data"
+    shutil.copytree(small_dataset(tmp_path_factory), data)
+    first = sorted((data / "scans").glob("*.ply"))[0]
+    first.rename(first.with_name("-rf.ply"))
+    res = _make("all", f"DATA={data}", f"OUT={tmp_path / 'out'}")
+    assert res.returncode != 0 and "No rule to make target" not in res.stderr
+    assert "-rf.ply" in res.stderr and "rename it" in res.stderr
+    assert not (tmp_path / "out" / "clean").exists()
