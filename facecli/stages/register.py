@@ -1,5 +1,8 @@
 """Dense correspondence: warp the template onto a scan and project it onto the scan's surface."""
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import numpy as np
 
 from facecli.errors import LandmarkError
@@ -164,145 +167,222 @@ def refine_schedule(iterations, stiffness=STIFFNESS, levels=LEVELS):
 def refine_warp(X, faces, labels, target, target_labels, tree, iterations,
                 stiffness=STIFFNESS, levels=LEVELS, max_angle_cos=0.5, steps=None, first=None,
                 anderson=ANDERSON):
-    """Regularized non-rigid ICP: move the warped template X (n, 3) onto the target surface.
+    """Regularized non-rigid ICP: move the warped template X (n, 3) mm, with faces (m, 3) and
+    boundary labels (n,) int8, onto the surface of `target` (a Mesh with boundary labels
+    target_labels (N,) int8 and its surface_tree `tree`). Returns the moved vertices (n, 3) mm.
 
     Each iteration pulls template points towards their closest points on the target (forward)
-    and, at the fine levels, pulls the template surface towards target vertices (backward, so
-    the target's features — nose, lips, chin — attract the template), ignoring pairs that land
-    on a border or whose normals differ by more than 60° (the target's normals are first
-    oriented like the template's, so neither mesh's winding matters: _winding_agreement); the
-    weighted pull field is smoothed over the template, (I + α L)⁻¹ with L the graph Laplacian
-    (factored once per template and level in a process: smoothing_factor), and added. α falls
-    from stiffness[0] to stiffness[1] (graph-edge² units, i.e. a smoothing radius of about √α
-    template edges) in `levels` steps: coarse alignment first, finer detail later.
-    Coarse to fine: a level pulls every k-th point, k = round(√(α / stiffness[1])) (a fixed
-    random subset, so no vertex order matters: every 10th, 5th, 2nd, every point for the
-    default four levels), as a smoothing radius of √α edges averages the pulls over thousands
-    of points anyway; the backward pulls (from every 2k-th interior target vertex) join where
-    k ≤ 2, as they only matter for detail (docs/accuracy.md measures both; their closest
-    points on the moving template are found around its nearest vertex, closest.NearVertexSearch,
-    not with an AABB tree rebuilt every iteration). A level's iterations are then cheap where
-    k > 2, and those coarse levels, whose slow sliding along the surface limits the accuracy,
-    get more: `iterations` are spread evenly over the levels, and the j-th coarse level from
-    the last one gets (j + 1) times its share (15, 10, 5, 5 for 20 iterations and four levels:
-    refine_schedule).
-    Within a level the iterations are a fixed-point iteration X ← X + step(X), and Anderson
-    acceleration (depth `anderson`, 0 = off; Walker & Ni 2011, as Yao et al. 2020 use it for
-    non-rigid ICP) extrapolates from the last steps: the point where a combination of them
-    would vanish. Plain steps converge slowly along the surface (the closest points say
-    little about sliding); the extrapolation gets 20 iterations about as far as 80 plain ones
-    (docs/accuracy.md). Safeguard: when an accelerated step leaves the mean squared pull
-    (forward and backward pairs) larger than before it, it is undone — the plain step is
-    taken from the point before it and the history is cleared.
-    Returns the moved vertices (n, 3). steps: an optional facecli.timing.Steps that gets the
-    CPU time of each level ("refine level k (α …)") and of its parts ("refine: …"); first: the
-    result of closest_points(target's vertices and faces, X) when the caller has it.
+    and, at the fine levels, the template surface towards target vertices (backward, so the
+    target's features — nose, lips, chin — attract the template): _correspondences. Pairs that
+    land on a border or whose normals are more than arccos(max_angle_cos) apart do not pull
+    (_inlier_weights; the target's normals are oriented like the template's by the first pairs,
+    so neither mesh's winding matters). The pull field is smoothed over the template by
+    (I + α L)⁻¹ (L the graph Laplacian: _smooth_update) and added.
+    α falls geometrically from stiffness[0] to stiffness[1] (graph-edge², a smoothing radius of
+    about √α template edges) over `levels` levels, coarse to fine; a level pulls every k-th
+    template point, k = round(√(α / stiffness[1])) (a fixed random subset, so no vertex order
+    matters), and from every 2k-th interior target vertex backward where k ≤ 2 (none where
+    k > 2). `iterations` are shared out by refine_schedule.
+    Within a level the iterations are a fixed-point iteration X ← X + f(X), Anderson-accelerated
+    to depth `anderson` (0: plain iterations; _anderson_step). Safeguard: when an accelerated
+    step leaves the mean squared pull of the accepted pairs larger than before it, it is undone:
+    the plain step is taken from the point before it and the history is cleared.
+    steps: an optional facecli.timing.Steps that gets the CPU s of each level ("refine level k
+    (α …)") and of its parts ("refine: …"); first: closest_points(target's vertices and faces,
+    X) when the caller has it.
     """
     step = steps if steps is not None else Steps()
     n = len(X)
-    V, F = target.vertices, target.faces
     with step("refine set-up"):
-        all_normals = meshops.normals_on(faces, n)
-        on_template = NearVertexSearch(faces, n)
-        target_normals = meshops.vertex_normals(V, F)
-        target_face_normals = meshops.face_normals(V, F)
-        interior = np.flatnonzero(target_labels == meshops.INTERIOR)
+        template = _Template(faces, labels, meshops.normals_on(faces, n), NearVertexSearch(faces, n))
+        scan = _Scan(target, target_labels, tree)
         # fixed random orders: a level's subset is a prefix (nested, independent of vertex order)
         rng = np.random.default_rng(0)
-        order, target_order = rng.permutation(n), rng.permutation(interior)
-    oriented = False
+        order, scan_order = rng.permutation(n), rng.permutation(scan.interior)
     alphas, strides, per_level = refine_schedule(iterations, stiffness, levels)
-
-    def pulls(X, points, sample, template_normals, first=None):
-        """The forward pull of X's `points` (indices) and the backward pull of the target's
-        vertices `sample` (indices; none: no backward pull): (pull (n, 3), weight (n,),
-        energy), energy the mean squared length of the counted pairs' pulls (mm²).
-        template_normals: X -> (vertex normals at `points`, face normals or, without the
-        backward pull, None)."""
-        nonlocal oriented, target_normals, target_face_normals
-        with step("refine: forward closest points"):
-            if first is not None:
-                _, tri, C, bary = (a[points] for a in first)
-            else:
-                _, tri, C, bary = closest_points(V, F, X[points], tree)
-        with step("refine: forward weights"):
-            normals, face_normals = template_normals(X)
-            if not oriented:  # the first closest points tell how the meshes are wound
-                oriented = True
-                if _winding_agreement(normals, target_face_normals[tri]) < 0:
-                    target_normals = -target_normals
-                    target_face_normals = -target_face_normals
-            ok = ((meshops.point_boundary_label(F, target_labels, tri, bary) == meshops.INTERIOR)
-                  & ((normals * target_face_normals[tri]).sum(1) > max_angle_cos))
-            w, pull = np.zeros(n), np.zeros((n, 3))
-            w[points] = ok
-            pull[points] = (C - X[points]) * ok[:, None]
-        if len(sample) == 0:
-            return pull, w, (pull ** 2).sum() / max(float(w.sum()), 1.0)
-        with step("refine: backward closest points"):
-            _, btri, B, bbary = on_template(X, V[sample])
-        with step("refine: backward weights"):
-            wb = ((meshops.point_boundary_label(faces, labels, btri, bbary) == meshops.INTERIOR)
-                  & ((face_normals[btri] * target_normals[sample]).sum(1) > max_angle_cos))
-            push = (V[sample] - B) * wb[:, None]
-            energy = (((pull ** 2).sum() + (push ** 2).sum())
-                      / max(float(w.sum() + wb.sum()), 1.0))
-            for corner in range(3):
-                idx, wk = faces[btri, corner], bbary[:, corner] * wb
-                w = w + np.bincount(idx, wk, n)
-                for c in range(3):
-                    pull[:, c] += np.bincount(idx, wk * push[:, c], n)
-        return pull, w, energy
-
-    for level, (alpha, k, count) in enumerate(zip(alphas, strides, per_level), 1):
+    for number, (alpha, k, count) in enumerate(zip(alphas, strides, per_level), 1):
         if count == 0:
             continue
-        points = np.arange(n) if k == 1 else np.sort(order[:-(-n // k)])
-        sample = (np.sort(target_order[:-(-len(interior) // (2 * k))]) if k <= 2
-                  else interior[:0])
-        with step(f"refine level {level} (α {alpha:.0f}, every {k}, {count} iterations)"):
+        with step(f"refine level {number} (α {alpha:.0f}, every {k}, {count} iterations)"):
             with step("refine: smoothing factor"):
                 smooth = smoothing_factor(faces, n, alpha)
-            if len(sample):     # the backward pull needs every face's normal
-                def normals_at(X, full=all_normals, points=points):
-                    vertex, face = full(X)
-                    return vertex[points], face
-            else:               # the forward pull only the vertex normals at the points
-                normals_at = meshops.normals_on(faces, n, rows=points)
-            steps_f, points_g = [], []   # Anderson history: the steps f and the points X + f
-            plain = energy_before = None
+            level = _level(template, k, order, scan_order)
+            history, fallback, energy_before = ([], []), None, None
             for _ in range(count):
-                pull, w, energy = pulls(X, points, sample, normals_at, first)
+                pull, weight, energy = _pulls(X, level, template, scan, max_angle_cos, step, first)
                 first = None
-                if plain is not None and energy > energy_before:
+                if fallback is not None and energy > energy_before:
                     # the accelerated step made things worse: take the plain one instead
-                    X, steps_f, points_g = plain, [], []
-                    pull, w, energy = pulls(X, points, sample, normals_at)
+                    X, history = fallback, ([], [])
+                    pull, weight, energy = _pulls(X, level, template, scan, max_angle_cos, step)
                 with step("refine: smoothing solves"):
-                    # single precision, as factored (smoothing_factor)
-                    smoothed = smooth.solve(np.column_stack([pull, w]).astype(np.float32))
-                    smoothed = smoothed.astype(np.float64)
-                    f = smoothed[:, :3] / np.maximum(smoothed[:, 3], 1e-6)[:, None]
+                    f = _smooth_update(smooth, pull, weight)
                 with step("refine: acceleration"):
                     plain, energy_before = X + f, energy
-                    X = plain
-                    if anderson > 0:
-                        steps_f = (steps_f + [f.ravel()])[-anderson - 1:]
-                        points_g = (points_g + [plain.ravel()])[-anderson - 1:]
-                    gamma = None
-                    if len(steps_f) > 1:
-                        dF = np.diff(steps_f, axis=0)          # (h, 3n) step differences
-                        M = dF @ dF.T
-                        scale = np.trace(M)
-                        if scale > 1e-24 * len(X):   # the steps still change: extrapolate
-                            gamma = np.linalg.solve(M + 1e-10 * scale * np.eye(len(M)),
-                                                    dF @ f.ravel())
-                    if gamma is not None and np.isfinite(gamma).all():
-                        dG = np.diff(points_g, axis=0)
-                        X = (plain.ravel() - gamma @ dG).reshape(-1, 3)
-                    else:
-                        plain = None   # a plain step: nothing to undo
+                    accelerated, history = _anderson_step(history, f, plain, anderson)
+                    X, fallback = (plain, None) if accelerated is None else (accelerated, plain)
     return X
+
+
+class _Template(NamedTuple):
+    """refine_warp's template: faces (m, 3) over n vertices, boundary labels (n,) int8, its
+    normals (meshops.normals_on: vertices (n, 3) -> vertex (n, 3) and face (m, 3) normals) and
+    the search for closest points on it as it moves (closest.NearVertexSearch)."""
+
+    faces: np.ndarray
+    labels: np.ndarray
+    normals: Callable
+    near: NearVertexSearch
+
+
+class _Level(NamedTuple):
+    """The pairs of one refine level: the template points pulled forward (p,) and the target's
+    interior vertices that pull backward (s,) (empty: none), indices; normals_at: vertices
+    (n, 3) -> (the template's vertex normals at the points (p, 3), its face normals (m, 3) or,
+    without backward pulls, None)."""
+
+    points: np.ndarray
+    sample: np.ndarray
+    normals_at: Callable
+
+
+class _Pairs(NamedTuple):
+    """Closest-point pairs of p query points onto a mesh: the triangle (p,) int, the closest
+    point (p, 3) mm and its barycentric coordinates (p, 3) in that triangle."""
+
+    tri: np.ndarray
+    point: np.ndarray
+    bary: np.ndarray
+
+
+class _Scan:
+    """refine_warp's target: its vertices (N, 3) mm, faces (M, 3), boundary labels (N,) int8,
+    surface_tree, interior vertices (indices), and unit vertex (N, 3) and face (M, 3) normals,
+    flipped by `orient` when the target is wound opposite to the template."""
+
+    def __init__(self, target, labels, tree):
+        self.vertices, self.faces, self.labels, self.tree = target.vertices, target.faces, labels, tree
+        self.normals = meshops.vertex_normals(target.vertices, target.faces)
+        self.face_normals = meshops.face_normals(target.vertices, target.faces)
+        self.interior = np.flatnonzero(labels == meshops.INTERIOR)
+        self.oriented = False
+
+    def orient(self, template_normals, forward):
+        """At the first call only: flip the normals when the template's normals (p, 3) at the
+        forward pairs' query points disagree with the target's at their closest points
+        (_winding_agreement < 0); the first closest points tell how the meshes are wound."""
+        if not self.oriented:
+            self.oriented = True
+            if _winding_agreement(template_normals, self.face_normals[forward.tri]) < 0:
+                self.normals, self.face_normals = -self.normals, -self.face_normals
+
+
+def _level(template, k, order, scan_order):
+    """The _Level of stride k: the first ⌈n / k⌉ template points of `order` (a permutation of
+    the n points) and, where k ≤ 2, the first ⌈s / 2k⌉ of `scan_order` (the target's s
+    interior vertices, permuted), each sorted."""
+    n = len(order)
+    points = np.arange(n) if k == 1 else np.sort(order[:-(-n // k)])
+    if k > 2:   # no backward pull: only the vertex normals at the points
+        return _Level(points, scan_order[:0], meshops.normals_on(template.faces, n, rows=points))
+
+    def normals_at(X):
+        vertex, face = template.normals(X)
+        return vertex[points], face
+
+    return _Level(points, np.sort(scan_order[:-(-len(scan_order) // (2 * k))]), normals_at)
+
+
+def _correspondences(X, level, template, scan, step, closest=None):
+    """One iteration's closest-point pairs at the template's vertices X (n, 3) mm: (forward,
+    the _Pairs of X's level.points on the target; backward, the _Pairs of the target's
+    level.sample vertices on the template, or None without backward pulls). closest:
+    closest_points(target's vertices and faces, X) when the caller has it."""
+    with step("refine: forward closest points"):
+        if closest is not None:
+            _, tri, point, bary = (a[level.points] for a in closest)
+        else:
+            _, tri, point, bary = closest_points(scan.vertices, scan.faces, X[level.points],
+                                                 scan.tree)
+    if len(level.sample) == 0:
+        return _Pairs(tri, point, bary), None
+    with step("refine: backward closest points"):
+        backward = _Pairs(*template.near(X, scan.vertices[level.sample])[1:])
+    return _Pairs(tri, point, bary), backward
+
+
+def _inlier_weights(pairs, normals, face_normals, faces, labels, max_angle_cos):
+    """Which pairs (p) pull, (p,) bool: those whose closest point lies inside the surface it is
+    on (faces (m, 3), boundary labels (vertices,) int8: not on a border or hole rim) and whose
+    query point's normal (normals (p, 3)) is within arccos(max_angle_cos) of the closest
+    triangle's (face_normals (m, 3)), all unit."""
+    return ((meshops.point_boundary_label(faces, labels, pairs.tri, pairs.bary) == meshops.INTERIOR)
+            & ((normals * face_normals[pairs.tri]).sum(1) > max_angle_cos))
+
+
+def _pulls(X, level, template, scan, max_angle_cos, step, closest=None):
+    """The pull field at the template's vertices X (n, 3) mm: (pull (n, 3) mm, weight (n,),
+    energy mm²). An accepted forward pair pulls its point towards its closest point on the
+    target with weight 1; an accepted backward pair pulls the corners of its closest point's
+    template triangle towards its target vertex, weighted by the barycentric coordinates;
+    rejected pairs weigh 0 (_inlier_weights). energy: the mean squared length of the accepted
+    pairs' pulls. closest: as _correspondences."""
+    forward, backward = _correspondences(X, level, template, scan, step, closest)
+    n, points = len(X), level.points
+    with step("refine: forward weights"):
+        normals, face_normals = level.normals_at(X)
+        scan.orient(normals, forward)
+        ok = _inlier_weights(forward, normals, scan.face_normals, scan.faces, scan.labels,
+                             max_angle_cos)
+        weight, pull = np.zeros(n), np.zeros((n, 3))
+        weight[points] = ok
+        pull[points] = (forward.point - X[points]) * ok[:, None]
+    if backward is None:
+        return pull, weight, (pull ** 2).sum() / max(float(weight.sum()), 1.0)
+    with step("refine: backward weights"):
+        ok = _inlier_weights(backward, scan.normals[level.sample], face_normals, template.faces,
+                             template.labels, max_angle_cos)
+        push = (scan.vertices[level.sample] - backward.point) * ok[:, None]
+        energy = (((pull ** 2).sum() + (push ** 2).sum())
+                  / max(float(weight.sum() + ok.sum()), 1.0))
+        for corner in range(3):
+            idx, wk = template.faces[backward.tri, corner], backward.bary[:, corner] * ok
+            weight = weight + np.bincount(idx, wk, n)
+            for c in range(3):
+                pull[:, c] += np.bincount(idx, wk * push[:, c], n)
+    return pull, weight, energy
+
+
+def _smooth_update(smooth, pull, weight):
+    """The step f (n, 3) mm: the pull field (n, 3) mm and its weights (n,), both smoothed by
+    (I + α L)⁻¹ (`smooth`, smoothing_factor's factorization, in its single precision), the one
+    divided by the other (a weighted average of the pulls around each point)."""
+    smoothed = smooth.solve(np.column_stack([pull, weight]).astype(np.float32)).astype(np.float64)
+    return smoothed[:, :3] / np.maximum(smoothed[:, 3], 1e-6)[:, None]
+
+
+def _anderson_step(history, f, plain, depth):
+    """Anderson acceleration (Walker & Ni 2011) of the fixed-point iteration X ← X + f(X), for
+    the plain step f (n, 3) mm to the point `plain` (n, 3) mm: (the extrapolated point (n, 3),
+    or None, history). history: (the last steps f, their plain points), each a list of up to
+    depth + 1 raveled (3n,) arrays, oldest first, as returned by the previous call (([], [])
+    to start). The extrapolation is the combination of the last points whose steps' combination
+    would vanish, by least squares over the step differences; None for depth 0, at a first
+    step, when the steps no longer change, or when the fit is not finite."""
+    steps, points = history
+    if depth > 0:
+        steps, points = (steps + [f.ravel()])[-depth - 1:], (points + [plain.ravel()])[-depth - 1:]
+    if len(steps) < 2:
+        return None, (steps, points)
+    dF = np.diff(steps, axis=0)          # (h, 3n) step differences
+    M = dF @ dF.T
+    scale = np.trace(M)
+    if not scale > 1e-24 * len(plain):   # the steps no longer change: nothing to extrapolate
+        return None, (steps, points)
+    gamma = np.linalg.solve(M + 1e-10 * scale * np.eye(len(M)), dF @ f.ravel())
+    if not np.isfinite(gamma).all():
+        return None, (steps, points)
+    return (plain.ravel() - gamma @ np.diff(points, axis=0)).reshape(-1, 3), (steps, points)
 
 
 # smoothing_factor's factorizations of the last template, {(faces' digest, n, α): SuperLU}, and
