@@ -700,3 +700,48 @@ def evaluation_figures(report):
         fig.tight_layout()
         figs[measure] = fig
     return figs
+
+
+# ---------------------------------------------------------------------------- statistics
+
+def effect_figure(vertices, faces, effect, title="", subtitle="", panel=(360, 420), ends=3.0):
+    """A term's effect on the mean face (facecli stats): left, front and profile views of the
+    mean shape coloured by the effect's magnitude |dx dy dz| (mm, YlOrRd from 0 to the largest
+    magnitude, colour bar); right, the ends of the effect, the mean shape − and + `ends` × the
+    effect (exaggerated so that it shows), front views.
+
+    vertices (n, 3) mm: the mean shape; faces (m, 3); effect (n, 3) mm per vertex (per unit of
+    a numeric term, level − reference of a categorical one). Returns (H, W, 3) float32.
+    """
+    V = np.asarray(vertices, np.float64)
+    E = np.asarray(effect, np.float64)
+    mag = np.linalg.norm(E, axis=1)
+    top_mm = float(mag.max()) if mag.size and mag.max() > 0 else 1.0
+    colors = distance_colors(mag, top_mm)
+    frame = R.face_frame(V)
+    pw, ph = panel
+    heat = R.Surface(V, faces, colors=colors)
+    lo = R.Surface(V - ends * E, faces, color=(0.8, 0.8, 0.8))
+    hi = R.Surface(V + ends * E, faces, color=(0.8, 0.8, 0.8))
+    left, top, bar_w = 60, 110, 170
+    width, height = left + 4 * pw + bar_w, top + ph + 60
+    c = _Picture(width, height)
+    c.text(width / 2, 26, title or "effect", size=18, weight="bold")
+    c.text(width / 2, 54, (subtitle + "; " if subtitle else "") + f"largest displacement "
+           f"{top_mm:.3g} mm, RMS {np.sqrt(np.mean(mag ** 2)):.3g} mm per vertex", size=12,
+           color="0.3")
+    c.text(left + pw, 88, "magnitude on the mean face", size=15, weight="bold", color="0.2")
+    c.text(left + 2.5 * pw, 88, f"mean − {ends:g} × effect", size=15, weight="bold",
+           color="0.2")
+    c.text(left + 3.5 * pw, 88, f"mean + {ends:g} × effect", size=15, weight="bold",
+           color="0.2")
+    pts = [V, V - ends * E, V + ends * E]
+    for g, (view, layer) in enumerate((("front", heat), ("profile", heat), ("front", lo),
+                                       ("front", hi))):
+        cam = R.view_camera(frame, view, pts, pw / ph, margin=1.08)
+        c.image(left + g * pw, top, R.render([layer], cam, pw, ph))
+    _colorbar(c, left + 4 * pw + 30, top + 20, 22, ph - 40, top_mm, "|effect| (mm)", False)
+    c.text(width / 2, top + ph + 30, "colour: length of the per-vertex effect vector dx dy dz; "
+           "grey faces: the effect added to and taken from the mean face, exaggerated",
+           size=11, color="0.45")
+    return c.array()

@@ -4,7 +4,7 @@ Each command parses its options (facecli.cli.options), reads its files, calls on
 function and writes its outputs atomically; facecli.cli.runner gives every command -q, one-line
 errors with their exit codes and the signal handling. The commands live by use:
 pipeline.py (clean … pca), use.py (synth, project, check-data, simulate), render.py, view.py,
-evaluate.py and export.py.
+evaluate.py, export.py and stats.py.
 """
 
 import importlib
@@ -27,7 +27,7 @@ COMMANDS = {
     "render": ("render", "render"), "view": ("view", "view"), "evaluate": ("evaluate", "evaluate"),
     "export": ("export", "export"), "build": ("build", "build"),
     "landmark-prior": ("auto", "landmark_prior"), "landmark-auto": ("auto", "landmark_auto"),
-    "landmark-consensus": ("auto", "landmark_consensus"),
+    "landmark-consensus": ("auto", "landmark_consensus"), "stats": ("stats", "stats"),
 }
 
 

@@ -688,7 +688,7 @@ def _read_ply_ascii(body, elements):
     return tables
 
 
-def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
+def write_ply(path, mesh, *, texture_name=None, comments=(), single=False, float_props=False):
     """Write `mesh` as binary little-endian PLY, atomically.
 
     Vertices as double (float when `single`, as scanners write them) x, y, z; texture_u/texture_v
@@ -696,7 +696,8 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
     `border` or `boundary`, else double); `mesh.colors` as uchar red/green/blue (sRGB, as
     MeshLab writes them); with seams (`mesh.faces_uv`) every corner's texture coordinate as the
     face list `texcoord` (float, u v per corner, as MeshLab writes wedge texture coordinates);
-    `texture_name` as a `comment TextureFile` line (a bare file name, UTF-8).
+    `texture_name` as a `comment TextureFile` line (a bare file name, UTF-8). With
+    `float_props` the per-vertex props other than the uchar ones are float, not double.
     """
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.int64)
@@ -711,7 +712,7 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False):
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         cols += [rgb[:, 0], rgb[:, 1], rgb[:, 2]]
     for k, v in mesh.props.items():
-        fields.append((k, "u1" if k in UCHAR_PROPS else "<f8"))
+        fields.append((k, "u1" if k in UCHAR_PROPS else "<f4" if float_props else "<f8"))
         cols.append(np.asarray(v))
     vert = np.empty(len(V), np.dtype(fields))
     for (k, _), c in zip(fields, cols):
