@@ -285,15 +285,18 @@ def permutations(k, iterations, seed):
     return P
 
 
-def procrustes_anova(K, design, ss_type="I", iterations=999, seed=0, block=4_000_000):
+def procrustes_anova(K, design, ss_type="I", iterations=999, seed=0, method="projected",
+                     block_bytes=32 << 20):
     """The ANOVA table of the response whose centred Gram matrix is K (k, k), on `design`.
 
     Returns dict: terms [{term, df, SS, MS, R2, F, Z, p}], residual {df, SS}, total {df, SS},
     n (k), and F_perm (t, iterations + 1): every term's F under the permutations (first the
-    observed). `block`: numbers gathered at a time (bounds the scratch memory).
+    observed). method: 'projected' (the fast way, _permuted_projected) or 'gather' (the direct
+    one, _permuted_gather; the same numbers). block_bytes bounds the scratch memory.
     Raises StatsError when the model has as many columns as faces or a term adds nothing.
     """
     K = np.asarray(K, np.float64)
+    K = (K + K.T) / 2
     k = len(K)
     X = design.X
     Qw = _basis(X)
@@ -302,52 +305,131 @@ def procrustes_anova(K, design, ss_type="I", iterations=999, seed=0, block=4_000
     if dfe < 1:
         raise StatsError(f"{k} faces are too few for a model of {rank} independent columns "
                          f"({len(design.terms)} terms): it needs at least {rank + 1} faces")
-    R = np.eye(k) - Qw @ Qw.T
     TSS = float(np.trace(K))
-    models = term_models(design, ss_type)
-    iu = np.triu_indices(k)
-    mult = np.where(iu[0] == iu[1], 1.0, 2.0)
-    Rw = R[iu] * mult
-    t = len(design.terms)
-    Ks, Ws, dfs = [], [], []
-    for j, (red, full) in enumerate(models):
+    terms = []
+    for j, (red, full) in enumerate(term_models(design, ss_type)):
         Qr, Qf = _basis(X[:, red]), _basis(X[:, full])
         df = Qf.shape[1] - Qr.shape[1]
         if df < 1:
             raise StatsError(f"term {design.terms[j]!r} adds nothing to the model (its columns "
                              "are collinear with the other terms')")
-        Rr = np.eye(k) - Qr @ Qr.T
-        D = Qf @ Qf.T - Qr @ Qr.T
-        Kj = Rr @ K @ Rr
-        Ks.append(((Kj + Kj.T) / 2).ravel())
-        Ws.append(np.stack([D[iu] * mult, Rw], axis=1))  # (k(k+1)/2, 2)
-        dfs.append(df)
+        terms.append((Qr, Qf, df))
     P = permutations(k, iterations, seed)
-    SSp = np.empty((t, iterations + 1))
-    RSSp = np.empty((t, iterations + 1))
-    m = len(iu[0])
-    step = max(1, block // m)
-    for a in range(0, iterations + 1, step):
-        p = P[a:a + step]
-        idx = p[:, iu[0]] * k + p[:, iu[1]]  # (c, m): K[p][:, p]'s upper triangle
-        for j in range(t):
-            v = np.take(Ks[j], idx) @ Ws[j]
-            SSp[j, a:a + step], RSSp[j, a:a + step] = v[:, 0], v[:, 1]
-    dfs = np.array(dfs, np.float64)
+    run = _permuted_projected if method == "projected" else _permuted_gather
+    SSp, RSSp = run(K, Qw, terms, P, block_bytes)
+    dfs = np.array([df for _, _, df in terms], np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         Fp = (SSp / dfs[:, None]) / (RSSp / dfe)
     RSS = float(RSSp[0, 0])
     rows = []
-    for j in range(t):
+    for j, term in enumerate(design.terms):
         F = Fp[j]
         f0 = F[0]
         p = float(np.count_nonzero(F >= f0 - P_TOLERANCE * abs(f0)) / (iterations + 1))
         SS = float(SSp[j, 0])
-        rows.append({"term": design.terms[j], "df": int(dfs[j]), "SS": SS,
+        rows.append({"term": term, "df": int(dfs[j]), "SS": SS,
                      "MS": SS / dfs[j], "R2": SS / TSS if TSS > 0 else 0.0, "F": float(f0),
-                     "Z": effect_size(F) if iterations > 0 else None, "p": p})
+                     "Z": effect_size(F), "p": p})
     return {"n": k, "terms": rows, "residual": {"df": int(dfe), "SS": RSS},
             "total": {"df": k - 1, "SS": TSS}, "F_perm": Fp}
+
+
+def _permuted_gather(K, Qw, terms, P, block_bytes):
+    """SS* and RSS* (t, b) of every term under the permutations P (b, k), directly: per term
+    and permutation one gather of the upper triangle of K_j[p][:, p], K_j = R_r K R_r, weighted
+    by D_j and by R (the module's docstring). O(k²) per term and permutation."""
+    k = len(K)
+    iu = np.triu_indices(k)
+    mult = np.where(iu[0] == iu[1], 1.0, 2.0)
+    Rw = (np.eye(k) - Qw @ Qw.T)[iu] * mult
+    Ks, Ws = [], []
+    for Qr, Qf, _ in terms:
+        Rr = np.eye(k) - Qr @ Qr.T
+        Kj = Rr @ K @ Rr
+        Ks.append(((Kj + Kj.T) / 2).ravel())
+        Ws.append(np.stack([(Qf @ Qf.T - Qr @ Qr.T)[iu] * mult, Rw], axis=1))
+    b = len(P)
+    SSp, RSSp = np.empty((len(terms), b)), np.empty((len(terms), b))
+    step = max(1, block_bytes // (8 * len(iu[0])))
+    for a in range(0, b, step):
+        p = P[a:a + step]
+        idx = p[:, iu[0]] * k + p[:, iu[1]]  # (c, m): K[p][:, p]'s upper triangle
+        for j in range(len(terms)):
+            v = np.take(Ks[j], idx) @ Ws[j]
+            SSp[j, a:a + step], RSSp[j, a:a + step] = v[:, 0], v[:, 1]
+    return SSp, RSSp
+
+
+def _dots(A, B):
+    """Σ A ∘ B over all axes but the first: (c,) of two (c, …) arrays (B may lack the first)."""
+    B = np.broadcast_to(B, A.shape)
+    return np.einsum("ci,ci->c", A.reshape(len(A), -1), np.ascontiguousarray(B).reshape(len(A), -1))
+
+
+def _permuted_projected(K, Qw, terms, P, block_bytes):
+    """SS* and RSS* (t, b) as _permuted_gather gives them, through the whole model's column
+    space (rank r): per permutation one (r × k)·(k × k) product shared by all the terms, and
+    r × r algebra per term, instead of a k × k gather per term.
+
+    With Q (k, r) an orthonormal basis of the whole design, R = I − Q Qᵀ, and for term j G_j
+    an orthonormal basis of the whole model's columns beyond the reduced model's (so that
+    E_j = R_r Y = R Y + G_j G_jᵀ Y), T_j = Qᵀ G_j, H_j = T_j T_jᵀ, Ŝ_j = T_j G_jᵀ K G_j T_jᵀ,
+    V_j = Qᵀ (the term's own orthonormal directions, D_j = Q V_j V_jᵀ Qᵀ): per permutation
+    Qp = Pᵀ Q, Ω = Qpᵀ (R K R) Qp, Π = Qpᵀ Q, Ψ = Qpᵀ R K Q, and
+    Γ_j = Qᵀ P K_j Pᵀ Q = Ω + Π H_j Ψᵀ + Ψ H_j Πᵀ + Π Ŝ_j Πᵀ (r × r), so that
+    SS*_j = tr(V_jᵀ Γ_j V_j) and RSS*_j = tr(K_j) − tr(Γ_j), with
+    tr Γ_j = tr Ω + 2⟨ΠᵀΨ, H_j⟩ + ⟨ΠᵀΠ, Ŝ_j⟩.
+    """
+    k, r = Qw.shape
+    R = np.eye(k) - Qw @ Qw.T
+    Kw = R @ K @ R
+    Kw = (Kw + Kw.T) / 2
+    N = R @ K @ Qw  # (k, r)
+    Hs, Shs, Vs, trK = [], [], [], []
+    for Qr, Qf, _ in terms:
+        G = _basis(Qw - Qr @ (Qr.T @ Qw))  # the whole model beyond the reduced one
+        Dj = _basis(Qf - Qr @ (Qr.T @ Qf))  # the term's own directions
+        T = Qw.T @ G
+        Hs.append((T @ T.T).ravel())
+        Shs.append((T @ (G.T @ K @ G) @ T.T).ravel())
+        Vs.append(Qw.T @ Dj)
+        trK.append(float(np.trace(K) - np.sum((Qr.T @ K) * Qr.T)))
+    Hs, Shs = np.array(Hs), np.array(Shs)  # (t, r²)
+    U = np.concatenate(Vs, axis=1)  # (r, Σdf)
+    edges = np.r_[0, np.cumsum([V.shape[1] for V in Vs])]
+    trK = np.array(trK)
+    b = len(P)
+    SSp, RSSp = np.empty((len(terms), b)), np.empty((len(terms), b))
+    per_perm = 8 * (3 * k * r + 6 * r * r + 3 * U.shape[1] * r)
+    step = max(1, min(b, block_bytes // per_perm))
+    for a in range(0, b, step):
+        p = P[a:a + step]
+        c = len(p)
+        inv = np.argsort(p, axis=1)
+        QpT = np.ascontiguousarray(Qw.T[:, inv].transpose(1, 0, 2))  # (c, r, k): (Pᵀ Q)ᵀ
+        flat = QpT.reshape(c * r, k)
+        # products as 2-D BLAS calls where they can be (numpy's broadcast matmul is slow here)
+        KQ = (flat @ Kw).reshape(c, r, k)  # (Pᵀ Q)ᵀ R K R
+        Om = np.einsum("crk,csk->crs", KQ, QpT)  # (c, r, r); faster than the batched matmul
+        Pi = (flat @ Qw).reshape(c, r, r)
+        Psi = (flat @ N).reshape(c, r, r)
+        PiT = np.ascontiguousarray(Pi.transpose(0, 2, 1))
+        Phi1 = np.matmul(PiT, Psi).reshape(c, r * r)  # Πᵀ Ψ
+        Phi2 = np.matmul(PiT, Pi).reshape(c, r * r)  # Πᵀ Π
+        trG = np.einsum("cii->c", Om)[:, None] + 2 * Phi1 @ Hs.T + Phi2 @ Shs.T  # (c, t)
+        RSSp[:, a:a + c] = (trK[None] - trG).T
+        UO = np.einsum("rd,crs->cds", U, Om)  # (c, Σdf, r): Uᵀ Ω, Uᵀ Π, Uᵀ Ψ
+        UP = np.einsum("rd,crs->cds", U, Pi)
+        UPs = np.einsum("rd,crs->cds", U, Psi)
+        for j in range(len(terms)):
+            e0, e1 = edges[j], edges[j + 1]
+            VP = np.ascontiguousarray(UP[:, e0:e1])  # (c, df, r)
+            H, Sh = Hs[j].reshape(r, r), Shs[j].reshape(r, r)
+            VPH = (VP.reshape(-1, r) @ H).reshape(VP.shape)
+            VPS = (VP.reshape(-1, r) @ Sh).reshape(VP.shape)
+            vov = np.einsum("cdr,rd->c", UO[:, e0:e1], U[:, e0:e1])
+            SSp[j, a:a + c] = vov + 2 * _dots(VPH, UPs[:, e0:e1]) + _dots(VPS, VP)
+    return SSp, RSSp
 
 
 # -------------------------------------------------------------------------------- effects

@@ -153,6 +153,26 @@ def test_permutation_distribution_equals_an_independent_rrpp(ss_type):
         assert r["p"] == pytest.approx(np.mean(F >= F[0] * (1 - 1e-9)))
 
 
+@pytest.mark.parametrize("ss_type", ["I", "II", "III"])
+def test_the_fast_projected_permutations_equal_the_direct_gather(ss_type):
+    """The fast way (Γ_j in the whole model's column space) against the direct one (a gather
+    of K_j[p][:, p] per term), on a model with a three-level factor and interactions. Bug
+    caught: a wrong term in Γ_j's expansion, a term's directions taken from the wrong block."""
+    s = simulate_study(k=36, nx=6, ny=5, n_noise=2, seed=21)
+    for i, r in enumerate(s["covariates"]):
+        r["site"] = "xyz"[i % 3]
+    formula = "~ group * site + age * noise1 + noise2"
+    Y = to_paper_layout(s["vertices"])
+    table, kinds, _ = st.covariate_table(s["covariates"], list(s["names"]),
+                                         st.required_columns(formula))
+    design = st.design_matrix(formula, table, kinds)
+    K, _, _ = st.sweep(Y, design.X)
+    fast = st.procrustes_anova(K, design, ss_type, 59, 3)
+    slow = st.procrustes_anova(K, design, ss_type, 59, 3, method="gather")
+    assert np.allclose(fast["F_perm"], slow["F_perm"], rtol=1e-9)
+    assert [r["p"] for r in fast["terms"]] == [r["p"] for r in slow["terms"]]
+
+
 def test_p_values_agree_with_an_independent_rrpp_within_permutation_noise():
     """Other permutations (the test's own generator): the p-values agree within the noise of
     999 permutations. Bug caught: a p-value that is not RRPP's (e.g. a parametric F test, or a
