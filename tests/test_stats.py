@@ -266,6 +266,37 @@ def test_a_categorical_term_of_three_levels_gives_one_effect_per_level(tmp_path)
     assert json.loads((tmp_path / "o" / "stats.json").read_text())["terms"][0]["df"] == 2
 
 
+def test_part_texture_tests_the_texture_vectors(tmp_path):
+    """--part texture: the response is aligned.npz's textures (a known group difference in
+    colour is found; SS as least squares on them) and no effect PLY is written. Bug caught:
+    the shapes tested whatever --part says."""
+    from facecli.formats.archive import save_npz
+    from facecli.synthetic.study import aligned_arrays, covariates_csv
+
+    s = simulate_study(k=40, nx=6, ny=5, n_noise=1, group_mm=0.0, age_mm=0.0, seed=8)
+    rng = np.random.default_rng(8)
+    mask = np.zeros((6, 8), bool)
+    mask[1:5, 1:7] = True
+    q = int(mask.sum())
+    group = np.array([r["group"] == "b" for r in s["covariates"]], float)
+    T = (0.5 + 0.02 * rng.normal(size=(40, 3 * q)) + 0.03 * group[:, None]).astype(np.float32)
+    arrays = aligned_arrays(s)
+    arrays.update(textures=T, texture_valid=np.ones((40, q), bool), texture_mask=mask,
+                  mean_texture=T.mean(0).astype(np.float64))
+    save_npz(tmp_path / "a.npz", "aligned", arrays)
+    (tmp_path / "c.csv").write_text(covariates_csv(s["covariates"]))
+    res = run_cli("stats", tmp_path / "a.npz", "--covariates", tmp_path / "c.csv", "--formula",
+                  "~ group + noise1", "--part", "texture", "-o", tmp_path / "o",
+                  "--iterations", "99")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "o" / "stats.json").read_text())
+    assert doc["part"] == "texture" and doc["terms"][0]["p"] <= 0.01
+    X = np.c_[np.ones(40), group]
+    Td = T.astype(np.float64)
+    assert doc["terms"][0]["SS"] == pytest.approx(_rss(X[:, :1], Td) - _rss(X, Td), rel=1e-6)
+    assert not list((tmp_path / "o").glob("*.ply"))
+
+
 @pytest.mark.build  # about 6-11 s on this 2-core machine
 def test_noise_covariates_are_rejected_at_five_percent_about_five_percent_of_the_time():
     """40 covariates of pure noise (with the group and age effects in the model) on 4 simulated
