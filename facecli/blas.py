@@ -5,7 +5,9 @@ evaluate makes thousands of small matrix products, which threads slow down (3× 
 stages (clean, annotate-import, register, prune, crop, texwarp, the registration figure, the
 landmark commands) run side by side under `make -j` or on Dask workers: their small products
 gain nothing from a second thread, whose busy-waiting cost register 0.5 s of CPU per scan
-(3.80 -> 3.29 s, the same wall time; docs/accuracy.md).
+(3.80 -> 3.29 s, the same wall time; docs/accuracy.md). stats makes hundreds of small SVDs
+and r × r products: on the loaded 2-core machine one thread took its 120-face bench from
+14.5 s to 4.6 s wall (7.2 -> 2.4 s CPU; docs/statistics.md).
 """
 
 import contextlib
@@ -19,7 +21,7 @@ import os
 # process 0.1 s of CPU before one_blas_thread could stop them (crop 0.42 -> 0.28 s)
 ONE_THREAD_COMMANDS = (("clean",), ("annotate-import",), ("register",), ("prune",), ("crop",),
                        ("texwarp",), ("landmark-prior",), ("landmark-auto",),
-                       ("landmark-consensus",), ("render", "registration"))
+                       ("landmark-consensus",), ("render", "registration"), ("stats",))
 
 
 def one_thread_process(argv, environ=os.environ):
