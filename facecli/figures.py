@@ -745,3 +745,49 @@ def effect_figure(vertices, faces, effect, title="", subtitle="", panel=(360, 42
            "grey faces: the effect added to and taken from the mean face, exaggerated",
            size=11, color="0.45")
     return c.array()
+
+
+def texture_effect_figure(mean, effect, mask, title="", subtitle="", panel_width=360, ends=3.0):
+    """A texture term's effect in the template's texture space (facecli stats --part
+    texture): its magnitude |d(r, g, b)| per texel (YlOrRd from 0 to the largest, colour bar),
+    and the mean texture minus and plus `ends` × the effect.
+
+    mean, effect: (q, 3) sRGB values in [0, 1] and their change per unit (or level − reference)
+    over the texels of mask (H, W) bool in row-major order (aligned.npz's layout). Texels
+    outside the mask are white. Returns (H', W', 3) float32.
+    """
+    from PIL import Image
+
+    mask = np.asarray(mask, bool)
+    M, E = np.asarray(mean, np.float64), np.asarray(effect, np.float64)
+    mag = np.linalg.norm(E, axis=1)
+    top = float(mag.max()) if mag.size and mag.max() > 0 else 1.0
+    h, w = mask.shape
+    ph = max(1, round(panel_width * h / w))
+
+    def image(rgb):
+        img = np.ones((h, w, 3))
+        img[mask] = np.clip(rgb, 0, 1)
+        pil = Image.fromarray((img * 255 + 0.5).astype(np.uint8), "RGB")
+        return np.asarray(pil.resize((panel_width, ph), Image.Resampling.BILINEAR),
+                          np.float32) / 255
+
+    left, head, bar_w = 30, 110, 170
+    width, height = left + 3 * (panel_width + 10) + bar_w, head + ph + 60
+    c = _Picture(width, height)
+    c.text(width / 2, 26, title or "texture effect", size=18, weight="bold")
+    c.text(width / 2, 54, (subtitle + "; " if subtitle else "") + f"largest change {top:.3g}, "
+           f"RMS {np.sqrt(np.mean(mag ** 2)):.3g} per texel (sRGB units, 0–1)", size=12,
+           color="0.3")
+    panels = ((image(distance_colors(mag, top)), "magnitude"),
+              (image(M - ends * E), f"mean − {ends:g} × effect"),
+              (image(M + ends * E), f"mean + {ends:g} × effect"))
+    for g, (img, label) in enumerate(panels):
+        x = left + g * (panel_width + 10)
+        c.text(x + panel_width / 2, 88, label, size=15, weight="bold", color="0.2")
+        c.image(x, head, img)
+    _colorbar(c, left + 3 * (panel_width + 10) + 30, head, 22, max(ph, 120), top,
+              "|effect| (sRGB)", False)
+    c.text(width / 2, head + max(ph, 120) + 30, "the template's texture space (row 0 at the "
+           "top, v = 1); white: texels outside the model", size=11, color="0.45")
+    return c.array()

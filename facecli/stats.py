@@ -438,12 +438,22 @@ def effect_vectors(design, B):
     """The effects to look at: [(file label, term, column name, effect (d,))]: per term, each
     of its columns' coefficient in the whole model's least-squares fit (B (c, d), sweep's): a
     numeric term's change per unit, a categorical level's difference from the reference level
-    (treatment coding). The label is the term, or for a term of several columns TERM_LEVEL."""
-    out = []
+    (treatment coding). The label is the term as the formula writes it, or for a term of
+    several columns TERM_LEVEL; characters other than letters, digits and . _ : + - become _
+    (and a label already taken gets _2, _3, …)."""
+    import re
+
+    out, seen = [], set()
     for term, cols in zip(design.terms, design.columns):
         for c in cols:
             label = term if len(cols) == 1 else f"{term}_{_level(design.column_names[c])}"
-            out.append((_safe(label), term, design.column_names[c], B[c]))
+            label = re.sub(r"[^A-Za-z0-9._:+-]+", "_", label)
+            base, i = label, 1
+            while label in seen:
+                i += 1
+                label = f"{base}_{i}"
+            seen.add(label)
+            out.append((label, term, design.column_names[c], B[c]))
     return out
 
 
@@ -453,13 +463,6 @@ def _level(column):
 
     found = re.findall(r"\[(?:T\.)?([^\]]*)\]", column)
     return "_".join(found) if found else column
-
-
-def _safe(label):
-    import re
-
-    return re.sub(r"[^A-Za-z0-9._:+-]+", "_", label).replace(":", "_x_") if \
-        re.search(r"[^A-Za-z0-9._:+-]", label) else label
 
 
 def table_text(result, formula, ss_type, iterations):

@@ -287,7 +287,7 @@ def test_part_texture_tests_the_texture_vectors(tmp_path):
     (tmp_path / "c.csv").write_text(covariates_csv(s["covariates"]))
     res = run_cli("stats", tmp_path / "a.npz", "--covariates", tmp_path / "c.csv", "--formula",
                   "~ group + noise1", "--part", "texture", "-o", tmp_path / "o",
-                  "--iterations", "99")
+                  "--iterations", "99")  # with its figures
     assert res.returncode == 0, res.stderr
     doc = json.loads((tmp_path / "o" / "stats.json").read_text())
     assert doc["part"] == "texture" and doc["terms"][0]["p"] <= 0.01
@@ -295,6 +295,7 @@ def test_part_texture_tests_the_texture_vectors(tmp_path):
     Td = T.astype(np.float64)
     assert doc["terms"][0]["SS"] == pytest.approx(_rss(X[:, :1], Td) - _rss(X, Td), rel=1e-6)
     assert not list((tmp_path / "o").glob("*.ply"))
+    assert (tmp_path / "o" / "figures" / "effect_group_texture.png").is_file()
 
 
 @pytest.mark.build  # about 6-11 s on this 2-core machine

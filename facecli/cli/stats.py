@@ -48,7 +48,7 @@ def stats(aligned, covariates, formula, out, iterations, ss_type, seed, part, no
     if key not in data:
         raise InputError(f"{aligned}: has no textures (align ran without --textures): "
                          "--part texture needs them")
-    names = [str(n) for n in data["names"]]
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in data["names"].tolist()]
     rows = _read_csv(covariates)
     try:
         columns = st.required_columns(formula)
@@ -80,8 +80,10 @@ def stats(aligned, covariates, formula, out, iterations, ss_type, seed, part, no
         if not no_figures:
             written += _write_figures(out, data, mean, effects, result)
     else:
-        warn("stats: --part texture: effects are not written as PLY (they are colours, not "
-             "displacements); stats.json only")
+        warn("stats: --part texture: no effect PLY (a texture effect is a colour, not a "
+             "displacement)" + ("" if no_figures else "; figures/effect_TERM_texture.png"))
+        if not no_figures:
+            written += _write_texture_figures(out, data, mean, effects, result)
     say(st.table_text(result, formula, ss_type, iterations), stdout=True)
     best = min(result["terms"], key=lambda r: r["p"])
     return (f"stats: {result['n']} faces, {len(result['terms'])} terms, {iterations} "
@@ -153,5 +155,24 @@ def _write_figures(out, data, mean, effects, result):
     for label, term, column, e in effects:
         img = effect_figure(V, data["faces"], from_paper_layout(e), title=f"effect of {column}",
                             subtitle=f"{term}: F {p[term]['F']:.3g}, p {p[term]['p']:.3g}")
-        write_image(out / "figures" / f"effect_{label}.png", img)
+        write_image(out / "figures" / f"effect_{label}.png", img, figure=True)
+    return len(effects)
+
+
+def _write_texture_figures(out, data, mean, effects, result):
+    """DIR/figures/effect_LABEL_texture.png per effect (figures.texture_effect_figure)."""
+    from facecli.figures import texture_effect_figure
+    from facecli.formats.images import write_image
+    from facecli.geometry.layout import from_paper_layout
+
+    if "texture_mask" not in data:
+        raise InputError("aligned archive has textures but no 'texture_mask'")
+    p = {r["term"]: r for r in result["terms"]}
+    mask = data["texture_mask"]
+    M = from_paper_layout(mean)
+    for label, term, column, e in effects:
+        img = texture_effect_figure(M, from_paper_layout(e), mask,
+                                    title=f"texture effect of {column}",
+                                    subtitle=f"{term}: F {p[term]['F']:.3g}, p {p[term]['p']:.3g}")
+        write_image(out / "figures" / f"effect_{label}_texture.png", img, figure=True)
     return len(effects)
