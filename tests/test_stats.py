@@ -173,6 +173,15 @@ def test_the_fast_projected_permutations_equal_the_direct_gather(ss_type):
     assert [r["p"] for r in fast["terms"]] == [r["p"] for r in slow["terms"]]
 
 
+def test_the_seed_makes_the_permutations_reproducible():
+    """Bug caught: permutations drawn from an unseeded generator, or --seed ignored."""
+    s = simulate_study(k=30, nx=6, ny=5, n_noise=2, seed=31)
+    runs = [_library(s, "~ group + noise1 + noise2", "I", 49, seed)[1] for seed in (4, 4, 5)]
+    assert np.array_equal(runs[0]["F_perm"], runs[1]["F_perm"])
+    assert not np.array_equal(runs[0]["F_perm"], runs[2]["F_perm"])
+    assert np.array_equal(runs[0]["F_perm"][:, 0], runs[2]["F_perm"][:, 0])  # the observed
+
+
 def test_p_values_agree_with_an_independent_rrpp_within_permutation_noise():
     """Other permutations (the test's own generator): the p-values agree within the noise of
     999 permutations. Bug caught: a p-value that is not RRPP's (e.g. a parametric F test, or a
