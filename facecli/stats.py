@@ -276,9 +276,9 @@ def effect_size(values):
 
 
 def permutations(k, iterations, seed):
-    """(iterations + 1, k) int64: the identity, then `iterations` random permutations (seeded)."""
+    """(iterations + 1, k) int32: the identity, then `iterations` random permutations (seeded)."""
     rng = np.random.default_rng(seed)
-    P = np.empty((iterations + 1, k), np.int64)
+    P = np.empty((iterations + 1, k), np.int32)
     P[0] = np.arange(k)
     for i in range(1, iterations + 1):
         P[i] = rng.permutation(k)
@@ -353,6 +353,7 @@ def _permuted_gather(K, Qw, terms, P, block_bytes):
     step = max(1, block_bytes // (8 * len(iu[0])))
     for a in range(0, b, step):
         p = P[a:a + step]
+        p = p.astype(np.int64)
         idx = p[:, iu[0]] * k + p[:, iu[1]]  # (c, m): K[p][:, p]'s upper triangle
         for j in range(len(terms)):
             v = np.take(Ks[j], idx) @ Ws[j]

@@ -7,7 +7,7 @@ from facecli.cli import options as opt
 from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError
 
-MAX_ITERATIONS = 1_000_000
+MAX_ITERATIONS = 99_999  # the permutations are held: (iterations + 1) × k int32
 
 
 @click.command()
@@ -19,7 +19,7 @@ MAX_ITERATIONS = 1_000_000
 @click.option("--formula", required=True,
               help="The model in Wilkinson notation, e.g. \"~ sex + age + group\" (`a:b` "
                    "interaction, `a * b` = a + b + a:b).")
-@click.option("-o", "--output", "out", required=True, type=opt.FolderArg,
+@click.option("-o", "--output", "out", required=True, type=opt.FolderArg, metavar="DIR",
               help="Folder for stats.json, effect_TERM.ply and figures/.")
 @click.option("--iterations", default=999, show_default=True,
               type=click.IntRange(1, MAX_ITERATIONS), help="Random permutations (RRPP).")
@@ -32,10 +32,11 @@ MAX_ITERATIONS = 1_000_000
 @click.option("--no-figures", is_flag=True, help="Skip the rendered figures (figures/*.png).")
 @stage(one_thread=True)  # small SVDs and r × r products: a second thread only spins
 def stats(aligned, covariates, formula, out, iterations, ss_type, seed, part, no_figures):
-    """Test the terms of FORMULA on the faces of ALIGNED (aligned.npz): per term df, SS (mm²,
+    """Test the terms of --formula on the faces of ALIGNED (aligned.npz): per term df, SS (mm²,
     summed over every coordinate), MS, R², F, Z and a permutation p-value by residual
-    randomization (RRPP); writes OUTPUT/stats.json, OUTPUT/effect_TERM.ply (the mean shape with
-    the effect per vertex, dx dy dz and magnitude, mm) and OUTPUT/figures/. Prints the table."""
+    randomization (RRPP); writes DIR/stats.json, DIR/effect_TERM.ply (the mean shape with the
+    effect per vertex, dx dy dz and magnitude, mm) and DIR/figures/, and prints the table
+    (docs/statistics.md)."""
     import json
 
     from facecli import stats as st
