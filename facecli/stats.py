@@ -16,9 +16,13 @@ The definitions are those of R's RRPP (`lm.rrpp`, geomorph's `procD.lm`), docs/s
 Everything runs on the k × k Gram matrix K = Y_c Y_cᵀ (Y_c: Y centred): with H the projection
 onto a design's columns, ||H Y||² = Σ H ∘ K. For term j with reduced projection H_r, residual
 maker R_r = I − H_r, D_j = H_f − H_r and R = I − H_whole, both of which annihilate H_r:
-SS*_j = Σ D_j ∘ K_j[p][:, p] and RSS*_j = Σ R ∘ K_j[p][:, p] with K_j = R_r K R_r. A
-permutation is one gather of K_j's upper triangle (k(k+1)/2 numbers), whatever the number of
-points. Functions here neither print nor touch files (facecli/cli/stats.py does).
+SS*_j = Σ D_j ∘ K_j[p][:, p] and RSS*_j = Σ R ∘ K_j[p][:, p] with K_j = R_r K R_r: the
+direct way (_permuted_gather) is one gather of K_j's upper triangle per term and permutation,
+whatever the number of points; the fast way (_permuted_projected, the default) works in the
+whole model's column space (rank r): one (r × k)(k × k) product per permutation shared by all
+the terms, and r × r algebra per term. Permutations permute rows of bases by indexing, never
+by k × k permutation matrices. Functions here neither print nor touch files
+(facecli/cli/stats.py does).
 """
 
 import math
