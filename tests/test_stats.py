@@ -27,7 +27,7 @@ def study(tmp_path_factory):
     s = simulate_study(k=120, seed=3)
     write_study(s, folder / "aligned.npz", folder / "covariates.csv")
     res = run_cli("stats", folder / "aligned.npz", "--covariates", folder / "covariates.csv",
-                  "--formula", FORMULA, "-o", folder / "out", "--seed", "1")
+                  "--formula", FORMULA, "-o", folder / "out", "--seed", "1", "--no-figures")
     assert res.returncode == 0, res.stderr
     s.update(folder=folder, out=folder / "out", stdout=res.stdout,
              json=json.loads((folder / "out" / "stats.json").read_text()))
@@ -256,7 +256,22 @@ def test_effect_group_ply_correlates_with_the_true_effect(study):
     age = read_mesh(study["out"] / "effect_age.ply", no_texture=True)
     a = np.c_[age.props["dx"], age.props["dy"], age.props["dz"]]
     assert np.corrcoef(a.ravel(), study["age_effect"].ravel())[0, 1] >= 0.95
-    assert (study["out"] / "figures" / "effect_group.png").is_file()
+
+
+def test_effect_figures_are_drawn_on_the_mean_face(gl, tmp_path):
+    """figures/effect_TERM.png per effect file (offscreen OpenGL: skipped without it). Bug
+    caught: a figure missing or named otherwise than its PLY."""
+    from facecli.formats.images import read_image
+
+    s = simulate_study(k=24, nx=12, ny=10, n_noise=0, seed=6)
+    write_study(s, tmp_path / "a.npz", tmp_path / "c.csv")
+    res = run_cli("stats", tmp_path / "a.npz", "--covariates", tmp_path / "c.csv", "--formula",
+                  "~ group + age", "-o", tmp_path / "o", "--iterations", "19", "-q")
+    assert res.returncode == 0, res.stderr
+    names = sorted(p.stem for p in (tmp_path / "o").glob("effect_*.ply"))
+    assert sorted(p.stem for p in (tmp_path / "o" / "figures").glob("*.png")) == names
+    img = read_image(tmp_path / "o" / "figures" / "effect_group.png")
+    assert img.shape[1] > img.shape[0] > 300 and img[..., :3].std() > 0.05
 
 
 def test_a_categorical_term_of_three_levels_gives_one_effect_per_level(tmp_path):
