@@ -336,7 +336,7 @@ CASES = [
     ("ply-texture-too-large", _with_files({"s.ply": _texture_ply("t.png"), "t.png": _png},
                                           _obj_case({}, "s.ply", ["--max-texels", "100"])), 5,
      ["128x64 exceeds 100", "--max-texels"]),
-    ("mesh-unknown-suffix", _clean("s.stl", "solid x\n"), 3, ["unknown mesh format '.stl'"]),
+    ("mesh-unknown-suffix", _clean("s.3ds", "solid x\n"), 3, ["unknown mesh format '.3ds'"]),
     ("mesh-missing", lambda g, t: (["clean", t / "nope.ply", "-o", t / "o.ply"], [t / "o.ply"]), 3,
      ["nope.ply: no such file"]),
     # --- meshes: OBJ + MTL -------------------------------------------------------------------
@@ -449,7 +449,7 @@ CASES = [
          "-o", t / "r.ply"], [t / "r.ply"]), 4, ["b.json", "'triangle', 'barycentric' and 'uv'"]),
     # --- dataset folders ----------------------------------------------------------------------
     ("data-no-scans-folder", _check_data({"landmarks/a.csv": "0,0,0\n"}), 3, ["no scans/ folder"]),
-    ("data-no-scans", _check_data({"scans/readme.txt": "x"}), 3, ["no scans (.ply or .obj)"]),
+    ("data-no-scans", _check_data({"scans/readme.txt": "x"}), 3, ["no scans (.ply, .obj, .wrl, .glb, .gltf or .stl)"]),
     ("data-template-without-landmarks", _check_data({"scans/a.ply": "", "scans/b.ply": "",
                                                     "landmarks/b.pp": ""}), 3,
      ["a.ply: no landmarks", "the template scan must be annotated"]),

@@ -126,7 +126,7 @@ def test_a_missing_dataset_gets_check_datas_line_and_nothing_runs(tmp_path, case
         (data / "scans").mkdir(parents=True)
     out = tmp_path / "out"
     res = _make("-j2", "all", f"DATA={data}", f"OUT={out}")
-    want = "no such dataset folder" if case == "no folder" else "no scans (.ply or .obj)"
+    want = "no such dataset folder" if case == "no folder" else "no scans (.ply, .obj, .wrl, .glb, .gltf or .stl)"
     assert res.returncode == 2 and f"facecli check-data: error: {data}" in res.stderr
     assert want in res.stderr and "Missing argument" not in res.stderr, res.stderr
     assert not out.exists()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 
 def read_scan(path, **kw):
-    """A Mesh from a PLY or OBJ (facecli.formats.mesh.read_mesh's options)."""
+    """A Mesh from a scan file: PLY, OBJ, VRML, glTF or STL (facecli.formats.mesh.read_mesh's options)."""
     from facecli.formats.mesh import read_mesh
 
     return read_mesh(path, **kw)

@@ -8,7 +8,7 @@ import click
 
 from facecli.cli import options as opt
 from facecli.cli.files import provenance_of, read_landmark_json, read_scan, upstream, write_mesh
-from facecli.cli.runner import stage, warn
+from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 
 
@@ -30,7 +30,8 @@ from facecli.errors import FaceCliError, InputError, LandmarkError
 @stage(one_thread=True)
 def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
           max_vertices, max_texels, units):
-    """Clean a raw scan (PLY or OBJ+MTL) into OUTPUT.ply (+ its texture beside it).
+    """Clean a raw scan (PLY, OBJ+MTL, VRML .wrl, glTF .glb/.gltf or STL) into OUTPUT.ply
+    (+ its texture beside it). glTF is in metres and is converted to mm; the others are mm.
 
     Merges duplicate vertices, removes degenerate faces and small pieces (scanner junk), relaxes
     the rough surface with volume-preserving Taubin smoothing, and fills missing texture
@@ -44,6 +45,8 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
 
     mesh = read_scan(scan, no_texture=no_texture, allow_outside=allow_outside,
                      max_vertices=max_vertices)
+    for note in mesh.notes:  # what the reader did (glTF: metres to mm), one line each
+        say(f"facecli clean: {scan}: {note}")
     mesh.vertices = mesh.vertices * UNITS[units]
     if hint := _units_hint(mesh.vertices):
         warn(f"facecli clean: warning: {scan}: {hint}")

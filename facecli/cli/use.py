@@ -166,9 +166,9 @@ def project(model_path, registered, texture, output, json_path):
                    "Makefile: `COLOUR := textured` or `COLOUR := shape`.")
 @stage
 def check_data(data, template, colour_file):
-    """Check dataset folder DATA before a build: every scan (scans/NAME.ply or .obj, not both)
-    has one landmark file (landmarks/NAME.pp, .csv, .json, .fcsv or .mrk.json) and vice versa, and the
-    template is one of the scans. The Makefile's check-data target runs it. With --colour, a
+    """Check dataset folder DATA before a build: one scan file per NAME (scans/NAME.ply, .obj,
+    .wrl, .glb, .gltf or .stl), at most one landmark file per scan (landmarks/NAME.pp, .csv,
+    .json, .fcsv or .mrk.json) and none without a scan, and the template is one of the scans. The Makefile's check-data target runs it. With --colour, a
     dataset that mixes scans with and without colour is an error naming those without."""
     from facecli.formats.dataset import check_dataset
 

@@ -1,6 +1,6 @@
 """Dataset folders (the Makefile's DATA): scans/, landmarks/ and an optional template.txt.
 
-    DATA/scans/NAME.ply | NAME.obj (+ NAME.mtl)   texture image beside it
+    DATA/scans/NAME.ply | .obj (+ .mtl) | .wrl | .glb | .gltf | .stl   texture image beside it
     DATA/landmarks/NAME.pp | .csv | .json | .fcsv | .mrk.json   nine landmarks
     DATA/template.txt                               optional: the NAME of the template scan
 
@@ -16,7 +16,8 @@ from pathlib import Path
 
 from facecli.errors import InputError
 
-SCAN_SUFFIXES = (".ply", ".obj")
+# the scan files (mesh.MESH_FORMATS; the Makefile's SCAN_SUFFIXES): one per NAME
+SCAN_SUFFIXES = (".ply", ".obj", ".wrl", ".glb", ".gltf", ".stl")
 # the Makefile's rule order; ".mrk.json" (3D Slicer markups) before ".json", which it ends with
 LANDMARK_SUFFIXES = (".pp", ".csv", ".mrk.json", ".json", ".fcsv")
 MAX_LISTED = 5
@@ -94,7 +95,7 @@ def check_dataset(folder, template=None):
     template: the template NAME (None or "": DATA/template.txt, else the first scan by name).
     Returns {"names": sorted scan NAMEs, "scans": {NAME: Path}, "landmarks": {NAME: Path} (the
     scans without a landmark file get theirs from landmark-auto), "template": NAME}. Raises
-    InputError listing every problem (a NAME with both a .ply and an .obj scan, a template
+    InputError listing every problem (a NAME with two scan files, e.g. .ply and .wrl, a template
     without landmarks, landmarks without a scan, several landmark files for
     one NAME, a template that is not a scan, a file name or template.txt line the Makefile
     cannot use safely), one line.
@@ -107,21 +108,24 @@ def check_dataset(folder, template=None):
         raise InputError(f"{folder}: no such dataset folder")
     scans_dir, lm_dir = folder / "scans", folder / "landmarks"
     if not scans_dir.is_dir():
-        raise InputError(f"{folder}: no scans/ folder (want {folder}/scans/NAME.ply or .obj)")
+        raise InputError(f"{folder}: no scans/ folder (want {folder}/scans/NAME.ply, .obj, "
+                         ".wrl, .glb, .gltf or .stl)")
     problems, reported = [], set()
     scans = {}
     for name, paths in _listing(scans_dir, SCAN_SUFFIXES, problems).items():
         if len(paths) > 1:
-            problems.append(f"{paths[0]} and {paths[1]} both exist (keep one scan per NAME)")
+            listed = ", ".join(str(p) for p in paths[:-1]) + f" and {paths[-1]}"
+            problems.append(f"{listed} {'all' if len(paths) > 2 else 'both'} exist (keep one "
+                            "scan file per NAME)")
         scans[name] = paths[0]
     if not scans and not problems:
-        raise InputError(f"{scans_dir}: no scans (.ply or .obj)")
+        raise InputError(f"{scans_dir}: no scans (.ply, .obj, .wrl, .glb, .gltf or .stl)")
     landmarks = {}
     found = _listing(lm_dir, LANDMARK_SUFFIXES, problems) if lm_dir.is_dir() else {}
     for name, paths in found.items():
         paths.sort(key=lambda q: _rank(_split(q.name, LANDMARK_SUFFIXES)[1]))
         if name not in scans:
-            problems += [f"{p}: landmarks without a scan {scans_dir}/{name}.ply|.obj"
+            problems += [f"{p}: landmarks without a scan {scans_dir}/{name}.ply|.obj|.wrl|.glb|.gltf|.stl"
                          for p in paths]
         elif len(paths) > 1:
             problems.append(f"{paths[0]} and {paths[1]}: two landmark files for {name} (keep one)")

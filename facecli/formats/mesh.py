@@ -49,6 +49,8 @@ class Mesh:
     has uv_table[faces_uv[f, c]]; faces_uv (m, 3) int64, uv_table (t, 2) float64 (NaN where
     missing). `uv` then holds one of each vertex's corners (the last in the file), for callers
     that want one per vertex; corner_uv() gives every corner's.
+    notes: what the reader says about the file (a unit converted, a part ignored), one short
+    phrase each, for the command to print (a reader prints nothing).
     """
 
     vertices: np.ndarray
@@ -61,6 +63,7 @@ class Mesh:
     colors: np.ndarray | None = None
     faces_uv: np.ndarray | None = None
     uv_table: np.ndarray | None = None
+    notes: list = field(default_factory=list)
 
     @property
     def has_seams(self):
@@ -124,31 +127,57 @@ def corner_texcoords(faces, corners, n, fill=True):
     return uv, index.reshape(-1, 3).astype(np.int64), uv_table
 
 
+# the scan files read_mesh reads (any case) and what their format is called in messages
+MESH_FORMATS = {".ply": "PLY", ".obj": "OBJ", ".wrl": "VRML", ".glb": "glTF", ".gltf": "glTF",
+                ".stl": "STL"}
+
+
 def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_VERTICES,
               atlas=False):
-    """Read a PLY or OBJ scan (either suffix in any case), validate it and resolve its texture.
+    """Read a scan — PLY, OBJ(+MTL), VRML 2.0 (.wrl), glTF 2.0 (.glb, .gltf) or STL, the suffix
+    in any case — validate it and resolve its texture.
 
     Raises InputError for a broken file, a missing referenced texture (unless `no_texture`) or a
     texture path leaving the scan's folder (unless `allow_outside`); LimitError above
     `max_vertices`. Non-triangular faces are triangulated (fan). An OBJ whose materials use
     several textures is refused, unless `atlas`: then its texture coordinates point into the
-    atlas that Mesh.atlas describes (mesh.texture is None).
+    atlas that Mesh.atlas describes (mesh.texture is None). glTF positions are converted from
+    metres to mm (mesh.notes says so); every other format is taken as mm. An embedded glTF
+    texture is written to a temporary file (mesh.texture), removed when the process ends.
     """
+    from facecli.formats import gltf, stl, vrml
+
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
     suffix = path.suffix.lower()
+    notes = []
+
+    def check(p, n, faces):
+        _check_count(p, n, max_vertices, faces)
+
     try:
         if suffix == ".ply":
             mesh, texname = _read_ply(path, max_vertices)
         elif suffix == ".obj":
             mesh, texname = _read_obj(path, max_vertices, no_texture, allow_outside, atlas)
+        elif suffix == ".wrl":
+            mesh, texname, notes = vrml.read_vrml(path, max_vertices, check)
+        elif suffix in (".glb", ".gltf"):
+            mesh, texname, notes = gltf.read_gltf(path, max_vertices, check, no_texture,
+                                                  allow_outside)
+        elif suffix == ".stl":
+            mesh, texname = stl.read_stl(path, max_vertices, check)
         else:
-            raise InputError(f"{path}: unknown mesh format {path.suffix!r} (want .ply or .obj)")
+            raise InputError(f"{path}: unknown mesh format {path.suffix!r} (want "
+                             f"{', '.join(MESH_FORMATS)})")
+    except RecursionError:
+        raise InputError(f"{path}: malformed {MESH_FORMATS[suffix]} file (nested too deep)") from None
     except (ValueError, IndexError, KeyError, UnicodeDecodeError, OverflowError, TypeError) as e:
-        raise InputError(f"{path}: malformed {suffix[1:].upper()} file ({_reason(e)})") from None
+        raise InputError(f"{path}: malformed {MESH_FORMATS[suffix]} file ({_reason(e)})") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+    mesh.notes = list(notes)
     _validate(path, mesh)
     if no_texture:
         mesh.texture, mesh.atlas, mesh.colors = None, None, None
