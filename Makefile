@@ -63,10 +63,12 @@ inside = $(filter $(call real_path,$1) $(call real_path,$1)/%,$(call real_path,$
 $(if $(or $(call inside,$(DATA),$(OUT)),$(call inside,$(OUT),$(DATA))),\
   $(error OUT=$(OUT) and DATA=$(DATA) overlap: keep the build folder outside the dataset and the dataset outside it))
 
+# the scan files (facecli/formats/dataset.py SCAN_SUFFIXES): one per NAME
+SCAN_SUFFIXES := .ply .obj .wrl .glb .gltf .stl
 # NAME of each scan file whose name is safe (a name with a space comes in pieces: none fits)
 scan_name = $(foreach n,$(call safe_word,$(basename $(notdir $1))),$(if $(filter \
-  $(DATA)/scans/$n.ply $(DATA)/scans/$n.obj,$1),$n))
-SCAN_FILES := $(wildcard $(DATA)/scans/*.ply $(DATA)/scans/*.obj)
+  $(SCAN_SUFFIXES:%=$(DATA)/scans/$n%),$1),$n))
+SCAN_FILES := $(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/*%))
 NAMES := $(sort $(foreach f,$(SCAN_FILES),$(call scan_name,$f)))
 LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
 
@@ -138,7 +140,7 @@ $(error $(COLOUR_FILE): COLOUR='$(COLOUR)', want textured or shape: remove the f
 endif
 endif
 endif
-$(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(DATA)/scans/$n.ply $(DATA)/scans/$n.obj)) | $(STAMP)
+$(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/$n%))) | $(STAMP)
 	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) --colour $@ $(filter --allow-outside,$(CLEAN_OPTS)) -q
 TEXTURES := $(if $(filter textured,$(COLOUR)),$(NAMES:%=$(OUT)/textures/%.exr))
 
@@ -209,6 +211,14 @@ check-data: | $(STAMP)
 $(OUT)/clean/%.ply: $(DATA)/scans/%.ply $(OPTS)/CLEAN_OPTS | check-data
 	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
 $(OUT)/clean/%.ply: $(DATA)/scans/%.obj $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.wrl $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.glb $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.gltf $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.stl $(OPTS)/CLEAN_OPTS | check-data
 	$(FACECLI) clean $< -o $@ $(CLEAN_OPTS)
 
 LANDMARK_RULE = $(FACECLI) annotate-import $< --mesh $(word 2,$^) -o $@ $(ANNOTATE_OPTS)

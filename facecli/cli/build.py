@@ -71,7 +71,8 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, retri
 
     # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
     no_texture = "--no-texture" in opts["clean"].split()
-    textured = not no_texture and dataset_colour(dataset["scans"]) == "textured"
+    allow_outside = "--allow-outside" in opts["clean"].split()  # as make passes it to check-data
+    textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
     if not textured:
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
                                                       if no_texture else "") +

@@ -164,8 +164,9 @@ def project(model_path, registered, texture, output, json_path):
               help="Also check that every scan carries colour (a texture image with texture "
                    "coordinates, or vertex colours) or none does, and write FILE for the "
                    "Makefile: `COLOUR := textured` or `COLOUR := shape`.")
+@opt.allow_outside()
 @stage
-def check_data(data, template, colour_file):
+def check_data(data, template, colour_file, allow_outside):
     """Check dataset folder DATA before a build: one scan file per NAME (scans/NAME.ply, .obj,
     .wrl, .glb, .gltf or .stl), at most one landmark file per scan (landmarks/NAME.pp, .csv,
     .json, .fcsv or .mrk.json) and none without a scan, and the template is one of the scans. The Makefile's check-data target runs it. With --colour, a
@@ -178,7 +179,7 @@ def check_data(data, template, colour_file):
         from facecli.formats.atomic import write_text
         from facecli.formats.mesh import dataset_colour
 
-        colour = dataset_colour(found["scans"])
+        colour = dataset_colour(found["scans"], allow_outside)
         write_text(colour_file, f"COLOUR := {colour}\n")
         note = "; every scan carries colour" if colour == "textured" else "; no scan carries colour"
     return (f"check-data: {data}: {len(found['names'])} scans with landmarks, "
