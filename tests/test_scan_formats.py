@@ -450,3 +450,89 @@ def test_clean_of_a_vrml_scan_with_a_bmp_texture(tmp_path):
     out = read_mesh(tmp_path / "out" / "f.ply")
     assert out.texture.name == "f.bmp" and out.uv is not None
     assert (tmp_path / "out" / "f.bmp").read_bytes() == (tmp_path / "face.bmp").read_bytes()
+
+
+# ------------------------------------------------------------- check-data, make and build
+
+def _dataset_of_every_format(folder, stl=False):
+    """Dataset `folder` of small textured scans, one per scan format (or, with `stl`, STL
+    scans only), the template `a` annotated (its landmarks are never read here)."""
+    scans = folder / "scans"
+    scans.mkdir(parents=True)
+    (folder / "landmarks").mkdir()
+    (folder / "landmarks" / "a.csv").write_text("x,y,z\n" + "0,0,0\n" * 9)
+    V, F, uv = curved_patch(40, 30)
+    img, _ = _texture_image()
+    if stl:
+        for name, kind in (("a", "stl"), ("b", "stl_ascii")):
+            trimesh.Trimesh(V, F, process=False).export(scans / f"{name}.stl", file_type=kind)
+        return
+    from facecli.formats.mesh import Mesh, write_ply
+
+    img.save(scans / "a.png")
+    write_ply(scans / "a.ply", Mesh(V, F, uv), texture_name="a.png")
+    img.save(scans / "b.bmp")
+    write_vrml(scans / "b.wrl", [{"V": V, "F": F.tolist(), "uv": uv, "url": "b.bmp"}])
+    textured = trimesh.Trimesh(V / 1000.0, F, process=False,
+                               visual=trimesh.visual.TextureVisuals(uv=uv, image=img))
+    textured.export(scans / "c.glb")
+    files = trimesh.exchange.gltf.export_gltf(trimesh.Scene(textured))
+    for name, data in files.items():
+        (scans / ("d.gltf" if name == "model.gltf" else name)).write_bytes(data)
+    lines = ["mtllib e.mtl", "usemtl skin"] + [f"v {x} {y} {z}" for x, y, z in V]
+    lines += [f"vt {u} {v}" for u, v in uv] + [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in F + 1]
+    (scans / "e.obj").write_text("\n".join(lines) + "\n")
+    (scans / "e.mtl").write_text("newmtl skin\nmap_Kd a.png\n")
+
+
+def _make_commands(data, out):
+    """The facecli commands `make -n all` would run (argv after `facecli`, check-data left
+    out), as a set of tuples."""
+    import shlex
+    import subprocess
+
+    from conftest import ROOT
+
+    res = subprocess.run(["make", "-n", "--no-print-directory", "all", f"DATA={data}",
+                          f"OUT={out}"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    cmds = set()
+    for line in res.stdout.replace("\\\n", " ").splitlines():
+        words = shlex.split(line)
+        if words and words[0].endswith("/facecli") and words[1] != "check-data":
+            cmds.add(tuple(words[1:]))
+    return cmds
+
+
+@pytest.mark.parametrize("stl", [False, True], ids=["textured formats", "stl"])
+def test_make_and_build_clean_every_scan_format(tmp_path, stl):
+    """check-data takes every suffix; `make all` and `facecli build` run the same `clean` of
+    each scan file into OUT/clean/NAME.ply (the colour check reads every format: textured, or
+    for STL shape only)."""
+    from facecli.cluster import pipeline
+    from facecli.formats.dataset import check_dataset
+    from facecli.formats.mesh import dataset_colour
+
+    data, out = tmp_path / "data", tmp_path / "out"
+    _dataset_of_every_format(data, stl)
+    found = check_dataset(data)
+    want = {"a": ".stl", "b": ".stl"} if stl else {"a": ".ply", "b": ".wrl", "c": ".glb",
+                                                   "d": ".gltf", "e": ".obj"}
+    assert {n: p.suffix for n, p in found["scans"].items()} == want
+    colour = dataset_colour(found["scans"])
+    assert colour == ("shape" if stl else "textured")
+    made = _make_commands(data, out)
+    cleans = {c for c in made if c[0] == "clean"}
+    assert cleans == {("clean", str(data / "scans" / f"{n}{s}"), "-o", str(out / "clean" / f"{n}.ply"))
+                      for n, s in want.items()}
+    tasks = pipeline(data, out, found, {}, textured=colour == "textured")
+    assert {t.args for t in tasks} == made
+
+
+def test_check_data_refuses_two_scan_files_of_one_name_naming_both(tmp_path):
+    _dataset_of_every_format(tmp_path / "d")
+    scans = tmp_path / "d" / "scans"
+    (scans / "b.stl").write_bytes(b"solid x\nendsolid x\n")
+    res = run_cli("check-data", tmp_path / "d")
+    line = one_line_error(res)
+    assert f"{scans / 'b.stl'} and {scans / 'b.wrl'} both exist" in line, line

@@ -26,7 +26,8 @@ from facecli.errors import FaceCliError, InputError, LandmarkError
 @opt.max_vertices()
 @opt.max_texels()
 @opt.units("mm", "The scan's length unit; it is converted to mm. annotate-import reads this "
-                 "from the cleaned PLY and converts the landmarks alike.")
+                 "from the cleaned PLY and converts the landmarks alike. A glTF scan is "
+                 "read in mm already (converted from the format's metres): leave it at mm.")
 @stage(one_thread=True)
 def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
           max_vertices, max_texels, units):
