@@ -204,6 +204,7 @@ NavigationInfo {{ type ["EXAMINE" "ANY"] }}
     ("missing texture", "not found"),
     ("bad index", "out of range"),
     ("deep", "nested more than"),
+    ("deep without lists", "nested more than"),
     ("unclosed", "without its closing ']'"),
 ])
 def test_bad_vrml_is_one_line_naming_the_file(tmp_path, case, message):
@@ -223,6 +224,8 @@ def test_bad_vrml_is_one_line_naming_the_file(tmp_path, case, message):
         write_vrml(p, [{"V": V, "F": [[0, 1, 99]]}])
     elif case == "deep":
         p.write_text("#VRML V2.0 utf8\n" + "Group { children [ " * 5000 + "] }" * 5000)
+    elif case == "deep without lists":
+        p.write_text("#VRML V2.0 utf8\n" + "Transform { children " * 5000 + "}" * 5000)
     else:
         p.write_text("#VRML V2.0 utf8\nShape { geometry IndexedFaceSet { coordIndex [ 0 1 2\n")
     res = run_cli("clean", p, "-o", tmp_path / "out.ply")
