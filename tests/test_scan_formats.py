@@ -539,3 +539,44 @@ def test_check_data_refuses_two_scan_files_of_one_name_naming_both(tmp_path):
     res = run_cli("check-data", tmp_path / "d")
     line = one_line_error(res)
     assert f"{scans / 'b.stl'} and {scans / 'b.wrl'} both exist" in line, line
+
+
+# ------------------------------------------------------------------- a stranger's damaged file
+
+@pytest.mark.parametrize("suffix", [".wrl", ".glb", ".stl", ".ascii.stl"])
+def test_damaged_files_are_input_errors_never_anything_else(tmp_path, suffix):
+    """Valid scans cut short or with bytes overwritten at random (a damaged download): every
+    read ends in the mesh or an InputError / LimitError (one line at the command line), never
+    another exception (a traceback)."""
+    V, F, uv = curved_patch(12, 10)
+    good = tmp_path / f"good{suffix}"
+    if suffix == ".wrl":
+        write_vrml(good, [{"V": V, "F": _quads(12, 10).tolist(), "uv": uv, "url": "t.png",
+                           "transform": {"translation": (1, 2, 3)}}, {"V": V, "F": [[0, 1, 2]]}])
+        Image.new("RGB", (4, 4)).save(tmp_path / "t.png")
+    elif suffix == ".glb":
+        img, _ = _texture_image(8, 8)
+        trimesh.Trimesh(V, F, process=False,
+                        visual=trimesh.visual.TextureVisuals(uv=uv, image=img)).export(good)
+    else:
+        trimesh.Trimesh(V, F, process=False).export(
+            good, file_type="stl_ascii" if suffix == ".ascii.stl" else "stl")
+    data = good.read_bytes()
+    rng = np.random.default_rng(28)
+    bad = tmp_path / f"bad{suffix}"
+    outcomes = set()
+    for trial in range(150):
+        b = bytearray(data)
+        if trial % 3 == 0:
+            b = b[:int(rng.integers(0, len(b)))]
+        else:
+            for i in rng.integers(0, len(b), int(rng.integers(1, 8))):
+                b[i] = int(rng.integers(0, 256)) if trial % 3 == 1 else b"0123456789-.e []{}#\""[
+                    int(rng.integers(0, 20))]
+        bad.write_bytes(bytes(b))
+        try:
+            read_mesh(bad, max_vertices=10_000)
+            outcomes.add("read")
+        except (InputError, LimitError):
+            outcomes.add("refused")
+    assert "refused" in outcomes

@@ -352,8 +352,11 @@ class _Document:
         if "bufferView" not in a:
             return np.zeros((count, n))
         data, start, end, stride = self.view(a["bufferView"])
-        off = start + a.get("byteOffset", 0)
+        off = start + a.get("byteOffset", 0) if isinstance(a.get("byteOffset", 0), int) else -1
         stride = stride or n * dt.itemsize
+        if not isinstance(stride, int) or stride < n * dt.itemsize:
+            raise ValueError(f"bufferView {a['bufferView']}: byteStride {stride!r} smaller "
+                             "than its elements")
         if count and (off < start or off + stride * (count - 1) + n * dt.itemsize > end):
             raise ValueError(f"accessor {i} runs past the end of its bufferView (broken buffer)")
         if count == 0:
