@@ -145,8 +145,6 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
     metres to mm (mesh.notes says so); every other format is taken as mm. An embedded glTF
     texture is written to a temporary file (mesh.texture), removed when the process ends.
     """
-    from facecli.formats import gltf, stl, vrml
-
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
@@ -161,13 +159,18 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
             mesh, texname = _read_ply(path, max_vertices)
         elif suffix == ".obj":
             mesh, texname = _read_obj(path, max_vertices, no_texture, allow_outside, atlas)
-        elif suffix == ".wrl":
-            mesh, texname, notes = vrml.read_vrml(path, max_vertices, check)
+        elif suffix == ".wrl":  # the other formats' readers are imported when used
+            from facecli.formats.vrml import read_vrml
+
+            mesh, texname, notes = read_vrml(path, max_vertices, check)
         elif suffix in (".glb", ".gltf"):
-            mesh, texname, notes = gltf.read_gltf(path, max_vertices, check, no_texture,
-                                                  allow_outside)
+            from facecli.formats.gltf import read_gltf
+
+            mesh, texname, notes = read_gltf(path, max_vertices, check, no_texture, allow_outside)
         elif suffix == ".stl":
-            mesh, texname = stl.read_stl(path, max_vertices, check)
+            from facecli.formats.stl import read_stl
+
+            mesh, texname = read_stl(path, max_vertices, check)
         else:
             raise InputError(f"{path}: unknown mesh format {path.suffix!r} (want "
                              f"{', '.join(MESH_FORMATS)})")
