@@ -96,6 +96,8 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, retri
     def progress(res, done, total):
         if res["code"] == 0:
             lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
+            for line in lines[:-1]:  # what the command said before its report (clean: glTF's
+                say(line)            # metres converted to mm, a warning), as make shows it
             say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
 
     try:
