@@ -50,6 +50,21 @@ def test_binary_stl_whose_header_starts_with_solid_is_read_as_binary(tmp_path):
     assert len(m.vertices) == len(V) and len(m.faces) == len(F)
 
 
+def test_ascii_stl_as_writers_vary_it(tmp_path):
+    """CRLF line ends, upper-case keywords, a solid named with the word vertex, two solids."""
+    facet = ("facet normal 0 0 1\r\n outer loop\r\n  VERTEX 0 0 0\r\n  vertex 1 0 0\r\n"
+             "  vertex 0 1 {z}\r\n endloop\r\nendfacet\r\n")
+    text = ("SOLID vertex model\r\n" + facet.format(z=0) + "ENDSOLID vertex model\r\n"
+            "solid two\r\n" + facet.format(z="1e-1") + "endsolid\r\n")
+    (tmp_path / "a.stl").write_bytes(text.encode())
+    m = read_mesh(tmp_path / "a.stl")
+    assert len(m.vertices) == 4 and m.faces.tolist() == [[0, 1, 2], [0, 1, 3]]
+    assert m.vertices[3].tolist() == [0, 1, 0.1]
+    (tmp_path / "b.stl").write_bytes(text.replace("1e-1", "x").encode())
+    with pytest.raises(InputError, match="malformed STL file"):
+        read_mesh(tmp_path / "b.stl")
+
+
 @pytest.mark.parametrize("case, message", [
     ("zero", "no triangles"),
     ("ascii-zero", "no triangles"),

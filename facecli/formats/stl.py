@@ -67,8 +67,11 @@ def weld(corners):
     return corners[first[order]], rank[inverse.ravel()].reshape(-1, 3)
 
 
-_VERTEX = re.compile(rb"^[ \t]*vertex[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)[ \t]*$", re.M | re.I)
-_KEYWORDS = {b"solid", b"endsolid", b"facet", b"endfacet", b"outer", b"endloop", b"vertex"}
+_VERTEX = re.compile(rb"^[ \t]*vertex[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)[ \t\r]*$", re.M | re.I)
+_VERTEX_LINE = re.compile(rb"^[ \t]*vertex(?=[ \t\r]|$)", re.M | re.I)
+# a line whose first word is not an ASCII STL keyword
+_OTHER = re.compile(rb"^[ \t]*(?!(?:solid|endsolid|facet|endfacet|outer|endloop|vertex)(?:[ \t\r]|$))\S+",
+                    re.M | re.I)
 
 
 def _ascii_corners(data, path, max_vertices, check_count):
@@ -76,19 +79,19 @@ def _ascii_corners(data, path, max_vertices, check_count):
     if b"\0" in data:
         raise ValueError("starts with 'solid' but holds NUL bytes and does not have the size "
                          "its binary triangle count says (a truncated binary STL?)")
-    corners = data.lower().count(b"vertex")
+    corners = len(_VERTEX_LINE.findall(data))
     check_count(path, 0, corners // 3)
     rows = _VERTEX.findall(data)
     if len(rows) != corners:
         raise ValueError("a 'vertex' line that is not 'vertex x y z'")
-    for lineno, line in enumerate(data.splitlines(), 1):
-        w = line.split(None, 1)
-        if w and w[0].lower() not in _KEYWORDS:
-            raise ValueError(f"line {lineno}: {w[0][:20].decode('ascii', 'replace')!r} is not "
-                             "an ASCII STL keyword")
+    other = _OTHER.search(data)
+    if other is not None:
+        lineno = data.count(b"\n", 0, other.start()) + 1
+        word = data[other.start():other.end()].strip()[:20].decode("ascii", "replace")
+        raise ValueError(f"line {lineno}: {word!r} is not an ASCII STL keyword")
     if not rows:
         raise ValueError("no triangles (no 'vertex' lines)")
     if len(rows) % 3:
         raise ValueError(f"{len(rows)} vertex lines, not three per facet")
-    flat = np.array([float(x) for row in rows for x in row], np.float64)
+    flat = np.array(rows, dtype=np.float64)  # bytes parsed as numbers (ValueError if not)
     return flat.reshape(-1, 3)
