@@ -1,7 +1,7 @@
 # Generated from facecli/plan.py by `make plan` (python -m facecli.plan): do not edit.
 # The Makefile includes it; tests/test_plan.py checks that it is current.
 
-SCAN_SUFFIXES := .ply .obj
+SCAN_SUFFIXES := .ply .obj .wrl .glb .gltf .stl
 LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
 PLAN_OPTION_VARS := CLEAN_OPTS ANNOTATE_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS PCA_OPTS EVALUATE_OPTS
 
@@ -33,6 +33,14 @@ $(OUT)/clean/%.ply: $(DATA)/scans/%.ply $(OPTS)/CLEAN_OPTS | check-data
 	$(FACECLI) clean $(DATA)/scans/$*.ply -o $(OUT)/clean/$*.ply $(CLEAN_OPTS)
 $(OUT)/clean/%.ply: $(DATA)/scans/%.obj $(OPTS)/CLEAN_OPTS | check-data
 	$(FACECLI) clean $(DATA)/scans/$*.obj -o $(OUT)/clean/$*.ply $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.wrl $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $(DATA)/scans/$*.wrl -o $(OUT)/clean/$*.ply $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.glb $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $(DATA)/scans/$*.glb -o $(OUT)/clean/$*.ply $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.gltf $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $(DATA)/scans/$*.gltf -o $(OUT)/clean/$*.ply $(CLEAN_OPTS)
+$(OUT)/clean/%.ply: $(DATA)/scans/%.stl $(OPTS)/CLEAN_OPTS | check-data
+	$(FACECLI) clean $(DATA)/scans/$*.stl -o $(OUT)/clean/$*.ply $(CLEAN_OPTS)
 
 # annotate-import
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.pp $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS | check-data

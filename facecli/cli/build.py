@@ -80,7 +80,8 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
 
     # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
     no_texture = "--no-texture" in opts["CLEAN_OPTS"].split()
-    textured = not no_texture and dataset_colour(dataset["scans"]) == "textured"
+    allow_outside = "--allow-outside" in opts["CLEAN_OPTS"].split()  # as make passes it to check-data
+    textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
     if not textured:
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
                                                       if no_texture else "") +
@@ -110,6 +111,8 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     def progress(res, done, total):
         if res["code"] == 0:
             lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
+            for line in lines[:-1]:  # what the command said before its report (clean: glTF's
+                say(line)            # metres converted to mm, a warning), as make shows it
             say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
 
     try:
