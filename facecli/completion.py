@@ -1,0 +1,273 @@
+"""Completing a partly observed face with the shape model: the Gaussian posterior of the face
+given some of its points (or its landmarks), with pose and shape estimated together, and the
+leave-one-out residual variance that calibrates the posterior's uncertainty.
+
+The model of a face (paper layout, mm, the model's Procrustes frame):
+
+    x = s̄ + Φ b + r,   b ~ N(0, Λ),   r ~ N(0, diag(ρ)),   y_v = x_v + ε_v,   ε_v ~ N(0, σ² I₃)
+
+with Φ (3n, m), Λ the model's mode variances, ρ (n,) the per-vertex residual variance (per
+coordinate, mm²; `shape_residual_variance` of model.npz: what the kept modes leave out on faces
+the model has not seen, estimated by leave-one-out, see loo_residual_variance) and σ the
+observation noise. This is a Gaussian process with covariance Φ Λ Φᵀ + diag(ρ) (scalismo's
+low-rank model plus a diagonal), so the posterior is exact and closed-form:
+
+    Σ_b = (Λ⁻¹ + Φ_Oᵀ W Φ_O)⁻¹,  b̂ = Σ_b Φ_Oᵀ W (y_O − s̄_O),  W = diag(1 / (ρ_v + σ²))
+
+an unobserved point: mean s̄_v + Φ_v b̂, covariance Φ_v Σ_b Φ_vᵀ + ρ_v I₃; an observed point,
+with α_v = ρ_v / (ρ_v + σ²): mean α_v y_v + (1 − α_v)(s̄_v + Φ_v b̂), covariance
+(1 − α_v)² Φ_v Σ_b Φ_vᵀ + α_v σ² I₃.
+
+Landmarks are observations too: landmark j is the point Σ_c β_jc x_{v_jc} of its template
+triangle (barycentric coordinates β), with noise σ_L.
+"""
+
+import numpy as np
+
+from facecli.geometry.procrustes import rigid_fit
+
+DEFAULT_NOISE_MM = 0.25     # a registration's point noise
+DEFAULT_LANDMARK_NOISE_MM = 1.0  # a manual landmark's placement error
+POSE_TOL_MM = 1e-3          # pose iterations stop when no observed point moves more than this
+MAX_POSE_ITERATIONS = 50
+
+
+def loo_residual_variance(data, n_modes, missing=None):
+    """Per-entry variance (d,) of what an m-mode PCA leaves out of a face it was not built
+    from: leave-one-out over the k rows of `data`.
+
+    For each example i, the PCA of the other k − 1 (their mean and first `n_modes` modes) and
+    the residual of example i after projecting it onto them; returns the mean squared residual
+    of each column over the examples where that entry is observed (missing (k, d) bool, or
+    None; entries missing in every example get the mean over the rest). Works through the k × k
+    Gram matrix: each residual is a combination of the data rows (weights W (k, k)), so the
+    data is read twice, by column blocks (`data` an array, or a facecli.outofcore ColumnStore /
+    ArrayColumns with `missing` the same over a bool matrix).
+    """
+    from facecli.outofcore import ArrayColumns
+
+    store = ArrayColumns(np.asarray(data)) if isinstance(data, np.ndarray) else data
+    miss = ArrayColumns(np.asarray(missing, bool)) if isinstance(missing, np.ndarray) else missing
+    k = store.k
+    G = np.zeros((k, k))
+    for b in range(store.n_blocks):
+        X = store.read(b).astype(np.float64)
+        X = X - X.mean(0)
+        G += X @ X.T
+    W = loo_weights(G, n_modes)
+    total = np.zeros(store.d)
+    count = np.zeros(store.d)
+    for b in range(store.n_blocks):
+        cols = store.columns(b)
+        R2 = (W @ store.read(b).astype(np.float64)) ** 2
+        seen = np.ones(R2.shape, bool) if miss is None else ~miss.read(b)
+        total[cols] = np.where(seen, R2, 0.0).sum(0)
+        count[cols] = seen.sum(0)
+    out = np.full(store.d, np.nan)
+    np.divide(total, count, out=out, where=count > 0)
+    if np.isnan(out).any():
+        out[np.isnan(out)] = np.nanmean(out) if np.isfinite(out).any() else 0.0
+    return out
+
+
+def loo_weights(G, n_modes):
+    """W (k, k): row i gives example i's leave-one-out residual as W[i] @ X (any centring of X).
+
+    G (k, k) the Gram matrix of the centred examples. Without example i: the others' centring
+    C = (I − 11ᵀ/(k − 1)) S_i (S_i selects them), their Gram C G Cᵀ = V Λ Vᵀ (top m), example i
+    less their mean a = e_i − S_iᵀ1/(k − 1); the residual is (a − Cᵀ V Λ⁻¹ Vᵀ C G a)ᵀ X.
+    One (k − 1) × (k − 1) eigendecomposition per example (a loop over examples, not points).
+    """
+    k = len(G)
+    m = max(0, min(int(n_modes), k - 2))
+    W = np.zeros((k, k))
+    for i in range(k):
+        others = np.delete(np.arange(k), i)
+        C = np.zeros((k - 1, k))
+        C[np.arange(k - 1), others] = 1.0
+        C -= C.sum(0, keepdims=True) / (k - 1)
+        a = np.zeros(k)
+        a[others] = -1.0 / (k - 1)
+        a[i] = 1.0
+        w = a.copy()
+        if m > 0:
+            lam, V = np.linalg.eigh(C @ G @ C.T)
+            lam, V = lam[::-1][:m], V[:, ::-1][:, :m]
+            keep = lam > 1e-12 * max(lam[0], 1e-300)
+            lam, V = lam[keep], V[:, keep]
+            w -= C.T @ (V @ ((V.T @ (C @ (G @ a))) / lam))
+        W[i] = w
+    return W
+
+
+def posterior(mean, basis, variance, residual, observed, targets, noise,
+              landmark_rows=None, landmark_targets=None, landmark_noise=None, pose=False,
+              around=None):
+    """The shape posterior given observed points (and landmarks), in the model's frame.
+
+    mean (3n,), basis (3n, m), variance (m,): the shape model (paper layout, mm); residual (n,)
+    per-vertex residual variance (per coordinate, mm²); observed (n,) bool; targets (n, 3) the
+    observations, read only where observed; noise σ (mm). Landmarks: landmark_rows (L, n) the
+    linear map from vertices to landmark points (barycentric weights), landmark_targets (L, 3),
+    landmark_noise σ_L (mm). pose: also estimate a small rigid correction of the observations
+    (rotation vector ω, translation τ, flat prior), linearized at the current model face: the
+    parameters are then θ = (b, ω, τ) and the covariances include the pose's uncertainty;
+    around (n, 3): the face the rotation is linearized at (default the mean).
+    Returns dict: b (m,), cov_b (m, m), delta (6,) the pose correction (ω, τ; zeros without
+    pose: the model face moves by x → x + ω × x + τ), mean (n, 3) the posterior mean of every
+    vertex, var (n,) the trace of each vertex's 3 × 3 posterior covariance (mm²), model_fit
+    (n, 3) s̄ + Φ b̂ (the model part of the mean, before the pose correction).
+    """
+    n = len(mean) // 3
+    m = len(variance)
+    B = np.asarray(basis, np.float64).reshape(3, n, m)
+    mu = np.asarray(mean, np.float64).reshape(3, n)
+    rho = np.asarray(residual, np.float64)
+    obs = np.asarray(observed, bool)
+    s2 = float(noise) ** 2
+    Y = np.asarray(targets, np.float64)[obs].T  # (3, no): the only read of the targets
+    if pose:
+        B = _with_pose(B, mu if around is None else np.asarray(around, np.float64).T)
+    p = B.shape[2]
+    prior = np.zeros((p, p))
+    prior[np.arange(m), np.arange(m)] = 1.0 / np.asarray(variance, np.float64)
+    w = 1.0 / (rho[obs] + s2)
+    Bo = B[:, obs]
+    A = prior + np.einsum("cvm,v,cvk->mk", Bo, w, Bo)
+    rhs = np.einsum("cvm,v,cv->m", Bo, w, Y - mu[:, obs])
+    if landmark_rows is not None:
+        L = np.asarray(landmark_rows, np.float64)
+        BL = np.einsum("lv,cvm->clm", L, B)                      # (3, L, p)
+        muL = mu @ L.T                                            # (3, L)
+        # a landmark point's residual: Σ β² ρ per coordinate (independent per vertex)
+        wL = 1.0 / ((L ** 2) @ rho + float(landmark_noise) ** 2)
+        A += np.einsum("clm,l,clk->mk", BL, wL, BL)
+        rhs += np.einsum("clm,l,cl->m", BL, wL, np.asarray(landmark_targets, np.float64).T - muL)
+    cov = np.linalg.inv(A)
+    cov = (cov + cov.T) / 2
+    theta = cov @ rhs
+    fit = mu + B @ theta                                          # (3, n), pose included
+    model_var = np.einsum("cvm,mk,cvk->v", B, cov, B)             # trace J_v Σ J_vᵀ
+    out_mean = fit.copy()
+    var = model_var + 3.0 * rho
+    alpha = np.divide(rho[obs], rho[obs] + s2, out=np.zeros(int(obs.sum())),
+                      where=(rho[obs] + s2) > 0)
+    out_mean[:, obs] = alpha * Y + (1.0 - alpha) * fit[:, obs]
+    var[obs] = (1.0 - alpha) ** 2 * model_var[obs] + 3.0 * alpha * s2
+    delta = theta[m:] if pose else np.zeros(6)
+    return {"b": theta[:m], "cov_b": cov[:m, :m], "delta": delta, "mean": out_mean.T,
+            "var": var, "model_fit": (mu + B[:, :, :m] @ theta[:m]).T}
+
+
+def _with_pose(B, x):
+    """The basis (3, n, m) extended by the rigid motions' columns at points x (3, n): rotation
+    ω (x + ω × x: ∂/∂ω = −[x]×) and translation τ; (3, n, m + 6)."""
+    n = B.shape[1]
+    J = np.zeros((3, n, 6))
+    X, Yc, Z = x
+    # ω × x = (ωy z − ωz y, ωz x − ωx z, ωx y − ωy x)
+    J[0, :, 1], J[0, :, 2] = Z, -Yc
+    J[1, :, 0], J[1, :, 2] = -Z, X
+    J[2, :, 0], J[2, :, 1] = Yc, -X
+    J[0, :, 3] = J[1, :, 4] = J[2, :, 5] = 1.0
+    return np.concatenate([B, J], axis=2)
+
+
+def landmark_rows(faces, triangle, barycentric, n):
+    """(L, n) the map from a shape's vertices to its landmark points: landmark j lies at
+    barycentric[j] of template triangle triangle[j] (faces (f, 3))."""
+    tri = np.asarray(faces)[np.asarray(triangle, np.int64)]      # (L, 3)
+    L = np.zeros((len(tri), n))
+    np.add.at(L, (np.repeat(np.arange(len(tri)), 3), tri.ravel()),
+              np.asarray(barycentric, np.float64).ravel())
+    return L
+
+
+def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM,
+             landmarks=None, landmark_map=None, landmark_noise=DEFAULT_LANDMARK_NOISE_MM,
+             scaled=False):
+    """Complete a face from its observed points and/or landmarks, in any rigid pose.
+
+    shape: the model's shape PCAModel (mean (3n,), basis (3n, m), variance (m,)); residual (n,)
+    per-vertex residual variance (mm², per coordinate); points (n, 3) in the face's own frame
+    with observed (n,) bool (the rest never read), or None; landmarks (L, 3) in the same frame
+    with landmark_map (L, n) (landmark_rows), or None; noise and landmark_noise σ in mm; scaled:
+    the model's shapes had their size removed (then the pose includes a scale, fixed by the
+    first Procrustes fit).
+
+    Pose and shape are estimated together: a Procrustes fit of the mean's observed points onto
+    the observations starts the pose; then Gauss–Newton on the joint posterior of the shape
+    parameters and a small rigid correction (posterior with pose=True, linearized at the current
+    model face), the correction applied to the pose, until it moves no observed point more than
+    POSE_TOL_MM. The sd includes the pose's uncertainty. Returns dict: mean (n, 3) the posterior
+    mean in the face's frame, sd (n,) mm (sqrt of the trace of each vertex's posterior
+    covariance), b (m,), cov_b (m, m), rotation (3, 3), scale, translation (3,) (model frame =
+    scale R face + t), iterations, moved_rms (mm: how far the observed points moved, RMS; 0
+    without points). Raises ValueError when there is nothing to fit (no observed point and no
+    landmarks, or fewer than three observations in all).
+    """
+    n = len(shape.mean) // 3
+    observed = np.zeros(n, bool) if observed is None or points is None \
+        else np.asarray(observed, bool)
+    n_lm = 0 if landmarks is None else len(landmarks)
+    if observed.sum() + n_lm < 3:
+        raise ValueError("no observed points to complete from" if n_lm == 0 and not observed.any()
+                         else "fewer than three observed points: the pose is undetermined")
+    P = np.asarray(points, np.float64)[observed] if observed.any() else np.zeros((0, 3))
+    Lm = np.zeros((0, 3)) if landmarks is None else np.asarray(landmarks, np.float64)
+    src = np.vstack([P, Lm])                  # observations in the face's frame
+    rho = np.asarray(residual, np.float64)
+    weights = np.r_[1.0 / (rho[observed] + noise ** 2),
+                    (1.0 / ((landmark_map ** 2) @ rho + landmark_noise ** 2)) if n_lm else []]
+    mean_pts = np.asarray(shape.mean, np.float64).reshape(3, n).T
+    obs_pts = [mean_pts[observed]] + ([landmark_map @ mean_pts] if n_lm else [])
+    R, s, t = rigid_fit(src, np.vstack(obs_pts), weights, scale=scaled)
+
+    def solve(R, s, t, around):
+        moved = s * src @ R.T + t             # observations in the model's frame
+        full = np.zeros((n, 3))
+        full[observed] = moved[:len(P)]
+        return posterior(shape.mean, shape.basis, shape.variance, rho, observed, full,
+                         noise * s, landmark_map, moved[len(P):] if n_lm else None,
+                         landmark_noise * s, pose=True, around=around)
+
+    around = mean_pts
+    extent = float(np.sqrt(((src - src.mean(0)) ** 2).sum(1).max())) * s
+    for it in range(1, MAX_POSE_ITERATIONS + 1):
+        post = solve(R, s, t, around)
+        omega, tau = post["delta"][:3], post["delta"][3:]
+        # the model face moved by (ω, τ) is the observations moved by the inverse
+        Q = _rotation(omega).T
+        R, t = Q @ R, Q @ (t - tau)
+        around = post["model_fit"]
+        if np.linalg.norm(omega) * extent + np.linalg.norm(tau) < POSE_TOL_MM * s:
+            break
+    post = solve(R, s, t, around)
+    mean = ((post["mean"] - t) @ R) / s       # back into the face's frame
+    moved_rms = float(np.sqrt(((mean[observed] - P) ** 2).sum(1).mean())) if len(P) else 0.0
+    return {"mean": mean, "sd": np.sqrt(post["var"]) / s, "b": post["b"], "cov_b": post["cov_b"],
+            "rotation": R, "scale": s, "translation": t, "iterations": it,
+            "moved_rms": moved_rms}
+
+
+def _rotation(omega):
+    """The rotation (3, 3) of rotation vector omega (3,) (Rodrigues)."""
+    a = float(np.linalg.norm(omega))
+    if a < 1e-15:
+        return np.eye(3)
+    k = np.asarray(omega) / a
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def conditional_texture(model, b_shape):
+    """The most likely texture parameters bt (m_t,) given shape parameters bs (m_s,) under the
+    combined model: [Ws bs; bt] ~ N(0, Φc Λc Φcᵀ), bt = C_ts C_ss⁺ Ws bs (the texture that the
+    training faces' shape–texture correlation predicts; None without a combined model)."""
+    if model.combined is None:
+        return None
+    ms = model.shape.n_modes
+    Pc = np.asarray(model.combined.basis, np.float64)
+    C = (Pc * model.combined.variance) @ Pc.T
+    Css, Cts = C[:ms, :ms], C[ms:, :ms]
+    return Cts @ np.linalg.lstsq(Css, model.shape_weight * np.asarray(b_shape), rcond=1e-10)[0]
