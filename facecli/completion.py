@@ -32,7 +32,7 @@ POSE_TOL_MM = 1e-3          # pose iterations stop when no observed point moves 
 MAX_POSE_ITERATIONS = 50
 
 
-def loo_residual_variance(data, n_modes, missing=None):
+def loo_residual_variance(data, n_modes, missing=None, sample=None):
     """Per-entry variance (d,) of what an m-mode PCA leaves out of a face it was not built
     from: leave-one-out over the k rows of `data`.
 
@@ -42,7 +42,8 @@ def loo_residual_variance(data, n_modes, missing=None):
     None; entries missing in every example get the mean over the rest). Works through the k × k
     Gram matrix: each residual is a combination of the data rows (weights W (k, k)), so the
     data is read twice, by column blocks (`data` an array, or a facecli.outofcore ColumnStore /
-    ArrayColumns with `missing` the same over a bool matrix).
+    ArrayColumns with `missing` the same over a bool matrix). sample: column indices whose
+    residuals (k, len(sample)) are also returned (then the result is (variance, residuals)).
     """
     from facecli.outofcore import ArrayColumns
 
@@ -57,9 +58,15 @@ def loo_residual_variance(data, n_modes, missing=None):
     W = loo_weights(G, n_modes)
     total = np.zeros(store.d)
     count = np.zeros(store.d)
+    picked = None if sample is None else np.zeros((k, len(sample)))
+    sample = None if sample is None else np.asarray(sample)
     for b in range(store.n_blocks):
         cols = store.columns(b)
-        R2 = (W @ store.read(b).astype(np.float64)) ** 2
+        Rb = W @ store.read(b).astype(np.float64)
+        if sample is not None:
+            hit = (sample >= cols.start) & (sample < cols.stop)
+            picked[:, hit] = Rb[:, sample[hit] - cols.start]
+        R2 = Rb ** 2
         seen = np.ones(R2.shape, bool) if miss is None else ~miss.read(b)
         total[cols] = np.where(seen, R2, 0.0).sum(0)
         count[cols] = seen.sum(0)
@@ -67,7 +74,24 @@ def loo_residual_variance(data, n_modes, missing=None):
     np.divide(total, count, out=out, where=count > 0)
     if np.isnan(out).any():
         out[np.isnan(out)] = np.nanmean(out) if np.isfinite(out).any() else 0.0
-    return out
+    return out if sample is None else (out, picked)
+
+
+def shape_residual(data, n_modes, mean, missing=None, n_sample=800, seed=0):
+    """The shape model's residual: per-vertex variance ρ (n,) (mm², per coordinate: the mean of
+    the x, y and z columns' leave-one-out residual variance) and correlation length ℓ (mm).
+
+    data (k, 3n) aligned shapes in the paper layout (array or column store, see
+    loo_residual_variance), n_modes the model's, mean (3n,) its mean shape, missing (k, 3n)
+    bool or None; ℓ from the residuals at n_sample vertices drawn with `seed`
+    (residual_length)."""
+    n = len(mean) // 3
+    pick = np.sort(np.random.default_rng(seed).choice(n, min(n_sample, n), replace=False))
+    cols = np.concatenate([pick, pick + n, pick + 2 * n])
+    var, R = loo_residual_variance(data, n_modes, missing, sample=cols)
+    rho = var.reshape(3, n).mean(0)
+    pts = np.asarray(mean, np.float64).reshape(3, n).T[pick]
+    return rho, residual_length(R.reshape(len(R), 3, len(pick)), pts)
 
 
 def loo_weights(G, n_modes):
@@ -102,7 +126,7 @@ def loo_weights(G, n_modes):
 
 def posterior(mean, basis, variance, residual, observed, targets, noise,
               landmark_rows=None, landmark_targets=None, landmark_noise=None, pose=False,
-              around=None):
+              around=None, inflation=None):
     """The shape posterior given observed points (and landmarks), in the model's frame.
 
     mean (3n,), basis (3n, m), variance (m,): the shape model (paper layout, mm); residual (n,)
@@ -112,7 +136,10 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
     landmark_noise σ_L (mm). pose: also estimate a small rigid correction of the observations
     (rotation vector ω, translation τ, flat prior), linearized at the current model face: the
     parameters are then θ = (b, ω, τ) and the covariances include the pose's uncertainty;
-    around (n, 3): the face the rotation is linearized at (default the mean).
+    around (n, 3): the face the rotation is linearized at (default the mean). inflation (n,):
+    κ_v ≥ 1, the residual variance of observed point v counts κ_v times in the likelihood of
+    the parameters (not in its own posterior): the residual is spatially correlated, so n
+    neighbouring points carry less than n points' information (residual_inflation).
     Returns dict: b (m,), cov_b (m, m), delta (6,) the pose correction (ω, τ; zeros without
     pose: the model face moves by x → x + ω × x + τ), mean (n, 3) the posterior mean of every
     vertex, var (n,) the trace of each vertex's 3 × 3 posterior covariance (mm²), model_fit
@@ -131,7 +158,8 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
     p = B.shape[2]
     prior = np.zeros((p, p))
     prior[np.arange(m), np.arange(m)] = 1.0 / np.asarray(variance, np.float64)
-    w = 1.0 / (rho[obs] + s2)
+    kappa = np.ones(int(obs.sum())) if inflation is None else np.asarray(inflation)[obs]
+    w = 1.0 / (kappa * rho[obs] + s2)
     Bo = B[:, obs]
     A = prior + np.einsum("cvm,v,cvk->mk", Bo, w, Bo)
     rhs = np.einsum("cvm,v,cv->m", Bo, w, Y - mu[:, obs])
@@ -173,6 +201,59 @@ def _with_pose(B, x):
     return np.concatenate([B, J], axis=2)
 
 
+def residual_inflation(points, observed, length):
+    """κ (n,): for each observed vertex, the number of observed vertices within the residual's
+    correlation length, weighted by the correlation exp(−d² / 2ℓ²) (itself included; 1 for the
+    rest). points (n, 3) mm (the mean shape), observed (n,) bool, length ℓ mm (0: all 1)."""
+    from scipy.spatial import cKDTree
+
+    kappa = np.ones(len(points))
+    idx = np.flatnonzero(observed)
+    if length <= 0 or len(idx) == 0:
+        return kappa
+    tree = cKDTree(points[idx])
+    D = tree.sparse_distance_matrix(tree, 3.0 * length, output_type="coo_matrix")
+    c = np.exp(-0.5 * (D.data / length) ** 2)
+    kappa[idx] = np.bincount(D.row, weights=c, minlength=len(idx))
+    kappa[idx] = np.maximum(kappa[idx], 1.0)
+    return kappa
+
+
+def residual_length(R, points, n_sample=800, seed=0, bin_mm=2.0):
+    """The residual's correlation length ℓ (mm) from leave-one-out residuals.
+
+    R (k, 3, s) the residuals at s sampled vertices whose positions are points (s, 3) (the
+    mean shape). The correlation of two vertices' residuals (over examples and coordinates) as
+    a function of their distance, in bins of bin_mm, integrated over the plane up to its first
+    bin at or below 0.02: the area A one residual "covers"; ℓ = sqrt(A / 2π), the Gaussian
+    correlation exp(−d² / 2ℓ²) of the same area.
+    """
+    from scipy.spatial.distance import pdist, squareform
+
+    Z = np.asarray(R, np.float64).transpose(1, 0, 2).reshape(-1, R.shape[2])  # (3k, s)
+    norm = np.sqrt((Z ** 2).sum(0))
+    norm[norm == 0] = 1.0
+    Z = Z / norm
+    C = Z.T @ Z
+    D = squareform(pdist(points))
+    iu = np.triu_indices(len(points), 1)
+    d, c = D[iu], C[iu]
+    bins = np.floor(d / bin_mm).astype(np.int64)
+    nb = int(bins.max()) + 1 if len(bins) else 0
+    cnt = np.bincount(bins, minlength=nb)
+    mean_c = np.bincount(bins, weights=c, minlength=nb) / np.maximum(cnt, 1)
+    area = 0.0
+    for j in range(nb):  # over distance bins (tens), not points
+        if cnt[j] == 0:
+            continue
+        if mean_c[j] <= 0.02:
+            break
+        r = (j + 0.5) * bin_mm
+        area += mean_c[j] * 2 * np.pi * r * bin_mm
+    # the first bin's disc (distance < bin_mm) counts with correlation 1 at its centre
+    return float(np.sqrt(max(area, 0.0) / (2 * np.pi)))
+
+
 def landmark_rows(faces, triangle, barycentric, n):
     """(L, n) the map from a shape's vertices to its landmark points: landmark j lies at
     barycentric[j] of template triangle triangle[j] (faces (f, 3))."""
@@ -185,11 +266,13 @@ def landmark_rows(faces, triangle, barycentric, n):
 
 def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM,
              landmarks=None, landmark_map=None, landmark_noise=DEFAULT_LANDMARK_NOISE_MM,
-             scaled=False):
+             scaled=False, length=0.0):
     """Complete a face from its observed points and/or landmarks, in any rigid pose.
 
     shape: the model's shape PCAModel (mean (3n,), basis (3n, m), variance (m,)); residual (n,)
-    per-vertex residual variance (mm², per coordinate); points (n, 3) in the face's own frame
+    per-vertex residual variance (mm², per coordinate) and length its correlation length ℓ (mm;
+    its observed points' residual variances are inflated by residual_inflation in the
+    likelihood); points (n, 3) in the face's own frame
     with observed (n,) bool (the rest never read), or None; landmarks (L, 3) in the same frame
     with landmark_map (L, n) (landmark_rows), or None; noise and landmark_noise σ in mm; scaled:
     the model's shapes had their size removed (then the pose includes a scale, fixed by the
@@ -222,6 +305,7 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
     mean_pts = np.asarray(shape.mean, np.float64).reshape(3, n).T
     obs_pts = [mean_pts[observed]] + ([landmark_map @ mean_pts] if n_lm else [])
     R, s, t = rigid_fit(src, np.vstack(obs_pts), weights, scale=scaled)
+    kappa = residual_inflation(mean_pts, observed, length)
 
     def solve(R, s, t, around):
         moved = s * src @ R.T + t             # observations in the model's frame
@@ -229,7 +313,7 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
         full[observed] = moved[:len(P)]
         return posterior(shape.mean, shape.basis, shape.variance, rho, observed, full,
                          noise * s, landmark_map, moved[len(P):] if n_lm else None,
-                         landmark_noise * s, pose=True, around=around)
+                         landmark_noise * s, pose=True, around=around, inflation=kappa)
 
     around = mean_pts
     extent = float(np.sqrt(((src - src.mean(0)) ** 2).sum(1).max())) * s
