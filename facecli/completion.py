@@ -317,7 +317,9 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
 
     around = mean_pts
     extent = float(np.sqrt(((src - src.mean(0)) ** 2).sum(1).max())) * s
-    for it in range(1, MAX_POSE_ITERATIONS + 1):
+    iterations = 0
+    while iterations < MAX_POSE_ITERATIONS:
+        iterations += 1
         post = solve(R, s, t, around)
         omega, tau = post["delta"][:3], post["delta"][3:]
         # the model face moved by (ω, τ) is the observations moved by the inverse
@@ -330,7 +332,7 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
     mean = ((post["mean"] - t) @ R) / s       # back into the face's frame
     moved_rms = float(np.sqrt(((mean[observed] - P) ** 2).sum(1).mean())) if len(P) else 0.0
     return {"mean": mean, "sd": np.sqrt(post["var"]) / s, "b": post["b"], "cov_b": post["cov_b"],
-            "rotation": R, "scale": s, "translation": t, "iterations": it,
+            "rotation": R, "scale": s, "translation": t, "iterations": iterations,
             "moved_rms": moved_rms}
 
 

@@ -26,7 +26,10 @@ class PCAModel:
     mean (d,); basis (d, m) orthonormal columns; variance (m,) sample variances (÷ (k − 1)),
     descending; params (k, m) the training examples' parameters, or None; total_variance: the
     training data's total variance (all modes, kept or not). Units are those of the data (mm²
-    for shape variances).
+    for shape variances). Shape models built by build_shape_model also carry residual_variance
+    (n,) and residual_length (mm): what the kept modes leave out of a face they were not built
+    from, per vertex and coordinate (mm², leave-one-out), and its correlation length
+    (facecli.completion.shape_residual); None in models built before them.
     """
 
     mean: np.ndarray
@@ -34,6 +37,8 @@ class PCAModel:
     variance: np.ndarray
     params: np.ndarray | None
     total_variance: float
+    residual_variance: np.ndarray | None = None
+    residual_length: float | None = None
 
     @property
     def n_modes(self):
@@ -93,7 +98,8 @@ class PCAModel:
         return float(np.sqrt((np.asarray(b) ** 2 / self.variance).sum()))
 
 
-def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False, tile=1):
+def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False, tile=1,
+              residual=False):
     """A PCAModel of the rows of data (k, d) with missing entries (k, d) bool (EM-imputed).
 
     data and missing may be arrays or row sources too large to hold (an archive NpzMember or
@@ -102,7 +108,9 @@ def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False
     scratch file (written block by block; save() streams it). missing may have d / tile
     columns, repeated `tile` times (the paper layout's x, y, z or r, g, b blocks).
     fill_column_mean: start each missing entry from its column's mean over the examples that
-    have it (else from the value given).
+    have it (else from the value given). residual: also the leave-one-out residual of a shape
+    model (residual_variance, residual_length; facecli.completion.shape_residual), from the
+    imputed data, its missing entries left out.
     """
     if isinstance(data, np.ndarray) and (missing is None or isinstance(missing, np.ndarray)):
         X = np.array(data, np.float64)
@@ -111,8 +119,9 @@ def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False
             if fill_column_mean:
                 X[missing] = np.broadcast_to(_column_means(X, missing), X.shape)[missing]
         p = pca(X, variance_fraction, missing)
+        res = _residual(p["data"], len(p["variance"]), p["mean"], missing) if residual else {}
         return PCAModel(p["mean"], p["basis"], p["variance"], p["params"],
-                        float(p["total_variance"]))
+                        float(p["total_variance"]), **res)
     from facecli.geometry.pca import basis_blocks, pca_columns
     from facecli.outofcore import ColumnStore, disk_array, write_rows
 
@@ -131,7 +140,16 @@ def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False
     basis, fd = disk_array((d, p["coef"].shape[1]))
     for cols, B in basis_blocks(store, p["mean"], p["coef"]):
         write_rows(fd, basis, cols.start, B)
-    return PCAModel(p["mean"], basis, p["variance"], p["params"], float(p["total_variance"]))
+    res = _residual(store, len(p["variance"]), p["mean"], miss) if residual else {}
+    return PCAModel(p["mean"], basis, p["variance"], p["params"], float(p["total_variance"]),
+                    **res)
+
+
+def _residual(data, n_modes, mean, missing):
+    from facecli.completion import shape_residual
+
+    rho, length = shape_residual(data, n_modes, mean, missing)
+    return {"residual_variance": rho, "residual_length": length}
 
 
 def _column_means(X, missing):
@@ -156,7 +174,7 @@ def build_shape_model(shapes, missing_points, variance_fraction=0.98):
     """Shape PCA of aligned shapes (k, 3n) mm with missing points (k, n) bool (arrays or row
     sources, see build_pca)."""
     # paper layout: x block, y block, z block
-    return build_pca(shapes, missing_points, variance_fraction, tile=3)
+    return build_pca(shapes, missing_points, variance_fraction, tile=3, residual=True)
 
 
 def build_texture_model(textures, missing_texels, variance_fraction=0.98):
@@ -337,6 +355,9 @@ class AppearanceModel:
             if m.params is not None:
                 a[f"{name}_params"] = m.params
             a[f"{name}_total_variance"] = np.array(m.total_variance)
+            if m.residual_variance is not None:
+                a[f"{name}_residual_variance"] = m.residual_variance
+                a[f"{name}_residual_length"] = np.array(m.residual_length)
         if self.combined is not None:
             a["shape_weight"] = np.array(self.shape_weight)
         if self.texture is not None:
@@ -362,7 +383,10 @@ class AppearanceModel:
             d = a[f"{name}_basis"].shape[0]
             return PCAModel(a.get(f"{name}_mean", np.zeros(d)), a[f"{name}_basis"],
                             a[f"{name}_variance"], a.get(f"{name}_params"),
-                            float(a.get(f"{name}_total_variance", a[f"{name}_variance"].sum())))
+                            float(a.get(f"{name}_total_variance", a[f"{name}_variance"].sum())),
+                            a.get(f"{name}_residual_variance"),
+                            float(a[f"{name}_residual_length"])
+                            if f"{name}_residual_length" in a else None)
 
         texture = part("texture")
         return cls(shape=part("shape"), faces=a["faces"], uv=a["uv"], names=a["names"],

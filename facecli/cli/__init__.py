@@ -4,7 +4,7 @@ Each command parses its options (facecli.cli.options), reads its files, calls on
 function and writes its outputs atomically; facecli.cli.runner gives every command -q, one-line
 errors with their exit codes and the signal handling. The commands live by use:
 pipeline.py (clean … pca), use.py (synth, project, check-data, simulate), render.py, view.py,
-evaluate.py and export.py.
+evaluate.py, export.py and complete.py.
 """
 
 import importlib
@@ -22,7 +22,7 @@ COMMANDS = {
     "register": ("pipeline", "register"), "prune": ("pipeline", "prune"),
     "crop": ("pipeline", "crop"), "texwarp": ("pipeline", "texwarp"),
     "align": ("pipeline", "align"), "pca": ("pipeline", "pca_command"),
-    "synth": ("use", "synth"), "project": ("use", "project"),
+    "synth": ("use", "synth"), "project": ("use", "project"), "complete": ("complete", "complete"),
     "check-data": ("use", "check_data"), "simulate": ("use", "simulate"),
     "render": ("render", "render"), "view": ("view", "view"), "evaluate": ("evaluate", "evaluate"),
     "export": ("export", "export"), "build": ("build", "build"),

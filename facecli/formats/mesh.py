@@ -125,14 +125,16 @@ def corner_texcoords(faces, corners, n, fill=True):
 
 
 def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_VERTICES,
-              atlas=False):
+              atlas=False, unread=None):
     """Read a PLY or OBJ scan (either suffix in any case), validate it and resolve its texture.
 
     Raises InputError for a broken file, a missing referenced texture (unless `no_texture`) or a
     texture path leaving the scan's folder (unless `allow_outside`); LimitError above
     `max_vertices`. Non-triangular faces are triangulated (fan). An OBJ whose materials use
     several textures is refused, unless `atlas`: then its texture coordinates point into the
-    atlas that Mesh.atlas describes (mesh.texture is None).
+    atlas that Mesh.atlas describes (mesh.texture is None). unread: the name of a per-vertex
+    property (`valid`) whose 0 marks vertices whose coordinates mean nothing: they may be NaN
+    or infinite (and are then set to 0).
     """
     path = Path(path)
     if not path.is_file():
@@ -149,6 +151,10 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
         raise InputError(f"{path}: malformed {suffix[1:].upper()} file ({_reason(e)})") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+    if unread is not None and unread in mesh.props:
+        skip = ~(np.asarray(mesh.props[unread]) > 0)
+        # never read; finite so the checks below hold
+        mesh.vertices = np.where(skip[:, None], 0.0, mesh.vertices)
     _validate(path, mesh)
     if no_texture:
         mesh.texture, mesh.atlas, mesh.colors = None, None, None
