@@ -25,9 +25,9 @@ triangle (barycentric coordinates β), with noise σ_L.
 import numpy as np
 
 from facecli.geometry.procrustes import rigid_fit
+from facecli.limits import COMPLETE_LANDMARK_NOISE_MM as DEFAULT_LANDMARK_NOISE_MM
+from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 
-DEFAULT_NOISE_MM = 0.25     # a registration's point noise
-DEFAULT_LANDMARK_NOISE_MM = 1.0  # a manual landmark's placement error
 POSE_TOL_MM = 1e-3          # pose iterations stop when no observed point moves more than this
 MAX_POSE_ITERATIONS = 50
 

@@ -9,3 +9,5 @@ MAX_POINTS = 30_000  # evaluate: specificity distances above this many points us
 MAX_FOLDS = 100  # evaluate: generalization averages over a seeded subset of this many left-out faces
 DENSE_MODES = 20  # evaluate: every M up to this many modes, then a geometric grid (MODE_STEP)
 MODE_STEP = 1.25
+COMPLETE_NOISE_MM = 0.25  # complete: a registered point's noise (s.d. per coordinate)
+COMPLETE_LANDMARK_NOISE_MM = 1.0  # complete: a landmark's placement error (s.d. per coordinate)

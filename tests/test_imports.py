@@ -19,7 +19,8 @@ HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy
          "dask", "numpy.f2py", "numpy.testing", "scipy.spatial", "scipy.spatial._ckdtree")
 # the command line's modules: each command's module is imported only when it runs
 COMMAND_MODULES = tuple(f"facecli.cli.{m}" for m in ("pipeline", "use", "render", "view", "evaluate",
-                                                        "export", "build", "auto"))
+                                                        "export", "build", "auto",
+                                                        "complete"))
 # run facecli with argv, then print which of HEAVY and COMMAND_MODULES the process had imported
 # (a per-scan stage's process ends in facecli._process.exit_now: the probe stays to look)
 PROBE = ("import sys\nsys.argv = ['facecli'] + sys.argv[1:]\nimport facecli._process as p\n"

@@ -6,8 +6,9 @@ import click
 from facecli.cli import options as opt
 from facecli.cli.files import model_record, read_landmark_json, read_scan, write_mesh
 from facecli.cli.runner import stage, warn
-from facecli.completion import DEFAULT_LANDMARK_NOISE_MM, DEFAULT_NOISE_MM
 from facecli.errors import FaceCliError, InputError
+from facecli.limits import COMPLETE_LANDMARK_NOISE_MM as DEFAULT_LANDMARK_NOISE_MM
+from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 
 
 @click.command()
