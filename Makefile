@@ -346,6 +346,7 @@ endif
 bench: $(STAMP)
 	$(BYTECODE)
 	$(PY) bench/bench.py --data $(DATA) --out $(OUT)
+	$(PY) bench/bench_complete.py
 	$(if $(strip $(BASELINE)),$(PY) bench/chain_ab.py --data $(DATA) --out $(OUT) --baseline $(BASELINE))
 
 # peak memory and time of align and pca on simulated studies of N faces (docs/scale.md)

@@ -1,0 +1,130 @@
+"""Benchmark: `facecli complete`, time per face, and its accuracy and calibration on faces left
+out of the model.
+
+    .venv/bin/python bench/bench_complete.py [--faces 60] [--held 10] [--step 3.0]
+
+Simulated faces in dense correspondence (facecli.synthetic.population: the simulator's subjects
+on one canonical grid, `--step` mm apart, 0.2 mm of noise per coordinate). For each of `--held`
+faces: the shape model of the other faces (as `facecli pca` builds it, with its leave-one-out
+residual), then that face completed in a random rigid pose with (a) every point within 25 mm of
+the nose tip removed, (b) half the face missing (x beyond the nose tip), (c) only its nine
+landmarks (0.5 mm noise given). Printed per scenario: RMS 3-D error of the predicted (not
+observed) points, their RMS sd, the calibration ratio (squared error / sd², summed over every
+predicted point of every face: 1 is calibrated), the observed points' movement (RMS, the
+largest over the faces), and the median time of the completion (library call, one process); one
+`facecli complete` process on the first face gives the command's wall time (imports, files).
+From bench/bench.py: `from bench_complete import time_complete` (with bench/ on sys.path).
+"""
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rotation(rng, deg=20.0):
+    from facecli.completion import _rotation as rodrigues
+
+    return rodrigues(np.radians(rng.uniform(-deg, deg, 3)))
+
+
+def time_complete(faces=60, held=10, step=3.0, seed=7):
+    """Rows (scenario, rms mm, sd rms mm, ratio, moved mm, median s) and the facts (dict)."""
+    from facecli.completion import complete
+    from facecli.geometry.layout import to_paper_layout
+    from facecli.model import AppearanceModel, build_shape_model
+    from facecli.synthetic.population import face_population
+
+    pop = face_population(faces, seed=seed, step=step)
+    X, F = pop["points"], pop["faces"]
+    k, n = X.shape[:2]
+    L = np.zeros((9, n))
+    L[np.arange(9), pop["landmark_vertex"]] = 1.0
+    acc = {s: {"e2": 0.0, "sd2": 0.0, "count": 0, "moved": 0.0, "t": []}
+           for s in ("nose removed", "half face", "landmarks only")}
+    t_build = []
+    for i in range(held):
+        t = time.perf_counter()
+        shape = build_shape_model(to_paper_layout(np.delete(X, i, 0)), np.zeros((k - 1, n), bool))
+        t_build.append(time.perf_counter() - t)
+        rng = np.random.default_rng([seed, i])
+        face = X[i] @ _rotation(rng).T + rng.uniform(-50, 50, 3)
+        nose = X[i][pop["nose_tip"]]
+        cases = {"nose removed": (np.linalg.norm(X[i] - nose, axis=1) > 25.0, None),
+                 "half face": (X[i][:, 0] <= nose[0], None),
+                 "landmarks only": (np.zeros(n, bool), L @ face)}
+        for name, (obs, lm) in cases.items():
+            t = time.perf_counter()
+            out = complete(shape, shape.residual_variance, face if obs.any() else None, obs,
+                           landmarks=lm, landmark_map=L if lm is not None else None,
+                           landmark_noise=0.5, length=shape.residual_length)
+            a = acc[name]
+            a["t"].append(time.perf_counter() - t)
+            u = ~obs
+            a["e2"] += float(((out["mean"] - face)[u] ** 2).sum())
+            a["sd2"] += float((out["sd"][u] ** 2).sum())
+            a["count"] += int(u.sum())
+            a["moved"] = max(a["moved"], out["moved_rms"])
+        if i == 0:
+            model = AppearanceModel(shape=shape, faces=F, uv=np.zeros((n, 2)),
+                                    names=np.array([f"f{j}" for j in range(k - 1)]),
+                                    shape_reference=shape.mean)
+            t_cli = _cli(model, face, cases["nose removed"][0], F)
+    rows = [(name, np.sqrt(a["e2"] / a["count"]), np.sqrt(a["sd2"] / a["count"]),
+             a["e2"] / a["sd2"], a["moved"], statistics.median(a["t"]))
+            for name, a in acc.items()]
+    facts = {"faces": k, "held_out": held, "points": n, "modes": shape.n_modes,
+             "residual_rms_mm": float(np.sqrt(shape.residual_variance.mean())),
+             "residual_length_mm": shape.residual_length,
+             "model_build_s": statistics.median(t_build), "cli_s": t_cli}
+    return rows, facts
+
+
+def _cli(model, face, observed, faces):
+    """Wall time of one `facecli complete` process on `face` with `observed`."""
+    from facecli.formats.mesh import Mesh, write_ply
+
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        model.save(d / "model.npz")
+        V = np.where(observed[:, None], face, np.nan)
+        write_ply(d / "partial.ply", Mesh(V, faces, None,
+                                          props={"valid": observed.astype(np.uint8)}))
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "facecli", "complete", d / "model.npz",
+                        d / "partial.ply", "-o", d / "out.ply", "-q"], check=True)
+        return time.perf_counter() - t
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--faces", type=int, default=60)
+    ap.add_argument("--held", type=int, default=10)
+    ap.add_argument("--step", type=float, default=3.0)
+    ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
+    a = ap.parse_args()
+    rows, facts = time_complete(a.faces, a.held, a.step)
+    print(f"complete: {facts['held_out']} faces held out of models of {facts['faces'] - 1} "
+          f"({facts['points']} points, {facts['modes']} modes; LOO residual "
+          f"{facts['residual_rms_mm']:.2f} mm RMS per coordinate, correlation length "
+          f"{facts['residual_length_mm']:.1f} mm)")
+    print(f"{'scenario':<16}{'rms mm':>9}{'sd mm':>8}{'ratio':>8}{'moved mm':>10}{'time s':>9}")
+    for name, rms, sd, ratio, moved, t in rows:
+        print(f"{name:<16}{rms:>9.2f}{sd:>8.2f}{ratio:>8.2f}{moved:>10.2f}{t:>9.3f}")
+    print(f"model build (pca + residual) {facts['model_build_s']:.2f} s; one `facecli complete` "
+          f"process {facts['cli_s']:.2f} s")
+    if a.json:
+        print(json.dumps({"rows": rows, "facts": facts}))
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    main()
