@@ -201,21 +201,30 @@ def _with_pose(B, x):
     return np.concatenate([B, J], axis=2)
 
 
-def residual_inflation(points, observed, length):
+def residual_inflation(points, observed, length, n_sample=1500, chunk=4096, seed=0):
     """κ (n,): for each observed vertex, the number of observed vertices within the residual's
     correlation length, weighted by the correlation exp(−d² / 2ℓ²) (itself included; 1 for the
-    rest). points (n, 3) mm (the mean shape), observed (n,) bool, length ℓ mm (0: all 1)."""
+    rest). points (n, 3) mm (the mean shape), observed (n,) bool, length ℓ mm (0: all 1).
+
+    Counted against a seeded sample of at most n_sample observed vertices, scaled by how many
+    they stand for, `chunk` query vertices at a time: memory and time do not grow with the
+    square of the number of points."""
     from scipy.spatial import cKDTree
 
     kappa = np.ones(len(points))
     idx = np.flatnonzero(observed)
     if length <= 0 or len(idx) == 0:
         return kappa
-    tree = cKDTree(points[idx])
-    D = tree.sparse_distance_matrix(tree, 3.0 * length, output_type="coo_matrix")
-    c = np.exp(-0.5 * (D.data / length) ** 2)
-    kappa[idx] = np.bincount(D.row, weights=c, minlength=len(idx))
-    kappa[idx] = np.maximum(kappa[idx], 1.0)
+    sample = idx if len(idx) <= n_sample else \
+        np.sort(np.random.default_rng(seed).choice(idx, n_sample, replace=False))
+    tree = cKDTree(points[sample])
+    count = np.zeros(len(idx))
+    for a in range(0, len(idx), chunk):  # blocks of vertices, bounded memory
+        q = cKDTree(points[idx[a:a + chunk]])
+        D = q.sparse_distance_matrix(tree, 3.0 * length, output_type="coo_matrix")
+        c = np.exp(-0.5 * (D.data / length) ** 2)
+        count[a:a + chunk] = np.bincount(D.row, weights=c, minlength=q.n)
+    kappa[idx] = np.maximum(count * (len(idx) / len(sample)), 1.0)
     return kappa
 
 
