@@ -287,3 +287,48 @@ def test_sd_is_calibrated_on_faces_left_out_of_the_model(pop):
     ratios = _calibration(pop)
     for name, r in ratios.items():
         assert 0.5 <= r <= 2.0, (name, ratios)
+
+
+def test_pca_stores_the_residual_in_memory_and_out_of_core_alike(pop, tmp_path):
+    # catches: the out-of-core PCA (row sources, column blocks) computing another residual than
+    # the in-memory one (blocks or rows mixed up), the keys not written or not read back
+    from facecli.formats.archive import RowStream
+
+    X = to_paper_layout(pop["points"][:15])
+    valid = np.ones((15, X.shape[1] // 3), bool)
+    valid[2, :40] = False
+    mem = build_shape_model(X, ~valid)
+
+    def runs(a):
+        return lambda: (a[i:i + 4] for i in range(0, len(a), 4))
+
+    ooc = build_shape_model(RowStream(X.shape, np.float64, runs(X)),
+                            RowStream(valid.shape, bool, runs(~valid)))
+    assert mem.residual_variance.shape == (X.shape[1] // 3,)
+    np.testing.assert_allclose(ooc.residual_variance, mem.residual_variance, rtol=1e-6)
+    assert abs(ooc.residual_length - mem.residual_length) < 1e-6 * mem.residual_length
+    model = AppearanceModel(shape=mem, faces=pop["faces"], uv=np.zeros((len(valid[0]), 2)),
+                            names=np.array([f"f{i}" for i in range(15)]))
+    model.save(tmp_path / "m.npz")
+    back = AppearanceModel.load(tmp_path / "m.npz")
+    np.testing.assert_array_equal(back.shape.residual_variance, mem.residual_variance)
+    assert back.shape.residual_length == mem.residual_length
+
+
+def test_facecli_pca_writes_the_residual_keys(pop, tmp_path):
+    # catches: `pca` building its model without the residual (complete would refuse it)
+    from facecli.formats.archive import save_npz
+
+    X = to_paper_layout(pop["points"][:10])
+    n = X.shape[1] // 3
+    save_npz(tmp_path / "aligned.npz", "aligned", {
+        "names": np.array([f"f{i}" for i in range(10)]), "shapes": X,
+        "valid": np.ones((10, n), bool), "mean_shape": X.mean(0),
+        "rotations": np.tile(np.eye(3), (10, 1, 1)), "scales": np.ones(10),
+        "translations": np.zeros((10, 3)), "faces": pop["faces"], "uv": np.zeros((n, 2)),
+        "scaled": np.array(False)})
+    res = run_cli("pca", tmp_path / "aligned.npz", "-o", tmp_path / "model.npz")
+    assert res.returncode == 0, res.stderr
+    with np.load(tmp_path / "model.npz", allow_pickle=False) as z:
+        assert z["shape_residual_variance"].shape == (n,)
+        assert float(z["shape_residual_length"]) > 0
