@@ -332,3 +332,45 @@ def test_facecli_pca_writes_the_residual_keys(pop, tmp_path):
     with np.load(tmp_path / "model.npz", allow_pickle=False) as z:
         assert z["shape_residual_variance"].shape == (n,)
         assert float(z["shape_residual_length"]) > 0
+
+
+def test_texture_predicted_from_the_shape_through_the_combined_model(tmp_path):
+    # catches: the shape weight Ws applied the wrong way, texture written without its image or
+    # texture coordinates, --texture on a shape-only model not refused
+    from facecli.completion import conditional_texture
+
+    from conftest import fake_model
+
+    model = fake_model(textured=True)
+    bs = np.array([30.0, -20.0])
+    # independently: the Gaussian conditional of bt given bs, with bs = Ws⁻¹ Φc,s c and
+    # bt = Φc,t c, c ~ N(0, Λc)
+    P, lam, r = model.combined.basis, model.combined.variance, model.shape_weight
+    Ps, Pt = P[:2] / r, P[2:]
+    want = (Pt * lam) @ Ps.T @ np.linalg.pinv((Ps * lam) @ Ps.T) @ bs
+    np.testing.assert_allclose(conditional_texture(model, bs), want, rtol=1e-8)
+
+    arrays = model.to_arrays()
+    n = model.n_points
+    arrays.update({"shape_residual_variance": np.full(n, 0.2),
+                   "shape_residual_length": np.array(10.0)})
+    from facecli.formats.archive import save_npz
+
+    save_npz(tmp_path / "m.npz", "model", arrays)
+    V = model.shape.mean.reshape(3, n).T
+    valid = np.arange(n) % 3 > 0
+    write_ply(tmp_path / "p.ply", Mesh(V, model.faces, None,
+                                       props={"valid": valid.astype(np.uint8)}))
+    res = run_cli("complete", tmp_path / "m.npz", tmp_path / "p.ply", "-o", tmp_path / "o.ply",
+                  "--texture")
+    assert res.returncode == 0, res.stderr
+    out = read_mesh(tmp_path / "o.ply")
+    assert out.texture.name == "o.png" and (tmp_path / "o.exr").is_file()
+    assert out.uv is not None
+    shape_only = {k: v for k, v in arrays.items()
+                  if not k.startswith(("texture", "combined")) and k != "shape_weight"}
+    save_npz(tmp_path / "s.npz", "model", shape_only)
+    res = run_cli("complete", tmp_path / "s.npz", tmp_path / "p.ply", "-o", tmp_path / "x.ply",
+                  "--texture")
+    assert "has no texture model" in one_line_error(res)
+    assert not (tmp_path / "x.ply").exists()

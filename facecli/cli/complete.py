@@ -30,9 +30,13 @@ from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
               help="The model's template landmarks (OUT/template/template.json: their triangles "
                    "and barycentric coordinates) for --landmarks; default: "
                    "template/template.json beside MODEL.")
+@click.option("--texture", "with_texture", is_flag=True,
+              help="Also write the texture that the completed shape predicts through the "
+                   "combined model (OUTPUT.exr linear, OUTPUT.png sRGB, referenced by the PLY "
+                   "with the template's texture coordinates); needs a model with texture.")
 @stage
 def complete(model_path, partial, output, noise, landmarks_path, landmark_noise,
-             template_landmarks):
+             template_landmarks, with_texture):
     """Complete a partly observed face PARTIAL (the model's template topology, any rigid pose,
     per-vertex `valid` = observed; the other vertices' coordinates are never read) with MODEL's
     shape model: the posterior mean of every vertex and its `sd`, the predicted RMS of its 3-D
@@ -49,6 +53,8 @@ def complete(model_path, partial, output, noise, landmarks_path, landmark_noise,
         raise FaceCliError("give PARTIAL, --landmarks FILE, or both")
     model = AppearanceModel.load(model_path)
     shape = model.shape
+    if with_texture and model.combined is None:
+        raise FaceCliError(f"{model_path}: has no texture model for --texture")
     if shape.residual_variance is None:
         raise InputError(f"{model_path}: no shape_residual_variance (a model from before "
                          "completion): rebuild it with `facecli pca`")
@@ -94,14 +100,27 @@ def complete(model_path, partial, output, noise, landmarks_path, landmark_noise,
         raise InputError(f"{partial or landmarks_path}: {e}") from None
     out_valid = valid if valid is not None else np.zeros(n, bool)
     prov = record("complete", {"noise": noise, "landmark_noise": landmark_noise,
-                               "landmarks": landmarks_path is not None}, inputs,
+                               "landmarks": landmarks_path is not None,
+                               "texture": with_texture}, inputs,
                   [model_record(model)])
-    write_mesh(output, Mesh(res["mean"], model.faces, None,
-                            props={"valid": out_valid.astype(np.uint8), "sd": res["sd"]}), prov)
+    texture_name = None
+    if with_texture:
+        from facecli.completion import conditional_texture
+        from facecli.formats.images import srgb_to_linear, write_image
+
+        img = model.texture_image(model.texture.instance(conditional_texture(model, res["b"])))[0]
+        linear = img.copy()
+        linear[..., :3] = srgb_to_linear(img[..., :3])
+        write_image(output.with_suffix(".exr"), linear)
+        write_image(output.with_suffix(".png"), img)
+        texture_name = output.with_suffix(".png").name
+    write_mesh(output, Mesh(res["mean"], model.faces, model.uv if with_texture else None,
+                            props={"valid": out_valid.astype(np.uint8), "sd": res["sd"]}), prov,
+               texture_name)
     unseen = ~out_valid
     tail = (f", unobserved sd {np.sqrt((res['sd'][unseen] ** 2).mean()):.2f} mm RMS"
             if unseen.any() else "")
     return (f"complete: {int(out_valid.sum())} observed points"
             + (" and 9 landmarks" if lm is not None else "")
             + f", observed points moved {res['moved_rms']:.2f} mm RMS" + tail
-            + f"; wrote {output}")
+            + f"; wrote {output}" + (" and its predicted texture" if with_texture else ""))
