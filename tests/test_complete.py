@@ -374,3 +374,16 @@ def test_texture_predicted_from_the_shape_through_the_combined_model(tmp_path):
                   "--texture")
     assert "has no texture model" in one_line_error(res)
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_a_model_with_a_broken_residual_is_refused_in_one_line(files, tmp_path):
+    # catches: a residual of the wrong length or with NaN reaching the posterior (garbage sd or
+    # an internal error instead of one line)
+    d, _, _ = files
+    arrays = dict(np.load(d / "model.npz", allow_pickle=False))
+    for what, change in {"short": lambda a: a[:-1], "nan": lambda a: np.r_[a[:-1], np.nan]}.items():
+        bad = dict(arrays, shape_residual_variance=change(arrays["shape_residual_variance"]))
+        np.savez(tmp_path / f"{what}.npz", **bad)
+        res = run_cli("complete", tmp_path / f"{what}.npz", d / "partial.ply", "-o",
+                      tmp_path / "o.ply")
+        assert "shape_residual_variance" in one_line_error(res), what

@@ -317,6 +317,17 @@ def _check_model(data):
         w = data.get("shape_weight")
         if w is None or w.ndim != 0 or not np.isfinite(w) or float(w) <= 0:
             return "'shape_weight' must be one positive number"
+    res, length = data.get("shape_residual_variance"), data.get("shape_residual_length")
+    if (res is None) != (length is None):
+        return "'shape_residual_variance' and 'shape_residual_length' come together"
+    if res is not None:
+        points = dims["shape"] // 3 if "shape" in dims else None
+        if res.ndim != 1 or (points is not None and len(res) != points) \
+                or not np.isfinite(res).all() or (res < 0).any():
+            return (f"'shape_residual_variance' has shape {res.shape}, want ({points},) finite "
+                    "non-negative numbers")
+        if length.ndim != 0 or not np.isfinite(length) or float(length) < 0:
+            return "'shape_residual_length' must be one non-negative number"
     return None
 
 
