@@ -14,6 +14,15 @@ predicted point of every face: 1 is calibrated), the observed points' movement (
 largest over the faces), and the median time of the completion (library call, one process); one
 `facecli complete` process on the first face gives the command's wall time (imports, files).
 From bench/bench.py: `from bench_complete import time_complete` (with bench/ on sys.path).
+
+    .venv/bin/python bench/bench_complete.py --build OUT
+
+measures the same on a pipeline build instead (OUT/aligned.npz, OUT/template/template.json):
+each aligned face left out of a shape model of the others (pca's, with its residual), completed
+from its valid points outside 25 mm of its nose tip, from the valid points on one side of the
+nose tip, and from its nine landmarks where the template's landmark triangles put them on it;
+the error counted over the left-out points that its registration had as valid (the
+registration is the truth here).
 """
 
 import argparse
@@ -88,6 +97,59 @@ def time_complete(faces=60, held=10, step=3.0, seed=7):
     return rows, facts
 
 
+def time_complete_build(out, seed=7):
+    """time_complete's rows and facts on the build folder `out` (leave-one-out over its faces)."""
+    from facecli.cli.files import read_landmark_json
+    from facecli.completion import complete, landmark_rows
+    from facecli.formats.archive import load_npz
+    from facecli.geometry.layout import from_paper_layout
+    from facecli.model import build_shape_model
+
+    out = Path(out)
+    a = load_npz(out / "aligned.npz", "aligned", ("shapes", "valid", "faces"))
+    shapes, valid, faces = np.asarray(a["shapes"]), np.asarray(a["valid"]), a["faces"]
+    k, n = valid.shape
+    tl = read_landmark_json(out / "template" / "template.json")
+    L = landmark_rows(faces, tl["triangle"], tl["barycentric"], n)
+    tip_row = L[3]  # nose_tip
+    acc = {s: {"e2": 0.0, "sd2": 0.0, "count": 0, "moved": 0.0, "t": []}
+           for s in ("nose removed", "half face", "landmarks only")}
+    t_build, modes = [], []
+    for i in range(k):
+        t = time.perf_counter()
+        shape = build_shape_model(np.delete(shapes, i, 0), ~np.delete(valid, i, 0))
+        t_build.append(time.perf_counter() - t)
+        modes.append(shape.n_modes)
+        rng = np.random.default_rng([seed, i])
+        R, tr = _rotation(rng), rng.uniform(-50, 50, 3)
+        face = from_paper_layout(shapes[i][None])[0] @ R.T + tr
+        tip = tip_row @ face
+        # "half": the side of the nose tip along the face's left-right axis (the eye corners)
+        side = (L[8] - L[4]) @ face
+        cases = {"nose removed": valid[i] & (np.linalg.norm(face - tip, axis=1) > 25.0),
+                 "half face": valid[i] & ((face - tip) @ side <= 0),
+                 "landmarks only": np.zeros(n, bool)}
+        for name, obs in cases.items():
+            lm = L @ face if not obs.any() else None
+            t = time.perf_counter()
+            res = complete(shape, shape.residual_variance, face if obs.any() else None, obs,
+                           landmarks=lm, landmark_map=L if lm is not None else None,
+                           landmark_noise=0.5, length=shape.residual_length)
+            acc[name]["t"].append(time.perf_counter() - t)
+            u = ~obs & valid[i]  # predicted points whose truth the registration has
+            acc[name]["e2"] += float(((res["mean"] - face)[u] ** 2).sum())
+            acc[name]["sd2"] += float((res["sd"][u] ** 2).sum())
+            acc[name]["count"] += int(u.sum())
+            acc[name]["moved"] = max(acc[name]["moved"], res["moved_rms"])
+    rows = [(name, np.sqrt(v["e2"] / v["count"]), np.sqrt(v["sd2"] / v["count"]),
+             v["e2"] / v["sd2"], v["moved"], statistics.median(v["t"])) for name, v in acc.items()]
+    facts = {"faces": k, "held_out": k, "points": n, "modes": int(np.median(modes)),
+             "residual_rms_mm": float(np.sqrt(shape.residual_variance.mean())),
+             "residual_length_mm": shape.residual_length,
+             "model_build_s": statistics.median(t_build), "cli_s": float("nan")}
+    return rows, facts
+
+
 def _cli(model, face, observed, faces):
     """Wall time of one `facecli complete` process on `face` with `observed`."""
     from facecli.formats.mesh import Mesh, write_ply
@@ -109,9 +171,12 @@ def main():
     ap.add_argument("--faces", type=int, default=60)
     ap.add_argument("--held", type=int, default=10)
     ap.add_argument("--step", type=float, default=3.0)
+    ap.add_argument("--build", type=Path, help="leave-one-out on this pipeline build (OUT) "
+                    "instead of simulated faces")
     ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
     a = ap.parse_args()
-    rows, facts = time_complete(a.faces, a.held, a.step)
+    rows, facts = (time_complete_build(a.build) if a.build else
+                   time_complete(a.faces, a.held, a.step))
     print(f"complete: {facts['held_out']} faces held out of models of {facts['faces'] - 1} "
           f"({facts['points']} points, {facts['modes']} modes; LOO residual "
           f"{facts['residual_rms_mm']:.2f} mm RMS per coordinate, correlation length "
@@ -119,8 +184,8 @@ def main():
     print(f"{'scenario':<16}{'rms mm':>9}{'sd mm':>8}{'ratio':>8}{'moved mm':>10}{'time s':>9}")
     for name, rms, sd, ratio, moved, t in rows:
         print(f"{name:<16}{rms:>9.2f}{sd:>8.2f}{ratio:>8.2f}{moved:>10.2f}{t:>9.3f}")
-    print(f"model build (pca + residual) {facts['model_build_s']:.2f} s; one `facecli complete` "
-          f"process {facts['cli_s']:.2f} s")
+    print(f"model build (pca + residual) {facts['model_build_s']:.2f} s"
+          + ("" if a.build else f"; one `facecli complete` process {facts['cli_s']:.2f} s"))
     if a.json:
         print(json.dumps({"rows": rows, "facts": facts}))
 
