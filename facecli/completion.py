@@ -102,6 +102,8 @@ def loo_weights(G, n_modes):
     less their mean a = e_i − S_iᵀ1/(k − 1); the residual is (a − Cᵀ V Λ⁻¹ Vᵀ C G a)ᵀ X.
     One (k − 1) × (k − 1) eigendecomposition per example (a loop over examples, not points).
     """
+    from scipy.linalg import eigh
+
     k = len(G)
     m = max(0, min(int(n_modes), k - 2))
     W = np.zeros((k, k))
@@ -115,8 +117,9 @@ def loo_weights(G, n_modes):
         a[i] = 1.0
         w = a.copy()
         if m > 0:
-            lam, V = np.linalg.eigh(C @ G @ C.T)
-            lam, V = lam[::-1][:m], V[:, ::-1][:, :m]
+            # the top m eigenpairs only (LAPACK's subset solver: k ≫ m costs far less)
+            lam, V = eigh(C @ G @ C.T, subset_by_index=[k - 1 - m, k - 2])
+            lam, V = lam[::-1], V[:, ::-1]
             keep = lam > 1e-12 * max(lam[0], 1e-300)
             lam, V = lam[keep], V[:, keep]
             w -= C.T @ (V @ ((V.T @ (C @ (G @ a))) / lam))
