@@ -133,7 +133,7 @@ MESH_FORMATS = {".ply": "PLY", ".obj": "OBJ", ".wrl": "VRML", ".glb": "glTF", ".
 
 
 def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_VERTICES,
-              atlas=False):
+              atlas=False, unread=None):
     """Read a scan — PLY, OBJ(+MTL), VRML 2.0 (.wrl), glTF 2.0 (.glb, .gltf) or STL, the suffix
     in any case — validate it and resolve its texture.
 
@@ -144,6 +144,8 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
     atlas that Mesh.atlas describes (mesh.texture is None). glTF positions are converted from
     metres to mm (mesh.notes says so); every other format is taken as mm. An embedded glTF
     texture is written to a temporary file (mesh.texture), removed when the process ends.
+    unread: the name of a per-vertex property (`valid`) whose 0 marks vertices whose
+    coordinates mean nothing: they may be NaN or infinite (and are then set to 0).
     """
     path = Path(path)
     if not path.is_file():
@@ -181,6 +183,10 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
     mesh.notes = list(notes)
+    if unread is not None and unread in mesh.props:
+        skip = ~(np.asarray(mesh.props[unread]) > 0)
+        # never read; finite so the checks below hold
+        mesh.vertices = np.where(skip[:, None], 0.0, mesh.vertices)
     _validate(path, mesh)
     if no_texture:
         mesh.texture, mesh.atlas, mesh.colors = None, None, None
