@@ -527,7 +527,7 @@ def test_make_and_build_clean_every_scan_format(tmp_path, stl):
     """check-data takes every suffix; `make all` and `facecli build` run the same `clean` of
     each scan file into OUT/clean/NAME.ply (the colour check reads every format: textured, or
     for STL shape only)."""
-    from facecli.cluster import pipeline
+    from facecli.plan import tasks
     from facecli.formats.dataset import check_dataset
     from facecli.formats.mesh import dataset_colour
 
@@ -543,8 +543,7 @@ def test_make_and_build_clean_every_scan_format(tmp_path, stl):
     cleans = {c for c in made if c[0] == "clean"}
     assert cleans == {("clean", str(data / "scans" / f"{n}{s}"), "-o", str(out / "clean" / f"{n}.ply"))
                       for n, s in want.items()}
-    tasks = pipeline(data, out, found, {}, textured=colour == "textured")
-    assert {t.args for t in tasks} == made
+    assert {tuple(t.args) for t in tasks(data, out, found, {}, textured=colour == "textured")} == made
 
 
 def test_check_data_refuses_two_scan_files_of_one_name_naming_both(tmp_path):

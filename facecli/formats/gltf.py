@@ -418,9 +418,9 @@ def _extract(name, data):
     _EXTRACTED.append(folder)
     while len(_EXTRACTED) > KEEP_EXTRACTED:
         shutil.rmtree(_EXTRACTED.pop(0), ignore_errors=True)
-    path = folder / name
-    path.write_bytes(data)
-    return path
+    tmp_path = folder / name  # a temporary file, removed with its folder
+    tmp_path.write_bytes(data)
+    return tmp_path
 
 
 @atexit.register
