@@ -527,9 +527,9 @@ def test_make_and_build_clean_every_scan_format(tmp_path, stl):
     """check-data takes every suffix; `make all` and `facecli build` run the same `clean` of
     each scan file into OUT/clean/NAME.ply (the colour check reads every format: textured, or
     for STL shape only)."""
-    from facecli.plan import tasks
     from facecli.formats.dataset import check_dataset
     from facecli.formats.mesh import dataset_colour
+    from facecli.plan import tasks
 
     data, out = tmp_path / "data", tmp_path / "out"
     _dataset_of_every_format(data, stl)
