@@ -50,7 +50,7 @@ def simulate(source, n_faces, out, seed=0):
     meshes = [read_mesh(src.registered(n), no_texture=True) for n in names]
     k0, nv = len(meshes), len(meshes[0].vertices)
     valid = np.stack([m.props["valid"] > 0 for m in meshes])
-    aligned = from_paper_layout(align_shapes([m.vertices for m in meshes], valid)["aligned"].read())
+    aligned = from_paper_layout(align_shapes([m.vertices for m in meshes], valid)["aligned"].array())
     images = np.stack([read_image(src.texture(n)) for n in names])  # (k0, H, W, 4) linear
     rng = np.random.default_rng(seed)
     faces = meshes[0].faces

@@ -52,7 +52,7 @@ def loo_residual_variance(data, n_modes, missing=None, sample=None):
     k = store.k
     G = np.zeros((k, k))
     for b in range(store.n_blocks):
-        X = store.read(b).astype(np.float64)
+        X = store.block(b).astype(np.float64)
         X = X - X.mean(0)
         G += X @ X.T
     W = loo_weights(G, n_modes)
@@ -62,12 +62,12 @@ def loo_residual_variance(data, n_modes, missing=None, sample=None):
     sample = None if sample is None else np.asarray(sample)
     for b in range(store.n_blocks):
         cols = store.columns(b)
-        Rb = W @ store.read(b).astype(np.float64)
+        Rb = W @ store.block(b).astype(np.float64)
         if sample is not None:
             hit = (sample >= cols.start) & (sample < cols.stop)
             picked[:, hit] = Rb[:, sample[hit] - cols.start]
         R2 = Rb ** 2
-        seen = np.ones(R2.shape, bool) if miss is None else ~miss.read(b)
+        seen = np.ones(R2.shape, bool) if miss is None else ~miss.block(b)
         total[cols] = np.where(seen, R2, 0.0).sum(0)
         count[cols] = seen.sum(0)
     out = np.full(store.d, np.nan)

@@ -133,9 +133,9 @@ def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False
         miss = _column_store(missing, bool, ColumnStore, tile, int(store.starts[1]))
         if fill_column_mean:
             for b in range(store.n_blocks):
-                X, m = store.read(b).astype(np.float64), miss.read(b)
+                X, m = store.block(b).astype(np.float64), miss.block(b)
                 if m.any():
-                    store.write(b, np.where(m, _column_means(X, m), X))
+                    store.write_block(b, np.where(m, _column_means(X, m), X))
     p = pca_columns(store, miss, variance_fraction)
     basis, fd = disk_array((d, p["coef"].shape[1]))
     for cols, B in basis_blocks(store, p["mean"], p["coef"]):

@@ -5,9 +5,13 @@ Every scratch file is created in the temporary folder (TMPDIR) and unlinked at o
 as long as its open descriptor, so nothing is left behind, even when the process is killed.
 Reads and writes go through os.pread/os.pwrite (the page cache, not the process's memory).
 
-- RowStore (k, *row): one row per scan (raw shapes, textures), read in runs of rows.
+- RowStore (k, *row): one row per scan (raw shapes, textures): write_rows(i, rows),
+  rows(i0, i1), numbered_runs() yielding (i0, rows).
 - ColumnStore (k, d): a data matrix kept as column blocks (k, db), each contiguous on disk,
-  for the Gram-matrix PCA and its EM imputation, which sweep the columns.
+  for the Gram-matrix PCA and its EM imputation, which sweep the columns: write_rows(i0, rows)
+  fills it, block(b) and write_block(b, block) sweep it (ArrayColumns: the same over an array).
+  (An archive's row sources, formats.archive.RowStream and NpzMember, give runs() of row
+  arrays and array(), the whole.)
 - disk_array: an np.memmap of an unlinked scratch file (a model basis (d, m) written block by
   block); facecli.formats.archive streams it into an NPZ without paging it all in.
 - Lazy: a sequence whose items a function reads on demand (one scan's file at a time).
@@ -78,12 +82,12 @@ class RowStore(_Scratch):
     def shape(self):
         return (self.k, *self.row)
 
-    def write(self, i, rows):
+    def write_rows(self, i, rows):
         """Rows i, i+1, … from `rows` (r, *row) (or one row (*row,))."""
         rows = np.ascontiguousarray(rows, self.dtype).reshape(-1, *self.row)
         _pwrite(self.fd, rows, i * self.row_bytes)
 
-    def read(self, i0, i1):
+    def rows(self, i0, i1):
         """Rows i0…i1−1 as a new array (i1 − i0, *row)."""
         i1 = min(i1, self.k)
         buf = _pread(self.fd, (i1 - i0) * self.row_bytes, i0 * self.row_bytes)
@@ -94,11 +98,11 @@ class RowStore(_Scratch):
         per = max(self.row_bytes // self.dtype.itemsize * 8, 1)
         return max(1, (budget or block_bytes()) // per)
 
-    def runs(self, budget=None):
+    def numbered_runs(self, budget=None):
         """(i0, rows) for consecutive runs of rows, in order."""
         step = self.chunk_rows(budget)
         for i0 in range(0, self.k, step):
-            yield i0, self.read(i0, i0 + step)
+            yield i0, self.rows(i0, i0 + step)
 
 
 class ColumnStore(_Scratch):
@@ -135,14 +139,14 @@ class ColumnStore(_Scratch):
             part = np.ascontiguousarray(rows[:, cols], self.dtype)
             _pwrite(self.fd, part, int(self.offsets[b]) + i0 * width * size)
 
-    def read(self, b):
+    def block(self, b):
         """Block b as a new (k, db) array of the store's dtype."""
         cols = self.columns(b)
         n = self.k * (cols.stop - cols.start)
         buf = _pread(self.fd, n * self.dtype.itemsize, int(self.offsets[b]))
         return np.frombuffer(buf, self.dtype).reshape(self.k, -1)
 
-    def write(self, b, block):
+    def write_block(self, b, block):
         _pwrite(self.fd, np.ascontiguousarray(block, self.dtype), int(self.offsets[b]))
 
 
@@ -161,10 +165,10 @@ class ArrayColumns:
     n_blocks = ColumnStore.n_blocks
     columns = ColumnStore.columns
 
-    def read(self, b):
+    def block(self, b):
         return np.array(self.array[:, self.columns(b)])
 
-    def write(self, b, block):
+    def write_block(self, b, block):
         self.array[:, self.columns(b)] = block
 
 

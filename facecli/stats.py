@@ -228,7 +228,7 @@ def sweep(source, X, dtype=np.float64):
     B = np.empty((X.shape[1], d))
     for b in range(store.n_blocks):
         cols = store.columns(b)
-        Yb = np.asarray(store.read(b), np.float64)
+        Yb = np.asarray(store.block(b), np.float64)
         m = Yb.mean(0)
         mean[cols] = m
         B[:, cols] = P @ Yb

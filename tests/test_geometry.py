@@ -134,7 +134,7 @@ def _gpa(shapes, valid=None, scale=False):
     """align's generalized Procrustes: (aligned (k, n, 3), mean (n, 3), scales (k,))."""
     valid = np.ones(shapes.shape[:2], bool) if valid is None else valid
     out = align_shapes(shapes, valid, scale=scale)
-    return from_paper_layout(out["aligned"].read()), out["mean"], out["scales"]
+    return from_paper_layout(out["aligned"].array()), out["mean"], out["scales"]
 
 
 def test_generalized_procrustes_removes_pose_keeps_size():

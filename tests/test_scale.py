@@ -223,7 +223,7 @@ def test_column_pca_with_missing_entries_equals_the_in_memory_em():
         assert _relative(got[key], want[key]) < 1e-9, key
     assert _relative(basis, want["basis"]) < 1e-9
     # the imputed values were written back: the store now holds the completed data
-    filled = np.concatenate([store.read(b) for b in range(store.n_blocks)], axis=1)
+    filled = np.concatenate([store.block(b) for b in range(store.n_blocks)], axis=1)
     assert np.abs(filled[missing] - X[missing]).max() < 0.3
     assert np.array_equal(filled[~missing], start[~missing])
 

@@ -82,7 +82,7 @@ class PartData:
                 store = RowStore(self.d, (m,), np.float64)
                 j = 0
                 for run in basis.runs(max(1, block_bytes() // (8 * max(m, 1)))):
-                    store.write(j, run)
+                    store.write_rows(j, run)
                     j += len(run)
                 basis = store
             self.model = basis
@@ -91,15 +91,15 @@ class PartData:
     def _basis_rows(self, a, e):
         if isinstance(self.model, RowStore):
             p = self.p
-            return np.concatenate([self.model.read(a + c * p, e + c * p) for c in range(3)])
+            return np.concatenate([self.model.rows(a + c * p, e + c * p) for c in range(3)])
         return np.asarray(self.model, np.float64)[_coords(a, e, self.p)]
 
     def sweep(self):
         """Blocks in point order: (a, e, X (k, 3(e − a)) completed float64 vectors of points
         a…e−1 (x, y, z columns), invalid (k, e − a) bool)."""
         for b, (a, e) in enumerate(self.ranges):
-            X = np.array(self.store.read(b), np.float64)
-            invalid = self.valid.read(b) == 0
+            X = np.array(self.store.block(b), np.float64)
+            invalid = self.valid.block(b) == 0
             if self.model is not None and invalid.any():
                 rows = np.flatnonzero(invalid.any(1))
                 fill = self.mean[_coords(a, e, self.p)] + self.params[rows] @ \

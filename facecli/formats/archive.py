@@ -15,7 +15,7 @@ FORMAT_VERSION = 1
 class RowStream:
     """An array too large to hold, given as consecutive runs of rows: shape, dtype, and
     `runs()` yielding arrays (r, *shape[1:]) whose rows add up to shape[0]. write_npz writes it
-    run by run; `read()` assembles it (small cases only)."""
+    run by run; `array()` assembles it (small cases only)."""
 
     def __init__(self, shape, dtype, runs):
         self.shape, self.dtype, self._runs = tuple(shape), np.dtype(dtype), runs
@@ -25,7 +25,7 @@ class RowStream:
     def runs(self):
         return self._runs()
 
-    def read(self):
+    def array(self):
         return np.concatenate(list(self.runs())) if self.shape[0] else \
             np.zeros(self.shape, self.dtype)
 
@@ -108,7 +108,7 @@ class NpzMember:
     """One array of an NPZ archive, read run by run of rows (never whole unless asked).
 
     shape, dtype and ndim as the array's; runs(rows) yields consecutive (r, *shape[1:]) arrays;
-    read() the whole array. A float array with NaN or infinite values raises InputError (naming
+    array() the whole array. A float array with NaN or infinite values raises InputError (naming
     the file and key) when the run holding them is read.
     """
 
@@ -135,7 +135,7 @@ class NpzMember:
         from facecli.outofcore import block_bytes
 
         if self.fortran or self.ndim == 0:
-            yield self.read()
+            yield self.array()
             return
         row = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
         rows = rows or max(1, block_bytes() // max(row, 1))
@@ -150,7 +150,7 @@ class NpzMember:
                 self._check(run)
                 yield run
 
-    def read(self):
+    def array(self):
         with np.load(self.path, allow_pickle=False) as z:
             a = z[self.key]
         self._check(a)

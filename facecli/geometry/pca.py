@@ -49,7 +49,7 @@ def pca_columns(store, missing=None, variance_fraction=0.98, em_iterations=100, 
     incomplete = np.zeros(k, bool)
     if missing is not None:
         for b in range(missing.n_blocks):
-            incomplete |= missing.read(b).any(1)
+            incomplete |= missing.block(b).any(1)
     mean, G, sumsq, _ = _sweep(store)
     for _ in range(em_iterations if incomplete.any() else 1):
         coef, var, total = _modes(G, sumsq, store.d, variance_fraction)
@@ -71,7 +71,7 @@ def basis_blocks(store, mean, coef):
     (db, m)) with basis = (X − mean)ᵀ coef."""
     for b in range(store.n_blocks):
         cols = store.columns(b)
-        yield cols, (store.read(b).astype(np.float64) - mean[cols]).T @ coef
+        yield cols, (store.block(b).astype(np.float64) - mean[cols]).T @ coef
 
 
 def _sweep(store):
@@ -81,7 +81,7 @@ def _sweep(store):
     mean, G, sumsq = np.empty(d), np.zeros((k, k)), 0.0
     for b in range(store.n_blocks):
         cols = store.columns(b)
-        X = store.read(b).astype(np.float64)
+        X = store.block(b).astype(np.float64)
         mu = X.mean(0)
         mean[cols] = mu
         Xc = X - mu
@@ -107,7 +107,7 @@ def _fill(store, missed, mean, fits, G, sumsq):
     change = 0.0
     for b, hit, Bh, (r, c) in missed.blocks():
         cols = store.columns(b)
-        X = store.read(b).astype(np.float64)
+        X = store.block(b).astype(np.float64)
         fill = mean[cols][hit[c]] + _rowdots(Bh, c, fits, r)
         if rounded:
             fill = fill.astype(store.dtype).astype(np.float64)  # as it will be stored
@@ -125,7 +125,7 @@ def _fill(store, missed, mean, fits, G, sumsq):
         sumsq += float(((old + delta) ** 2 - old ** 2).sum())
         X[rows[r], hit[c]] += delta
         mean[cols.start + hit] += dbar
-        store.write(b, X)
+        store.write_block(b, X)
     return mean, G, sumsq, change
 
 
@@ -157,7 +157,7 @@ class _MissedRows:
         self.index = []  # (block, hit, first basis row, first entry, entries)
         nb = ne = 0
         for b in range(store.n_blocks):
-            mis = missing.read(b)[rows]
+            mis = missing.block(b)[rows]
             hit = np.flatnonzero(mis.any(0))
             if len(hit):
                 n = int(np.count_nonzero(mis[:, hit]))
@@ -168,20 +168,20 @@ class _MissedRows:
         #: Σ over each example's missing entries of (x − x̄) times the basis row: (n, m)
         self.missing_part = np.zeros((len(rows), self.m))
         for b, hit, b0, e0, _ in self.index:
-            r, c = np.nonzero(missing.read(b)[rows][:, hit])
-            self.entries.write(e0, np.c_[r, c])
+            r, c = np.nonzero(missing.block(b)[rows][:, hit])
+            self.entries.write_rows(e0, np.c_[r, c])
             cols = store.columns(b)
-            Xc = store.read(b)[:, hit].astype(np.float64) - mean[cols][hit]
+            Xc = store.block(b)[:, hit].astype(np.float64) - mean[cols][hit]
             Bh = Xc.T @ coef
-            self.basis.write(b0, Bh)
+            self.basis.write_rows(b0, Bh)
             self.missing_part += sparse.csr_matrix(
                 (Xc[rows[r], c], (r, c)), shape=(len(rows), len(hit))) @ Bh
 
     def blocks(self):
         """(block, hit (h,), basis rows (h, m), (examples (e,), columns among hit (e,)))."""
         for b, hit, b0, e0, n in self.index:
-            rc = self.entries.read(e0, e0 + n)
-            yield b, hit, self.basis.read(b0, b0 + len(hit)), (rc[:, 0], rc[:, 1])
+            rc = self.entries.rows(e0, e0 + n)
+            yield b, hit, self.basis.rows(b0, b0 + len(hit)), (rc[:, 0], rc[:, 1])
 
     def gram_product(self, P, active):
         """Σ over each active example's missing entries of Bm_iᵀ (Bm_i p_i): (len(active), m)

@@ -26,7 +26,7 @@ def _store_rows(items, k, dtype):
             store = RowStore(k, row.shape, dtype)
         elif row.shape != store.row:
             raise ValueError(f"item {i} has shape {row.shape}, item 0 {store.row}")
-        store.write(i, row)
+        store.write_rows(i, row)
     return store
 
 
@@ -57,20 +57,20 @@ def align_shapes(shapes, valid, scale=False, tol=1e-9, max_iter=100):
         elif s.shape != raw.row or v.shape != ok.row:
             raise ValueError(f"shape {i} is {s.shape} with {v.shape} flags, shape 0 "
                              f"{raw.row} with {ok.row}")
-        raw.write(i, s)
-        ok.write(i, v)
+        raw.write_rows(i, s)
+        ok.write_rows(i, v)
     n = raw.row[0]
-    mean = raw.read(0, 1)[0].copy()
+    mean = raw.rows(0, 1)[0].copy()
     size0 = None
     if scale:
-        sizes = [np.sqrt(((s - s.mean(0)) ** 2).sum()) for _, run in raw.runs() for s in run]
+        sizes = [np.sqrt(((s - s.mean(0)) ** 2).sum()) for _, run in raw.numbered_runs() for s in run]
         size0 = float(np.mean(sizes))
 
     def fits(target):
         """The transforms onto `target`, and Σ w·aligned, Σ w, Σ aligned (for the next mean)."""
         tr, wsum_x, wsum, plain = [], np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3))
-        for i0, run in raw.runs():
-            w = _weights(ok.read(i0, i0 + len(run)))
+        for i0, run in raw.numbered_runs():
+            w = _weights(ok.rows(i0, i0 + len(run)))
             for s, wi in zip(run, w):
                 R, c, t = rigid_fit(s, target, wi, scale)
                 a = c * s @ R.T + t
@@ -100,13 +100,13 @@ def align_shapes(shapes, valid, scale=False, tol=1e-9, max_iter=100):
     t = np.stack([t[2] for t in tr])
 
     def aligned_runs():
-        for i0, run in raw.runs():
+        for i0, run in raw.numbered_runs():
             sl = slice(i0, i0 + len(run))
             pts = s[sl, None, None] * np.einsum("kij,knj->kni", R[sl], run) + t[sl, None]
             yield to_paper_layout(pts)
 
     sq = 0.0
-    for i0, run in raw.runs():
+    for i0, run in raw.numbered_runs():
         sl = slice(i0, i0 + len(run))
         pts = s[sl, None, None] * np.einsum("kij,knj->kni", R[sl], run) + t[sl, None]
         sq += float(((pts - mean) ** 2).sum())
@@ -138,8 +138,8 @@ def stack_textures(images, mask):
         if im.shape[:2] != mask.shape:
             raise ValueError(f"image {i} is {im.shape[1]}x{im.shape[0]}, the first "
                              f"{mask.shape[1]}x{mask.shape[0]}")
-        tex.write(i, linear_to_srgb(im[mask, :3]))
-        ok.write(i, im[mask, 3] > 0.5)
+        tex.write_rows(i, linear_to_srgb(im[mask, :3]))
+        ok.write_rows(i, im[mask, 3] > 0.5)
     return tex, ok
 
 
@@ -166,8 +166,8 @@ def align_textures(textures, valid, tol=1e-7, max_iter=100):
         and the gains and offsets."""
         acc, wsum = np.zeros((q, 3)), np.zeros(q)
         gain, offset = np.ones((k, 3)), np.zeros((k, 3))
-        for i0, run in T.runs():
-            w = V.read(i0, i0 + len(run))
+        for i0, run in T.numbered_runs():
+            w = V.rows(i0, i0 + len(run))
             for j, (x, ok) in enumerate(zip(run, w)):
                 x = x.astype(np.float64)
                 if mean is not None:
@@ -192,20 +192,20 @@ def align_textures(textures, valid, tol=1e-7, max_iter=100):
             break
     # one last fit onto the final mean
     gain, offset = np.ones((k, 3)), np.zeros((k, 3))
-    for i0, run in T.runs():
-        w = V.read(i0, i0 + len(run))
+    for i0, run in T.numbered_runs():
+        w = V.rows(i0, i0 + len(run))
         for j, (x, ok) in enumerate(zip(run, w)):
             gain[i0 + j], offset[i0 + j] = gain_offset(x[ok].astype(np.float64), mean[ok])
 
     def aligned_runs():
-        for i0, run in T.runs():
+        for i0, run in T.numbered_runs():
             sl = slice(i0, i0 + len(run))
             a = run * gain[sl, None] + offset[sl, None]
             yield np.ascontiguousarray(a.transpose(0, 2, 1), np.float32).reshape(len(run), -1)
 
     out = {"mean": mean, "gain": gain, "offset": offset}
     if arrays:
-        out["aligned"] = T.read(0, k) * gain[:, None] + offset[:, None]
+        out["aligned"] = T.rows(0, k) * gain[:, None] + offset[:, None]
     else:
         out["aligned"] = RowStream((k, 3 * q), np.float32, aligned_runs)
     return out
@@ -229,9 +229,9 @@ def align(shapes, valid, faces, uv, names, scale=False, images=None, min_coverag
     k = len(shapes)
     res = align_shapes(shapes, valid, scale=scale)
     ok = res["valid"]
-    missing_points = sum(int((~run).sum()) for _, run in ok.runs())
+    missing_points = sum(int((~run).sum()) for _, run in ok.numbered_runs())
     arrays = {"names": names, "shapes": res["aligned"],
-              "valid": RowStream(ok.shape, bool, lambda: (run for _, run in ok.runs())),
+              "valid": RowStream(ok.shape, bool, lambda: (run for _, run in ok.numbered_runs())),
               "mean_shape": to_paper_layout(res["mean"][None])[0],
               "rotations": res["rotations"], "scales": res["scales"],
               "translations": res["translations"], "faces": faces, "uv": uv,
@@ -246,10 +246,10 @@ def align(shapes, valid, faces, uv, names, scale=False, images=None, min_coverag
         arrays.update({
             "textures": tres["aligned"],
             "texture_valid": RowStream(tvalid.shape, bool,
-                                       lambda: (run for _, run in tvalid.runs())),
+                                       lambda: (run for _, run in tvalid.numbered_runs())),
             "mean_texture": tres["mean"].T.ravel(),
             "texture_gain": tres["gain"], "texture_offset": tres["offset"],
             "texture_mask": mask})
         report.update({"texels": int(mask.sum()),
-                       "missing_texels": sum(int((~run).sum()) for _, run in tvalid.runs())})
+                       "missing_texels": sum(int((~run).sum()) for _, run in tvalid.numbered_runs())})
     return arrays, report
