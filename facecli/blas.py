@@ -1,42 +1,32 @@
-"""OpenBLAS threads for the commands that should not use them.
+"""One OpenBLAS thread for the commands that gain nothing from more.
 
-evaluate makes thousands of small matrix products, which threads slow down (3× on a shared
-2-core machine), and its figures then do not depend on the machine's core count. The per-scan
-stages (clean, annotate-import, register, prune, crop, texwarp, the registration figure, the
-landmark commands) run side by side under `make -j` or on Dask workers: their small products
-gain nothing from a second thread, whose busy-waiting cost register 0.5 s of CPU per scan
-(3.80 -> 3.29 s, the same wall time; docs/accuracy.md). stats makes hundreds of small SVDs
-and r × r products: on the loaded 2-core machine one thread took its 120-face bench from
-14.5 s to 4.6 s wall (7.2 -> 2.4 s CPU; docs/statistics.md).
+Which commands those are is facecli.cli.COMMANDS's to say (ONE_THREAD_COMMANDS there);
+here: setting the count for a whole process before numpy loads OpenBLAS (one_thread_process),
+and for a block of code in a running one (one_blas_thread). The measurements behind the
+choice are in docs/accuracy.md and docs/statistics.md.
 """
 
 import contextlib
 import glob
 import os
 
-# the commands (argv after `facecli`) whose stage runs with one OpenBLAS thread (the
-# `stage(one_thread=True)` ones; a test holds the two lists equal): as a process of its own,
-# such a command starts with OPENBLAS_NUM_THREADS=1 (one_thread_process), because OpenBLAS
-# starts its threads when numpy and scipy load it, and their spinning there cost each stage's
-# process 0.1 s of CPU before one_blas_thread could stop them (crop 0.42 -> 0.28 s)
-ONE_THREAD_COMMANDS = (("clean",), ("annotate-import",), ("register",), ("prune",), ("crop",),
-                       ("texwarp",), ("landmark-prior",), ("landmark-auto",),
-                       ("landmark-consensus",), ("render", "registration"), ("stats",))
 
-
-def one_thread_process(argv, environ=os.environ):
-    """Before numpy is imported: for a command of ONE_THREAD_COMMANDS (argv: the words after
-    the program's name) set OPENBLAS_NUM_THREADS=1 in `environ`, unless the user chose a count
-    there; returns whether it did. one_blas_thread then leaves the count as it is."""
-    if "OPENBLAS_NUM_THREADS" in environ or not one_thread_command(argv):
+def one_thread_process(argv, commands, environ=os.environ):
+    """Before numpy is imported: for a command of `commands` (argv prefixes, tuples of the
+    words after the program's name; argv: those words) set OPENBLAS_NUM_THREADS=1 in
+    `environ`, unless the user chose a count there; returns whether it did. OpenBLAS starts
+    its threads when numpy and scipy load it, and their spinning cost each stage's process
+    0.1 s of CPU before one_blas_thread could stop them. one_blas_thread then leaves the count
+    as it is."""
+    if "OPENBLAS_NUM_THREADS" in environ or not one_thread_command(argv, commands):
         return False
     environ["OPENBLAS_NUM_THREADS"] = "1"
     return True
 
 
-def one_thread_command(argv):
-    """Whether argv (the words after the program's name) runs one of ONE_THREAD_COMMANDS."""
-    return any(tuple(argv[:len(c)]) == c for c in ONE_THREAD_COMMANDS)
+def one_thread_command(argv, commands):
+    """Whether argv (words) starts with one of `commands` (tuples of words)."""
+    return any(tuple(argv[:len(c)]) == tuple(c) for c in commands)
 
 
 def _openblas_setters():

@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 import facecli.blas as blas
-from facecli.cli import main
+from facecli.cli import ONE_THREAD_COMMANDS, main
 
 
 def _counts():
@@ -40,6 +40,8 @@ def test_the_users_choice_of_threads_is_left_alone(monkeypatch, two_threads):
     (["crop", "missing.ply", "--template", "missing.ply", "-o", "out.ply"], True),
     (["register", "t.ply", "t.json", "s.ply", "s.json", "-o", "out.ply"], True),
     (["texwarp", "s.ply", "s.json", "--template", "t.ply", "--registered", "r.ply", "-o", "o.exr"], True),
+    (["render", "registration", "r.ply", "s.ply", "-o", "o.png"], True),
+    (["render", "figures", "m.npz", "-o", "figs"], False),
     (["align", "missing.ply", "-o", "out.npz"], False),
 ])
 def test_the_per_scan_stages_run_with_one_thread_and_the_all_scan_steps_keep_theirs(
@@ -58,23 +60,17 @@ def test_the_per_scan_stages_run_with_one_thread_and_the_all_scan_steps_keep_the
     assert bool(entered) == one_thread, result.output
 
 
-def _one_thread_commands(group, prefix=()):
-    """The argv prefixes of every command whose stage runs with one thread."""
+def test_every_one_thread_entry_names_a_command():
+    # a misspelt or renamed command in COMMANDS's one-thread field would silently run threaded
     import click
 
-    found = set()
-    for name in group.list_commands(None):
-        command = group.get_command(None, name)
-        if isinstance(command, click.Group):
-            found |= _one_thread_commands(command, prefix + (name,))
-        elif getattr(command.callback, "one_thread", False):
-            found.add(prefix + (name,))
-    return found
-
-
-def test_the_process_start_list_is_the_one_thread_stages():
-    # a stage made one_thread without its process starting with one thread (or the reverse)
-    assert set(blas.ONE_THREAD_COMMANDS) == _one_thread_commands(main)
+    for words in ONE_THREAD_COMMANDS:
+        command = main
+        for word in words:
+            assert isinstance(command, click.Group), words
+            command = command.get_command(None, word)
+            assert command is not None, words
+        assert not isinstance(command, click.Group), words
 
 
 @pytest.mark.parametrize("argv, expected", [
@@ -84,10 +80,11 @@ def test_the_process_start_list_is_the_one_thread_stages():
 ])
 def test_a_one_thread_stage_process_starts_with_one_openblas_thread(argv, expected):
     environ = {}
-    assert blas.one_thread_process(argv, environ) == (expected is not None)
+    assert blas.one_thread_process(argv, ONE_THREAD_COMMANDS, environ) == (expected is not None)
     assert environ.get("OPENBLAS_NUM_THREADS") == expected
     chosen = {"OPENBLAS_NUM_THREADS": "2"}
-    assert not blas.one_thread_process(argv, chosen) and chosen == {"OPENBLAS_NUM_THREADS": "2"}
+    assert not blas.one_thread_process(argv, ONE_THREAD_COMMANDS, chosen)
+    assert chosen == {"OPENBLAS_NUM_THREADS": "2"}
 
 
 def test_the_program_sets_it_before_the_command_imports_numpy(tmp_path):

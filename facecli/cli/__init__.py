@@ -13,22 +13,34 @@ import click
 
 from facecli import __version__
 
-# every command: (its module in facecli.cli, the click command's name there). A command's
-# module is imported when the command runs (or `--help` lists them all), so that a per-scan
-# stage's process does not import (nor, without bytecode caches, compile) the other commands'
-# modules (issue 10, throughput).
+# every command: (its module in facecli.cli, the click command's name there, where it runs with
+# one OpenBLAS thread: True, False, or the names of those of its subcommands that do). A
+# command's module is imported when the command runs (or `--help` lists them all), so that a
+# per-scan stage's process does not import (nor, without bytecode caches, compile) the other
+# commands' modules. One thread: the per-scan stages run side by side under `make -j` or on
+# Dask workers, and their small matrix products gain nothing from a second thread, which only
+# spins (facecli.blas); stats makes hundreds of small SVDs.
 COMMANDS = {
-    "clean": ("pipeline", "clean"), "annotate-import": ("pipeline", "annotate_import"),
-    "register": ("pipeline", "register"), "prune": ("pipeline", "prune"),
-    "crop": ("pipeline", "crop"), "texwarp": ("pipeline", "texwarp"),
-    "align": ("pipeline", "align"), "pca": ("pipeline", "pca_command"),
-    "synth": ("use", "synth"), "project": ("use", "project"), "complete": ("complete", "complete"),
-    "check-data": ("use", "check_data"), "simulate": ("use", "simulate"),
-    "render": ("render", "render"), "view": ("view", "view"), "evaluate": ("evaluate", "evaluate"),
-    "export": ("export", "export"), "build": ("build", "build"),
-    "landmark-prior": ("auto", "landmark_prior"), "landmark-auto": ("auto", "landmark_auto"),
-    "landmark-consensus": ("auto", "landmark_consensus"), "stats": ("stats", "stats"),
+    "clean": ("pipeline", "clean", True),
+    "annotate-import": ("pipeline", "annotate_import", True),
+    "register": ("pipeline", "register", True), "prune": ("pipeline", "prune", True),
+    "crop": ("pipeline", "crop", True), "texwarp": ("pipeline", "texwarp", True),
+    "align": ("pipeline", "align", False), "pca": ("pipeline", "pca_command", False),
+    "synth": ("use", "synth", False), "project": ("use", "project", False),
+    "complete": ("complete", "complete", False),
+    "check-data": ("use", "check_data", False), "simulate": ("use", "simulate", False),
+    "render": ("render", "render", ("registration",)), "view": ("view", "view", False),
+    "evaluate": ("evaluate", "evaluate", False), "export": ("export", "export", False),
+    "build": ("build", "build", False),
+    "landmark-prior": ("auto", "landmark_prior", True),
+    "landmark-auto": ("auto", "landmark_auto", True),
+    "landmark-consensus": ("auto", "landmark_consensus", True),
+    "stats": ("stats", "stats", True),
 }
+# the same as argv prefixes (the words after `facecli`), for facecli.blas
+ONE_THREAD_COMMANDS = tuple((name,) if one is True else (name, sub)
+                            for name, (_, _, one) in COMMANDS.items() if one
+                            for sub in ((None,) if one is True else one))
 
 
 class _Commands(click.Group):
@@ -39,7 +51,7 @@ class _Commands(click.Group):
 
     def get_command(self, ctx, name):
         if name not in self.commands and name in COMMANDS:
-            module, attr = COMMANDS[name]
+            module, attr, _ = COMMANDS[name]
             self.add_command(getattr(importlib.import_module(f"facecli.cli.{module}"), attr), name)
         return super().get_command(ctx, name)
 

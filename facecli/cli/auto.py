@@ -38,7 +38,7 @@ def _template(template, template_landmarks):
 @opt.output("Landmark prior JSON (docs/formats.md).")
 @click.option("--iterations", default=AUTO_ITERATIONS, show_default=True,
               type=click.IntRange(1, 500), help="Non-rigid ICP iterations per registration.")
-@stage(one_thread=True)
+@stage
 def landmark_prior(template, template_landmarks, annotated, output, iterations):
     """Locate every annotated scan's landmarks on TEMPLATE (the cleaned template scan and its
     landmark JSON), for landmark-auto.
@@ -82,7 +82,7 @@ def landmark_prior(template, template_landmarks, annotated, output, iterations):
 @click.argument("template_landmarks", type=opt.PathArg)
 @click.argument("registered", nargs=-1, type=opt.PathArg)
 @opt.output("Landmark JSON of the template (\"source\": \"consensus\"), for register.")
-@stage(one_thread=True)
+@stage
 def landmark_consensus(template, template_landmarks, registered, output):
     """The template's landmarks where the annotated scans' own lie on it (docs/method.md).
 
@@ -152,7 +152,7 @@ def landmark_consensus(template, template_landmarks, registered, output):
                    "worse than this.")
 @click.option("--iterations", default=AUTO_ITERATIONS, show_default=True,
               type=click.IntRange(1, 500), help="Non-rigid ICP iterations of the registration.")
-@stage(one_thread=True)
+@stage
 def landmark_auto(scan, template, prior_path, output, max_confidence, iterations):
     """Find SCAN's nine landmarks without a landmark file.
 

@@ -28,7 +28,7 @@ from facecli.errors import FaceCliError, InputError, LandmarkError
 @opt.units("mm", "The scan's length unit; it is converted to mm. annotate-import reads this "
                  "from the cleaned PLY and converts the landmarks alike. A glTF scan is "
                  "read in mm already (converted from the format's metres): leave it at mm.")
-@stage(one_thread=True)
+@stage
 def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
           max_vertices, max_texels, units):
     """Clean a raw scan (PLY, OBJ+MTL, VRML .wrl, glTF .glb/.gltf or STL) into OUTPUT.ply
@@ -104,7 +104,7 @@ def _units_hint(vertices):
                    "swap: relabel them left for right first (a file annotated from the "
                    "subject's point of view); ignore: skip the label checks (the face's "
                    "shape is still checked).")
-@stage(one_thread=True)
+@stage
 def annotate_import(landmarks, mesh_path, output, max_distance, units, left_right):
     """Import a landmark file (.pp, .csv, .json, .mrk.json, .fcsv) onto MESH as canonical JSON.
 
@@ -158,7 +158,7 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
                    "the landmark pairs within this root-mean-square distance, as hand-placed "
                    "landmarks are about a millimetre off (0: the exact interpolant, as the "
                    "paper's method always uses).")
-@stage(one_thread=True)
+@stage
 def register(template, template_landmarks, scan, scan_landmarks, output, refine, landmark_rms):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
 
@@ -212,7 +212,7 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
                    "texture image of its own.")
 @opt.max_texels()
 @opt.output("Pruned template PLY; its landmarks go beside it as .json.")
-@stage(one_thread=True)
+@stage
 def prune(registrations, template, template_landmarks, texture_size, max_texels, output):
     """Prune the template to the extent present in every scan.
 
@@ -287,7 +287,7 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
 @click.option("--template", required=True, type=opt.PathArg,
               help="The pruned template (from `facecli prune`).")
 @opt.output("The registration cropped to the pruned template.")
-@stage(one_thread=True)
+@stage
 def crop(registration, template, output):
     """Crop a registration against the full template to the pruned template's vertices."""
     from facecli.provenance import record
@@ -323,7 +323,7 @@ def crop(registration, template, output):
               help="Texture size WxH (default: the template's texture image size).")
 @opt.max_texels()
 @opt.output("Warped texture: EXR (float, linear RGB, alpha = mask); a PNG preview beside it.")
-@stage(one_thread=True)
+@stage
 def texwarp(scan, scan_landmarks, template, template_landmarks, registered, method, size,
             max_texels, output):
     """Warp the texture of (cleaned) SCAN into the template's texture space.

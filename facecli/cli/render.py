@@ -212,7 +212,7 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
                    "registration puts the template's.")
 @click.option("--allow-outside", is_flag=True,
               help="Allow texture paths that leave the scan's folder.")
-@stage(one_thread=True)
+@stage
 def render_registration(registered, scan, output, max_distance, landmarks_path, template_path,
                         allow_outside):
     """Registration check: REGISTERED (a registration, in SCAN's frame) over SCAN, coloured by

@@ -38,17 +38,18 @@ def warn(message):
     click.echo(message, err=True)
 
 
-def stage(func=None, *, atomic=True, one_thread=False):
+def stage(func=None, *, atomic=True):
     """Decorate a command: -q option, one-line errors with their exit codes, timing.
 
     With atomic (the default) the command runs inside facecli.formats.atomic.all_or_nothing():
     when it fails or is interrupted, the outputs it had written are removed again (the viewer,
-    which saves files on request while it runs, is not atomic). With one_thread (the per-scan
-    stages) it runs with one OpenBLAS thread (facecli.blas.one_blas_thread). The command
+    which saves files on request while it runs, is not atomic). A command that
+    facecli.cli.COMMANDS marks for one thread (the per-scan stages) runs with one OpenBLAS
+    thread (facecli.blas.one_blas_thread). The command
     returns its report line (or None). Exit codes: facecli.errors.
     """
     if func is None:
-        return functools.partial(stage, atomic=atomic, one_thread=one_thread)
+        return functools.partial(stage, atomic=atomic)
 
     @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
     @functools.wraps(func)
@@ -59,7 +60,7 @@ def stage(func=None, *, atomic=True, one_thread=False):
         name = _command_name(func)
         _quiet[0] = quiet
         group = all_or_nothing() if atomic else contextlib.nullcontext()
-        if one_thread:
+        if _one_thread(click.get_current_context(silent=True)):
             from facecli.blas import one_blas_thread
 
             group = _both(group, one_blas_thread())
@@ -104,8 +105,20 @@ def stage(func=None, *, atomic=True, one_thread=False):
         if message:
             say(f"{message} [{time.perf_counter() - start:.2f} s]")
 
-    wrapper.one_thread = one_thread  # facecli.blas.ONE_THREAD_COMMANDS lists these
     return wrapper
+
+
+def _one_thread(ctx):
+    """Whether the command of click context `ctx` (None: not run by click) is one of
+    facecli.cli.ONE_THREAD_COMMANDS: the names from the group down to it."""
+    from facecli.blas import one_thread_command
+    from facecli.cli import ONE_THREAD_COMMANDS
+
+    words = []
+    while ctx is not None and ctx.parent is not None:
+        words.append(ctx.info_name)
+        ctx = ctx.parent
+    return bool(words) and one_thread_command(words[::-1], ONE_THREAD_COMMANDS)
 
 
 @contextlib.contextmanager

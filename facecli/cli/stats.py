@@ -30,7 +30,7 @@ MAX_ITERATIONS = 99_999  # the permutations are held: (iterations + 1) × k int3
 @click.option("--part", type=click.Choice(["shape", "texture"]), default="shape",
               show_default=True, help="The response: the aligned shapes (mm) or textures.")
 @click.option("--no-figures", is_flag=True, help="Skip the rendered figures (figures/*.png).")
-@stage(one_thread=True)  # small SVDs and r × r products: a second thread only spins
+@stage
 def stats(aligned, covariates, formula, out, iterations, ss_type, seed, part, no_figures):
     """Test the terms of --formula on the faces of ALIGNED (aligned.npz): per term df, SS (mm²,
     summed over every coordinate), MS, R², F, Z and a permutation p-value by residual
