@@ -13,8 +13,8 @@ ALIGN_OPTS ?=
 PCA_OPTS ?=
 EVALUATE_OPTS ?=
 # how many annotated scans (the first by name, besides the template) give the template's
-# consensus landmarks (a first registration pass each; it cut the error by 3 % from the exact
-# TPS, and no longer helps since register's smoothing start: docs/accuracy.md); 0, the
+# consensus landmarks (a first registration pass each; 3 % less error from the exact TPS,
+# REGISTER_OPTS="--landmark-rms 0", none from the default smoothing start: docs/accuracy.md); 0, the
 # default: the template's manual landmarks, so that editing one scan re-registers only that
 # scan (design.md)
 CONSENSUS_SCANS ?= 0

@@ -1,5 +1,5 @@
-"""Registration variants against ground truth, on a finished `make all` build (issue 9, items 2
-and 4: what was tried to cut the dense correspondence error; docs/accuracy.md has the numbers).
+"""Registration variants against ground truth, on a finished `make all` build (what each option
+gives for the dense correspondence error; docs/accuracy.md has the numbers).
 
     .venv/bin/python bench/registration_study.py --data DATA --out OUT [--refine 20,40]
         [--consensus-rounds 2] [--oracle]

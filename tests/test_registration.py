@@ -112,7 +112,7 @@ def test_consensus_template_landmarks_cut_the_error_on_simpop(simpop_build, tmp_
     to the exact ones than the manual ones (measured 0.67 against 1.29 mm), and, registered
     from with the exact TPS (--landmark-rms 0), they cut the error of simpop03, 06 and 12
     (full template: 1.55 -> 1.41 mm). (The default's smoothing warp takes out the same template noise
-    without the other scans: from it the consensus no longer helps, docs/accuracy.md.)"""
+    without the other scans: from it the consensus does not help, docs/accuracy.md.)"""
     from facecli.cli.files import read_landmark_json
     from facecli.stages.register import register
 

@@ -280,13 +280,6 @@ def fit_observed(basis, mean, x, missing):
     return np.linalg.lstsq(normal, basis.T @ r, rcond=1e-10)[0]
 
 
-def gram_pca(X, variance_fraction):
-    """Mean (d,), basis (d, m), variances (m,) and total variance of the rows of X (k, d),
-    through the k × k Gram matrix (no d × d matrix anywhere; see _modes)."""
-    p = pca(X, variance_fraction)
-    return p["mean"], p["basis"], p["variance"], p["total_variance"]
-
-
 def gain_offset(x, y):
     """Per-channel least-squares gain and offset taking colours x (q, c) onto y (q, c):
     y ≈ gain · x + offset. Returns (gain (c,), offset (c,)).

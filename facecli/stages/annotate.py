@@ -99,12 +99,6 @@ def swap_left_right(points):
     return P[[_I[MIRRORED_NAMES.get(n, n)] for n in LANDMARK_NAMES]]
 
 
-def check_left_right(points, mesh_vertices=None):
-    """check_landmarks(points) (kept for callers of the former left/right-only check; the mesh is
-    no longer needed: the frame comes from the eye and mouth corners)."""
-    check_landmarks(points, "check")
-
-
 def snap_landmarks(points, mesh, max_distance=MAX_DISTANCE_MM, frame_fix=None, check=True):
     """Snap (9, 3) landmark points onto the surface of `mesh`.
 

@@ -8,9 +8,9 @@ where on the template its own landmarks lie; the refinement does not keep the la
 so that location tells something the template's annotation does not, and the mean over the
 scans cancels the annotators' noise. Registering again with the mean as the template's
 landmarks is groupwise correspondence that keeps the template's shape, topology and texture
-space (docs/method.md, "Consensus template landmarks"; docs/accuracy.md measures it: since
-register's refinement starts from a smoothing spline, which takes out the same noise from the
-template and the scan alone, it no longer helps).
+space (docs/method.md, "Consensus template landmarks"; docs/accuracy.md measures it: from
+register's default start, a smoothing spline, which takes out the same noise from the
+template and the scan alone, it does not help).
 
 Plain functions on arrays; lengths in mm.
 """
