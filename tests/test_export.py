@@ -358,6 +358,43 @@ def test_exported_faces_open_in_meshlab_with_their_texture(ply_faces, suffix):
     assert mesh.has_wedge_tex_coord() or mesh.has_vertex_tex_coord()
 
 
+def test_exported_ply_carries_blenders_s_t_and_says_its_units(ply_faces):
+    """Blender's PLY importer makes a UV layer from s/t only (not MeshLab's texture_u/texture_v,
+    checked with bpy 5.0.1); both pairs, equal, and a `units mm` comment. Bugs caught: the s/t
+    pair missing or different, or read back as two stray per-vertex props."""
+    from facecli.formats.mesh import read_mesh
+
+    path = ply_faces / "face_mode1_+2sd.ply"
+    head = path.read_bytes().split(b"end_header")[0].decode()
+    assert "comment units mm (millimetres)" in head
+    names = [ln.split()[-1] for ln in head.splitlines() if ln.startswith("property double")]
+    assert names[:7] == ["x", "y", "z", "texture_u", "texture_v", "s", "t"]
+    m = read_mesh(path, no_texture=True)
+    assert set(m.props) == set() and m.uv.shape == (1200, 2)
+    body = np.frombuffer(path.read_bytes().split(b"end_header\n", 1)[1][:1200 * 56], "<f8")
+    rows = body.reshape(1200, 7)
+    assert np.array_equal(rows[:, 3:5], rows[:, 5:7]) and np.allclose(rows[:, 3:5], m.uv)
+
+
+def test_export_units_m_writes_metres_and_says_so(small, ply_faces, tmp_path):
+    """--units m: the same faces ÷ 1000 in the PLY and the OBJ, each saying `units m` (a face
+    came into Blender 158 m tall); --units is for --format ply only."""
+    import trimesh
+
+    from facecli.formats.mesh import read_mesh
+
+    export(small / "model.npz", tmp_path / "face.ply", "--format", "ply", "--modes", "1",
+           "--sd", "2", "--units", "m")
+    for suffix in (".ply", ".obj"):
+        mm = trimesh.load(ply_faces / f"face_mode1_+2sd{suffix}", process=False).vertices
+        m = trimesh.load(tmp_path / f"face_mode1_+2sd{suffix}", process=False).vertices
+        np.testing.assert_allclose(m, mm / 1000, atol=2e-6)
+        assert b"units m (metres)" in (tmp_path / f"face_mode1_+2sd{suffix}").read_bytes()[:4000]
+    assert 0.05 < np.ptp(read_mesh(tmp_path / "face.ply", no_texture=True).vertices, 0).max() < 1
+    res = run_cli("export", small / "model.npz", "-o", tmp_path / "s.h5", "--units", "m")
+    assert res.returncode == 1 and "--format ply only" in one_line_error(res)
+
+
 def test_ply_export_of_a_shape_only_model_has_no_texture(small, tmp_path):
     export(small / "shape_only.npz", tmp_path / "face.ply", "--format", "ply", "--modes", "1")
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(

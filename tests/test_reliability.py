@@ -808,7 +808,7 @@ def mesh_files(tmp_path_factory):
               texture_name="t.png")
     data = (d / "b.ply").read_bytes()
     start = data.index(b"end_header\n") + len(b"end_header\n")
-    stride, nv = 8 * 5 + 1, len(MESH_V)  # double x y z u v, uchar valid
+    stride, nv = 8 * 7 + 1, len(MESH_V)  # double x y z texture_u texture_v s t, uchar valid
     face_start = start + stride * nv
     out = {"b.ply": (data, start + stride * np.arange(1, nv + 1),
                      face_start + 13 * np.arange(1, len(MESH_F) + 1), True)}

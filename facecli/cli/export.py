@@ -25,11 +25,14 @@ SUFFIX = {"statismo": ".h5", "bfm": ".h5", "ply": ".ply"}
               help="ply: the first K modes (default 3; 0: the mean face only).")
 @click.option("--sd", type=opt.Finite(0, opt.MAX_SD, lo_open=True),
               help="ply: each mode at ±X standard deviations (default 3).")
+@click.option("--units", type=click.Choice(["mm", "m"]),
+              help="ply: the faces' coordinates in millimetres (the default, as facecli works) "
+                   "or metres (Blender's unit: a face 0.2 m tall, not 200 m).")
 @click.option("--landmarks", "landmarks_path", type=opt.PathArg,
               help="bfm: also store these landmarks of the template (OUT/template/"
                    "template.json), placed on the mean shape, as the file's landmarks.")
 @stage
-def export(model_path, output, fmt, part, modes, sd, landmarks_path):
+def export(model_path, output, fmt, part, modes, sd, units, landmarks_path):
     """Export MODEL (model.npz) for other tools: statismo and Basel (BFM) HDF5 files, or the
     mean and ±k s.d. faces as textured PLY and OBJ (see docs/formats.md, "Exports")."""
     from facecli import export as ex
@@ -38,7 +41,8 @@ def export(model_path, output, fmt, part, modes, sd, landmarks_path):
     if output.suffix != SUFFIX[fmt]:  # exactly: scalismo opens only names ending in .h5
         raise FaceCliError(f"-o {output}: --format {fmt} writes a {SUFFIX[fmt]} file")
     if fmt != "ply":
-        for name, value in (("--model", part), ("--modes", modes), ("--sd", sd)):
+        for name, value in (("--model", part), ("--modes", modes), ("--sd", sd),
+                            ("--units", units)):
             if value is not None:
                 raise FaceCliError(f"{name} applies to --format ply only")
     if landmarks_path is not None and fmt != "bfm":
@@ -46,7 +50,7 @@ def export(model_path, output, fmt, part, modes, sd, landmarks_path):
     model = AppearanceModel.load(model_path)
     if fmt == "ply":
         return _faces(model, model_path, output, part, 3 if modes is None else modes,
-                      3.0 if sd is None else sd)
+                      3.0 if sd is None else sd, units or "mm")
 
     from facecli.formats.statismo import write_bfm, write_statismo
 
@@ -87,12 +91,13 @@ def _landmarks(model, path):
     return dict(zip(LANDMARK_NAMES, points))
 
 
-def _faces(model, model_path, output, part, modes, sd):
-    """--format ply: the mode faces as PLY + OBJ (+ MTL and PNG with a texture model)."""
+def _faces(model, model_path, output, part, modes, sd, units):
+    """--format ply: the mode faces as PLY + OBJ (+ MTL and PNG with a texture model), their
+    coordinates in `units` ("mm" or "m")."""
     from facecli import export as ex
     from facecli.cli.files import model_record, write_mesh
     from facecli.formats.images import write_image
-    from facecli.formats.mesh import Mesh
+    from facecli.formats.mesh import UNITS_COMMENT, Mesh
     from facecli.formats.obj import write_obj
     from facecli.provenance import record
     from facecli.render import fill_outside_mask
@@ -102,8 +107,9 @@ def _faces(model, model_path, output, part, modes, sd):
         raise FaceCliError(f"{model_path}: has no {part} model (has: {', '.join(model.parts())})")
     labels, vertices, images = ex.mode_faces(model, part, modes, sd)
     faces, uv = ex.topology(model)
-    prov = record("export", {"format": "ply", "model": part, "modes": modes, "sd": sd},
-                  [model_path], [model_record(model)])
+    prov = record("export", {"format": "ply", "model": part, "modes": modes, "sd": sd,
+                             "units": units}, [model_path], [model_record(model)])
+    scale = 0.001 if units == "m" else 1.0
     for i, label in enumerate(labels):
         ply = output.with_name(ex.face_file_stem(output.stem, label) + ".ply")
         texture = None
@@ -113,8 +119,11 @@ def _faces(model, model_path, output, part, modes, sd):
             # Blender or MeshLab filter the texture (the colour model samples it the same way)
             write_image(png, fill_outside_mask(images[i]))
             texture = png.name
-        write_mesh(ply, Mesh(vertices[i], faces, uv if texture else None), prov, texture)
-        write_obj(ply.with_suffix(".obj"), vertices[i], faces, uv if texture else None,
-                  texture_name=texture, comments=["facecli export", f"model {part}"])
+        write_mesh(ply, Mesh(vertices[i] * scale, faces, uv if texture else None), prov, texture,
+                   units)
+        write_obj(ply.with_suffix(".obj"), vertices[i] * scale, faces, uv if texture else None,
+                  texture_name=texture, comments=["facecli export", f"model {part}",
+                                                  UNITS_COMMENT[units]])
     what = "mean" if len(labels) == 1 else f"mean and {len(labels) - 1} mode faces"
-    return f"export: {output.parent / output.name}: {what} of the {part} model (PLY, OBJ)"
+    return (f"export: {output.parent / output.name}: {what} of the {part} model (PLY, OBJ, "
+            f"{'metres' if units == 'm' else 'mm'})")

@@ -19,12 +19,13 @@ def provenance_of(mesh):
     return from_ply_comments(mesh.comments)
 
 
-def write_mesh(path, mesh, prov, texture_name=None):
-    """Write a PLY with its provenance record (and a TextureFile reference when named)."""
+def write_mesh(path, mesh, prov, texture_name=None, units="mm"):
+    """Write a PLY with its provenance record (and a TextureFile reference when named);
+    units: what the vertices are in (formats.mesh.write_ply)."""
     from facecli.formats.mesh import write_ply
     from facecli.provenance import to_ply_comments
 
-    write_ply(path, mesh, texture_name=texture_name, comments=to_ply_comments(prov))
+    write_ply(path, mesh, texture_name=texture_name, comments=to_ply_comments(prov), units=units)
 
 
 def read_landmark_json(path):

@@ -375,10 +375,10 @@ def _read_ply(path, max_vertices):
             raise ValueError(f"no vertex property {c!r}")
     V = np.stack([vert.pop(c) for c in "xyz"], axis=1).astype(np.float64)
     uv = None
-    for a, b in UV_NAMES:
-        if a in vert and b in vert:
-            uv = np.stack([vert.pop(a), vert.pop(b)], axis=1).astype(np.float64)
-            break
+    for a, b in UV_NAMES:  # the first pair present; the others (facecli writes s/t beside
+        if a in vert and b in vert:  # texture_u/texture_v, for Blender) are not props
+            pair = np.stack([vert.pop(a), vert.pop(b)], axis=1).astype(np.float64)
+            uv = pair if uv is None else uv
     colors = _ply_colors(vert, types.get("vertex", {}))
     face = tables.get("face", {})
     polys = face.get("vertex_indices", face.get("vertex_index"))
@@ -726,11 +726,18 @@ def _read_ply_ascii(body, elements):
     return tables
 
 
-def write_ply(path, mesh, *, texture_name=None, comments=(), single=False, float_props=False):
+# the header line that says the coordinates' unit (every PLY facecli writes has one)
+UNITS_COMMENT = {"mm": "units mm (millimetres)", "m": "units m (metres)"}
+
+
+def write_ply(path, mesh, *, texture_name=None, comments=(), single=False, float_props=False,
+              units="mm"):
     """Write `mesh` as binary little-endian PLY, atomically.
 
-    Vertices as double (float when `single`, as scanners write them) x, y, z; texture_u/texture_v
-    (NaN where missing) when `mesh.uv` is set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
+    Vertices as double (float when `single`, as scanners write them) x, y, z in `units` ("mm",
+    or "m" for an export: the caller scales them), said in a `comment units …` line;
+    texture_u/texture_v (MeshLab's names) and the same again as s/t (Blender's, which reads no
+    other) (NaN where missing) when `mesh.uv` is set; every entry of `mesh.props` as a per-vertex property (uchar when named `valid`,
     `border` or `boundary`, else double); `mesh.colors` as uchar red/green/blue (sRGB, as
     MeshLab writes them); with seams (`mesh.faces_uv`) every corner's texture coordinate as the
     face list `texcoord` (float, u v per corner, as MeshLab writes wedge texture coordinates);
@@ -743,8 +750,8 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False, float
     fields = [("x", real), ("y", real), ("z", real)]
     cols = [V[:, 0], V[:, 1], V[:, 2]]
     if mesh.uv is not None:
-        fields += [("texture_u", real), ("texture_v", real)]
-        cols += [mesh.uv[:, 0], mesh.uv[:, 1]]
+        fields += [("texture_u", real), ("texture_v", real), ("s", real), ("t", real)]
+        cols += [mesh.uv[:, 0], mesh.uv[:, 1], mesh.uv[:, 0], mesh.uv[:, 1]]
     if mesh.colors is not None:
         rgb = np.round(np.clip(np.asarray(mesh.colors, np.float64), 0.0, 1.0) * 255.0)
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -767,6 +774,7 @@ def write_ply(path, mesh, *, texture_name=None, comments=(), single=False, float
     head = ["ply", "format binary_little_endian 1.0"]
     if texture_name:
         head.append(f"comment TextureFile {texture_name}")
+    head.append(f"comment {UNITS_COMMENT[units]}")
     head += [f"comment {c}" for c in comments]
     if any("\n" in h or "\r" in h for h in head):
         raise OutputError(f"{path}: a texture name or comment holds a line break")
