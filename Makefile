@@ -35,6 +35,8 @@ include $(dir $(lastword $(MAKEFILE_LIST)))plan.mk
 VENV := .venv
 PY := $(VENV)/bin/python
 FACECLI := $(VENV)/bin/facecli
+# facecli's messages name an option as make users set it (CLEAN_OPTS="--no-texture": facecli/hints.py)
+export FACECLI_HINTS := make
 STAMP := $(VENV)/.installed-stamp
 
 # --- what a dataset may not smuggle into a recipe -------------------------------------------

@@ -21,6 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# facecli's messages as a facecli user reads them (make test's environment has make's form;
+# the builds the tests run through make or facecli build set their own: facecli/hints.py)
+os.environ.pop("FACECLI_HINTS", None)
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 SIMPOP = SHARED / "simpop_dev"

@@ -184,3 +184,22 @@ def test_help_documents_every_command_and_option():
     docs = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
     for name in top:  # the user documentation names every command
         assert f"facecli {name}" in docs or f"`{name}`" in docs, f"{name} is in no README/docs page"
+
+
+def test_a_hint_names_the_option_as_the_user_sets_it(monkeypatch):
+    """facecli.hints: the command line's option, make's variable (the Makefile exports
+    FACECLI_HINTS=make) or build's option; the variable of the running command's stage when not
+    given. Bugs caught: a make user told `--no-texture`, a build user told `CLEAN_OPTS=…`."""
+    from facecli import hints
+
+    monkeypatch.delenv("FACECLI_HINTS", raising=False)
+    monkeypatch.setattr(hints, "running", ["register"])
+    assert hints.option_hint("--no-texture", "CLEAN_OPTS") == "--no-texture"
+    monkeypatch.setenv("FACECLI_HINTS", "make")
+    assert hints.option_hint("--no-texture", "CLEAN_OPTS") == 'CLEAN_OPTS="--no-texture"'
+    assert hints.option_hint("--max-vertices N") == 'REGISTER_OPTS="--max-vertices N"'
+    with hints.build_form():
+        assert hints.option_hint("--no-texture", "CLEAN_OPTS") == '--clean-opts "--no-texture"'
+        assert hints.option_hint("--units m", "ANNOTATE_OPTS") == '--annotate-opts "--units m"'
+    monkeypatch.setattr(hints, "running", ["render"])  # no stage option variable: the option
+    assert hints.option_hint("--max-vertices N") == "--max-vertices N"

@@ -12,6 +12,7 @@ from facecli.formats.images import read_image, write_image
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 
 from conftest import curved_patch
+from make_support import facecli_command
 
 # ------------------------------------------------------------------------- EXR colour space
 
@@ -484,6 +485,16 @@ def test_a_dataset_mixing_colour_and_none_is_refused_naming_the_scans_without(si
     assert f"{mixed}/scans/face03.ply, {mixed}/scans/face04.ply;" in first
     assert "face01" not in first and "Traceback" not in res.stderr
     assert not out.exists() or not any((out / d).exists() for d in ("clean", "full"))
+    # the fix named as each user sets it: make's variable, build's option, clean's option
+    assert 'clean with CLEAN_OPTS="--no-texture" for a shape-only model' in first
+    cli = subprocess.run([*facecli_command(), "check-data", str(mixed), "--colour",
+                          str(tmp_path / "colour.mk")], capture_output=True,
+                         text=True)
+    assert cli.returncode == 3 and "clean with --no-texture for a shape-only" in cli.stderr
+    build = subprocess.run([*facecli_command(), "build", str(mixed), str(out), "--dry-run"],
+                           capture_output=True, text=True)
+    assert build.returncode == 3, build.stderr
+    assert 'clean with --clean-opts "--no-texture" for a shape-only' in build.stderr
 
 
 def test_prune_texture_size_option_defaults_to_the_librarys_size():

@@ -673,7 +673,13 @@ def test_check_data_accepts_a_good_dataset(tmp_path):
         (tmp_path / f).write_text("")
     (tmp_path / "template.txt").write_text("b\n")
     res = cli("check-data", tmp_path)
-    assert res.exit_code == 0 and "2 scans with landmarks, template b" in res.stderr, res.stderr
+    assert res.exit_code == 0 and "2 scans, each with a landmark file, template b" in res.stderr, res.stderr
+    (tmp_path / "landmarks/a.pp").unlink()  # the count is of the landmark files (was: of scans)
+    (tmp_path / "scans/c.stl").write_text("")
+    res = cli("check-data", tmp_path)
+    assert res.exit_code == 0, res.stderr
+    assert ("3 scans, 1 with a landmark file, 2 to be landmarked automatically (landmark-auto), "
+            "template b") in res.stderr, res.stderr
 
 
 # -------------------------------------------------------- a failing command leaves nothing

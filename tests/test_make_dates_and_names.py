@@ -94,7 +94,7 @@ def test_landmarks_in_metres_on_a_millimetre_scan_name_metres_and_the_fix(tmp_pa
                           "-o", str(tmp_path / "lm.json")], capture_output=True, text=True)
     assert res.returncode != 0 and len(res.stderr.strip().splitlines()) == 1
     assert "looks like metres" in res.stderr and "scan is in millimetres" in res.stderr
-    assert "annotate-import --units m" in res.stderr and 'ANNOTATE_OPTS="--units m"' in res.stderr
+    assert "annotate-import's --units m" in res.stderr and "ANNOTATE_OPTS" not in res.stderr
     assert not (tmp_path / "lm.json").exists()
 
 

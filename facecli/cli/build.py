@@ -3,7 +3,7 @@
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.runner import run_command, say, stage
+from facecli.cli.runner import run_build_command, say, stage
 from facecli.errors import FaceCliError
 from facecli.plan import CONSENSUS_SCANS, OPTION_VARS, PLAN
 
@@ -77,11 +77,13 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     dataset = check_dataset(data, template)
     opts = {var: stage_opts[var] for var in OPTION_VARS}
     from facecli.formats.mesh import dataset_colour
+    from facecli.hints import build_form
 
     # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
     no_texture = "--no-texture" in opts["CLEAN_OPTS"].split()
     allow_outside = "--allow-outside" in opts["CLEAN_OPTS"].split()  # as make passes it to check-data
-    textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
+    with build_form():  # its message names --clean-opts
+        textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
     if not textured:
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
                                                       if no_texture else "") +
@@ -117,7 +119,7 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
 
     try:
         with client:
-            failed, done = cluster.run(client, tasks, run_command, uuid.uuid4().hex[:8], retries,
+            failed, done = cluster.run(client, tasks, run_build_command, uuid.uuid4().hex[:8], retries,
                                        progress)
     finally:
         if local is not None:

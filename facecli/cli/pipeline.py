@@ -80,13 +80,16 @@ def _units_hint(vertices):
     it may be in; else ''."""
     import numpy as np
 
+    from facecli.hints import option_hint
+
     extent = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0
     if extent <= 0 or 50.0 <= extent <= 3000.0:
         return ""
     for unit, f in (("cm", 10.0), ("m", 1000.0)):
         if 50.0 <= extent * f <= 3000.0:
             return (f"the scan is only {extent:.3g} mm across; if it is in "
-                    f"{'centimetres' if unit == 'cm' else 'metres'}, clean it with --units {unit}")
+                    f"{'centimetres' if unit == 'cm' else 'metres'}, clean it with "
+                    f"{option_hint(f'--units {unit}', 'CLEAN_OPTS')}")
     return f"the scan is {extent:.3g} mm across, which is not a face scan's size"
 
 

@@ -58,6 +58,9 @@ def stage(func=None, *, atomic=True):
 
         start = time.perf_counter()
         name = _command_name(func)
+        from facecli import hints
+
+        hints.running[0] = name.split()[1] if len(name.split()) > 1 else None
         _quiet[0] = quiet
         group = all_or_nothing() if atomic else contextlib.nullcontext()
         if _one_thread(click.get_current_context(silent=True)):
@@ -195,6 +198,15 @@ def _quiet_signals():
 
 
 _ONE_AT_A_TIME = threading.Lock()  # one command at a time per process: commands keep process state
+
+
+def run_build_command(args, *upstream):
+    """run_command for a task of `facecli build`: its messages name options as build takes
+    them (--clean-opts "…": facecli.hints)."""
+    from facecli.hints import build_form
+
+    with build_form():
+        return run_command(args, *upstream)
 
 
 def run_command(args, *upstream):

@@ -197,8 +197,11 @@ def check_data(data, template, colour_file, allow_outside):
         _warn_future(found["scans"].values())
         write_text(colour_file, f"COLOUR := {colour}\n")
         note = "; every scan carries colour" if colour == "textured" else "; no scan carries colour"
-    return (f"check-data: {data}: {len(found['names'])} scans with landmarks, "
-            f"template {found['template']}" + note)
+    k, marked = len(found["names"]), len(found["landmarks"])
+    landmarks = ("each with a landmark file" if marked == k else
+                 f"{marked} with a landmark file, {k - marked} to be landmarked automatically "
+                 "(landmark-auto)")
+    return f"check-data: {data}: {k} scans, {landmarks}, template {found['template']}" + note
 
 
 @click.command()

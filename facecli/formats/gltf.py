@@ -123,10 +123,11 @@ def _read(path, max_vertices, check_count, no_texture, allow_outside):
     textures = {p[4] for p in parts if p[4] is not None}
     if len(textures) > 1 and not no_texture:
         from facecli.errors import InputError
+        from facecli.hints import option_hint
 
         raise InputError(f"{path}: {len(textures)} base-colour textures for its primitives; "
                          "facecli reads one texture per scan (merge them into one image, or use "
-                         "--no-texture)")
+                         f"{option_hint('--no-texture')})")
     texture = next(iter(textures), None)
     uv = faces_uv = uv_table = None
     if any(p[2] is not None for p in parts):

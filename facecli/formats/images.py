@@ -10,6 +10,7 @@ import numpy as np
 
 from facecli.errors import InputError, LimitError, OutputError
 from facecli.formats.atomic import atomic_path
+from facecli.hints import option_hint
 from facecli.limits import MAX_TEXELS  # noqa: F401  (the readers' default)
 
 CHUNK_VALUES = 1 << 24  # values decoded at a time: memory beyond the output stays ~64 MB
@@ -80,7 +81,7 @@ def _decode(path, max_size, linear, rgb, keep):
         w, h, nch = spec.width, spec.height, spec.nchannels
         if max(w, h) > max_size:
             raise LimitError(f"{path}: image {w}x{h} exceeds {max_size} texels "
-                             "per side (raise it with --max-texels)")
+                             f"per side (raise it with {option_hint('--max-texels N')})")
         if w <= 0 or h <= 0 or nch <= 0:
             raise InputError(f"{path}: empty image ({w}x{h}, {nch} channels)")
         colour = 1 if nch < 3 else 3  # grey, grey + alpha; RGB, RGBA
@@ -136,7 +137,7 @@ def compose_atlas(atlas, max_size=MAX_TEXELS):
     if max(W, H) > max_size:
         raise LimitError(f"{atlas['regions'][0][0]}: the atlas of {len(atlas['regions'])} "
                          f"textures would be {W}x{H}, over {max_size} texels per side (raise it "
-                         "with --max-texels)")
+                         f"with {option_hint('--max-texels N')})")
     out = np.zeros((H, W, 3), np.float32)
     for path, (x, y, w, h) in atlas["regions"]:
         img = read_image(path, max_size, rgb=True)

@@ -16,6 +16,7 @@ import numpy as np
 
 from facecli.errors import InputError, LimitError, OutputError
 from facecli.formats.atomic import atomic_path
+from facecli.hints import option_hint
 from facecli.limits import MAX_VERTICES  # noqa: F401  (the reader's default)
 
 MAX_HEADER_BYTES = 16 << 20  # a PLY header longer than this is refused
@@ -249,8 +250,8 @@ def dataset_colour(paths, allow_outside=False):
                                                         if len(without) > 5 else "")
     raise InputError(f"{len(without)} of {len(kinds)} scans carry no colour (no texture image "
                      f"with texture coordinates, no vertex colours): {listed}; a model needs "
-                     "colour on every scan, or on none (clean with --no-texture, e.g. "
-                     "CLEAN_OPTS=--no-texture, for a shape-only model)")
+                     "colour on every scan, or on none (clean with "
+                     f"{option_hint('--no-texture', 'CLEAN_OPTS')} for a shape-only model)")
 
 
 def _reason(e):
@@ -285,10 +286,10 @@ def _resolve_referenced(scan_path, name, allow_outside=False, base=None, what="t
             raise InputError(f"{scan_path}: empty {what} file name")
         if not allow_outside and (Path(name).is_absolute() or not target.is_relative_to(folder)):
             raise InputError(f"{scan_path}: {what} path {name!r} leaves the scan's folder "
-                             "(use --allow-outside to permit it)")
+                             f"(use {option_hint('--allow-outside')} to permit it)")
         if not target.is_file():
             raise InputError(f"{scan_path}: {what} file {name!r} not found "
-                             "(use --no-texture to clean the shape only)")
+                             f"(use {option_hint('--no-texture')} to clean the shape only)")
     except (ValueError, OSError) as e:  # a NUL byte, a name too long, a loop of symlinks
         raise InputError(f"{scan_path}: bad {what} path {name!r} ({_reason(e)})") from None
     return target
@@ -329,10 +330,10 @@ def _validate(path, mesh):
 def _check_count(path, n, max_vertices, faces=0):
     if n > max_vertices:
         raise LimitError(f"{path}: {n} vertices exceed the limit of {max_vertices} "
-                         "(raise it with --max-vertices)")
+                         f"(raise it with {option_hint('--max-vertices N')})")
     if faces > FACES_PER_VERTEX * max_vertices:
         raise LimitError(f"{path}: {faces} faces exceed the limit of {FACES_PER_VERTEX} × "
-                         f"{max_vertices} (raise it with --max-vertices)")
+                         f"{max_vertices} (raise it with {option_hint('--max-vertices N')})")
 
 
 # ----------------------------------------------------------------------------------------- PLY
@@ -897,7 +898,7 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
         listed = "; ".join(f"{', '.join(repr(m) for m in ms)}: {t.name}" for t, ms in textures.items())
         raise InputError(f"{path}: {len(textures)} textures for its materials ({listed}); this "
                          "command reads one texture per scan (merge them into one image, or use "
-                         "--no-texture)")
+                         f"{option_hint('--no-texture')})")
     mesh.atlas = _pack_atlas(mesh, T, material, VT, list(textures.items()),
                              {m: i for i, m in enumerate(names)})
     return mesh, None

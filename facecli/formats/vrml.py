@@ -23,6 +23,8 @@ import re
 
 import numpy as np
 
+from facecli.hints import option_hint
+
 MAX_DEPTH = 200  # nesting of nodes and lists
 MAX_INSTANCES = 1_000_000  # node instances visited while the scene graph is flattened
 NUMERIC_LISTS = {b"point", b"coordIndex", b"texCoordIndex", b"color", b"colorIndex",
@@ -441,7 +443,8 @@ def read_vrml(path, max_vertices, check_count):
         if len(distinct) > 1:
             raise InputError(f"{path}: {len(distinct)} textures for its shapes "
                              f"({', '.join(repr(u) for u in distinct[:4])}); facecli reads one "
-                             "texture per scan (merge them into one image, or use --no-texture)")
+                             "texture per scan (merge them into one image, or use "
+                             f"{option_hint('--no-texture')})")
         texname = distinct[0]
     # texture coordinates of shapes that show no texture are no texture coordinates
     corners = np.concatenate([p[2] if (p[4] is not None or not urls) else np.full_like(p[2], np.nan)

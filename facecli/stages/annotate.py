@@ -69,13 +69,15 @@ def check_units(points, units="mm", mesh_vertices=None):
     want = f"a face measures {lo:g}–{hi:g} mm (mean of the two)"
     if guess and guess[0] != units:
         looks = f"{measured}, {want}: the file looks like {_unit_name(guess[0])}, not {_unit_name(units)}"
+        from facecli.hints import option_hint
+
         fix = f"--units {guess[0]}"
         if mesh_vertices is not None and _scan_in_mm(mesh_vertices):
             raise LandmarkError(f"{looks}, while its scan is in millimetres: convert the landmark "
-                                f"file alone with `facecli annotate-import {fix}` (make: "
-                                f"ANNOTATE_OPTS=\"{fix}\")")
-        raise LandmarkError(f"{looks}: convert with {fix}, and give `facecli clean` the same "
-                            f"(make: CLEAN_OPTS=\"{fix}\", which annotate-import follows)")
+                                f"file alone with annotate-import's "
+                                f"{option_hint(fix, 'ANNOTATE_OPTS')}")
+        raise LandmarkError(f"{looks}: clean the scan with {option_hint(fix, 'CLEAN_OPTS')} "
+                            "(annotate-import follows it)")
     raise LandmarkError(f"{measured} ({_unit_name(units)}), {want}: not a face in mm, cm or m "
                         "(wrong file, or landmarks at the wrong places?)")
 
