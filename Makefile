@@ -60,7 +60,10 @@ UNSAFE_CHARS := ! " $(HASH) $$ % & ' $(LPAREN) $(RPAREN) * + $(COMMA) : ; < = > 
 safe_word = $(if $(and $(filter 1,$(words $1)),$(filter x$(strip $1)x,x$1x),$(filter-out -%,$1),\
   $(if $(strip $(foreach c,$(UNSAFE_CHARS),$(findstring $c,$1))),,ok)),$1)
 
-$(foreach v,DATA OUT,$(if $(call safe_word,$($v)),,$(error $v='$($v)': a path make cannot use\
+# each checked by its own text, $(value …), before anything expands it: a value such as
+# OUT='o$(shell …)' (on the command line or from the environment: make expands such values)
+# would otherwise run its command in the very check
+$(foreach v,DATA OUT,$(if $(call safe_word,$(value $v)),,$(error $v='$(value $v)': a path make cannot use\
   safely (spaces, quotes, brackets, $$ % * ? : ; = # \ and the like): use letters, digits, . _ - /)))
 # outputs inside the dataset could overwrite its files (and the dataset inside OUT be cleaned away)
 real_path = $(or $(realpath $1),$(abspath $1))
@@ -86,8 +89,8 @@ TEMPLATE_LINE := $(strip $(call decode_blanks,$(firstword $(foreach l,$(subst $(
   $(call encode_blanks,$(subst $(CR),,$(TEMPLATE_TEXT)))),$(if $(strip $(call decode_blanks,\
   $(call line_text,$l))),$(call line_text,$l))))))
 ifneq ($(filter command line environment override,$(origin TEMPLATE)),)
-ifeq ($(call safe_word,$(TEMPLATE)),)
-$(error TEMPLATE='$(TEMPLATE)': not a NAME make can use safely (letters, digits, . _ -))
+ifeq ($(call safe_word,$(value TEMPLATE)),)
+$(error TEMPLATE='$(value TEMPLATE)': not a NAME make can use safely (letters, digits, . _ -))
 endif
 TEMPLATE_OPTION := --template $(TEMPLATE)
 else
@@ -113,8 +116,8 @@ MARKED := $(filter-out $(AUTO_NAMES),$(NAMES))
 ANNOTATED := $(filter-out $(AUTO_NAMES) $(TEMPLATE),$(NAMES))
 strip_digits = $(if $1,$(call strip_digits_,$1,0 1 2 3 4 5 6 7 8 9))
 strip_digits_ = $(if $2,$(call strip_digits_,$(subst $(firstword $2),,$1),$(wordlist 2,10,$2)),$1)
-ifneq ($(words $(CONSENSUS_SCANS))x$(call strip_digits,$(CONSENSUS_SCANS)),1x)
-$(error CONSENSUS_SCANS='$(CONSENSUS_SCANS)': want a number of scans (0: no consensus))
+ifneq ($(words $(value CONSENSUS_SCANS))x$(call strip_digits,$(value CONSENSUS_SCANS)),1x)
+$(error CONSENSUS_SCANS='$(value CONSENSUS_SCANS)': want a number of scans (0: no consensus))
 endif
 CONSENSUS_NAMES := $(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED))
 
@@ -123,18 +126,27 @@ CONSENSUS_NAMES := $(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED))
 # shape only (no $(OUT)/textures, no texture or combined model); a mix is an error naming the
 # scans without colour. CLEAN_OPTS=--no-texture asks for shape only. Which it is, check-data
 # --colour writes into COLOUR_FILE (facecli's fixed text, never a dataset's): an included
-# makefile, so make writes it first (after creating .venv) and reads it on a restart.
+# makefile, so make writes it first (after creating .venv) and reads it on a restart. It is read
+# as text first, as the option stamps are, and included only when it is absent (make writes it)
+# or holds one of check-data's two lines exactly: a build folder from someone else may hold
+# anything there, and make code in it would run (`$(shell …)`) as it is read.
 NO_TEXTURE := $(filter --no-texture,$(CLEAN_OPTS))
 COLOUR_FILE := $(OUT)/.colour.mk
 BUILD_GOALS := $(filter-out clean test test-fast lint bench sample-data venv check-data plan,\
   $(or $(MAKECMDGOALS),all))
+same_text = $(and $(findstring x$1x,x$2x),$(findstring x$2x,x$1x))
+colour_of = $(firstword $(foreach c,textured shape,$(if $(call same_text,$1,COLOUR := $c),$c)))
 COLOUR := shape
 ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
 ifeq ($(NO_TEXTURE),)
-include $(COLOUR_FILE)
-ifeq ($(filter textured shape,$(COLOUR)),)
-$(error $(COLOUR_FILE): COLOUR='$(COLOUR)', want textured or shape: remove the file)
+ifneq ($(wildcard $(COLOUR_FILE)),)
+COLOUR_READ := $(if $(wildcard $(COLOUR_FILE)/.),,$(call colour_of,$(file <$(COLOUR_FILE))))
+ifeq ($(COLOUR_READ),)
+$(error $(COLOUR_FILE): not the file make writes there (COLOUR := textured, or shape): remove it)
 endif
+endif
+include $(COLOUR_FILE)
+COLOUR := $(or $(COLOUR_READ),shape)
 endif
 endif
 $(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/$n%))) | $(STAMP)
@@ -181,8 +193,8 @@ venv: $(STAMP)
 # (about 0.035 s each, 0.2 s per scan's chain); a module edited later is compiled in memory
 BYTECODE = $(PY) -m compileall -q facecli
 
-ifeq ($(filter install check skip,$(SYSTEM_DEPS)),)
-$(error SYSTEM_DEPS='$(SYSTEM_DEPS)': want install, check or skip)
+ifneq ($(filter-out install check skip,$(value SYSTEM_DEPS))$(filter-out 1,$(words $(value SYSTEM_DEPS))),)
+$(error SYSTEM_DEPS='$(value SYSTEM_DEPS)': want install, check or skip)
 endif
 $(STAMP): pyproject.toml constraints.txt scripts/system-deps.sh
 	$(if $(filter install,$(SYSTEM_DEPS)),sh scripts/system-deps.sh)
@@ -217,9 +229,9 @@ plan: $(STAMP)
 # at REF, in turn, three rounds (bench/chain_ab.py: a machine's speed drifts, so only runs side
 # by side compare)
 BASELINE ?=
-ifneq ($(strip $(BASELINE)),)
-ifeq ($(call safe_word,$(BASELINE)),)
-$(error BASELINE='$(BASELINE)': not a git commit, branch or tag name make can use safely)
+ifneq ($(strip $(value BASELINE)),)
+ifeq ($(call safe_word,$(value BASELINE)),)
+$(error BASELINE='$(value BASELINE)': not a git commit, branch or tag name make can use safely)
 endif
 endif
 bench: $(STAMP)

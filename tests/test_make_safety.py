@@ -145,6 +145,60 @@ def test_paths_make_cannot_use_are_refused_before_anything_runs(tmp_path, var, b
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
 
 
+@pytest.mark.parametrize("where", ["command line", "environment"])
+@pytest.mark.parametrize("var", ["OUT", "DATA", "TEMPLATE", "CONSENSUS_SCANS", "SYSTEM_DEPS"])
+def test_a_variable_holding_make_code_is_refused_before_the_code_runs(tmp_path, no_marker, var,
+                                                                      where):
+    """make expands a variable's value when it is used: OUT='o$(shell …)' (or TEMPLATE=, …) ran
+    its command in the very check that refuses it. The check reads the text ($(value …)), and
+    the refusal quotes the text, unexpanded."""
+    data = _dataset(tmp_path / "data")
+    code = f"$(shell touch {MARKER})"
+    values = {"DATA": str(data), "OUT": str(tmp_path / "out")}
+    hostile = {"OUT": f"{tmp_path}/o{code}", "DATA": f"{data}{code}", "TEMPLATE": f"face01{code}",
+               "CONSENSUS_SCANS": f"0{code}", "SYSTEM_DEPS": f"check {code}"}[var]
+    env = {}
+    if where == "environment":
+        env[var] = hostile
+        values.pop(var, None)
+    else:
+        values[var] = hostile
+    res = _make("-n", "all", *[f"{k}={v}" for k, v in values.items()], env=env)
+    assert res.returncode == 2 and f"{var}='{hostile}'" in res.stderr, res.stderr
+    assert "facecli" not in res.stdout, res.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+@pytest.mark.parametrize("text", [f"COLOUR := textured\n$(shell touch {MARKER})\n",
+                                  f"COLOUR := $(shell touch {MARKER})shape\n",
+                                  f"COLOUR := shape\nCOLOUR != touch {MARKER}\n",
+                                  f"$(eval COLOUR := $$(shell touch {MARKER})textured)\n",
+                                  "COLOUR := textured\nCOLOUR := shape\n", "", "COLOUR := grey\n"])
+def test_a_colour_file_holding_anything_else_is_refused_and_runs_nothing(tmp_path, no_marker,
+                                                                         text):
+    """OUT/.colour.mk (a build folder from someone else) is read as text, not as make code:
+    make includes it only when it holds one of check-data's two lines exactly."""
+    data = _dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".colour.mk").write_bytes(text.encode())  # newer than the scans: not rewritten
+    res = _make("-n", "all", f"DATA={data}", f"OUT={out}")
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert f"{out}/.colour.mk: not the file make writes there" in res.stderr, res.stderr
+    assert "facecli" not in res.stdout and "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("colour", ["textured", "shape"])
+def test_the_colour_file_check_data_writes_is_read(tmp_path, colour):
+    data = _dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".colour.mk").write_text(f"COLOUR := {colour}\n")
+    res = _make("-n", "all", f"DATA={data}", f"OUT={out}")
+    assert res.returncode == 0, res.stderr
+    assert ("facecli texwarp" in res.stdout) == (colour == "textured"), res.stdout
+
+
 def _build_like(folder):
     """A folder laid out as a build (what clean may delete)."""
     for f in ("clean/face01.ply", "registered/face01.ply", "model.npz", "figures/modes_shape.png",
