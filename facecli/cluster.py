@@ -14,6 +14,44 @@ Workers must see DATA and OUT at the same paths (a shared file system).
 """
 
 
+SCHEDULER_FILE_MAX_BYTES = 1 << 20  # `dask scheduler --scheduler-file` writes a few hundred bytes
+_SCHEMES = ("tcp://", "tls://", "inproc://", "ucx://", "ws://", "wss://")
+
+
+def scheduler_address(path):
+    """The address in the JSON file of `dask scheduler --scheduler-file PATH`, read once.
+
+    distributed's own reader waits for a missing file forever (it polls for the scheduler to
+    write it) and fails late, with a traceback of its own, on one that is not JSON: facecli
+    reads it itself and says at once what is wrong (InputError)."""
+    import json
+    from pathlib import Path
+
+    from facecli.errors import InputError
+
+    what = "want the JSON file that dask scheduler --scheduler-file FILE writes"
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{path}: no such scheduler file (start the scheduler first: dask "
+                         f"scheduler --scheduler-file {path}; or give tcp://HOST:PORT)")
+    if not p.is_file():
+        raise InputError(f"{path}: not a file ({what})")
+    with open(p, "rb") as f:
+        raw = f.read(SCHEDULER_FILE_MAX_BYTES + 1)
+    if len(raw) > SCHEDULER_FILE_MAX_BYTES:
+        raise InputError(f"{path}: not a scheduler file (larger than 1 MiB; {what})")
+    try:
+        info = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        raise InputError(f"{path}: not a scheduler file (not JSON; {what})") from None
+    address = info.get("address") if isinstance(info, dict) else None
+    if not isinstance(address, str) or not address.startswith(_SCHEMES) or \
+            len(address.split()) != 1:
+        raise InputError(f"{path}: not a scheduler file (no \"address\": \"tcp://HOST:PORT\"; "
+                         f"{what})")
+    return address
+
+
 def run(client, tasks, runner, token, retries=2, progress=None):
     """Submit `tasks` (facecli.plan.Task) to the Dask `client` and wait for them.
 
@@ -27,7 +65,9 @@ def run(client, tasks, runner, token, retries=2, progress=None):
 
     futures, args = {}, {}
     for t in tasks:
-        futures[t.key] = client.submit(runner, list(t.args), *[futures[d] for d in t.deps],
+        futures[t.key] = client.submit(run_task, runner, list(t.args), list(t.outputs),
+                                       list(t.options), t.keeps,
+                                       *[futures[d] for d in t.deps],
                                        key=f"facecli-{t.key}-{token}", retries=retries,
                                        pure=False)
         args[futures[t.key].key] = (t.key, list(t.args))
@@ -36,9 +76,16 @@ def run(client, tasks, runner, token, retries=2, progress=None):
         try:
             res = fut.result()
         except Exception as e:  # noqa: BLE001 - the cluster gave up on the task (e.g. KilledWorker)
-            res = {"args": args[fut.key][1], "code": 1,
-                   "stderr": f"facecli build: the cluster gave up on the task: "
-                             f"{type(e).__name__}: {' '.join(str(e).split())}"}
+            text = " ".join(str(e).split())
+            # CommClosedError (an OSError) while gathering a result, or the futures cancelled as
+            # the client lost the scheduler: the cluster is gone, not the task
+            if isinstance(e, OSError) or "scheduler-connection-lost" in text or \
+                    client.status not in ("running", "connecting"):
+                text = ("lost the connection to the Dask scheduler (it stopped, or the network "
+                        "failed): nothing written is lost, run the build again")
+            else:
+                text = f"the cluster gave up on the task: {type(e).__name__}: {text}"
+            res = {"args": args[fut.key][1], "code": 1, "stderr": text}
         done += 1
         if res["code"] not in (0, None) and failed is None:
             failed = {**res, "task": args[fut.key][0]}
@@ -47,6 +94,39 @@ def run(client, tasks, runner, token, retries=2, progress=None):
         if progress is not None:
             progress(res, done, len(futures))
     return failed, done
+
+
+def _stat(path):
+    import os
+
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def run_task(runner, args, outputs, options, keeps, *upstream):
+    """runner(args, *upstream) in a worker, and a failure of the task itself when it exited 0
+    but wrote none of its `outputs` (an option string holding --help, say): the task that ran
+    nothing fails as itself, not the next one as the one missing its input. keeps: a step that
+    leaves unchanged outputs as they are (then they need only exist)."""
+    before = {p: _stat(p) for p in outputs}
+    res = runner(args, *upstream)
+    if res.get("code") != 0 or not outputs:
+        return res
+    after = {p: _stat(p) for p in outputs}
+    written = [p for p in outputs if after[p] is not None and (keeps or after[p] != before[p])]
+    if written and res.get("ran", True):
+        return res
+    given = [f"--{v.lower().replace('_', '-')}" for v in options]
+    where = f" in {' or '.join(given)}" if given else ""
+    missing = f"wrote none of its outputs ({outputs[0]}{' …' if len(outputs) > 1 else ''})"
+    if not res.get("ran", True):  # click answered --help or --version: a usage error, exit 2
+        line, code = f"facecli {args[0]}: ran nothing (an option such as --help{where}?): {missing}", 2
+    else:
+        line, code = f"facecli {args[0]}: exited 0 but {missing}", 1
+    return {**res, "code": code, "stderr": res.get("stderr", "") + line + "\n"}
 
 
 def message(result):

@@ -260,7 +260,8 @@ PLAN = (
 class Task:
     """One command of a build: key (unique), stage, scan (NAME or None), args (argv after
     `facecli`, strings), inputs and outputs (paths, strings), deps (keys of the tasks that write
-    its inputs, before it in tasks()'s order)."""
+    its inputs, before it in tasks()'s order), options (the option variables its command
+    takes: REGISTER_OPTS …), keeps (a step that leaves unchanged outputs untouched)."""
 
     key: str
     stage: str
@@ -269,6 +270,8 @@ class Task:
     inputs: tuple = field(default=(), compare=False)
     outputs: tuple = field(default=(), compare=False)
     deps: tuple = ()
+    options: tuple = field(default=(), compare=False)
+    keeps: bool = field(default=False, compare=False)
 
 
 @dataclass
@@ -349,9 +352,24 @@ def tasks(data, out, dataset, opts=None, until="all", textured=True,
             deps = tuple(dict.fromkeys(writer[p] for p in inputs if p in writer))
             key = f"{stage.key}-{name}" if name else stage.key
             result.append(Task(key, stage.key, name, ctx.all_words(stage.command, name), inputs,
-                               outputs, deps))
+                               outputs, deps, _option_vars(stage), stage.keep is not None))
             writer.update(dict.fromkeys(outputs, key))
     return result
+
+
+def _option_vars(stage):
+    """The option variables (OPTION_VARS) whose words reach `stage`'s command."""
+    found = []
+
+    def visit(token):
+        if isinstance(token, (Opts, Default)) and token.var not in found:
+            found.append(token.var)
+        for t in getattr(token, "words", ()) if isinstance(token, When) else ():
+            visit(t)
+
+    for t in stage.command:
+        visit(t)
+    return tuple(v for v in found if v in OPTION_VARS)
 
 
 # --- the Makefile's rules ------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """facecli build on a real Dask cluster (a scheduler and two worker processes on 127.0.0.1):
 the model equals make's to float32 precision, also when a worker dies mid-build."""
 
+import contextlib
 import os
 import shlex
 import signal
@@ -106,6 +107,27 @@ def test_build_finds_landmarks_as_make_does_for_scans_without_a_landmark_file(tm
     assert any(t.args[0] == "landmark-auto" for t in tasks)
 
 
+@pytest.mark.parametrize("content", [None, b"not json\n", b"[1, 2]", b'{"address": 7}',
+                                     b'{"type": "Scheduler"}', b"[" * 100_000, b"\xff\xfe{}",
+                                     b" " * (2 << 20)])
+def test_a_scheduler_file_missing_or_not_a_schedulers_gets_one_line_at_once(tmp_path, content):
+    """--scheduler FILE.json: distributed polled for a missing file forever, and a file that is
+    not JSON ended in an internal error (exit 70); facecli reads the file itself."""
+    sched = tmp_path / "scheduler.json"
+    if content is not None:
+        sched.write_bytes(content)
+    start = time.monotonic()
+    res = subprocess.run([sys.executable, "-m", "facecli", "build", str(SAMPLE),
+                          str(tmp_path / "out"), "--scheduler", str(sched)],
+                         capture_output=True, text=True, timeout=40)
+    took = time.monotonic() - start
+    lines = res.stderr.splitlines()
+    assert res.returncode == 3 and len(lines) == 1, res.stderr
+    assert lines[0].startswith(f"facecli build: error: {sched}: "), res.stderr
+    assert ("no such scheduler file" if content is None else "not a scheduler file") in lines[0]
+    assert took < 20 and not (tmp_path / "out").exists()
+
+
 distributed = pytest.importorskip("distributed")
 
 
@@ -120,6 +142,13 @@ def _free_port():
 def dask_cluster(tmp_path):
     """(address, [worker Popen, worker Popen]): `dask scheduler` and two `dask worker`
     processes without nannies (a killed worker stays dead), one thread each."""
+    with _cluster(tmp_path) as (address, _, workers):
+        yield address, workers
+
+
+@contextlib.contextmanager
+def _cluster(tmp_path):
+    """(address, scheduler Popen, [worker Popen, worker Popen]) of dask_cluster."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     logs = tmp_path / "logs"
@@ -137,7 +166,7 @@ def dask_cluster(tmp_path):
     try:
         with Client(address, timeout="60s") as client:
             client.wait_for_workers(2, timeout=120)
-        yield address, workers
+        yield address, procs[0], workers
     finally:
         for p in reversed(procs):  # workers killed (nothing of theirs to keep), then the scheduler
             if p.poll() is None:
@@ -205,3 +234,45 @@ def test_build_survives_a_worker_killed_mid_build(dask_cluster, tmp_path_factory
     assert proc.returncode == 0, err
     _assert_complete_layout(out, Build(reference).names())
     _assert_same_model(out / "model.npz", reference / "model.npz")
+
+
+@pytest.mark.build
+def test_a_scheduler_dying_mid_build_gets_facecli_line_and_no_dask_traceback(tmp_path_factory,
+                                                                             tmp_path):
+    """The scheduler killed while the per-scan tasks run: one line of facecli's, no lines of
+    distributed's logger (its client logged a 30-line traceback first)."""
+    data = small_dataset(tmp_path_factory)
+    out = tmp_path / "out"
+    with _cluster(tmp_path) as (address, scheduler, _):
+        proc = _build(address, out, data)
+        deadline = time.monotonic() + 300
+        while not Build(out).names("clean"):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.05)
+        scheduler.kill()
+        _, err = proc.communicate(timeout=120)
+    lines = err.splitlines()
+    assert proc.returncode == 1, err
+    assert "Traceback" not in err and "distributed" not in err, err
+    assert all(ln.startswith("build [") for ln in lines[:-1]), err
+    assert lines[-1].startswith("facecli build: error: lost the connection to the Dask "
+                                "scheduler"), err
+
+
+@pytest.mark.build
+def test_a_task_that_wrote_none_of_its_outputs_fails_as_itself(dask_cluster, tmp_path_factory,
+                                                               tmp_path):
+    """--register-opts --help: register prints its help and writes nothing; the build stops at
+    register's task (it blamed prune, missing its input)."""
+    data = small_dataset(tmp_path_factory)
+    address, _ = dask_cluster
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "facecli", "build", str(data), str(out),
+                           "--scheduler", address, "--until", "model", "--register-opts", "--help"],
+                          capture_output=True, text=True, timeout=300)
+    last = proc.stderr.splitlines()[-1]
+    assert proc.returncode == 2, proc.stderr
+    assert last.startswith("facecli build: error: facecli register: ran nothing (an option such "
+                           "as --help in --register-opts?): wrote none of its outputs ("), last
+    assert "(task register-face0" in last and "prune" not in last, last
+    assert not (out / "template").exists()

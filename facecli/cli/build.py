@@ -1,5 +1,8 @@
 """facecli build: the plan of `make all` (facecli.plan) on a Dask cluster (facecli.cluster)."""
 
+import contextlib
+import logging
+
 import click
 
 from facecli.cli import options as opt
@@ -57,8 +60,6 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     the others. Workers need DATA and OUT at the same paths (a shared file system) and facecli
     installed; give them one thread each (`dask worker --nthreads 1`).
     """
-    import logging
-    import os
     import uuid
 
     from facecli.formats.dataset import check_dataset
@@ -94,9 +95,60 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
             click.echo(shlex.join(["facecli", *t.args]))
         return None
     local = None
+    with _quiet_dask_logs():
+        client, local = _connect(scheduler, workers, Client, LocalCluster)
+
+        def progress(res, done, total):
+            if res["code"] == 0:
+                lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
+                for line in lines[:-1]:  # what the command said before its report (clean: glTF's
+                    say(line)            # metres converted to mm, a warning), as make shows it
+                say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
+
+        try:
+            with client:
+                failed, done = cluster.run(client, tasks, run_command, uuid.uuid4().hex[:8],
+                                           retries, progress)
+        finally:
+            if local is not None:
+                local.close()
+    if failed is not None:  # the failed command's own error line and exit code
+        error = FaceCliError(f"{cluster.message(failed)} (task {failed['task']})")
+        error.exit_code = failed["code"]
+        raise error
+    workers_note = f"scheduler {scheduler}" if scheduler else "a local cluster"
+    return f"build: {len(dataset['names'])} scans, {done} tasks on {workers_note} into {out}"
+
+
+@contextlib.contextmanager
+def _quiet_dask_logs():
+    """distributed's, tornado's and asyncio's loggers silent while the build runs: a scheduler
+    that dies mid-build makes distributed's client log a traceback of some 30 lines before
+    facecli's own line says what happened (cluster.run); a local cluster's are silenced alike."""
+    prefixes = ("distributed", "tornado", "asyncio")
+    names = [*prefixes, *(n for n in list(logging.root.manager.loggerDict)
+                          if n.split(".")[0] in prefixes)]
+    saved = {n: logging.getLogger(n).level for n in names}
+    for n in names:
+        logging.getLogger(n).setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for n, level in saved.items():
+            logging.getLogger(n).setLevel(level)
+
+
+def _connect(scheduler, workers, Client, LocalCluster):
+    """(client, local cluster or None) for --scheduler (an address, or a scheduler JSON file)
+    or a local cluster of `workers` processes."""
+    import os
+
+    from facecli import cluster
+
+    local = None
     try:
         if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
-            client = Client(scheduler_file=scheduler, timeout="30s")
+            client = Client(cluster.scheduler_address(scheduler), timeout="30s")
         elif scheduler:
             client = Client(scheduler, timeout="30s")
         else:
@@ -107,24 +159,4 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     except (OSError, TimeoutError, ValueError) as e:
         raise FaceCliError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: "
                            f"{' '.join(str(e).split())}") from None
-
-    def progress(res, done, total):
-        if res["code"] == 0:
-            lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
-            for line in lines[:-1]:  # what the command said before its report (clean: glTF's
-                say(line)            # metres converted to mm, a warning), as make shows it
-            say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
-
-    try:
-        with client:
-            failed, done = cluster.run(client, tasks, run_command, uuid.uuid4().hex[:8], retries,
-                                       progress)
-    finally:
-        if local is not None:
-            local.close()
-    if failed is not None:  # the failed command's own error line and exit code
-        error = FaceCliError(f"{cluster.message(failed)} (task {failed['task']})")
-        error.exit_code = failed["code"]
-        raise error
-    workers_note = f"scheduler {scheduler}" if scheduler else "a local cluster"
-    return f"build: {len(dataset['names'])} scans, {done} tasks on {workers_note} into {out}"
+    return client, local

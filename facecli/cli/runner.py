@@ -24,6 +24,7 @@ from facecli.errors import INTERNAL_ERROR, FaceCliError, Interrupted, LimitError
 from facecli.provenance import forget_inputs
 
 _quiet = [False]  # -q of the command running
+_ran = [False]  # whether run_command's command got to its work (not click's --help, --version)
 
 
 def say(message, stdout=False):
@@ -58,6 +59,7 @@ def stage(func=None, *, atomic=True, one_thread=False):
         start = time.perf_counter()
         name = _command_name(func)
         _quiet[0] = quiet
+        _ran[0] = True
         group = all_or_nothing() if atomic else contextlib.nullcontext()
         if one_thread:
             from facecli.blas import one_blas_thread
@@ -189,7 +191,8 @@ def run_command(args, *upstream):
     worker's task of `facecli build`, bench's warm process).
 
     upstream: the results of the tasks this one waits for; if one of them failed, this one
-    does not run (code None). A command's own failure (a bad input: exit code ≠ 0) is a result,
+    does not run (code None). "ran": False when the command never got to its work (click
+    answered --help or --version itself). A command's own failure (a bad input: exit code ≠ 0) is a result,
     not an exception, so that the scheduler does not retry it; anything else raises.
     """
     import io
@@ -201,6 +204,7 @@ def run_command(args, *upstream):
     err = io.StringIO()
     with _ONE_AT_A_TIME, contextlib.redirect_stderr(err):
         forget_inputs()  # the inputs of the command before this one are not its own
+        _ran[0] = False
         try:
             main.main(args=[str(a) for a in args], prog_name="facecli", standalone_mode=False)
             code = 0
@@ -209,4 +213,5 @@ def run_command(args, *upstream):
         except click.ClickException as e:  # a usage error in an option string
             e.show(file=err)
             code = e.exit_code
-    return {"args": [str(a) for a in args], "code": code, "stderr": err.getvalue()}
+        ran = _ran[0]
+    return {"args": [str(a) for a in args], "code": code, "stderr": err.getvalue(), "ran": ran}
