@@ -169,6 +169,12 @@ $(OPT_VARS:%=$(OPTS)/%): | check-data
 	@mkdir -p $(OPTS) && printf '%s\n' '$(subst ','\'',$(call opt_text,$(@F)))' > $@
 $(OPTS_CHANGED:%=$(OPTS)/%): FORCE
 FORCE:
+# $(call opts_held,STAMPS,FILES,VARS): the last line of the recipe of a stage whose targets
+# depend on the option stamps STAMPS (scripts/opts-held.sh): with two makes at once on one OUT
+# and different options, an output is kept only when every stamp still holds this make's text
+# after it was written, else FILES are removed and make stops; with VARS, a target the command
+# did not write (--help in an option string) stops make at that stage
+opts_held = sh scripts/opts-held.sh $@ '$2' '$3'$(foreach s,$1, '$(subst ','\'',$(call opt_text,$(notdir $s)))' $s)
 
 .DELETE_ON_ERROR:
 .PHONY: all test test-fast lint bench bench-scale sample-data clean venv check-data plan FORCE

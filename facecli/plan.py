@@ -420,6 +420,17 @@ def _outputs_of(stage):
     return f"$({stage.scans}:%={text})"
 
 
+def _held(stage, files):
+    """The recipe's last line for a stage with option stamps (the Makefile's opts_held): it
+    fails, removing `files`, when a stamp no longer holds this make's text (another make on
+    this OUT with other options rewrote it while the command ran), or when the command wrote no
+    target (an option string holding --help; not for a step that keeps unchanged outputs)."""
+    if not stage.options:
+        return []
+    ran = "" if stage.keep is not None else " ".join(_option_vars(stage) or stage.options)
+    return [f"\t@$(call opts_held,$(filter $(OPTS)/%,$^),{files},{ran})"]
+
+
 def _rules(stage):
     """The make rules of one stage."""
     source = next((t.folder for t in stage.inputs if isinstance(t, Source)), None)
@@ -434,7 +445,8 @@ def _rules(stage):
         rules = []
         for suffix in _SUFFIXES[source] if source else (None,):
             prereqs = " ".join(filter(None, (_make_words(stage.inputs, "%", suffix), options)))
-            recipe = [*note, f"\t$(FACECLI) {_make_words(stage.command, '$*', suffix)}"]
+            recipe = [*note, f"\t$(FACECLI) {_make_words(stage.command, '$*', suffix)}",
+                      *_held(stage, _make_words(stage.outputs, "$*"))]
             rules.append(f"{target}: {prereqs} | check-data\n" + "\n".join(recipe))
         return rules
     outputs = _make_words(stage.outputs, None)
@@ -442,7 +454,8 @@ def _rules(stage):
     recipe = [*note, f"\t$(FACECLI) {_make_words(stage.command, None)}"]
     if stage.keep is None:
         grouped = "&:" if len(stage.outputs) > 1 else ":"
-        return [f"{outputs} {grouped} {prereqs} | check-data\n" + "\n".join(recipe)]
+        return [f"{outputs} {grouped} {prereqs} | check-data\n"
+                + "\n".join([*recipe, *_held(stage, outputs)])]
     # the stamp records that the step ran (dated no earlier than its newest prerequisite, which
     # may be dated in the future); make looks at the outputs' own times after their empty
     # recipe (`$(if ,$(MAKE))` expands to nothing and makes make -n, which cannot know whether
@@ -451,7 +464,7 @@ def _rules(stage):
     n = len(stage.outputs)
     touch = '@touch $@ && for f in $^; do if [ "$$f" -nt $@ ]; then touch -r "$$f" $@; fi; done'
     return [f"{stamp}: {prereqs} $(if $(filter {n},$(words $(wildcard {outputs}))),,FORCE) | check-data\n"
-            + "\n".join(recipe) + f"\n\t{touch}",
+            + "\n".join([*recipe, f"\t{touch}", *_held(stage, "$@")]),
             f"{outputs} &: {stamp} ;$(if ,$(MAKE))"]
 
 

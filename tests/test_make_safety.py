@@ -306,3 +306,71 @@ def test_make_bench_baseline_is_one_safe_git_name(tmp_path):
     assert res.returncode == 0 and "chain_ab.py" in res.stdout and "--baseline 887d244" in res.stdout
     res = subprocess.run(["make", "-n", "bench"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0 and "chain_ab.py" not in res.stdout
+
+
+# a stand-in for facecli in the recipes (FACECLI=…): check-data --colour F writes F, a command
+# with --help prints its help and writes nothing, any other writes its -o file; register first
+# runs $RACE (what another make on the same OUT does meanwhile)
+FAKE_FACECLI = """#!/bin/sh
+cmd=$1 out= colour=
+for a in "$@"; do [ "$a" = --help ] && { echo "Usage: facecli $cmd"; exit 0; }; done
+while [ $# -gt 0 ]; do
+    case $1 in -o) out=$2; shift ;; --colour) colour=$2; shift ;; esac
+    shift
+done
+[ -n "$colour" ] && printf 'COLOUR := shape\\n' > "$colour"
+[ "$cmd" = register ] && [ -n "$RACE" ] && sh -c "$RACE"
+[ -z "$out" ] || { mkdir -p "${out%/*}" && echo "$cmd" > "$out"; }
+"""
+
+
+def _fake_facecli(tmp_path):
+    fake = tmp_path / "facecli"
+    fake.write_text(FAKE_FACECLI)
+    fake.chmod(0o755)
+    return fake
+
+
+def test_an_option_stamp_rewritten_while_its_stage_runs_leaves_no_output_it_does_not_describe(
+        tmp_path):
+    """Two makes at once on one OUT, REGISTER_OPTS="--refine 0" and "--refine 1": the second
+    rewrites OUT/.opts/REGISTER_OPTS while the first registers. The first's registration,
+    newer than the stamp that no longer describes it, was kept, and a later make with the
+    stamp's options took it as up to date (exit 0). Now the first make removes it and stops."""
+    data = _dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    stamp = out / ".opts" / "REGISTER_OPTS"
+    target = out / "full" / "face02.ply"
+    common = (f"DATA={data}", f"OUT={out}", f"FACECLI={_fake_facecli(tmp_path)}")
+    res = _make(target, *common, "REGISTER_OPTS=--refine 0",
+                env={"RACE": f"printf '%s\\n' '--refine 1' > {stamp}"})
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert f"make: {target}: {stamp} changed while it was made (another make on this OUT" in \
+        res.stderr, res.stderr
+    assert not target.exists()
+    def registers():  # what a later make with the stamp's options would run
+        res = _make("-n", target, *common, "REGISTER_OPTS=--refine 1")
+        assert res.returncode == 0, res.stderr
+        return " register " in res.stdout
+
+    assert registers(), "a later make takes the registration for up to date"
+    res = _make(target, *common, "REGISTER_OPTS=--refine 1")  # no other make: it builds
+    assert res.returncode == 0 and target.exists(), res.stderr
+    assert not registers()
+
+
+@pytest.mark.parametrize("var", ["REGISTER_OPTS", "CLEAN_OPTS", "ALIGN_OPTS"])
+def test_a_stage_that_wrote_nothing_stops_make_as_itself(tmp_path, var):
+    """REGISTER_OPTS=--help: register prints its help and exits 0, writing nothing; make went
+    on and the next stage failed on its missing input. Now that stage stops make, naming the
+    variable."""
+    data = _dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    res = _make("all", f"DATA={data}", f"OUT={out}", f"FACECLI={_fake_facecli(tmp_path)}",
+                f"{var}=--help")
+    assert res.returncode == 2, res.stdout + res.stderr
+    first = [ln for ln in res.stderr.splitlines() if ln.startswith("make: ")][0]
+    assert re.match(rf"make: {out}/\S+: its command wrote nothing \(an option such as --help in "
+                    rf"{var}\?\)$", first), res.stderr
+    following = {"CLEAN_OPTS": "annotate-import", "REGISTER_OPTS": "prune", "ALIGN_OPTS": "pca"}
+    assert f"facecli {following[var]} " not in res.stdout, res.stdout
