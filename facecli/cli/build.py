@@ -94,7 +94,6 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
         for t in tasks:
             click.echo(shlex.join(["facecli", *t.args]))
         return None
-    local = None
     with _quiet_dask_logs():
         client, local = _connect(scheduler, workers, Client, LocalCluster)
 
