@@ -52,6 +52,35 @@ def scheduler_address(path):
     return address
 
 
+def probe(address, source=None):
+    """Fail at once (FaceCliError) when nothing listens at a tcp:// `address` (refused, or an
+    unknown host): distributed would retry for its whole connect timeout (30 s) first. A
+    scheduler file left behind by a scheduler that has stopped names such an address. Other
+    schemes, and a host that does not answer, are left to distributed."""
+    import socket
+
+    from facecli.errors import FaceCliError
+
+    if not address.startswith("tcp://"):
+        return
+    host, _, port = address[len("tcp://"):].rpartition(":")
+    host = host.strip("[]")
+    if not host or not port.isdigit():
+        return
+    where = f" (named in {source})" if source else ""
+    try:
+        with socket.create_connection((host, int(port)), timeout=5):
+            return
+    except ConnectionRefusedError:
+        raise FaceCliError(f"cannot reach the Dask scheduler {address}{where}: nothing listens "
+                           "there (is the scheduler running?)") from None
+    except socket.gaierror:
+        raise FaceCliError(f"cannot reach the Dask scheduler {address}{where}: unknown host "
+                           f"{host!r}") from None
+    except OSError:  # a timeout, no route: distributed says what it finds
+        return
+
+
 def run(client, tasks, runner, token, retries=2, progress=None):
     """Submit `tasks` (facecli.plan.Task) to the Dask `client` and wait for them.
 

@@ -128,6 +128,26 @@ def test_a_scheduler_file_missing_or_not_a_schedulers_gets_one_line_at_once(tmp_
     assert took < 20 and not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("how", ["file", "address"])
+def test_a_scheduler_address_where_nothing_listens_gets_one_line_at_once(tmp_path, how):
+    """A scheduler file left behind by a stopped scheduler (or an address of nothing): one line
+    at once, where distributed retried for 30 s."""
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    given = address
+    if how == "file":
+        given = str(tmp_path / "scheduler.json")
+        Path(given).write_text(f'{{"type": "Scheduler", "address": "{address}"}}')
+    start = time.monotonic()
+    res = subprocess.run([sys.executable, "-m", "facecli", "build", str(SAMPLE),
+                          str(tmp_path / "out"), "--scheduler", given],
+                         capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - start
+    lines = res.stderr.splitlines()
+    assert res.returncode == 1 and len(lines) == 1, res.stderr
+    assert lines[0].startswith(f"facecli build: error: cannot reach the Dask scheduler {address}")
+    assert "nothing listens there" in lines[0] and took < 20, (took, res.stderr)
+
+
 distributed = pytest.importorskip("distributed")
 
 

@@ -147,8 +147,11 @@ def _connect(scheduler, workers, Client, LocalCluster):
     local = None
     try:
         if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
-            client = Client(cluster.scheduler_address(scheduler), timeout="30s")
+            address = cluster.scheduler_address(scheduler)
+            cluster.probe(address, scheduler)
+            client = Client(address, timeout="30s")
         elif scheduler:
+            cluster.probe(scheduler)
             client = Client(scheduler, timeout="30s")
         else:
             local = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
