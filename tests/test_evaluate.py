@@ -595,3 +595,18 @@ if __name__ == "__main__":
                       "recorded_with": "make all; facecli evaluate OUT --data sample_data "
                                        "(defaults: --samples 1000 --seed 0 --max-points 30000)",
                       "figures": figures(rep)}, indent=1))
+
+
+def test_the_table_gives_the_modes_the_model_keeps():
+    """A model keeping 7 of 14 modes (pca --variance): the table said 14, the modes measured."""
+    from facecli.evaluate.report import table
+
+    part = {"available": True, "modes_90": 3, "variance": [1.0] * 14, "model_modes": 7,
+            "compactness_share": [0.5, 0.8, 0.91] + [1.0] * 11,
+            "generalization": {"mean": [1.0] * 14, "se": [0.1] * 14},
+            "specificity": {"mean": [1.0] * 14, "se": [0.1] * 14}}
+    report = {"shape": part, "texture": {"available": False, "note": "no textures"},
+              "combined": {"available": False, "note": "no textures"},
+              "registration": {"available": False, "note": "none"}, "outliers": None}
+    (line,) = [ln for ln in table(report).splitlines() if ln.startswith("shape ")]
+    assert line.split()[1:3] == ["7", "3"], line

@@ -367,8 +367,8 @@ def _fmt(v, se=None, unit=""):
 
 
 def table(report):
-    """The short text table of a report: every part's measures at the 90 %-variance mode
-    count, and the registration summary (lines joined by newlines)."""
+    """The short text table of a report: every part's modes kept by its model, its measures
+    at the 90 %-variance mode count, and the registration summary (lines joined by newlines)."""
     rows = [f"{'model':<9} {'modes':>5} {'M90':>4} {'share':>7}  {'generalization G(M90)':<28} "
             f"specificity S(M90)"]
     for part in PARTS:
@@ -388,7 +388,8 @@ def table(report):
         else:
             u = " mm" if part == "shape" else " gl"
             gtxt, stxt = _fmt(g, gs, u), _fmt(s, ss, u)
-        modes = sum(v is not None for v in b["variance"])
+        # the modes the model keeps (pca --variance); a report without: those measured
+        modes = b.get("model_modes") or sum(v is not None for v in b["variance"])
         rows.append(f"{part:<9} {modes:>5} {m:>4} {100 * (share or 0):>6.1f}%  {gtxt:<28} {stxt}")
     r = report["registration"]
     if not r["available"]:
