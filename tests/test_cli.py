@@ -203,3 +203,22 @@ def test_a_hint_names_the_option_as_the_user_sets_it(monkeypatch):
         assert hints.option_hint("--units m", "ANNOTATE_OPTS") == '--annotate-opts "--units m"'
     monkeypatch.setattr(hints, "running", ["render"])  # no stage option variable: the option
     assert hints.option_hint("--max-vertices N") == "--max-vertices N"
+
+
+@pytest.mark.parametrize("atomic, says", [(True, "no output written"),
+                                          (False, "the files it had saved stay")])
+def test_an_interrupted_command_says_what_it_leaves(atomic, says):
+    """The viewer (not atomic: Save PLY writes while it runs) said "no output written" on
+    SIGTERM after it had saved a file."""
+    import click
+    from click.testing import CliRunner
+
+    from facecli.cli.runner import stage
+
+    @click.command("probe")
+    @stage(atomic=atomic)
+    def probe():
+        raise KeyboardInterrupt
+
+    res = CliRunner().invoke(probe, [])
+    assert res.exit_code == 130 and f"interrupted (SIGINT); {says}" in res.output, res.output

@@ -69,7 +69,7 @@ def stage(func=None, *, atomic=True):
             from facecli.blas import one_blas_thread
 
             group = _both(group, one_blas_thread())
-        previous = _install_signal_handlers(name)
+        previous = _install_signal_handlers(name, atomic)
         try:
             try:
                 with group:
@@ -86,7 +86,7 @@ def stage(func=None, *, atomic=True):
                 _quiet_signals()
                 signum = getattr(e, "signum", signal.SIGINT)
                 click.echo(f"{name}: interrupted ({signal.Signals(signum).name}); "
-                           "no output written", err=True)
+                           + _kept(atomic), err=True)
                 sys.exit(128 + signum)
             except MemoryError:
                 _quiet_signals()
@@ -147,7 +147,14 @@ def _one_line(e):
     return " ".join(str(e).split()) or type(e).__name__
 
 
-_running = ["facecli"]  # the name of the command running, for the signal handler's message
+_running = ["facecli", True]  # the command running and whether it is atomic, for the signal
+# handler's message
+
+
+def _kept(atomic):
+    """What an interrupted command leaves: nothing (atomic), or the files it saved (the viewer's
+    Save PLY, facecli build's finished tasks)."""
+    return "no output written" if atomic else "the files it had saved stay"
 
 
 def _interrupt(signum, frame):
@@ -163,16 +170,16 @@ def _interrupt(signum, frame):
 
             abandon()
             os.write(2, f"{_running[0]}: interrupted ({signal.Signals(signum).name}); "
-                        "no output written\n".encode())
+                        f"{_kept(_running[1])}\n".encode())
             os._exit(128 + signum)
         f = f.f_back
     raise Interrupted(signum)
 
 
-def _install_signal_handlers(name):
+def _install_signal_handlers(name, atomic=True):
     """While a command runs: SIGTERM and SIGHUP (and in a facecli process SIGINT) go to
     _interrupt. Returns the handlers it replaced ({} in a facecli process: no restoring)."""
-    _running[0] = name
+    _running[:] = [name, atomic]
     if threading.current_thread() is not threading.main_thread():
         return {}
     previous = {} if _process.is_facecli else {s: signal.getsignal(s) for s in QUIET_SIGNALS}
