@@ -81,15 +81,29 @@ def probe(address, source=None):
         return
 
 
-def run(client, tasks, runner, token, retries=2, progress=None):
+WORKER_CHECK_S = 1.0  # how often run() looks at the cluster's workers while it waits
+
+
+def _workers(client):
+    """The addresses of the cluster's workers (a set; None when the scheduler cannot say)."""
+    try:
+        return set(client.scheduler_info().get("workers", {}))
+    except Exception:  # noqa: BLE001 - a scheduler going away: run() finds out from the futures
+        return None
+
+
+def run(client, tasks, runner, token, retries=2, progress=None, say=None):
     """Submit `tasks` (facecli.plan.Task) to the Dask `client` and wait for them.
 
     runner(args, *upstream) runs one command in a worker and returns its result
     ({"args", "code", "stderr"}; code None: not run, as an upstream task failed). token: a
     string that makes this build's task keys unique on the scheduler. progress:
-    called with (result, done, total) as each task finishes. Returns (the first failed
+    called with (result, done, total) as each task finishes. say: called with a line when a
+    worker leaves the cluster (its tasks run again on the others). Returns (the first failed
     result, or None; the number of tasks done). Tasks that depend on a failed one do not run.
     """
+    import time
+
     from distributed import as_completed
 
     futures, args = {}, {}
@@ -101,7 +115,17 @@ def run(client, tasks, runner, token, retries=2, progress=None):
                                        pure=False)
         args[futures[t.key].key] = (t.key, list(t.args))
     done, failed = 0, None
-    for fut in as_completed(list(futures.values())):
+    workers, checked = _workers(client), time.monotonic()
+    for fut in _finished(as_completed(list(futures.values()))):
+        if fut is None:  # nothing finished for a while: has a worker gone?
+            if say is not None and time.monotonic() - checked >= WORKER_CHECK_S:
+                now, checked = _workers(client), time.monotonic()
+                if workers is not None and now is not None and workers - now:
+                    say(f"facecli build: {len(workers - now)} worker(s) left the cluster "
+                        f"({', '.join(sorted(workers - now))}; {len(now)} remain): their "
+                        "tasks run again on the others")
+                workers = now if now is not None else workers
+            continue
         try:
             res = fut.result()
         except Exception as e:  # noqa: BLE001 - the cluster gave up on the task (e.g. KilledWorker)
@@ -123,6 +147,19 @@ def run(client, tasks, runner, token, retries=2, progress=None):
         if progress is not None:
             progress(res, done, len(futures))
     return failed, done
+
+
+def _finished(completed, poll=0.2):
+    """The futures of a distributed as_completed as they finish, and None after each `poll`
+    seconds in which none did."""
+    import time
+
+    while not completed.is_empty():
+        batch = completed.next_batch(block=False)
+        if not batch:
+            yield None
+            time.sleep(poll)
+        yield from batch
 
 
 def _stat(path):

@@ -252,6 +252,10 @@ def test_build_survives_a_worker_killed_mid_build(dask_cluster, tmp_path_factory
     workers[0].wait(timeout=30)
     _, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err
+    # the user is told (the build said nothing): one line, the others' progress around it
+    left = [ln for ln in err.splitlines() if "left the cluster" in ln]
+    assert len(left) == 1 and left[0].startswith("facecli build: 1 worker(s) left the cluster ("), err
+    assert "1 remain): their tasks run again on the others" in left[0], err
     _assert_complete_layout(out, Build(reference).names())
     _assert_same_model(out / "model.npz", reference / "model.npz")
 

@@ -6,7 +6,7 @@ import logging
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.runner import run_build_command, say, stage
+from facecli.cli.runner import run_build_command, say, stage, warn
 from facecli.errors import FaceCliError
 from facecli.plan import CONSENSUS_SCANS, OPTION_VARS, PLAN
 
@@ -109,7 +109,7 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
         try:
             with client:
                 failed, done = cluster.run(client, tasks, run_build_command, uuid.uuid4().hex[:8],
-                                           retries, progress)
+                                           retries, progress, say=warn)
         finally:
             if local is not None:
                 local.close()
