@@ -301,7 +301,8 @@ class ModelViewer:
         changed = False
         for k in range(st.n_modes()):
             ch, val = psim.SliderFloat(f"mode {k + 1} ({100 * share[k]:.1f} %)",
-                                       float(st.values[st.part][k]), -SLIDER_SD, SLIDER_SD)
+                                       float(st.values[st.part][k]), -SLIDER_SD, SLIDER_SD,
+                                       format="%+.2f s.d.")
             if ch:
                 st.values[st.part][k] = val
                 changed = True
@@ -337,8 +338,8 @@ class ModelViewer:
 class MeshViewer:
     """Meshes in one scene: `meshes` a list of (name, Mesh, texture (H, W, C) or None,
     landmarks (9, 3) or None). Shown in the first mesh's viewing frame, where they are (a scan
-    and its registration coincide) or, with `apart`, side by side; a per-vertex `valid`
-    property is offered as a colour quantity."""
+    and its registration coincide) or, with `apart`, side by side, with their texture or else
+    their vertex colours; a per-vertex `valid` property is offered as a colour quantity."""
 
     def __init__(self, meshes, size=(1280, 800), backend="auto", apart=False):
         if not meshes:
@@ -362,6 +363,11 @@ class MeshViewer:
                 smooth_shade=True, color=SKIN_LINEAR, material="clay", back_face_policy="identical")
             if texture is not None and mesh.uv is not None:
                 _add_texture(s, mesh.uv, texture)
+            elif mesh.colors is not None:  # a scan's vertex colours (sRGB in the file)
+                from facecli.formats.images import srgb_to_linear
+
+                s.add_color_quantity("colour", srgb_to_linear(np.asarray(mesh.colors, np.float64)),
+                                     enabled=True)
             if "valid" in mesh.props:
                 s.add_scalar_quantity("valid", np.asarray(mesh.props["valid"], np.float64),
                                       enabled=False, vminmax=(0.0, 1.0))

@@ -155,6 +155,17 @@ def test_view_screenshots_follow_the_sliders_and_show_a_mesh_texture(display, mo
     assert (face[:, 2] > face[:, 0] + 0.2).mean() > 0.1  # the blue half of the texture
     assert (face[:, 0] > face[:, 2] + 0.2).mean() > 0.1  # and the red half
 
+    # a scan whose colour is on its vertices: drawn in it (the viewer drew it skin-grey)
+    colours = np.where((V[:, 0] < np.median(V[:, 0]))[:, None], (0.1, 0.8, 0.2), (0.9, 0.1, 0.8))
+    write_ply(tmp_path / "v.ply", Mesh(V, F, None, colors=colours))
+    v = tmp_path / "v.png"
+    res = run_cli("view", tmp_path / "v.ply", "--size", "500x400", "--screenshot", v, env=env)
+    assert res.returncode == 0, res.stderr
+    img = read_image(v)
+    face = img[covered(img)]
+    assert (face[:, 1] > face[:, 0] + 0.2).mean() > 0.1  # green
+    assert (face[:, 0] > face[:, 1] + 0.2).mean() > 0.1  # and magenta
+
 
 def test_view_errors_are_one_line_and_write_nothing(model_path, tmp_path):
     env = dict(os.environ)
