@@ -13,6 +13,7 @@ compactness, generalization, specificity) are matplotlib Figures instead, for th
 import numpy as np
 
 from facecli import render as R
+from facecli.limits import DISTANCE_SCALE_MM
 
 DPI = 100
 PART_TITLES = {"combined": "Combined model", "shape": "Shape model", "texture": "Texture model"}
@@ -29,7 +30,6 @@ YLORRD = ("#ffffcc", "#ffeda0", "#fed976", "#feb24c", "#fd8d3c", "#fc4e2a", "#e3
 # scanner's point spacing: a registration whose points lie on the scan stays pale, one that
 # cuts corners by more than a point spacing shows red (beyond it: the darkest red, and the
 # colourbar's arrow)
-DISTANCE_SCALE_MM = 1.0
 
 
 # ------------------------------------------------------------------------------- composition

@@ -1,5 +1,6 @@
-"""The defaults that bound what facecli accepts, in a module that imports nothing, so the
-command line can show them as option defaults without loading numpy (docs/formats.md, Limits)."""
+"""The defaults that bound what facecli accepts, and the methods' defaults the command line
+shows, in a module that imports nothing, so the command line can show them as option defaults
+without loading numpy (docs/formats.md, Limits). The library modules take them from here."""
 
 MAX_VERTICES = 5_000_000  # vertices of a scan
 MAX_TEXELS = 16384  # texels of a texture image's longer side
@@ -11,3 +12,12 @@ DENSE_MODES = 20  # evaluate: every M up to this many modes, then a geometric gr
 MODE_STEP = 1.25
 COMPLETE_NOISE_MM = 0.25  # complete: a registered point's noise (s.d. per coordinate)
 COMPLETE_LANDMARK_NOISE_MM = 1.0  # complete: a landmark's placement error (s.d. per coordinate)
+# register: the refinement starts from the smoothest TPS within this RMS (mm) of the landmark
+# pairs (geometry.tps.tps_fit_within), not from the exact interpolant: hand-placed landmarks
+# are about a millimetre off each, and a warp bent through both sets' errors slides the
+# template along the surface, which the refinement does not undo (docs/accuracy.md)
+LANDMARK_RMS = 1.0
+TEXTURE_SIZE = (800, 400)  # W × H of a texture space facecli makes (prune --texture-size)
+DISTANCE_SCALE_MM = 1.0  # render registration: the top of the distance colour scale (mm)
+AUTO_ITERATIONS = 30  # landmark-auto: non-rigid ICP iterations of its registration
+MAX_CONFIDENCE_MM = 5.0  # landmark-auto: a landmark less sure than this is an error

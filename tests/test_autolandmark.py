@@ -152,13 +152,6 @@ def test_landmark_json_says_its_source_and_confidence(tmp_path):
     assert "source" not in json.loads((tmp_path / "b.json").read_text())
 
 
-def test_command_defaults_are_the_library_constants():
-    from facecli.cli import auto
-
-    assert auto.AUTO_ITERATIONS == al.ITERATIONS
-    assert auto.MAX_CONFIDENCE_MM == al.MAX_CONFIDENCE_MM
-
-
 def _landmark_json(out, data, name, mesh_path):
     r = CliRunner().invoke(main, ["annotate-import", str(data / "landmarks" / f"{name}.pp"),
                                   "--mesh", str(mesh_path), "-o", str(out), "-q"])

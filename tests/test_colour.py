@@ -499,7 +499,7 @@ def test_a_dataset_mixing_colour_and_none_is_refused_naming_the_scans_without(si
 
 def test_prune_texture_size_option_defaults_to_the_librarys_size():
     from facecli.cli.pipeline import prune
-    from facecli.geometry.flatten import TEXTURE_SIZE
+    from facecli.limits import TEXTURE_SIZE
 
     (param,) = [p for p in prune.params if p.name == "texture_size"]
     assert param.type.convert(param.default, param, None) == TEXTURE_SIZE

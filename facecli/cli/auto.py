@@ -9,11 +9,7 @@ from facecli.cli import options as opt
 from facecli.cli.files import provenance_of, read_landmark_json, read_scan
 from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
-
-# the library's defaults (stages.autolandmark.ITERATIONS, MAX_CONFIDENCE_MM; a test checks they
-# agree), spelled here so that the command line loads no numpy
-AUTO_ITERATIONS = 30
-MAX_CONFIDENCE_MM = 5.0
+from facecli.limits import AUTO_ITERATIONS, MAX_CONFIDENCE_MM
 
 
 def _template(template, template_landmarks):

@@ -10,6 +10,7 @@ from facecli.cli import options as opt
 from facecli.cli.files import provenance_of, read_landmark_json, read_scan, upstream, write_mesh
 from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
+from facecli.limits import LANDMARK_RMS, TEXTURE_SIZE
 
 
 @click.command()
@@ -154,8 +155,7 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
                    "closest-point step (0: the paper's method), Anderson-accelerated; the "
                    "coarse levels run 3x and 2x more, cheaper iterations (20: 15, 10, 5, 5). 20 "
                    "(make all's) cut the error by almost a third on simulated scans, in ~3 s.")
-# stages.register.LANDMARK_RMS (spelled out: the command line imports no numpy; a test pins it)
-@click.option("--landmark-rms", default=1.0, show_default=True, type=click.FloatRange(0, 20),
+@click.option("--landmark-rms", default=LANDMARK_RMS, show_default=True, type=click.FloatRange(0, 20),
               metavar="MM",
               help="With --refine: the refinement starts from the smoothest TPS warp that keeps "
                    "the landmark pairs within this root-mean-square distance, as hand-placed "
@@ -207,8 +207,8 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
               help="The full (cleaned) template mesh the registrations were made with.")
 @click.option("--template-landmarks", required=True, type=opt.PathArg,
               help="Its canonical landmark JSON.")
-# geometry.flatten.TEXTURE_SIZE (spelled out: the command line imports no numpy; a test pins it)
-@click.option("--texture-size", type=opt.Size(), default="800x400", show_default=True,
+@click.option("--texture-size", type=opt.Size(), default="{}x{}".format(*TEXTURE_SIZE),
+              show_default=True,
               help="WxH of the texture space facecli makes when the template's own texture "
                    "coordinates cannot be it (colour on its vertices, an atlas with seams), "
                    "and of the image of its colour beside the pruned template when it has no "

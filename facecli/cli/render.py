@@ -6,6 +6,7 @@ import click
 from facecli.cli.options import PARTS, FolderArg, OutputArg, PathArg, Size
 from facecli.cli.runner import say, stage
 from facecli.errors import FaceCliError
+from facecli.limits import DISTANCE_SCALE_MM
 
 
 def _png(output):
@@ -198,8 +199,7 @@ def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
 @click.argument("registered", type=PathArg)
 @click.argument("scan", type=PathArg)
 @click.option("-o", "--output", required=True, type=OutputArg, help="The image (PNG).")
-# figures.DISTANCE_SCALE_MM (spelled out: the command line imports no numpy; a test pins it)
-@click.option("--max-distance", default=1.0, show_default=True,
+@click.option("--max-distance", default=DISTANCE_SCALE_MM, show_default=True,
               type=click.FloatRange(0, None, min_open=True),
               help="Top of the colour scale in mm: one fixed scale, so that the same distance "
                    "has the same colour on every scan's figure.")

@@ -11,8 +11,6 @@ import numpy as np
 
 from facecli.errors import InputError
 
-TEXTURE_SIZE = (800, 400)  # W × H of a texture space facecli makes (prune --texture-size)
-
 
 def face_axes(vertices, landmarks=None):
     """Unit (right, up) axes (3,) each of a face mesh, orthogonal: from the landmarks (9, 3) in

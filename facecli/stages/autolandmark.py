@@ -16,13 +16,12 @@ import numpy as np
 from facecli.formats.mesh import Mesh
 from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points, interpolate, surface_tree
+from facecli.limits import AUTO_ITERATIONS as ITERATIONS
 from facecli.stages import rigid
 
-ITERATIONS = 30            # non-rigid ICP iterations of register_free
 AFFINE_ITERATIONS = 30     # affine ICP iterations before them
 AMBIGUOUS = 1.15           # a second pose this close (residual ratio) is followed through too
 DEFAULT_SPREAD_MM = 2.0    # a landmark's spread when only the template is annotated
-MAX_CONFIDENCE_MM = 5.0    # auto_landmarks: a landmark less sure than this is an error
 OUTLIER_MM = 10.0          # landmark_prior: an annotation this far from the others is left out
 NEIGHBOURHOOD_MM = 5.0     # the template points around a landmark whose fit residual counts
 

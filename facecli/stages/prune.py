@@ -4,7 +4,7 @@ import numpy as np
 
 from facecli.errors import InputError
 from facecli.geometry import meshops
-from facecli.geometry.flatten import TEXTURE_SIZE, flatten  # noqa: F401 (a made space's W × H)
+from facecli.geometry.flatten import flatten
 
 
 def prune_template(vertices, faces, border):

@@ -9,6 +9,7 @@ from facecli.errors import LandmarkError
 from facecli.geometry import meshops
 from facecli.geometry.closest import NearVertexSearch, closest_points, surface_tree
 from facecli.geometry.tps import tps_apply, tps_fit, tps_fit_within
+from facecli.limits import LANDMARK_RMS
 from facecli.stages.annotate import check_landmarks, face_size
 from facecli.timing import Steps
 
@@ -20,11 +21,6 @@ MAX_WARP_GAP = 0.025
 ANDERSON = 5  # refine_warp: the depth of the Anderson acceleration (0: plain iterations)
 STIFFNESS = (3000.0, 30.0)  # refine_warp: α of the first and the last level (graph-edge²)
 LEVELS = 4  # refine_warp: stiffness levels
-# register: the refinement starts from the smoothest TPS within this RMS (mm) of the landmark
-# pairs (geometry.tps.tps_fit_within), not from the exact interpolant: hand-placed landmarks
-# are about a millimetre off each, and a warp bent through both sets' errors slides the
-# template along the surface, which the refinement does not undo (docs/accuracy.md)
-LANDMARK_RMS = 1.0
 
 
 def folded_share(template_vertices, warped, faces):
