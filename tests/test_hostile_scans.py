@@ -286,6 +286,97 @@ def test_ascii_ply_is_parsed_in_bulk_and_matches_binary(tmp_path):
     assert peak < 4 * path.stat().st_size, f"peak {peak / 1e6:.0f} MB for a {path.stat().st_size / 1e6:.0f} MB file"
 
 
+def coloured_ply(path, V, F, values, kind, binary=False):
+    """A PLY with per-vertex colour `values` (n, 3) stored as PLY type `kind` (ASCII, or binary
+    little-endian)."""
+    head = ("ply\n" f"format {'binary_little_endian' if binary else 'ascii'} 1.0\n"
+            f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+            f"property {kind} red\nproperty {kind} green\nproperty {kind} blue\n"
+            f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n")
+    integer = not kind.startswith(("float", "double"))
+    if binary:
+        from facecli.formats.mesh import PLY_TYPES
+
+        vert = np.empty(len(V), np.dtype([("p", "<f4", (3,)), ("c", "<" + PLY_TYPES[kind], (3,))]))
+        vert["p"], vert["c"] = V, values
+        face = np.empty(len(F), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+        face["n"], face["i"] = 3, F
+        path.write_bytes(head.encode() + vert.tobytes() + face.tobytes())
+        return path
+    rows = [" ".join([*(f"{x:.6f}" for x in v), *((str(int(c)) if integer else f"{c:.6f}")
+                                                 for c in cc)]) for v, cc in zip(V, values)]
+    rows += [f"3 {a} {b} {c}" for a, b, c in F]
+    path.write_text(head + "\n".join(rows) + "\n")
+    return path
+
+
+def cleaned_colours(tmp_path, scan):
+    """Clean `scan` through the CLI (no smoothing: vertices kept in order); (its colours in
+    [0, 1], stderr)."""
+    res = run_cli("clean", scan, "-o", tmp_path / "out" / "c.ply", "--smooth-steps", "0")
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr
+    return read_mesh(tmp_path / "out" / "c.ply").colors, res.stderr
+
+
+@pytest.mark.parametrize("where", ["ply", "obj"])
+@pytest.mark.parametrize("overshoot", [[1.02], [1.5, 1.01, 1.003], [255.0]])
+def test_float_colours_a_little_above_1_are_not_taken_for_0_255(tmp_path, where, overshoot):
+    """Issue 25 §4.3: a colour-corrected export's [0, 1] colours with a few values above 1 are
+    [0, 1] colours (those few clipped, a note says how many), never divided by 255 (a black
+    scan); a whole 0…255 file still is."""
+    V, F, _ = curved_patch()
+    rgb = np.round(np.random.default_rng(3).uniform(0.2, 0.9, (len(V), 3)) * 255) / 255
+    values = rgb.copy()
+    values.flat[[7, 500, 2001][:len(overshoot)]] = overshoot
+    if where == "ply":
+        scan = coloured_ply(tmp_path / "s.ply", V, F, values, "float")
+    else:
+        scan = tmp_path / "s.obj"
+        scan.write_text("\n".join([f"v {x:.6f} {y:.6f} {z:.6f} {r:.6f} {g:.6f} {b:.6f}"
+                                   for (x, y, z), (r, g, b) in zip(V, values)] +
+                                  [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]) + "\n")
+    colours, err = cleaned_colours(tmp_path, scan)
+    np.testing.assert_allclose(colours, np.clip(values, 0, 1), atol=0.5 / 255)
+    assert f"{len(overshoot)} of {values.size} float vertex colour values above 1" in err
+    if where == "ply":  # a 0…255 float file is still read as such
+        coloured_ply(tmp_path / "s.ply", V, F, rgb * 255, "float")
+        colours, err = cleaned_colours(tmp_path, tmp_path / "s.ply")
+        np.testing.assert_allclose(colours, rgb, atol=0.5 / 255)
+        assert "float vertex colours in 0…255: divided by 255" in err
+
+
+@pytest.mark.parametrize("kind,binary", [("int", False), ("uint", True), ("int32", True),
+                                         ("ushort", False), ("short", True), ("int64", True),
+                                         ("char", True), ("char", False), ("uchar", True)])
+def test_integer_colours_holding_0_255_are_read_as_8_bit(tmp_path, kind, binary):
+    """Issue 25 §4.12: 8-bit colour values in a wider integer type (int, uint, ushort …), or
+    in a signed char (as unsigned bytes), are 8-bit colour: divided by the type's maximum they
+    were black, with no warning."""
+    V, F, _ = curved_patch()
+    rgb8 = np.random.default_rng(4).integers(30, 256, (len(V), 3))
+    values = rgb8 - 256 * (rgb8 > 127) if (kind == "char" and binary) else rgb8
+    colours, err = cleaned_colours(tmp_path, coloured_ply(tmp_path / "s.ply", V, F, values,
+                                                          kind, binary))
+    np.testing.assert_allclose(colours, rgb8 / 255.0, atol=0.5 / 255)
+    assert "all black" not in err
+    if kind != "uchar":
+        assert "read as" in err and "8-bit" in err, err
+
+
+def test_ushort_colours_in_16_bits_stay_16_bit_and_black_colours_are_warned_of(tmp_path):
+    V, F, _ = curved_patch()
+    rgb16 = np.random.default_rng(5).integers(3000, 65536, (len(V), 3))
+    colours, err = cleaned_colours(tmp_path, coloured_ply(tmp_path / "s.ply", V, F, rgb16,
+                                                          "ushort", True))
+    np.testing.assert_allclose(colours, rgb16 / 65535.0, atol=0.5 / 255)
+    assert "read as" not in err
+    colours, err = cleaned_colours(tmp_path, coloured_ply(tmp_path / "s.ply", V, F,
+                                                          np.zeros((len(V), 3)), "uchar"))
+    assert "its vertex colours are all black" in err
+    assert sum("warning" in line for line in err.splitlines()) == 1
+
+
 def test_ply_texture_file_names_round_trip_utf8(tmp_path):
     V, F, uv = curved_patch()
     write_image(tmp_path / "tête_01.png", texture(32, 64, 4))

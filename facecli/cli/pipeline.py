@@ -61,6 +61,8 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     if mesh.texture is None and mesh.colors is None and not no_texture:
         warn(f"facecli clean: warning: {scan} references no texture and has no vertex colours; "
              "cleaning the shape only")
+    if hint := _black_colours_hint(mesh):
+        warn(f"facecli clean: warning: {scan}: {hint}")
     options = {"smooth_steps": smooth_steps, "min_component": min_component,
                "max_edge": max_edge, "no_texture": no_texture, "units": units}
     prov = record("clean", options, [scan, mesh.texture])
@@ -73,6 +75,22 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
             f"({report['merged_vertices']} merged, {report['removed_faces']} faces and "
             f"{report['removed_vertices']} vertices of junk removed, "
             f"{report.get('filled_uv', 0)} texture coordinates filled)")
+
+
+def _black_colours_hint(mesh):
+    """A warning when a scan's colour is on its vertices and every vertex is black, or nearly
+    (brighter than 2/255 nowhere): a face's colour never is, so the file's colours are most
+    likely in a scale facecli does not recognise; else ''."""
+    import numpy as np
+
+    if mesh.colors is None or mesh.texture is not None or not len(mesh.colors):
+        return ""
+    top = float(np.nanmax(mesh.colors, initial=0.0))
+    if top > 2 / 255:
+        return ""
+    return (f"its vertex colours are all black (the brightest {top:.3g} of 1): the model's "
+            "texture will be black; check the scan's colours (docs/formats.md says how they "
+            "are read)")
 
 
 def _units_hint(vertices):

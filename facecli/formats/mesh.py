@@ -182,7 +182,7 @@ def read_mesh(path, *, no_texture=False, allow_outside=False, max_vertices=MAX_V
         raise InputError(f"{path}: malformed {MESH_FORMATS[suffix]} file ({_reason(e)})") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
-    mesh.notes = list(notes)
+    mesh.notes = [*mesh.notes, *notes]  # the PLY and OBJ readers' own, then the others'
     if unread is not None and unread in mesh.props:
         skip = ~(np.asarray(mesh.props[unread]) > 0)
         # never read; finite so the checks below hold
@@ -379,7 +379,8 @@ def _read_ply(path, max_vertices):
         if a in vert and b in vert:
             uv = np.stack([vert.pop(a), vert.pop(b)], axis=1).astype(np.float64)
             break
-    colors = _ply_colors(vert, types.get("vertex", {}))
+    notes = []
+    colors = _ply_colors(vert, types.get("vertex", {}), notes)
     face = tables.get("face", {})
     polys = face.get("vertex_indices", face.get("vertex_index"))
     F = np.zeros((0, 3), np.int64)
@@ -405,17 +406,18 @@ def _read_ply(path, max_vertices):
             texname = w[1].strip()
     props = {k: v.astype(np.float64) for k, v in vert.items() if isinstance(v, np.ndarray)}
     return Mesh(V, F, uv, None, props, comments, colors=colors, faces_uv=faces_uv,
-                uv_table=uv_table), texname
+                uv_table=uv_table, notes=notes), texname
 
 
 COLOR_NAMES = (("red", "green", "blue"), ("diffuse_red", "diffuse_green", "diffuse_blue"),
                ("r", "g", "b"))
 
 
-def _ply_colors(vert, types):
+def _ply_colors(vert, types, notes):
     """Per-vertex colours (n, 3) float64 in [0, 1] from a PLY vertex table (the properties are
-    removed from it; alpha dropped), or None. Integer types are scaled by their maximum (uchar:
-    /255); floats are taken as given in [0, 1]. types: {property: numpy type code}."""
+    removed from it; alpha dropped), or None. Integers: colour_scale's rule (8-bit values in a
+    wider type read as 8-bit); floats: float_colours' ([0, 1], or 0…255 when most values are
+    above 1). types: {property: numpy type code}; what was read is appended to `notes`."""
     for names in COLOR_NAMES:
         if all(c in vert for c in names):
             alpha = {"red": "alpha", "diffuse_red": "diffuse_alpha", "r": "a"}[names[0]]
@@ -423,11 +425,52 @@ def _ply_colors(vert, types):
             rgb = np.stack([vert.pop(c) for c in names], axis=1).astype(np.float64)
             t = np.dtype(types.get(names[0], "f8"))
             if t.kind in "iu":
-                rgb = rgb / float(np.iinfo(t).max)
-            elif np.nanmax(rgb, initial=0.0) > 1.0:  # floats in 0..255 (some writers' habit)
-                rgb = rgb / 255.0
-            return np.clip(rgb, 0.0, 1.0)
+                return integer_colours(rgb, t, notes)
+            return float_colours(rgb, notes)
     return None
+
+
+# the bit depths integer colours are stored in: a value range that fits one of them in a wider
+# type is read as that depth (a writer that stores 0…255 in an int, or 0…65535 in a uint)
+COLOUR_DEPTHS = (255, 65535)
+
+
+def integer_colours(rgb, dtype, notes):
+    """Integer colour values (n, 3) of PLY type `dtype` as floats in [0, 1]: divided by the
+    smallest of 255, 65535 and the type's maximum that holds them all (an int or ushort
+    holding 0…255 is 8-bit colour: divided by its type's maximum it would be black). A signed
+    8-bit type with negative values holds unsigned bytes (what its writer meant: uchar)."""
+    if dtype.kind == "i" and dtype.itemsize == 1 and np.nanmin(rgb, initial=0.0) < 0:
+        rgb = np.where(rgb < 0, rgb + 256.0, rgb)
+        notes.append("char vertex colours with negative values: read as unsigned 8-bit (uchar)")
+    top = float(np.iinfo(dtype).max)
+    high = float(np.nanmax(rgb, initial=0.0))
+    scale = next((d for d in COLOUR_DEPTHS if high <= d < top), top if high <= top else 255.0)
+    if high > top:  # an ASCII value beyond its declared type (char 0…255): its depth decides
+        scale = next((d for d in COLOUR_DEPTHS if high <= d), high)
+    if scale != top and high > 0:
+        bits = {255: "8", 65535: "16"}.get(scale)
+        notes.append(f"{dtype.name} vertex colours hold 0…{int(high)}: read as "
+                     f"{bits + '-bit' if bits else f'0…{int(scale)}'} colour (÷{int(scale)})")
+    return np.clip(rgb / scale, 0.0, 1.0)
+
+
+def float_colours(rgb, notes):
+    """Float colour values (n, 3) as floats in [0, 1]. Colours in [0, 1] are taken as they are
+    (values a little out of range, a colour correction's 1.02, are clipped, and a note says how
+    many); colours in 0…255 (some writers' habit) are divided by 255. Which one a file holds is
+    decided by most of its values, never by one: 0…255 when more than half of the values that
+    are not 0 exceed 1 (a [0, 1] scan has few such values, a 0…255 scan few at or below 1)."""
+    finite = rgb[np.isfinite(rgb)]
+    above = int(np.count_nonzero(finite > 1.0))
+    if not above:
+        return np.clip(rgb, 0.0, 1.0)
+    if above > 0.5 * np.count_nonzero(finite):
+        notes.append("float vertex colours in 0…255: divided by 255")
+        return np.clip(rgb / 255.0, 0.0, 1.0)
+    notes.append(f"{above} of {finite.size} float vertex colour values above 1 (up to "
+                 f"{float(finite.max()):.3g}): colours in [0, 1], those clipped to 1")
+    return np.clip(rgb, 0.0, 1.0)
 
 
 def _end_of_header(head):
@@ -838,7 +881,8 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
     _check_count(path, len(v_rows), max_vertices, len(f_rows))
     if not v_rows:
         raise ValueError("no vertices (no 'v' lines)")
-    V, colors = _rows_to_array(v_rows, 3, "v", extra=True)
+    notes = []
+    V, colors = _rows_to_array(v_rows, 3, "v", extra=notes)
     del v_rows
     VT = _rows_to_array(vt_rows, 2, "vt") if vt_rows else np.zeros((0, 2))
     del vt_rows
@@ -866,7 +910,8 @@ def _read_obj(path, max_vertices, no_texture, allow_outside, atlas=False):
     if nt:
         # every corner's vt (a vertex with several, on a seam, keeps them all: Mesh.faces_uv)
         uv, faces_uv, uv_table = corner_texcoords(F, _corners(VT, T), n, fill=False)
-    mesh = Mesh(V, F, uv, None, {}, colors=colors, faces_uv=faces_uv, uv_table=uv_table)
+    mesh = Mesh(V, F, uv, None, {}, colors=colors, faces_uv=faces_uv, uv_table=uv_table,
+                notes=notes)
     if not mtllib or no_texture:
         return mesh, None
     mtl = _resolve_referenced(path, mtllib, allow_outside, what="material (mtllib)")
@@ -956,10 +1001,11 @@ def _parse_faces(rows):
     return np.array(counts, np.int64), np.array(vi, np.int64), np.array(ti, np.int64)
 
 
-def _rows_to_array(rows, k, key="v", extra=False):
+def _rows_to_array(rows, k, key="v", extra=None):
     """`v`/`vt` rows (bytes after the key) as an (n, k) float64 array (extra numbers dropped).
-    With `extra`, returns (array, colours (n, 3) in [0, 1] or None): the colours of `v x y z r
-    g b` rows (MeshLab's and photogrammetry tools' vertex colours), when every row has them."""
+    With `extra` (a list, for the notes on the colours), returns (array, colours (n, 3) in
+    [0, 1] or None): the colours of `v x y z r g b` rows (MeshLab's and photogrammetry tools'
+    vertex colours, in [0, 1] or 0…255: float_colours), when every row has them."""
     text = b"\n".join(rows)
     numbers, complete = _numbers(text)
     first = len(rows[0].split())
@@ -970,14 +1016,11 @@ def _rows_to_array(rows, k, key="v", extra=False):
         per_row = np.bincount(np.searchsorted(np.flatnonzero(a == 10), token), minlength=len(rows))
         if (per_row == first).all():
             table = numbers.reshape(len(rows), first)
-            if not extra:
+            if extra is None:
                 return table[:, :k].copy()
             colors = None
             if first == k + 3:  # x y z r g b
-                colors = table[:, k:k + 3].copy()
-                if np.nanmax(colors, initial=0.0) > 1.0:
-                    colors = colors / 255.0
-                colors = np.clip(colors, 0.0, 1.0)
+                colors = float_colours(table[:, k:k + 3], extra)
             return table[:, :k].copy(), colors
     out = np.empty((len(rows), k))
     for i, r in enumerate(rows):
@@ -985,7 +1028,7 @@ def _rows_to_array(rows, k, key="v", extra=False):
         if len(w) < k:
             raise ValueError(f"'{key}' line {i + 1} has {len(w)} numbers, want {k}")
         out[i] = [float(x) for x in w]
-    return (out, None) if extra else out
+    return (out, None) if extra is not None else out
 
 
 def _mtl_maps(mtl):
