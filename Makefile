@@ -194,7 +194,7 @@ $(STAMP): pyproject.toml constraints.txt scripts/system-deps.sh
 
 # check-data reads DATA/template.txt itself (by make's rule); TEMPLATE only when given
 check-data: | $(STAMP)
-	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) -q
+	@$(FACECLI) check-data $(DATA) $(TEMPLATE_OPTION) $(filter --allow-outside,$(CLEAN_OPTS)) -q
 	$(if $(DATA_PROBLEM),@echo "make: $(DATA_PROBLEM)" >&2; exit 2)
 
 # --- development ---------------------------------------------------------------------------

@@ -273,3 +273,32 @@ def test_imported_landmarks_say_they_are_manual(scan, tmp_path):
     assert res.returncode == 0, res.stderr
     doc = json.loads((tmp_path / "o.json").read_text())
     assert doc["source"] == "manual" and "confidence" not in doc
+
+
+SECRET = "hunter2-SECRET"
+CONTENT = {  # files that are not landmark files, holding text no message may quote
+    "a.csv": f"user,password,token\nalice,{SECRET},x\n",
+    "b.csv": f"1,2,{SECRET}\n" * 9,
+    "c.csv": "name,x,y,z\n" + "".join(f"{n},1,2,{SECRET}\n" for n in LANDMARK_NAMES),
+    "d.pp": f"<{SECRET}><point x='1' y='2' z='3'/></{SECRET}>",
+    "e.pp": f"<PickedPoints><point x='{SECRET}' y='2' z='3' name='chin'/></PickedPoints>",
+    "f.mrk.json": json.dumps({"markups": [{"type": "Fiducial", "controlPoints": [
+        {"label": "chin", "position": [SECRET, 1, 2]}]}]}),
+    "g.json": json.dumps({"names": [f"aws_secret_access_key = {SECRET}/abcdefghijklmnopqrst"]
+                          + list(LANDMARK_NAMES[1:]), "points": [[1, 2, 3]] * 9}),
+    "h.fcsv": f"# CoordinateSystem = LPS\n{SECRET},{SECRET},{SECRET},{SECRET}\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(CONTENT))
+def test_messages_never_quote_what_a_file_holds(tmp_path, name):
+    """Issue 25 §4.4: whatever file a landmark path names (a symlink to a key, a password
+    list), annotate-import's one line says what is wrong and where (row, point), never the
+    file's text; a label that looks like a landmark name is still quoted."""
+    path = tmp_path / name
+    path.write_text(CONTENT[name])
+    res = annotate(path, tmp_path / "mesh.ply", tmp_path / "out.json")
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 4 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert str(path) in lines[0] and SECRET not in lines[0], lines[0]
+    assert not (tmp_path / "out.json").exists()

@@ -15,7 +15,7 @@ import pytest
 from facecli.errors import InputError
 from facecli.formats.dataset import check_dataset
 
-from make_support import ROOT, make_env
+from make_support import ROOT, facecli_command, make_env
 
 pytestmark = pytest.mark.build
 
@@ -252,3 +252,39 @@ def test_make_bench_baseline_is_one_safe_git_name(tmp_path):
     assert res.returncode == 0 and "chain_ab.py" in res.stdout and "--baseline 887d244" in res.stdout
     res = subprocess.run(["make", "-n", "bench"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0 and "chain_ab.py" not in res.stdout
+
+
+SECRET = "SECRET-hunter2"  # what a file outside the dataset holds; no message may quote it
+
+
+@pytest.mark.parametrize("where,suffix", [("landmarks", ".csv"), ("landmarks", ".pp"),
+                                          ("scans", ".ply"), ("scans", ".obj")])
+def test_a_symlink_out_of_the_dataset_is_refused_and_never_read(tmp_path, where, suffix):
+    """Issue 25 §4.4: a landmark or scan file that is a symlink out of DATA is refused by
+    check-data (make's first step), as a texture path out of the scan's folder is, naming the
+    file and quoting nothing of it; --allow-outside (CLEAN_OPTS) lets it through, and a
+    symlink inside the dataset is a file like any."""
+    secret = tmp_path / "home" / "notes.txt"
+    secret.parent.mkdir()
+    secret.write_text(f"{SECRET},{SECRET},{SECRET}\n<{SECRET}/>\nv {SECRET}\n")
+    data = _dataset(tmp_path / "data", names=("face01", "face02", "face03"), landmark=".csv")
+    link = data / where / f"face02{suffix}"
+    for old in (data / where).glob("face02.*"):
+        old.unlink()
+    link.symlink_to(secret)
+    out = tmp_path / "out"
+    res = _make("-j2", "all", f"DATA={data}", f"OUT={out}")
+    errors = [line for line in res.stderr.splitlines() if line.startswith("facecli check-data: error:")]
+    assert res.returncode != 0 and len(errors) == 1, res.stderr
+    assert f"{link}: a symlink out of the dataset" in errors[0], res.stderr
+    assert SECRET not in res.stderr + res.stdout and "Traceback" not in res.stderr
+    assert not (out / "clean").exists()
+    res = subprocess.run([*facecli_command(), "check-data", str(data), "--allow-outside"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    link.unlink()  # a symlink that stays inside the dataset is no problem
+    (data / "moved").mkdir()
+    (data / "moved" / link.name).write_bytes(b"")
+    link.symlink_to(data / "moved" / link.name)
+    res = subprocess.run([*facecli_command(), "check-data", str(data)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr

@@ -74,13 +74,13 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     if out == data or data in out.parents or out in data.parents:
         raise FaceCliError(f"OUT={out} and DATA={data} overlap: keep the build folder outside "
                            "the dataset and the dataset outside it")
-    dataset = check_dataset(data, template)
     opts = {var: stage_opts[var] for var in OPTION_VARS}
+    allow_outside = "--allow-outside" in opts["CLEAN_OPTS"].split()  # as make passes it to check-data
+    dataset = check_dataset(data, template, allow_outside)
     from facecli.formats.mesh import dataset_colour
 
     # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
     no_texture = "--no-texture" in opts["CLEAN_OPTS"].split()
-    allow_outside = "--allow-outside" in opts["CLEAN_OPTS"].split()  # as make passes it to check-data
     textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
     if not textured:
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"

@@ -187,7 +187,7 @@ def check_data(data, template, colour_file, allow_outside):
     dataset that mixes scans with and without colour is an error naming those without."""
     from facecli.formats.dataset import check_dataset
 
-    found = check_dataset(data, template or None)
+    found = check_dataset(data, template or None, allow_outside)
     note = ""
     if colour_file is not None:
         from facecli.formats.atomic import write_text

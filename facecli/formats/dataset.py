@@ -67,9 +67,19 @@ def _split(filename, suffixes):
     return None, None
 
 
-def _listing(folder, suffixes, problems):
+def _outside(path, root):
+    """Whether file `path` resolves (through its symlinks, or its folder's) outside folder
+    `root` (resolved already)."""
+    try:
+        return not path.resolve().is_relative_to(root)
+    except (OSError, RuntimeError):  # a symlink loop: no file a build can read
+        return True
+
+
+def _listing(folder, suffixes, problems, root=None):
     """{NAME: [paths]} of the files in `folder` with one of `suffixes`; appends to `problems`
-    the files whose name or suffix the Makefile cannot use. Hidden files are not listed (the
+    the files whose name or suffix the Makefile cannot use, and (with `root`, the resolved
+    dataset folder) those that resolve outside it. Hidden files are not listed (the
     Makefile's wildcards skip them too)."""
     found = {}
     for p in sorted(folder.iterdir()):
@@ -84,12 +94,15 @@ def _listing(folder, suffixes, problems):
                             f"({UNSAFE_HINT})")
         elif not p.is_file():
             problems.append(f"{_shown(p)}: not a file")
+        elif root is not None and _outside(p, root):
+            problems.append(f"{_shown(p)}: a symlink out of the dataset (check-data "
+                            "--allow-outside, make CLEAN_OPTS=--allow-outside, if you trust it)")
         else:
             found.setdefault(name, []).append(p)
     return found
 
 
-def check_dataset(folder, template=None):
+def check_dataset(folder, template=None, allow_outside=False):
     """Check dataset folder `folder` (a Path) the way the Makefile will use it.
 
     template: the template NAME (None or "": DATA/template.txt, else the first scan by name).
@@ -98,7 +111,9 @@ def check_dataset(folder, template=None):
     InputError listing every problem (a NAME with two scan files, e.g. .ply and .wrl, a template
     without landmarks, landmarks without a scan, several landmark files for
     one NAME, a template that is not a scan, a file name or template.txt line the Makefile
-    cannot use safely), one line.
+    cannot use safely; unless `allow_outside`, a scan or landmark file that resolves outside
+    `folder`: a symlink out of a dataset from someone else would have the build read, and
+    quote, any file of the user's, as textures may not), one line.
     """
     folder = Path(folder)
     if not is_safe_path(folder):
@@ -111,8 +126,9 @@ def check_dataset(folder, template=None):
         raise InputError(f"{folder}: no scans/ folder (want {folder}/scans/NAME.ply, .obj, "
                          ".wrl, .glb, .gltf or .stl)")
     problems, reported = [], set()
+    root = None if allow_outside else folder.resolve()
     scans = {}
-    for name, paths in _listing(scans_dir, SCAN_SUFFIXES, problems).items():
+    for name, paths in _listing(scans_dir, SCAN_SUFFIXES, problems, root).items():
         if len(paths) > 1:
             listed = ", ".join(str(p) for p in paths[:-1]) + f" and {paths[-1]}"
             problems.append(f"{listed} {'all' if len(paths) > 2 else 'both'} exist (keep one "
@@ -121,7 +137,7 @@ def check_dataset(folder, template=None):
     if not scans and not problems:
         raise InputError(f"{scans_dir}: no scans (.ply, .obj, .wrl, .glb, .gltf or .stl)")
     landmarks = {}
-    found = _listing(lm_dir, LANDMARK_SUFFIXES, problems) if lm_dir.is_dir() else {}
+    found = _listing(lm_dir, LANDMARK_SUFFIXES, problems, root) if lm_dir.is_dir() else {}
     for name, paths in found.items():
         paths.sort(key=lambda q: _rank(_split(q.name, LANDMARK_SUFFIXES)[1]))
         if name not in scans:

@@ -115,8 +115,32 @@ def load_landmarks(path):
 MAX_FILE_BYTES = 10_000_000  # a landmark file holds nine points: anything larger is refused
 
 
+def _number(text, where):
+    """A coordinate from the file's text, or ValueError saying where (never what: a message
+    quotes no file content, which may be any file's a symlink points at)."""
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: a coordinate that is not a number") from None
+
+
+_LABEL = re.compile(r"[\w .,()#+\-]{1,40}")
+
+
+def _label(name):
+    """A landmark label as a message quotes it: a label's characters (letters, digits, spaces,
+    a little punctuation), at most 40, else only its length (never what an arbitrary file
+    holds: a key, a password line)."""
+    if isinstance(name, str) and _LABEL.fullmatch(name):
+        return repr(name)
+    return f"(a label of {len(name) if isinstance(name, str) else 0} characters, not shown)"
+
+
 def _short(e, limit=200):
     text = " ".join(str(e).split())
+    # numpy's and float()'s own message quotes the text: say what, not the file's content
+    text = re.sub(r"could not convert string to float: .*", "a coordinate that is not a number",
+                  text)
     return text if len(text) <= limit else text[:limit] + "…"
 
 
@@ -204,7 +228,7 @@ def _select(path, names, count):
     if dup:
         spelled = [n.strip() for n, c in zip(names, keys) if c == dup[0]]
         raise LandmarkError(f"{path}: duplicate landmark {dup[0]!r}"
-                            + (f" ({' and '.join(map(repr, spelled))})"
+                            + (f" ({' and '.join(map(_label, spelled))})"
                                if len(set(spelled)) > 1 else ""))
     missing = [n for n in LANDMARK_NAMES if n not in keys]
     if missing:
@@ -212,13 +236,13 @@ def _select(path, names, count):
         want = (f"(want {', '.join(LANDMARK_NAMES)}; case, spaces, hyphens and underscores "
                 "do not matter)")
         if unknown:
-            raise LandmarkError(f"{path}: unknown landmark name {unknown[0].strip()!r} and "
+            raise LandmarkError(f"{path}: unknown landmark name {_label(unknown[0].strip())} and "
                                 f"missing landmark {missing[0]!r} {want}")
         raise LandmarkError(f"{path}: missing landmark {missing[0]!r} {want}")
     rest = [n.strip() if n is not None else "(unnamed)" for n, c in zip(names, keys) if c is None]
     if rest:
         notes.append(f"{len(rest)} landmark{'s' if len(rest) > 1 else ''} besides the nine "
-                     f"left out: {', '.join(map(repr, rest))}")
+                     f"left out: {', '.join(map(_label, rest))}")
     return [keys.index(n) for n in LANDMARK_NAMES], notes
 
 
@@ -228,13 +252,13 @@ def _parse_pp(text):
     root = ElementTree.fromstring(text, forbid_dtd=False, forbid_entities=True,
                                   forbid_external=True)
     if root.tag != "PickedPoints":
-        raise ValueError(f"root element is <{root.tag}>, want <PickedPoints>")
+        raise ValueError("the root element is not <PickedPoints>")
     names, points = [], []
     for p in root.iter("point"):
         if p.get("active", "1") == "0":
             continue
         names.append(p.get("name"))
-        points.append([float(p.get(c)) for c in "xyz"])
+        points.append([_number(p.get(c), f"point {len(points) + 1}") for c in "xyz"])
     return names, points
 
 
@@ -250,13 +274,14 @@ def _parse_csv(text):
         need = max(ix, iy, iz, -1 if iname is None else iname) + 1
         _check_columns(body, need, first_row=2)
         names = [r[iname] for r in body] if iname is not None else None
-        points = [[float(r[ix]), float(r[iy]), float(r[iz])] for r in body]
+        points = [[_number(r[i], f"row {k}") for i in (ix, iy, iz)] for k, r in enumerate(body, 2)]
         return names, points
     if len(rows[0]) == 4:
         _check_columns(rows, 4)
-        return [r[0] for r in rows], [[float(c) for c in r[1:4]] for r in rows]
+        return [r[0] for r in rows], [[_number(c, f"row {k}") for c in r[1:4]]
+                                      for k, r in enumerate(rows, 1)]
     _check_columns(rows, 3)
-    return None, [[float(c) for c in r[:3]] for r in rows]
+    return None, [[_number(c, f"row {k}") for c in r[:3]] for k, r in enumerate(rows, 1)]
 
 
 def _check_columns(rows, need, first_row=1):
@@ -286,7 +311,8 @@ def _parse_fcsv(text, info=None):
     ix, iy, iz = columns.index("x"), columns.index("y"), columns.index("z")
     il = columns.index("label") if "label" in columns else None
     _check_columns(rows, max(ix, iy, iz, -1 if il is None else il) + 1)
-    points = np.array([[float(r[ix]), float(r[iy]), float(r[iz])] for r in rows]).reshape(-1, 3)
+    points = np.array([[_number(r[i], f"row {k}") for i in (ix, iy, iz)]
+                       for k, r in enumerate(rows, 1)]).reshape(-1, 3)
     if not lps:
         points[:, :2] *= -1.0
     names = [r[il] for r in rows] if il is not None else None

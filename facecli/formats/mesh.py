@@ -259,7 +259,9 @@ def _reason(e):
         return f"unknown name {e.args[0]!r}" if e.args else "unknown name"
     if isinstance(e, UnicodeDecodeError):
         return "not a text file where text was expected"
-    return " ".join(str(e).split()) or type(e).__name__
+    text = " ".join(str(e).split()) or type(e).__name__
+    # float()'s own message quotes the text: say what it is, never what the file holds
+    return re.sub(r"could not convert string to float: .*", "a value that is not a number", text)
 
 
 def resolve_texture(scan_path, name, allow_outside=False):
