@@ -92,11 +92,34 @@ def shape_point_model(model):
                       scores=_scores(params, variance))
 
 
-def _scores(params, variance):
+def _scores(params, variance, part="shape"):
     """statismo's scores (k, K): every training example's coefficients in s.d."""
     if params is None:
         return np.zeros((0, 0))
-    return (np.asarray(params) / np.sqrt(variance)).T
+    return in_sd(params, variance, part).T
+
+
+def in_sd(params, variance, part):
+    """Coefficients (K, k) in model units as standard deviations (÷ √variance). A mode of
+    variance 0 (the training faces do not vary along it) has coefficients 0: those are 0 in
+    s.d. too. Raises ValueError when a coefficient cannot be put in s.d. (a mode of variance 0
+    whose faces have coefficients, or a variance so small that they overflow: an edited or
+    broken model, whose file would hold inf or NaN)."""
+    params = np.asarray(params, np.float64)
+    sd = np.sqrt(np.asarray(variance, np.float64))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        out = np.where(sd > 0, params / np.where(sd > 0, sd, 1.0), 0.0)
+    bad = ~np.isfinite(out) | (np.abs(out) > F32_MAX) | ((sd == 0) & (params != 0))
+    if bad.any():
+        mode = int(np.flatnonzero(bad.any(axis=0))[0])
+        raise ValueError(f"the training faces' coefficients of {part} mode {mode + 1} cannot be "
+                         f"given in standard deviations (its variance is {variance[mode]:.3g}, "
+                         f"a coefficient {params[bad[:, mode].argmax(), mode]:.3g}): an edited or "
+                         "broken model; rebuild it with facecli pca")
+    return out
+
+
+F32_MAX = float(np.finfo(np.float32).max)  # the exports' numbers are float32
 
 
 def vertex_sampling(uv, mask):
@@ -159,6 +182,7 @@ def colour_point_model(model, rtol=1e-9):
     _, uv, mask, _ = _topology(model)
     S = vertex_sampling(uv, mask)
     sd = np.sqrt(variance)
+    coefficients = None if params is None else in_sd(params, variance, "texture")
     B = _per_vertex(S, basis) * sd
     U, sigma, Vt = np.linalg.svd(B, full_matrices=False)
     keep = sigma > rtol * (sigma[0] if len(sigma) else 0.0)
@@ -166,7 +190,7 @@ def colour_point_model(model, rtol=1e-9):
     sign = np.where(np.diag(Vt[:, :len(sigma)]) < 0, -1.0, 1.0) if len(sigma) else np.ones(0)
     U, Vt = U * sign, Vt * sign[:, None]
     shape = shape_point_model(model)
-    scores = np.zeros((0, 0)) if params is None else Vt @ (np.asarray(params) / sd).T
+    scores = np.zeros((0, 0)) if coefficients is None else Vt @ coefficients.T
     return PointModel(points=shape.points, cells=shape.cells, mean=_per_vertex(S, mean),
                       basis=U, variance=sigma ** 2, scores=scores)
 

@@ -410,3 +410,58 @@ def test_sample_model_exports_reconstruct_synth(sample_build, tmp_path):
     on_mean = (points[faces[lm["triangle"]]] * np.array(lm["barycentric"])[:, :, None]).sum(1)
     assert [x["id"] for x in landmarks] == lm["names"]
     np.testing.assert_allclose([x["coordinates"] for x in landmarks], on_mean, atol=1e-4)
+
+
+# ----------------------------------------------------------------- edited or broken models
+
+def edited_model(small, tmp_path, name="model.npz", **changes):
+    """A copy of the small model's archive with arrays changed: {key: function(array)}."""
+    with np.load(small / name, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    for key, change in changes.items():
+        arrays[key] = change(arrays[key].copy())
+    path = tmp_path / "edited.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def _zero_last(a):
+    a[..., -1] = 0.0
+    return a
+
+
+@pytest.mark.parametrize("fmt", ["statismo", "bfm"])
+def test_a_mode_of_zero_variance_exports_finite_scores(small, tmp_path, fmt):
+    """Issue 25 §4.6: a mode whose training faces do not vary (variance 0, coefficients 0)
+    has scores 0 in s.d., not 0/0 = NaN; every number of the file is finite."""
+    import h5py
+
+    path = edited_model(small, tmp_path, shape_variance=_zero_last, shape_params=_zero_last,
+                        texture_variance=_zero_last, texture_params=_zero_last)
+    out = export(path, tmp_path / "m.h5", "--format", fmt)
+    with h5py.File(out) as f:
+        for node in every_dataset(f):
+            if node.dtype.kind == "f":
+                assert np.isfinite(node[()]).all(), node.name
+        scores = f["modelinfo/scores" if fmt == "statismo" else "shape/modelinfo/scores"][()]
+    assert (scores[-1] == 0).all() and (scores[:-1] != 0).any()
+
+
+@pytest.mark.parametrize("change, says", [
+    ({"shape_variance": _zero_last}, "shape mode"),  # variance 0, coefficients not: inf
+    ({"texture_variance": _zero_last}, "texture mode"),
+    ({"shape_variance": lambda a: a * 0 + 1e-300}, "shape mode"),  # scores beyond float32
+    ({"shape_variance": lambda a: a * 0 + 1e300}, "would hold numbers"),  # variance beyond float32
+])
+@pytest.mark.parametrize("fmt", ["statismo", "bfm"])
+def test_an_export_that_would_hold_inf_or_nan_is_refused(small, tmp_path, change, says, fmt):
+    """Issue 25 §4.6: coefficients that cannot be given in s.d., or numbers beyond float32,
+    are refused in one line (exit 3), nothing written, where the file held inf or NaN."""
+    if fmt == "statismo" and "texture_variance" in change:
+        return  # the statismo file holds the shape model only
+    path = edited_model(small, tmp_path, **change)
+    (tmp_path / "out").mkdir()
+    res = run_cli("export", path, "-o", tmp_path / "out" / "m.h5", "--format", fmt)
+    line = one_line_error(res)
+    assert res.returncode == 3 and "cannot be exported" in line and says in line, line
+    assert list((tmp_path / "out").iterdir()) == []

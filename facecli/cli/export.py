@@ -6,7 +6,7 @@ import click
 
 from facecli.cli import options as opt
 from facecli.cli.runner import stage
-from facecli.errors import FaceCliError
+from facecli.errors import FaceCliError, InputError
 
 SUFFIX = {"statismo": ".h5", "bfm": ".h5", "ply": ".ply"}
 
@@ -52,18 +52,20 @@ def export(model_path, output, fmt, part, modes, sd, landmarks_path):
 
     mtime = datetime.fromtimestamp(model_path.stat().st_mtime, UTC)
     info = ex.build_info(model, mtime.strftime("%Y-%m-%dT%H:%M:%SZ"))
-    shape = ex.shape_point_model(model)
-    n, k = len(shape.points), len(shape.variance)
-    if fmt == "statismo":
-        write_statismo(output, shape, info)
-        return f"export: {output}: statismo 0.9 shape model, {n} points, {k} modes"
-    try:
+    if fmt == "bfm" and "texture" not in model.parts():
+        raise FaceCliError(f"{model_path}: has no texture model: --format bfm needs one "
+                           "(--format statismo exports the shape model alone)")
+    try:  # numbers the file cannot hold (inf or NaN scores of an edited model): one line
+        shape = ex.shape_point_model(model)
+        n, k = len(shape.points), len(shape.variance)
+        if fmt == "statismo":
+            write_statismo(output, shape, info)
+            return f"export: {output}: statismo 0.9 shape model, {n} points, {k} modes"
         colour = ex.colour_point_model(model)
+        landmarks = None if landmarks_path is None else _landmarks(model, landmarks_path)
+        write_bfm(output, shape, colour, info, landmarks)
     except ValueError as e:
-        raise FaceCliError(f"{model_path}: {e}: --format bfm needs one "
-                           "(--format statismo exports the shape model alone)") from None
-    landmarks = None if landmarks_path is None else _landmarks(model, landmarks_path)
-    write_bfm(output, shape, colour, info, landmarks)
+        raise InputError(f"{model_path}: cannot be exported: {e}") from None
     return (f"export: {output}: Basel multi-model, {n} points, {k} shape and "
             f"{len(colour.variance)} colour modes" + (", 9 landmarks" if landmarks else ""))
 
@@ -89,6 +91,8 @@ def _landmarks(model, path):
 
 def _faces(model, model_path, output, part, modes, sd):
     """--format ply: the mode faces as PLY + OBJ (+ MTL and PNG with a texture model)."""
+    import numpy as np
+
     from facecli import export as ex
     from facecli.cli.files import model_record, write_mesh
     from facecli.formats.images import write_image
@@ -101,6 +105,9 @@ def _faces(model, model_path, output, part, modes, sd):
     if part not in model.parts():
         raise FaceCliError(f"{model_path}: has no {part} model (has: {', '.join(model.parts())})")
     labels, vertices, images = ex.mode_faces(model, part, modes, sd)
+    if not np.isfinite(vertices).all() or (images is not None and not np.isfinite(images).all()):
+        raise InputError(f"{model_path}: cannot be exported: its {part} mode faces are not "
+                         "finite (an edited or broken model; rebuild it with facecli pca)")
     faces, uv = ex.topology(model)
     prov = record("export", {"format": "ply", "model": part, "modes": modes, "sd": sd},
                   [model_path], [model_record(model)])

@@ -105,8 +105,30 @@ def write_bfm(path, shape, colour, info, landmarks=None):
                     for name, p in landmarks.items()]))
 
 
+def _float32(name, values):
+    """`values` as float32 (the layouts' only float type); ValueError naming the dataset when
+    a value is NaN or infinite, or becomes so (beyond float32's range): readers would take
+    inf or NaN for the model's numbers."""
+    values = np.asarray(values)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = values.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise ValueError(f"{name} would hold numbers that are not finite float32 (NaN, "
+                         "infinite, or beyond ±3.4e38): an edited or broken model; rebuild it "
+                         "with facecli pca")
+    return out
+
+
 def _point_model(g, model, info, representer_name, representer_version):
-    """representer/, model/ and modelinfo/ of one model, in group g."""
+    """representer/, model/ and modelinfo/ of one model, in group g. Raises ValueError (before
+    writing anything of it) when a number cannot be stored as a finite float32."""
+    arrays = {"points": np.ascontiguousarray(np.asarray(model.points, np.float64).T),
+              "mean": model.mean, "noiseVariance": np.array([model.noise_variance]),
+              "pcaBasis": np.ascontiguousarray(model.basis), "pcaVariance": model.variance,
+              "scores": model.scores}
+    where = {"points": "representer", "scores": "modelinfo"}
+    arrays = {k: _float32(f"{g.name.rstrip('/')}/{where.get(k, 'model')}/{k}", v)
+              for k, v in arrays.items()}
     points = np.asarray(model.points, np.float64)
     cells = np.asarray(model.cells)
     if cells.size and (cells.min() < 0 or cells.max() >= len(points)):
@@ -116,16 +138,14 @@ def _point_model(g, model, info, representer_name, representer_version):
     if representer_version is not None:
         _string_attribute(rep, "version", representer_version)
     _string_attribute(rep, "datasetType", "POLYGON_MESH")
-    rep.create_dataset("points", data=np.ascontiguousarray(points.T, np.float32))
+    rep.create_dataset("points", data=arrays["points"])
     rep.create_dataset("cells", data=np.ascontiguousarray(cells.T, np.int32))
     m = g.create_group("model")
-    m.create_dataset("mean", data=np.asarray(model.mean, np.float32))
-    m.create_dataset("noiseVariance", data=np.array([model.noise_variance], np.float32))
-    m.create_dataset("pcaBasis", data=np.ascontiguousarray(model.basis, np.float32))
-    m.create_dataset("pcaVariance", data=np.asarray(model.variance, np.float32))
+    for key in ("mean", "noiseVariance", "pcaBasis", "pcaVariance"):
+        m.create_dataset(key, data=arrays[key])
     mi = g.create_group("modelinfo")
     _string(mi, "build-time", info.build_time)
-    scores = np.asarray(model.scores, np.float32)
+    scores = arrays["scores"]
     # statismo writes a 1×1 zero matrix when there are no scores (HDF5 refuses empty ones)
     mi.create_dataset("scores", data=scores if scores.size else np.zeros((1, 1), np.float32))
     b = mi.create_group("modelBuilder-0")
