@@ -44,8 +44,11 @@ def _topology(model):
 
 
 def _provenance(model):
-    """The model's provenance record (dict), or None."""
-    return json.loads(model.provenance) if model.provenance else None
+    """The model's provenance record (dict), or None (also when it is damaged: not JSON, a
+    JSON bomb; provenance.parse_record)."""
+    from facecli.provenance import parse_record
+
+    return parse_record(model.provenance) if model.provenance else None
 
 
 def _parts(model):

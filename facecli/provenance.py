@@ -169,11 +169,48 @@ def from_ply_comments(comments):
 
 
 def _loads(text):
+    return parse_record(text)
+
+
+MAX_RECORD_CHARS = 16 << 20  # a record of 100 000 inputs takes about 10 MB
+MAX_RECORD_DEPTH = 32  # facecli's records nest 4 deep
+
+
+def parse_record(text):
+    """The provenance record (a dict) in JSON `text` (str or bytes), or None when there is none
+    or it is not one a facecli stage wrote: not JSON, not an object (or its `stages`, `inputs`
+    not objects), longer than MAX_RECORD_CHARS or nested deeper than MAX_RECORD_DEPTH (a "JSON
+    bomb": json's parser recurses, so depth is refused before it is parsed, and nothing that
+    reads the record later can hit Python's recursion limit). Never raises: a record is
+    metadata, and a damaged one is left out, not a reason to fail."""
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    if not isinstance(text, str) or len(text) > MAX_RECORD_CHARS:
+        return None
+    if _depth(text) > MAX_RECORD_DEPTH:
+        return None
     try:
         rec = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
-    return rec if isinstance(rec, dict) else None
+    if not isinstance(rec, dict) or not all(isinstance(rec.get(k, {}), dict)
+                                            for k in ("stages", "inputs", "condensed")):
+        return None
+    return rec
+
+
+def _depth(text):
+    """How deep the brackets of JSON `text` nest, outside strings (an upper bound of the
+    parsed value's depth), without parsing it."""
+    import re
+
+    # strings hold any brackets: drop them first (escaped quotes included)
+    bare = re.sub(r'"(?:[^"\\]|\\.)*"', "", text)
+    depth = deepest = 0
+    for c in re.findall(r"[\[\]{}]", bare):
+        depth += 1 if c in "[{" else -1
+        deepest = max(deepest, depth)
+    return deepest
 
 
 # the folders of a dataset and of an output folder whose name tells what a file is

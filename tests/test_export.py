@@ -465,3 +465,34 @@ def test_an_export_that_would_hold_inf_or_nan_is_refused(small, tmp_path, change
     line = one_line_error(res)
     assert res.returncode == 3 and "cannot be exported" in line and says in line, line
     assert list((tmp_path / "out").iterdir()) == []
+
+
+BAD_PROVENANCE = {
+    "not_json": "facecli 1.0, built on Tuesday",
+    "bomb": "[" * 200_000 + "]" * 200_000,
+    "deep": '{"stages": ' + '{"a": ' * 60 + "1" + "}" * 60 + ', "inputs": {}}',
+    "a_list": '[{"stages": {}}]',
+    "stages_not_object": '{"facecli": "1", "stages": [1, 2], "inputs": {}}',
+    "too_long": '{"facecli": "' + "x" * (17 << 20) + '", "stages": {}, "inputs": {}}',
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_PROVENANCE))
+@pytest.mark.parametrize("fmt", ["statismo", "ply"])  # bfm's modelinfo is statismo's
+def test_a_damaged_provenance_is_left_out_not_an_internal_error(small, tmp_path, kind, fmt):
+    """Issue 25 §4.7: a provenance record in model.npz that is not JSON, a JSON bomb, or not a
+    record gave exit 70. A record is metadata: the export is written without it, and says so."""
+    import h5py
+
+    path = edited_model(small, tmp_path, provenance=lambda a: np.array(BAD_PROVENANCE[kind]))
+    out = tmp_path / ("m.ply" if fmt == "ply" else "m.h5")
+    res = run_cli("export", path, "-o", out, "--format", fmt)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    if fmt != "ply":
+        assert "its provenance record is not one facecli reads" in res.stderr
+        with h5py.File(out) as f:
+            g = f["modelinfo" if fmt == "statismo" else "shape/modelinfo"]
+            assert "provenance" not in g["modelBuilder-0/parameters"]
+    else:  # synth records the model's provenance in its faces too
+        res = run_cli("synth", path, "-o", tmp_path / "s.ply", "-q")
+        assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]

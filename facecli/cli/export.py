@@ -5,7 +5,7 @@ from datetime import UTC, datetime
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.runner import stage
+from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError
 
 SUFFIX = {"statismo": ".h5", "bfm": ".h5", "ply": ".ply"}
@@ -52,6 +52,10 @@ def export(model_path, output, fmt, part, modes, sd, landmarks_path):
 
     mtime = datetime.fromtimestamp(model_path.stat().st_mtime, UTC)
     info = ex.build_info(model, mtime.strftime("%Y-%m-%dT%H:%M:%SZ"))
+    if model.provenance and not info.parameters:
+        warn(f"facecli export: warning: {model_path}: its provenance record is not one facecli "
+             "reads (not JSON, nested too deep or too long): the file says nothing of how the "
+             "model was built")
     if fmt == "bfm" and "texture" not in model.parts():
         raise FaceCliError(f"{model_path}: has no texture model: --format bfm needs one "
                            "(--format statismo exports the shape model alone)")

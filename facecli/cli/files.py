@@ -31,23 +31,34 @@ def read_landmark_json(path):
     """facecli's canonical landmark JSON: dict points (9, 3) (and triangle, barycentric, uv
     when present) plus provenance (a record or None)."""
     from facecli.formats.landmarks import read_landmarks_json
+    from facecli.provenance import parse_record
 
     lm = read_landmarks_json(path)
-    try:
-        lm["provenance"] = json.loads(Path(path).read_text()).get("provenance")
-    except (ValueError, AttributeError):
-        lm["provenance"] = None
+    lm["provenance"] = None
+    if Path(path).name.lower().endswith(".json"):  # read_landmarks_json parsed it already
+        doc = json.loads(Path(path).read_text(encoding="utf-8-sig"))
+        prov = doc.get("provenance") if isinstance(doc, dict) else None
+        try:
+            lm["provenance"] = parse_record(json.dumps(prov)) if isinstance(prov, dict) else None
+        except (ValueError, RecursionError):  # nested too deep to write back
+            lm["provenance"] = None
     return lm
 
 
 def upstream(arrays):
-    """The provenance record an NPZ archive's arrays carry, or None."""
-    return json.loads(str(arrays["provenance"])) if "provenance" in arrays else None
+    """The provenance record an NPZ archive's arrays carry, or None (also when it is damaged:
+    provenance.parse_record)."""
+    from facecli.provenance import parse_record
+
+    return parse_record(str(arrays["provenance"])) if "provenance" in arrays else None
 
 
 def model_record(model):
-    """The provenance record of an AppearanceModel, or None."""
-    return json.loads(model.provenance) if model.provenance else None
+    """The provenance record of an AppearanceModel, or None (also when it is damaged:
+    provenance.parse_record)."""
+    from facecli.provenance import parse_record
+
+    return parse_record(model.provenance) if model.provenance else None
 
 
 def write_faces(model, outputs, shapes, textures, prov):
@@ -128,7 +139,10 @@ def read_textures(paths):
                              f"{paths[0].name} is {size[1]}x{size[0]}x{size[2]})")
         return im
 
-    records = [json.loads(r) for r in (read_metadata(p, EXR_PROVENANCE) for p in paths) if r]
+    from facecli.provenance import parse_record
+
+    records = [parse_record(r) for r in (read_metadata(p, EXR_PROVENANCE) for p in paths) if r]
+    records = [r for r in records if r is not None]
     return Lazy(len(paths), image), records
 
 
