@@ -395,3 +395,49 @@ def test_register_refuses_landmarks_whose_warp_leaves_the_template_off_the_scan(
     with pytest.raises(ValueError, match=r"the warp through the landmarks leaves the template "
                                          r"3\.[0-9] mm off the scan's surface \(median; 3\.[0-9] %"):
         register(template.vertices, template.faces, tl, scan, turned)
+
+
+@pytest.fixture(scope="module")
+def template_prior(tmp_path_factory):
+    """sample_data's face01 (raw, standing in for the cleaned template), its landmark JSON and
+    a prior from the template alone (no registration: seconds)."""
+    d = tmp_path_factory.mktemp("auto_units")
+    _landmark_json(d / "face01.json", SAMPLE, "face01", SAMPLE / "scans" / "face01.ply")
+    r = CliRunner().invoke(main, ["landmark-prior", str(SAMPLE / "scans" / "face01.ply"),
+                                  str(d / "face01.json"), "-o", str(d / "prior.json"), "-q"])
+    assert r.exit_code == 0, r.output
+    return d
+
+
+@pytest.mark.parametrize("factor, says", [
+    (1000.0, "convert it to millimetres"),  # in µm, or scaled: no --units of clean fits
+    (20.0, " times the template's"),
+    (0.001, 'if it is in metres, clean it with --units m (make: CLEAN_OPTS="--units m")'),
+    (0.1, "if it is in centimetres, clean it with --units cm"),
+    ("cleaned --units m", "it was cleaned with --units m: if it is in millimetres already"),
+])
+def test_landmark_auto_on_a_scan_in_other_units_gives_the_units_hint(template_prior, tmp_path,
+                                                                     factor, says):
+    """Issue 25 §4.9: a scan far from the template's size (1000× too large gave exit 70) is
+    refused in one line (exit 3) that says its size against the template's and what to do."""
+    import subprocess
+    import sys
+
+    scan = tmp_path / "face02.ply"
+    if isinstance(factor, str):  # a scan in mm that was cleaned as if it were in metres
+        r = CliRunner().invoke(main, ["clean", str(SAMPLE / "scans" / "face02.ply"), "-o",
+                                      str(scan), "--units", "m", "--smooth-steps", "0", "-q"])
+        assert r.exit_code == 0, r.output
+    else:
+        m = read_mesh(SAMPLE / "scans" / "face02.ply", no_texture=True)
+        from facecli.formats.mesh import write_ply
+
+        write_ply(scan, Mesh(m.vertices * factor, m.faces))
+    res = subprocess.run([sys.executable, "-m", "facecli", "landmark-auto", str(scan),
+                          "--template", str(SAMPLE / "scans" / "face01.ply"), "--prior",
+                          str(template_prior / "prior.json"), "-o", str(tmp_path / "a.json")],
+                         capture_output=True, text=True)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{scan}: " in lines[0] and "not in millimetres" in lines[0] and says in lines[0], lines[0]
+    assert not (tmp_path / "a.json").exists()

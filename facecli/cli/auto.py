@@ -60,8 +60,15 @@ def landmark_prior(template, template_landmarks, annotated, output, iterations):
     tmesh, tl, labels = _template(template, template_landmarks)
     pairs = list(zip(annotated[::2], annotated[1::2]))
     scans = [(read_scan(s, no_texture=True), read_landmark_json(j)) for s, j in pairs]
-    prior = al.landmark_prior(tmesh.vertices, tmesh.faces, tl["triangle"], tl["barycentric"],
-                              [(m, lm["points"]) for m, lm in scans], labels, iterations)
+    for (path, _), (m, _) in zip(pairs, scans):
+        if problem := _size_problem(m.vertices, tmesh.vertices):
+            raise InputError(f"{path}: {problem}")
+    try:
+        prior = al.landmark_prior(tmesh.vertices, tmesh.faces, tl["triangle"], tl["barycentric"],
+                                  [(m, lm["points"]) for m, lm in scans], labels, iterations)
+    except ValueError as e:
+        raise InputError(f"{template}: an annotated scan cannot be registered without "
+                         f"landmarks ({e})") from None
     names = [template.stem] + [s.stem for s, _ in pairs]
     for i, j in zip(*(~prior["use"]).nonzero()):
         warn(f"facecli landmark-prior: warning: {([template_landmarks] + [j for _, j in pairs])[i]}: "
@@ -139,6 +146,38 @@ def landmark_consensus(template, template_landmarks, registered, output):
             f"{out['spread'].mean():.2f} mm")
 
 
+MAX_SIZE_RATIO = 8.0  # a bust is about 3 times a face template's extent; units differ by 10+
+
+
+def _size_problem(scan_vertices, template_vertices, cleaned_units=None):
+    """Why a scan cannot be registered onto the template without landmarks for its size (its
+    extent more than MAX_SIZE_RATIO times the template's, or less than 1/MAX_SIZE_RATIO: not
+    in the template's units), with the units hint; else ''. cleaned_units: the --units the
+    scan was cleaned with (its provenance), when known."""
+    import numpy as np
+
+    extent = float(np.ptp(scan_vertices, axis=0).max()) if len(scan_vertices) else 0.0
+    reference = float(np.ptp(template_vertices, axis=0).max()) if len(template_vertices) else 0.0
+    if reference <= 0 or (reference / MAX_SIZE_RATIO <= extent <= reference * MAX_SIZE_RATIO):
+        return ""
+    ratio = extent / reference
+    if ratio >= 1:
+        said = f"{ratio:.0f} times" if ratio >= 100 else f"{ratio:.3g} times"
+    else:
+        said = f"1/{1 / ratio:.0f} of" if ratio > 0 else "none of"
+    hint = "convert it to millimetres (clean's --units reads mm, cm and m)"
+    if cleaned_units in ("cm", "m") and ratio > 1:
+        hint = (f"it was cleaned with --units {cleaned_units}: if it is in millimetres "
+                "already, clean it without (make: CLEAN_OPTS without --units)")
+    for unit, name, f in (("cm", "centimetres", 10.0), ("m", "metres", 1000.0)):
+        if reference / MAX_SIZE_RATIO <= extent * f <= reference * MAX_SIZE_RATIO:
+            hint = (f"if it is in {name}, clean it with --units {unit} "
+                    f"(make: CLEAN_OPTS=\"--units {unit}\")")
+    size = f"{extent:.0f}" if extent >= 1000 else f"{extent:.3g}"
+    return (f"{size} mm across, {said} the template's {reference:.3g} mm: not in millimetres, "
+            f"the template's unit; {hint}")
+
+
 @click.command("landmark-auto")
 @click.argument("scan", type=opt.PathArg)
 @click.option("--template", required=True, type=opt.PathArg,
@@ -174,6 +213,10 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     labels = tmesh.props.get("boundary")
     prior = read_prior(prior_path, len(tmesh.faces))
     target = read_scan(scan, no_texture=True)
+    clean = (provenance_of(target) or {}).get("stages", {}).get("clean")
+    units = clean.get("units") if isinstance(clean, dict) else None
+    if problem := _size_problem(target.vertices, tmesh.vertices, units):
+        raise InputError(f"{scan}: {problem}")
     try:
         reg = al.register_free(tmesh.vertices, tmesh.faces, target,
                                None if labels is None else labels.astype("int8"), iterations)

@@ -66,12 +66,18 @@ def register_free(template_vertices, template_faces, target, template_labels=Non
     return out
 
 
+MIN_REGION_FACES = 100  # a face region of fewer faces cannot carry the template
+
+
 def _register_from(TV, TF, template_labels, target, A, b, iterations, margin):
     """register_free from the placement x -> A x + b: face region, affine ICP, non-rigid ICP."""
     from facecli.stages.register import refine_warp
 
     X = TV @ A.T + b
     region = rigid.face_region(target.vertices, target.faces, X, TF, margin)
+    if region.sum() < MIN_REGION_FACES:  # the placed template covers (almost) none of the scan
+        raise ValueError(f"the template placed on the scan covers {int(region.sum())} of its "
+                         f"{len(region)} faces: not a face the template's size and units")
     used, F = rigid.submesh(target.vertices, target.faces, region)
     face = Mesh(target.vertices[used], F)
     face_labels = meshops.boundary_labels(face.vertices, face.faces)
