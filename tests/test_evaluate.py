@@ -431,7 +431,32 @@ def test_evaluate_ignores_a_temporary_file_left_by_a_killed_stage(tiny_build, tm
     assert left == clean
 
 
-@pytest.mark.parametrize("damage", ["truncated", "missing"])
+def _edit(key, change):
+    """A sidecar damage: array `key` replaced by change(array)."""
+    def edit(arrays):
+        arrays[key] = change(arrays[key].copy())
+    return edit
+
+
+def _set(a, index, value):
+    a[index] = value
+    return a
+
+
+GT_DAMAGE = {  # issue 25 §4.8: sidecars whose arrays do not fit gave exit 70
+    "index_out_of_range": _edit("src_triangles", lambda a: _set(a, (5, 1), 10**6)),
+    "negative_index": _edit("src_triangles", lambda a: _set(a, (0, 0), -3)),
+    "scan_tri_out_of_range": _edit("scan_src_tri", lambda a: _set(a, 7, 10**7)),
+    "nan_vertices": _edit("gt_vertices_posed", lambda a: _set(a, (3, 2), np.nan)),
+    "inf_barycentric": _edit("scan_src_bary", lambda a: _set(a, (0, 0), np.inf)),
+    "flat_vertices": _edit("gt_vertices_posed", lambda a: a[:, :2]),
+    "float_triangles": _edit("src_triangles", lambda a: a + 0.5),
+    "other_source_mesh": _edit("src_triangles", lambda a: a[: len(a) // 2]),
+    "empty_vertices": _edit("gt_vertices_posed", lambda a: a[:0]),
+}
+
+
+@pytest.mark.parametrize("damage", ["truncated", "missing", *GT_DAMAGE])
 def test_evaluate_reports_unusable_ground_truth_and_measures_the_rest(tiny_build, tmp_path, damage):
     data, out = tiny_build
     copy = tmp_path / "data"
@@ -439,8 +464,13 @@ def test_evaluate_reports_unusable_ground_truth_and_measures_the_rest(tiny_build
     sidecar = copy / "gt" / "face03_gt.npz"
     if damage == "truncated":  # a download cut short: not a readable zip
         sidecar.write_bytes(sidecar.read_bytes()[:1000])
-    else:
+    elif damage == "missing":
         sidecar.unlink()
+    else:
+        with np.load(sidecar, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        GT_DAMAGE[damage](arrays)
+        np.savez(sidecar, **arrays)
     res = _evaluate(out, "--data", copy, "-o", tmp_path / "e.json", "--samples", 5)
     assert res.returncode == 0, res.stderr
     reg = json.loads((tmp_path / "e.json").read_text())["registration"]

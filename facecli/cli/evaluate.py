@@ -129,8 +129,12 @@ def _registrations(build, names, data):
     else:
         try:
             truth = {name: load_gt(sidecar_path(data, name)) for name in names}
+            sizes = {len(t["src_triangles"]) for t in truth.values()}
+            if len(sizes) > 1:  # true correspondence maps between the scans' one source mesh
+                raise ValueError(f"the sidecars' source meshes differ ({min(sizes)} to "
+                                 f"{max(sizes)} triangles in 'src_triangles')")
         except (OSError, ValueError) as e:
-            truth_note = f"{data / 'gt'}: unusable ground truth ({e})"
+            truth, truth_note = None, f"{data / 'gt'}: unusable ground truth ({e})"
     return {"template_vertices": template.vertices, "faces": template.faces, "scans": scans,
             "truth": truth, "truth_note": truth_note}, None
 

@@ -199,10 +199,15 @@ def evaluate_registrations(template_vertices, faces, scans, truth=None, truth_no
     names = list(scans)
     tname = template_scan(template_vertices, {n: s["vertices"] for n, s in scans.items()})
     if truth is not None:
-        for n in names:
-            if n != tname:
-                scans[n]["gt_error"], scans[n]["gt_counted"] = correspondence_error(
-                    template_vertices, scans[n]["vertices"], truth[tname], truth[n])
+        try:
+            errors = {n: correspondence_error(template_vertices, scans[n]["vertices"],
+                                              truth[tname], truth[n])
+                      for n in names if n != tname}
+        except (ValueError, IndexError) as e:  # sidecars gt_problem passes that still do not fit
+            truth_note = f"unusable ground truth ({e})"
+        else:
+            for n, (error, counted) in errors.items():
+                scans[n]["gt_error"], scans[n]["gt_counted"] = error, counted
     rep = registration_report(template_vertices, faces, scans, tname)
     stored = [s.get("moved") is not None for s in scans.values()]
     notes = []

@@ -32,7 +32,33 @@ def load_gt(path, required=GT_KEYS):
     missing = [k for k in required if k not in gt]
     if missing:
         raise ValueError(f"{path}: no {', '.join(missing)}")
+    problem = gt_problem(gt) if set(GT_KEYS) <= set(gt) else None
+    if problem:
+        raise ValueError(f"{path}: {problem}")
     return gt
+
+
+def gt_problem(gt):
+    """What makes a sidecar's GT_KEYS arrays unusable for correspondence_error (wrong shapes or
+    types, NaN or infinite numbers, indices out of range), or None."""
+    V, F = gt["gt_vertices_posed"], gt["src_triangles"]
+    tri, bary = gt["scan_src_tri"], gt["scan_src_bary"]
+    for name, a, kind, cols in (("gt_vertices_posed", V, "fiu", 3), ("src_triangles", F, "iu", 3),
+                                ("scan_src_tri", tri, "iu", None), ("scan_src_bary", bary, "fiu", 3)):
+        want = (f"(p, {cols})" if cols else "(p,)") + (" integers" if kind == "iu" else " numbers")
+        if a.dtype.kind not in kind or a.ndim != (2 if cols else 1) or (cols and a.shape[1] != cols) \
+                or not len(a):
+            return f"'{name}' has shape {a.shape} and type {a.dtype}, want {want}"
+    for name, a in (("gt_vertices_posed", V), ("scan_src_bary", bary)):
+        if not np.isfinite(a).all():
+            return f"'{name}' holds NaN or infinite numbers"
+    for name, a, n, of in (("src_triangles", F, len(V), "gt_vertices_posed"),
+                           ("scan_src_tri", tri, len(F), "src_triangles")):
+        if a.min() < 0 or a.max() >= n:
+            return f"'{name}' holds indices out of range (0..{n - 1}, the rows of '{of}')"
+    if len(bary) != len(tri):
+        return f"'scan_src_bary' has {len(bary)} rows, 'scan_src_tri' {len(tri)}"
+    return None
 
 
 def source_locations(gt, points):
