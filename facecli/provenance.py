@@ -199,6 +199,30 @@ def parse_record(text):
     return rec
 
 
+def as_record(obj):
+    """`obj` (a value parsed from JSON already: a landmark file's or prior's "provenance") if it
+    is a record parse_record would return, else None."""
+    if not isinstance(obj, dict) or _value_depth(obj) > MAX_RECORD_DEPTH:
+        return None
+    if not all(isinstance(obj.get(k, {}), dict) for k in ("stages", "inputs", "condensed")):
+        return None
+    return obj
+
+
+def _value_depth(obj):
+    """How deep lists and dicts nest in `obj` (iteratively: no recursion limit to hit), or
+    MAX_RECORD_DEPTH + 1 as soon as it is deeper."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, (dict, list)):
+            if depth > MAX_RECORD_DEPTH:
+                return depth
+            deepest = max(deepest, depth)
+            stack += [(v, depth + 1) for v in (value.values() if isinstance(value, dict) else value)]
+    return deepest
+
+
 def _depth(text):
     """How deep the brackets of JSON `text` nest, outside strings (an upper bound of the
     parsed value's depth), without parsing it."""

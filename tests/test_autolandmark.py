@@ -441,3 +441,66 @@ def test_landmark_auto_on_a_scan_in_other_units_gives_the_units_hint(template_pr
     assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert f"{scan}: " in lines[0] and "not in millimetres" in lines[0] and says in lines[0], lines[0]
     assert not (tmp_path / "a.json").exists()
+
+
+def _edited_prior(source, path, change):
+    doc = json.loads(source.read_text())
+    change(doc)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _set_bary(value, where=(0, 0, 0)):
+    def change(doc):
+        a, b, c = where
+        doc["barycentric"][a][b][c] = value
+    return change
+
+
+@pytest.mark.parametrize("damage, says", [
+    ("bomb", "JSON nested too deep"),
+    ("bomb_in_a_key", "JSON nested too deep"),
+    (_set_bary(1e300), "not a point of their triangle"),
+    (_set_bary(-1e300), "not a point of their triangle"),
+    (_set_bary(-0.5), "not a point of their triangle"),
+    (_set_bary(0.9, (0, 4, 1)), "not a point of their triangle"),  # the three sum to more than 1
+    (_set_bary(1e400), "non-finite"),  # json writes Infinity
+])
+def test_landmark_auto_refuses_a_broken_prior_in_one_line(template_prior, tmp_path, damage, says):
+    """Issue 25 §4.10: a prior that is a JSON bomb, or whose barycentric coordinates are not a
+    point of their triangle (1e300 overflowed to inf in the mapping: exit 70), is refused
+    naming the file (exit 3), before the scan is registered."""
+    import subprocess
+    import sys
+
+    prior = tmp_path / "prior.json"
+    if damage == "bomb":
+        prior.write_text("[" * 500_000 + "]" * 500_000)
+    elif damage == "bomb_in_a_key":
+        doc = json.loads((template_prior / "prior.json").read_text())
+        text = json.dumps(doc)
+        prior.write_text(text[:-1] + ', "x": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    else:
+        _edited_prior(template_prior / "prior.json", prior, damage)
+    res = subprocess.run([sys.executable, "-m", "facecli", "landmark-auto",
+                          str(SAMPLE / "scans" / "face02.ply"), "--template",
+                          str(SAMPLE / "scans" / "face01.ply"), "--prior", str(prior), "-o",
+                          str(tmp_path / "a.json")], capture_output=True, text=True)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{prior}: " in lines[0] and says in lines[0], lines[0]
+    assert not (tmp_path / "a.json").exists()
+
+
+def test_a_prior_whose_provenance_is_nested_too_deep_is_read_without_it(template_prior, tmp_path):
+    from facecli.formats.prior import read_prior
+
+    def deep(doc):
+        nest = {}
+        for _ in range(200):
+            nest = {"a": nest}
+        doc["provenance"] = {"stages": nest, "inputs": {}}
+    prior = _edited_prior(template_prior / "prior.json", tmp_path / "prior.json", deep)
+    faces = len(read_mesh(SAMPLE / "scans" / "face01.ply", no_texture=True).faces)
+    assert read_prior(prior, faces)["provenance"] is None
+    assert read_prior(template_prior / "prior.json", faces)["provenance"] is not None

@@ -31,17 +31,14 @@ def read_landmark_json(path):
     """facecli's canonical landmark JSON: dict points (9, 3) (and triangle, barycentric, uv
     when present) plus provenance (a record or None)."""
     from facecli.formats.landmarks import read_landmarks_json
-    from facecli.provenance import parse_record
+    from facecli.provenance import as_record
 
     lm = read_landmarks_json(path)
     lm["provenance"] = None
     if Path(path).name.lower().endswith(".json"):  # read_landmarks_json parsed it already
         doc = json.loads(Path(path).read_text(encoding="utf-8-sig"))
         prov = doc.get("provenance") if isinstance(doc, dict) else None
-        try:
-            lm["provenance"] = parse_record(json.dumps(prov)) if isinstance(prov, dict) else None
-        except (ValueError, RecursionError):  # nested too deep to write back
-            lm["provenance"] = None
+        lm["provenance"] = as_record(prov)
     return lm
 
 

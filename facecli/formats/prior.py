@@ -49,7 +49,9 @@ def read_prior(path, template_faces):
         names, faces = doc["names"], int(doc["template_faces"])
     except OSError as e:
         raise InputError(f"{path}: cannot read it ({e.strerror or e})") from None
-    except (ValueError, KeyError, TypeError, OverflowError, AttributeError):
+    except RecursionError:  # a "JSON bomb": nested deeper than Python parses
+        raise InputError(f"{path}: not a landmark prior (JSON nested too deep)") from None
+    except (ValueError, KeyError, TypeError, OverflowError, AttributeError, IndexError):
         raise InputError(f"{path}: not a landmark prior (as landmark-prior writes it)") from None
     k = len(scans)
     if (names != list(LANDMARK_NAMES) or k == 0 or tri.shape != (k, 9)
@@ -60,5 +62,17 @@ def read_prior(path, template_faces):
                          f"{template_faces}: rebuild it with landmark-prior")
     if not np.isfinite(bary).all():
         raise InputError(f"{path}: non-finite barycentric coordinates")
+    # a point of its triangle: each coordinate in [0, 1], the three summing to 1 (landmark-prior
+    # writes them to 8 decimals); others would place a landmark anywhere (1e300: overflow)
+    if (bary < -BARY_TOLERANCE).any() or (bary > 1 + BARY_TOLERANCE).any() or \
+            (np.abs(bary.sum(2) - 1) > BARY_TOLERANCE).any():
+        raise InputError(f"{path}: barycentric coordinates that are not a point of their "
+                         "triangle (each in [0, 1], the three summing to 1): rebuild it with "
+                         "landmark-prior")
+    from facecli.provenance import as_record
+
     return {"scans": scans, "triangle": tri, "barycentric": bary, "use": use,
-            "provenance": doc.get("provenance")}
+            "provenance": as_record(doc.get("provenance"))}
+
+
+BARY_TOLERANCE = 1e-4
