@@ -504,3 +504,23 @@ def test_a_prior_whose_provenance_is_nested_too_deep_is_read_without_it(template
     faces = len(read_mesh(SAMPLE / "scans" / "face01.ply", no_texture=True).faces)
     assert read_prior(prior, faces)["provenance"] is None
     assert read_prior(template_prior / "prior.json", faces)["provenance"] is not None
+
+
+@pytest.mark.parametrize("value", [1e300, -3.0])
+def test_landmark_json_barycentrics_off_their_triangle_are_refused(template_prior, tmp_path, value):
+    """The canonical landmark JSON's barycentric coordinates, like the prior's (issue 25 §4.10),
+    must be a point of their triangle: landmark-prior on an edited one says so (exit 4)."""
+    import subprocess
+    import sys
+
+    doc = json.loads((template_prior / "face01.json").read_text())
+    doc["barycentric"][2][1] = value
+    lm = tmp_path / "face01.json"
+    lm.write_text(json.dumps(doc))
+    res = subprocess.run([sys.executable, "-m", "facecli", "landmark-prior",
+                          str(SAMPLE / "scans" / "face01.ply"), str(lm), "-o",
+                          str(tmp_path / "prior.json")], capture_output=True, text=True)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 4 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{lm}: barycentric coordinates that are not a point of their triangle" in lines[0]
+    assert not (tmp_path / "prior.json").exists()

@@ -423,5 +423,8 @@ def read_landmarks_json(path):
                             f"{len(doc['points'])} points (want one per point)")
     if (tri < 0).any() or not np.isfinite(bary).all():
         raise LandmarkError(f"{path}: negative triangle index or non-finite barycentric coordinate")
+    if (bary < -1e-4).any() or (bary > 1 + 1e-4).any() or (np.abs(bary.sum(1) - 1) > 1e-4).any():
+        raise LandmarkError(f"{path}: barycentric coordinates that are not a point of their "
+                            "triangle (each in [0, 1], the three summing to 1)")
     out.update({"triangle": tri[order], "barycentric": bary[order], "uv": uv[order]})
     return out
