@@ -314,7 +314,8 @@ def test_close_holes_leaves_the_outer_border_and_large_holes_open():
 
 
 def test_scan_coverage_erodes_by_one_texel_like_a_3x3_binary_erosion():
-    """texwarp's erosion (no scipy.ndimage to import) is scipy's, image edges included."""
+    """texwarp's erosion (no scipy.ndimage to import) is scipy's, image edges included: beyond
+    the edge counts as covered (bilinear taps are clamped there; issue 25 §4.13)."""
     from scipy.ndimage import binary_erosion
 
     from facecli.stages.texwarp import _erode
@@ -323,7 +324,8 @@ def test_scan_coverage_erodes_by_one_texel_like_a_3x3_binary_erosion():
     for shape in [(40, 70), (3, 3), (2, 9), (1, 1), (9, 1)]:
         for p in (0.6, 0.97, 1.0):
             mask = rng.random(shape) < p
-            assert np.array_equal(_erode(mask), binary_erosion(mask, np.ones((3, 3), bool)))
+            want = binary_erosion(mask, np.ones((3, 3), bool), border_value=1)
+            assert np.array_equal(_erode(mask), want)
 
 
 def _robust_problems():

@@ -433,6 +433,67 @@ def test_rgba_texture_alpha_does_not_change_the_colours(tmp_path):
     assert np.array_equal(exr["rgba"], exr["rgb"])
 
 
+def _patch_texwarp_inputs(tmp_path, image, uv_scale=1.0):
+    """A curved patch scan with texture `image` (h, w, 3), cleaned, its landmarks imported, and
+    a template (the same patch, uv scaled by `uv_scale`, its own 64 × 32 texture) cleaned:
+    (scan, scan landmarks, template) paths."""
+    V, F, uv = curved_patch()
+    L = patch_landmarks(V, uv)
+    (tmp_path / "lm.csv").write_text("name,x,y,z\n" + "\n".join(
+        f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in zip(LANDMARK_NAMES, L)) + "\n")
+    write_image(tmp_path / "scan.png", image)
+    write_ply(tmp_path / "scan.ply", Mesh(V, F, uv), texture_name="scan.png")
+    write_image(tmp_path / "tmpl.png", texture(32, 64, 6))
+    write_ply(tmp_path / "tmpl.ply", Mesh(V, F, uv * uv_scale), texture_name="tmpl.png")
+    c = tmp_path / "clean"
+    for args in (("clean", tmp_path / "scan.ply", "-o", c / "scan.ply", "--smooth-steps", "0"),
+                 ("clean", tmp_path / "tmpl.ply", "-o", c / "tmpl.ply", "--smooth-steps", "0"),
+                 ("annotate-import", tmp_path / "lm.csv", "--mesh", c / "scan.ply", "-o",
+                  c / "scan.json")):
+        res = run_cli(*args)
+        assert res.returncode == 0, (args[0], res.stderr)
+    return c / "scan.ply", c / "scan.json", c / "tmpl.ply"
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (2, 2), (1, 9), (12, 5)])
+def test_a_tiny_texture_warps_to_its_colour(tmp_path, shape):
+    """Issue 25 §4.13: a 1 × 1 (or a few texels a side) texture warped to no valid texel, exit
+    0: its edge texels were taken for background (bilinear taps are clamped at the edge), and
+    its one depth for the whole face called most of the surface hidden. Now every texel the
+    template covers takes its colour."""
+    colour = np.array([0.8, 0.4, 0.2])
+    scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, np.ones(shape + (3,)) * colour)
+    for method in ("dense", "tps"):
+        out = tmp_path / f"{method}.exr"
+        extra = ("--registered", tmpl) if method == "dense" else ("--template-landmarks", lm)
+        res = run_cli("texwarp", scan, lm, "--template", tmpl, *extra, "--method", method,
+                      "-o", out)
+        assert res.returncode == 0, res.stderr
+        exr = read_image(out)
+        valid = exr[:, :, 3] > 0
+        assert valid.mean() > 0.95, (method, valid.mean())
+        png = read_image(out.with_suffix(".png"), rgb=True)  # sRGB, as the texture was
+        np.testing.assert_allclose(png[valid], np.broadcast_to(colour, png[valid].shape),
+                                   atol=1 / 255)
+
+
+def test_texwarp_to_no_valid_texel_is_an_error(tmp_path):
+    """A warp that gives no valid texel (a registration valid nowhere; a texture space of too
+    few texels for the template's texture coordinates to cover one) is refused in one line,
+    nothing written, where it wrote an empty texture with exit 0."""
+    scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, texture(32, 64, 7), uv_scale=0.4)
+    reg = read_mesh(tmpl, no_texture=True)
+    write_ply(tmp_path / "reg.ply", Mesh(reg.vertices, reg.faces,
+                                         props={"valid": np.zeros(len(reg.vertices))}))
+    res = run_cli("texwarp", scan, lm, "--template", tmpl, "--registered", tmp_path / "reg.ply",
+                  "-o", tmp_path / "out" / "t.exr")
+    one_line_error(res, 3, str(scan), "warps to no valid texel")
+    res = run_cli("texwarp", scan, lm, "--template", tmpl, "--registered", tmpl, "--size", "1x1",
+                  "-o", tmp_path / "out" / "t.exr")
+    one_line_error(res, 3, str(tmpl), "has no texel its texture coordinates cover")
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
 def test_write_image_sets_png_options_on_png_only(tmp_path, monkeypatch):
     import OpenImageIO as oiio
 

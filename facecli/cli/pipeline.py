@@ -391,6 +391,15 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
         out, mask = warp_texture(tmesh, smesh, image, size, method, reg, tuv, suv, texels)
     except InputError as e:
         raise InputError(f"{registered if method == 'dense' else scan_landmarks}: {e}") from None
+    if not mask.any():
+        raise InputError(f"{template}: its texture space of {size[0]}x{size[1]} texels has no "
+                         "texel its texture coordinates cover: too small (give a larger --size, "
+                         "or the template a larger texture)")
+    if not (out[:, :, 3] > 0).any():
+        raise InputError(f"{scan}: warps to no valid texel (0 of the {int(mask.sum())} of the "
+                         f"template's {size[0]}x{size[1]} texture space): its colour shows none "
+                         "of the surface the registration reaches (check its texture "
+                         "coordinates and image)")
     prov = record("texwarp", {"method": method, "size": list(size)}, inputs,
                   [provenance_of(smesh), provenance_of(tmesh)])
     preview = out.copy()  # sRGB-encoded in the mask (outside it all is 0, which stays 0)

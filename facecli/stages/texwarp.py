@@ -23,6 +23,7 @@ from facecli.geometry.raster import rasterize, sample_bilinear, texel_uv
 from facecli.geometry.tps import tps_apply, tps_fit
 
 HIDDEN_TOLERANCE_MM = 1.5
+MIN_DEPTH_TEXELS = 16  # scan textures smaller than this per side get no hidden-surface test
 
 
 def template_texels(vertices, faces, uv, width, height):
@@ -114,7 +115,10 @@ def scan_coverage(scan, image_shape):
     beyond the two (h, w) results stays bounded.
     """
     h, w = image_shape[:2]
-    cyl = fit_cylinder(scan.vertices, scan.uv)
+    # the hidden-surface test compares a point's depth with the image's depth at its texel: an
+    # image of a few texels per side has one depth for a large part of the face (a 1 × 1
+    # texture: one for all of it), which would call most of the surface hidden
+    cyl = fit_cylinder(scan.vertices, scan.uv) if min(h, w) >= MIN_DEPTH_TEXELS else None
     uv_points, uv_faces, vertex = scan.uv_mesh()  # per corner on an atlas with seams
     vdepth = radial_depth(cyl, scan.vertices)[vertex] if cyl is not None else None
     covered = np.zeros((h, w), bool)
@@ -131,15 +135,18 @@ def scan_coverage(scan, image_shape):
 
 
 def _erode(mask):
-    """mask (h, w) bool eroded by one texel: True where the texel and its eight neighbours are
-    (outside the image counts as False; scipy.ndimage.binary_erosion with a 3 × 3 square)."""
-    out = np.zeros_like(mask, bool)
-    if mask.shape[0] > 2 and mask.shape[1] > 2:
-        inner = mask[1:-1, 1:-1].copy()
-        for dy in range(3):
-            for dx in range(3):
-                inner &= mask[dy:dy + mask.shape[0] - 2, dx:dx + mask.shape[1] - 2]
-        out[1:-1, 1:-1] = inner
+    """mask (h, w) bool eroded by one texel: True where the texel and its eight neighbours are.
+    Outside the image counts as True (scipy.ndimage.binary_erosion with a 3 × 3 square and
+    border_value=1): a bilinear sample's taps are clamped at the image's edge, so beyond it
+    lies the edge texel itself, never background. (Counting it False left an image of one or
+    two texels per side no texel at all: a 1 × 1 texture warped to nothing.)"""
+    h, w = mask.shape
+    padded = np.ones((h + 2, w + 2), bool)
+    padded[1:-1, 1:-1] = mask
+    out = mask.copy()
+    for dy in range(3):
+        for dx in range(3):
+            out &= padded[dy:dy + h, dx:dx + w]
     return out
 
 
