@@ -494,6 +494,56 @@ def test_texwarp_to_no_valid_texel_is_an_error(tmp_path):
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
 
 
+def _in_a_full_folder(folder, kib, *command):
+    """Run `command` with a tmpfs of `kib` KiB mounted on `folder`, in a private mount
+    namespace (unshare: nothing to unmount, no root needed where user namespaces are allowed);
+    skips the test where that cannot be made."""
+    import shlex
+    import shutil
+
+    folder.mkdir(parents=True, exist_ok=True)
+    if shutil.which("unshare") is None:
+        pytest.skip("no unshare to mount a small file system")
+    script = (f"mount -t tmpfs -o size={kib}k tmpfs {shlex.quote(str(folder))} || exit 99; "
+              "exec " + " ".join(shlex.quote(str(c)) for c in command))
+    res = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True)
+    if res.returncode == 99 or "unshare:" in res.stderr:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()[:200]}")
+    return res
+
+
+@pytest.mark.parametrize("suffix", [".exr", ".png"])
+def test_an_image_on_a_full_disk_says_no_space_left_and_leaves_nothing(tmp_path, suffix):
+    """Issue 25 §4.17: an EXR written to a full disk failed with OpenEXR's "File output failed"
+    naming the temporary file; a PNG was even left cut short with no error (the PNG writer
+    reports the failed write but returns success). Both now say "No space left on device",
+    name the file, and leave nothing."""
+    full = tmp_path / "full"
+    code = ("import sys, numpy as np\n"
+            "from facecli.errors import OutputError\n"
+            "from facecli.formats.images import write_image\n"
+            "try:\n"
+            "    write_image(sys.argv[1], np.random.default_rng(0).random((400, 800, 4)))\n"
+            "except OutputError as e:\n"
+            "    print(e)\n"
+            "import os; print(os.listdir(os.path.dirname(sys.argv[1])))\n")
+    res = _in_a_full_folder(full, 64, sys.executable, "-c", code, full / f"face{suffix}")
+    assert res.returncode == 0, res.stderr
+    said, left = res.stdout.strip().splitlines()
+    assert said == f"{full / f'face{suffix}'}: cannot write image (No space left on device)"
+    assert left == "[]"  # neither the cut-short file nor a temporary one
+
+
+def test_texwarp_on_a_full_disk_says_no_space_left_in_one_line(tmp_path):
+    scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, texture(32, 64, 8))
+    full = tmp_path / "full"
+    # 16 KiB: the PNG preview (about 1 kB) fits, the EXR (about 22 kB) does not
+    res = _in_a_full_folder(full, 16, sys.executable, "-m", "facecli", "texwarp", scan, lm,
+                            "--template", tmpl, "--registered", tmpl, "--size", "256x128",
+                            "-o", full / "scan.exr")
+    one_line_error(res, 6, f"{full / 'scan.exr'}: cannot write image (No space left on device)")
+
+
 def test_write_image_sets_png_options_on_png_only(tmp_path, monkeypatch):
     import OpenImageIO as oiio
 

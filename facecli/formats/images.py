@@ -3,6 +3,7 @@
 Arrays are (H, W, C) float32, row 0 at the top of the image.
 """
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -221,11 +222,39 @@ def write_image(path, pixels, metadata=None, figure=False):
         name = oiio_name(tmp, OutputError)
         out = oiio.ImageOutput.create(name)
         if out is None or not out.open(name, spec):
-            raise OutputError(f"{path}: cannot write image ({_error(oiio)})")
+            raise OutputError(f"{path}: cannot write image "
+                              f"({_write_reason(tmp, path, _error(oiio), pixels.nbytes)})")
         ok = out.write_image(pixels)
-        out.close()
+        error = _error(out)  # a PNG writer reports a failed write here, and returns True
+        ok = out.close() and ok and not error
+        error = error or _error(out)
         if not ok:
-            raise OutputError(f"{path}: cannot write image ({_error(out)})")
+            raise OutputError(f"{path}: cannot write image "
+                              f"({_write_reason(tmp, path, error, pixels.nbytes)})")
+
+
+PROBE_BYTES = 1 << 20
+
+
+def _write_reason(tmp, path, message, nbytes):
+    """Why OpenImageIO could not write temporary file `tmp` (for `path`): the system's own
+    reason when writing there fails now too (OpenImageIO's message has no errno: "No space
+    left on device", "Disk quota exceeded", "Input/output error"), else OpenImageIO's message's
+    first line, naming `path`, not the temporary file. The probe writes up to PROBE_BYTES (the
+    image's size, at most) beside the half-written file, and removes it."""
+    probe = Path(tmp).with_name(Path(tmp).name + ".probe")
+    try:
+        with open(probe, "wb") as f:
+            f.write(b"\0" * min(max(nbytes, 1), PROBE_BYTES))
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        return e.strerror or str(e)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(probe)
+    first = (message or "unknown error").split(" Write error at")[0]
+    return first.replace(str(tmp), str(path)).replace(Path(tmp).name, Path(path).name)
 
 
 def read_metadata(path, name):
