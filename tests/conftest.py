@@ -81,6 +81,23 @@ def cleaned_sample_scans(folder, names):
     return out
 
 
+def in_a_full_folder(folder, kib, *command):
+    """Run `command` with a tmpfs of `kib` KiB mounted on `folder`, in a private mount
+    namespace (unshare: nothing to unmount, no root needed where user namespaces are allowed);
+    skips the test where that cannot be made."""
+    import shlex
+
+    folder.mkdir(parents=True, exist_ok=True)
+    if shutil.which("unshare") is None:
+        pytest.skip("no unshare to mount a small file system")
+    script = (f"mount -t tmpfs -o size={kib}k tmpfs {shlex.quote(str(folder))} || exit 99; "
+              "exec " + " ".join(shlex.quote(str(c)) for c in command))
+    res = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True)
+    if res.returncode == 99 or "unshare:" in res.stderr:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()[:200]}")
+    return res
+
+
 def patch_landmarks(V, uv):
     """Nine well-spread landmark points on a curved_patch (the vertices nearest fixed uv)."""
     targets = np.array([[0.5, 0.1], [0.3, 0.3], [0.7, 0.3], [0.5, 0.5], [0.2, 0.7], [0.4, 0.7],

@@ -3,6 +3,7 @@ scalismo and scalismo-faces read them, and the PLY/OBJ mode faces opened with tr
 pymeshlab; every face compared with what `facecli synth` writes."""
 
 import json
+import sys
 import time
 
 import numpy as np
@@ -496,3 +497,17 @@ def test_a_damaged_provenance_is_left_out_not_an_internal_error(small, tmp_path,
     else:  # synth records the model's provenance in its faces too
         res = run_cli("synth", path, "-o", tmp_path / "s.ply", "-q")
         assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+
+
+@pytest.mark.parametrize("fmt, out", [("statismo", "m.h5"), ("ply", "m.ply")])
+def test_an_export_on_a_full_disk_says_no_space_left_in_one_line(small, tmp_path, fmt, out):
+    """Like an image (issue 25 §4.17): h5py's message on a full disk ran over two lines and
+    named the temporary file; a PLY's named no file. Every output says it in one line."""
+    from conftest import in_a_full_folder
+
+    full = tmp_path / "full"
+    res = in_a_full_folder(full, 16, sys.executable, "-m", "facecli", "export",
+                           small / "model.npz", "-o", full / out, "--format", fmt)
+    line = one_line_error(res)
+    assert res.returncode == 6 and line.endswith(": No space left on device"), line
+    assert str(full) in line and ".tmp" not in line, line

@@ -18,7 +18,7 @@ from facecli.formats.images import compose_atlas, image_size, read_image, write_
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.geometry.raster import sample_bilinear
 
-from conftest import ROOT, curved_patch, patch_landmarks, run_cli
+from conftest import ROOT, curved_patch, in_a_full_folder, patch_landmarks, run_cli
 
 LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_left",
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
@@ -494,24 +494,6 @@ def test_texwarp_to_no_valid_texel_is_an_error(tmp_path):
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
 
 
-def _in_a_full_folder(folder, kib, *command):
-    """Run `command` with a tmpfs of `kib` KiB mounted on `folder`, in a private mount
-    namespace (unshare: nothing to unmount, no root needed where user namespaces are allowed);
-    skips the test where that cannot be made."""
-    import shlex
-    import shutil
-
-    folder.mkdir(parents=True, exist_ok=True)
-    if shutil.which("unshare") is None:
-        pytest.skip("no unshare to mount a small file system")
-    script = (f"mount -t tmpfs -o size={kib}k tmpfs {shlex.quote(str(folder))} || exit 99; "
-              "exec " + " ".join(shlex.quote(str(c)) for c in command))
-    res = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True)
-    if res.returncode == 99 or "unshare:" in res.stderr:
-        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()[:200]}")
-    return res
-
-
 @pytest.mark.parametrize("suffix", [".exr", ".png"])
 def test_an_image_on_a_full_disk_says_no_space_left_and_leaves_nothing(tmp_path, suffix):
     """Issue 25 §4.17: an EXR written to a full disk failed with OpenEXR's "File output failed"
@@ -527,7 +509,7 @@ def test_an_image_on_a_full_disk_says_no_space_left_and_leaves_nothing(tmp_path,
             "except OutputError as e:\n"
             "    print(e)\n"
             "import os; print(os.listdir(os.path.dirname(sys.argv[1])))\n")
-    res = _in_a_full_folder(full, 64, sys.executable, "-c", code, full / f"face{suffix}")
+    res = in_a_full_folder(full, 64, sys.executable, "-c", code, full / f"face{suffix}")
     assert res.returncode == 0, res.stderr
     said, left = res.stdout.strip().splitlines()
     assert said == f"{full / f'face{suffix}'}: cannot write image (No space left on device)"
@@ -538,7 +520,7 @@ def test_texwarp_on_a_full_disk_says_no_space_left_in_one_line(tmp_path):
     scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, texture(32, 64, 8))
     full = tmp_path / "full"
     # 16 KiB: the PNG preview (about 1 kB) fits, the EXR (about 22 kB) does not
-    res = _in_a_full_folder(full, 16, sys.executable, "-m", "facecli", "texwarp", scan, lm,
+    res = in_a_full_folder(full, 16, sys.executable, "-m", "facecli", "texwarp", scan, lm,
                             "--template", tmpl, "--registered", tmpl, "--size", "256x128",
                             "-o", full / "scan.exr")
     one_line_error(res, 6, f"{full / 'scan.exr'}: cannot write image (No space left on device)")

@@ -19,6 +19,7 @@ takes as up to date, instead of rebuilding them on every run.
 """
 
 import contextlib
+import errno
 import filecmp
 import os
 import tempfile
@@ -58,6 +59,15 @@ def atomic_path(path):
             os.replace(tmp, path)
             if newest_input() > time.time_ns():
                 os.utime(path, ns=(newest_input(), newest_input()))
+    except OSError as e:
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        if e.errno in WRITE_ERRNOS:  # the output's problem: name it, in one line
+            from facecli.errors import OutputError
+
+            raise OutputError(f"{path}: {os.strerror(e.errno)}") from None
+        raise
     except BaseException:
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):
@@ -65,6 +75,13 @@ def atomic_path(path):
         raise
     finally:
         _live.discard(tmp)
+
+
+# errors that only writing gives: an OSError with one of these, while an output is written, is
+# that output's (the writer's own message may lack the file, or name the temporary one and run
+# over several lines, as h5py's does)
+WRITE_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EFBIG", "EROFS")
+                         if hasattr(errno, n))
 
 
 def abandon():

@@ -18,11 +18,13 @@ only for a scalar dataspace, so its `readInt`/`readString` casts need scalars, w
 reads `noiseVariance` with `readArrayFloat`, which needs a 1-D array.
 """
 
+import contextlib
+import io
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from facecli.formats.atomic import atomic_path
+from facecli.formats.atomic import write_bytes
 
 MAJOR_VERSION, MINOR_VERSION = 0, 9
 # the oldest file format, and nothing newer than HDF5 1.8's: statismo was built on HDF5 1.8,
@@ -62,12 +64,24 @@ class BuildInfo:
 
 def write_statismo(path, model, info):
     """Write PointModel `model` (a shape model) as a statismo 0.9 file at `path`, atomically."""
+
+    with _h5_file(path) as f:
+        _version(f)
+        _point_model(f, model, info, "itkStandardMeshRepresenter", "0.1")
+
+
+@contextlib.contextmanager
+def _h5_file(path):
+    """An HDF5 file to fill, built in memory and written to `path` atomically when complete.
+    HDF5 writing into a file itself reports a full disk as tracebacks on stderr (while it
+    flushes on close) and a message that names the temporary file over several lines; from
+    memory the bytes are written by Python, whose OSError atomic_path names in one line."""
     import h5py
 
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", libver=LIBVER) as f:
-            _version(f)
-            _point_model(f, model, info, "itkStandardMeshRepresenter", "0.1")
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w", libver=LIBVER) as f:
+        yield f
+    write_bytes(path, buffer.getvalue())
 
 
 def write_bfm(path, shape, colour, info, landmarks=None):
@@ -76,33 +90,31 @@ def write_bfm(path, shape, colour, info, landmarks=None):
     `landmarks` {name: (3,) mm} as scalismo's landmark JSON in /metadata/landmarks/json."""
     import json
 
-    import h5py
 
     if not np.array_equal(np.asarray(shape.points, np.float32), np.asarray(colour.points, np.float32)):
         raise ValueError("the shape and colour models must share their points")
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", libver=LIBVER) as f:
-            _version(f)
-            catalog = f.create_group("catalog")
-            for entry, model_type, model_path in (
-                    ("MorphableModel", "CUSTOM_MODEL", "/"),
-                    ("MorphableModel.shape", "POLYGON_MESH_MODEL", "/shape"),
-                    ("MorphableModel.color", "POLYGON_MESH_DATA_MODEL", "/color")):
-                g = catalog.create_group(entry)
-                _string(g, "modelType", model_type)
-                _string(g, "modelPath", model_path)
-            g = f.create_group("shape")
-            _version(g)
-            _point_model(g, shape, info, "gravis::MeshShapeRepresenter", None)
-            g = f.create_group("color")
-            _version(g)
-            _point_model(g, colour, info, "gravis::MeshColorRepresenter", None)
-            _string(g["representer"], "colorspace", "RGB")
-            g = f.create_group("metadata/landmarks")
-            if landmarks:
-                _string(g, "json", json.dumps([
-                    {"id": str(name), "coordinates": [float(c) for c in np.asarray(p, float)]}
-                    for name, p in landmarks.items()]))
+    with _h5_file(path) as f:
+        _version(f)
+        catalog = f.create_group("catalog")
+        for entry, model_type, model_path in (
+                ("MorphableModel", "CUSTOM_MODEL", "/"),
+                ("MorphableModel.shape", "POLYGON_MESH_MODEL", "/shape"),
+                ("MorphableModel.color", "POLYGON_MESH_DATA_MODEL", "/color")):
+            g = catalog.create_group(entry)
+            _string(g, "modelType", model_type)
+            _string(g, "modelPath", model_path)
+        g = f.create_group("shape")
+        _version(g)
+        _point_model(g, shape, info, "gravis::MeshShapeRepresenter", None)
+        g = f.create_group("color")
+        _version(g)
+        _point_model(g, colour, info, "gravis::MeshColorRepresenter", None)
+        _string(g["representer"], "colorspace", "RGB")
+        g = f.create_group("metadata/landmarks")
+        if landmarks:
+            _string(g, "json", json.dumps([
+                {"id": str(name), "coordinates": [float(c) for c in np.asarray(p, float)]}
+                for name, p in landmarks.items()]))
 
 
 def _float32(name, values):
