@@ -150,6 +150,17 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
     """
     n = len(mean) // 3
     m = len(variance)
+    zero = ~(np.asarray(variance, np.float64) > 0)
+    if zero.any():  # a mode of variance 0: its coefficient is 0 for certain (prior precision ∞)
+        keep = ~zero
+        out = posterior(mean, np.asarray(basis, np.float64)[:, keep],
+                        np.asarray(variance, np.float64)[keep], residual, observed, targets,
+                        noise, landmark_rows, landmark_targets, landmark_noise, pose, around,
+                        inflation)
+        b, cov = np.zeros(m), np.zeros((m, m))
+        b[keep], cov[np.ix_(keep, keep)] = out["b"], out["cov_b"]
+        out.update(b=b, cov_b=cov)
+        return out
     B = np.asarray(basis, np.float64).reshape(3, n, m)
     mu = np.asarray(mean, np.float64).reshape(3, n)
     rho = np.asarray(residual, np.float64)

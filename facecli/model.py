@@ -94,8 +94,10 @@ class PCAModel:
         return fit_observed(self.basis, self.mean, x, missing)
 
     def mahalanobis(self, b):
-        """Mahalanobis distance of parameters b (m,) from the mean."""
-        return float(np.sqrt((np.asarray(b) ** 2 / self.variance).sum()))
+        """Mahalanobis distance of parameters b (m,) from the mean, over the modes of positive
+        variance (a mode of variance 0 has no spread to measure against)."""
+        keep = np.asarray(self.variance) > 0
+        return float(np.sqrt((np.asarray(b)[keep] ** 2 / np.asarray(self.variance)[keep]).sum()))
 
 
 def build_pca(data, missing=None, variance_fraction=0.98, fill_column_mean=False, tile=1,

@@ -511,3 +511,22 @@ def test_an_export_on_a_full_disk_says_no_space_left_in_one_line(small, tmp_path
     line = one_line_error(res)
     assert res.returncode == 6 and line.endswith(": No space left on device"), line
     assert str(full) in line and ".tmp" not in line, line
+
+
+def test_project_and_complete_with_a_mode_of_zero_variance(small, tmp_path):
+    """The same kind of model (issue 25 §4.6) for the commands that divide by a mode's variance:
+    project gives null (no s.d. to count in) where it wrote Infinity (not JSON), complete leaves
+    the mode out (its coefficient is 0 for certain) where numpy warned of 1/0 on stderr."""
+    from facecli.formats.mesh import read_mesh
+
+    path = edited_model(small, tmp_path, shape_variance=_zero_last, shape_params=_zero_last)
+    res = run_cli("project", path, small / "registered" / "face0.ply", "--json",
+                  tmp_path / "p.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "p.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert doc["bs"][-1] is None and all(isinstance(v, float) for v in doc["bs"][:-1])
+    assert np.isfinite(doc["mahalanobis"])
+    res = run_cli("complete", path, small / "registered" / "face0.ply", "-o", tmp_path / "c.ply")
+    assert res.returncode == 0 and "Warning" not in res.stderr, res.stderr  # numpy's 1/0
+    done = read_mesh(tmp_path / "c.ply", no_texture=True)
+    assert np.isfinite(done.vertices).all() and np.isfinite(done.props["sd"]).all()

@@ -139,11 +139,20 @@ def project(model_path, registered, texture, output, json_path):
     doc = {"units": "sd", "mahalanobis": res["mahalanobis"],
            "rms_shape_mm": res["rms_shape_mm"]}
     for key, part in (("bs", "shape"), ("bt", "texture"), ("c", "combined")):
-        # in standard deviations, as synth --bs/--bt/--params take them
-        doc[key] = None if res[key] is None else (res[key] / model.part(part).sd).tolist()
+        # in standard deviations, as synth --bs/--bt/--params take them; a mode of variance 0
+        # (the training faces do not vary along it) has no s.d. to count in: null
+        if res[key] is not None:
+            sd = model.part(part).sd
+            doc[key] = [None if s == 0 else float(v / s) for v, s in zip(res[key], sd)]
+        else:
+            doc[key] = None
     doc.update({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items()
                 if k in ("rotation", "scale", "translation", "texture_gain", "texture_offset")})
-    text = json.dumps(doc, indent=1) + "\n"
+    try:
+        text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
+    except ValueError:  # inf or NaN: JSON has neither
+        raise InputError(f"{model_path}: the projection of {registered} is not finite (an "
+                         "edited or broken model; rebuild it with facecli pca)") from None
     if json_path:
         write_text(json_path, text)
     else:
