@@ -595,3 +595,29 @@ def test_damaged_files_are_input_errors_never_anything_else(tmp_path, suffix):
         except (InputError, LimitError):
             outcomes.add("refused")
     assert "refused" in outcomes
+
+
+@pytest.mark.parametrize("scale", [1.0, 255.0])
+def test_vrml_and_gltf_colours_follow_the_float_colour_rule(tmp_path, scale):
+    """Issue 25 §4.3's rule for every format's float colours: [0, 1] with a few values a
+    little above 1 clipped (not all divided by 255), 0…255 (most values above 1) divided by
+    255, where VRML clipped 0…255 colours to white."""
+    from facecli.formats.images import linear_to_srgb
+
+    V, F, _ = curved_patch(12, 10)
+    rgb = np.random.default_rng(9).uniform(0.2, 0.9, (len(V), 3))
+    values = rgb * scale
+    values[3, 1] = 1.02 if scale == 1 else values[3, 1]
+    want = np.clip(values / scale, 0, 1)
+    coords = ", ".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in V)
+    cols = ", ".join(f"{r:.6f} {g:.6f} {b:.6f}" for r, g, b in values)
+    faces = " ".join(f"{a} {b} {c} -1" for a, b, c in F)
+    (tmp_path / "c.wrl").write_text(
+        "#VRML V2.0 utf8\nShape { geometry IndexedFaceSet { coord Coordinate { point [ "
+        f"{coords} ] }} coordIndex [ {faces} ] color Color {{ color [ {cols} ] }} }} }}\n")
+    np.testing.assert_allclose(read_mesh(tmp_path / "c.wrl").colors, want, atol=1e-5)
+    doc, binary = _triangle_doc(V / 1000.0, F.ravel(),
+                                np.c_[values, np.ones(len(V))].astype(np.float32))
+    (tmp_path / "c.glb").write_bytes(_glb(doc, binary))
+    np.testing.assert_allclose(read_mesh(tmp_path / "c.glb").colors, linear_to_srgb(want),
+                               atol=1e-5)

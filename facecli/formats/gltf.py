@@ -53,7 +53,7 @@ def read_gltf(path, max_vertices, check_count, no_texture, allow_outside):
 
 def _read(path, max_vertices, check_count, no_texture, allow_outside):
     from facecli.formats.images import linear_to_srgb
-    from facecli.formats.mesh import Mesh, corner_texcoords
+    from facecli.formats.mesh import Mesh, corner_texcoords, float_colours
 
     data = path.read_bytes()
     doc, bin_chunk = _container(data, path.suffix.lower() == ".glb")
@@ -107,7 +107,7 @@ def _read(path, max_vertices, check_count, no_texture, allow_outside):
                 c = g.accessor(attrs["COLOR_0"], None).astype(np.float64)
                 if c.shape[1] not in (3, 4) or len(c) != len(P):
                     raise ValueError("COLOR_0 is not one RGB or RGBA colour per vertex")
-                colors = linear_to_srgb(np.clip(c[:, :3], 0.0, 1.0)).astype(np.float64)
+                colors = linear_to_srgb(float_colours(c[:, :3], notes)).astype(np.float64)
             V = P @ M[:3, :3].T + M[:3, 3]
             if np.linalg.det(M[:3, :3]) < 0:  # a mirroring node: keep the faces' orientation
                 F = F[:, ::-1]

@@ -366,7 +366,7 @@ def _texture_url(shape):
 def read_vrml(path, max_vertices, check_count):
     """(Mesh, texture file name or None, notes [str]) of VRML file `path`."""
     from facecli.errors import InputError
-    from facecli.formats.mesh import Mesh, _fan, corner_texcoords
+    from facecli.formats.mesh import Mesh, _fan, corner_texcoords, float_colours
 
     found = shapes(parse(path.read_bytes()))
     if not found:
@@ -451,7 +451,7 @@ def read_vrml(path, max_vertices, check_count):
         uv, faces_uv, uv_table = corner_texcoords(F, corners, len(V), fill=False)
     colors = None
     if all(p[3] is not None for p in parts):
-        colors = np.clip(np.concatenate([p[3] for p in parts]), 0.0, 1.0)
+        colors = float_colours(np.concatenate([p[3] for p in parts]), notes)
         if not np.isfinite(colors).all():  # a point no face uses has no colour: not used
             colors = np.nan_to_num(colors, nan=0.0)
     elif any(p[3] is not None for p in parts):
