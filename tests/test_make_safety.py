@@ -288,3 +288,16 @@ def test_a_symlink_out_of_the_dataset_is_refused_and_never_read(tmp_path, where,
     link.symlink_to(data / "moved" / link.name)
     res = subprocess.run([*facecli_command(), "check-data", str(data)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+
+
+def test_a_template_txt_that_is_a_symlink_out_of_the_dataset_is_not_quoted(tmp_path):
+    """template.txt alike (issue 25 §4.4): its first line was quoted in check-data's message
+    (a key's first line, if it pointed at one)."""
+    secret = tmp_path / "id_key"
+    secret.write_text(f"{SECRET} key\n")
+    data = _dataset(tmp_path / "data")
+    (data / "template.txt").symlink_to(secret)
+    res = subprocess.run([*facecli_command(), "check-data", str(data)], capture_output=True,
+                         text=True)
+    assert res.returncode == 3 and "template.txt: a symlink out of the dataset" in res.stderr
+    assert SECRET not in res.stderr + res.stdout and len(res.stderr.strip().splitlines()) == 1

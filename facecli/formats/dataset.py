@@ -163,6 +163,10 @@ def check_dataset(folder, template=None, allow_outside=False):
         if template_file.exists():
             if not template_file.is_file():
                 raise InputError(f"{template_file}: not a file")
+            if root is not None and _outside(template_file, root):  # never read, nor quoted
+                raise InputError(f"{_shown(folder)}: {_shown(template_file)}: a symlink out of "
+                                 "the dataset (check-data --allow-outside, make "
+                                 "CLEAN_OPTS=--allow-outside, if you trust it)")
             try:
                 text = template_name(template_file.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError) as e:
