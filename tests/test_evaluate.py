@@ -453,6 +453,8 @@ GT_DAMAGE = {  # issue 25 §4.8: sidecars whose arrays do not fit gave exit 70
     "float_triangles": _edit("src_triangles", lambda a: a + 0.5),
     "other_source_mesh": _edit("src_triangles", lambda a: a[: len(a) // 2]),
     "empty_vertices": _edit("gt_vertices_posed", lambda a: a[:0]),
+    "huge_vertices": _edit("gt_vertices_posed", lambda a: _set(a, (0, 0), 1e300)),
+    "huge_barycentric": _edit("scan_src_bary", lambda a: _set(a.astype(np.float64), (1, 1), 1e300)),
 }
 
 

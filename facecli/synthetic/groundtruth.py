@@ -38,6 +38,10 @@ def load_gt(path, required=GT_KEYS):
     return gt
 
 
+MAX_COORDINATE_MM = 1e6  # a kilometre: no scan's
+BARY_TOLERANCE = 1e-3  # the sidecars store them as float32
+
+
 def gt_problem(gt):
     """What makes a sidecar's GT_KEYS arrays unusable for correspondence_error (wrong shapes or
     types, NaN or infinite numbers, indices out of range), or None."""
@@ -52,6 +56,11 @@ def gt_problem(gt):
     for name, a in (("gt_vertices_posed", V), ("scan_src_bary", bary)):
         if not np.isfinite(a).all():
             return f"'{name}' holds NaN or infinite numbers"
+    if np.abs(V).max() > MAX_COORDINATE_MM:
+        return f"'gt_vertices_posed' holds coordinates beyond ±{MAX_COORDINATE_MM:g} mm"
+    if (bary < -BARY_TOLERANCE).any() or (bary > 1 + BARY_TOLERANCE).any() or \
+            (np.abs(bary.sum(1) - 1) > BARY_TOLERANCE).any():
+        return "'scan_src_bary' holds barycentric coordinates that are not a point of a triangle"
     for name, a, n, of in (("src_triangles", F, len(V), "gt_vertices_posed"),
                            ("scan_src_tri", tri, len(F), "src_triangles")):
         if a.min() < 0 or a.max() >= n:
