@@ -482,6 +482,9 @@ def _spec_extras(doc, names):
     bary, uv = np.array(bary), np.array(uv)
     if not np.isfinite(bary).all():
         return None
+    # each a point of its triangle: coordinates in [0, 1] summing to 1 (within 1e-4)
+    if (bary < -1e-4).any() or (bary > 1 + 1e-4).any() or (np.abs(bary.sum(1) - 1) > 1e-4).any():
+        return None
     order = spec_order(names, len(doc["points"]))
     if max(order) >= 9:
         return None  # entry i is point i's: none for a landmark beyond the ninth point
@@ -518,8 +521,8 @@ NAME_FAULTS = ["junk", "drop", "extra", "twice", "digits", "slicer-numbers", "pa
                "spelled-twice"]
 POINT_FAULTS = ["nan", "inf", "null", "text", "numeric-text", "true", "list", "short", "long",
                 "drop-point", "extra-point"]
-EXTRA_FAULTS = ["tri-negative", "tri-2.5", "tri-short", "bary-nan", "uv-short", "uv-number",
-                "uv-text", "extras-missing"]
+EXTRA_FAULTS = ["tri-negative", "tri-2.5", "tri-short", "bary-nan", "bary-1e300", "bary-sum",
+                "uv-short", "uv-number", "uv-text", "extras-missing"]
 BAD = {"nan": float("nan"), "inf": float("inf"), "null": None, "text": "x", "numeric-text": "1.5",
        "true": True, "list": []}
 
@@ -573,6 +576,7 @@ def faulty_extras(draw, fault):
     i = draw(st.integers(0, 8))
     tri = draw(st.lists(st.integers(0, 5000), min_size=9, max_size=9))
     bary = draw(st.lists(st.lists(st.floats(0, 1), min_size=3, max_size=3), min_size=9, max_size=9))
+    bary = [[c / sum(r) for c in r] if sum(r) > 0 else [1.0, 0.0, 0.0] for r in bary]  # a point
     uv = draw(st.lists(st.lists(st.one_of(st.floats(0, 1), st.none()), min_size=2, max_size=2),
                        min_size=9, max_size=9))
     extras = {"triangle": tri, "barycentric": bary, "uv": uv}
@@ -584,6 +588,10 @@ def faulty_extras(draw, fault):
         del tri[i]
     elif fault == "bary-nan":
         bary[i][0] = float("nan")
+    elif fault == "bary-1e300":  # finite, but no point of the triangle (issue 25 §4.10)
+        bary[i][0] = 1e300
+    elif fault == "bary-sum":
+        bary[i] = [0.5, 0.5, 0.5]
     elif fault == "uv-short":
         uv[i] = uv[i][:1]
     elif fault == "uv-number":

@@ -84,6 +84,29 @@ WRITE_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EFBIG"
                          if hasattr(errno, n))
 
 
+def write_probe(folder, nbytes):
+    """Write `nbytes` to a temporary file in `folder`, flushed to disk, and remove it: the
+    system's reason (OSError.strerror) when that fails, else None. For writers whose library
+    reports a failed write without its errno (OpenImageIO): a full disk fails here too and
+    says so ("No space left on device")."""
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".probe.", suffix=".tmp", dir=folder)
+        _live.add(tmp)
+        with os.fdopen(fd, "wb") as f:
+            f.write(b"\0" * max(int(nbytes), 1))
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        return e.strerror or str(e)
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            _live.discard(tmp)
+    return None
+
+
 def abandon():
     """Remove every temporary file being written and every file written inside the open
     all_or_nothing() groups: for a process about to end at once (os._exit) on a signal that

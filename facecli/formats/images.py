@@ -3,7 +3,6 @@
 Arrays are (H, W, C) float32, row 0 at the top of the image.
 """
 
-import contextlib
 import os
 from pathlib import Path
 
@@ -238,21 +237,15 @@ PROBE_BYTES = 1 << 20
 
 def _write_reason(tmp, path, message, nbytes):
     """Why OpenImageIO could not write temporary file `tmp` (for `path`): the system's own
-    reason when writing there fails now too (OpenImageIO's message has no errno: "No space
-    left on device", "Disk quota exceeded", "Input/output error"), else OpenImageIO's message's
-    first line, naming `path`, not the temporary file. The probe writes up to PROBE_BYTES (the
-    image's size, at most) beside the half-written file, and removes it."""
-    probe = Path(tmp).with_name(Path(tmp).name + ".probe")
-    try:
-        with open(probe, "wb") as f:
-            f.write(b"\0" * min(max(nbytes, 1), PROBE_BYTES))
-            f.flush()
-            os.fsync(f.fileno())
-    except OSError as e:
-        return e.strerror or str(e)
-    finally:
-        with contextlib.suppress(OSError):
-            os.unlink(probe)
+    reason when writing beside it fails now too (OpenImageIO's message has no errno: "No space
+    left on device", "Disk quota exceeded", "Input/output error"; atomic.write_probe writes up
+    to PROBE_BYTES, the image's size at most), else OpenImageIO's message's first line, naming
+    `path`, not the temporary file."""
+    from facecli.formats.atomic import write_probe
+
+    reason = write_probe(Path(tmp).parent, min(nbytes, PROBE_BYTES))
+    if reason:
+        return reason
     first = (message or "unknown error").split(" Write error at")[0]
     return first.replace(str(tmp), str(path)).replace(Path(tmp).name, Path(path).name)
 

@@ -252,7 +252,7 @@ def _parse_pp(text):
     root = ElementTree.fromstring(text, forbid_dtd=False, forbid_entities=True,
                                   forbid_external=True)
     if root.tag != "PickedPoints":
-        raise ValueError("the root element is not <PickedPoints>")
+        raise ValueError("an unexpected root element (want <PickedPoints>)")
     names, points = [], []
     for p in root.iter("point"):
         if p.get("active", "1") == "0":
