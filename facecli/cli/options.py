@@ -129,9 +129,8 @@ def units(default, help):
                         show_default=default is not None, help=help)
 
 
-def allow_outside():
-    return click.option("--allow-outside", is_flag=True,
-                        help="Allow texture paths that leave the scan's folder.")
+def allow_outside(help="Allow texture paths that leave the scan's folder."):
+    return click.option("--allow-outside", is_flag=True, help=help)
 
 
 def model_part(help="Which model (default: combined when present, else shape)."):

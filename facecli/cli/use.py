@@ -187,7 +187,8 @@ def _warn_future(scans):
               help="Also check that every scan carries colour (a texture image with texture "
                    "coordinates, or vertex colours) or none does, and write FILE for the "
                    "Makefile: `COLOUR := textured` or `COLOUR := shape`.")
-@opt.allow_outside()
+@opt.allow_outside("Allow scan and landmark files (and template.txt) that resolve outside "
+                   "DATA (symlinks out of it), and texture paths that leave a scan's folder.")
 @stage
 def check_data(data, template, colour_file, allow_outside):
     """Check dataset folder DATA before a build: one scan file per NAME (scans/NAME.ply, .obj,
