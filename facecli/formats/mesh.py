@@ -417,7 +417,7 @@ COLOR_NAMES = (("red", "green", "blue"), ("diffuse_red", "diffuse_green", "diffu
 
 def _ply_colors(vert, types, notes):
     """Per-vertex colours (n, 3) float64 in [0, 1] from a PLY vertex table (the properties are
-    removed from it; alpha dropped), or None. Integers: colour_scale's rule (8-bit values in a
+    removed from it; alpha dropped), or None. Integers: integer_colours' rule (8-bit values in a
     wider type read as 8-bit); floats: float_colours' ([0, 1], or 0…255 when most values are
     above 1). types: {property: numpy type code}; what was read is appended to `notes`."""
     for names in COLOR_NAMES:
