@@ -567,3 +567,14 @@ def test_project_and_complete_with_a_mode_of_zero_variance(small, tmp_path):
     assert res.returncode == 0 and "Warning" not in res.stderr, res.stderr  # numpy's 1/0
     done = read_mesh(tmp_path / "c.ply", no_texture=True)
     assert np.isfinite(done.vertices).all() and np.isfinite(done.props["sd"]).all()
+
+
+@pytest.mark.parametrize("kind", ["not_json", "bomb"])
+def test_pca_of_an_aligned_stack_with_a_damaged_provenance(small, tmp_path, kind):
+    """pca reads aligned.npz's provenance into the model's (issue 25 §4.7's kind): a damaged
+    one is left out, the model is built."""
+    path = edited_model(small, tmp_path, name="model_aligned.npz",
+                        provenance=lambda a: np.array(BAD_PROVENANCE[kind]))
+    res = run_cli("pca", path, "-o", tmp_path / "m.npz", "-q")
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    assert (tmp_path / "m.npz").is_file()
