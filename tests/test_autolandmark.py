@@ -2,6 +2,7 @@
 the landmark-prior / landmark-auto commands."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -412,9 +413,9 @@ def template_prior(tmp_path_factory):
 @pytest.mark.parametrize("factor, says", [
     (1000.0, "convert it to millimetres"),  # in µm, or scaled: no --units of clean fits
     (20.0, " times the template's"),
-    (0.001, 'if it is in metres, clean it with --units m (make: CLEAN_OPTS="--units m")'),
+    (0.001, "if it is in metres, clean it with --units m"),
     (0.1, "if it is in centimetres, clean it with --units cm"),
-    ("cleaned --units m", "it was cleaned with --units m: if it is in millimetres already"),
+    ("cleaned --units m", "it was cleaned with --units m: if it is in millimetres already, clean it with --units mm"),
 ])
 def test_landmark_auto_on_a_scan_in_other_units_gives_the_units_hint(template_prior, tmp_path,
                                                                      factor, says):
@@ -441,6 +442,10 @@ def test_landmark_auto_on_a_scan_in_other_units_gives_the_units_hint(template_pr
     assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert f"{scan}: " in lines[0] and "not in millimetres" in lines[0] and says in lines[0], lines[0]
     assert not (tmp_path / "a.json").exists()
+    if factor == 0.001:  # under make, the hint names the make variable
+        res = subprocess.run(res.args, capture_output=True, text=True,
+                             env={**os.environ, "FACECLI_HINTS": "make"})
+        assert 'clean it with CLEAN_OPTS="--units m"' in res.stderr, res.stderr
 
 
 def _edited_prior(source, path, change):

@@ -165,14 +165,15 @@ def _size_problem(scan_vertices, template_vertices, cleaned_units=None):
         said = f"{ratio:.0f} times" if ratio >= 100 else f"{ratio:.3g} times"
     else:
         said = f"1/{1 / ratio:.0f} of" if ratio > 0 else "none of"
+    from facecli.hints import option_hint
+
     hint = "convert it to millimetres (clean's --units reads mm, cm and m)"
     if cleaned_units in ("cm", "m") and ratio > 1:
         hint = (f"it was cleaned with --units {cleaned_units}: if it is in millimetres "
-                "already, clean it without (make: CLEAN_OPTS without --units)")
+                f"already, clean it with {option_hint('--units mm', 'CLEAN_OPTS')}")
     for unit, name, f in (("cm", "centimetres", 10.0), ("m", "metres", 1000.0)):
         if reference / MAX_SIZE_RATIO <= extent * f <= reference * MAX_SIZE_RATIO:
-            hint = (f"if it is in {name}, clean it with --units {unit} "
-                    f"(make: CLEAN_OPTS=\"--units {unit}\")")
+            hint = f"if it is in {name}, clean it with {option_hint('--units ' + unit, 'CLEAN_OPTS')}"
     size = f"{extent:.0f}" if extent >= 1000 else f"{extent:.3g}"
     return (f"{size} mm across, {said} the template's {reference:.3g} mm: not in millimetres, "
             f"the template's unit; {hint}")

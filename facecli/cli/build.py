@@ -1,9 +1,12 @@
 """facecli build: the plan of `make all` (facecli.plan) on a Dask cluster (facecli.cluster)."""
 
+import contextlib
+import logging
+
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.runner import run_command, say, stage
+from facecli.cli.runner import run_build_command, say, stage, warn
 from facecli.errors import FaceCliError
 from facecli.plan import CONSENSUS_SCANS, OPTION_VARS, PLAN
 
@@ -57,8 +60,6 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     the others. Workers need DATA and OUT at the same paths (a shared file system) and facecli
     installed; give them one thread each (`dask worker --nthreads 1`).
     """
-    import logging
-    import os
     import uuid
 
     from facecli.formats.dataset import check_dataset
@@ -76,12 +77,16 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
                            "the dataset and the dataset outside it")
     opts = {var: stage_opts[var] for var in OPTION_VARS}
     allow_outside = "--allow-outside" in opts["CLEAN_OPTS"].split()  # as make passes it to check-data
-    dataset = check_dataset(data, template, allow_outside)
     from facecli.formats.mesh import dataset_colour
+    from facecli.hints import build_form
+
+    with build_form():  # its messages name --clean-opts
+        dataset = check_dataset(data, template, allow_outside)
 
     # make's rule: every scan carries colour, or none does (a shape-only model); a mix is an error
     no_texture = "--no-texture" in opts["CLEAN_OPTS"].split()
-    textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
+    with build_form():  # its message names --clean-opts
+        textured = not no_texture and dataset_colour(dataset["scans"], allow_outside) == "textured"
     if not textured:
         say("facecli build: no scan carries colour" + (" (--clean-opts has --no-texture)"
                                                       if no_texture else "") +
@@ -93,11 +98,64 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
         for t in tasks:
             click.echo(shlex.join(["facecli", *t.args]))
         return None
+    with _quiet_dask_logs():
+        client, local = _connect(scheduler, workers, Client, LocalCluster)
+
+        def progress(res, done, total):
+            if res["code"] == 0:
+                lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
+                for line in lines[:-1]:  # what the command said before its report (clean: glTF's
+                    say(line)            # metres converted to mm, a warning), as make shows it
+                say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
+
+        try:
+            with client:
+                failed, done = cluster.run(client, tasks, run_build_command, uuid.uuid4().hex[:8],
+                                           retries, progress, say=warn)
+        finally:
+            if local is not None:
+                local.close()
+    if failed is not None:  # the failed command's own error line and exit code
+        error = FaceCliError(f"{cluster.message(failed)} (task {failed['task']})")
+        error.exit_code = failed["code"]
+        raise error
+    workers_note = f"scheduler {scheduler}" if scheduler else "a local cluster"
+    return f"build: {len(dataset['names'])} scans, {done} tasks on {workers_note} into {out}"
+
+
+@contextlib.contextmanager
+def _quiet_dask_logs():
+    """distributed's, tornado's and asyncio's loggers silent while the build runs: a scheduler
+    that dies mid-build makes distributed's client log a traceback of some 30 lines before
+    facecli's own line says what happened (cluster.run); a local cluster's are silenced alike."""
+    prefixes = ("distributed", "tornado", "asyncio")
+    names = [*prefixes, *(n for n in list(logging.root.manager.loggerDict)
+                          if n.split(".")[0] in prefixes)]
+    saved = {n: logging.getLogger(n).level for n in names}
+    for n in names:
+        logging.getLogger(n).setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for n, level in saved.items():
+            logging.getLogger(n).setLevel(level)
+
+
+def _connect(scheduler, workers, Client, LocalCluster):
+    """(client, local cluster or None) for --scheduler (an address, or a scheduler JSON file)
+    or a local cluster of `workers` processes."""
+    import os
+
+    from facecli import cluster
+
     local = None
     try:
         if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
-            client = Client(scheduler_file=scheduler, timeout="30s")
+            address = cluster.scheduler_address(scheduler)
+            cluster.probe(address, scheduler)
+            client = Client(address, timeout="30s")
         elif scheduler:
+            cluster.probe(scheduler)
             client = Client(scheduler, timeout="30s")
         else:
             local = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
@@ -107,24 +165,4 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     except (OSError, TimeoutError, ValueError) as e:
         raise FaceCliError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: "
                            f"{' '.join(str(e).split())}") from None
-
-    def progress(res, done, total):
-        if res["code"] == 0:
-            lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
-            for line in lines[:-1]:  # what the command said before its report (clean: glTF's
-                say(line)            # metres converted to mm, a warning), as make shows it
-            say(f"build [{done}/{total}] " + (lines[-1] if lines else " ".join(res["args"][:2])))
-
-    try:
-        with client:
-            failed, done = cluster.run(client, tasks, run_command, uuid.uuid4().hex[:8], retries,
-                                       progress)
-    finally:
-        if local is not None:
-            local.close()
-    if failed is not None:  # the failed command's own error line and exit code
-        error = FaceCliError(f"{cluster.message(failed)} (task {failed['task']})")
-        error.exit_code = failed["code"]
-        raise error
-    workers_note = f"scheduler {scheduler}" if scheduler else "a local cluster"
-    return f"build: {len(dataset['names'])} scans, {done} tasks on {workers_note} into {out}"
+    return client, local

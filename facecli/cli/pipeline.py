@@ -98,13 +98,16 @@ def _units_hint(vertices):
     it may be in; else ''."""
     import numpy as np
 
+    from facecli.hints import option_hint
+
     extent = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0
     if extent <= 0 or 50.0 <= extent <= 3000.0:
         return ""
     for unit, f in (("cm", 10.0), ("m", 1000.0)):
         if 50.0 <= extent * f <= 3000.0:
             return (f"the scan is only {extent:.3g} mm across; if it is in "
-                    f"{'centimetres' if unit == 'cm' else 'metres'}, clean it with --units {unit}")
+                    f"{'centimetres' if unit == 'cm' else 'metres'}, clean it with "
+                    f"{option_hint(f'--units {unit}', 'CLEAN_OPTS')}")
     return f"the scan is {extent:.3g} mm across, which is not a face scan's size"
 
 
@@ -392,9 +395,12 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     except InputError as e:
         raise InputError(f"{registered if method == 'dense' else scan_landmarks}: {e}") from None
     if not mask.any():
+        from facecli.hints import option_hint
+
         raise InputError(f"{template}: its texture space of {size[0]}x{size[1]} texels has no "
-                         "texel its texture coordinates cover: too small (give a larger --size, "
-                         "or the template a larger texture)")
+                         "texel its texture coordinates cover: too small (give a larger "
+                         f"{option_hint('--size WxH', 'TEXWARP_OPTS')}, or the template a larger "
+                         "texture)")
     if not (out[:, :, 3] > 0).any():
         raise InputError(f"{scan}: warps to no valid texel (0 of the {int(mask.sum())} of the "
                          f"template's {size[0]}x{size[1]} texture space): its colour shows none "

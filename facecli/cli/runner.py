@@ -24,6 +24,7 @@ from facecli.errors import INTERNAL_ERROR, FaceCliError, Interrupted, LimitError
 from facecli.provenance import forget_inputs
 
 _quiet = [False]  # -q of the command running
+_ran = [False]  # whether run_command's command got to its work (not click's --help, --version)
 
 
 def say(message, stdout=False):
@@ -58,13 +59,17 @@ def stage(func=None, *, atomic=True):
 
         start = time.perf_counter()
         name = _command_name(func)
+        from facecli import hints
+
+        hints.running[0] = name.split()[1] if len(name.split()) > 1 else None
         _quiet[0] = quiet
+        _ran[0] = True
         group = all_or_nothing() if atomic else contextlib.nullcontext()
         if _one_thread(click.get_current_context(silent=True)):
             from facecli.blas import one_blas_thread
 
             group = _both(group, one_blas_thread())
-        previous = _install_signal_handlers(name)
+        previous = _install_signal_handlers(name, atomic)
         try:
             try:
                 with group:
@@ -81,7 +86,7 @@ def stage(func=None, *, atomic=True):
                 _quiet_signals()
                 signum = getattr(e, "signum", signal.SIGINT)
                 click.echo(f"{name}: interrupted ({signal.Signals(signum).name}); "
-                           "no output written", err=True)
+                           + _kept(atomic), err=True)
                 sys.exit(128 + signum)
             except MemoryError:
                 _quiet_signals()
@@ -142,7 +147,14 @@ def _one_line(e):
     return " ".join(str(e).split()) or type(e).__name__
 
 
-_running = ["facecli"]  # the name of the command running, for the signal handler's message
+_running = ["facecli", True]  # the command running and whether it is atomic, for the signal
+# handler's message
+
+
+def _kept(atomic):
+    """What an interrupted command leaves: nothing (atomic), or the files it saved (the viewer's
+    Save PLY, facecli build's finished tasks)."""
+    return "no output written" if atomic else "the files it had saved stay"
 
 
 def _interrupt(signum, frame):
@@ -158,16 +170,16 @@ def _interrupt(signum, frame):
 
             abandon()
             os.write(2, f"{_running[0]}: interrupted ({signal.Signals(signum).name}); "
-                        "no output written\n".encode())
+                        f"{_kept(_running[1])}\n".encode())
             os._exit(128 + signum)
         f = f.f_back
     raise Interrupted(signum)
 
 
-def _install_signal_handlers(name):
+def _install_signal_handlers(name, atomic=True):
     """While a command runs: SIGTERM and SIGHUP (and in a facecli process SIGINT) go to
     _interrupt. Returns the handlers it replaced ({} in a facecli process: no restoring)."""
-    _running[0] = name
+    _running[:] = [name, atomic]
     if threading.current_thread() is not threading.main_thread():
         return {}
     previous = {} if _process.is_facecli else {s: signal.getsignal(s) for s in QUIET_SIGNALS}
@@ -197,12 +209,22 @@ def _quiet_signals():
 _ONE_AT_A_TIME = threading.Lock()  # one command at a time per process: commands keep process state
 
 
+def run_build_command(args, *upstream):
+    """run_command for a task of `facecli build`: its messages name options as build takes
+    them (--clean-opts "…": facecli.hints)."""
+    from facecli.hints import build_form
+
+    with build_form():
+        return run_command(args, *upstream)
+
+
 def run_command(args, *upstream):
     """Run `facecli ARGS…` in this process and return {"args", "code", "stderr"} (a Dask
     worker's task of `facecli build`, bench's warm process).
 
     upstream: the results of the tasks this one waits for; if one of them failed, this one
-    does not run (code None). A command's own failure (a bad input: exit code ≠ 0) is a result,
+    does not run (code None). "ran": False when the command never got to its work (click
+    answered --help or --version itself). A command's own failure (a bad input: exit code ≠ 0) is a result,
     not an exception, so that the scheduler does not retry it; anything else raises.
     """
     import io
@@ -214,6 +236,7 @@ def run_command(args, *upstream):
     err = io.StringIO()
     with _ONE_AT_A_TIME, contextlib.redirect_stderr(err):
         forget_inputs()  # the inputs of the command before this one are not its own
+        _ran[0] = False
         try:
             main.main(args=[str(a) for a in args], prog_name="facecli", standalone_mode=False)
             code = 0
@@ -222,4 +245,5 @@ def run_command(args, *upstream):
         except click.ClickException as e:  # a usage error in an option string
             e.show(file=err)
             code = e.exit_code
-    return {"args": [str(a) for a in args], "code": code, "stderr": err.getvalue()}
+        ran = _ran[0]
+    return {"args": [str(a) for a in args], "code": code, "stderr": err.getvalue(), "ran": ran}

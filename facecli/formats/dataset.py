@@ -15,6 +15,7 @@ import unicodedata
 from pathlib import Path
 
 from facecli.errors import InputError
+from facecli.hints import option_hint
 
 # the scan files (mesh.MESH_FORMATS; the Makefile's SCAN_SUFFIXES): one per NAME
 SCAN_SUFFIXES = (".ply", ".obj", ".wrl", ".glb", ".gltf", ".stl")
@@ -95,8 +96,8 @@ def _listing(folder, suffixes, problems, root=None):
         elif not p.is_file():
             problems.append(f"{_shown(p)}: not a file")
         elif root is not None and _outside(p, root):
-            problems.append(f"{_shown(p)}: a symlink out of the dataset (check-data "
-                            "--allow-outside, make CLEAN_OPTS=--allow-outside, if you trust it)")
+            problems.append(f"{_shown(p)}: a symlink out of the dataset (use "
+                            f"{option_hint('--allow-outside', 'CLEAN_OPTS')} if you trust it)")
         else:
             found.setdefault(name, []).append(p)
     return found
@@ -165,8 +166,8 @@ def check_dataset(folder, template=None, allow_outside=False):
                 raise InputError(f"{template_file}: not a file")
             if root is not None and _outside(template_file, root):  # never read, nor quoted
                 raise InputError(f"{_shown(folder)}: {_shown(template_file)}: a symlink out of "
-                                 "the dataset (check-data --allow-outside, make "
-                                 "CLEAN_OPTS=--allow-outside, if you trust it)")
+                                 f"the dataset (use {option_hint('--allow-outside', 'CLEAN_OPTS')}"
+                                 " if you trust it)")
             try:
                 text = template_name(template_file.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError) as e:
