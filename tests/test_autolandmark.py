@@ -2,6 +2,7 @@
 the landmark-prior / landmark-auto commands."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -388,3 +389,136 @@ def test_register_refuses_landmarks_whose_warp_leaves_the_template_off_the_scan(
     with pytest.raises(ValueError, match=r"the warp through the landmarks leaves the template "
                                          r"3\.[0-9] mm off the scan's surface \(median; 3\.[0-9] %"):
         register(template.vertices, template.faces, tl, scan, turned)
+
+
+@pytest.fixture(scope="module")
+def template_prior(tmp_path_factory):
+    """sample_data's face01 (raw, standing in for the cleaned template), its landmark JSON and
+    a prior from the template alone (no registration: seconds)."""
+    d = tmp_path_factory.mktemp("auto_units")
+    _landmark_json(d / "face01.json", SAMPLE, "face01", SAMPLE / "scans" / "face01.ply")
+    r = CliRunner().invoke(main, ["landmark-prior", str(SAMPLE / "scans" / "face01.ply"),
+                                  str(d / "face01.json"), "-o", str(d / "prior.json"), "-q"])
+    assert r.exit_code == 0, r.output
+    return d
+
+
+@pytest.mark.parametrize("factor, says", [
+    (1000.0, "convert it to millimetres"),  # in µm, or scaled: no --units of clean fits
+    (20.0, " times the template's"),
+    (0.001, "if it is in metres, clean it with --units m"),
+    (0.1, "if it is in centimetres, clean it with --units cm"),
+    ("cleaned --units m", "it was cleaned with --units m: if it is in millimetres already, clean it with --units mm"),
+])
+def test_landmark_auto_on_a_scan_in_other_units_gives_the_units_hint(template_prior, tmp_path,
+                                                                     factor, says):
+    """Issue 25 §4.9: a scan far from the template's size (1000× too large gave exit 70) is
+    refused in one line (exit 3) that says its size against the template's and what to do."""
+    import subprocess
+    import sys
+
+    scan = tmp_path / "face02.ply"
+    if isinstance(factor, str):  # a scan in mm that was cleaned as if it were in metres
+        r = CliRunner().invoke(main, ["clean", str(SAMPLE / "scans" / "face02.ply"), "-o",
+                                      str(scan), "--units", "m", "--smooth-steps", "0", "-q"])
+        assert r.exit_code == 0, r.output
+    else:
+        m = read_mesh(SAMPLE / "scans" / "face02.ply", no_texture=True)
+        from facecli.formats.mesh import write_ply
+
+        write_ply(scan, Mesh(m.vertices * factor, m.faces))
+    res = subprocess.run([sys.executable, "-m", "facecli", "landmark-auto", str(scan),
+                          "--template", str(SAMPLE / "scans" / "face01.ply"), "--prior",
+                          str(template_prior / "prior.json"), "-o", str(tmp_path / "a.json")],
+                         capture_output=True, text=True)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{scan}: " in lines[0] and "not in millimetres" in lines[0] and says in lines[0], lines[0]
+    assert not (tmp_path / "a.json").exists()
+    if factor == 0.001:  # under make, the hint names the make variable
+        res = subprocess.run(res.args, capture_output=True, text=True,
+                             env={**os.environ, "FACECLI_HINTS": "make"})
+        assert 'clean it with CLEAN_OPTS="--units m"' in res.stderr, res.stderr
+
+
+def _edited_prior(source, path, change):
+    doc = json.loads(source.read_text())
+    change(doc)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _set_bary(value, where=(0, 0, 0)):
+    def change(doc):
+        a, b, c = where
+        doc["barycentric"][a][b][c] = value
+    return change
+
+
+@pytest.mark.parametrize("damage, says", [
+    ("bomb", "JSON nested too deep"),
+    ("bomb_in_a_key", "JSON nested too deep"),
+    (_set_bary(1e300), "not a point of their triangle"),
+    (_set_bary(-1e300), "not a point of their triangle"),
+    (_set_bary(-0.5), "not a point of their triangle"),
+    (_set_bary(0.9, (0, 4, 1)), "not a point of their triangle"),  # the three sum to more than 1
+    (_set_bary(1e400), "non-finite"),  # json writes Infinity
+])
+def test_landmark_auto_refuses_a_broken_prior_in_one_line(template_prior, tmp_path, damage, says):
+    """Issue 25 §4.10: a prior that is a JSON bomb, or whose barycentric coordinates are not a
+    point of their triangle (1e300 overflowed to inf in the mapping: exit 70), is refused
+    naming the file (exit 3), before the scan is registered."""
+    import subprocess
+    import sys
+
+    prior = tmp_path / "prior.json"
+    if damage == "bomb":
+        prior.write_text("[" * 500_000 + "]" * 500_000)
+    elif damage == "bomb_in_a_key":
+        doc = json.loads((template_prior / "prior.json").read_text())
+        text = json.dumps(doc)
+        prior.write_text(text[:-1] + ', "x": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    else:
+        _edited_prior(template_prior / "prior.json", prior, damage)
+    res = subprocess.run([sys.executable, "-m", "facecli", "landmark-auto",
+                          str(SAMPLE / "scans" / "face02.ply"), "--template",
+                          str(SAMPLE / "scans" / "face01.ply"), "--prior", str(prior), "-o",
+                          str(tmp_path / "a.json")], capture_output=True, text=True)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{prior}: " in lines[0] and says in lines[0], lines[0]
+    assert not (tmp_path / "a.json").exists()
+
+
+def test_a_prior_whose_provenance_is_nested_too_deep_is_read_without_it(template_prior, tmp_path):
+    from facecli.formats.prior import read_prior
+
+    def deep(doc):
+        nest = {}
+        for _ in range(200):
+            nest = {"a": nest}
+        doc["provenance"] = {"stages": nest, "inputs": {}}
+    prior = _edited_prior(template_prior / "prior.json", tmp_path / "prior.json", deep)
+    faces = len(read_mesh(SAMPLE / "scans" / "face01.ply", no_texture=True).faces)
+    assert read_prior(prior, faces)["provenance"] is None
+    assert read_prior(template_prior / "prior.json", faces)["provenance"] is not None
+
+
+@pytest.mark.parametrize("value", [1e300, -3.0])
+def test_landmark_json_barycentrics_off_their_triangle_are_refused(template_prior, tmp_path, value):
+    """The canonical landmark JSON's barycentric coordinates, like the prior's (issue 25 §4.10),
+    must be a point of their triangle: landmark-prior on an edited one says so (exit 4)."""
+    import subprocess
+    import sys
+
+    doc = json.loads((template_prior / "face01.json").read_text())
+    doc["barycentric"][2][1] = value
+    lm = tmp_path / "face01.json"
+    lm.write_text(json.dumps(doc))
+    res = subprocess.run([sys.executable, "-m", "facecli", "landmark-prior",
+                          str(SAMPLE / "scans" / "face01.ply"), str(lm), "-o",
+                          str(tmp_path / "prior.json")], capture_output=True, text=True)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 4 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{lm}: barycentric coordinates that are not a point of their triangle" in lines[0]
+    assert not (tmp_path / "prior.json").exists()

@@ -3,6 +3,7 @@ scalismo and scalismo-faces read them, and the PLY/OBJ mode faces opened with tr
 pymeshlab; every face compared with what `facecli synth` writes."""
 
 import json
+import sys
 import time
 
 import numpy as np
@@ -447,3 +448,133 @@ def test_sample_model_exports_reconstruct_synth(sample_build, tmp_path):
     on_mean = (points[faces[lm["triangle"]]] * np.array(lm["barycentric"])[:, :, None]).sum(1)
     assert [x["id"] for x in landmarks] == lm["names"]
     np.testing.assert_allclose([x["coordinates"] for x in landmarks], on_mean, atol=1e-4)
+
+
+# ----------------------------------------------------------------- edited or broken models
+
+def edited_model(small, tmp_path, name="model.npz", **changes):
+    """A copy of the small model's archive with arrays changed: {key: function(array)}."""
+    with np.load(small / name, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    for key, change in changes.items():
+        arrays[key] = change(arrays[key].copy())
+    path = tmp_path / "edited.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def _zero_last(a):
+    a[..., -1] = 0.0
+    return a
+
+
+@pytest.mark.parametrize("fmt", ["statismo", "bfm"])
+def test_a_mode_of_zero_variance_exports_finite_scores(small, tmp_path, fmt):
+    """Issue 25 §4.6: a mode whose training faces do not vary (variance 0, coefficients 0)
+    has scores 0 in s.d., not 0/0 = NaN; every number of the file is finite."""
+    import h5py
+
+    path = edited_model(small, tmp_path, shape_variance=_zero_last, shape_params=_zero_last,
+                        texture_variance=_zero_last, texture_params=_zero_last)
+    out = export(path, tmp_path / "m.h5", "--format", fmt)
+    with h5py.File(out) as f:
+        for node in every_dataset(f):
+            if node.dtype.kind == "f":
+                assert np.isfinite(node[()]).all(), node.name
+        scores = f["modelinfo/scores" if fmt == "statismo" else "shape/modelinfo/scores"][()]
+    assert (scores[-1] == 0).all() and (scores[:-1] != 0).any()
+
+
+@pytest.mark.parametrize("change, says", [
+    ({"shape_variance": _zero_last}, "shape mode"),  # variance 0, coefficients not: inf
+    ({"texture_variance": _zero_last}, "texture mode"),
+    ({"shape_variance": lambda a: a * 0 + 1e-300}, "shape mode"),  # scores beyond float32
+    ({"shape_variance": lambda a: a * 0 + 1e300}, "would hold numbers"),  # variance beyond float32
+])
+@pytest.mark.parametrize("fmt", ["statismo", "bfm"])
+def test_an_export_that_would_hold_inf_or_nan_is_refused(small, tmp_path, change, says, fmt):
+    """Issue 25 §4.6: coefficients that cannot be given in s.d., or numbers beyond float32,
+    are refused in one line (exit 3), nothing written, where the file held inf or NaN."""
+    if fmt == "statismo" and "texture_variance" in change:
+        return  # the statismo file holds the shape model only
+    path = edited_model(small, tmp_path, **change)
+    (tmp_path / "out").mkdir()
+    res = run_cli("export", path, "-o", tmp_path / "out" / "m.h5", "--format", fmt)
+    line = one_line_error(res)
+    assert res.returncode == 3 and "cannot be exported" in line and says in line, line
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+BAD_PROVENANCE = {
+    "not_json": "facecli 1.0, built on Tuesday",
+    "bomb": "[" * 200_000 + "]" * 200_000,
+    "deep": '{"stages": ' + '{"a": ' * 60 + "1" + "}" * 60 + ', "inputs": {}}',
+    "a_list": '[{"stages": {}}]',
+    "stages_not_object": '{"facecli": "1", "stages": [1, 2], "inputs": {}}',
+    "too_long": '{"facecli": "' + "x" * (17 << 20) + '", "stages": {}, "inputs": {}}',
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_PROVENANCE))
+@pytest.mark.parametrize("fmt", ["statismo", "ply"])  # bfm's modelinfo is statismo's
+def test_a_damaged_provenance_is_left_out_not_an_internal_error(small, tmp_path, kind, fmt):
+    """Issue 25 §4.7: a provenance record in model.npz that is not JSON, a JSON bomb, or not a
+    record gave exit 70. A record is metadata: the export is written without it, and says so."""
+    import h5py
+
+    path = edited_model(small, tmp_path, provenance=lambda a: np.array(BAD_PROVENANCE[kind]))
+    out = tmp_path / ("m.ply" if fmt == "ply" else "m.h5")
+    res = run_cli("export", path, "-o", out, "--format", fmt)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    if fmt != "ply":
+        assert "its provenance record is not one facecli reads" in res.stderr
+        with h5py.File(out) as f:
+            g = f["modelinfo" if fmt == "statismo" else "shape/modelinfo"]
+            assert "provenance" not in g["modelBuilder-0/parameters"]
+    else:  # synth records the model's provenance in its faces too
+        res = run_cli("synth", path, "-o", tmp_path / "s.ply", "-q")
+        assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+
+
+@pytest.mark.parametrize("fmt, out", [("statismo", "m.h5"), ("ply", "m.ply")])
+def test_an_export_on_a_full_disk_says_no_space_left_in_one_line(small, tmp_path, fmt, out):
+    """Like an image (issue 25 §4.17): h5py's message on a full disk ran over two lines and
+    named the temporary file; a PLY's named no file. Every output says it in one line."""
+    from conftest import in_a_full_folder
+
+    full = tmp_path / "full"
+    res = in_a_full_folder(full, 16, sys.executable, "-m", "facecli", "export",
+                           small / "model.npz", "-o", full / out, "--format", fmt)
+    line = one_line_error(res)
+    assert res.returncode == 6 and line.endswith(": No space left on device"), line
+    assert str(full) in line and ".tmp" not in line, line
+
+
+def test_project_and_complete_with_a_mode_of_zero_variance(small, tmp_path):
+    """The same kind of model (issue 25 §4.6) for the commands that divide by a mode's variance:
+    project gives null (no s.d. to count in) where it wrote Infinity (not JSON), complete leaves
+    the mode out (its coefficient is 0 for certain) where numpy warned of 1/0 on stderr."""
+    from facecli.formats.mesh import read_mesh
+
+    path = edited_model(small, tmp_path, shape_variance=_zero_last, shape_params=_zero_last)
+    res = run_cli("project", path, small / "registered" / "face0.ply", "--json",
+                  tmp_path / "p.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "p.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert doc["bs"][-1] is None and all(isinstance(v, float) for v in doc["bs"][:-1])
+    assert np.isfinite(doc["mahalanobis"])
+    res = run_cli("complete", path, small / "registered" / "face0.ply", "-o", tmp_path / "c.ply")
+    assert res.returncode == 0 and "Warning" not in res.stderr, res.stderr  # numpy's 1/0
+    done = read_mesh(tmp_path / "c.ply", no_texture=True)
+    assert np.isfinite(done.vertices).all() and np.isfinite(done.props["sd"]).all()
+
+
+@pytest.mark.parametrize("kind", ["not_json", "bomb"])
+def test_pca_of_an_aligned_stack_with_a_damaged_provenance(small, tmp_path, kind):
+    """pca reads aligned.npz's provenance into the model's (issue 25 §4.7's kind): a damaged
+    one is left out, the model is built."""
+    path = edited_model(small, tmp_path, name="model_aligned.npz",
+                        provenance=lambda a: np.array(BAD_PROVENANCE[kind]))
+    res = run_cli("pca", path, "-o", tmp_path / "m.npz", "-q")
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    assert (tmp_path / "m.npz").is_file()

@@ -18,7 +18,7 @@ from facecli.formats.images import compose_atlas, image_size, read_image, write_
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.geometry.raster import sample_bilinear
 
-from conftest import ROOT, curved_patch, patch_landmarks, run_cli
+from conftest import ROOT, curved_patch, in_a_full_folder, patch_landmarks, run_cli
 
 LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_left",
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
@@ -286,6 +286,97 @@ def test_ascii_ply_is_parsed_in_bulk_and_matches_binary(tmp_path):
     assert peak < 4 * path.stat().st_size, f"peak {peak / 1e6:.0f} MB for a {path.stat().st_size / 1e6:.0f} MB file"
 
 
+def coloured_ply(path, V, F, values, kind, binary=False):
+    """A PLY with per-vertex colour `values` (n, 3) stored as PLY type `kind` (ASCII, or binary
+    little-endian)."""
+    head = ("ply\n" f"format {'binary_little_endian' if binary else 'ascii'} 1.0\n"
+            f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+            f"property {kind} red\nproperty {kind} green\nproperty {kind} blue\n"
+            f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n")
+    integer = not kind.startswith(("float", "double"))
+    if binary:
+        from facecli.formats.mesh import PLY_TYPES
+
+        vert = np.empty(len(V), np.dtype([("p", "<f4", (3,)), ("c", "<" + PLY_TYPES[kind], (3,))]))
+        vert["p"], vert["c"] = V, values
+        face = np.empty(len(F), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+        face["n"], face["i"] = 3, F
+        path.write_bytes(head.encode() + vert.tobytes() + face.tobytes())
+        return path
+    rows = [" ".join([*(f"{x:.6f}" for x in v), *((str(int(c)) if integer else f"{c:.6f}")
+                                                 for c in cc)]) for v, cc in zip(V, values)]
+    rows += [f"3 {a} {b} {c}" for a, b, c in F]
+    path.write_text(head + "\n".join(rows) + "\n")
+    return path
+
+
+def cleaned_colours(tmp_path, scan):
+    """Clean `scan` through the CLI (no smoothing: vertices kept in order); (its colours in
+    [0, 1], stderr)."""
+    res = run_cli("clean", scan, "-o", tmp_path / "out" / "c.ply", "--smooth-steps", "0")
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr
+    return read_mesh(tmp_path / "out" / "c.ply").colors, res.stderr
+
+
+@pytest.mark.parametrize("where", ["ply", "obj"])
+@pytest.mark.parametrize("overshoot", [[1.02], [1.5, 1.01, 1.003], [255.0]])
+def test_float_colours_a_little_above_1_are_not_taken_for_0_255(tmp_path, where, overshoot):
+    """Issue 25 §4.3: a colour-corrected export's [0, 1] colours with a few values above 1 are
+    [0, 1] colours (those few clipped, a note says how many), never divided by 255 (a black
+    scan); a whole 0…255 file still is."""
+    V, F, _ = curved_patch()
+    rgb = np.round(np.random.default_rng(3).uniform(0.2, 0.9, (len(V), 3)) * 255) / 255
+    values = rgb.copy()
+    values.flat[[7, 500, 2001][:len(overshoot)]] = overshoot
+    if where == "ply":
+        scan = coloured_ply(tmp_path / "s.ply", V, F, values, "float")
+    else:
+        scan = tmp_path / "s.obj"
+        scan.write_text("\n".join([f"v {x:.6f} {y:.6f} {z:.6f} {r:.6f} {g:.6f} {b:.6f}"
+                                   for (x, y, z), (r, g, b) in zip(V, values)] +
+                                  [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]) + "\n")
+    colours, err = cleaned_colours(tmp_path, scan)
+    np.testing.assert_allclose(colours, np.clip(values, 0, 1), atol=0.5 / 255)
+    assert f"{len(overshoot)} of {values.size} float vertex colour values above 1" in err
+    if where == "ply":  # a 0…255 float file is still read as such
+        coloured_ply(tmp_path / "s.ply", V, F, rgb * 255, "float")
+        colours, err = cleaned_colours(tmp_path, tmp_path / "s.ply")
+        np.testing.assert_allclose(colours, rgb, atol=0.5 / 255)
+        assert "float vertex colours in 0…255: divided by 255" in err
+
+
+@pytest.mark.parametrize("kind,binary", [("int", False), ("uint", True), ("int32", True),
+                                         ("ushort", False), ("short", True), ("int64", True),
+                                         ("char", True), ("char", False), ("uchar", True)])
+def test_integer_colours_holding_0_255_are_read_as_8_bit(tmp_path, kind, binary):
+    """Issue 25 §4.12: 8-bit colour values in a wider integer type (int, uint, ushort …), or
+    in a signed char (as unsigned bytes), are 8-bit colour: divided by the type's maximum they
+    were black, with no warning."""
+    V, F, _ = curved_patch()
+    rgb8 = np.random.default_rng(4).integers(30, 256, (len(V), 3))
+    values = rgb8 - 256 * (rgb8 > 127) if (kind == "char" and binary) else rgb8
+    colours, err = cleaned_colours(tmp_path, coloured_ply(tmp_path / "s.ply", V, F, values,
+                                                          kind, binary))
+    np.testing.assert_allclose(colours, rgb8 / 255.0, atol=0.5 / 255)
+    assert "all black" not in err
+    if kind != "uchar":
+        assert "read as" in err and "8-bit" in err, err
+
+
+def test_ushort_colours_in_16_bits_stay_16_bit_and_black_colours_are_warned_of(tmp_path):
+    V, F, _ = curved_patch()
+    rgb16 = np.random.default_rng(5).integers(3000, 65536, (len(V), 3))
+    colours, err = cleaned_colours(tmp_path, coloured_ply(tmp_path / "s.ply", V, F, rgb16,
+                                                          "ushort", True))
+    np.testing.assert_allclose(colours, rgb16 / 65535.0, atol=0.5 / 255)
+    assert "read as" not in err
+    colours, err = cleaned_colours(tmp_path, coloured_ply(tmp_path / "s.ply", V, F,
+                                                          np.zeros((len(V), 3)), "uchar"))
+    assert "its vertex colours are all black" in err
+    assert sum("warning" in line for line in err.splitlines()) == 1
+
+
 def test_ply_texture_file_names_round_trip_utf8(tmp_path):
     V, F, uv = curved_patch()
     write_image(tmp_path / "tête_01.png", texture(32, 64, 4))
@@ -340,6 +431,99 @@ def test_rgba_texture_alpha_does_not_change_the_colours(tmp_path):
         exr[name] = read_image(tmp_path / f"{name}.exr")
     assert exr["rgb"][:, :, 3].sum() > 500
     assert np.array_equal(exr["rgba"], exr["rgb"])
+
+
+def _patch_texwarp_inputs(tmp_path, image, uv_scale=1.0):
+    """A curved patch scan with texture `image` (h, w, 3), cleaned, its landmarks imported, and
+    a template (the same patch, uv scaled by `uv_scale`, its own 64 × 32 texture) cleaned:
+    (scan, scan landmarks, template) paths."""
+    V, F, uv = curved_patch()
+    L = patch_landmarks(V, uv)
+    (tmp_path / "lm.csv").write_text("name,x,y,z\n" + "\n".join(
+        f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in zip(LANDMARK_NAMES, L)) + "\n")
+    write_image(tmp_path / "scan.png", image)
+    write_ply(tmp_path / "scan.ply", Mesh(V, F, uv), texture_name="scan.png")
+    write_image(tmp_path / "tmpl.png", texture(32, 64, 6))
+    write_ply(tmp_path / "tmpl.ply", Mesh(V, F, uv * uv_scale), texture_name="tmpl.png")
+    c = tmp_path / "clean"
+    for args in (("clean", tmp_path / "scan.ply", "-o", c / "scan.ply", "--smooth-steps", "0"),
+                 ("clean", tmp_path / "tmpl.ply", "-o", c / "tmpl.ply", "--smooth-steps", "0"),
+                 ("annotate-import", tmp_path / "lm.csv", "--mesh", c / "scan.ply", "-o",
+                  c / "scan.json")):
+        res = run_cli(*args)
+        assert res.returncode == 0, (args[0], res.stderr)
+    return c / "scan.ply", c / "scan.json", c / "tmpl.ply"
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (2, 2), (1, 9), (12, 5)])
+def test_a_tiny_texture_warps_to_its_colour(tmp_path, shape):
+    """Issue 25 §4.13: a 1 × 1 (or a few texels a side) texture warped to no valid texel, exit
+    0: its edge texels were taken for background (bilinear taps are clamped at the edge), and
+    its one depth for the whole face called most of the surface hidden. Now every texel the
+    template covers takes its colour."""
+    colour = np.array([0.8, 0.4, 0.2])
+    scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, np.ones(shape + (3,)) * colour)
+    for method in ("dense", "tps"):
+        out = tmp_path / f"{method}.exr"
+        extra = ("--registered", tmpl) if method == "dense" else ("--template-landmarks", lm)
+        res = run_cli("texwarp", scan, lm, "--template", tmpl, *extra, "--method", method,
+                      "-o", out)
+        assert res.returncode == 0, res.stderr
+        exr = read_image(out)
+        valid = exr[:, :, 3] > 0
+        assert valid.mean() > 0.95, (method, valid.mean())
+        png = read_image(out.with_suffix(".png"), rgb=True)  # sRGB, as the texture was
+        np.testing.assert_allclose(png[valid], np.broadcast_to(colour, png[valid].shape),
+                                   atol=1 / 255)
+
+
+def test_texwarp_to_no_valid_texel_is_an_error(tmp_path):
+    """A warp that gives no valid texel (a registration valid nowhere; a texture space of too
+    few texels for the template's texture coordinates to cover one) is refused in one line,
+    nothing written, where it wrote an empty texture with exit 0."""
+    scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, texture(32, 64, 7), uv_scale=0.4)
+    reg = read_mesh(tmpl, no_texture=True)
+    write_ply(tmp_path / "reg.ply", Mesh(reg.vertices, reg.faces,
+                                         props={"valid": np.zeros(len(reg.vertices))}))
+    res = run_cli("texwarp", scan, lm, "--template", tmpl, "--registered", tmp_path / "reg.ply",
+                  "-o", tmp_path / "out" / "t.exr")
+    one_line_error(res, 3, str(scan), "warps to no valid texel")
+    res = run_cli("texwarp", scan, lm, "--template", tmpl, "--registered", tmpl, "--size", "1x1",
+                  "-o", tmp_path / "out" / "t.exr")
+    one_line_error(res, 3, str(tmpl), "has no texel its texture coordinates cover")
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+@pytest.mark.parametrize("suffix", [".exr", ".png"])
+def test_an_image_on_a_full_disk_says_no_space_left_and_leaves_nothing(tmp_path, suffix):
+    """Issue 25 §4.17: an EXR written to a full disk failed with OpenEXR's "File output failed"
+    naming the temporary file; a PNG was even left cut short with no error (the PNG writer
+    reports the failed write but returns success). Both now say "No space left on device",
+    name the file, and leave nothing."""
+    full = tmp_path / "full"
+    code = ("import sys, numpy as np\n"
+            "from facecli.errors import OutputError\n"
+            "from facecli.formats.images import write_image\n"
+            "try:\n"
+            "    write_image(sys.argv[1], np.random.default_rng(0).random((400, 800, 4)))\n"
+            "except OutputError as e:\n"
+            "    print(e)\n"
+            "import os; print(os.listdir(os.path.dirname(sys.argv[1])))\n")
+    res = in_a_full_folder(full, 64, sys.executable, "-c", code, full / f"face{suffix}")
+    assert res.returncode == 0, res.stderr
+    said, left = res.stdout.strip().splitlines()
+    assert said == f"{full / f'face{suffix}'}: cannot write image (No space left on device)"
+    assert left == "[]"  # neither the cut-short file nor a temporary one
+
+
+def test_texwarp_on_a_full_disk_says_no_space_left_in_one_line(tmp_path):
+    scan, lm, tmpl = _patch_texwarp_inputs(tmp_path, texture(32, 64, 8))
+    full = tmp_path / "full"
+    # 16 KiB: the PNG preview (about 1 kB) fits, the EXR (about 22 kB) does not
+    res = in_a_full_folder(full, 16, sys.executable, "-m", "facecli", "texwarp", scan, lm,
+                            "--template", tmpl, "--registered", tmpl, "--size", "256x128",
+                            "-o", full / "scan.exr")
+    one_line_error(res, 6, f"{full / 'scan.exr'}: cannot write image (No space left on device)")
 
 
 def test_write_image_sets_png_options_on_png_only(tmp_path, monkeypatch):

@@ -62,6 +62,8 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     if mesh.texture is None and mesh.colors is None and not no_texture:
         warn(f"facecli clean: warning: {scan} references no texture and has no vertex colours; "
              "cleaning the shape only")
+    if hint := _black_colours_hint(mesh):
+        warn(f"facecli clean: warning: {scan}: {hint}")
     options = {"smooth_steps": smooth_steps, "min_component": min_component,
                "max_edge": max_edge, "no_texture": no_texture, "units": units}
     prov = record("clean", options, [scan, mesh.texture])
@@ -74,6 +76,22 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
             f"({report['merged_vertices']} merged, {report['removed_faces']} faces and "
             f"{report['removed_vertices']} vertices of junk removed, "
             f"{report.get('filled_uv', 0)} texture coordinates filled)")
+
+
+def _black_colours_hint(mesh):
+    """A warning when a scan's colour is on its vertices and every vertex is black, or nearly
+    (brighter than 2/255 nowhere): a face's colour never is, so the file's colours are most
+    likely in a scale facecli does not recognise; else ''."""
+    import numpy as np
+
+    if mesh.colors is None or mesh.texture is not None or not len(mesh.colors):
+        return ""
+    top = float(np.nanmax(mesh.colors, initial=0.0))
+    if top > 2 / 255:
+        return ""
+    return (f"its vertex colours are all black (the brightest {top:.3g} of 1): the model's "
+            "texture will be black; check the scan's colours (docs/formats.md says how they "
+            "are read)")
 
 
 def _units_hint(vertices):
@@ -376,6 +394,18 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
         out, mask = warp_texture(tmesh, smesh, image, size, method, reg, tuv, suv, texels)
     except InputError as e:
         raise InputError(f"{registered if method == 'dense' else scan_landmarks}: {e}") from None
+    if not mask.any():
+        from facecli.hints import option_hint
+
+        raise InputError(f"{template}: its texture space of {size[0]}x{size[1]} texels has no "
+                         "texel its texture coordinates cover: too small (give a larger "
+                         f"{option_hint('--size WxH', 'TEXWARP_OPTS')}, or the template a larger "
+                         "texture)")
+    if not (out[:, :, 3] > 0).any():
+        raise InputError(f"{scan}: warps to no valid texel (0 of the {int(mask.sum())} of the "
+                         f"template's {size[0]}x{size[1]} texture space): its colour shows none "
+                         "of the surface the registration reaches (check its texture "
+                         "coordinates and image)")
     prov = record("texwarp", {"method": method, "size": list(size)}, inputs,
                   [provenance_of(smesh), provenance_of(tmesh)])
     preview = out.copy()  # sRGB-encoded in the mask (outside it all is 0, which stays 0)

@@ -139,11 +139,20 @@ def project(model_path, registered, texture, output, json_path):
     doc = {"units": "sd", "mahalanobis": res["mahalanobis"],
            "rms_shape_mm": res["rms_shape_mm"]}
     for key, part in (("bs", "shape"), ("bt", "texture"), ("c", "combined")):
-        # in standard deviations, as synth --bs/--bt/--params take them
-        doc[key] = None if res[key] is None else (res[key] / model.part(part).sd).tolist()
+        # in standard deviations, as synth --bs/--bt/--params take them; a mode of variance 0
+        # (the training faces do not vary along it) has no s.d. to count in: null
+        if res[key] is not None:
+            sd = model.part(part).sd
+            doc[key] = [None if s == 0 else float(v / s) for v, s in zip(res[key], sd)]
+        else:
+            doc[key] = None
     doc.update({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items()
                 if k in ("rotation", "scale", "translation", "texture_gain", "texture_offset")})
-    text = json.dumps(doc, indent=1) + "\n"
+    try:
+        text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
+    except ValueError:  # inf or NaN: JSON has neither
+        raise InputError(f"{model_path}: the projection of {registered} is not finite (an "
+                         "edited or broken model; rebuild it with facecli pca)") from None
     if json_path:
         write_text(json_path, text)
     else:
@@ -178,7 +187,8 @@ def _warn_future(scans):
               help="Also check that every scan carries colour (a texture image with texture "
                    "coordinates, or vertex colours) or none does, and write FILE for the "
                    "Makefile: `COLOUR := textured` or `COLOUR := shape`.")
-@opt.allow_outside()
+@opt.allow_outside("Allow scan and landmark files (and template.txt) that resolve outside "
+                   "DATA (symlinks out of it), and texture paths that leave a scan's folder.")
 @stage
 def check_data(data, template, colour_file, allow_outside):
     """Check dataset folder DATA before a build: one scan file per NAME (scans/NAME.ply, .obj,
@@ -187,7 +197,7 @@ def check_data(data, template, colour_file, allow_outside):
     dataset that mixes scans with and without colour is an error naming those without."""
     from facecli.formats.dataset import check_dataset
 
-    found = check_dataset(data, template or None)
+    found = check_dataset(data, template or None, allow_outside)
     note = ""
     if colour_file is not None:
         from facecli.formats.atomic import write_text

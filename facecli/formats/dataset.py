@@ -15,6 +15,7 @@ import unicodedata
 from pathlib import Path
 
 from facecli.errors import InputError
+from facecli.hints import option_hint
 
 # the scan files (mesh.MESH_FORMATS; the Makefile's SCAN_SUFFIXES): one per NAME
 SCAN_SUFFIXES = (".ply", ".obj", ".wrl", ".glb", ".gltf", ".stl")
@@ -67,9 +68,19 @@ def _split(filename, suffixes):
     return None, None
 
 
-def _listing(folder, suffixes, problems):
+def _outside(path, root):
+    """Whether file `path` resolves (through its symlinks, or its folder's) outside folder
+    `root` (resolved already)."""
+    try:
+        return not path.resolve().is_relative_to(root)
+    except (OSError, RuntimeError):  # a symlink loop: no file a build can read
+        return True
+
+
+def _listing(folder, suffixes, problems, root=None):
     """{NAME: [paths]} of the files in `folder` with one of `suffixes`; appends to `problems`
-    the files whose name or suffix the Makefile cannot use. Hidden files are not listed (the
+    the files whose name or suffix the Makefile cannot use, and (with `root`, the resolved
+    dataset folder) those that resolve outside it. Hidden files are not listed (the
     Makefile's wildcards skip them too)."""
     found = {}
     for p in sorted(folder.iterdir()):
@@ -84,12 +95,15 @@ def _listing(folder, suffixes, problems):
                             f"({UNSAFE_HINT})")
         elif not p.is_file():
             problems.append(f"{_shown(p)}: not a file")
+        elif root is not None and _outside(p, root):
+            problems.append(f"{_shown(p)}: a symlink out of the dataset (use "
+                            f"{option_hint('--allow-outside', 'CLEAN_OPTS')} if you trust it)")
         else:
             found.setdefault(name, []).append(p)
     return found
 
 
-def check_dataset(folder, template=None):
+def check_dataset(folder, template=None, allow_outside=False):
     """Check dataset folder `folder` (a Path) the way the Makefile will use it.
 
     template: the template NAME (None or "": DATA/template.txt, else the first scan by name).
@@ -98,7 +112,9 @@ def check_dataset(folder, template=None):
     InputError listing every problem (a NAME with two scan files, e.g. .ply and .wrl, a template
     without landmarks, landmarks without a scan, several landmark files for
     one NAME, a template that is not a scan, a file name or template.txt line the Makefile
-    cannot use safely), one line.
+    cannot use safely; unless `allow_outside`, a scan or landmark file that resolves outside
+    `folder`: a symlink out of a dataset from someone else would have the build read, and
+    quote, any file of the user's, as textures may not), one line.
     """
     folder = Path(folder)
     if not is_safe_path(folder):
@@ -111,8 +127,9 @@ def check_dataset(folder, template=None):
         raise InputError(f"{folder}: no scans/ folder (want {folder}/scans/NAME.ply, .obj, "
                          ".wrl, .glb, .gltf or .stl)")
     problems, reported = [], set()
+    root = None if allow_outside else folder.resolve()
     scans = {}
-    for name, paths in _listing(scans_dir, SCAN_SUFFIXES, problems).items():
+    for name, paths in _listing(scans_dir, SCAN_SUFFIXES, problems, root).items():
         if len(paths) > 1:
             listed = ", ".join(str(p) for p in paths[:-1]) + f" and {paths[-1]}"
             problems.append(f"{listed} {'all' if len(paths) > 2 else 'both'} exist (keep one "
@@ -121,7 +138,7 @@ def check_dataset(folder, template=None):
     if not scans and not problems:
         raise InputError(f"{scans_dir}: no scans (.ply, .obj, .wrl, .glb, .gltf or .stl)")
     landmarks = {}
-    found = _listing(lm_dir, LANDMARK_SUFFIXES, problems) if lm_dir.is_dir() else {}
+    found = _listing(lm_dir, LANDMARK_SUFFIXES, problems, root) if lm_dir.is_dir() else {}
     for name, paths in found.items():
         paths.sort(key=lambda q: _rank(_split(q.name, LANDMARK_SUFFIXES)[1]))
         if name not in scans:
@@ -147,6 +164,10 @@ def check_dataset(folder, template=None):
         if template_file.exists():
             if not template_file.is_file():
                 raise InputError(f"{template_file}: not a file")
+            if root is not None and _outside(template_file, root):  # never read, nor quoted
+                raise InputError(f"{_shown(folder)}: {_shown(template_file)}: a symlink out of "
+                                 f"the dataset (use {option_hint('--allow-outside', 'CLEAN_OPTS')}"
+                                 " if you trust it)")
             try:
                 text = template_name(template_file.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError) as e:

@@ -18,11 +18,13 @@ only for a scalar dataspace, so its `readInt`/`readString` casts need scalars, w
 reads `noiseVariance` with `readArrayFloat`, which needs a 1-D array.
 """
 
+import contextlib
+import io
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from facecli.formats.atomic import atomic_path
+from facecli.formats.atomic import write_bytes
 
 MAJOR_VERSION, MINOR_VERSION = 0, 9
 # the oldest file format, and nothing newer than HDF5 1.8's: statismo was built on HDF5 1.8,
@@ -62,12 +64,24 @@ class BuildInfo:
 
 def write_statismo(path, model, info):
     """Write PointModel `model` (a shape model) as a statismo 0.9 file at `path`, atomically."""
+
+    with _h5_file(path) as f:
+        _version(f)
+        _point_model(f, model, info, "itkStandardMeshRepresenter", "0.1")
+
+
+@contextlib.contextmanager
+def _h5_file(path):
+    """An HDF5 file to fill, built in memory and written to `path` atomically when complete.
+    HDF5 writing into a file itself reports a full disk as tracebacks on stderr (while it
+    flushes on close) and a message that names the temporary file over several lines; from
+    memory the bytes are written by Python, whose OSError atomic_path names in one line."""
     import h5py
 
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", libver=LIBVER) as f:
-            _version(f)
-            _point_model(f, model, info, "itkStandardMeshRepresenter", "0.1")
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w", libver=LIBVER) as f:
+        yield f
+    write_bytes(path, buffer.getvalue())
 
 
 def write_bfm(path, shape, colour, info, landmarks=None):
@@ -76,37 +90,57 @@ def write_bfm(path, shape, colour, info, landmarks=None):
     `landmarks` {name: (3,) mm} as scalismo's landmark JSON in /metadata/landmarks/json."""
     import json
 
-    import h5py
 
     if not np.array_equal(np.asarray(shape.points, np.float32), np.asarray(colour.points, np.float32)):
         raise ValueError("the shape and colour models must share their points")
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", libver=LIBVER) as f:
-            _version(f)
-            catalog = f.create_group("catalog")
-            for entry, model_type, model_path in (
-                    ("MorphableModel", "CUSTOM_MODEL", "/"),
-                    ("MorphableModel.shape", "POLYGON_MESH_MODEL", "/shape"),
-                    ("MorphableModel.color", "POLYGON_MESH_DATA_MODEL", "/color")):
-                g = catalog.create_group(entry)
-                _string(g, "modelType", model_type)
-                _string(g, "modelPath", model_path)
-            g = f.create_group("shape")
-            _version(g)
-            _point_model(g, shape, info, "gravis::MeshShapeRepresenter", None)
-            g = f.create_group("color")
-            _version(g)
-            _point_model(g, colour, info, "gravis::MeshColorRepresenter", None)
-            _string(g["representer"], "colorspace", "RGB")
-            g = f.create_group("metadata/landmarks")
-            if landmarks:
-                _string(g, "json", json.dumps([
-                    {"id": str(name), "coordinates": [float(c) for c in np.asarray(p, float)]}
-                    for name, p in landmarks.items()]))
+    with _h5_file(path) as f:
+        _version(f)
+        catalog = f.create_group("catalog")
+        for entry, model_type, model_path in (
+                ("MorphableModel", "CUSTOM_MODEL", "/"),
+                ("MorphableModel.shape", "POLYGON_MESH_MODEL", "/shape"),
+                ("MorphableModel.color", "POLYGON_MESH_DATA_MODEL", "/color")):
+            g = catalog.create_group(entry)
+            _string(g, "modelType", model_type)
+            _string(g, "modelPath", model_path)
+        g = f.create_group("shape")
+        _version(g)
+        _point_model(g, shape, info, "gravis::MeshShapeRepresenter", None)
+        g = f.create_group("color")
+        _version(g)
+        _point_model(g, colour, info, "gravis::MeshColorRepresenter", None)
+        _string(g["representer"], "colorspace", "RGB")
+        g = f.create_group("metadata/landmarks")
+        if landmarks:
+            _string(g, "json", json.dumps([
+                {"id": str(name), "coordinates": [float(c) for c in np.asarray(p, float)]}
+                for name, p in landmarks.items()]))
+
+
+def _float32(name, values):
+    """`values` as float32 (the layouts' only float type); ValueError naming the dataset when
+    a value is NaN or infinite, or becomes so (beyond float32's range): readers would take
+    inf or NaN for the model's numbers."""
+    values = np.asarray(values)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = values.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise ValueError(f"{name} would hold numbers that are not finite float32 (NaN, "
+                         "infinite, or beyond ±3.4e38): an edited or broken model; rebuild it "
+                         "with facecli pca")
+    return out
 
 
 def _point_model(g, model, info, representer_name, representer_version):
-    """representer/, model/ and modelinfo/ of one model, in group g."""
+    """representer/, model/ and modelinfo/ of one model, in group g. Raises ValueError (before
+    writing anything of it) when a number cannot be stored as a finite float32."""
+    arrays = {"points": np.ascontiguousarray(np.asarray(model.points, np.float64).T),
+              "mean": model.mean, "noiseVariance": np.array([model.noise_variance]),
+              "pcaBasis": np.ascontiguousarray(model.basis), "pcaVariance": model.variance,
+              "scores": model.scores}
+    where = {"points": "representer", "scores": "modelinfo"}
+    arrays = {k: _float32(f"{g.name.rstrip('/')}/{where.get(k, 'model')}/{k}", v)
+              for k, v in arrays.items()}
     points = np.asarray(model.points, np.float64)
     cells = np.asarray(model.cells)
     if cells.size and (cells.min() < 0 or cells.max() >= len(points)):
@@ -116,16 +150,14 @@ def _point_model(g, model, info, representer_name, representer_version):
     if representer_version is not None:
         _string_attribute(rep, "version", representer_version)
     _string_attribute(rep, "datasetType", "POLYGON_MESH")
-    rep.create_dataset("points", data=np.ascontiguousarray(points.T, np.float32))
+    rep.create_dataset("points", data=arrays["points"])
     rep.create_dataset("cells", data=np.ascontiguousarray(cells.T, np.int32))
     m = g.create_group("model")
-    m.create_dataset("mean", data=np.asarray(model.mean, np.float32))
-    m.create_dataset("noiseVariance", data=np.array([model.noise_variance], np.float32))
-    m.create_dataset("pcaBasis", data=np.ascontiguousarray(model.basis, np.float32))
-    m.create_dataset("pcaVariance", data=np.asarray(model.variance, np.float32))
+    for key in ("mean", "noiseVariance", "pcaBasis", "pcaVariance"):
+        m.create_dataset(key, data=arrays[key])
     mi = g.create_group("modelinfo")
     _string(mi, "build-time", info.build_time)
-    scores = np.asarray(model.scores, np.float32)
+    scores = arrays["scores"]
     # statismo writes a 1×1 zero matrix when there are no scores (HDF5 refuses empty ones)
     mi.create_dataset("scores", data=scores if scores.size else np.zeros((1, 1), np.float32))
     b = mi.create_group("modelBuilder-0")
