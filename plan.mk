@@ -98,8 +98,8 @@ $(OUT)/aligned.npz : $(foreach n,$(NAMES),$(OUT)/registered/$n.ply) $(if $(filte
 	$(FACECLI) align $(foreach n,$(NAMES),$(OUT)/registered/$n.ply) $(if $(filter textured,$(COLOUR)),--textures $(OUT)/textures) --template $(OUT)/template/template.ply -o $(OUT)/aligned.npz $(ALIGN_OPTS)
 
 # pca
-$(OUT)/model.npz : $(OUT)/aligned.npz $(OPTS)/PCA_OPTS | check-data
-	$(FACECLI) pca $(OUT)/aligned.npz -o $(OUT)/model.npz $(PCA_OPTS)
+$(OUT)/model.npz : $(OUT)/aligned.npz $(OUT)/template/template.json $(OPTS)/PCA_OPTS | check-data
+	$(FACECLI) pca $(OUT)/aligned.npz --template-landmarks $(OUT)/template/template.json -o $(OUT)/model.npz $(PCA_OPTS)
 
 # synth-modes
 $(OUT)/synth/face_mode1_-3sd.ply $(OUT)/synth/face_mode1_+3sd.ply &: $(OUT)/model.npz | check-data

@@ -207,7 +207,9 @@ class AppearanceModel:
     has none); names (k,) the training faces; texture_mask (H, W) bool, the texels the texture
     vectors cover; shape_reference (3n,) and texture_reference (3q,): align's Procrustes mean
     and mean texture, what project aligns new faces to; scaled: whether align removed size;
-    provenance: the JSON record of how the model was built.
+    provenance: the JSON record of how the model was built; landmark_triangle (9,) int and
+    landmark_barycentric (9, 3): where the template's nine landmarks lie on its triangles
+    (`pca --template-landmarks`; None in models built without them).
     """
 
     shape: PCAModel
@@ -223,6 +225,8 @@ class AppearanceModel:
     scaled: bool = False
     variance_fraction: float | None = None
     provenance: str | None = None
+    landmark_triangle: np.ndarray | None = None
+    landmark_barycentric: np.ndarray | None = None
 
     @property
     def n_points(self):
@@ -369,6 +373,9 @@ class AppearanceModel:
                   "scaled": np.array(self.scaled)})
         if self.variance_fraction is not None:
             a["variance_fraction"] = np.array(self.variance_fraction)
+        if self.landmark_triangle is not None:
+            a["landmark_triangle"] = np.asarray(self.landmark_triangle, np.int64)
+            a["landmark_barycentric"] = np.asarray(self.landmark_barycentric, np.float64)
         if self.provenance is not None:
             a["provenance"] = np.array(self.provenance)
         return a
@@ -398,7 +405,9 @@ class AppearanceModel:
                    scaled=bool(a["scaled"]) if "scaled" in a else False,
                    variance_fraction=float(a["variance_fraction"]) if "variance_fraction" in a
                    else None,
-                   provenance=str(a["provenance"]) if "provenance" in a else None)
+                   provenance=str(a["provenance"]) if "provenance" in a else None,
+                   landmark_triangle=a.get("landmark_triangle"),
+                   landmark_barycentric=a.get("landmark_barycentric"))
 
     @classmethod
     def load(cls, path, lazy=False):

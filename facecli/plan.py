@@ -230,8 +230,9 @@ PLAN = (
           (Each("NAMES", (REGISTERED,)), When((Each("NAMES", (TEXTURE,)),)), PRUNED),
           (ALIGNED,), options=("ALIGN_OPTS",),
           note='$(if $(filter textured,$(COLOUR)),,@echo "$(SHAPE_ONLY)")'),
-    Stage("pca", ("pca", ALIGNED, "-o", MODEL, Opts("PCA_OPTS")), (ALIGNED,), (MODEL,),
-          options=("PCA_OPTS",)),
+    # the model carries the pruned template's landmarks (facecli fit, complete --landmarks)
+    Stage("pca", ("pca", ALIGNED, "--template-landmarks", PRUNED_MARKS, "-o", MODEL,
+                  Opts("PCA_OPTS")), (ALIGNED, PRUNED_MARKS), (MODEL,), options=("PCA_OPTS",)),
     Stage("synth-modes", ("synth", MODEL, "--modes", "3", "--sd", "3", "-o",
                           File(_out("synth", "face.ply"), "")),
           (MODEL,), SYNTH[1:], when="all"),

@@ -458,8 +458,12 @@ def align(registered, output, scale, texture_dir, template, min_coverage):
 @click.option("--params-csv", type=opt.PathArg,
               help="Also write every training face's parameters (bs, bt, c) as CSV "
                    "(default: OUTPUT with .csv).")
+@click.option("--template-landmarks", type=opt.PathArg,
+              help="The pruned template's landmarks (OUT/template/template.json, as prune "
+                   "writes them): their triangles and barycentric coordinates go into the "
+                   "model (landmark_triangle, landmark_barycentric), for `facecli fit`.")
 @stage
-def pca_command(aligned, output, variance, shape_weight, params_csv):
+def pca_command(aligned, output, variance, shape_weight, params_csv, template_landmarks):
     """Build the shape model, and with textures the texture and combined models, by PCA
     (through the k × k Gram matrix, never a dense covariance). Missing points and texels are
     imputed from the model (EM)."""
@@ -475,12 +479,29 @@ def pca_command(aligned, output, variance, shape_weight, params_csv):
     k = len(data["names"])
     if k < 2:
         raise InputError(f"{aligned}: a model needs at least two faces")
-    prov = record("pca", {"variance": variance, "shape_weight": shape_weight}, [aligned],
+    prov = record("pca", {"variance": variance, "shape_weight": shape_weight},
+                  [aligned] + ([template_landmarks] if template_landmarks else []),
                   [upstream(data)])
+    marks = None
+    if template_landmarks is not None:
+        marks = read_landmark_json(template_landmarks)
+        tri = marks.get("triangle")
+        if tri is None or marks.get("barycentric") is None:
+            raise LandmarkError(f"{template_landmarks}: no `triangle` and `barycentric` per "
+                                "landmark (want the pruned template's, OUT/template/template.json)")
+        if (np.asarray(tri) >= len(data["faces"])).any():
+            raise LandmarkError(f"{template_landmarks}: its triangles are not those of "
+                                f"{aligned}'s {len(data['faces'])} (another template's?)")
     try:
         model = build_model(data, variance, shape_weight, provenance=to_json(prov))
     except ValueError as e:
         raise FaceCliError(f"{aligned}: {e}") from None
+    if marks is not None:
+        import dataclasses
+
+        model = dataclasses.replace(
+            model, landmark_triangle=np.asarray(marks["triangle"], np.int64),
+            landmark_barycentric=np.asarray(marks["barycentric"], np.float64))
     write_text(params_csv or output.with_suffix(".csv"), model.parameters_csv())
     model.save(output)
     lines = [f"{p} {model.part(p).n_modes} modes ({100 * model.part(p).explained:.1f} %)"

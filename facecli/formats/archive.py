@@ -328,6 +328,17 @@ def _check_model(data):
                     "non-negative numbers")
         if length.ndim != 0 or not np.isfinite(length) or float(length) < 0:
             return "'shape_residual_length' must be one non-negative number"
+    tri, bary = data.get("landmark_triangle"), data.get("landmark_barycentric")
+    if (tri is None) != (bary is None):
+        return "'landmark_triangle' and 'landmark_barycentric' come together"
+    if tri is not None:
+        faces = data.get("faces")
+        m = len(faces) if faces is not None and faces.ndim == 2 else None
+        if tri.shape != (9,) or tri.dtype.kind not in "iu" or (tri < 0).any() \
+                or (m is not None and (tri >= m).any()):
+            return f"'landmark_triangle' must be 9 indices of the model's {m} triangles"
+        if bary.shape != (9, 3) or not np.isfinite(bary).all():
+            return f"'landmark_barycentric' has shape {bary.shape}, want (9, 3) finite numbers"
     return None
 
 
