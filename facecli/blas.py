@@ -21,7 +21,8 @@ import os
 # process 0.1 s of CPU before one_blas_thread could stop them (crop 0.42 -> 0.28 s)
 ONE_THREAD_COMMANDS = (("clean",), ("annotate-import",), ("register",), ("prune",), ("crop",),
                        ("texwarp",), ("landmark-prior",), ("landmark-auto",),
-                       ("landmark-consensus",), ("render", "registration"), ("stats",))
+                       ("landmark-consensus",), ("render", "registration"), ("stats",),
+                       ("fit",))
 
 
 def one_thread_process(argv, environ=os.environ):

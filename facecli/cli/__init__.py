@@ -4,7 +4,7 @@ Each command parses its options (facecli.cli.options), reads its files, calls on
 function and writes its outputs atomically; facecli.cli.runner gives every command -q, one-line
 errors with their exit codes and the signal handling. The commands live by use:
 pipeline.py (clean … pca), use.py (synth, project, check-data, simulate), render.py, view.py,
-evaluate.py, export.py, stats.py and complete.py.
+evaluate.py, export.py, stats.py, complete.py and fit.py.
 """
 
 import importlib
@@ -23,6 +23,7 @@ COMMANDS = {
     "crop": ("pipeline", "crop"), "texwarp": ("pipeline", "texwarp"),
     "align": ("pipeline", "align"), "pca": ("pipeline", "pca_command"),
     "synth": ("use", "synth"), "project": ("use", "project"), "complete": ("complete", "complete"),
+    "fit": ("fit", "fit"),
     "check-data": ("use", "check_data"), "simulate": ("use", "simulate"),
     "render": ("render", "render"), "view": ("view", "view"), "evaluate": ("evaluate", "evaluate"),
     "export": ("export", "export"), "build": ("build", "build"),
