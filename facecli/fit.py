@@ -37,6 +37,7 @@ FINAL_ITERATIONS = 20    # non-rigid ICP iterations from the model's face (regis
 SAMPLE_MM = 3.0          # spacing of the template points the model rounds observe
 MIN_VALID_SHARE = 0.5    # less of the model's face on the scan: not a face (or not fittable)
 MAX_RESIDUAL_MM = 3.0    # a registration this far (RMS) from the model's face: not a face
+NOT_A_FACE_P = 1e-8      # shape scores this improbable (chi-square tail): not a face
 OUTLIER_P = 0.01         # the outlier flag's tail probability (chi-square of the scores)
 OUTLIER_RESIDUAL = 2.0   # … or a residual this many times what the model expects
 
@@ -86,8 +87,10 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     (the rigid start: "landmarks" or "search"), timings {step: CPU s}.
 
     Raises FitError when the scan is not a face the model can be fitted to: less than
-    MIN_VALID_SHARE of the model's face lies on it, or the registration stays more than
-    MAX_RESIDUAL_MM (RMS) from every face the model can make.
+    MIN_VALID_SHARE of the model's face lies on it, the registration stays more than
+    MAX_RESIDUAL_MM (RMS) from every face the model can make, or the nearest such face is
+    beyond any face's reach (its shape scores' chi-square tail probability below
+    NOT_A_FACE_P: a sphere, a cylinder, a box).
     """
     step = Steps()
     shape = model.shape
@@ -150,6 +153,12 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
         raise FitError(f"the registration stays {residual:.1f} mm RMS from every face the model "
                        f"can make (a face stays within about {expected:.1f} mm; refused above "
                        f"{MAX_RESIDUAL_MM:g} mm)")
+    dist = shape.mahalanobis(post["b"])
+    p = chi_square_tail(dist ** 2, shape.n_modes)
+    if p < NOT_A_FACE_P:
+        raise FitError(f"the nearest face the model can make is {dist:.1f} s.d. from its mean "
+                       f"over {shape.n_modes} modes (chi-square p {p:.1g}; refused below "
+                       f"{NOT_A_FACE_P:g})")
     vertices = np.where(valid[:, None], C, post["mean"])
     return {"vertices": vertices, "valid": valid, "sd": post["sd"], "b": post["b"],
             "cov_b": post["cov_b"], "rotation": post["rotation"], "scale": post["scale"],
@@ -178,10 +187,15 @@ def _distance_rank(params, variance, distance):
     return D, int((D < distance).sum())
 
 
-def _part_scores(part, b):
-    """{scores (sd), mahalanobis, training_below, training_faces, p} of parameters b."""
+def chi_square_tail(x, dof):
+    """P(χ² > x) with `dof` degrees of freedom."""
     from scipy.special import gammaincc
 
+    return float(gammaincc(dof / 2, x / 2))
+
+
+def _part_scores(part, b):
+    """{scores (sd), mahalanobis, training_below, training_faces, p} of parameters b."""
     b = np.asarray(b, np.float64)
     z = b / part.sd
     dist = float(np.sqrt((z ** 2).sum()))
@@ -189,7 +203,7 @@ def _part_scores(part, b):
     return {"scores_sd": [float(v) for v in z], "modes": len(z), "mahalanobis": dist,
             "training_below": below, "training_faces": None if D is None else len(D),
             "training_max": None if D is None else float(D.max()),
-            "p": float(gammaincc(len(z) / 2, dist ** 2 / 2))}  # the chi-square tail
+            "p": chi_square_tail(dist ** 2, len(z))}
 
 
 def scores(model, b_shape, texture=None, texture_valid=None, residual_mm=None,
