@@ -23,6 +23,11 @@ from its valid points outside 25 mm of its nose tip, from the valid points on on
 nose tip, and from its nine landmarks where the template's landmark triangles put them on it;
 the error counted over the left-out points that its registration had as valid (the
 registration is the truth here).
+
+    .venv/bin/python bench/bench_complete.py --fit OUT/model.npz SCAN [SCAN …]
+
+times `facecli fit` instead: one process per scan (imports, files, texture and figure
+included), its wall time and CPU time (user + system), with the median over the scans.
 """
 
 import argparse
@@ -166,6 +171,25 @@ def _cli(model, face, observed, faces):
         return time.perf_counter() - t
 
 
+def time_fit(model, scans):
+    """Rows (scan name, wall s, CPU s) of one `facecli fit` process per scan."""
+    import os
+
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for i, scan in enumerate(scans):
+            t = time.perf_counter()
+            proc = subprocess.Popen([sys.executable, "-m", "facecli", "fit", str(model), str(scan),
+                                     "-o", str(Path(d) / f"fit{i}"), "-q"])
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            if proc.returncode != 0:
+                raise SystemExit(f"facecli fit {scan} failed ({proc.returncode})")
+            rows.append((Path(scan).stem, time.perf_counter() - t,
+                         usage.ru_utime + usage.ru_stime))
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--faces", type=int, default=60)
@@ -174,7 +198,19 @@ def main():
     ap.add_argument("--build", type=Path, help="leave-one-out on this pipeline build (OUT) "
                     "instead of simulated faces")
     ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
+    ap.add_argument("--fit", nargs="+", type=Path, metavar="PATH",
+                    help="MODEL.npz SCAN [SCAN …]: time `facecli fit` per scan instead")
     a = ap.parse_args()
+    if a.fit:
+        if len(a.fit) < 2:
+            ap.error("--fit wants MODEL.npz and at least one scan")
+        rows = time_fit(a.fit[0], a.fit[1:])
+        print(f"{'fit: scan':<16}{'wall s':>9}{'CPU s':>9}")
+        for name, wall, cpu in rows:
+            print(f"{name:<16}{wall:>9.2f}{cpu:>9.2f}")
+        print(f"{'median':<16}{statistics.median(r[1] for r in rows):>9.2f}"
+              f"{statistics.median(r[2] for r in rows):>9.2f}")
+        return
     rows, facts = (time_complete_build(a.build) if a.build else
                    time_complete(a.faces, a.held, a.step))
     print(f"complete: {facts['held_out']} faces held out of models of {facts['faces'] - 1} "
