@@ -133,6 +133,21 @@ def test_fit_does_not_depend_on_the_scans_pose(tiny):
     assert np.sqrt(((a - b) ** 2).sum(1).mean()) < 0.2
 
 
+@pytest.mark.build
+def test_fit_from_the_scans_landmarks(tiny):
+    # catches: --landmarks read at the wrong template points (the model's landmark keys
+    # misread) or in the wrong order: a start that far off does not register as accurately
+    out = tiny["base"] / "fit_landmarks"
+    res = run_cli("fit", tiny["out"] / "model.npz", tiny["held"] / "scans" / f"{HELD}.ply",
+                  "--landmarks", tiny["held"] / "landmarks" / f"{HELD}.pp", "-o", out, "-q")
+    assert res.returncode == 0, res.stderr
+    s = json.loads((out / "scores.json").read_text())
+    assert s["registration"]["start"] == "landmarks"
+    fit = _error(tiny, read_mesh(out / "registered.ply", no_texture=True).vertices)
+    chain = _error(tiny, read_mesh(tiny["chain"] / "reg.ply", no_texture=True).vertices)
+    assert fit <= 1.1 * chain, (fit, chain)
+
+
 def _not_faces(folder):
     """A plane and a sphere about a face's size, as PLY files."""
     from facecli.render import icospheres
