@@ -31,13 +31,14 @@ from facecli.stages import autolandmark, rigid
 from facecli.stages.register import refine_warp
 from facecli.timing import Steps
 
-FREE_ITERATIONS = 15     # non-rigid ICP iterations of the landmark-free start
+FREE_ITERATIONS = 10     # non-rigid ICP iterations of the landmark-free start
 MODEL_ITERATIONS = 4     # closest points ↔ shape posterior rounds
 FINAL_ITERATIONS = 20    # non-rigid ICP iterations from the model's face (register's default)
 SAMPLE_MM = 3.0          # spacing of the template points the model rounds observe
 MIN_VALID_SHARE = 0.5    # less of the model's face on the scan: not a face (or not fittable)
 MAX_RESIDUAL_MM = 3.0    # a registration this far (RMS) from the model's face: not a face
 NOT_A_FACE_P = 1e-8      # shape scores this improbable (chi-square tail): not a face
+WHOLE_SCAN = 1.6         # a scan this much larger (RMS radius) than the face: search its pieces
 OUTLIER_P = 0.01         # the outlier flag's tail probability (chi-square of the scores)
 OUTLIER_RESIDUAL = 2.0   # … or a residual this many times what the model expects
 
@@ -64,6 +65,30 @@ def _model_fit(shape, out):
     """The model part s̄ + Φ b̂ of a completion `out`, in the face's frame (n, 3)."""
     fit = from_paper_layout(shape.mean + np.asarray(shape.basis) @ out["b"])
     return ((fit - out["translation"]) @ out["rotation"]) / out["scale"]
+
+
+def _rms_radius(points):
+    P = np.asarray(points, np.float64)
+    return float(np.sqrt(((P - P.mean(0)) ** 2).sum(1).mean()))
+
+
+def _register_free(TV, TF, tlabels, scan, iterations):
+    """autolandmark.register_free's landmark-free registration of the face (TV (n, 3), TF
+    (m, 3), boundary labels tlabels) onto `scan`; for a scan cropped to the face (its RMS
+    radius within WHOLE_SCAN of the face's) the pose search tries the whole scan's candidate
+    poses only, not every template-sized piece of it (2 s less, the same poses on face scans)."""
+    labels = scan.props.get("boundary")
+    pieces = _rms_radius(scan.vertices[np.unique(scan.faces)]) > WHOLE_SCAN * _rms_radius(TV)
+    pose = rigid.pose_search(TV, TF, scan.vertices, scan.faces,
+                             None if labels is None else labels.astype(np.int8), scale=True,
+                             pieces=pieces)
+    best = pose["poses"][0]
+    tried = [best] + [p for p in pose["poses"][1:]
+                      if rigid.rotation_angle(p[1], best[1]) > 30.0
+                      and p[0] < autolandmark.AMBIGUOUS * best[0]][:1]
+    regs = [autolandmark._register_from(TV, TF, tlabels, scan, s * R, t, iterations,
+                                        rigid.MARGIN_MM) for _, R, s, t in tried]
+    return min(regs, key=lambda r: r["fit"])
 
 
 def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOISE_MM,
@@ -107,7 +132,7 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
                                               rigid.MARGIN_MM)
             pose = "landmarks"
         else:
-            reg = autolandmark.register_free(TV, TF, scan, tlabels, free_iterations)
+            reg = _register_free(TV, TF, tlabels, scan, free_iterations)
             pose = "search"
     region = reg["region"]
     if not region.any():

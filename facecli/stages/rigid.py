@@ -67,15 +67,15 @@ def principal_frame(points):
     return c, A
 
 
-def candidate_poses(source, target, radius):
+def candidate_poses(source, target, radius, pieces=True):
     """Candidate rigid poses (R (c, 3, 3), t (c, 3)) placing `source` (p, 3) on `target`
-    (q, 3): for the whole target and for every target piece within `radius` mm of a seed (up
-    to SEEDS farthest-point seeds, spaced about `radius` / 2), the 24 rotations mapping the
-    source's principal axes onto the piece's (every sign and order: mirror-symmetric faces
-    have look-alike poses), centroid onto centroid."""
+    (q, 3): for the whole target and (with `pieces`) for every target piece within `radius` mm
+    of a seed (up to SEEDS farthest-point seeds, spaced about `radius` / 2), the 24 rotations
+    mapping the source's principal axes onto the piece's (every sign and order:
+    mirror-symmetric faces have look-alike poses), centroid onto centroid."""
     cs, As = principal_frame(source)
-    pieces = [target]
-    for seed in _farthest_points(target, radius / 2, SEEDS):
+    pieces, seeds = [target], (_farthest_points(target, radius / 2, SEEDS) if pieces else [])
+    for seed in seeds:
         piece = target[np.linalg.norm(target - seed, axis=1) < radius]
         if len(piece) >= max(10, 0.2 * len(source)):
             pieces.append(piece)
@@ -175,7 +175,7 @@ def rigid_icp(points, normals, target, R, t, iterations, scale=False, bound=40.0
 
 
 def pose_search(template_vertices, template_faces, target_vertices, target_faces,
-                target_labels=None, scale=True):
+                target_labels=None, scale=True, pieces=True):
     """Place the template on a scan in any pose, without landmarks.
 
     template_vertices (n, 3), template_faces (m, 3); target_vertices (q, 3), target_faces
@@ -183,7 +183,8 @@ def pose_search(template_vertices, template_faces, target_vertices, target_faces
     candidate gets COARSE_ITERATIONS of trimmed ICP (a SAMPLE_MM sample of the template onto a
     TARGET_MM sample of the scan); the KEEP best distinct ones (more than 10° apart) get
     FINE_ITERATIONS (FINE_SAMPLE_MM onto FINE_TARGET_MM; with `scale`, the default, a
-    similarity fit: faces differ in size).
+    similarity fit: faces differ in size). pieces=False: the whole scan's candidates only
+    (a scan cropped to about the template's extent: its pieces add nothing but time).
 
     Returns a dict: R (3, 3), s, t (3,) with the posed template s R x + t, the winner;
     residual (robust_residual, mm) of the winner; poses, every refined pose as (residual, R,
@@ -198,7 +199,7 @@ def pose_search(template_vertices, template_faces, target_vertices, target_faces
     coarse = subsample(TV, SAMPLE_MM)
     fine = subsample(TV, FINE_SAMPLE_MM)
     radius = float(np.sqrt(((TV - TV.mean(0)) ** 2).sum(1).mean())) * 1.5
-    Rs, ts = candidate_poses(TV[coarse], coarse_target.V, radius)
+    Rs, ts = candidate_poses(TV[coarse], coarse_target.V, radius, pieces)
     results = []
     for R, t in zip(Rs, ts):
         R, _, t, res = rigid_icp(TV[coarse], tn[coarse], coarse_target, R, t, COARSE_ITERATIONS)
