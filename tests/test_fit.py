@@ -197,18 +197,21 @@ def small(tmp_path_factory):
 
 def test_bad_inputs_get_one_line_and_a_non_zero_exit(small, tmp_path):
     # catches: tracebacks or half-written outputs for inputs a user can get wrong; a model
-    # without its template's landmarks used for --landmarks
+    # without its template's landmarks used for --landmarks, or without its texture space
     d, arrays = small
     noshape = tmp_path / "noshape.npz"
     np.savez(noshape, **{k: v for k, v in arrays.items() if not k.startswith("shape_")})
     old = tmp_path / "old.npz"
     np.savez(old, **{k: v for k, v in arrays.items() if "residual" not in k})
+    nospace = tmp_path / "nospace.npz"
+    np.savez(nospace, **{k: v for k, v in arrays.items() if k != "texture_mask"})
     notascan = tmp_path / "notascan.ply"
     notascan.write_text("ply\nthis is not a mesh\n")
     out = tmp_path / "out"
     cases = {
         "a model without a shape part": (noshape, d / "scan.ply"),
         "a model from before completion": (old, d / "scan.ply"),
+        "a texture part without its texture space": (nospace, d / "scan.ply"),
         "a missing model": (tmp_path / "nope.npz", d / "scan.ply"),
         "a missing scan": (d / "model.npz", tmp_path / "nope.ply"),
         "a scan that is no mesh": (d / "model.npz", notascan),
@@ -224,6 +227,7 @@ def test_bad_inputs_get_one_line_and_a_non_zero_exit(small, tmp_path):
         assert res.returncode in (3, 4), (what, res.returncode)
         assert not out.exists(), what
     assert "shape_mean" in one_line_error(run_cli("fit", noshape, d / "scan.ply", "-o", out))
+    assert "texture_mask" in one_line_error(run_cli("fit", nospace, d / "scan.ply", "-o", out))
     assert "landmark_triangle" in one_line_error(
         run_cli("fit", d / "model.npz", d / "scan.ply", "--landmarks", d / "lm.csv", "-o", out))
 
