@@ -58,6 +58,7 @@ def main():
     Stages: clean → annotate-import (or landmark-prior → landmark-auto) → register (a first
     pass, landmark-consensus, then every scan) → prune → crop → texwarp → align → pca → synth;
     `check-data` validates a dataset folder; `stats` tests covariates on the aligned faces
-    (docs/statistics.md). The Makefile wires them into a pipeline; see
+    (docs/statistics.md); `complete` and `fit` use the model on new faces
+    (docs/using-the-model.md). The Makefile wires them into a pipeline; see
     README.md and docs/ (docs/errors.md: every error and the exit codes).
     """

@@ -14,7 +14,7 @@ from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 @click.command()
 @click.argument("model_path", metavar="MODEL", type=opt.PathArg)
 @click.argument("scan", type=opt.PathArg)
-@click.option("-o", "--output", "out_dir", required=True, type=opt.FolderArg,
+@click.option("-o", "--output", "out_dir", required=True, type=opt.FolderArg, metavar="DIR",
               help="The folder to write registered.ply, scores.json, texture.exr (when SCAN "
                    "has colour and MODEL a texture part) and fit.png into (created if needed).")
 @click.option("--landmarks", "landmarks_path", type=opt.PathArg,
