@@ -33,7 +33,7 @@ from facecli.timing import Steps
 
 FREE_ITERATIONS = 10     # non-rigid ICP iterations of the landmark-free start
 MODEL_ITERATIONS = 4     # closest points ↔ shape posterior rounds
-FINAL_ITERATIONS = 20    # non-rigid ICP iterations from the model's face (register's default)
+FINAL_ITERATIONS = 30    # non-rigid ICP iterations from the model's face (make registers with 20)
 SAMPLE_MM = 3.0          # spacing of the template points the model rounds observe
 MIN_VALID_SHARE = 0.5    # less of the model's face on the scan: not a face (or not fittable)
 MAX_RESIDUAL_MM = 3.0    # a registration this far (RMS) from the model's face: not a face
