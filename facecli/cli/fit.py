@@ -94,7 +94,11 @@ def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_
     try:
         res = fitting.fit_scan(model, cleaned, lm, lm_map, noise, landmark_noise)
     except fitting.FitError as e:
-        raise InputError(f"{scan}: cannot be fitted: {e}") from None
+        extent = float(np.ptp(cleaned.vertices, axis=0).max())
+        units = ("" if 50.0 <= extent <= 3000.0 else
+                 f" (the scan is {extent:.3g} mm across, not a face scan's size: fit reads "
+                 "millimetres)")
+        raise InputError(f"{scan}: cannot be fitted: {e}{units}") from None
     except ValueError as e:
         if lm is not None:
             raise LandmarkError(f"{landmarks_path}: {e}") from None
