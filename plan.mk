@@ -117,8 +117,8 @@ $(OUT)/aligned.npz : $(foreach n,$(NAMES),$(OUT)/registered/$n.ply) $(if $(filte
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/aligned.npz,ALIGN_OPTS)
 
 # pca
-$(OUT)/model.npz : $(OUT)/aligned.npz $(OPTS)/PCA_OPTS | check-data
-	$(FACECLI) pca $(OUT)/aligned.npz -o $(OUT)/model.npz $(PCA_OPTS)
+$(OUT)/model.npz : $(OUT)/aligned.npz $(OUT)/template/template.json $(OPTS)/PCA_OPTS | check-data
+	$(FACECLI) pca $(OUT)/aligned.npz --template-landmarks $(OUT)/template/template.json -o $(OUT)/model.npz $(PCA_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/model.npz,PCA_OPTS)
 
 # synth-modes

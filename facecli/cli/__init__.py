@@ -4,7 +4,7 @@ Each command parses its options (facecli.cli.options), reads its files, calls on
 function and writes its outputs atomically; facecli.cli.runner gives every command -q, one-line
 errors with their exit codes and the signal handling. The commands live by use:
 pipeline.py (clean … pca), use.py (synth, project, check-data, simulate), render.py, view.py,
-evaluate.py, export.py, stats.py and complete.py.
+evaluate.py, export.py, stats.py, complete.py and fit.py.
 """
 
 import importlib
@@ -27,7 +27,7 @@ COMMANDS = {
     "crop": ("pipeline", "crop", True), "texwarp": ("pipeline", "texwarp", True),
     "align": ("pipeline", "align", False), "pca": ("pipeline", "pca_command", False),
     "synth": ("use", "synth", False), "project": ("use", "project", False),
-    "complete": ("complete", "complete", False),
+    "complete": ("complete", "complete", False), "fit": ("fit", "fit", True),
     "check-data": ("use", "check_data", False), "simulate": ("use", "simulate", False),
     "render": ("render", "render", ("registration",)), "view": ("view", "view", False),
     "evaluate": ("evaluate", "evaluate", False), "export": ("export", "export", False),
@@ -69,6 +69,7 @@ def main():
     Stages: clean → annotate-import (or landmark-prior → landmark-auto) → register (a first
     pass, landmark-consensus, then every scan) → prune → crop → texwarp → align → pca → synth;
     `check-data` validates a dataset folder; `stats` tests covariates on the aligned faces
-    (docs/statistics.md). The Makefile wires them into a pipeline; see
+    (docs/statistics.md); `complete` and `fit` use the model on new faces
+    (docs/using-the-model.md). The Makefile wires them into a pipeline; see
     README.md and docs/ (docs/errors.md: every error and the exit codes).
     """
