@@ -210,11 +210,16 @@ def check_data(data, template, colour_file, allow_outside):
               help="Approximate vertices per scan.")
 @click.option("--texture-size", default="800x400", show_default=True, type=opt.Size(16),
               help="Texture map size WxH.")
+@click.option("--raw", is_flag=True,
+              help="Every scan but the template a raw head-and-shoulders scan (hair, ears, neck, "
+                   "shoulders, clothing, any pose; vertex colours, no landmark file), with each "
+                   "vertex's true label and position in its gt sidecar.")
 @stage
-def simulate(folder, scans, seed, vertices, texture_size):
+def simulate(folder, scans, seed, vertices, texture_size, raw):
     """Write a dataset FOLDER of simulated textured face scans with ground truth."""
     from facecli.synthetic.scans import simulate_dataset
 
     names = simulate_dataset(folder, n_scans=scans, seed=seed, n_vertices=vertices,
-                             tex_size=texture_size)
-    return f"simulate: wrote {len(names)} scans to {folder}"
+                             tex_size=texture_size, raw=raw)
+    kind = f" ({len(names) - 1} raw)" if raw else ""
+    return f"simulate: wrote {len(names)} scans{kind} to {folder}"

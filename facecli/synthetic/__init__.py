@@ -1,6 +1,7 @@
 """The test bench: simulated scans with ground truth, and the true errors they let us measure.
 
     scans.py        the scan simulator behind sample_data and the tests (`facecli simulate`)
+    raw.py          raw head-and-shoulders scans with true labels (`facecli simulate --raw`)
     groundtruth.py  ground-truth sidecars (DATA/gt/NAME_gt.npz) and true correspondence errors
 
 Not part of the pipeline: facecli.stages, facecli.geometry and facecli.formats never import it

@@ -43,9 +43,13 @@ def source_locations(gt, points):
 
 
 def scan_surface_tree(gt):
-    """KD-tree of a scan's vertices at their noise-free positions, and their median spacing (mm)."""
+    """KD-tree of a scan's vertices at their noise-free positions, and their median spacing (mm).
+    Vertices off the source grid (scan_src_tri -1: a raw scan's back of the head, shoulders)
+    are left out."""
+    tri = gt["scan_src_tri"].astype(np.int64)
+    on = tri >= 0
     P = interpolate(gt["gt_vertices_posed"], gt["src_triangles"].astype(np.int64),
-                    gt["scan_src_tri"].astype(np.int64), gt["scan_src_bary"].astype(np.float64))
+                    tri[on], gt["scan_src_bary"][on].astype(np.float64))
     tree = cKDTree(P)
     spacing = float(np.median(tree.query(P[:2000], k=2)[0][:, 1]))
     return tree, spacing

@@ -96,8 +96,12 @@ SKIN_TONES = np.array([[0.93, 0.78, 0.68], [0.80, 0.60, 0.47], [0.50, 0.34, 0.25
 
 
 def simulate_dataset(out_dir, n_scans=15, seed=0, n_vertices=30000, tex_size=(800, 400),
-                     prefix="face", template_index=0):
+                     prefix="face", template_index=0, raw=False):
     """Write a dataset folder of `n_scans` simulated scans with ground truth; returns their names.
+
+    With `raw`, every scan but the template is a raw head-and-shoulders scan
+    (facecli.synthetic.raw: per-vertex colour, no landmark file, `raw_label` and
+    `raw_true_posed` in its sidecar); the template stays a cropped, annotated scan.
 
     out_dir/scans/NAME.ply (+ NAME.png, `tex_size` = (width, height) cylindrical texture),
     out_dir/landmarks/NAME.pp, out_dir/gt/NAME_gt.npz and NAME_gt_texture.png,
@@ -110,10 +114,24 @@ def simulate_dataset(out_dir, n_scans=15, seed=0, n_vertices=30000, tex_size=(80
     src = _SourceGrid()
     canon = _canonical_layout()
     names = [f"{prefix}{i + 1:02d}" for i in range(n_scans)]
-    for i, name in enumerate(names):
-        _write_scan(out, name, _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon))
+    if raw:
+        from facecli.synthetic.raw import face_mask, simulate_raw, write_raw
+
+        template = _simulate_scan(names[template_index], seed, template_index, n_vertices,
+                                  tex_size, src, canon)
+        _write_scan(out, names[template_index], template)
+        mask = face_mask(template["gt"], src)
+        for i, name in enumerate(names):
+            if i != template_index:
+                write_raw(out, name, simulate_raw(name, seed, i, n_vertices, src, canon, mask))
+    else:
+        for i, name in enumerate(names):
+            _write_scan(out, name, _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon))
     write_text(out / "template.txt", names[template_index] + "\n")
-    write_text(out / "README.md", _readme(names, seed, n_vertices, tex_size, template_index))
+    readme = _readme(names, seed, n_vertices, tex_size, template_index)
+    if raw:
+        readme += RAW_README
+    write_text(out / "README.md", readme)
     return names
 
 
@@ -776,6 +794,15 @@ def _write_scan(out, name, scan):
     write_pp(out / "landmarks" / f"{name}.pp", LANDMARK_NAMES, scan["landmarks"])
     write_image(out / "gt" / f"{name}_gt_texture.png", scan["gt_texture"])
     write_npz(out / "gt" / f"{name}_gt.npz", scan["gt"], compresslevel=1)
+
+
+RAW_README = """
+Raw scans (`facecli simulate --raw`): every scan but the template is a raw head-and-shoulders
+scan (scalp under a hair layer with drop-outs, ears, neck, shoulders, clothing, holes, any pose)
+with per-vertex colour and no landmark file; its sidecar adds `raw_label` (uint8 per vertex: 0
+face, 1 hair, 2 other skin, 3 clothing) and `raw_true_posed` (its noise-free position), and
+`scan_src_tri` is -1 where a vertex lies outside the face domain.
+"""
 
 
 def _readme(names, seed, n_vertices, tex_size, template_index):
