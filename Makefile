@@ -5,6 +5,7 @@ DATA ?= sample_data
 OUT ?= build
 CLEAN_OPTS ?=
 ANNOTATE_OPTS ?=
+SEGMENT_OPTS ?=
 AUTO_OPTS ?=
 REGISTER_OPTS ?=
 PRUNE_OPTS ?=

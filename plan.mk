@@ -3,13 +3,15 @@
 
 SCAN_SUFFIXES := .ply .obj .wrl .glb .gltf .stl
 LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
-PLAN_OPTION_VARS := CLEAN_OPTS ANNOTATE_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS PCA_OPTS EVALUATE_OPTS
+PLAN_OPTION_VARS := CLEAN_OPTS ANNOTATE_OPTS SEGMENT_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS PCA_OPTS EVALUATE_OPTS
 
 # every output of the plan (naming every per-scan file keeps make from treating them
 # as intermediate, and deleting them); those of a conditional step only when it runs
 define PLAN_TARGETS_
 $(NAMES:%=$(OUT)/clean/%.ply)
 $(MARKED:%=$(OUT)/landmarks/%.json)
+$(MARKED:%=$(OUT)/segments/%.ply)
+$(if $(AUTO_NAMES),$(AUTO_NAMES:%=$(OUT)/segments/%.ply))
 $(if $(AUTO_NAMES),$(OUT)/template/landmark_prior.json)
 $(AUTO_NAMES:%=$(OUT)/landmarks/%.json)
 $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply)
@@ -53,6 +55,14 @@ $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.json $(OUT)/clean/%.ply $(OPTS)/ANN
 	$(FACECLI) annotate-import $(DATA)/landmarks/$*.json --mesh $(OUT)/clean/$*.ply -o $(OUT)/landmarks/$*.json $(ANNOTATE_OPTS)
 $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply $(OPTS)/ANNOTATE_OPTS | check-data
 	$(FACECLI) annotate-import $(DATA)/landmarks/$*.fcsv --mesh $(OUT)/clean/$*.ply -o $(OUT)/landmarks/$*.json $(ANNOTATE_OPTS)
+
+# segment
+$(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/landmarks/%.json $(OPTS)/SEGMENT_OPTS $(OPTS)/TEMPLATE | check-data
+	$(FACECLI) segment $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json --landmarks $(OUT)/landmarks/$*.json -o $(OUT)/segments/$*.ply $(SEGMENT_OPTS)
+
+# segment-auto
+$(AUTO_NAMES:%=$(OUT)/segments/%.ply): $(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OPTS)/SEGMENT_OPTS $(OPTS)/TEMPLATE | check-data
+	$(FACECLI) segment $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/segments/$*.ply $(SEGMENT_OPTS)
 
 # landmark-prior
 $(OUT)/template/.landmark_prior: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) $(OPTS)/TEMPLATE $(if $(filter 1,$(words $(wildcard $(OUT)/template/landmark_prior.json))),,FORCE) | check-data

@@ -35,7 +35,7 @@ from facecli.formats.dataset import LANDMARK_SUFFIXES, SCAN_SUFFIXES
 SETS = ("NAMES", "MARKED", "AUTO_NAMES", "ANNOTATED", "CONSENSUS_NAMES")
 
 # make's option variables (stage option strings; `facecli build --register-opts` …), in order
-OPTION_VARS = ("CLEAN_OPTS", "ANNOTATE_OPTS", "AUTO_OPTS", "REGISTER_OPTS", "PRUNE_OPTS",
+OPTION_VARS = ("CLEAN_OPTS", "ANNOTATE_OPTS", "SEGMENT_OPTS", "AUTO_OPTS", "REGISTER_OPTS", "PRUNE_OPTS",
                "TEXWARP_OPTS", "ALIGN_OPTS", "PCA_OPTS", "EVALUATE_OPTS")
 
 CONSENSUS_SCANS = 0  # make's CONSENSUS_SCANS default: the template's manual landmarks
@@ -163,6 +163,7 @@ def fixed(name):
 
 
 CLEAN, LANDMARKS, FULL = scan_file("clean"), scan_file("landmarks"), scan_file("full")
+SEGMENT = scan_file("segment")
 REGISTERED, TEXTURE = scan_file("registered"), scan_file("texture")
 TEMPLATE_SCAN, TEMPLATE_MARKS = template_file("clean"), template_file("landmarks")
 PRUNED, PRUNED_MARKS, MODEL, ALIGNED = (fixed(p) for p in ("template", "template_landmarks",
@@ -184,6 +185,17 @@ PLAN = (
     Stage("annotate-import", ("annotate-import", Source("landmarks"), "--mesh", CLEAN, "-o",
                               LANDMARKS, Opts("ANNOTATE_OPTS")),
           (Source("landmarks"), CLEAN), (LANDMARKS,), "MARKED", ("ANNOTATE_OPTS",)),
+    # every scan's face found from the template: each vertex labelled face, hair, other
+    # skin or clothing (a scan with a landmark file placed by it, one without by a search)
+    Stage("segment", ("segment", CLEAN, "--template", TEMPLATE_SCAN, "--template-landmarks",
+                      TEMPLATE_MARKS, "--landmarks", LANDMARKS, "-o", SEGMENT,
+                      Opts("SEGMENT_OPTS")),
+          (CLEAN, TEMPLATE_SCAN, TEMPLATE_MARKS, LANDMARKS), (SEGMENT,), "MARKED",
+          ("SEGMENT_OPTS", "TEMPLATE")),
+    Stage("segment-auto", ("segment", CLEAN, "--template", TEMPLATE_SCAN, "--template-landmarks",
+                           TEMPLATE_MARKS, "-o", SEGMENT, Opts("SEGMENT_OPTS")),
+          (CLEAN, TEMPLATE_SCAN, TEMPLATE_MARKS), (SEGMENT,), "AUTO_NAMES",
+          ("SEGMENT_OPTS", "TEMPLATE"), when="auto"),
     # scans without a landmark file: where the template and every annotated scan put the nine
     # landmarks on the template, then each such scan's own from a registration without them
     Stage("landmark-prior", ("landmark-prior", TEMPLATE_SCAN, TEMPLATE_MARKS,

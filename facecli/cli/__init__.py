@@ -32,6 +32,7 @@ COMMANDS = {
     "render": ("render", "render", ("registration",)), "view": ("view", "view", False),
     "evaluate": ("evaluate", "evaluate", False), "export": ("export", "export", False),
     "build": ("build", "build", False),
+    "segment": ("auto", "segment", True),
     "landmark-prior": ("auto", "landmark_prior", True),
     "landmark-auto": ("auto", "landmark_auto", True),
     "landmark-consensus": ("auto", "landmark_consensus", True),

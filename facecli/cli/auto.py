@@ -6,7 +6,7 @@ landmarks where a first registration pass puts the annotated scans')."""
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.files import provenance_of, read_landmark_json, read_scan
+from facecli.cli.files import provenance_of, read_landmark_json, read_scan, write_mesh
 from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 
@@ -14,6 +14,7 @@ from facecli.errors import FaceCliError, InputError, LandmarkError
 # agree), spelled here so that the command line loads no numpy
 AUTO_ITERATIONS = 30
 MAX_CONFIDENCE_MM = 5.0
+SEGMENT_ITERATIONS, SEGMENT_NEAR_MM, SEGMENT_SKIN_SIGMA = 10, 4.0, 4.0  # stages.segment's
 
 
 def _template(template, template_landmarks):
@@ -210,3 +211,61 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
             f"extent + {al.rigid.MARGIN_MM:g} mm; 9 landmarks from {len(prior['scans'])} "
             f"annotated scans, confidence mean {conf.mean():.2f} mm, worst "
             f"{LANDMARK_NAMES[worst]} {conf[worst]:.2f} mm")
+
+
+@click.command("segment")
+@click.argument("scan", type=opt.PathArg)
+@click.option("--template", required=True, type=opt.PathArg, help="The cleaned template scan.")
+@click.option("--template-landmarks", required=True, type=opt.PathArg,
+              help="The template's landmarks (annotate-import's JSON).")
+@click.option("--landmarks", "landmarks_path", type=opt.PathArg,
+              help="The scan's own landmarks (JSON), when it has them: the template is placed "
+                   "by them instead of by a search over orientations.")
+@opt.output("The cleaned scan with a per-vertex uchar `label`: 0 face, 1 hair, 2 other skin, "
+            "3 clothing and everything else.")
+@click.option("--near", default=SEGMENT_NEAR_MM, show_default=True, type=opt.Finite(0, lo_open=True),
+              help="A vertex this near (mm) the registered template may be face.")
+@click.option("--skin-sigma", default=SEGMENT_SKIN_SIGMA, show_default=True, type=opt.Finite(0, lo_open=True),
+              help="A colour this many standard deviations from the face's skin is not skin.")
+@click.option("--iterations", default=SEGMENT_ITERATIONS, show_default=True,
+              type=click.IntRange(1, 500), help="Non-rigid ICP iterations of the registration.")
+@stage
+def segment(scan, template, template_landmarks, landmarks_path, output, near, skin_sigma,
+            iterations):
+    """Label every vertex of SCAN (a cleaned scan, any pose) face, hair, other skin or
+    clothing, from the template alone.
+
+    The template is placed on the scan without landmarks (a search over orientations), then
+    registered onto the region it covers (affine, non-rigid ICP); vertices near it are face,
+    unless their colour is unlike the face's skin and joins the hair beyond it. Beyond the face,
+    unlike-skin colour above the chin is hair, below it clothing; skin colour other skin.
+    """
+    import numpy as np
+
+    from facecli.formats.mesh import Mesh
+    from facecli.provenance import record
+    from facecli.stages import segment as seg
+
+    tmesh, tl, _ = _template(template, template_landmarks)
+    target = read_scan(scan)
+    lm = read_landmark_json(landmarks_path) if landmarks_path else None
+    try:
+        out = seg.segment(tmesh, tl["points"], target, near=near, skin_sigma=skin_sigma,
+                          iterations=iterations, landmarks=None if lm is None else lm["points"])
+    except (InputError, ValueError) as e:
+        raise InputError(f"{scan}: {e}") from None
+    label = out["label"].astype(np.uint8)
+    mesh = Mesh(target.vertices, target.faces, uv=target.uv, colors=target.colors,
+                props={"label": label})
+    prov = record("segment", {"near": near, "skin_sigma": skin_sigma, "iterations": iterations},
+                  [scan, template, template_landmarks, *([landmarks_path] if lm else [])],
+                  [provenance_of(target), provenance_of(tmesh), tl["provenance"],
+                   *([lm["provenance"]] if lm else [])])
+    write_mesh(output, mesh, prov)
+    _, line = seg.summary(label)
+    cut = int((label != seg.FACE).sum())
+    how = "shape and colour" if out["coloured"] else "shape only (no colour)"
+    how += ", placed by its landmarks" if lm else ", placed by a search over orientations"
+    return (f"segment: {scan.name}: cut {cut} of {len(label)} vertices "
+            f"({100.0 * cut / max(len(label), 1):.1f} %) off the face: {line}; template fit "
+            f"{out['fit']:.2f} mm, by {how}")

@@ -4,6 +4,7 @@ The Makefile writes the same layout (docs/makefile.md); everything in Python tha
 writes a build folder asks a `Build` for its paths.
 
     OUT/clean/NAME.ply          cleaned scans           OUT/landmarks/NAME.json  their landmarks
+    OUT/segments/NAME.ply       cleaned scans with a per-vertex label (face, hair, skin, other)
     OUT/first/NAME.ply          first-pass registrations of the consensus scans
     OUT/full/NAME.ply           registrations against the full template
     OUT/template/template.ply   the pruned template     OUT/template/template.json its landmarks
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 # the sub-folders of a build whose file names are scan NAMEs (provenance names inputs by them)
-SCAN_FOLDERS = ("clean", "landmarks", "first", "full", "registered", "textures")
+SCAN_FOLDERS = ("clean", "segments", "landmarks", "first", "full", "registered", "textures")
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,10 @@ class Build:
 
     def landmarks(self, name):
         return self.out / "landmarks" / f"{name}.json"
+
+    def segment(self, name):
+        """The cleaned scan with its per-vertex `label` (facecli segment)."""
+        return self.out / "segments" / f"{name}.ply"
 
     def first(self, name):
         """The first-pass registration of a consensus scan (manual template landmarks)."""

@@ -27,7 +27,7 @@ PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": 
              "int64": "i8", "uint64": "u8", "float16": "f2",
              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 UV_NAMES = (("texture_u", "texture_v"), ("s", "t"), ("u", "v"))
-UCHAR_PROPS = ("valid", "border", "boundary")
+UCHAR_PROPS = ("valid", "border", "boundary", "label")
 
 
 @dataclass
