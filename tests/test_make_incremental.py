@@ -76,13 +76,13 @@ def _assert_up_to_date(data, out):
 
 @pytest.mark.parametrize("variable, stages", [
     ("CLEAN_OPTS=--smooth-steps 3",
-     _per_scan(("clean", "register"), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
+     _per_scan(("clean", "segment", "register"), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
      + _per_scan(("landmark-auto",), NAMES[2:]) + Counter({("landmark-prior", None): 1,
                                                            ("prune", None): 1}) + _after_prune(NAMES)),
     # (make -n cannot know whether landmark-prior and prune change their files, and shows
     # nothing that follows from them alone: a real run follows their bytes, below)
-    ("ANNOTATE_OPTS=--max-distance 9",
-     _per_scan(("register",), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
+    ("ANNOTATE_OPTS=--max-distance 9",  # segment too: every scan's reads the template's marks
+     _per_scan(("segment", "register"), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
      + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES)),
     ("AUTO_OPTS=--max-rms 9",  # the scan without landmarks alone, then the steps over all
      _per_scan(("landmark-auto", "register"), NAMES[2:]) + Counter({("prune", None): 1})
@@ -92,10 +92,11 @@ def _assert_up_to_date(data, out):
     ("CONSENSUS_SCANS=1",  # face02's first pass, the consensus, every scan from it
      _per_scan(("register",), NAMES) + FIRST + Counter({("prune", None): 1}) + _after_prune(NAMES)),
     ("TEMPLATE=face02",  # no clean or landmark import: they do not depend on the template
-     _per_scan(("register",), NAMES) + _per_scan(("landmark-auto",), NAMES[2:])
+     _per_scan(("segment", "register"), NAMES) + _per_scan(("landmark-auto",), NAMES[2:])
      + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES)),
     # (test_a_prune_that_writes_the_same_bytes_rebuilds_nothing_after_it)
     ("PRUNE_OPTS=--texture-size 64x32", Counter({("prune", None): 1})),
+    ("SEGMENT_OPTS=--skin-sigma 5", _per_scan(("segment",), NAMES)),  # read by nothing yet
     ("TEXWARP_OPTS=--method tps", _per_scan(("texwarp",), NAMES) + ALL_SCANS),
     ("ALIGN_OPTS=--scale", ALL_SCANS),
     ("PCA_OPTS=--variance 0.9", ALL_SCANS - Counter({("align", None): 1})),
@@ -122,7 +123,7 @@ def test_touching_one_scan_reruns_its_chain_and_the_steps_over_all_scans(built):
     before = template.stat().st_mtime_ns
     (data / "scans" / "face02.ply").touch()
     ran = _run(data, out)
-    assert ran == (_per_scan(("clean", "annotate-import", "register"), ["face02"])
+    assert ran == (_per_scan(("clean", "annotate-import", "segment", "register"), ["face02"])
                    + Counter({("landmark-prior", None): 1, ("prune", None): 1})
                    + _after_prune(["face02"])), ran
     assert ran[("texwarp", "face02")] == 1 and template.stat().st_mtime_ns == before
@@ -175,7 +176,8 @@ def test_with_consensus_touching_a_consensus_scan_reruns_only_its_chain(built):
     before = consensus.stat().st_mtime_ns
     (data / "scans" / "face02.ply").touch()
     ran = _run(data, out, on)
-    assert ran == (_per_scan(("clean", "annotate-import", "register"), ["face02"]) + FIRST
+    assert ran == (_per_scan(("clean", "annotate-import", "segment", "register"), ["face02"])
+                   + FIRST
                    + Counter({("landmark-prior", None): 1, ("prune", None): 1})
                    + _after_prune(["face02"])), ran
     assert consensus.stat().st_mtime_ns == before
