@@ -71,8 +71,8 @@ $(OUT)/template/.landmark_prior: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$
 $(OUT)/template/landmark_prior.json &: $(OUT)/template/.landmark_prior ;$(if ,$(MAKE))
 
 # landmark-auto
-$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/template/landmark_prior.json $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE | check-data
-	$(FACECLI) landmark-auto $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --prior $(OUT)/template/landmark_prior.json -o $(OUT)/landmarks/$*.json $(AUTO_OPTS)
+$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/template/landmark_prior.json $(OUT)/segments/%.ply $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE | check-data
+	$(FACECLI) landmark-auto $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --prior $(OUT)/template/landmark_prior.json --segment $(OUT)/segments/$*.ply -o $(OUT)/landmarks/$*.json $(AUTO_OPTS)
 
 # first
 $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply): $(OUT)/first/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE | check-data
@@ -85,8 +85,8 @@ $(OUT)/template/.consensus: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMP
 $(OUT)/template/consensus_landmarks.json &: $(OUT)/template/.consensus ;$(if ,$(MAKE))
 
 # register
-$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS | check-data
-	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/$*.ply $(if $(filter $*,$(TEMPLATE)),$(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json),$(OUT)/landmarks/$*.json) -o $(OUT)/full/$*.ply $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20) $(REGISTER_OPTS)
+$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/segments/%.ply $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS | check-data
+	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/$*.ply $(if $(filter $*,$(TEMPLATE)),$(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json),$(OUT)/landmarks/$*.json) --segment $(OUT)/segments/$*.ply -o $(OUT)/full/$*.ply $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20) $(REGISTER_OPTS)
 
 # prune
 $(OUT)/template/.pruned: $(foreach n,$(NAMES),$(OUT)/full/$n.ply) $(OPTS)/PRUNE_OPTS $(OPTS)/TEMPLATE $(if $(filter 2,$(words $(wildcard $(OUT)/template/template.ply $(OUT)/template/template.json))),,FORCE) | check-data

@@ -203,8 +203,9 @@ PLAN = (
           (TEMPLATE_SCAN, TEMPLATE_MARKS, Each("ANNOTATED", (CLEAN, LANDMARKS))), (PRIOR,),
           options=("TEMPLATE",), keep=fixed("landmark_prior_ran"), when="auto"),
     Stage("landmark-auto", ("landmark-auto", CLEAN, "--template", TEMPLATE_SCAN, "--prior", PRIOR,
-                            "-o", LANDMARKS, Opts("AUTO_OPTS")),
-          (CLEAN, TEMPLATE_SCAN, PRIOR), (LANDMARKS,), "AUTO_NAMES", ("AUTO_OPTS", "TEMPLATE")),
+                            "--segment", SEGMENT, "-o", LANDMARKS, Opts("AUTO_OPTS")),
+          (CLEAN, TEMPLATE_SCAN, PRIOR, SEGMENT), (LANDMARKS,), "AUTO_NAMES",
+          ("AUTO_OPTS", "TEMPLATE")),
     # with CONSENSUS_SCANS: a first pass registers those scans from the template's manual
     # landmarks; landmark-consensus puts the template's where those scans' own lie on it
     Stage("first", ("register", TEMPLATE_SCAN, TEMPLATE_MARKS, CLEAN, LANDMARKS, "-o",
@@ -219,10 +220,11 @@ PLAN = (
           when="consensus"),
     # every scan against the full (cleaned) template, refined unless REGISTER_OPTS sets --refine
     # (the template onto itself from its own landmarks on both sides: the identity)
+    # (onto the scan's segment: its face and the other skin near it; a cropped scan is not cut)
     Stage("register", ("register", TEMPLATE_SCAN, TEMPLATE_LM, CLEAN,
-                       IfTemplate(TEMPLATE_LM, LANDMARKS), "-o", FULL, REFINE,
-                       Opts("REGISTER_OPTS")),
-          (TEMPLATE_SCAN, TEMPLATE_LM, CLEAN, LANDMARKS), (FULL,), "NAMES",
+                       IfTemplate(TEMPLATE_LM, LANDMARKS), "--segment", SEGMENT, "-o", FULL,
+                       REFINE, Opts("REGISTER_OPTS")),
+          (TEMPLATE_SCAN, TEMPLATE_LM, CLEAN, LANDMARKS, SEGMENT), (FULL,), "NAMES",
           ("REGISTER_OPTS", "TEMPLATE", "CONSENSUS_SCANS")),
     # the template cut to what every registration covers, and beside it its texture space
     Stage("prune", ("prune", Each("NAMES", (FULL,)), "--template", TEMPLATE_SCAN,

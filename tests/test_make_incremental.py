@@ -83,6 +83,7 @@ def _assert_up_to_date(data, out):
     # nothing that follows from them alone: a real run follows their bytes, below)
     ("ANNOTATE_OPTS=--max-distance 9",  # segment too: every scan's reads the template's marks
      _per_scan(("segment", "register"), NAMES) + _per_scan(("annotate-import",), NAMES[:2])
+     + _per_scan(("landmark-auto",), NAMES[2:])
      + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES)),
     ("AUTO_OPTS=--max-rms 9",  # the scan without landmarks alone, then the steps over all
      _per_scan(("landmark-auto", "register"), NAMES[2:]) + Counter({("prune", None): 1})
@@ -96,7 +97,9 @@ def _assert_up_to_date(data, out):
      + Counter({("landmark-prior", None): 1, ("prune", None): 1}) + _after_prune(NAMES)),
     # (test_a_prune_that_writes_the_same_bytes_rebuilds_nothing_after_it)
     ("PRUNE_OPTS=--texture-size 64x32", Counter({("prune", None): 1})),
-    ("SEGMENT_OPTS=--skin-sigma 5", _per_scan(("segment",), NAMES)),  # read by nothing yet
+    ("SEGMENT_OPTS=--skin-sigma 5",  # landmark-auto and register work on the segment
+     _per_scan(("segment", "register"), NAMES) + _per_scan(("landmark-auto",), NAMES[2:])
+     + Counter({("prune", None): 1}) + _after_prune(NAMES)),
     ("TEXWARP_OPTS=--method tps", _per_scan(("texwarp",), NAMES) + ALL_SCANS),
     ("ALIGN_OPTS=--scale", ALL_SCANS),
     ("PCA_OPTS=--variance 0.9", ALL_SCANS - Counter({("align", None): 1})),

@@ -125,3 +125,65 @@ def test_the_commands_defaults_are_the_librarys():
 
     assert (auto.SEGMENT_ITERATIONS, auto.SEGMENT_NEAR_MM, auto.SEGMENT_SKIN_SIGMA) == \
         (seg.ITERATIONS, seg.NEAR_MM, seg.SKIN_SIGMA)
+
+
+def test_the_cut_keeps_the_face_and_near_skin_never_hair_or_clothing(busts):
+    out, names, res = busts
+    from facecli.stages.segment import SKIN, cut_to_face
+
+    for name in names[1:]:
+        scan = read_mesh(out / f"{name}_clean.ply")
+        label = res[name]["out"]["label"]
+        sub, kept = cut_to_face(scan, label)
+        assert kept is not None and len(sub.vertices) < 0.5 * len(scan.vertices)
+        ix = cKDTree(scan.vertices).query(sub.vertices)[1]
+        assert (label[ix] != HAIR).all() and (label[ix] != CLOTH).all()
+        assert set(np.flatnonzero(label == FACE)) <= set(ix)  # every face vertex stays
+        assert (label[ix] == SKIN).any()  # and a margin of skin
+        # a face-cropped scan (all face) goes on exactly as it came
+        same, none = cut_to_face(scan, np.zeros(len(scan.vertices), np.uint8))
+        assert none is None and same is scan
+
+
+def test_landmark_auto_and_register_work_on_the_segment(busts, tmp_path):
+    """landmark-auto on a raw bust's segment finds the nine landmarks near the truth, its
+    triangles those of the whole cleaned scan; register --segment onto a scan its segment does
+    not cut writes the same bytes as without it; a segment of another scan is a one-line error."""
+    import json
+
+    from facecli.geometry.closest import interpolate as interp
+
+    out, names, res = busts
+    tclean, tlm = tmp_path / "t.ply", tmp_path / "t.json"
+    write_ply(tclean, clean_scan(read_mesh(out / "scans" / f"{names[0]}.ply"))[0])
+    assert run_cli("annotate-import", out / "landmarks" / f"{names[0]}.pp", "--mesh", tclean,
+                   "-o", tlm).returncode == 0
+    assert run_cli("landmark-prior", tclean, tlm, "-o", tmp_path / "prior.json").returncode == 0
+    name = names[2]
+    scan = out / f"{name}_clean.ply"
+    seg = tmp_path / f"{name}_seg.ply"
+    mesh = read_mesh(scan)
+    write_ply(seg, type(mesh)(mesh.vertices, mesh.faces,
+                              props={"label": res[name]["out"]["label"]}))
+    r = run_cli("landmark-auto", scan, "--template", tclean, "--prior", tmp_path / "prior.json",
+                "--segment", seg, "-o", tmp_path / "auto.json")
+    assert r.returncode == 0, r.stderr
+    lm = json.loads((tmp_path / "auto.json").read_text())
+    P = np.asarray(lm["points"], float)
+    on_scan = interp(mesh.vertices, mesh.faces, np.asarray(lm["triangle"]),
+                     np.asarray(lm["barycentric"], float))
+    assert np.abs(on_scan - P).max() < 1e-4  # (the JSON holds micrometres)
+    err = np.linalg.norm(P - res[name]["landmarks"], axis=1)
+    assert np.median(err) < 4.0 and err.max() < 10.0, err
+    # the template's own segment cuts nothing: register writes what it wrote before
+    tseg = tmp_path / "tseg.ply"
+    tm = read_mesh(tclean)
+    write_ply(tseg, type(tm)(tm.vertices, tm.faces,
+                             props={"label": np.zeros(len(tm.vertices), np.uint8)}))
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    assert run_cli("register", tclean, tlm, tclean, tlm, "-o", a).returncode == 0
+    assert run_cli("register", tclean, tlm, tclean, tlm, "--segment", tseg, "-o", b).returncode == 0
+    assert a.read_bytes() == b.read_bytes()
+    r = run_cli("register", tclean, tlm, tclean, tlm, "--segment", seg, "-o", b)
+    assert r.returncode != 0 and "not a segment of" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -6,7 +6,7 @@ landmarks where a first registration pass puts the annotated scans')."""
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.files import provenance_of, read_landmark_json, read_scan, write_mesh
+from facecli.cli.files import cut_by_segment, provenance_of, read_landmark_json, read_scan, write_mesh
 from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 
@@ -153,8 +153,11 @@ def landmark_consensus(template, template_landmarks, registered, output):
                    "worse than this.")
 @click.option("--iterations", default=AUTO_ITERATIONS, show_default=True,
               type=click.IntRange(1, 500), help="Non-rigid ICP iterations of the registration.")
+@click.option("--segment", "segment_path", type=opt.PathArg,
+              help="SCAN's segment (facecli segment): work on its face and the other skin "
+                   "within 30 mm of it (nothing is cut from a face-cropped scan).")
 @stage
-def landmark_auto(scan, template, prior_path, output, max_confidence, iterations):
+def landmark_auto(scan, template, prior_path, output, max_confidence, iterations, segment_path):
     """Find SCAN's nine landmarks without a landmark file.
 
     The template is placed on the scan in any pose (no landmarks), the scan cut to the face
@@ -175,6 +178,9 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     labels = tmesh.props.get("boundary")
     prior = read_prior(prior_path, len(tmesh.faces))
     target = read_scan(scan, no_texture=True)
+    kept = None
+    if segment_path:
+        target, kept = cut_by_segment(scan, target, segment_path)
     try:
         reg = al.register_free(tmesh.vertices, tmesh.faces, target,
                                None if labels is None else labels.astype("int8"), iterations)
@@ -196,10 +202,11 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
                            f"are not a face's ({e}); annotate it by hand") from None
     uv = (interpolate(target.uv, target.faces, out["triangle"], out["barycentric"])
           if target.uv is not None else np.full((9, 2), np.nan))
+    triangle = out["triangle"] if kept is None else kept[out["triangle"]]  # the scan's faces
     prov = record("landmark-auto", {"max_confidence": max_confidence, "iterations": iterations},
-                  [scan, template, prior_path],
+                  [scan, template, prior_path, *([segment_path] if kept is not None else [])],
                   [provenance_of(target), provenance_of(tmesh), prior["provenance"]])
-    write_landmarks_json(output, out["points"], triangle=out["triangle"],
+    write_landmarks_json(output, out["points"], triangle=triangle,
                          barycentric=out["barycentric"], uv=uv, provenance=prov, source="auto",
                          confidence=conf)
     region = reg["region"]
@@ -253,7 +260,12 @@ def segment(scan, template, template_landmarks, landmarks_path, output, near, sk
         out = seg.segment(tmesh, tl["points"], target, near=near, skin_sigma=skin_sigma,
                           iterations=iterations, landmarks=None if lm is None else lm["points"])
     except (InputError, ValueError) as e:
-        raise InputError(f"{scan}: {e}") from None
+        if lm is None:
+            raise InputError(f"{scan}: {e}") from None
+        # an annotated scan goes on as it came (nothing cut) rather than stop the build
+        warn(f"facecli segment: warning: {scan}: {e}; every vertex labelled face")
+        out = {"label": np.zeros(len(target.vertices), np.uint8), "fit": float("nan"),
+               "coloured": target.colors is not None or target.texture is not None}
     label = out["label"].astype(np.uint8)
     mesh = Mesh(target.vertices, target.faces, uv=target.uv, colors=target.colors,
                 props={"label": label})

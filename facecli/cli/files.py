@@ -150,3 +150,26 @@ def read_borders(paths, template, n):
         borders.append(reg.props["border"] > 0)
         ups.append(provenance_of(reg))
     return np.stack(borders), ups
+
+
+def cut_by_segment(scan_path, target, segment_path):
+    """The part of `target` (the cleaned scan read from scan_path) that its segment
+    (segment_path, `facecli segment`'s PLY) keeps for the later stages: (Mesh, kept face
+    indices or None when nothing is cut; stages.segment.cut_to_face). A segment of another
+    scan is an InputError naming it."""
+    import numpy as np
+
+    from facecli.errors import InputError
+    from facecli.stages.segment import cut_to_face
+
+    seg = read_scan(segment_path, no_texture=True)
+    label = seg.props.get("label")
+    if label is None:
+        raise InputError(f"{segment_path}: no per-vertex label (not a segment: facecli segment)")
+    if len(seg.vertices) != len(target.vertices) or not np.array_equal(seg.vertices,
+                                                                        target.vertices):
+        raise InputError(f"{segment_path}: not a segment of {scan_path} (its vertices differ)")
+    try:
+        return cut_to_face(target, label.astype(np.uint8))
+    except ValueError as e:
+        raise InputError(f"{segment_path}: {e}") from None

@@ -7,7 +7,14 @@ outputs; heavy libraries are imported inside the commands, so start-up stays fas
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.files import provenance_of, read_landmark_json, read_scan, upstream, write_mesh
+from facecli.cli.files import (
+    cut_by_segment,
+    provenance_of,
+    read_landmark_json,
+    read_scan,
+    upstream,
+    write_mesh,
+)
 from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 
@@ -158,8 +165,13 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
                    "the landmark pairs within this root-mean-square distance, as hand-placed "
                    "landmarks are about a millimetre off (0: the exact interpolant, as the "
                    "paper's method always uses).")
+@click.option("--segment", "segment_path", type=opt.PathArg,
+              help="SCAN's segment (facecli segment): register onto its face and the other skin "
+                   "within 30 mm of it, not hair or clothing (nothing is cut from a face-cropped "
+                   "scan).")
 @stage
-def register(template, template_landmarks, scan, scan_landmarks, output, refine, landmark_rms):
+def register(template, template_landmarks, scan, scan_landmarks, output, refine, landmark_rms,
+             segment_path):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
 
     The output has the template's vertices and faces, placed on the scan, with per-vertex
@@ -174,6 +186,9 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
 
     tmesh = read_scan(template, no_texture=True)
     target = read_scan(scan, no_texture=True)
+    kept = None
+    if segment_path:
+        target, kept = cut_by_segment(scan, target, segment_path)
     tl, sl = read_landmark_json(template_landmarks), read_landmark_json(scan_landmarks)
     labels = tmesh.props.get("boundary")
     try:
@@ -184,7 +199,9 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
         which = template_landmarks if str(e).startswith("the template's") else scan_landmarks
         raise FaceCliError(f"{which}: {e}") from None
     prov = record("register", {"refine": refine, "landmark_rms": landmark_rms if refine else 0.0},
-                  [template, template_landmarks, scan, scan_landmarks],
+                  # the segment is an input where it cut (a cropped scan's record is as before)
+                  [template, template_landmarks, scan, scan_landmarks,
+                   *([segment_path] if kept is not None else [])],
                   [provenance_of(tmesh), provenance_of(target), tl["provenance"],
                    sl["provenance"]])
     props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8),

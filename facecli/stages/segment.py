@@ -37,6 +37,7 @@ SKIN_SIGMA = 4.0        # a colour this many (Mahalanobis) sds from the skin mod
 BROW_MM = 8.0           # hair over the face only above the eyes' line by this much
 CHIN_MM = 30.0          # beyond the face, below the chin by this much is clothing
 ITERATIONS = 10         # non-rigid ICP iterations (30 label the same to within 0.3 % IoU)
+ISLAND = 30             # unlike-skin pieces off the face smaller than this (vertices) are skin
 MAX_FIT_MM = 3.0        # a placement fitting worse than this cannot be trusted: an error
 AMBIGUOUS = 1.3         # rigid poses this close to the best (residual ratio) are followed too
 SCALE_RANGE = (0.75, 1.35)  # a face's size against the template's
@@ -94,6 +95,9 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
         if core.sum() < 20:
             core = face
         unlike = _unlike(C, core, skin_sigma)
+        # off the face, a few unlike-skin vertices alone are colour noise (a mole, a texel of
+        # the background at a border), not hair or cloth
+        unlike &= ~_small_pieces(scan.faces, unlike & ~face, len(V), ISLAND)
         # hair over the face: unlike-skin face vertices above the brows joined to unlike-skin
         # vertices off the face
         above = height > eyes + BROW_MM
@@ -248,6 +252,15 @@ def _joined_to(F, mask, seeds, n):
     return mask & hit[comp]
 
 
+def _small_pieces(F, mask, n, size):
+    """The vertices of `mask` in connected pieces (through `mask`) of fewer than `size`."""
+    if not mask.any():
+        return mask
+    _, comp = connected_components(_adjacency(np.asarray(F), n, mask), directed=False)
+    count = np.bincount(comp[mask], minlength=comp.max() + 1)
+    return mask & (count[comp] < size)
+
+
 def _largest_piece(F, mask, n):
     """The largest connected piece of the vertices `mask`."""
     if not mask.any():
@@ -255,3 +268,46 @@ def _largest_piece(F, mask, n):
     _, comp = connected_components(_adjacency(np.asarray(F), n, mask), directed=False)
     count = np.bincount(comp[mask])
     return mask & (comp == np.argmax(count))
+
+
+MARGIN_MM = 30.0        # cut_to_face: other skin kept this near the face (a face-cropped
+                        # scan's band beyond the template's extent is up to about 20 mm wide)
+
+
+def cut_to_face(mesh, label, margin=MARGIN_MM):
+    """The part of a segmented scan the later stages work on: the face and the other skin within
+    `margin` mm of it (never hair or clothing: they would pull the face), its largest piece.
+
+    mesh: the cleaned scan (Mesh); label (n,) its segment's labels. Returns (Mesh, faces (r',)
+    the indices of the kept faces in mesh.faces), or (mesh, None) when nothing would be cut: a
+    face-cropped scan goes on exactly as it came. The cut mesh keeps the vertices' texture
+    coordinates, colours and texture; its `boundary` labels are its own.
+    """
+    from scipy.spatial import cKDTree
+
+    from facecli.formats.mesh import Mesh
+
+    label = np.asarray(label)
+    V, F = mesh.vertices, np.asarray(mesh.faces)
+    if len(label) != len(V):
+        raise ValueError(f"the segment has {len(label)} vertices, the scan {len(V)}")
+    face = label == FACE
+    if not face.any():
+        raise ValueError("the segment labels no vertex face")
+    near = np.zeros(len(V), bool)
+    skin = np.flatnonzero(label == SKIN)
+    if len(skin):
+        near[skin] = cKDTree(V[face]).query(V[skin], distance_upper_bound=margin)[0] <= margin
+    keep_v = face | near
+    keep = keep_v[F].all(1)
+    if keep.all():
+        return mesh, None
+    comp = meshops.components(F[keep], len(V))
+    corner = comp[F[keep][:, 0]]
+    kept = np.flatnonzero(keep)[corner == np.bincount(corner).argmax()]
+    used, Fs = meshops.remove_unreferenced(V, F[kept])
+    props = {"boundary": meshops.boundary_labels(V[used], Fs).astype(np.uint8)}
+    sub = Mesh(V[used], Fs, uv=None if mesh.uv is None else mesh.uv[used],
+               texture=mesh.texture, props=props,
+               colors=None if mesh.colors is None else mesh.colors[used])
+    return sub, kept
