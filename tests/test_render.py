@@ -408,3 +408,21 @@ def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp
         assert needle in line and line.startswith("facecli render"), line
     assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.jpg"))
     assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_render_mesh_draws_a_segments_labels(tmp_path):
+    """--labels colours the vertices by their label (face and clothing differ in the image);
+    a mesh without labels is a one-line error."""
+    V, F, _ = curved_patch(40, 32)
+    label = np.where(V[:, 1] > np.median(V[:, 1]), 0, 3).astype(np.uint8)
+    write_ply(tmp_path / "seg.ply", Mesh(V, F, props={"label": label}))
+    res = run_cli("render", "mesh", tmp_path / "seg.ply", "--labels", "-o", tmp_path / "s.png")
+    assert res.returncode == 0, res.stderr
+    img = read_image(tmp_path / "s.png")[:, :, :3].reshape(-1, 3)
+    blue = (img[:, 2] > img[:, 0] + 0.2).sum()
+    pink = (img[:, 0] > img[:, 2] + 0.2).sum()
+    assert blue > 1000 and pink > 1000, (blue, pink)
+    write_ply(tmp_path / "plain.ply", Mesh(V, F))
+    res = run_cli("render", "mesh", tmp_path / "plain.ply", "--labels", "-o", tmp_path / "p.png")
+    assert res.returncode != 0 and "no per-vertex label" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1

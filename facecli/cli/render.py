@@ -177,20 +177,33 @@ def render_figures(model_path, folder, n_modes, sd, landmarks_path):
 @click.option("--landmarks", type=PathArg,
               help="Landmarks to draw (.json, .pp, .csv or .fcsv), numbered in facecli's order.")
 @click.option("--no-texture", is_flag=True, help="Draw the shape only, in a neutral colour.")
+@click.option("--labels", is_flag=True,
+              help="Draw a segment's per-vertex labels (facecli segment): face pink, hair brown, "
+                   "other skin green, clothing and the rest blue.")
 @click.option("--allow-outside", is_flag=True,
               help="Allow texture paths that leave the mesh's folder.")
 @stage
-def render_mesh(mesh_path, output, landmarks, no_texture, allow_outside):
+def render_mesh(mesh_path, output, landmarks, no_texture, labels, allow_outside):
     """Front and profile views of MESH (a scan, registration or synthesized face) with its
     texture, optionally with its landmarks (which then frame the views)."""
+    import numpy as np
+
+    from facecli.errors import InputError
     from facecli.figures import mesh_figure
     from facecli.formats.landmarks import read_landmarks
 
     _png(output)
-    mesh, texture = read_mesh_and_texture(mesh_path, no_texture, allow_outside)
+    mesh, texture = read_mesh_and_texture(mesh_path, no_texture or labels, allow_outside)
+    colors = None if no_texture else mesh.colors
+    if labels:
+        if "label" not in mesh.props:
+            raise InputError(f"{mesh_path}: no per-vertex label (not a segment: facecli segment)")
+        palette = np.array([[0.93, 0.62, 0.55], [0.35, 0.22, 0.12], [0.45, 0.75, 0.45],
+                            [0.25, 0.35, 0.85]])
+        colors = palette[np.clip(mesh.props["label"].astype(np.int64), 0, 3)]
     points = read_landmarks(landmarks) if landmarks is not None else None
-    image = mesh_figure(mesh.vertices, mesh.faces, mesh.uv, texture, points, title=mesh_path.name,
-                        colors=None if no_texture else mesh.colors)
+    image = mesh_figure(mesh.vertices, mesh.faces, None if labels else mesh.uv, texture, points,
+                        title=mesh_path.name, colors=colors)
     return f"render mesh: {mesh_path} -> {_write(output, image)}"
 
 
