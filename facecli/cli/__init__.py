@@ -67,8 +67,9 @@ def all_commands():
 def main():
     """Build a statistical 3-D appearance model of the face from textured scans.
 
-    Stages: clean → annotate-import (or landmark-prior → landmark-auto) → register (a first
-    pass, landmark-consensus, then every scan) → prune → crop → texwarp → align → pca → synth;
+    Stages: clean → annotate-import → segment (the face, hair, other skin, clothing) →
+    landmark-prior → landmark-auto (scans without landmarks) → register (a first pass,
+    landmark-consensus, then every scan) → prune → crop → texwarp → align → pca → synth;
     `check-data` validates a dataset folder; `stats` tests covariates on the aligned faces
     (docs/statistics.md). The Makefile wires them into a pipeline; see
     README.md and docs/ (docs/errors.md: every error and the exit codes).
