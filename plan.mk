@@ -3,13 +3,15 @@
 
 SCAN_SUFFIXES := .ply .obj .wrl .glb .gltf .stl
 LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
-PLAN_OPTION_VARS := CLEAN_OPTS ANNOTATE_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS PCA_OPTS EVALUATE_OPTS
+PLAN_OPTION_VARS := CLEAN_OPTS ANNOTATE_OPTS SEGMENT_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS PCA_OPTS EVALUATE_OPTS
 
 # every output of the plan (naming every per-scan file keeps make from treating them
 # as intermediate, and deleting them); those of a conditional step only when it runs
 define PLAN_TARGETS_
 $(NAMES:%=$(OUT)/clean/%.ply)
 $(MARKED:%=$(OUT)/landmarks/%.json)
+$(MARKED:%=$(OUT)/segments/%.ply)
+$(if $(AUTO_NAMES),$(AUTO_NAMES:%=$(OUT)/segments/%.ply))
 $(if $(AUTO_NAMES),$(OUT)/template/landmark_prior.json)
 $(AUTO_NAMES:%=$(OUT)/landmarks/%.json)
 $(CONSENSUS_NAMES:%=$(OUT)/first/%.ply)
@@ -65,6 +67,16 @@ $(OUT)/landmarks/%.json: $(DATA)/landmarks/%.fcsv $(OUT)/clean/%.ply $(OPTS)/ANN
 	$(FACECLI) annotate-import $(DATA)/landmarks/$*.fcsv --mesh $(OUT)/clean/$*.ply -o $(OUT)/landmarks/$*.json $(ANNOTATE_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/landmarks/$*.json,ANNOTATE_OPTS)
 
+# segment
+$(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OUT)/landmarks/%.json $(OPTS)/SEGMENT_OPTS $(OPTS)/TEMPLATE | check-data
+	$(FACECLI) segment $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json --landmarks $(OUT)/landmarks/$*.json -o $(OUT)/segments/$*.ply $(SEGMENT_OPTS)
+	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/segments/$*.ply,SEGMENT_OPTS)
+
+# segment-auto
+$(AUTO_NAMES:%=$(OUT)/segments/%.ply): $(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OPTS)/SEGMENT_OPTS $(OPTS)/TEMPLATE | check-data
+	$(FACECLI) segment $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/segments/$*.ply $(SEGMENT_OPTS)
+	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/segments/$*.ply,SEGMENT_OPTS)
+
 # landmark-prior
 $(OUT)/template/.landmark_prior: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) $(OPTS)/TEMPLATE $(if $(filter 1,$(words $(wildcard $(OUT)/template/landmark_prior.json))),,FORCE) | check-data
 	$(FACECLI) landmark-prior $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(foreach n,$(ANNOTATED),$(OUT)/clean/$n.ply $(OUT)/landmarks/$n.json) -o $(OUT)/template/landmark_prior.json
@@ -73,8 +85,8 @@ $(OUT)/template/.landmark_prior: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$
 $(OUT)/template/landmark_prior.json &: $(OUT)/template/.landmark_prior ;$(if ,$(MAKE))
 
 # landmark-auto
-$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/template/landmark_prior.json $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE | check-data
-	$(FACECLI) landmark-auto $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --prior $(OUT)/template/landmark_prior.json -o $(OUT)/landmarks/$*.json $(AUTO_OPTS)
+$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/template/landmark_prior.json $(OUT)/segments/%.ply $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE | check-data
+	$(FACECLI) landmark-auto $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --prior $(OUT)/template/landmark_prior.json --segment $(OUT)/segments/$*.ply -o $(OUT)/landmarks/$*.json $(AUTO_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/landmarks/$*.json,AUTO_OPTS)
 
 # first
@@ -90,8 +102,8 @@ $(OUT)/template/.consensus: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMP
 $(OUT)/template/consensus_landmarks.json &: $(OUT)/template/.consensus ;$(if ,$(MAKE))
 
 # register
-$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS | check-data
-	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/$*.ply $(if $(filter $*,$(TEMPLATE)),$(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json),$(OUT)/landmarks/$*.json) -o $(OUT)/full/$*.ply $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20) $(REGISTER_OPTS)
+$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/segments/%.ply $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS | check-data
+	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/$*.ply $(if $(filter $*,$(TEMPLATE)),$(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json),$(OUT)/landmarks/$*.json) --segment $(OUT)/segments/$*.ply -o $(OUT)/full/$*.ply $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20) $(REGISTER_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/full/$*.ply,REGISTER_OPTS)
 
 # prune

@@ -21,3 +21,6 @@ TEXTURE_SIZE = (800, 400)  # W × H of a texture space facecli makes (prune --te
 DISTANCE_SCALE_MM = 1.0  # render registration: the top of the distance colour scale (mm)
 AUTO_ITERATIONS = 30  # landmark-auto: non-rigid ICP iterations of its registration
 MAX_CONFIDENCE_MM = 5.0  # landmark-auto: a landmark less sure than this is an error
+SEGMENT_NEAR_MM = 4.0  # segment: a scan vertex this near the registered template may be face
+SEGMENT_SKIN_SIGMA = 4.0  # segment: a colour this many (Mahalanobis) sds from the skin model is not skin
+SEGMENT_ITERATIONS = 10  # segment: non-rigid ICP iterations (30 label the same to within 0.3 % IoU)

@@ -35,7 +35,7 @@ from facecli.formats.dataset import LANDMARK_SUFFIXES, SCAN_SUFFIXES
 SETS = ("NAMES", "MARKED", "AUTO_NAMES", "ANNOTATED", "CONSENSUS_NAMES")
 
 # make's option variables (stage option strings; `facecli build --register-opts` …), in order
-OPTION_VARS = ("CLEAN_OPTS", "ANNOTATE_OPTS", "AUTO_OPTS", "REGISTER_OPTS", "PRUNE_OPTS",
+OPTION_VARS = ("CLEAN_OPTS", "ANNOTATE_OPTS", "SEGMENT_OPTS", "AUTO_OPTS", "REGISTER_OPTS", "PRUNE_OPTS",
                "TEXWARP_OPTS", "ALIGN_OPTS", "PCA_OPTS", "EVALUATE_OPTS")
 
 CONSENSUS_SCANS = 0  # make's CONSENSUS_SCANS default: the template's manual landmarks
@@ -163,6 +163,7 @@ def fixed(name):
 
 
 CLEAN, LANDMARKS, FULL = scan_file("clean"), scan_file("landmarks"), scan_file("full")
+SEGMENT = scan_file("segment")
 REGISTERED, TEXTURE = scan_file("registered"), scan_file("texture")
 TEMPLATE_SCAN, TEMPLATE_MARKS = template_file("clean"), template_file("landmarks")
 PRUNED, PRUNED_MARKS, MODEL, ALIGNED = (fixed(p) for p in ("template", "template_landmarks",
@@ -184,6 +185,17 @@ PLAN = (
     Stage("annotate-import", ("annotate-import", Source("landmarks"), "--mesh", CLEAN, "-o",
                               LANDMARKS, Opts("ANNOTATE_OPTS")),
           (Source("landmarks"), CLEAN), (LANDMARKS,), "MARKED", ("ANNOTATE_OPTS",)),
+    # every scan's face found from the template: each vertex labelled face, hair, other
+    # skin or clothing (a scan with a landmark file placed by it, one without by a search)
+    Stage("segment", ("segment", CLEAN, "--template", TEMPLATE_SCAN, "--template-landmarks",
+                      TEMPLATE_MARKS, "--landmarks", LANDMARKS, "-o", SEGMENT,
+                      Opts("SEGMENT_OPTS")),
+          (CLEAN, TEMPLATE_SCAN, TEMPLATE_MARKS, LANDMARKS), (SEGMENT,), "MARKED",
+          ("SEGMENT_OPTS", "TEMPLATE")),
+    Stage("segment-auto", ("segment", CLEAN, "--template", TEMPLATE_SCAN, "--template-landmarks",
+                           TEMPLATE_MARKS, "-o", SEGMENT, Opts("SEGMENT_OPTS")),
+          (CLEAN, TEMPLATE_SCAN, TEMPLATE_MARKS), (SEGMENT,), "AUTO_NAMES",
+          ("SEGMENT_OPTS", "TEMPLATE"), when="auto"),
     # scans without a landmark file: where the template and every annotated scan put the nine
     # landmarks on the template, then each such scan's own from a registration without them
     Stage("landmark-prior", ("landmark-prior", TEMPLATE_SCAN, TEMPLATE_MARKS,
@@ -191,8 +203,9 @@ PLAN = (
           (TEMPLATE_SCAN, TEMPLATE_MARKS, Each("ANNOTATED", (CLEAN, LANDMARKS))), (PRIOR,),
           options=("TEMPLATE",), keep=fixed("landmark_prior_ran"), when="auto"),
     Stage("landmark-auto", ("landmark-auto", CLEAN, "--template", TEMPLATE_SCAN, "--prior", PRIOR,
-                            "-o", LANDMARKS, Opts("AUTO_OPTS")),
-          (CLEAN, TEMPLATE_SCAN, PRIOR), (LANDMARKS,), "AUTO_NAMES", ("AUTO_OPTS", "TEMPLATE")),
+                            "--segment", SEGMENT, "-o", LANDMARKS, Opts("AUTO_OPTS")),
+          (CLEAN, TEMPLATE_SCAN, PRIOR, SEGMENT), (LANDMARKS,), "AUTO_NAMES",
+          ("AUTO_OPTS", "TEMPLATE")),
     # with CONSENSUS_SCANS: a first pass registers those scans from the template's manual
     # landmarks; landmark-consensus puts the template's where those scans' own lie on it
     Stage("first", ("register", TEMPLATE_SCAN, TEMPLATE_MARKS, CLEAN, LANDMARKS, "-o",
@@ -207,10 +220,11 @@ PLAN = (
           when="consensus"),
     # every scan against the full (cleaned) template, refined unless REGISTER_OPTS sets --refine
     # (the template onto itself from its own landmarks on both sides: the identity)
+    # (onto the scan's segment: its face and the other skin near it; a cropped scan is not cut)
     Stage("register", ("register", TEMPLATE_SCAN, TEMPLATE_LM, CLEAN,
-                       IfTemplate(TEMPLATE_LM, LANDMARKS), "-o", FULL, REFINE,
-                       Opts("REGISTER_OPTS")),
-          (TEMPLATE_SCAN, TEMPLATE_LM, CLEAN, LANDMARKS), (FULL,), "NAMES",
+                       IfTemplate(TEMPLATE_LM, LANDMARKS), "--segment", SEGMENT, "-o", FULL,
+                       REFINE, Opts("REGISTER_OPTS")),
+          (TEMPLATE_SCAN, TEMPLATE_LM, CLEAN, LANDMARKS, SEGMENT), (FULL,), "NAMES",
           ("REGISTER_OPTS", "TEMPLATE", "CONSENSUS_SCANS")),
     # the template cut to what every registration covers, and beside it its texture space
     Stage("prune", ("prune", Each("NAMES", (FULL,)), "--template", TEMPLATE_SCAN,
