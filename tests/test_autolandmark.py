@@ -286,12 +286,15 @@ def test_make_finds_the_landmarks_of_scans_without_a_landmark_file(tmp_path):
     its registration); without the template's landmark file make refuses, naming the problem."""
     import subprocess
 
+    import shutil
+
     data = tmp_path / "data"
     (data / "landmarks").mkdir(parents=True)
-    (data / "scans").symlink_to(SAMPLE / "scans")
+    # copies: check-data refuses files that resolve outside the dataset (symlinks out of it)
+    shutil.copytree(SAMPLE / "scans", data / "scans")
     (data / "template.txt").write_text("face01\n")
     for n in ("face01", "face02"):
-        (data / "landmarks" / f"{n}.pp").symlink_to(SAMPLE / "landmarks" / f"{n}.pp")
+        shutil.copy(SAMPLE / "landmarks" / f"{n}.pp", data / "landmarks" / f"{n}.pp")
     out = tmp_path / "out"
     r = subprocess.run(["make", "-n", "all", f"DATA={data}", f"OUT={out}"], cwd=ROOT,
                        capture_output=True, text=True)
