@@ -284,9 +284,8 @@ def test_make_finds_the_landmarks_of_scans_without_a_landmark_file(tmp_path):
     """sample_data with only face01 (the template) and face02 annotated: make plans one
     landmark-prior over both and a landmark-auto for each of the 13 others (face03's then feed
     its registration); without the template's landmark file make refuses, naming the problem."""
-    import subprocess
-
     import shutil
+    import subprocess
 
     data = tmp_path / "data"
     (data / "landmarks").mkdir(parents=True)
