@@ -312,8 +312,9 @@ def segment(scan, template, template_landmarks, landmarks_path, output, near, sk
         out = {"label": np.zeros(len(target.vertices), np.uint8), "fit": float("nan"),
                "coloured": target.colors is not None or target.texture is not None}
     label = out["label"].astype(np.uint8)
-    mesh = Mesh(target.vertices, target.faces, uv=target.uv, colors=target.colors,
-                props={"label": label})
+    # no texture coordinates: the texture stays beside clean/NAME.ply (a PLY naming a texture
+    # in another folder would not open in MeshLab, nor pass facecli's own texture rule)
+    mesh = Mesh(target.vertices, target.faces, colors=target.colors, props={"label": label})
     prov = record("segment", {"near": near, "skin_sigma": skin_sigma, "iterations": iterations},
                   [scan, template, template_landmarks, *([landmarks_path] if lm else [])],
                   [provenance_of(target), provenance_of(tmesh), tl["provenance"],
