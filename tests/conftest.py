@@ -420,11 +420,18 @@ SLOW_TESTS = frozenset({
     "test_annotation_checks.py::test_left_right_swap_is_suggested_only_for_a_true_mirror_relabelling",
     "test_scale.py::test_pca_peak_memory_does_not_grow_with_the_number_of_faces",
     "test_evaluate_scale.py::test_memory_does_not_grow_with_the_number_of_examples",
+    # measured 2-9 s each (make test-fast took 148 s of CPU with them, 78 s wall)
+    "test_hostile_scans.py::test_a_tiny_texture_warps_to_its_colour",
+    "test_simulate_raw.py::test_simulate_raw_from_the_command_line",
+    "test_fit.py::test_bad_inputs_get_one_line_and_a_non_zero_exit",
+    "test_figure_framing.py::test_render_mesh_draws_a_vertex_coloured_scan_in_its_own_colours",
 })
 # module -> fixtures whose setup takes several seconds: every test using one is slow
 SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_register_invariance.py": {"pair"},
                  "test_refine.py": {"pair"},
-                 "test_export.py": {"small"}}
+                 "test_export.py": {"small"},
+                 # three raw busts simulated, cleaned and segmented: 19 s of setup, 5 s tests
+                 "test_segment.py": {"busts"}, "test_simulate_raw.py": {"raw"}}
 
 
 def is_slow(item):
