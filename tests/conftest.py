@@ -164,6 +164,18 @@ def made_once(tmp_path_factory, name, create):
 
 
 @pytest.fixture(scope="session")
+def raw_busts(tmp_path_factory):
+    """(folder, names) of four simulated scans, once per run (shared by the workers): the
+    cropped, annotated template and three raw head-and-shoulders busts (`simulate --raw`, seed
+    11). Read only: a test that writes beside them copies the folder first."""
+    from facecli.synthetic.scans import simulate_dataset
+
+    folder = made_once(tmp_path_factory, "raw_busts", lambda out: simulate_dataset(
+        out, n_scans=4, seed=11, n_vertices=12000, tex_size=(200, 100), raw=True))
+    return folder, sorted(p.stem for p in (folder / "scans").glob("*.ply"))
+
+
+@pytest.fixture(scope="session")
 def sample_build(tmp_path_factory):
     """`make all` on sample_data into a temporary OUT (once per run, shared by the workers)."""
     if not (SAMPLE / "scans").is_dir():

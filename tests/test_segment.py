@@ -10,22 +10,24 @@ from facecli.formats.mesh import read_mesh, write_ply
 from facecli.geometry.closest import interpolate
 from facecli.stages.clean import clean_scan
 from facecli.stages.segment import CLOTH, FACE, HAIR, segment
-from facecli.synthetic.scans import _SourceGrid, simulate_dataset
+from facecli.synthetic.groundtruth import load_gt, sidecar_path
+from facecli.synthetic.scans import _SourceGrid
 
 from conftest import run_cli
 
 
 def _gt(out, name):
-    with np.load(out / "gt" / f"{name}_gt.npz", allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    return load_gt(sidecar_path(out, name), required=())
 
 
 @pytest.fixture(scope="module")
-def busts(tmp_path_factory):
+def busts(tmp_path_factory, raw_busts):
     """Three raw busts and the cropped template, cleaned, segmented; with their true labels."""
-    out = tmp_path_factory.mktemp("busts")
-    names = simulate_dataset(out, n_scans=4, seed=11, n_vertices=12000, tex_size=(200, 100),
-                             raw=True)
+    import shutil
+
+    shared, names = raw_busts
+    out = tmp_path_factory.mktemp("busts") / "data"
+    shutil.copytree(shared, out)  # the fixture writes the cleaned scans beside them
     template = clean_scan(read_mesh(out / "scans" / f"{names[0]}.ply"))[0]
     lm = read_landmarks(out / "landmarks" / f"{names[0]}.pp")
     lm = np.asarray(list(lm.values()) if isinstance(lm, dict) else lm, np.float64)

@@ -10,22 +10,20 @@ from scipy.spatial import cKDTree
 from facecli.formats.landmarks import read_landmarks
 from facecli.formats.mesh import read_mesh
 from facecli.geometry.closest import closest_points, interpolate
+from facecli.synthetic.groundtruth import load_gt, sidecar_path
 from facecli.synthetic.raw import CLOTH, FACE, HAIR, SKIN
-from facecli.synthetic.scans import _SourceGrid, simulate_dataset
+from facecli.synthetic.scans import _SourceGrid
 
 from conftest import run_cli
 
 
 def _gt(out, name):
-    with np.load(out / "gt" / f"{name}_gt.npz", allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    return load_gt(sidecar_path(out, name), required=())
 
 
 @pytest.fixture(scope="module")
-def raw(tmp_path_factory):
-    out = tmp_path_factory.mktemp("raw")
-    return out, simulate_dataset(out, n_scans=4, seed=11, n_vertices=12000, tex_size=(200, 100),
-                                 raw=True)
+def raw(raw_busts):
+    return raw_busts
 
 
 def test_only_the_template_is_cropped_and_annotated(raw):
@@ -114,3 +112,15 @@ def test_simulate_raw_from_the_command_line(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "1 raw" in res.stdout + res.stderr
     assert "raw_label" in _gt(tmp_path / "d", "face02")
+
+
+def test_a_raw_scans_sidecar_is_usable_ground_truth(raw):
+    """Vertices off the face domain (scan_src_tri -1) are what a raw sidecar holds, not damage:
+    evaluate measures a raw build's correspondence (gt_problem called every raw sidecar
+    unusable: barycentric rows of zeros, index -1)."""
+    from facecli.synthetic.groundtruth import GT_KEYS
+
+    out, names = raw
+    for name in names[1:]:
+        gt = load_gt(sidecar_path(out, name))  # raises ValueError naming the problem
+        assert set(GT_KEYS) <= set(gt) and (gt["scan_src_tri"] < 0).any()

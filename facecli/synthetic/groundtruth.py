@@ -44,7 +44,9 @@ BARY_TOLERANCE = 1e-3  # the sidecars store them as float32
 
 def gt_problem(gt):
     """What makes a sidecar's GT_KEYS arrays unusable for correspondence_error (wrong shapes or
-    types, NaN or infinite numbers, indices out of range), or None."""
+    types, NaN or infinite numbers, indices out of range), or None. A scan vertex off the
+    source surface (a raw scan's scalp, neck or clothing: `simulate --raw`) has scan_src_tri
+    -1, and its barycentric row is not read."""
     V, F = gt["gt_vertices_posed"], gt["src_triangles"]
     tri, bary = gt["scan_src_tri"], gt["scan_src_bary"]
     for name, a, kind, cols in (("gt_vertices_posed", V, "fiu", 3), ("src_triangles", F, "iu", 3),
@@ -58,15 +60,16 @@ def gt_problem(gt):
             return f"'{name}' holds NaN or infinite numbers"
     if np.abs(V).max() > MAX_COORDINATE_MM:
         return f"'gt_vertices_posed' holds coordinates beyond ±{MAX_COORDINATE_MM:g} mm"
-    if (bary < -BARY_TOLERANCE).any() or (bary > 1 + BARY_TOLERANCE).any() or \
-            (np.abs(bary.sum(1) - 1) > BARY_TOLERANCE).any():
-        return "'scan_src_bary' holds barycentric coordinates that are not a point of a triangle"
-    for name, a, n, of in (("src_triangles", F, len(V), "gt_vertices_posed"),
-                           ("scan_src_tri", tri, len(F), "src_triangles")):
-        if a.min() < 0 or a.max() >= n:
-            return f"'{name}' holds indices out of range (0..{n - 1}, the rows of '{of}')"
     if len(bary) != len(tri):
         return f"'scan_src_bary' has {len(bary)} rows, 'scan_src_tri' {len(tri)}"
+    on = bary[tri >= 0]  # the rows of vertices on the source surface
+    if (on < -BARY_TOLERANCE).any() or (on > 1 + BARY_TOLERANCE).any() or \
+            (np.abs(on.sum(1) - 1) > BARY_TOLERANCE).any():
+        return "'scan_src_bary' holds barycentric coordinates that are not a point of a triangle"
+    for name, a, lo, n, of in (("src_triangles", F, 0, len(V), "gt_vertices_posed"),
+                               ("scan_src_tri", tri, -1, len(F), "src_triangles")):
+        if a.min() < lo or a.max() >= n:
+            return f"'{name}' holds indices out of range ({lo}..{n - 1}, the rows of '{of}')"
     return None
 
 
