@@ -58,14 +58,16 @@ def stage(func=None, *, atomic=True):
         from facecli.formats.atomic import all_or_nothing
 
         start = time.perf_counter()
-        name = _command_name(func)
+        words = _command_words(click.get_current_context(silent=True))
+        name = " ".join(["facecli", *words]) if words else \
+            f"facecli {func.__name__.replace('_', '-')}"
         from facecli import hints
 
         hints.running[0] = name.split()[1] if len(name.split()) > 1 else None
         _quiet[0] = quiet
         _ran[0] = True
         group = all_or_nothing() if atomic else contextlib.nullcontext()
-        if _one_thread(click.get_current_context(silent=True)):
+        if _one_thread(words):
             from facecli.blas import one_blas_thread
 
             group = _both(group, one_blas_thread())
@@ -113,17 +115,13 @@ def stage(func=None, *, atomic=True):
     return wrapper
 
 
-def _one_thread(ctx):
-    """Whether the command of click context `ctx` (None: not run by click) is one of
-    facecli.cli.ONE_THREAD_COMMANDS: the names from the group down to it."""
+def _one_thread(words):
+    """Whether the command of `words` (_command_words; () when not run by click) is one of
+    facecli.cli.ONE_THREAD_COMMANDS."""
     from facecli.blas import one_thread_command
     from facecli.cli import ONE_THREAD_COMMANDS
 
-    words = []
-    while ctx is not None and ctx.parent is not None:
-        words.append(ctx.info_name)
-        ctx = ctx.parent
-    return bool(words) and one_thread_command(words[::-1], ONE_THREAD_COMMANDS)
+    return bool(words) and one_thread_command(words, ONE_THREAD_COMMANDS)
 
 
 @contextlib.contextmanager
@@ -132,15 +130,15 @@ def _both(first, second):
         yield
 
 
-def _command_name(func):
-    """'facecli STAGE' (or 'facecli GROUP STAGE') as the user typed it, for error lines."""
-    ctx = click.get_current_context(silent=True)
+def _command_words(ctx):
+    """The command of click context `ctx` as the user typed it after `facecli`: ('STAGE',) or
+    ('GROUP', 'STAGE'); () without a context (None) or at the group itself. Error lines name
+    it, and it says whether the command runs with one thread."""
     names = []
     while ctx is not None and ctx.parent is not None:
         names.append(ctx.info_name)
         ctx = ctx.parent
-    return " ".join(["facecli", *reversed(names)]) if names else \
-        f"facecli {func.__name__.replace('_', '-')}"
+    return tuple(reversed(names))
 
 
 def _one_line(e):
