@@ -24,3 +24,4 @@ MAX_CONFIDENCE_MM = 5.0  # landmark-auto: a landmark less sure than this is an e
 SEGMENT_NEAR_MM = 4.0  # segment: a scan vertex this near the registered template may be face
 SEGMENT_SKIN_SIGMA = 4.0  # segment: a colour this many (Mahalanobis) sds from the skin model is not skin
 SEGMENT_ITERATIONS = 10  # segment: non-rigid ICP iterations (30 label the same to within 0.3 % IoU)
+SEGMENT_LANDMARK_ITERATIONS = 0  # segment --landmarks: none (affine placement by the landmarks: face IoU 0.950 against 0.954 with 10, on raw busts)

@@ -51,7 +51,7 @@ def busts(tmp_path_factory, raw_busts):
         over[on] = cKDTree(tq).query(q[on])[0] < 1.0
         res[name] = {"truth": gt["raw_label"][ix], "true_pos": gt["raw_true_posed"][ix],
                      "landmarks": gt["landmarks_gt_posed"], "hair_over_face": over,
-                     "out": segment(template, lm, scan)}
+                     "out": segment(template, lm, scan), "scan": scan, "template": (template, lm)}
     return out, names, res
 
 
@@ -64,6 +64,23 @@ def test_face_labels_reach_the_issues_iou(busts):
     _, _, res = busts
     iou = [_iou(r["out"]["label"] == FACE, r["truth"] == FACE) for r in res.values()]
     assert np.mean(iou) >= 0.95 and min(iou) >= 0.90, iou
+
+
+def test_landmark_placed_segments_find_the_face_without_the_non_rigid_fit(busts):
+    """With the scan's own landmarks (1 mm annotation noise) the template is placed by them and
+    the affine fit alone (segment --landmarks' default: SEGMENT_LANDMARK_ITERATIONS): the face
+    labels as well as the search over orientations and the non-rigid fit label it."""
+    from facecli.limits import SEGMENT_LANDMARK_ITERATIONS
+
+    _, _, res = busts
+    rng = np.random.default_rng(3)
+    iou = []
+    for r in res.values():
+        noisy = r["landmarks"] + rng.normal(0, 1.0, (9, 3))
+        out = segment(*r["template"], r["scan"], landmarks=noisy,
+                      iterations=SEGMENT_LANDMARK_ITERATIONS)
+        iou.append(_iou(out["label"] == FACE, r["truth"] == FACE))
+    assert np.mean(iou) >= 0.94 and min(iou) >= 0.88, iou
 
 
 def test_true_face_near_a_landmark_is_face(busts):

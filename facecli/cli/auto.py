@@ -13,6 +13,7 @@ from facecli.limits import (
     AUTO_ITERATIONS,
     MAX_CONFIDENCE_MM,
     SEGMENT_ITERATIONS,
+    SEGMENT_LANDMARK_ITERATIONS,
     SEGMENT_NEAR_MM,
     SEGMENT_SKIN_SIGMA,
 )
@@ -279,8 +280,10 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
               help="A vertex this near (mm) the registered template may be face.")
 @click.option("--skin-sigma", default=SEGMENT_SKIN_SIGMA, show_default=True, type=opt.Finite(0, lo_open=True),
               help="A colour this many standard deviations from the face's skin is not skin.")
-@click.option("--iterations", default=SEGMENT_ITERATIONS, show_default=True,
-              type=click.IntRange(1, 500), help="Non-rigid ICP iterations of the registration.")
+@click.option("--iterations", type=click.IntRange(0, 500),
+              help=f"Non-rigid ICP iterations of the registration (default: {SEGMENT_ITERATIONS}; "
+                   f"{SEGMENT_LANDMARK_ITERATIONS} with --landmarks, whose placement and affine "
+                   "fit find the face well enough for register, which moves the template on).")
 @stage
 def segment(scan, template, template_landmarks, landmarks_path, output, near, skin_sigma,
             iterations):
@@ -301,6 +304,8 @@ def segment(scan, template, template_landmarks, landmarks_path, output, near, sk
     tmesh, tl, _ = _template(template, template_landmarks)
     target = read_scan(scan)
     lm = read_landmark_json(landmarks_path) if landmarks_path else None
+    if iterations is None:
+        iterations = SEGMENT_ITERATIONS if lm is None else SEGMENT_LANDMARK_ITERATIONS
     try:
         out = seg.segment(tmesh, tl["points"], target, near=near, skin_sigma=skin_sigma,
                           iterations=iterations, landmarks=None if lm is None else lm["points"])

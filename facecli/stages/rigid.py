@@ -15,7 +15,7 @@ import itertools
 import numpy as np
 
 from facecli.geometry import meshops
-from facecli.geometry.closest import closest_points
+from facecli.geometry.closest import NearVertexSearch
 from facecli.geometry.procrustes import rigid_fit
 
 # robust residual: distances are capped here, and template points without a partner (beyond the
@@ -238,7 +238,7 @@ def face_region(target_vertices, target_faces, placed_vertices, placed_faces, ma
     """
     V = np.asarray(target_vertices, np.float64)
     F = np.asarray(target_faces, np.int64)
-    d = closest_points(placed_vertices, placed_faces, V)[0]
+    d = NearVertexSearch(placed_faces, len(placed_vertices))(placed_vertices, V)[0]
     keep = (d <= margin)[F].all(1)
     if not keep.any():
         return keep
@@ -262,15 +262,17 @@ def _plane_fit(P1, C, N, point_weight=POINT_WEIGHT):
     P1 (k, 4) homogeneous points, C (k, 3) partners, N (k, 3) their unit normals. The
     point-to-plane term lets the template slide along the surface (no pull towards the
     target's interior at its border); the small point-to-point term w keeps it determined."""
-    k = len(P1)
-    plane = (P1[:, :, None] * N[:, None, :]).reshape(k, 12)
-    rhs = (N * C).sum(1)
-    point = np.zeros((3 * k, 12))
-    for j in range(3):
-        point[j::3, j::3] = P1 * point_weight
-    A = np.vstack([plane, point])
-    y = np.concatenate([rhs, (C * point_weight).ravel()])
-    return np.linalg.lstsq(A, y, rcond=None)[0].reshape(4, 3)
+    # the normal equations (12 x 12) of the stacked least-squares problem, the points centred
+    # (their mean mu) to keep them well conditioned: X = (P - mu) A' + b', M = [A'; b' - mu A']
+    mu = P1[:, :3].mean(0)
+    Q = np.c_[P1[:, :3] - mu, np.ones(len(P1))]
+    plane = (Q[:, :, None] * N[:, None, :]).reshape(len(Q), 12)
+    w2 = point_weight ** 2
+    lhs = plane.T @ plane + w2 * np.kron(Q.T @ Q, np.eye(3))
+    rhs = plane.T @ (N * C).sum(1) + w2 * (Q.T @ C).ravel()
+    M = np.linalg.solve(lhs, rhs).reshape(4, 3)
+    M[3] -= mu @ M[:3]
+    return M
 
 
 def _bounded(A):

@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import connected_components
 
 from facecli.errors import InputError
 from facecli.geometry import meshops
-from facecli.geometry.closest import closest_points, interpolate
+from facecli.geometry.closest import NearVertexSearch, interpolate
 from facecli.geometry.procrustes import rigid_fit
 from facecli.limits import SEGMENT_ITERATIONS, SEGMENT_NEAR_MM, SEGMENT_SKIN_SIGMA
 from facecli.stages import autolandmark, rigid
@@ -70,7 +70,8 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
                          f"at most {max_fit:g}): no face found")
     X = reg["vertices"]
     V = scan.vertices
-    d, tri, _, bary = closest_points(X, TF, V)
+    near_template = NearVertexSearch(TF, len(TV))
+    d, tri, _, bary = near_template(X, V)
     where = meshops.point_boundary_label(TF, t_labels, tri, bary)
     tol = max(near, NEAR_FIT * reg["fit"])
     face = (d <= tol) & ((where != meshops.OUTER_BORDER) | (d <= border))
@@ -78,7 +79,7 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
 
     # the template's frame on the scan: up (chin -> nose bridge), the eyes' and the chin's height
     lm_t = np.asarray(template_landmarks, np.float64)
-    lm = _through(TV, TF, X, lm_t)
+    lm = _through(near_template, TV, TF, X, lm_t)
     up = lm[6] - lm[0]
     up /= np.linalg.norm(up)
     height = (V - lm[6]) @ up                    # above the nose bridge
@@ -122,7 +123,7 @@ def place(TV, TF, t_labels, scan, iterations=ITERATIONS, start=None):
     cut to their face region (rigid.face_region) and fitted by the affine ICP; the one whose
     affine fit is best (its size within SCALE_RANGE of the template's: a fit that shrinks the
     template onto a patch is no face) wins, and register.refine_warp moves the template onto
-    its region. On a raw bust the rigid residual alone misleads (the forehead under hair, look-
+    its region (with iterations > 0). On a raw bust the rigid residual alone misleads (the forehead under hair, look-
     alike patches of the head); the affine fit of the whole face does not.
 
     Returns a dict: vertices (t, 3), fit (mm, the winner's affine residual), region (r,) bool
@@ -166,8 +167,10 @@ def place(TV, TF, t_labels, scan, iterations=ITERATIONS, start=None):
     if best is None:
         raise InputError("the template fits the scan nowhere: no face found")
     face, fl = best["face"], best["fl"]
-    X = refine_warp(TV @ best["A"].T + best["b"], TF, t_labels, face, fl,
-                    surface_tree(face.vertices, face.faces), iterations)
+    X = TV @ best["A"].T + best["b"]
+    if iterations:
+        X = refine_warp(X, TF, t_labels, face, fl, surface_tree(face.vertices, face.faces),
+                        iterations)
     return {"vertices": X, "fit": best["fit"], "region": best["region"], "pose": pose,
             "tried": tried}
 
@@ -205,9 +208,10 @@ def summary(label):
     return n, ", ".join(parts)
 
 
-def _through(TV, TF, X, points):
-    """Points (k, 3) on the template (TV, TF), carried to the scan by its registration X."""
-    _, tri, _, bary = closest_points(TV, TF, points)
+def _through(search, TV, TF, X, points):
+    """Points (k, 3) on the template (TV, TF), carried to the scan by its registration X
+    (search: a NearVertexSearch of TF)."""
+    _, tri, _, bary = search(TV, points)
     return interpolate(X, TF, tri, bary)
 
 
