@@ -109,10 +109,10 @@ class Target:
     surface, not on its border (p,) bool, prepared for repeated nearest-point queries."""
 
     def __init__(self, points, normals, inside):
-        from scipy.spatial import cKDTree
+        from facecli._imports import kdtree_class
 
         self.V, self.normals, self.inside = points, normals, inside
-        self.tree = cKDTree(points)
+        self.tree = kdtree_class()(points)
 
     @classmethod
     def of_mesh(cls, vertices, faces, labels=None, spacing=None):

@@ -218,12 +218,12 @@ def _through(search, TV, TF, X, points):
 def _inside_distance(V, F, labels):
     """Each vertex's distance (n,) mm to the mesh's outer border (straight line, nearest border
     vertex)."""
-    from scipy.spatial import cKDTree
+    from facecli._imports import kdtree_class
 
     border = labels == meshops.OUTER_BORDER
     if not border.any():
         return np.full(len(V), np.inf)
-    return cKDTree(V[border]).query(V)[0]
+    return kdtree_class()(V[border]).query(V)[0]
 
 
 def _unlike(C, core, sigma):
@@ -288,8 +288,7 @@ def cut_to_face(mesh, label, margin=MARGIN_MM):
     face-cropped scan goes on exactly as it came. The cut mesh keeps the vertices' texture
     coordinates, colours and texture; its `boundary` labels are its own.
     """
-    from scipy.spatial import cKDTree
-
+    from facecli._imports import kdtree_class
     from facecli.formats.mesh import Mesh
 
     label = np.asarray(label)
@@ -302,7 +301,7 @@ def cut_to_face(mesh, label, margin=MARGIN_MM):
     near = np.zeros(len(V), bool)
     skin = np.flatnonzero(label == SKIN)
     if len(skin):
-        near[skin] = cKDTree(V[face]).query(V[skin], distance_upper_bound=margin)[0] <= margin
+        near[skin] = kdtree_class()(V[face]).query(V[skin], distance_upper_bound=margin)[0] <= margin
     keep_v = face | near
     keep = keep_v[F].all(1)
     if keep.all():
