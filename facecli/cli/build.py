@@ -62,14 +62,18 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
     """
     import uuid
 
+    from facecli import cluster
     from facecli.formats.dataset import check_dataset
 
+    # the scheduler first, before distributed is imported (a second): a scheduler file that is
+    # missing or not a scheduler's, or an address where nothing listens, is one line at once
+    address = _scheduler_address(scheduler)
     try:
         from distributed import Client, LocalCluster
     except ModuleNotFoundError:
         raise FaceCliError("facecli build needs dask.distributed: pip install "
                            "'dask[distributed]'") from None
-    from facecli import cluster, plan
+    from facecli import plan
 
     data, out = data.resolve(), out.resolve()
     if out == data or data in out.parents or out in data.parents:
@@ -99,7 +103,7 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
             click.echo(shlex.join(["facecli", *t.args]))
         return None
     with _quiet_dask_logs():
-        client, local = _connect(scheduler, workers, Client, LocalCluster)
+        client, local = _connect(address, scheduler, workers, Client, LocalCluster)
 
         def progress(res, done, total):
             if res["code"] == 0:
@@ -141,22 +145,31 @@ def _quiet_dask_logs():
             logging.getLogger(n).setLevel(level)
 
 
-def _connect(scheduler, workers, Client, LocalCluster):
-    """(client, local cluster or None) for --scheduler (an address, or a scheduler JSON file)
-    or a local cluster of `workers` processes."""
-    import os
-
+def _scheduler_address(scheduler):
+    """The address of --scheduler (an address, or the JSON file of `dask scheduler
+    --scheduler-file`), checked to listen (cluster.probe); None for a local cluster."""
     from facecli import cluster
+
+    if not scheduler:
+        return None
+    address = cluster.scheduler_address(scheduler) if scheduler.endswith(".json") else scheduler
+    try:
+        cluster.probe(address, scheduler if address != scheduler else None)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise FaceCliError(f"cannot reach the Dask scheduler {scheduler}: "
+                           f"{' '.join(str(e).split())}") from None
+    return address
+
+
+def _connect(address, scheduler, workers, Client, LocalCluster):
+    """(client, local cluster or None) for the scheduler at `address` (_scheduler_address of
+    --scheduler `scheduler`) or a local cluster of `workers` processes."""
+    import os
 
     local = None
     try:
-        if scheduler and scheduler.endswith(".json"):  # dask scheduler --scheduler-file
-            address = cluster.scheduler_address(scheduler)
-            cluster.probe(address, scheduler)
+        if address:
             client = Client(address, timeout="30s")
-        elif scheduler:
-            cluster.probe(scheduler)
-            client = Client(scheduler, timeout="30s")
         else:
             local = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                  processes=True, host="127.0.0.1", dashboard_address=None,
