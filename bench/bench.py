@@ -6,8 +6,9 @@ CPU is the child's user + system time and peak memory its ru_maxrss (os.wait4), 
 hold on a busy machine better than wall time does. Per-scan stages run on --scans scans and
 report the median (peak: the largest); the per-scan chain is the sum of the stages make runs
 for one scan (the plan's per-scan stages, facecli.plan: clean, the landmarks, register, crop,
-texwarp, the registration figure); the warm-process row runs the same commands for every scan
-in ONE child process,
+texwarp, the registration figure), and a second row leaves out segment and the figure (clean →
+landmarks → register → crop → texwarp, the chain as it was before segmentation joined the
+plan); the warm-process rows run the same commands for every scan in ONE child process,
 through facecli.cli.runner.run_command, as `facecli build`'s Dask workers do: imports are paid on
 the first scan, and the row is the median CPU per scan of the chain over the other scans (CPU:
 the child's time.process_time() around each scan's chain; peak: the child's ru_maxrss). The
@@ -135,6 +136,9 @@ def _first_scan(data, template):
     return next(n for n in check_dataset(data, template)["names"] if n != template)
 
 
+CORE = ("clean", "annotate-import", "landmark-auto", "register", "crop", "texwarp")
+
+
 def chain(per_scan, auto=False, stages=None):
     """The rows of the per-scan chain make runs for one scan (the per-scan stages of the plan
     `stages`, default facecli.plan.PLAN, in order; auto: landmark-auto for annotate-import)."""
@@ -145,26 +149,28 @@ def chain(per_scan, auto=False, stages=None):
 
 
 # the child of warm_chain: reads [[argv after `facecli`, ...] per scan] as JSON on stdin, runs
-# each scan's chain through facecli.cli.runner.run_command and prints [[wall s, CPU s] per scan]
+# each scan's chain through facecli.cli.runner.run_command and prints [[[wall s, CPU s] per
+# command] per scan]
 WARM = """
 import json, resource, sys, time
 from facecli.cli.runner import run_command
 times = []
 for chain in json.load(sys.stdin):
-    wall, cpu = time.perf_counter(), time.process_time()
+    times.append([])
     for args in chain:
+        wall, cpu = time.perf_counter(), time.process_time()
         res = run_command(args)
         if res["code"] != 0:
             sys.exit("facecli " + " ".join(args) + " failed:\\n" + res["stderr"])
-    times.append([time.perf_counter() - wall, time.process_time() - cpu])
+        times[-1].append([time.perf_counter() - wall, time.process_time() - cpu])
 print(json.dumps({"times": times, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
 """
 
 
 def warm_chain(chains):
     """Run the per-scan chains (a list, one per scan, of argv lists after `facecli`) in one
-    child process, as a `facecli build` worker runs them. Returns (wall s, CPU s) per scan and
-    the child's peak RSS MiB."""
+    child process, as a `facecli build` worker runs them. Returns [[wall s, CPU s] per command]
+    per scan and the child's peak RSS MiB."""
     import json
 
     res = subprocess.run([VENV / "python", "-c", WARM], input=json.dumps(
@@ -216,14 +222,24 @@ def main():
             rows.append((f"per-scan chain ({'landmark-auto' if auto else 'annotate-import'})",
                          "per scan", sum(c[0] for c in steps), sum(c[1] for c in steps),
                          max(c[2] for c in steps)))
+        # clean -> landmarks -> register -> crop -> texwarp (no segment, no registration figure)
+        core = [k for k in chain(per_scan) if k in CORE]
+        steps = [per[s] for s in core]
+        rows.append(("per-scan chain without segment and figure", "per scan",
+                     sum(c[0] for c in steps), sum(c[1] for c in steps), max(c[2] for c in steps)))
         # the same chain (annotate-import) for every scan in one warm process; the first scan
         # pays the imports and is left out
-        times, peak = warm_chain([[per_scan[s](n)[1:] for s in chain(per_scan)] for n in names])
-        if len(times) > 1:
-            rows.append(("per-scan chain in one warm process (as facecli build's workers run it)",
-                         f"per scan, {len(times) - 1} warm", statistics.median(t[0] for t in times[1:]),
-                         statistics.median(t[1] for t in times[1:]), peak))
-        first_warm = times[0][1]
+        keys = chain(per_scan)
+        times, peak = warm_chain([[per_scan[s](n)[1:] for s in keys] for n in names])
+        for what, subset in (("", keys), (" without segment and figure", core)):
+            if len(times) < 2:
+                break
+            pick = [keys.index(k) for k in subset]
+            warm = [[sum(t[i][j] for i in pick) for j in range(2)] for t in times[1:]]
+            rows.append((f"per-scan chain{what} in one warm process (as facecli build's workers "
+                         "run it)", f"per scan, {len(warm)} warm", statistics.median(t[0] for t in warm),
+                         statistics.median(t[1] for t in warm), peak))
+        first_warm = sum(t[1] for t in times[0])
         all_reg = sorted((out / "registered").glob("*.ply"))
         whole = {
             "prune": [fc, "prune", *sorted((out / "full").glob("*.ply")), "--template", tpl,
