@@ -38,6 +38,18 @@ def run_cli(*args, cwd=None, env=None):
                           capture_output=True, text=True)
 
 
+def run_in_process(*args):
+    """`facecli ARGS` in this process, as `facecli build`'s workers run a command
+    (cli.runner.run_command: the same click command, error lines and exit codes): a
+    CompletedProcess (text; stderr only). For families of bad inputs to one command, whose
+    subprocesses would each pay the command's imports (formulaic, dask: a second): the first
+    case of a family goes through run_cli, a real process, the others through this."""
+    from facecli.cli.runner import run_command
+
+    res = run_command([str(a) for a in args])
+    return subprocess.CompletedProcess(res["args"], res["code"], "", res["stderr"])
+
+
 def make(target, data, out, *extra, jobs=2):
     """Run the Makefile's `target` on dataset `data` into `out`; fail the test on error."""
     res = subprocess.run(["make", f"-j{jobs}", target, f"DATA={data}", f"OUT={out}", *extra],

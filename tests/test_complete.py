@@ -23,7 +23,7 @@ from facecli.model import AppearanceModel, build_shape_model
 from facecli.outofcore import ArrayColumns
 from facecli.synthetic.population import face_population
 
-from conftest import one_line_error, rotation, run_cli
+from conftest import one_line_error, rotation, run_cli, run_in_process
 
 K = 40
 
@@ -246,8 +246,8 @@ def test_bad_inputs_get_one_line_and_a_non_zero_exit(files, tmp_path, pop):
                                     "--landmarks", tmp_path / "nope.json"),
         "nothing to complete from": ("complete", d / "model.npz", "-o", out),
     }
-    for what, args in cases.items():
-        res = run_cli(*args)
+    for i, (what, args) in enumerate(cases.items()):
+        res = (run_cli if i == 0 else run_in_process)(*args)
         line = one_line_error(res)
         assert line.startswith("facecli complete: error:"), (what, line)
         assert not out.exists(), what

@@ -11,7 +11,7 @@ from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import write_landmarks_json
 from facecli.formats.mesh import Mesh, write_ply
 
-from conftest import covered, curved_patch, fake_model, one_line_error, run_cli, toy_face
+from conftest import covered, curved_patch, fake_model, one_line_error, run_cli, run_in_process, toy_face
 from oracles import coverage_center
 
 
@@ -401,8 +401,8 @@ def test_render_errors_are_one_line_and_write_nothing(model_files, toy_scan, tmp
         (("render", "mesh", toy_scan / "scan.ply", "--landmarks", toy_scan / "scan.ply",
           "-o", tmp_path / "e.png"), 4, "scan.ply"),
     ]
-    for args, code, needle in cases:
-        res = run_cli(*args)
+    for i, (args, code, needle) in enumerate(cases):
+        res = (run_cli if i == 0 else run_in_process)(*args)
         line = one_line_error(res)
         assert res.returncode == code, (args, res.stderr)
         assert needle in line and line.startswith("facecli render"), line

@@ -14,7 +14,7 @@ from facecli import stats as st
 from facecli.geometry.layout import to_paper_layout
 from facecli.synthetic.study import simulate_study, write_study
 
-from conftest import run_cli
+from conftest import run_cli, run_in_process
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "stats"
 FORMULA = "~ sex + age + group + noise1 + noise2 + noise3"
@@ -424,8 +424,9 @@ def test_bad_input_gives_one_line_and_a_non_zero_exit_and_no_output(small, case)
     formula, edit, words = BAD[case]
     csv_path = folder / "covariates.csv" if edit is None else _csv(folder, s, edit)
     out = folder / f"out_{case.replace(' ', '_')}"
-    res = run_cli("stats", folder / "aligned.npz", "--covariates", csv_path, "--formula",
-                  formula, "-o", out, "--iterations", "9", "--no-figures")
+    run = run_cli if case == next(iter(BAD)) else run_in_process
+    res = run("stats", folder / "aligned.npz", "--covariates", csv_path, "--formula",
+              formula, "-o", out, "--iterations", "9", "--no-figures")
     assert res.returncode != 0
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1, res.stderr
