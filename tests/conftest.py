@@ -43,11 +43,21 @@ def run_in_process(*args):
     (cli.runner.run_command: the same click command, error lines and exit codes): a
     CompletedProcess (text; stderr only). For families of bad inputs to one command, whose
     subprocesses would each pay the command's imports (formulaic, dask: a second): the first
-    case of a family goes through run_cli, a real process, the others through this."""
+    case of a family goes through run_cli, a real process, the others through this. Python
+    warnings are added to stderr as a process would print them (its default filters), so that
+    a stray warning still breaks a test's one-line message."""
+    import warnings
+
     from facecli.cli.runner import run_command
 
-    res = run_command([str(a) for a in args])
-    return subprocess.CompletedProcess(res["args"], res["code"], "", res["stderr"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        for quiet in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+            warnings.simplefilter("ignore", quiet)
+        res = run_command([str(a) for a in args])
+    printed = "".join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno)
+                      for w in caught)
+    return subprocess.CompletedProcess(res["args"], res["code"], "", res["stderr"] + printed)
 
 
 def make(target, data, out, *extra, jobs=2):

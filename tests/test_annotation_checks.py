@@ -16,7 +16,7 @@ from facecli.errors import LandmarkError
 from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
 from facecli.stages import annotate as an
 
-from conftest import ROOT, SAMPLE, SIMPOP, run_cli
+from conftest import ROOT, SAMPLE, SIMPOP, run_in_process
 
 MIRROR = [an.MIRRORED_NAMES.get(n, n) for n in LANDMARK_NAMES]
 SCANS = ("face01",)
@@ -30,7 +30,7 @@ def scans(tmp_path_factory):
     d = tmp_path_factory.mktemp("annot")
     out = {}
     for name in SCANS:
-        res = run_cli("clean", SAMPLE / f"scans/{name}.ply", "-o", d / f"{name}.ply", "-q")
+        res = run_in_process("clean", SAMPLE / f"scans/{name}.ply", "-o", d / f"{name}.ply", "-q")
         assert res.returncode == 0, res.stderr
         out[name] = (d / f"{name}.ply", read_landmarks(SAMPLE / f"landmarks/{name}.pp"))
     return out
@@ -46,7 +46,7 @@ def csv_file(path, points, names=None):
 
 
 def annotate(path, mesh, out, *extra):
-    return run_cli("annotate-import", path, "--mesh", mesh, "-o", out, *extra)
+    return run_in_process("annotate-import", path, "--mesh", mesh, "-o", out, *extra)
 
 
 def refusal(res, out):
@@ -229,7 +229,7 @@ def test_register_refuses_midline_landmarks(scans, tmp_path):
     bad = tmp_path / "mid.json"
     bad.write_text(json.dumps({"names": list(LANDMARK_NAMES),
                                "points": midline_points(mesh, points).tolist()}))
-    res = run_cli("register", mesh, good, mesh, bad, "-o", tmp_path / "r.ply")
+    res = run_in_process("register", mesh, good, mesh, bad, "-o", tmp_path / "r.ply")
     lines = res.stderr.strip().splitlines()
     assert res.returncode != 0 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert "the scan's landmarks" in lines[0] and "lie in one plane" in lines[0], lines[0]
@@ -255,13 +255,13 @@ def test_register_refuses_landmarks_turned_off_the_face(scans, tmp_path):
     turned = closest_points(M.vertices, M.faces, centre + (P - centre) @ R.T)[2]
     bad = tmp_path / "turned.json"
     bad.write_text(json.dumps({"names": list(LANDMARK_NAMES), "points": turned.tolist()}))
-    res = run_cli("register", mesh, good, mesh, bad, "-o", tmp_path / "r.ply")
+    res = run_in_process("register", mesh, good, mesh, bad, "-o", tmp_path / "r.ply")
     lines = res.stderr.strip().splitlines()
     assert res.returncode != 0 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert lines[0].startswith(f"facecli register: error: {bad}: the warp through the landmarks "
                                "leaves the template "), lines[0]
     assert not (tmp_path / "r.ply").exists()
-    assert run_cli("register", mesh, good, mesh, good, "-o", tmp_path / "ok.ply").returncode == 0
+    assert run_in_process("register", mesh, good, mesh, good, "-o", tmp_path / "ok.ply").returncode == 0
 
 
 @pytest.fixture(scope="module")
@@ -280,7 +280,7 @@ def plane(tmp_path_factory, scans):
     write_ply(d / "plane.ply", Mesh(V, F, np.c_[u.ravel(), v.ravel()]), texture_name="plane.png")
     yy, xx = np.mgrid[0:64, 0:64] / 64.0
     write_image(d / "plane.png", np.dstack([xx, yy, 0.5 + 0 * xx]))
-    res = run_cli("clean", d / "plane.ply", "-o", d / "clean.ply", "-q")
+    res = run_in_process("clean", d / "plane.ply", "-o", d / "clean.ply", "-q")
     assert res.returncode == 0, res.stderr
     P = scans["face01"][1]
     right, up, forward, _, centre = an.face_frame(P)
@@ -337,7 +337,7 @@ def test_a_face_without_left_right_spread_is_refused():
 def small_dataset(tmp_path_factory):
     """A simulated dataset of three small scans (face01 the template)."""
     data = tmp_path_factory.mktemp("annot_make") / "data"
-    res = run_cli("simulate", data, "--scans", 3, "--vertices", 2000, "--texture-size", "64x32",
+    res = run_in_process("simulate", data, "--scans", 3, "--vertices", 2000, "--texture-size", "64x32",
                   "--seed", 5, "-q")
     assert res.returncode == 0, res.stderr
     return data

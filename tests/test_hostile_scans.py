@@ -18,7 +18,7 @@ from facecli.formats.images import compose_atlas, image_size, read_image, write_
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.geometry.raster import sample_bilinear
 
-from conftest import ROOT, curved_patch, in_a_full_folder, patch_landmarks, run_cli
+from conftest import ROOT, curved_patch, in_a_full_folder, patch_landmarks, run_in_process
 
 LANDMARK_NAMES = ("chin", "mouth_left", "mouth_right", "nose_tip", "left_eye_left",
                   "left_eye_right", "nose_bridge", "right_eye_left", "right_eye_right")
@@ -74,7 +74,7 @@ def test_obj_objects_with_relative_indices_are_read_as_written(tmp_path):
     rel, ab = read_mesh(tmp_path / "rel.obj"), read_mesh(tmp_path / "abs.obj")
     assert np.array_equal(rel.faces, ab.faces) and np.array_equal(rel.uv, ab.uv)
     assert len(np.unique(rel.faces)) == 2 * len(parts[0][0])  # both objects are referenced
-    res = run_cli("clean", tmp_path / "rel.obj", "-o", tmp_path / "c.ply", "--smooth-steps", "0")
+    res = run_in_process("clean", tmp_path / "rel.obj", "-o", tmp_path / "c.ply", "--smooth-steps", "0")
     assert res.returncode == 0, res.stderr
     assert len(read_mesh(tmp_path / "c.ply").vertices) == 2 * len(parts[0][0])
 
@@ -94,7 +94,7 @@ def _two_texture_obj(tmp_path):
 def test_obj_with_two_textures_is_never_coloured_from_the_first(tmp_path):
     parts, images = _two_texture_obj(tmp_path)
     out = tmp_path / "out" / "c.ply"
-    res = run_cli("clean", tmp_path / "s.obj", "-o", out, "--smooth-steps", "0")
+    res = run_in_process("clean", tmp_path / "s.obj", "-o", out, "--smooth-steps", "0")
     if res.returncode != 0:  # refused: one line naming the file and both materials
         one_line_error(res, 3, "s.obj", "'left'", "'right'", "left.png", "right.png")
         assert not out.exists()
@@ -128,7 +128,7 @@ def test_obj_with_a_byte_order_mark_keeps_its_texture(tmp_path):
     (tmp_path / "s.mtl").write_bytes(b"\xef\xbb\xbfnewmtl skin\nmap_Kd s.png\n")
     write_image(tmp_path / "s.png", texture(32, 64, 3))
     assert read_mesh(tmp_path / "s.obj").texture == (tmp_path / "s.png").resolve()
-    res = run_cli("clean", tmp_path / "s.obj", "-o", tmp_path / "out" / "c.ply")
+    res = run_in_process("clean", tmp_path / "s.obj", "-o", tmp_path / "out" / "c.ply")
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "out" / "c.png").read_bytes() == (tmp_path / "s.png").read_bytes()
 
@@ -143,7 +143,7 @@ def test_latin1_comments_in_obj_and_mtl_are_ignored(tmp_path):
     plain, latin = read_mesh(tmp_path / "plain.obj"), read_mesh(tmp_path / "latin.obj")
     assert np.array_equal(plain.vertices, latin.vertices) and np.array_equal(plain.uv, latin.uv)
     assert latin.texture == (tmp_path / "s.png").resolve()
-    res = run_cli("clean", tmp_path / "latin.obj", "-o", tmp_path / "out" / "c.ply")
+    res = run_in_process("clean", tmp_path / "latin.obj", "-o", tmp_path / "out" / "c.ply")
     assert res.returncode == 0, res.stderr
 
 
@@ -159,7 +159,7 @@ def test_a_material_file_name_that_is_not_utf8_is_refused_naming_it(tmp_path):
     V, F, uv = curved_patch()
     text = obj_of_objects([(V, F, uv)], relative=False).encode()
     (tmp_path / "s.obj").write_bytes("mtllib matériau.mtl\n".encode("latin-1") + text)
-    res = run_cli("clean", tmp_path / "s.obj", "-o", tmp_path / "c.ply")
+    res = run_in_process("clean", tmp_path / "s.obj", "-o", tmp_path / "c.ply")
     one_line_error(res, 3, "s.obj", "mtllib name on line 1 is not UTF-8")
 
 
@@ -190,7 +190,7 @@ def test_ply_with_900_scanner_comment_lines_is_read(tmp_path):
     (tmp_path / "s.ply").write_text(text)
     m = read_mesh(tmp_path / "s.ply")
     assert len(m.comments) == 900 and np.allclose(m.vertices, V, atol=1e-6)
-    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "c.ply")
+    res = run_in_process("clean", tmp_path / "s.ply", "-o", tmp_path / "c.ply")
     assert res.returncode == 0, res.stderr
 
 
@@ -222,7 +222,7 @@ def test_stanford_range_grid_element_is_skipped(tmp_path, binary):
     (tmp_path / "s.ply").write_bytes(data)
     m = read_mesh(tmp_path / "s.ply")
     assert np.array_equal(m.faces, F) and np.allclose(m.vertices, V, atol=1e-5)
-    res = run_cli("clean", tmp_path / "s.ply", "-o", tmp_path / "c.ply")
+    res = run_in_process("clean", tmp_path / "s.ply", "-o", tmp_path / "c.ply")
     assert res.returncode == 0, res.stderr
 
 
@@ -252,7 +252,7 @@ def test_upper_case_suffixes_are_read(tmp_path, name):
         write_ply(tmp_path / name, Mesh(V, F, uv))
     else:
         (tmp_path / name).write_text(obj_of_objects([(V, F, uv)], relative=False))
-    res = run_cli("clean", tmp_path / name, "-o", tmp_path / "out" / "c.ply")
+    res = run_in_process("clean", tmp_path / name, "-o", tmp_path / "out" / "c.ply")
     assert res.returncode == 0, res.stderr
     assert len(read_mesh(tmp_path / "out" / "c.ply").vertices) == len(V)
 
@@ -313,7 +313,7 @@ def coloured_ply(path, V, F, values, kind, binary=False):
 def cleaned_colours(tmp_path, scan):
     """Clean `scan` through the CLI (no smoothing: vertices kept in order); (its colours in
     [0, 1], stderr)."""
-    res = run_cli("clean", scan, "-o", tmp_path / "out" / "c.ply", "--smooth-steps", "0")
+    res = run_in_process("clean", scan, "-o", tmp_path / "out" / "c.ply", "--smooth-steps", "0")
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr
     return read_mesh(tmp_path / "out" / "c.ply").colors, res.stderr
@@ -426,7 +426,7 @@ def test_rgba_texture_alpha_does_not_change_the_colours(tmp_path):
                      ("annotate-import", tmp_path / "lm.csv", "--mesh", c, "-o", lm),
                      ("texwarp", c, lm, "--template", tmp_path / "clean" / "rgb.ply",
                       "--registered", c, "--size", "64x32", "-o", tmp_path / f"{name}.exr")):
-            res = run_cli(*args)
+            res = run_in_process(*args)
             assert res.returncode == 0, (args[0], res.stderr)
         exr[name] = read_image(tmp_path / f"{name}.exr")
     assert exr["rgb"][:, :, 3].sum() > 500
@@ -450,7 +450,7 @@ def _patch_texwarp_inputs(tmp_path, image, uv_scale=1.0):
                  ("clean", tmp_path / "tmpl.ply", "-o", c / "tmpl.ply", "--smooth-steps", "0"),
                  ("annotate-import", tmp_path / "lm.csv", "--mesh", c / "scan.ply", "-o",
                   c / "scan.json")):
-        res = run_cli(*args)
+        res = run_in_process(*args)
         assert res.returncode == 0, (args[0], res.stderr)
     return c / "scan.ply", c / "scan.json", c / "tmpl.ply"
 
@@ -466,7 +466,7 @@ def test_a_tiny_texture_warps_to_its_colour(tmp_path, shape):
     for method in ("dense", "tps"):
         out = tmp_path / f"{method}.exr"
         extra = ("--registered", tmpl) if method == "dense" else ("--template-landmarks", lm)
-        res = run_cli("texwarp", scan, lm, "--template", tmpl, *extra, "--method", method,
+        res = run_in_process("texwarp", scan, lm, "--template", tmpl, *extra, "--method", method,
                       "-o", out)
         assert res.returncode == 0, res.stderr
         exr = read_image(out)
@@ -485,10 +485,10 @@ def test_texwarp_to_no_valid_texel_is_an_error(tmp_path):
     reg = read_mesh(tmpl, no_texture=True)
     write_ply(tmp_path / "reg.ply", Mesh(reg.vertices, reg.faces,
                                          props={"valid": np.zeros(len(reg.vertices))}))
-    res = run_cli("texwarp", scan, lm, "--template", tmpl, "--registered", tmp_path / "reg.ply",
+    res = run_in_process("texwarp", scan, lm, "--template", tmpl, "--registered", tmp_path / "reg.ply",
                   "-o", tmp_path / "out" / "t.exr")
     one_line_error(res, 3, str(scan), "warps to no valid texel")
-    res = run_cli("texwarp", scan, lm, "--template", tmpl, "--registered", tmpl, "--size", "1x1",
+    res = run_in_process("texwarp", scan, lm, "--template", tmpl, "--registered", tmpl, "--size", "1x1",
                   "-o", tmp_path / "out" / "t.exr")
     one_line_error(res, 3, str(tmpl), "has no texel its texture coordinates cover")
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())

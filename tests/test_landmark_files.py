@@ -11,7 +11,7 @@ import pytest
 from facecli.errors import LandmarkError
 from facecli.formats.landmarks import LANDMARK_NAMES, load_landmarks, name_key, read_landmarks, write_pp
 
-from conftest import SAMPLE, run_cli
+from conftest import SAMPLE, run_in_process
 
 RNG = np.random.default_rng(7)
 POINTS = RNG.normal(0, 40, (9, 3)).round(4)
@@ -149,13 +149,13 @@ def scan(tmp_path_factory):
     if not (SAMPLE / "scans").is_dir():
         pytest.skip("sample_data is missing")
     d = tmp_path_factory.mktemp("lmfiles")
-    res = run_cli("clean", SAMPLE / "scans/face01.ply", "-o", d / "face01.ply", "-q")
+    res = run_in_process("clean", SAMPLE / "scans/face01.ply", "-o", d / "face01.ply", "-q")
     assert res.returncode == 0, res.stderr
     return d / "face01.ply", read_landmarks(SAMPLE / "landmarks/face01.pp")
 
 
 def annotate(path, mesh, out):
-    return run_cli("annotate-import", path, "--mesh", mesh, "-o", out)
+    return run_in_process("annotate-import", path, "--mesh", mesh, "-o", out)
 
 
 def refused(res):

@@ -14,7 +14,7 @@ from facecli.errors import InputError, LimitError
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
 
-from conftest import curved_patch, one_line_error, run_cli
+from conftest import curved_patch, one_line_error, run_in_process
 
 trimesh = pytest.importorskip("trimesh")
 Image = pytest.importorskip("PIL.Image")
@@ -80,7 +80,7 @@ def test_broken_stl_is_one_line_and_no_output(tmp_path, case, message):
             "too-many": b"\0" * 80 + struct.pack("<I", 1000) + rec.tobytes(),
             "short": b"\1\2\3"}[case]
     (tmp_path / "x.stl").write_bytes(data)
-    res = run_cli("clean", tmp_path / "x.stl", "-o", tmp_path / "out.ply")
+    res = run_in_process("clean", tmp_path / "x.stl", "-o", tmp_path / "out.ply")
     line = one_line_error(res)
     assert res.returncode == 3 and "x.stl: malformed STL file" in line and message in line, line
     assert not (tmp_path / "out.ply").exists()
@@ -243,7 +243,7 @@ def test_bad_vrml_is_one_line_naming_the_file(tmp_path, case, message):
         p.write_text("#VRML V2.0 utf8\n" + "Transform { children " * 5000 + "}" * 5000)
     else:
         p.write_text("#VRML V2.0 utf8\nShape { geometry IndexedFaceSet { coordIndex [ 0 1 2\n")
-    res = run_cli("clean", p, "-o", tmp_path / "out.ply")
+    res = run_in_process("clean", p, "-o", tmp_path / "out.ply")
     line = one_line_error(res)
     assert str(p) in line and message in line, line
     assert not (tmp_path / "out.ply").exists()
@@ -303,7 +303,7 @@ def test_clean_of_a_glb_says_metres_and_writes_the_texture_beside_it(tmp_path):
     img, rgb = _texture_image()
     trimesh.Trimesh(V / 1000.0, F, visual=trimesh.visual.TextureVisuals(uv=uv, image=img),
                     process=False).export(tmp_path / "f.glb")
-    res = run_cli("clean", tmp_path / "f.glb", "-o", tmp_path / "out" / "f.ply", "--smooth-steps", 0)
+    res = run_in_process("clean", tmp_path / "f.glb", "-o", tmp_path / "out" / "f.ply", "--smooth-steps", 0)
     assert res.returncode == 0, res.stderr
     assert f"facecli clean: {tmp_path / 'f.glb'}: glTF is in metres: converted to millimetres" \
         in res.stderr.splitlines()
@@ -311,7 +311,7 @@ def test_clean_of_a_glb_says_metres_and_writes_the_texture_beside_it(tmp_path):
     assert out.texture == (tmp_path / "out" / "f.png").resolve()
     np.testing.assert_allclose(read_image(out.texture)[:, :, :3] * 255, rgb, atol=0.5)
     assert np.ptp(out.vertices, axis=0).max() > 100  # mm, not m
-    quiet = run_cli("clean", tmp_path / "f.glb", "-o", tmp_path / "q.ply", "-q")
+    quiet = run_in_process("clean", tmp_path / "f.glb", "-o", tmp_path / "q.ply", "-q")
     assert quiet.returncode == 0 and quiet.stderr == ""
 
 
@@ -391,7 +391,7 @@ def test_broken_glb_is_one_line_and_no_output(tmp_path, case, message):
     elif case == "bad json":
         data = data[:20] + b"{{{" + data[23:]
     (tmp_path / "x.glb").write_bytes(data)
-    res = run_cli("clean", tmp_path / "x.glb", "-o", tmp_path / "out.ply")
+    res = run_in_process("clean", tmp_path / "x.glb", "-o", tmp_path / "out.ply")
     line = one_line_error(res)
     assert res.returncode == 3 and f"{tmp_path / 'x.glb'}: malformed glTF file" in line, line
     assert message in line, line
@@ -421,7 +421,7 @@ def test_gltf_with_buffer_and_texture_files_beside_it(tmp_path):
     img.save(tmp_path / "outside.png")
     doc["images"] = [{"uri": "../outside.png"}]
     (scan / "g.gltf").write_text(json.dumps(doc))
-    res = run_cli("clean", scan / "g.gltf", "-o", tmp_path / "out.ply")
+    res = run_in_process("clean", scan / "g.gltf", "-o", tmp_path / "out.ply")
     line = one_line_error(res)
     assert "g.gltf: texture path '../outside.png' leaves the scan's folder" in line, line
     assert read_mesh(scan / "g.gltf", allow_outside=True).texture == (tmp_path / "outside.png").resolve()
@@ -463,7 +463,7 @@ def test_clean_of_a_vrml_scan_with_a_bmp_texture(tmp_path):
     rgb = np.random.default_rng(1).integers(0, 256, (16, 32, 3)).astype(np.uint8)
     Image.fromarray(rgb).save(tmp_path / "face.bmp")
     write_vrml(tmp_path / "f.wrl", [{"V": V, "F": F.tolist(), "uv": uv, "url": "face.bmp"}])
-    res = run_cli("clean", tmp_path / "f.wrl", "-o", tmp_path / "out" / "f.ply")
+    res = run_in_process("clean", tmp_path / "f.wrl", "-o", tmp_path / "out" / "f.ply")
     assert res.returncode == 0, res.stderr
     out = read_mesh(tmp_path / "out" / "f.ply")
     assert out.texture.name == "f.bmp" and out.uv is not None
@@ -550,7 +550,7 @@ def test_check_data_refuses_two_scan_files_of_one_name_naming_both(tmp_path):
     _dataset_of_every_format(tmp_path / "d")
     scans = tmp_path / "d" / "scans"
     (scans / "b.stl").write_bytes(b"solid x\nendsolid x\n")
-    res = run_cli("check-data", tmp_path / "d")
+    res = run_in_process("check-data", tmp_path / "d")
     line = one_line_error(res)
     assert f"{scans / 'b.stl'} and {scans / 'b.wrl'} both exist" in line, line
 

@@ -14,7 +14,7 @@ from facecli.formats.landmarks import LANDMARK_NAMES
 from facecli.formats.mesh import Mesh, read_mesh, write_ply
 from facecli.stages.texwarp import read_texels, template_texels, texels_bytes, texels_key, texels_path
 
-from conftest import curved_patch, patch_landmarks, run_cli
+from conftest import curved_patch, patch_landmarks, run_in_process
 
 SIZE = (96, 64)
 
@@ -37,20 +37,20 @@ def built(tmp_path_factory):
                       "-o", d / f"c/{n}.json"),
                      ("register", d / "c/t.ply", d / "c/t.json", d / f"c/{n}.ply",
                       d / f"c/{n}.json", "-o", d / f"full/{n}.ply")):
-            res = run_cli(*args, "-q")
+            res = run_in_process(*args, "-q")
             assert res.returncode == 0, res.stderr
     for args in (("prune", d / "full/t.ply", d / "full/s.ply", "--template", d / "c/t.ply",
                   "--template-landmarks", d / "c/t.json", "-o", d / "template/template.ply"),
                  ("crop", d / "full/s.ply", "--template", d / "template/template.ply",
                   "-o", d / "s_reg.ply")):
-        res = run_cli(*args, "-q")
+        res = run_in_process(*args, "-q")
         assert res.returncode == 0, res.stderr
     return d
 
 
 def texwarp(d, template, out, *extra):
     """Run texwarp of the shifted scan into `out` with `template`; returns (RGBA, message)."""
-    res = run_cli("texwarp", d / "c/s.ply", d / "c/s.json", "--template", template,
+    res = run_in_process("texwarp", d / "c/s.ply", d / "c/s.json", "--template", template,
                   "--registered", d / "s_reg.ply", "-o", out, *extra)
     assert res.returncode == 0, res.stderr
     return read_image(out, 4096), res.stderr
