@@ -129,7 +129,7 @@ def loo_weights(G, n_modes):
 
 def posterior(mean, basis, variance, residual, observed, targets, noise,
               landmark_rows=None, landmark_targets=None, landmark_noise=None, pose=False,
-              around=None, inflation=None):
+              around=None, inflation=None, variances=True):
     """The shape posterior given observed points (and landmarks), in the model's frame.
 
     mean (3n,), basis (3n, m), variance (m,): the shape model (paper layout, mm); residual (n,)
@@ -145,8 +145,10 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
     neighbouring points carry less than n points' information (residual_inflation).
     Returns dict: b (m,), cov_b (m, m), delta (6,) the pose correction (ω, τ; zeros without
     pose: the model face moves by x → x + ω × x + τ), mean (n, 3) the posterior mean of every
-    vertex, var (n,) the trace of each vertex's 3 × 3 posterior covariance (mm²), model_fit
-    (n, 3) s̄ + Φ b̂ (the model part of the mean, before the pose correction).
+    vertex, var (n,) the trace of each vertex's 3 × 3 posterior covariance (mm²; None with
+    variances=False: the pose iterations need only b̂ and the pose, and the n vertices'
+    covariances are most of a call's time), model_fit (n, 3) s̄ + Φ b̂ (the model part of the
+    mean, before the pose correction).
     """
     n = len(mean) // 3
     m = len(variance)
@@ -156,7 +158,7 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
         out = posterior(mean, np.asarray(basis, np.float64)[:, keep],
                         np.asarray(variance, np.float64)[keep], residual, observed, targets,
                         noise, landmark_rows, landmark_targets, landmark_noise, pose, around,
-                        inflation)
+                        inflation, variances)
         b, cov = np.zeros(m), np.zeros((m, m))
         b[keep], cov[np.ix_(keep, keep)] = out["b"], out["cov_b"]
         out.update(b=b, cov_b=cov)
@@ -174,9 +176,10 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
     prior[np.arange(m), np.arange(m)] = 1.0 / np.asarray(variance, np.float64)
     kappa = np.ones(int(obs.sum())) if inflation is None else np.asarray(inflation)[obs]
     w = 1.0 / (kappa * rho[obs] + s2)
-    Bo = B[:, obs]
-    A = prior + np.einsum("cvm,v,cvk->mk", Bo, w, Bo)
-    rhs = np.einsum("cvm,v,cv->m", Bo, w, Y - mu[:, obs])
+    # Φ_Oᵀ W Φ_O and Φ_Oᵀ W (y − s̄) as matrix products (BLAS), not three-operand einsums
+    Bw = B[:, obs] * np.sqrt(w)[:, None]
+    A = prior + Bw.reshape(-1, p).T @ Bw.reshape(-1, p)
+    rhs = Bw.reshape(-1, p).T @ ((Y - mu[:, obs]) * np.sqrt(w)).ravel()
     if landmark_rows is not None:
         L = np.asarray(landmark_rows, np.float64)
         BL = np.einsum("lv,cvm->clm", L, B)                      # (3, L, p)
@@ -189,13 +192,15 @@ def posterior(mean, basis, variance, residual, observed, targets, noise,
     cov = (cov + cov.T) / 2
     theta = cov @ rhs
     fit = mu + B @ theta                                          # (3, n), pose included
-    model_var = np.einsum("cvm,mk,cvk->v", B, cov, B)             # trace J_v Σ J_vᵀ
     out_mean = fit.copy()
-    var = model_var + 3.0 * rho
     alpha = np.divide(rho[obs], rho[obs] + s2, out=np.zeros(int(obs.sum())),
                       where=(rho[obs] + s2) > 0)
     out_mean[:, obs] = alpha * Y + (1.0 - alpha) * fit[:, obs]
-    var[obs] = (1.0 - alpha) ** 2 * model_var[obs] + 3.0 * alpha * s2
+    var = None
+    if variances:
+        model_var = np.einsum("cvm,cvm->v", B @ cov, B)           # trace J_v Σ J_vᵀ
+        var = model_var + 3.0 * rho
+        var[obs] = (1.0 - alpha) ** 2 * model_var[obs] + 3.0 * alpha * s2
     delta = theta[m:] if pose else np.zeros(6)
     return {"b": theta[:m], "cov_b": cov[:m, :m], "delta": delta, "mean": out_mean.T,
             "var": var, "model_fit": (mu + B[:, :, :m] @ theta[:m]).T}
@@ -215,29 +220,37 @@ def _with_pose(B, x):
     return np.concatenate([B, J], axis=2)
 
 
-def residual_inflation(points, observed, length, n_sample=1500, chunk=4096, seed=0):
+def residual_inflation(points, observed, length, n_sample=1500, chunk=2048, seed=0):
     """κ (n,): for each observed vertex, the number of observed vertices within the residual's
     correlation length, weighted by the correlation exp(−d² / 2ℓ²) (itself included; 1 for the
     rest). points (n, 3) mm (the mean shape), observed (n,) bool, length ℓ mm (0: all 1).
 
-    Counted against a seeded sample of at most n_sample observed vertices, scaled by how many
-    they stand for, `chunk` query vertices at a time: memory and time do not grow with the
-    square of the number of points."""
-    from scipy.spatial import cKDTree
-
+    Counted against a seeded sample of at most n_sample observed vertices (those within 3ℓ),
+    scaled by how many they stand for, `chunk` query vertices at a time: memory and time do not
+    grow with the square of the number of points. The weights are computed densely, in single
+    precision (the exponent −d²/2ℓ² from one matrix product in units of ℓ: κ to about 1e-6 of
+    itself), 0.6 s -> 0.1 s for 24 000 observed points against the k-d tree's sparse distance
+    matrix it replaces."""
     kappa = np.ones(len(points))
     idx = np.flatnonzero(observed)
     if length <= 0 or len(idx) == 0:
         return kappa
     sample = idx if len(idx) <= n_sample else \
         np.sort(np.random.default_rng(seed).choice(idx, n_sample, replace=False))
-    tree = cKDTree(points[sample])
-    count = np.zeros(len(idx))
+    centre = np.asarray(points, np.float64)[idx].mean(0)
+    S = ((np.asarray(points, np.float64)[sample] - centre) / length).astype(np.float32)
+    half = 0.5 * (S ** 2).sum(1)
+    count = np.empty(len(idx))
     for a in range(0, len(idx), chunk):  # blocks of vertices, bounded memory
-        q = cKDTree(points[idx[a:a + chunk]])
-        D = q.sparse_distance_matrix(tree, 3.0 * length, output_type="coo_matrix")
-        c = np.exp(-0.5 * (D.data / length) ** 2)
-        count[a:a + chunk] = np.bincount(D.row, weights=c, minlength=q.n)
+        Q = ((points[idx[a:a + chunk]] - centre) / length).astype(np.float32)
+        e = Q @ S.T                               # −d²/2ℓ² = q·s − |q|²/2 − |s|²/2
+        e -= half
+        e -= 0.5 * (Q ** 2).sum(1)[:, None]
+        np.minimum(e, 0.0, out=e)
+        far = e < -4.5                            # beyond 3ℓ
+        np.exp(e, out=e)
+        e[far] = 0.0
+        count[a:a + chunk] = e.sum(1, dtype=np.float64)
     kappa[idx] = np.maximum(count * (len(idx) / len(sample)), 1.0)
     return kappa
 
@@ -289,7 +302,7 @@ def landmark_rows(faces, triangle, barycentric, n):
 
 def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM,
              landmarks=None, landmark_map=None, landmark_noise=DEFAULT_LANDMARK_NOISE_MM,
-             scaled=False, length=0.0):
+             scaled=False, length=0.0, sd=True):
     """Complete a face from its observed points and/or landmarks, in any rigid pose.
 
     shape: the model's shape PCAModel (mean (3n,), basis (3n, m), variance (m,)); residual (n,)
@@ -307,7 +320,7 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
     model face), the correction applied to the pose, until it moves no observed point more than
     POSE_TOL_MM. The sd includes the pose's uncertainty. Returns dict: mean (n, 3) the posterior
     mean in the face's frame, sd (n,) mm (sqrt of the trace of each vertex's posterior
-    covariance), b (m,), cov_b (m, m), rotation (3, 3), scale, translation (3,) (model frame =
+    covariance; None with sd=False, for a caller that needs only the parameters), b (m,), cov_b (m, m), rotation (3, 3), scale, translation (3,) (model frame =
     scale R face + t), iterations, moved_rms (mm: how far the observed points moved, RMS; 0
     without points). Raises ValueError when there is nothing to fit (no observed point and no
     landmarks, or fewer than three observations in all).
@@ -330,13 +343,14 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
     R, s, t = rigid_fit(src, np.vstack(obs_pts), weights, scale=scaled)
     kappa = residual_inflation(mean_pts, observed, length)
 
-    def solve(R, s, t, around):
+    def solve(R, s, t, around, variances=False):
         moved = s * src @ R.T + t             # observations in the model's frame
         full = np.zeros((n, 3))
         full[observed] = moved[:len(P)]
         return posterior(shape.mean, shape.basis, shape.variance, rho, observed, full,
                          noise * s, landmark_map, moved[len(P):] if n_lm else None,
-                         landmark_noise * s, pose=True, around=around, inflation=kappa)
+                         landmark_noise * s, pose=True, around=around, inflation=kappa,
+                         variances=variances)
 
     around = mean_pts
     extent = float(np.sqrt(((src - src.mean(0)) ** 2).sum(1).max())) * s
@@ -351,10 +365,11 @@ def complete(shape, residual, points=None, observed=None, noise=DEFAULT_NOISE_MM
         around = post["model_fit"]
         if np.linalg.norm(omega) * extent + np.linalg.norm(tau) < POSE_TOL_MM * s:
             break
-    post = solve(R, s, t, around)
+    post = solve(R, s, t, around, variances=sd)
     mean = ((post["mean"] - t) @ R) / s       # back into the face's frame
     moved_rms = float(np.sqrt(((mean[observed] - P) ** 2).sum(1).mean())) if len(P) else 0.0
-    return {"mean": mean, "sd": np.sqrt(post["var"]) / s, "b": post["b"], "cov_b": post["cov_b"],
+    return {"mean": mean, "sd": None if post["var"] is None else np.sqrt(post["var"]) / s,
+            "b": post["b"], "cov_b": post["cov_b"],
             "rotation": R, "scale": s, "translation": t, "iterations": iterations,
             "moved_rms": moved_rms}
 

@@ -157,7 +157,7 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
             points = np.zeros((n, 3))
             points[sample] = C
             out = complete(shape, rho, points, observed, noise, scaled=model.scaled,
-                           length=length, **lm_args)
+                           length=length, sd=False, **lm_args)
             X = _model_fit(shape, out)
     with step("non-rigid ICP from the model's face"):
         X = refine_warp(X, TF, tlabels, face, labels, tree, final_iterations)
