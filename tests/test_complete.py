@@ -222,6 +222,27 @@ def test_cli_writes_the_posterior_with_valid_and_sd(files, held_out):
     assert not lm.props["valid"].any() and (lm.props["sd"] > 0).all()
 
 
+def test_landmarks_are_placed_by_the_models_own_template_landmarks(files, tmp_path, pop):
+    # catches: --landmarks reading only template/template.json (a model.npz copied away from
+    # its build, with its landmark keys, refused), or the model's keys misread
+    from facecli.formats.archive import save_npz
+
+    d, face, obs = files
+    arrays = dict(np.load(d / "model.npz", allow_pickle=False))
+    tri, bary = _template_landmarks(pop)
+    lonely = tmp_path / "model.npz"  # no template/ beside it
+    save_npz(lonely, "model", {k: v for k, v in arrays.items() if k not in ("kind", "format_version")}
+             | {"landmark_triangle": np.asarray(tri), "landmark_barycentric": np.asarray(bary)})
+    res = run_cli("complete", lonely, "-o", tmp_path / "a.ply", "--landmarks", d / "lm.json")
+    assert res.returncode == 0, res.stderr
+    res = run_cli("complete", d / "model.npz", "-o", tmp_path / "b.ply", "--landmarks",
+                  d / "lm.json")
+    assert res.returncode == 0, res.stderr
+    a = read_mesh(tmp_path / "a.ply", no_texture=True).vertices
+    b = read_mesh(tmp_path / "b.ply", no_texture=True).vertices
+    np.testing.assert_allclose(a, b, atol=1e-9)  # the same landmarks as template.json's
+
+
 def test_bad_inputs_get_one_line_and_a_non_zero_exit(files, tmp_path, pop):
     # catches: tracebacks or half-written outputs for inputs a user can get wrong
     d, face, obs = files

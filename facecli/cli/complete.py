@@ -28,8 +28,9 @@ from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
               help="Placement error of the landmarks (mm, s.d. per coordinate).")
 @click.option("--template-landmarks", type=opt.PathArg,
               help="The model's template landmarks (OUT/template/template.json: their triangles "
-                   "and barycentric coordinates) for --landmarks; default: "
-                   "template/template.json beside MODEL.")
+                   "and barycentric coordinates) for --landmarks; default: MODEL's own "
+                   "(landmark_triangle, landmark_barycentric: `pca --template-landmarks`, as "
+                   "make builds it), else template/template.json beside MODEL.")
 @click.option("--texture", "with_texture", is_flag=True,
               help="Also write the texture that the completed shape predicts through the "
                    "combined model (OUTPUT.exr linear, OUTPUT.png sRGB, referenced by the PLY "
@@ -77,20 +78,26 @@ def complete(model_path, partial, output, noise, landmarks_path, landmark_noise,
         from facecli.formats.landmarks import read_landmarks
 
         lm = read_landmarks(landmarks_path)
-        tpath = template_landmarks or model_path.parent / "template" / "template.json"
-        if not tpath.is_file():
-            raise InputError(f"{tpath}: no template landmarks for --landmarks (give "
-                             "--template-landmarks OUT/template/template.json)")
-        tl = read_landmark_json(tpath)
-        if tl.get("triangle") is None or tl.get("barycentric") is None:
-            raise InputError(f"{tpath}: no `triangle` and `barycentric` per landmark (want the "
-                             "pruned template's landmarks, OUT/template/template.json)")
-        tri = np.asarray(tl["triangle"], np.int64)
+        if template_landmarks is None and model.landmark_triangle is not None:
+            # the model's own (pca --template-landmarks, as make builds it)
+            tpath, tri, bary = (None, np.asarray(model.landmark_triangle, np.int64),
+                                model.landmark_barycentric)
+        else:
+            tpath = template_landmarks or model_path.parent / "template" / "template.json"
+            if not tpath.is_file():
+                raise InputError(f"{tpath}: no template landmarks for --landmarks (MODEL has no "
+                                 "landmark_triangle and landmark_barycentric either: give "
+                                 "--template-landmarks OUT/template/template.json)")
+            tl = read_landmark_json(tpath)
+            if tl.get("triangle") is None or tl.get("barycentric") is None:
+                raise InputError(f"{tpath}: no `triangle` and `barycentric` per landmark (want "
+                                 "the pruned template's landmarks, OUT/template/template.json)")
+            tri, bary = np.asarray(tl["triangle"], np.int64), tl["barycentric"]
         if tri.min() < 0 or tri.max() >= len(model.faces):
-            raise InputError(f"{tpath}: triangles outside the model's {len(model.faces)} "
-                             "(not this model's template)")
-        lm_map = landmark_rows(model.faces, tri, tl["barycentric"], n)
-        inputs += [landmarks_path, tpath]
+            raise InputError(f"{tpath or model_path}: landmark triangles outside the model's "
+                             f"{len(model.faces)} (not this model's template)")
+        lm_map = landmark_rows(model.faces, tri, bary, n)
+        inputs += [landmarks_path] + ([tpath] if tpath is not None else [])
     if (valid is None or not valid.any()) and lm is None:
         raise InputError(f"{partial}: no observed points (every `valid` is 0)")
     try:
