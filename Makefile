@@ -248,7 +248,7 @@ bench: $(STAMP)
 	$(PY) bench/bench.py --data $(DATA) --out $(OUT)
 	$(PY) bench/bench_stats.py
 	$(PY) bench/bench_complete.py
-	$(if $(wildcard $(OUT)/model.npz),$(PY) bench/bench_complete.py --fit $(OUT)/model.npz $(word 2,$(sort $(wildcard $(DATA)/scans/*.ply))))
+	$(if $(wildcard $(OUT)/model.npz),$(PY) bench/bench_complete.py --fit $(OUT)/model.npz $(word 2,$(sort $(wildcard $(DATA)/scans/*.ply))) --data $(DATA))
 	$(if $(strip $(BASELINE)),$(PY) bench/chain_ab.py --data $(DATA) --out $(OUT) --baseline $(BASELINE))
 
 # peak memory and time of align and pca on simulated studies of N faces (docs/scale.md)

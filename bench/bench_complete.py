@@ -24,10 +24,14 @@ nose tip, and from its nine landmarks where the template's landmark triangles pu
 the error counted over the left-out points that its registration had as valid (the
 registration is the truth here).
 
-    .venv/bin/python bench/bench_complete.py --fit OUT/model.npz SCAN [SCAN …]
+    .venv/bin/python bench/bench_complete.py --fit OUT/model.npz SCAN [SCAN …] [--data DATA]
 
 times `facecli fit` instead: one process per scan (imports, files, texture and figure
-included), its wall time and CPU time (user + system), with the median over the scans.
+included), its wall time and CPU time (user + system), with the median over the scans. With
+`--data DATA` (OUT a build of DATA, each SCAN one of DATA's scans) the same scan's per-scan
+chain of `make all` is timed beside it, run right after the fit (bench/bench.py's chain: the
+plan's per-scan stages as whole processes, from its landmark file), and fit / chain is the
+ratio of their CPU times (the issue's bound: fit costs no more than the chain).
 """
 
 import argparse
@@ -190,6 +194,22 @@ def time_fit(model, scans):
     return rows
 
 
+def time_chain(data, out, scans):
+    """CPU s (user + system, whole processes) of make's per-scan chain for each of `scans`
+    (paths of DATA's scans; OUT a build of DATA), as bench/bench.py times it: ({name: CPU s},
+    the chain's stage keys)."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import bench
+
+    data, out = Path(data).resolve(), Path(out).resolve()
+    template, _ = bench.build_template(data, out)
+    with tempfile.TemporaryDirectory() as tmp:
+        per = bench.per_scan_commands(data, out, template, Path(tmp))
+        keys = bench.chain(per)
+        return {Path(s).stem: sum(bench.run(per[k](Path(s).stem))[1] for k in keys)
+                for s in scans}, keys
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--faces", type=int, default=60)
@@ -200,16 +220,29 @@ def main():
     ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
     ap.add_argument("--fit", nargs="+", type=Path, metavar="PATH",
                     help="MODEL.npz SCAN [SCAN …]: time `facecli fit` per scan instead")
+    ap.add_argument("--data", type=Path, help="with --fit: DATA, whose build holds MODEL.npz: "
+                    "time each scan's per-scan chain of `make all` beside its fit")
     a = ap.parse_args()
     if a.fit:
         if len(a.fit) < 2:
             ap.error("--fit wants MODEL.npz and at least one scan")
         rows = time_fit(a.fit[0], a.fit[1:])
-        print(f"{'fit: scan':<16}{'wall s':>9}{'CPU s':>9}")
+        chain, keys = (time_chain(a.data, a.fit[0].parent, a.fit[1:]) if a.data
+                       else ({}, []))
+        print(f"{'fit: scan':<16}{'wall s':>9}{'CPU s':>9}"
+              + (f"{'chain CPU s':>13}{'fit/chain':>11}" if chain else ""))
         for name, wall, cpu in rows:
-            print(f"{name:<16}{wall:>9.2f}{cpu:>9.2f}")
-        print(f"{'median':<16}{statistics.median(r[1] for r in rows):>9.2f}"
-              f"{statistics.median(r[2] for r in rows):>9.2f}")
+            print(f"{name:<16}{wall:>9.2f}{cpu:>9.2f}"
+                  + (f"{chain[name]:>13.2f}{cpu / chain[name]:>11.2f}" if chain else ""))
+        med = statistics.median(r[2] for r in rows)
+        line = f"{'median':<16}{statistics.median(r[1] for r in rows):>9.2f}{med:>9.2f}"
+        if chain:
+            mc = statistics.median(chain.values())
+            line += f"{mc:>13.2f}{med / mc:>11.2f}"
+        print(line)
+        if chain:
+            print(f"(the chain: {' + '.join(keys)}, one process each, from the scan's landmark "
+                  "file)")
         return
     rows, facts = (time_complete_build(a.build) if a.build else
                    time_complete(a.faces, a.held, a.step))
