@@ -38,7 +38,7 @@ SAMPLE_MM = 3.0          # spacing of the template points the model rounds obser
 MIN_VALID_SHARE = 0.5    # less of the model's face on the scan: not a face (or not fittable)
 MAX_RESIDUAL_MM = 3.0    # a registration this far (RMS) from the model's face: not a face
 NOT_A_FACE_P = 1e-8      # shape scores this improbable (chi-square tail): not a face
-WHOLE_SCAN = 1.6         # a scan this much larger (RMS radius) than the face: search its pieces
+WHOLE_SCAN = 1.6         # a scan this much larger (RMS radius) than the face: segment it first
 OUTLIER_P = 0.01         # the outlier flag's tail probability (chi-square of the scores)
 OUTLIER_RESIDUAL = 2.0   # … or a residual this many times what the model expects
 
@@ -74,14 +74,14 @@ def _rms_radius(points):
 
 def _register_free(TV, TF, tlabels, scan, iterations):
     """autolandmark.register_free's landmark-free registration of the face (TV (n, 3), TF
-    (m, 3), boundary labels tlabels) onto `scan`; for a scan cropped to the face (its RMS
-    radius within WHOLE_SCAN of the face's) the pose search tries the whole scan's candidate
-    poses only, not every template-sized piece of it (2 s less, the same poses on face scans)."""
+    (m, 3), boundary labels tlabels) onto `scan`, a scan cropped to the face (its RMS radius
+    within WHOLE_SCAN of the face's; a larger one is segmented first): the pose search tries
+    the whole scan's candidate poses only, not every template-sized piece of it (2 s less, the
+    same poses on face scans)."""
     labels = scan.props.get("boundary")
-    pieces = _rms_radius(scan.vertices[np.unique(scan.faces)]) > WHOLE_SCAN * _rms_radius(TV)
     pose = rigid.pose_search(TV, TF, scan.vertices, scan.faces,
                              None if labels is None else labels.astype(np.int8), scale=True,
-                             pieces=pieces)
+                             pieces=False)
     best = pose["poses"][0]
     tried = [best] + [p for p in pose["poses"][1:]
                       if rigid.rotation_angle(p[1], best[1]) > 30.0
@@ -89,6 +89,31 @@ def _register_free(TV, TF, tlabels, scan, iterations):
     regs = [autolandmark._register_from(TV, TF, tlabels, scan, s * R, t, iterations,
                                         rigid.MARGIN_MM) for _, R, s, t in tried]
     return min(regs, key=lambda r: r["fit"])
+
+
+def _segment(model, TV, TF, scan, landmarks, size):
+    """A raw scan's segmentation (stages.segment.segment, the model's mean face TV (n, 3), TF
+    (m, 3) as the template, its template landmarks, the scan's `landmarks` (9, 3) or None)
+    and its face with the skin beside it (stages.segment.cut_to_face); FitError when the
+    model has no template landmarks or the face is found nowhere."""
+    from facecli.completion import landmark_rows
+    from facecli.errors import InputError
+    from facecli.stages import segment
+
+    if model.landmark_triangle is None:
+        raise FitError(f"the scan is {size:.1f} times the face's size (a raw head-and-shoulders "
+                       "scan?), and finding the face on it needs the model's template landmarks "
+                       "(landmark_triangle, landmark_barycentric): rebuild the model with "
+                       "`facecli pca --template-landmarks OUT/template/template.json` (as make "
+                       "does)")
+    lm_t = landmark_rows(TF, model.landmark_triangle, model.landmark_barycentric, len(TV)) @ TV
+    try:
+        out = segment.segment(Mesh(TV, TF), lm_t, scan, landmarks=landmarks)
+        cut, _ = segment.cut_to_face(scan, out["label"])
+    except (InputError, ValueError) as e:
+        raise FitError(f"the scan is {size:.1f} times the face's size (segmented first, with "
+                       f"the model's mean face as the template): {e}") from None
+    return out, cut
 
 
 def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOISE_MM,
@@ -109,7 +134,16 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     in the scan's frame, residual_mm (RMS distance of the valid points from model_face),
     expected_residual_mm (what the model's residual variance predicts for them),
     valid_share, region_share (of the scan's triangles kept as its face region), pose
-    (the rigid start: "landmarks" or "search"), timings {step: CPU s}.
+    (the rigid start: "landmarks" or "search"), segment (None, or for a scan more than
+    WHOLE_SCAN times the face's RMS radius — a raw head-and-shoulders scan — stages.segment.
+    segment's dict: label (scan vertices,) uint8, fit mm, coloured), scan_face (None, or the
+    part of such a scan that was fitted: its face and the other skin within segment.MARGIN_MM,
+    stages.segment.cut_to_face, with the scan's colours or texture), timings {step: CPU s}.
+
+    A raw scan is segmented first (stages.segment.segment with the model's mean face as the
+    template and its template landmarks, which the model must have): its face found in any
+    pose, hair, clothing and the rest of the head cut away, and the model fitted to the face
+    and the skin beside it, starting from segment's own registration of the mean face.
 
     Raises FitError when the scan is not a face the model can be fitted to: less than
     MIN_VALID_SHARE of the model's face lies on it, the registration stays more than
@@ -125,8 +159,21 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     n = len(TV)
     with step("template labels"):
         tlabels = meshops.boundary_labels(TV, TF)
+    segmented = scan_face = None
+    size = _rms_radius(scan.vertices[np.unique(scan.faces)]) / _rms_radius(TV)
+    if size > WHOLE_SCAN:
+        # a raw head-and-shoulders scan (or any scan much larger than the face): find the face
+        # first, as segment does, and fit on it and the skin beside it
+        with step("segmentation"):
+            segmented, scan_face = _segment(model, TV, TF, scan, landmarks, size)
     with step("rigid start and landmark-free registration"):
-        if landmarks is not None:
+        if segmented is not None:
+            # segment's registration of the model's face onto the scan is the same as the
+            # landmark-free one below (pose search, face region, affine and non-rigid ICP)
+            reg = {"vertices": segmented["registered"],
+                   "region": np.ones(len(scan_face.faces), bool)}
+            pose = "landmarks" if landmarks is not None else "search"
+        elif landmarks is not None:
             R, s, t = rigid_fit(landmark_map @ TV, landmarks, scale=True)
             reg = autolandmark._register_from(TV, TF, tlabels, scan, s * R, t, free_iterations,
                                               rigid.MARGIN_MM)
@@ -137,9 +184,10 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     region = reg["region"]
     if not region.any():
         raise FitError("no part of the scan lies near the placed model face")
+    work = scan if scan_face is None else scan_face
     with step("face region"):
-        used, faces = rigid.submesh(scan.vertices, scan.faces, region)
-        face = Mesh(scan.vertices[used], faces)
+        used, faces = rigid.submesh(work.vertices, work.faces, region)
+        face = Mesh(work.vertices[used], faces)
         labels = meshops.boundary_labels(face.vertices, faces)
         tree = surface_tree(face.vertices, faces)
     X = reg["vertices"]
@@ -189,7 +237,8 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
             "cov_b": post["cov_b"], "rotation": post["rotation"], "scale": post["scale"],
             "translation": post["translation"], "model_face": fit, "residual_mm": residual,
             "expected_residual_mm": expected, "valid_share": valid_share,
-            "region_share": float(region.mean()), "pose": pose, "timings": step.seconds}
+            "region_share": float(len(face.faces) / len(scan.faces)), "pose": pose,
+            "segment": segmented, "scan_face": scan_face, "timings": step.seconds}
 
 
 def texture_vector(model, rgba):

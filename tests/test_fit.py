@@ -148,8 +148,49 @@ def test_fit_from_the_scans_landmarks(tiny):
     assert fit <= 1.1 * chain, (fit, chain)
 
 
+@pytest.mark.build
+def test_fit_on_a_raw_bust_segments_the_face_first(tiny, raw_busts, tmp_path):
+    # catches: a raw head-and-shoulders scan fitted as it came (no segmentation: refused, the
+    # model's face 18 mm RMS from the bust), or fitted on the whole bust instead of the face
+    # segment cut out (valid points on hair or clothing), the output not in the model's topology
+    from scipy.spatial import cKDTree
+
+    from facecli.model import AppearanceModel
+    from facecli.stages.segment import FACE, SKIN
+
+    folder, names = raw_busts
+    name = names[3]  # a raw bust (names[0] is the dataset's cropped template)
+    scan = folder / "scans" / f"{name}.ply"
+    out = tmp_path / "fit_raw"
+    res = run_cli("fit", tiny["out"] / "model.npz", scan, "-o", out)
+    assert res.returncode == 0, res.stderr
+    assert "segmented first" in res.stdout + res.stderr
+    model = AppearanceModel.load(tiny["out"] / "model.npz")
+    reg = read_mesh(out / "registered.ply", no_texture=True)
+    assert len(reg.vertices) == model.n_points
+    np.testing.assert_array_equal(reg.faces, model.faces)
+    s = json.loads((out / "scores.json").read_text())
+    seg = s["registration"]["segment"]
+    assert seg["face"] > 0 and seg["hair"] > 0 and seg["clothing"] > 0, seg
+    # fitted to the face and the skin beside it, not to the whole bust
+    assert s["registration"]["region_share"] < 0.5, s["registration"]["region_share"]
+    assert (out / "texture.exr").exists() and (out / "fit.png").exists()
+    gt_t = load_gt(tiny["data"] / "gt/face01_gt.npz")
+    gt_s = load_gt(folder / "gt" / f"{name}_gt.npz")
+    template = read_mesh(tiny["out"] / "template/template.ply", no_texture=True)
+    e, counted = correspondence_error(template.vertices, reg.vertices, gt_t, gt_s)
+    # measured 1.62 mm (a 12 000-vertex bust, its face about 1 200 vertices; cropped scans of
+    # 5 000 vertices fit to 1.30 mm with this model)
+    assert float(e[counted].mean()) < 2.0, float(e[counted].mean())
+    valid = reg.props["valid"] > 0
+    raw = read_mesh(scan, no_texture=True)
+    truth = gt_s["raw_label"][cKDTree(raw.vertices).query(reg.vertices[valid])[1]]
+    assert np.isin(truth, (FACE, SKIN)).mean() > 0.98, np.bincount(truth, minlength=4)
+
+
 def _not_faces(folder):
-    """A plane and a sphere about a face's size, as PLY files."""
+    """A plane and a sphere about a face's size, and a sphere the size of a head and shoulders
+    (fit segments so large a scan first), as PLY files."""
     from facecli.render import icospheres
 
     u, v = np.meshgrid(np.linspace(-80, 80, 60), np.linspace(-100, 100, 70))
@@ -158,9 +199,11 @@ def _not_faces(folder):
     plane = Mesh(np.c_[u.ravel(), v.ravel(), np.zeros(u.size)],
                  np.r_[np.c_[a, b, d], np.c_[a, d, c]], None)
     sv, sf, _ = icospheres(np.zeros((1, 3)), 90.0, subdivisions=4)
-    paths = {"plane": folder / "plane.ply", "sphere": folder / "sphere.ply"}
+    paths = {"plane": folder / "plane.ply", "sphere": folder / "sphere.ply",
+             "big sphere": folder / "big_sphere.ply"}
     write_ply(paths["plane"], plane)
     write_ply(paths["sphere"], Mesh(sv, sf, None))
+    write_ply(paths["big sphere"], Mesh(sv * (250 / 90), sf, None))
     return paths
 
 
@@ -199,6 +242,9 @@ def test_bad_inputs_get_one_line_and_a_non_zero_exit(small, tmp_path):
     # catches: tracebacks or half-written outputs for inputs a user can get wrong; a model
     # without its template's landmarks used for --landmarks, or without its texture space
     d, arrays = small
+    V, F, _, _, _ = toy_face()
+    big = tmp_path / "bust.ply"  # four times a face's size: segmented first, which needs them
+    write_ply(big, Mesh((V - V.mean(0)) * 4.0, F, None))
     noshape = tmp_path / "noshape.npz"
     np.savez(noshape, **{k: v for k, v in arrays.items() if not k.startswith("shape_")})
     old = tmp_path / "old.npz"
@@ -219,6 +265,7 @@ def test_bad_inputs_get_one_line_and_a_non_zero_exit(small, tmp_path):
                                     tmp_path / "nope.csv"),
         "landmarks with a model without its template's": (d / "model.npz", d / "scan.ply",
                                                           "--landmarks", d / "lm.csv"),
+        "a raw scan with a model without its template's landmarks": (d / "model.npz", big),
     }
     for what, args in cases.items():
         res = run_cli("fit", *args, "-o", out)
@@ -230,6 +277,8 @@ def test_bad_inputs_get_one_line_and_a_non_zero_exit(small, tmp_path):
     assert "texture_mask" in one_line_error(run_cli("fit", nospace, d / "scan.ply", "-o", out))
     assert "landmark_triangle" in one_line_error(
         run_cli("fit", d / "model.npz", d / "scan.ply", "--landmarks", d / "lm.csv", "-o", out))
+    line = one_line_error(run_cli("fit", d / "model.npz", big, "-o", out))
+    assert "times the face's size" in line and "landmark_triangle" in line, line
 
 
 def test_the_model_keeps_its_template_landmarks(small, tmp_path):

@@ -33,8 +33,10 @@ from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 @stage
 def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_outside,
         max_vertices, max_texels):
-    """Fit MODEL to an unseen SCAN (cropped to the face, any pose; PLY, OBJ, VRML, glTF or
-    STL, in mm; no landmark file needed): the scan is cleaned as `clean` does, the model's
+    """Fit MODEL to an unseen SCAN (cropped to the face, or a raw head-and-shoulders scan;
+    any pose; PLY, OBJ, VRML, glTF or STL, in mm; no landmark file needed): the scan is cleaned
+    as `clean` does, a raw one segmented as `segment` does (the model's mean face as the
+    template) and cut to its face and the skin beside it, the model's
     mean face placed on it without landmarks (or through --landmarks), registered with the
     model's modes as the prior and a non-rigid ICP for what they leave out, and completed by
     the shape posterior (docs/using-the-model.md).
@@ -104,11 +106,13 @@ def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_
             raise LandmarkError(f"{landmarks_path}: {e}") from None
         raise InputError(f"{scan}: cannot be fitted: {e}") from None
     faces = np.asarray(model.faces, np.int64)
+    # a raw scan's colour and figure come from the part that was fitted (its face and the skin
+    # beside it): not the hair over the forehead, nor a bust the figure cannot frame
+    seen = cleaned if res["scan_face"] is None else res["scan_face"]
     registered = Mesh(res["vertices"], faces, None,
                       props={"valid": res["valid"].astype(np.uint8), "sd": res["sd"]})
     image = None  # the scan's texture image, linear RGB
-    has_colour = (cleaned.texture is not None and cleaned.uv is not None) \
-        or cleaned.colors is not None
+    has_colour = (seen.texture is not None and seen.uv is not None) or seen.colors is not None
     texture = texture_valid = None
     wrote = ["registered.ply", "scores.json"]
     inputs = [model_path, scan] + ([landmarks_path] if landmarks_path else [])
@@ -118,12 +122,12 @@ def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_
     if has_colour and textured:
         from facecli.stages.texwarp import warp_texture
 
-        if cleaned.texture is not None and cleaned.uv is not None:
-            image = read_image(cleaned.texture, max_texels, linear=True, rgb=True)
+        if seen.texture is not None and seen.uv is not None:
+            image = read_image(seen.texture, max_texels, linear=True, rgb=True)
         H, W = model.texture_mask.shape
         TV, _ = fitting.model_face(model)
         try:
-            rgba, _ = warp_texture(Mesh(TV, faces, np.asarray(model.uv, np.float64)), cleaned,
+            rgba, _ = warp_texture(Mesh(TV, faces, np.asarray(model.uv, np.float64)), seen,
                                    image, (W, H), "dense", registered)
         except InputError as e:
             raise InputError(f"{scan}: {e}") from None
@@ -138,6 +142,7 @@ def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_
     result = {"scan": str(scan), "model": str(model_path), "units": "sd", **result,
               "registration": {"valid_share": res["valid_share"],
                                "region_share": res["region_share"], "start": res["pose"],
+                               "segment": _segment_record(res["segment"]),
                                "scale": float(res["scale"]),
                                "rotation": np.asarray(res["rotation"]).tolist(),
                                "translation": np.asarray(res["translation"]).tolist(),
@@ -145,17 +150,34 @@ def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_
               "provenance": prov}
     write_mesh(out_dir / "registered.ply", registered, prov)
     write_text(out_dir / "scores.json", json.dumps(result, indent=1) + "\n")
-    _figure(out_dir / "fit.png", model, registered, cleaned, lm, scan)
+    _figure(out_dir / "fit.png", model, registered, seen, lm, scan)
     wrote.append("fit.png")
     part = result["mahalanobis_part"]
+    cut = ""
+    if res["segment"] is not None:
+        from facecli.stages.segment import summary
+
+        cut = f"; segmented first: {summary(res['segment']['label'])[1]}"
     return (f"fit: {scan.name}: {int(res['valid'].sum())} of {n} points on the scan "
-            f"({100 * res['valid_share']:.0f} %, start: {res['pose']}), residual "
+            f"({100 * res['valid_share']:.0f} %, start: {res['pose']}{cut}), residual "
             f"{res['residual_mm']:.2f} mm RMS; {part} Mahalanobis distance "
             f"{result['mahalanobis']:.2f} (p {result['p']:.2g}"
             + (f", above {result['training_below']} of {result['training_faces']} training faces"
                if result["training_faces"] else "")
             + f"){'; OUTLIER' if result['outlier'] else ''}; wrote {', '.join(wrote)} in "
             f"{out_dir}")
+
+
+def _segment_record(segmented):
+    """scores.json's registration.segment: null for a scan fitted as it came, else the counts
+    of segment's labels over the scan's vertices and its template fit (mm)."""
+    if segmented is None:
+        return None
+    from facecli.stages.segment import LABEL_NAMES, summary
+
+    counts, _ = summary(segmented["label"])
+    return {**{name: int(c) for name, c in zip(LABEL_NAMES, counts)},
+            "fit_mm": float(segmented["fit"]), "coloured": bool(segmented["coloured"])}
 
 
 def _figure(path, model, registered, scan_mesh, scan_landmarks, scan):
