@@ -267,18 +267,19 @@ def test_bad_inputs_get_one_line_and_a_non_zero_exit(small, tmp_path):
                                                           "--landmarks", d / "lm.csv"),
         "a raw scan with a model without its template's landmarks": (d / "model.npz", big),
     }
+    lines = {}
     for what, args in cases.items():
         res = run_cli("fit", *args, "-o", out)
-        line = one_line_error(res)
+        line = lines[what] = one_line_error(res)
         assert line.startswith("facecli fit: error:"), (what, line)
         assert res.returncode in (3, 4), (what, res.returncode)
         assert not out.exists(), what
+    line = lines["a raw scan with a model without its template's landmarks"]
+    assert "times the face's size" in line and "landmark_triangle" in line, line
     assert "shape_mean" in one_line_error(run_cli("fit", noshape, d / "scan.ply", "-o", out))
     assert "texture_mask" in one_line_error(run_cli("fit", nospace, d / "scan.ply", "-o", out))
     assert "landmark_triangle" in one_line_error(
         run_cli("fit", d / "model.npz", d / "scan.ply", "--landmarks", d / "lm.csv", "-o", out))
-    line = one_line_error(run_cli("fit", d / "model.npz", big, "-o", out))
-    assert "times the face's size" in line and "landmark_triangle" in line, line
 
 
 def test_the_model_keeps_its_template_landmarks(small, tmp_path):
