@@ -1,6 +1,7 @@
 """Shared fixtures: small synthetic meshes and faces for behaviour tests, the offscreen OpenGL
 and Xvfb fixtures of the rendering and viewer tests, full pipeline builds for the accuracy
-regressions (sample_data always; ../shared/data/simpop_dev when it exists), and the `build`
+regressions (sample_data and a small dataset of the second population, `simulate --population
+sfm`, always; ../shared/data/simpop_dev when it exists), and the `build`
 marker: every test that runs make or a whole pipeline build (directly or through a fixture),
 and the few measured slow ones listed here, are marked `build`, so that `make test-fast`
 (`pytest -m "not build"`) leaves them out.
@@ -193,6 +194,28 @@ def simpop_build(tmp_path_factory):
                      lambda out: make(str(out / "model.npz"), SIMPOP, out, "TEMPLATE=simpop01"))
 
 
+# the second development population's test dataset (facecli.synthetic.sfm): six Surrey Face
+# Model faces, frontal range scans of about 12 000 points, template sfm01
+SFM_DATA = {"n_scans": 6, "seed": 24, "n_vertices": 12000, "tex_size": (300, 300)}
+
+
+@pytest.fixture(scope="session")
+def sfm_data(tmp_path_factory):
+    """The dataset folder of SFM_DATA, simulated once per run (shared by the workers). Read
+    only."""
+    from facecli.synthetic.sfm import simulate_dataset
+
+    return made_once(tmp_path_factory, "sfm_data", lambda out: simulate_dataset(out, **SFM_DATA))
+
+
+@pytest.fixture(scope="session")
+def sfm_build(tmp_path_factory, sfm_data):
+    """The model of sfm_data in a temporary OUT, by make (once per run, shared by the workers);
+    no figures, as simpop_build."""
+    return made_once(tmp_path_factory, "sfm_build",
+                     lambda out: make(str(out / "model.npz"), sfm_data, out))
+
+
 # -------------------------------------------------------------- rendering and the viewer
 
 @pytest.fixture(scope="session")
@@ -336,7 +359,7 @@ def one_line_error(res):
 
 # ------------------------------------------------------------------------- the build marker
 
-BUILD_FIXTURES = frozenset({"sample_build", "simpop_build"})
+BUILD_FIXTURES = frozenset({"sample_build", "simpop_build", "sfm_build"})
 # functions that run make: (module, name) of conftest.make and tests/make_support's builders
 MAKE_RUNNERS = frozenset({("conftest", "make"), ("make_support", "build"),
                           ("make_support", "reference_build"), ("make_support", "make_command")})
@@ -439,7 +462,8 @@ SLOW_TESTS = frozenset({
     "test_figure_framing.py::test_render_mesh_draws_a_vertex_coloured_scan_in_its_own_colours",
 })
 # module -> fixtures whose setup takes several seconds: every test using one is slow
-SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_register_invariance.py": {"pair"},
+SLOW_FIXTURES = {"test_simulate.py": {"dataset"}, "test_simulate_sfm.py": {"dataset"},
+                 "test_register_invariance.py": {"pair"},
                  "test_refine.py": {"pair"},
                  "test_export.py": {"small"},
                  # three raw busts simulated, cleaned and segmented: 19 s of setup, 5 s tests

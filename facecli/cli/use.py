@@ -219,20 +219,35 @@ def check_data(data, template, colour_file, allow_outside):
 @click.option("-n", "--scans", default=15, show_default=True, type=click.IntRange(2, 1000),
               help="Number of scans.")
 @click.option("--seed", default=2003, show_default=True, type=opt.SEED, help="Random seed.")
-@click.option("--vertices", default=30000, show_default=True, type=click.IntRange(1000, None),
-              help="Approximate vertices per scan.")
-@click.option("--texture-size", default="800x400", show_default=True, type=opt.Size(16),
-              help="Texture map size WxH.")
+@click.option("--population", type=click.Choice(["default", "sfm"]), default="default",
+              show_default=True,
+              help="default: sample_data's kind (the simulator's parametric faces, a cylindrical "
+                   "scanner, elliptical crops, .pp landmarks); sfm: Surrey Face Model faces seen "
+                   "by a frontal range camera, cropped by a ball, with a frontal photograph and "
+                   ".csv landmarks (docs/accuracy.md).")
+@click.option("--vertices", default=None, type=click.IntRange(1000, None),
+              help="Approximate vertices per scan.  [default: 30000; sfm: 22000]")
+@click.option("--texture-size", default=None, type=opt.Size(16),
+              help="Texture map size WxH.  [default: 800x400; sfm: 600x600]")
 @click.option("--raw", is_flag=True,
               help="Every scan but the template a raw head-and-shoulders scan (hair, ears, neck, "
                    "shoulders, clothing, any pose; vertex colours, no landmark file), with each "
                    "vertex's true label and position in its gt sidecar.")
 @stage
-def simulate(folder, scans, seed, vertices, texture_size, raw):
+def simulate(folder, scans, seed, population, vertices, texture_size, raw):
     """Write a dataset FOLDER of simulated textured face scans with ground truth."""
+    if population == "sfm":
+        if raw:
+            raise InputError("simulate: --raw makes the default population's busts only, not "
+                             "--population sfm's")
+        from facecli.synthetic.sfm import simulate_dataset as simulate_sfm
+
+        names = simulate_sfm(folder, n_scans=scans, seed=seed, n_vertices=vertices or 22000,
+                             tex_size=texture_size or (600, 600))
+        return f"simulate: wrote {len(names)} Surrey Face Model scans to {folder}"
     from facecli.synthetic.scans import simulate_dataset
 
-    names = simulate_dataset(folder, n_scans=scans, seed=seed, n_vertices=vertices,
-                             tex_size=texture_size, raw=raw)
+    names = simulate_dataset(folder, n_scans=scans, seed=seed, n_vertices=vertices or 30000,
+                             tex_size=texture_size or (800, 400), raw=raw)
     kind = f" ({len(names) - 1} raw)" if raw else ""
     return f"simulate: wrote {len(names)} scans{kind} to {folder}"
