@@ -11,6 +11,8 @@ Measured (docs/accuracy.md), mean over every counted template point:
   1.44 and 1.40 mm, with plain iterations 1.61 and 1.56 mm.
 simpop_dev's bound is the issue's 1.30 mm (the registrations are deterministic: one BLAS
 thread, pinned libraries); sample_data's leaves ~1.5 %. Each fails from the exact TPS.
+The second population (conftest's sfm_data: six Surrey Face Model scans of 12 000 points,
+`simulate --population sfm`): 1.581 mm, worst scan 1.98; its bounds leave ~2 %.
 """
 
 import numpy as np
@@ -23,18 +25,18 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import build_correspondence_errors
 
 # dataset -> (bound on the mean over all counted points, bound on each scan's mean), mm
-BOUNDS = {"simpop": (1.30, 2.05), "sample": (1.33, 1.98)}
+BOUNDS = {"simpop": (1.30, 2.05), "sample": (1.33, 1.98), "sfm": (1.61, 2.03)}
 
 
 def _names(data):
     return sorted(p.stem for p in (data / "scans").iterdir() if p.suffix in (".ply", ".obj"))
 
 
-@pytest.fixture(params=["simpop", "sample"])
+@pytest.fixture(params=["simpop", "sample", "sfm"])
 def build(request):
-    fixture = {"simpop": "simpop_build", "sample": "sample_build"}[request.param]
-    data = {"simpop": SIMPOP, "sample": SAMPLE}[request.param]
-    return request.param, data, request.getfixturevalue(fixture)
+    out = request.getfixturevalue(f"{request.param}_build")
+    data = {"simpop": SIMPOP, "sample": SAMPLE}.get(request.param)
+    return request.param, data or request.getfixturevalue("sfm_data"), out
 
 
 def test_every_scan_registered_in_template_topology(build):

@@ -13,18 +13,25 @@ from conftest import SAMPLE, SIMPOP, run_cli
 from oracles import evaluate_texture
 
 # measured (docs/accuracy.md): mean error in grey levels over valid texels after a per-channel
-# gain/offset — sample dense 3.99, tps 5.21; simpop dense 4.84, tps 6.94 (these four scans);
-# bounds sit ~15 % above, and dense must beat tps on average
-BOUNDS = {"sample": {"dense": 4.6, "tps": 6.0}, "simpop": {"dense": 5.6, "tps": 8.0}}
+# gain/offset — sample dense 3.99, tps 5.21; simpop dense 4.84, tps 6.94; sfm (conftest's
+# sfm_data) dense 4.41, tps 6.17 (these four scans); bounds sit ~15 % above, and dense must beat
+# tps on average
+BOUNDS = {"sample": {"dense": 4.6, "tps": 6.0}, "simpop": {"dense": 5.6, "tps": 8.0},
+          "sfm": {"dense": 5.1, "tps": 7.1}}
+# the share of valid texels each warp must reach: sfm's photographs end at the face's
+# silhouette and its scans have occlusion holes (measured dense 95.2-95.9 %, tps 89.2-92.3 %)
+VALID = {"sample": {"dense": 0.95, "tps": 0.9}, "simpop": {"dense": 0.95, "tps": 0.9},
+         "sfm": {"dense": 0.94, "tps": 0.87}}
 SCANS = {"sample": ["face02", "face05", "face09", "face13"],
-         "simpop": ["simpop02", "simpop05", "simpop08", "simpop11"]}
+         "simpop": ["simpop02", "simpop05", "simpop08", "simpop11"],
+         "sfm": ["sfm02", "sfm03", "sfm04", "sfm05"]}
 
 
-@pytest.fixture(params=["sample", "simpop"])
+@pytest.fixture(params=["sample", "simpop", "sfm"])
 def build(request):
-    data = {"sample": SAMPLE, "simpop": SIMPOP}[request.param]
     out = request.getfixturevalue(f"{request.param}_build")
-    return request.param, data, out
+    data = {"sample": SAMPLE, "simpop": SIMPOP}.get(request.param)
+    return request.param, data or request.getfixturevalue("sfm_data"), out
 
 
 def test_texwarp_error_against_ground_truth(build, tmp_path):
@@ -40,7 +47,7 @@ def test_texwarp_error_against_ground_truth(build, tmp_path):
             assert res.returncode == 0, res.stderr
             err, share = evaluate_texture(data, out, name, exr, template)
             # tps samples beyond the scanned part of the image where the warp drifts
-            assert share > (0.95 if method == "dense" else 0.9), f"{name} {method}: {share:.1%} valid"
+            assert share > VALID[kind][method], f"{name} {method}: {share:.1%} valid"
             errors[method].append(err)
     means = {m: float(np.mean(e)) for m, e in errors.items()}
     print(kind, {m: [round(x, 2) for x in e] for m, e in errors.items()}, means)
