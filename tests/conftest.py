@@ -210,10 +210,9 @@ def sfm_data(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def sfm_build(tmp_path_factory, sfm_data):
-    """The model of sfm_data in a temporary OUT, by make (once per run, shared by the workers);
-    no figures, as simpop_build."""
-    return made_once(tmp_path_factory, "sfm_build",
-                     lambda out: make(str(out / "model.npz"), sfm_data, out))
+    """`make all` on sfm_data into a temporary OUT (once per run, shared by the workers): the
+    second population built end to end, figures and evaluation.json included."""
+    return made_once(tmp_path_factory, "sfm_build", lambda out: make("all", sfm_data, out))
 
 
 # -------------------------------------------------------------- rendering and the viewer

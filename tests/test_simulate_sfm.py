@@ -146,3 +146,22 @@ def test_the_model_derivative_is_the_noticed_file():
     assert d["mean"].shape == (3448, 3) and d["components"].shape == (20, 3448, 3)
     assert int(d["closing_triangles"]) > 0 and len(d["triangles"]) == 6736 + int(d["closing_triangles"])
     assert list(d["landmark_names"]) == list(LANDMARK_NAMES)
+
+
+def test_make_all_builds_the_second_population_and_evaluate_measures_it(sfm_build, sfm_data):
+    """The six-scan dataset (conftest's sfm_data) through `make all`: every output, and
+    evaluate's true correspondence error from the sidecars (measured 1.581 mm, worst scan 1.98;
+    the bounds are tests/test_registration.py's)."""
+    out = sfm_build
+    names = sorted(p.stem for p in (sfm_data / "scans").glob("*.ply"))
+    for name in names:
+        assert (out / "registered" / f"{name}.ply").is_file()
+        assert (out / "textures" / f"{name}.exr").is_file()
+    assert (out / "model.npz").is_file() and list((out / "figures").glob("*.png"))
+    reg = json.loads((out / "evaluation.json").read_text())["registration"]
+    assert reg["template"] == "sfm01" and reg["note"] is None
+    gt = reg["ground_truth"]
+    print(f"sfm make all: {gt}")
+    assert gt["counted_share"] > 0.9
+    assert gt["mean"] <= 1.61 and gt["worst_scan_mean"] <= 2.03
+    assert set(reg["per_scan"]) == set(names)
