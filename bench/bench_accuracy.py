@@ -85,9 +85,11 @@ def main():
     ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
     a = ap.parse_args()
     builds = [ensure_build(Path(d).resolve(), Path(o).resolve()) for d, o in a.build]
+    labels = [Path(d).name for d, _ in a.build]
     if a.sfm is not None:
         builds.append(ensure_sfm(a.sfm.resolve()))
-    rows = [accuracy(d, o) for d, o in builds]
+        labels.append("sfm (--population sfm)")
+    rows = [{"label": label, **accuracy(d, o)} for label, (d, o) in zip(labels, builds)]
     print("accuracy against ground truth (true correspondence: mm over the pruned template, "
           "every scan but the template; landmarks: every scan but the template)\n")
     print(f"| {'dataset':<28} | scans | mean mm | p95 mm | worst scan | manual lm mean / max "
@@ -98,7 +100,7 @@ def main():
         m, au = r.get("manual"), r.get("auto")
         man = f"{m['mean']:.2f} / {m['max']:.2f}" if m else "-"
         aut = f"{au['mean']:.2f} / {au['max']:.2f} / {au['over_5mm']:.1%}" if au else "-"
-        print(f"| {Path(r['data']).name:<28} | {r['scans']:>5} | {r['mean']:>7.3f} | "
+        print(f"| {r['label']:<28} | {r['scans']:>5} | {r['mean']:>7.3f} | "
               f"{r['p95']:>6.2f} | {r['worst_scan_mean']:>10.2f} | {man:<20} | {aut:<27} |")
     if a.json:
         print(json.dumps(rows))
