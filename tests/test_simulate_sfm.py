@@ -165,3 +165,17 @@ def test_make_all_builds_the_second_population_and_evaluate_measures_it(sfm_buil
     assert gt["counted_share"] > 0.9
     assert gt["mean"] <= 1.61 and gt["worst_scan_mean"] <= 2.03
     assert set(reg["per_scan"]) == set(names)
+
+
+def test_without_the_model_file_the_population_is_one_line(tmp_path, monkeypatch):
+    """The model file is left out of the wheel (non-commercial terms): a facecli installed
+    from one says so in one line instead of a traceback of np.load."""
+    from conftest import run_in_process
+
+    monkeypatch.setattr(sfm, "MODEL_FILE", tmp_path / "sfm_shape_3448.npz")
+    sfm.source.cache_clear()
+    line = one_line_error(run_in_process("simulate", tmp_path / "d", "--population", "sfm",
+                                         "-n", "2"))
+    assert "sfm_shape_3448.npz" in line and "checkout" in line, line
+    assert not (tmp_path / "d").exists() or not any((tmp_path / "d").rglob("*.ply"))
+    sfm.source.cache_clear()

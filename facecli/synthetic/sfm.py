@@ -78,6 +78,12 @@ class _Source:
     def __init__(self):
         import igl
 
+        if not MODEL_FILE.is_file():
+            from facecli.errors import InputError
+
+            raise InputError(f"--population sfm needs {MODEL_FILE.name} (non-commercial terms: "
+                             "SFM_NOTICE.md), which only a facecli source checkout holds, not "
+                             "the wheel")
         with np.load(MODEL_FILE, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
         self.mean = d["mean"].astype(np.float64)                   # (3448, 3) mm
