@@ -524,3 +524,59 @@ def test_landmark_json_barycentrics_off_their_triangle_are_refused(template_prio
     assert res.returncode == 4 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert f"{lm}: barycentric coordinates that are not a point of their triangle" in lines[0]
     assert not (tmp_path / "prior.json").exists()
+
+
+def _textured_plane(spots, bumps=(), size=60.0, step=1.0):
+    """A square plane (z = 0, 1 mm grid) with Gaussian bumps [(x, y, height, σ)] and dark
+    colour spots [(x, y, σ)] on a mid-grey skin: (Mesh with per-vertex colours, the colours
+    (n, 3))."""
+    g = np.arange(0.0, size + step / 2, step)
+    x, y = np.meshgrid(g, g)
+    k = len(g)
+    z = np.zeros_like(x)
+    for bx, by, h, s in bumps:
+        z += h * np.exp(-((x - bx) ** 2 + (y - by) ** 2) / (2 * s * s))
+    V = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    i = (np.arange(k - 1)[:, None] * k + np.arange(k - 1)).ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + k + 1], 1), np.stack([i, i + k + 1, i + k], 1)])
+    c = np.full(len(V), 0.6)
+    for sx, sy, s in spots:
+        c -= 0.4 * np.exp(-((V[:, 0] - sx) ** 2 + (V[:, 1] - sy) ** 2) / (2 * s * s))
+    colours = np.stack([c, 0.8 * c, 0.7 * c], 1)
+    return Mesh(V, F, colors=colours), colours
+
+
+def _at(mesh, points):
+    _, tri, _, bary = closest_points(mesh.vertices, mesh.faces, points)
+    return tri, bary
+
+
+def test_refine_landmarks_undoes_a_registrations_slide_by_colour_and_says_where_it_cannot():
+    """The template's landmarks on a plane: one at a dark spot, one on plain skin. The
+    'registration' has slid the template 3 mm and 2 mm along the surface; on a scan whose
+    colours are the template's under another gain and offset (another scanner), the landmark
+    at the spot goes back to it within 0.3 mm, and its localization spread is small; the one on
+    plain skin has nothing to go by: it stays where the registration put it, with a spread
+    several times larger (the confidence ranks the two)."""
+    template, colours = _textured_plane([(20.0, 30.0, 2.5)])
+    scan = Mesh(template.vertices, template.faces, colors=0.8 * colours + 0.05)
+    truth = np.array([[20.0, 30.0, 0.0], [42.0, 30.0, 0.0]])
+    tri, bary = _at(template, truth)
+    slide = np.array([3.0, -2.0, 0.0])
+    out = al.refine_landmarks(template.vertices, template.faces, colours, tri, bary,
+                              template.vertices + slide, scan, al.colour_at(scan, None))
+    err = np.linalg.norm(out["points"] - truth, axis=1)
+    assert err[0] < 0.3, err
+    assert abs(err[1] - np.linalg.norm(slide)) < 0.3, err   # nothing to go by: it stays
+    assert out["spread"][0] < 0.5 and out["spread"][1] > 4 * out["spread"][0], out["spread"]
+
+
+def test_refine_landmarks_uses_the_shape_where_there_is_no_colour():
+    """A bump (a nose tip) and no colours at all: the slid landmark goes back to the top of the
+    bump by its shape alone, within 0.3 mm."""
+    template, _ = _textured_plane([], bumps=[(30.0, 30.0, 6.0, 4.0)])
+    tri, bary = _at(template, [[30.0, 30.0, 6.0]])
+    slide = np.array([-2.5, 1.5, 0.0])
+    out = al.refine_landmarks(template.vertices, template.faces, None, tri, bary,
+                              template.vertices + slide, template, None)
+    assert np.linalg.norm(out["points"][0, :2] - [30.0, 30.0]) < 0.3, out["points"]

@@ -7,7 +7,7 @@ import click
 
 from facecli.cli import options as opt
 from facecli.cli.files import cut_by_segment, provenance_of, read_landmark_json, read_scan, write_mesh
-from facecli.cli.runner import stage, warn
+from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 from facecli.limits import (
     AUTO_ITERATIONS,
@@ -181,6 +181,15 @@ def _size_problem(scan_vertices, template_vertices, cleaned_units=None):
             f"the template's unit; {hint}")
 
 
+def _texture(mesh):
+    """A mesh's texture image (H, W, 3) as stored (sRGB-encoded), or None without one."""
+    if mesh.texture is None:
+        return None
+    from facecli.formats.images import read_image
+
+    return read_image(mesh.texture, rgb=True)
+
+
 @click.command("landmark-auto")
 @click.argument("scan", type=opt.PathArg)
 @click.option("--template", required=True, type=opt.PathArg,
@@ -203,8 +212,12 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
 
     The template is placed on the scan in any pose (no landmarks), the scan cut to the face
     region the template covers, the template registered onto it (affine, then non-rigid ICP),
-    and each annotated scan's landmarks in the prior carried through that registration; their
-    mean, snapped onto the scan, is written with a confidence per landmark (mm).
+    and a patch of the template around each of its landmarks slid over the scan to where it
+    fits best in shape and colour (two rounds, the second from a registration through the
+    first's landmarks); each annotated scan's landmarks in the prior are carried through that
+    registration and moved alike; their mean, snapped onto the scan, is written with a
+    confidence per landmark (mm: how well the patch pinned it down, the fit, and how far the
+    annotated scans disagree).
     """
     import numpy as np
 
@@ -215,10 +228,10 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     from facecli.stages import autolandmark as al
     from facecli.stages.annotate import check_landmarks
 
-    tmesh = read_scan(template, no_texture=True)
+    tmesh = read_scan(template)
     labels = tmesh.props.get("boundary")
     prior = read_prior(prior_path, len(tmesh.faces))
-    target = read_scan(scan, no_texture=True)
+    target = read_scan(scan)
     clean = (provenance_of(target) or {}).get("stages", {}).get("clean")
     units = clean.get("units") if isinstance(clean, dict) else None
     if problem := _size_problem(target.vertices, tmesh.vertices, units):
@@ -226,13 +239,22 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     kept = None
     if segment_path:
         target, kept = cut_by_segment(scan, target, segment_path)
+    template_colour = al.vertex_colours(tmesh, _texture(tmesh))
+    target_colour = al.colour_at(target, _texture(target))
+    colour = template_colour is not None and target_colour is not None
+    say(f"landmark-auto: {scan.name}: registering the template without landmarks, then "
+        f"{al.PASSES} rounds of matching its patches around the landmarks "
+        f"({'shape and colour' if colour else 'shape only'}) ...")
     try:
-        reg = al.register_free(tmesh.vertices, tmesh.faces, target,
-                               None if labels is None else labels.astype("int8"), iterations)
+        out = al.find_landmarks(tmesh.vertices, tmesh.faces, prior["triangle"],
+                                prior["barycentric"], target,
+                                template_colour if colour else None,
+                                target_colour if colour else None,
+                                None if labels is None else labels.astype("int8"), prior["use"],
+                                iterations)
     except ValueError as e:
         raise InputError(f"{scan}: cannot be registered without landmarks ({e})") from None
-    out = al.auto_landmarks(reg["vertices"], tmesh.faces, reg["residual"], prior["triangle"],
-                            prior["barycentric"], target, prior["use"])
+    reg = out["registration"]
     conf = out["confidence"]
     bad = np.flatnonzero(~(conf <= max_confidence))
     if len(bad):
@@ -248,7 +270,8 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     uv = (interpolate(target.uv, target.faces, out["triangle"], out["barycentric"])
           if target.uv is not None else np.full((9, 2), np.nan))
     triangle = out["triangle"] if kept is None else kept[out["triangle"]]  # the scan's faces
-    prov = record("landmark-auto", {"max_confidence": max_confidence, "iterations": iterations},
+    prov = record("landmark-auto", {"max_confidence": max_confidence, "iterations": iterations,
+                                    "passes": out["passes"], "colour": colour},
                   [scan, template, prior_path, *([segment_path] if kept is not None else [])],
                   [provenance_of(target), provenance_of(tmesh), prior["provenance"]])
     write_landmarks_json(output, out["points"], triangle=triangle,
@@ -261,8 +284,10 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
             f"(residual {reg['pose']['residual']:.2f} mm); face region: cut {cut} of "
             f"{len(region)} faces ({100.0 * cut / len(region):.1f} %) beyond the template's "
             f"extent + {al.rigid.MARGIN_MM:g} mm; 9 landmarks from {len(prior['scans'])} "
-            f"annotated scans, confidence mean {conf.mean():.2f} mm, worst "
-            f"{LANDMARK_NAMES[worst]} {conf[worst]:.2f} mm")
+            f"annotated scans, moved {out['offset'].mean():.2f} mm on average by "
+            f"{out['passes']} rounds of patch matching "
+            f"({'shape and colour' if colour else 'shape only'}); confidence mean "
+            f"{conf.mean():.2f} mm, worst {LANDMARK_NAMES[worst]} {conf[worst]:.2f} mm")
 
 
 @click.command("segment")
