@@ -580,3 +580,52 @@ def test_refine_landmarks_uses_the_shape_where_there_is_no_colour():
     out = al.refine_landmarks(template.vertices, template.faces, None, tri, bary,
                               template.vertices + slide, template, None)
     assert np.linalg.norm(out["points"][0, :2] - [30.0, 30.0]) < 0.3, out["points"]
+
+
+@pytest.mark.build
+def test_template_only_landmarks_of_the_worst_sample_scans_and_a_confidence_that_ranks_them(tmp_path):
+    """Only face01 (the template) annotated: landmark-auto on face02 and face03, whose outer
+    eye corners the landmark-free registration put 7.3-8.3 mm off. With their colour, the
+    automatic landmarks are within 2 mm of the truth on average and none is 5 mm off. Shape
+    alone (cleaned --no-texture) cannot place the outer eye corners (a closed lid says little):
+    they stay 5-9 mm off, and the confidence ranks the 18 errors (Spearman > 0: it was the
+    same 2.00 mm for every landmark, which ranks nothing)."""
+    from scipy.stats import spearmanr
+
+    runner = CliRunner()
+    names = ("face01", "face02", "face03")
+    result = {}
+    for colour in ("textured", "shape"):
+        d = tmp_path / colour
+        d.mkdir()
+        for n in names:  # cleaned as make cleans them (missing texture coordinates filled in)
+            r = runner.invoke(main, ["clean", str(SAMPLE / "scans" / f"{n}.ply"), "-o",
+                                     str(d / f"{n}.ply"), "-q"]
+                              + (["--no-texture"] if colour == "shape" else []))
+            assert r.exit_code == 0, r.output
+        _landmark_json(d / "face01.json", SAMPLE, "face01", d / "face01.ply")
+        r = runner.invoke(main, ["landmark-prior", str(d / "face01.ply"), str(d / "face01.json"),
+                                 "-o", str(d / "prior.json")])
+        assert r.exit_code == 0, r.output
+        errors, confidence = [], []
+        for name in names[1:]:
+            out = d / f"{name}.json"
+            r = runner.invoke(main, ["landmark-auto", str(d / f"{name}.ply"), "--template",
+                                     str(d / "face01.ply"), "--prior", str(d / "prior.json"),
+                                     "-o", str(out)])
+            assert r.exit_code == 0, r.output
+            how = "shape and colour" if colour == "textured" else "shape only"
+            lines = r.output.splitlines()  # a line before the long work, one after it
+            assert lines[0].startswith(f"landmark-auto: {name}.ply: registering the template")
+            assert f"rounds of patch matching ({how})" in lines[-1]
+            doc = json.loads(out.read_text())
+            truth = load_gt(SAMPLE / "gt" / f"{name}_gt.npz", required=())["landmarks_gt_posed"]
+            errors.append(np.linalg.norm(np.asarray(doc["points"]) - truth, axis=1))
+            confidence.append(doc["confidence"])
+        result[colour] = np.concatenate(errors), np.concatenate(confidence)
+    errors, _ = result["textured"]
+    assert errors.mean() < 2.0 and errors.max() < 5.0, errors.round(2)
+    errors, confidence = result["shape"]
+    assert errors.max() > 5.0, errors.round(2)  # bad landmarks to rank
+    rho = spearmanr(confidence, errors)[0]
+    assert rho > 0, (rho, confidence.round(2), errors.round(2))
