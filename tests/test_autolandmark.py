@@ -614,10 +614,11 @@ def test_template_only_landmarks_of_the_worst_sample_scans_and_a_confidence_that
                                      str(d / "face01.ply"), "--prior", str(d / "prior.json"),
                                      "-o", str(out)])
             assert r.exit_code == 0, r.output
-            how = "shape and colour" if colour == "textured" else "shape only"
+            how = ("2 rounds of patch matching (shape and colour)" if colour == "textured"
+                   else "1 round of patch matching (shape only)")
             lines = r.output.splitlines()  # a line before the long work, one after it
             assert lines[0].startswith(f"landmark-auto: {name}.ply: registering the template")
-            assert f"rounds of patch matching ({how})" in lines[-1]
+            assert how in lines[-1]
             doc = json.loads(out.read_text())
             truth = load_gt(SAMPLE / "gt" / f"{name}_gt.npz", required=())["landmarks_gt_posed"]
             errors.append(np.linalg.norm(np.asarray(doc["points"]) - truth, axis=1))

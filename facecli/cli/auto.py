@@ -243,8 +243,8 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     target_colour = al.colour_at(target, _texture(target))
     colour = template_colour is not None and target_colour is not None
     say(f"landmark-auto: {scan.name}: registering the template without landmarks, then "
-        f"{al.PASSES} rounds of matching its patches around the landmarks "
-        f"({'shape and colour' if colour else 'shape only'}) ...")
+        f"matching its patches around the landmarks "
+        f"({'shape and colour, ' + str(al.PASSES) + ' rounds' if colour else 'shape only'}) ...")
     try:
         out = al.find_landmarks(tmesh.vertices, tmesh.faces, prior["triangle"],
                                 prior["barycentric"], target,
@@ -285,7 +285,7 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
             f"{len(region)} faces ({100.0 * cut / len(region):.1f} %) beyond the template's "
             f"extent + {al.rigid.MARGIN_MM:g} mm; 9 landmarks from {len(prior['scans'])} "
             f"annotated scans, moved {out['offset'].mean():.2f} mm on average by "
-            f"{out['passes']} rounds of patch matching "
+            f"{out['passes']} round{'s' if out['passes'] > 1 else ''} of patch matching "
             f"({'shape and colour' if colour else 'shape only'}); confidence mean "
             f"{conf.mean():.2f} mm, worst {LANDMARK_NAMES[worst]} {conf[worst]:.2f} mm")
 

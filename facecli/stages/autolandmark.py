@@ -356,7 +356,8 @@ def find_landmarks(template_vertices, template_faces, prior_triangle, prior_bary
     patches of the template around them fit the scan best in shape and colour), each round
     after the first from a registration through the last round's landmarks (register.register,
     `refine` iterations: the dense correspondence the pipeline will use), then auto_landmarks
-    with the last round's correction and localization.
+    with the last round's correction and localization. Without colours one round (for the
+    localization): the shape alone does not move the landmarks.
 
     template_vertices (n, 3), template_faces (m, 3); prior_triangle (k, 9), prior_barycentric
     (k, 9, 3), use (k, 9) bool or None: the prior; target: the scan (Mesh); template_colour
@@ -376,6 +377,9 @@ def find_landmarks(template_vertices, template_faces, prior_triangle, prior_bary
     reg = register_free(TV, TF, target, template_labels, iterations)
     tree = surface_tree(target.vertices, target.faces)
     X, residual, ran, ref = reg["vertices"], reg["residual"], 0, None
+    if template_colour is None or target_colour is None:
+        passes = 1  # shape alone: the patch fits where the registration put it (it is that
+        # registration's own surface), so a second round would only re-register the same
     for p in range(max(passes, 1)):
         if p > 0:
             points = closest_points(target.vertices, target.faces, ref["points"], tree)[2]
