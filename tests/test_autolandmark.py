@@ -524,3 +524,109 @@ def test_landmark_json_barycentrics_off_their_triangle_are_refused(template_prio
     assert res.returncode == 4 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert f"{lm}: barycentric coordinates that are not a point of their triangle" in lines[0]
     assert not (tmp_path / "prior.json").exists()
+
+
+def _textured_plane(spots, bumps=(), size=60.0, step=1.0):
+    """A square plane (z = 0, 1 mm grid) with Gaussian bumps [(x, y, height, σ)] and dark
+    colour spots [(x, y, σ)] on a mid-grey skin: (Mesh with per-vertex colours, the colours
+    (n, 3))."""
+    g = np.arange(0.0, size + step / 2, step)
+    x, y = np.meshgrid(g, g)
+    k = len(g)
+    z = np.zeros_like(x)
+    for bx, by, h, s in bumps:
+        z += h * np.exp(-((x - bx) ** 2 + (y - by) ** 2) / (2 * s * s))
+    V = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    i = (np.arange(k - 1)[:, None] * k + np.arange(k - 1)).ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + k + 1], 1), np.stack([i, i + k + 1, i + k], 1)])
+    c = np.full(len(V), 0.6)
+    for sx, sy, s in spots:
+        c -= 0.4 * np.exp(-((V[:, 0] - sx) ** 2 + (V[:, 1] - sy) ** 2) / (2 * s * s))
+    colours = np.stack([c, 0.8 * c, 0.7 * c], 1)
+    return Mesh(V, F, colors=colours), colours
+
+
+def _at(mesh, points):
+    _, tri, _, bary = closest_points(mesh.vertices, mesh.faces, points)
+    return tri, bary
+
+
+def test_refine_landmarks_undoes_a_registrations_slide_by_colour_and_says_where_it_cannot():
+    """The template's landmarks on a plane: one at a dark spot, one on plain skin. The
+    'registration' has slid the template 3 mm and 2 mm along the surface; on a scan whose
+    colours are the template's under another gain and offset (another scanner), the landmark
+    at the spot goes back to it within 0.3 mm, and its localization spread is small; the one on
+    plain skin has nothing to go by: it stays where the registration put it, with a spread
+    several times larger (the confidence ranks the two)."""
+    template, colours = _textured_plane([(20.0, 30.0, 2.5)])
+    scan = Mesh(template.vertices, template.faces, colors=0.8 * colours + 0.05)
+    truth = np.array([[20.0, 30.0, 0.0], [42.0, 30.0, 0.0]])
+    tri, bary = _at(template, truth)
+    slide = np.array([3.0, -2.0, 0.0])
+    out = al.refine_landmarks(template.vertices, template.faces, colours, tri, bary,
+                              template.vertices + slide, scan, al.colour_at(scan, None))
+    err = np.linalg.norm(out["points"] - truth, axis=1)
+    assert err[0] < 0.3, err
+    assert abs(err[1] - np.linalg.norm(slide)) < 0.3, err   # nothing to go by: it stays
+    assert out["spread"][0] < 0.5 and out["spread"][1] > 4 * out["spread"][0], out["spread"]
+
+
+def test_refine_landmarks_uses_the_shape_where_there_is_no_colour():
+    """A bump (a nose tip) and no colours at all: the slid landmark goes back to the top of the
+    bump by its shape alone, within 0.3 mm."""
+    template, _ = _textured_plane([], bumps=[(30.0, 30.0, 6.0, 4.0)])
+    tri, bary = _at(template, [[30.0, 30.0, 6.0]])
+    slide = np.array([-2.5, 1.5, 0.0])
+    out = al.refine_landmarks(template.vertices, template.faces, None, tri, bary,
+                              template.vertices + slide, template, None)
+    assert np.linalg.norm(out["points"][0, :2] - [30.0, 30.0]) < 0.3, out["points"]
+
+
+@pytest.mark.build
+def test_template_only_landmarks_of_the_worst_sample_scans_and_a_confidence_that_ranks_them(tmp_path):
+    """Only face01 (the template) annotated: landmark-auto on face02 and face03, whose outer
+    eye corners the landmark-free registration put 7.3-8.3 mm off. With their colour, the
+    automatic landmarks are within 2 mm of the truth on average and none is 5 mm off. Shape
+    alone (cleaned --no-texture) cannot place the outer eye corners (a closed lid says little):
+    they stay 5-9 mm off, and the confidence ranks the 18 errors (Spearman > 0: it was the
+    same 2.00 mm for every landmark, which ranks nothing)."""
+    from scipy.stats import spearmanr
+
+    runner = CliRunner()
+    names = ("face01", "face02", "face03")
+    result = {}
+    for colour in ("textured", "shape"):
+        d = tmp_path / colour
+        d.mkdir()
+        for n in names:  # cleaned as make cleans them (missing texture coordinates filled in)
+            r = runner.invoke(main, ["clean", str(SAMPLE / "scans" / f"{n}.ply"), "-o",
+                                     str(d / f"{n}.ply"), "-q"]
+                              + (["--no-texture"] if colour == "shape" else []))
+            assert r.exit_code == 0, r.output
+        _landmark_json(d / "face01.json", SAMPLE, "face01", d / "face01.ply")
+        r = runner.invoke(main, ["landmark-prior", str(d / "face01.ply"), str(d / "face01.json"),
+                                 "-o", str(d / "prior.json")])
+        assert r.exit_code == 0, r.output
+        errors, confidence = [], []
+        for name in names[1:]:
+            out = d / f"{name}.json"
+            r = runner.invoke(main, ["landmark-auto", str(d / f"{name}.ply"), "--template",
+                                     str(d / "face01.ply"), "--prior", str(d / "prior.json"),
+                                     "-o", str(out)])
+            assert r.exit_code == 0, r.output
+            how = ("2 rounds of patch matching (shape and colour)" if colour == "textured"
+                   else "1 round of patch matching (shape only)")
+            lines = r.output.splitlines()  # a line before the long work, one after it
+            assert lines[0].startswith(f"landmark-auto: {name}.ply: registering the template")
+            assert how in lines[-1]
+            doc = json.loads(out.read_text())
+            truth = load_gt(SAMPLE / "gt" / f"{name}_gt.npz", required=())["landmarks_gt_posed"]
+            errors.append(np.linalg.norm(np.asarray(doc["points"]) - truth, axis=1))
+            confidence.append(doc["confidence"])
+        result[colour] = np.concatenate(errors), np.concatenate(confidence)
+    errors, _ = result["textured"]
+    assert errors.mean() < 2.0 and errors.max() < 5.0, errors.round(2)
+    errors, confidence = result["shape"]
+    assert errors.max() > 5.0, errors.round(2)  # bad landmarks to rank
+    rho = spearmanr(confidence, errors)[0]
+    assert rho > 0, (rho, confidence.round(2), errors.round(2))
