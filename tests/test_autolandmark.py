@@ -188,8 +188,10 @@ def test_landmark_auto_finds_a_sample_scans_landmarks_and_refuses_unsure_ones(tm
     r = runner.invoke(main, ["landmark-auto", scans["face03"], "--template", scans["face01"],
                              "--prior", str(prior), "-o", str(bad), "--max-confidence", "0.01"])
     assert r.exit_code == 1
-    assert "face03.ply: cannot be landmarked reliably" in r.output
-    assert len(r.output.strip().splitlines()) == 1
+    # the progress line that starts the long work, then the error in one line
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 2 and "registering the template without landmarks" in lines[0], lines
+    assert "face03.ply: cannot be landmarked reliably" in lines[1]
     assert not bad.exists()
 
 
