@@ -219,13 +219,18 @@ check-data: | $(STAMP)
 	$(if $(DATA_PROBLEM),@echo "make: $(DATA_PROBLEM)" >&2; exit 2)
 
 # --- development ---------------------------------------------------------------------------
+# pytest keeps its assertion-rewritten test modules in tests/__pycache__ even where the
+# environment sets PYTHONDONTWRITEBYTECODE (as this machine's does): otherwise each worker
+# rewrites all of them on every run, about 4 s of CPU apiece
+PYTEST := env -u PYTHONDONTWRITEBYTECODE $(PY) -m pytest
+
 # on both cores: each module's tests on one worker, the long ones first (tests/conftest.py)
 test: lint
-	$(PY) -m pytest -q --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder
+	$(PYTEST) -q --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder
 
 # the fast core (no make, no pipeline builds): the edit-run loop, under a minute
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not build" -n 2
+	$(PYTEST) -q -m "not build" -n 2
 
 lint: $(STAMP)
 	$(PY) -m ruff check facecli tests bench scripts

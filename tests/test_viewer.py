@@ -17,7 +17,7 @@ import pytest
 from facecli.formats.images import read_image
 from facecli.formats.mesh import read_mesh
 
-from conftest import covered, display_env, fake_model, one_line_error, run_cli, toy_face
+from conftest import covered, display_env, fake_model, one_line_error, run_cli, run_in_process, toy_face
 
 # ----------------------------------------------------------------------- state, no window
 
@@ -167,10 +167,12 @@ def test_view_screenshots_follow_the_sliders_and_show_a_mesh_texture(display, mo
     assert (face[:, 0] > face[:, 1] + 0.2).mean() > 0.1  # and magenta
 
 
-def test_view_errors_are_one_line_and_write_nothing(model_path, tmp_path):
+def test_view_errors_are_one_line_and_write_nothing(model_path, tmp_path, monkeypatch):
     env = dict(os.environ)
     env.pop("DISPLAY", None)
     env.pop("WAYLAND_DISPLAY", None)
+    monkeypatch.delenv("DISPLAY", raising=False)  # the in-process cases see no screen either
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     cases = [
         (("view", model_path), "no display"),  # interactive, but no screen
         (("view", model_path, "--set", "7=1", "--screenshot", tmp_path / "x.png"), "modes 1.."),
@@ -178,8 +180,8 @@ def test_view_errors_are_one_line_and_write_nothing(model_path, tmp_path):
         (("view", tmp_path / "missing.ply", "--screenshot", tmp_path / "x.png"), "no such file"),
         (("view", model_path, model_path, "--screenshot", tmp_path / "x.png"), "on its own"),
     ]
-    for args, needle in cases:
-        res = run_cli(*args, env=env)
+    for i, (args, needle) in enumerate(cases):
+        res = run_cli(*args, env=env) if i == 0 else run_in_process(*args)
         line = one_line_error(res)
         assert needle in line and line.startswith("facecli view"), line
     assert not (tmp_path / "x.png").exists()
