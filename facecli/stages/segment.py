@@ -123,8 +123,9 @@ def place(TV, TF, t_labels, scan, iterations=ITERATIONS, start=None):
     cut to their face region (rigid.face_region) and fitted by the affine ICP; the one whose
     affine fit is best (its size within SCALE_RANGE of the template's: a fit that shrinks the
     template onto a patch is no face) wins, and register.refine_warp moves the template onto
-    its region (with iterations > 0). On a raw bust the rigid residual alone misleads (the forehead under hair, look-
-    alike patches of the head); the affine fit of the whole face does not.
+    its region (with iterations > 0). On a raw bust the rigid residual alone misleads (the
+    forehead under hair, look-alike patches of the head); the affine fit of the whole face
+    does not.
 
     Returns a dict: vertices (t, 3), fit (mm, the winner's affine residual), region (r,) bool
     the scan faces of the face region, pose (pose_search's dict, None with `start`), tried

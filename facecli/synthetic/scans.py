@@ -568,13 +568,10 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
     def pose(p):
         return p @ R.T + t
 
-    # manual landmarks: tangential annotation noise, snapped onto the noisy scan
     around = src.triangles[np.isin(src.triangles, lm_vertex).any(1)]
-    normals = vertex_normals(G, around)[lm_vertex]
-    e = rng_lm.normal(0, RANGES["landmark_sigma_mm"], (len(lm_vertex), 3))
-    e -= (e * normals).sum(1, keepdims=True) * normals
     scan_posed = pose(X)
-    manual = closest_points(scan_posed, F, pose(lm_canon + e))[2]
+    manual = _annotated(scan_posed, F, lm_canon, vertex_normals(G, around)[lm_vertex], pose,
+                        rng_lm, RANGES["landmark_sigma_mm"])
 
     labels = boundary_labels(X0, F)
     border = X0[labels == OUTER_BORDER]
@@ -622,6 +619,15 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
           "meta_json": np.array(json.dumps(meta))}
     return {"mesh": Mesh(scan_posed, F, uv), "texture": texture, "gt_texture": gt_texture,
             "landmarks": manual, "gt": gt}
+
+
+def _annotated(scan_posed, faces, points, normals, pose, rng, sigma):
+    """An annotator's landmarks: the true points (k, 3) mm of the canonical frame moved by
+    tangential noise (sigma mm, without its part along their unit normals (k, 3)), posed by
+    `pose` and snapped onto the posed scan (scan_posed (n, 3), faces (m, 3))."""
+    e = rng.normal(0, sigma, (len(points), 3))
+    e -= (e * normals).sum(1, keepdims=True) * normals
+    return closest_points(scan_posed, faces, pose(points + e))[2]
 
 
 def _grid_vertex(src, q):

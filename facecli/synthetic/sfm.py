@@ -47,7 +47,7 @@ from facecli.formats.atomic import write_text
 from facecli.formats.images import write_image
 from facecli.formats.landmarks import LANDMARK_NAMES
 from facecli.formats.mesh import Mesh, write_ply
-from facecli.geometry.closest import closest_points, interpolate
+from facecli.geometry.closest import interpolate
 from facecli.geometry.meshops import (
     OUTER_BORDER,
     boundary_edges,
@@ -292,12 +292,9 @@ def _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt):
     def pose(p):
         return p @ R.T + t
 
-    # manual landmarks: tangential annotation noise, snapped onto the noisy scan
-    normals = vertex_normals(G, F)[lm_vertex]
-    e = rng_lm.normal(0, RANGES["landmark_sigma_mm"], (len(lm_vertex), 3))
-    e -= (e * normals).sum(1, keepdims=True) * normals
     scan_posed = pose(X)
-    manual = closest_points(scan_posed, T, pose(lm_canon + e))[2]
+    manual = base._annotated(scan_posed, T, lm_canon, vertex_normals(G, F)[lm_vertex], pose,
+                             rng_lm, RANGES["landmark_sigma_mm"])
 
     labels = boundary_labels(X0, T)
     min_border = float(np.linalg.norm(lm_canon[:, None] - X0[labels == OUTER_BORDER][None],
