@@ -5,10 +5,9 @@ files of a build of DATA in OUT (made first when missing); outputs go to a tempo
 CPU is the child's user + system time and peak memory its ru_maxrss (os.wait4), so the numbers
 hold on a busy machine better than wall time does. Per-scan stages run on --scans scans and
 report the median (peak: the largest); the per-scan chain is the sum of the stages make runs
-for one scan (the plan's per-scan stages, facecli.plan: clean, the landmarks, register, crop,
-texwarp, the registration figure), and a second row leaves out segment and the figure (clean →
-landmarks → register → crop → texwarp, the chain as it was before segmentation joined the
-plan); the warm-process rows run the same commands for every scan in ONE child process,
+for one scan (the plan's per-scan stages, facecli.plan: clean, the landmarks, segment,
+register, crop, texwarp, the registration figure), and a second row leaves out segment and the
+figure (clean → landmarks → register → crop → texwarp); the warm-process rows run the same commands for every scan in ONE child process,
 through facecli.cli.runner.run_command, as `facecli build`'s Dask workers do: imports are paid on
 the first scan, and the row is the median CPU per scan of the chain over the other scans (CPU:
 the child's time.process_time() around each scan's chain; peak: the child's ru_maxrss). The
@@ -223,13 +222,13 @@ def main():
                          "per scan", sum(c[0] for c in steps), sum(c[1] for c in steps),
                          max(c[2] for c in steps)))
         # clean -> landmarks -> register -> crop -> texwarp (no segment, no registration figure)
-        core = [k for k in chain(per_scan) if k in CORE]
+        keys = chain(per_scan)
+        core = [k for k in keys if k in CORE]
         steps = [per[s] for s in core]
         rows.append(("per-scan chain without segment and figure", "per scan",
                      sum(c[0] for c in steps), sum(c[1] for c in steps), max(c[2] for c in steps)))
         # the same chain (annotate-import) for every scan in one warm process; the first scan
         # pays the imports and is left out
-        keys = chain(per_scan)
         times, peak = warm_chain([[per_scan[s](n)[1:] for s in keys] for n in names])
         for what, subset in (("", keys), (" without segment and figure", core)):
             if len(times) < 2:
