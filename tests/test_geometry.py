@@ -216,6 +216,25 @@ def test_the_near_vertex_search_finds_the_surface_s_closest_points():
     assert np.allclose(d2, d) and (tri2 == tri).mean() > 0.99
 
 
+def test_closest_points_of_a_few_points_without_a_tree_are_libigl_s():
+    # up to FEW_POINTS queries try every triangle instead of building libigl's tree (snapping
+    # nine landmarks): the same distances and closest points as the tree gives, on a curved,
+    # irregular mesh, for points on, near and far from it
+    from facecli.geometry.closest import FEW_POINTS, surface_tree
+
+    V, F = grid_mesh(40, 30)
+    rng = np.random.default_rng(8)
+    V[:, :2] += rng.uniform(-0.3, 0.3, (len(V), 2))
+    V[:, 2] = 0.05 * (V[:, 0] - 20) ** 2 + 2 * np.sin(V[:, 1] / 4)
+    P = np.r_[V[rng.integers(0, len(V), FEW_POINTS - 2)] + rng.normal(0, 2.0, (FEW_POINTS - 2, 3)),
+              [[-30.0, 50, 9], V[7]]]
+    d, tri, C, bary = closest_points(V, F, P)
+    d0, _, C0, _ = closest_points(V, F, P, surface_tree(V, F))
+    assert np.allclose(d, d0, atol=1e-9) and np.allclose(C, C0, atol=1e-9)
+    assert np.allclose(np.einsum("pk,pkd->pd", bary, V[F[tri]]), C, atol=1e-9)
+    assert (bary >= 0).all() and np.allclose(bary.sum(1), 1)
+
+
 def test_boundary_labels_tell_outer_border_from_hole():
     V, F = grid_mesh(hole=(15, 10, 3))
     labels = meshops.boundary_labels(V, F)
@@ -287,6 +306,26 @@ def test_components_count_separate_pieces_and_isolated_vertices():
     F2 = np.r_[F, F + len(V)]
     c = meshops.components(F2, 2 * len(V) + 1)
     assert len(np.unique(c)) == 3
+
+
+def test_components_are_libigl_s_vertex_components_in_any_vertex_order():
+    # a mesh shattered into hundreds of pieces, its vertices renumbered at random, some used by
+    # no face: the same labels, numbered the same way, as libigl's vertex_components
+    import igl
+
+    V, F = grid_mesh(60, 40)
+    rng = np.random.default_rng(4)
+    F = rng.permutation(len(V) + 9)[F[rng.random(len(F)) > 0.7]]
+    n = len(V) + 9
+    c = np.asarray(igl.vertex_components(F), np.int64)
+    used = np.zeros(n, bool)
+    used[F.ravel()] = True
+    expected = np.arange(n)
+    expected[:len(c)] = c
+    expected[~used] = c.max() + 1 + np.arange((~used).sum())
+    labels = meshops.components(F, n)
+    assert len(np.unique(labels[used])) > 50
+    assert np.array_equal(labels, expected)
 
 
 def test_close_holes_fills_inner_loops_consistently():

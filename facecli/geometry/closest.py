@@ -22,10 +22,33 @@ def closest_points(vertices, faces, points, tree=None):
     V = np.ascontiguousarray(vertices, np.float64)
     F = np.ascontiguousarray(faces, np.int64)
     P = np.ascontiguousarray(points, np.float64)
+    if tree is None and len(P) <= FEW_POINTS and len(F):
+        return _closest_by_search(V, F, P)
     tree = tree if tree is not None else surface_tree(V, F)
     sqd, tri, C = tree.squared_distance(V, F, P)
     bary = barycentric(C, V[F[tri]])
     return np.sqrt(sqd), tri, C, bary
+
+
+# closest_points without a tree for this many query points or fewer: every triangle is tried
+# (about 3 ms a point on 60 000 triangles), where building the tree, and importing libigl,
+# costs a process that snaps nine landmarks about 0.3 s
+FEW_POINTS = 16
+
+
+def _closest_by_search(V, F, P):
+    """closest_points of a few points (p, 3) on every triangle F (m, 3) of V (n, 3): the
+    nearest triangle's closest point (closest_on_triangles; the first of equals)."""
+    Vt = np.ascontiguousarray(V.T)
+    a, b, c = (np.take(Vt, F[:, k], axis=1) for k in range(3))
+    dist, tri, C = np.empty(len(P)), np.empty(len(P), np.int64), np.empty((len(P), 3))
+    for i, p in enumerate(P):
+        bary = closest_on_triangles(p[:, None], a, b, c)
+        points = bary[0] * a + bary[1] * b + bary[2] * c
+        d2 = ((points - p[:, None]) ** 2).sum(0)
+        tri[i] = np.argmin(d2)
+        dist[i], C[i] = np.sqrt(d2[tri[i]]), points[:, tri[i]]
+    return dist, tri, C, barycentric(C, V[F[tri]])
 
 
 def barycentric(points, corners):

@@ -29,17 +29,35 @@ def uniform_laplacian(faces, n):
 
 
 def components(faces, n):
-    """Connected-component label (n,) int of every vertex (through shared faces); vertices no
-    face uses get labels of their own."""
-    import igl
+    """Connected-component label (n,) int of every vertex (through shared faces), numbered in
+    the order of each component's lowest vertex index (as libigl's vertex_components numbers
+    them); vertices no face uses get labels of their own, after those.
 
+    In numpy, without libigl (whose import costs clean 0.1-0.2 s): every root of an edge whose
+    ends have different roots is hooked onto the smaller one and the pointers are followed to
+    their roots, until every edge's ends share one; a few rounds on a mesh (3-5 on a scan)."""
     labels = np.arange(n, dtype=np.int64)
-    if len(faces):
-        c = np.asarray(igl.vertex_components(np.ascontiguousarray(faces, np.int64)), np.int64)
-        labels[:len(c)] = c
-        used = np.zeros(n, bool)
-        used[faces.ravel()] = True
-        labels[~used] = c.max() + 1 + np.arange((~used).sum())
+    F = np.asarray(faces, np.int64)
+    if not len(F):
+        return labels
+    u, v = np.concatenate([F[:, 0], F[:, 1]]), np.concatenate([F[:, 1], F[:, 2]])
+    root = np.arange(n, dtype=np.int64)
+    while True:
+        ru, rv = root[u], root[v]
+        differ = ru != rv
+        if not differ.any():
+            break
+        np.minimum.at(root, np.maximum(ru[differ], rv[differ]), np.minimum(ru[differ], rv[differ]))
+        while True:
+            up = root[root]
+            if np.array_equal(up, root):
+                break
+            root = up
+    m = int(F.max()) + 1
+    labels[:m] = np.unique(root[:m], return_inverse=True)[1].ravel()
+    used = np.zeros(n, bool)
+    used[F.ravel()] = True
+    labels[~used] = labels[:m].max() + 1 + np.arange((~used).sum())
     return labels
 
 
