@@ -94,11 +94,12 @@ def _register_free(TV, TF, tlabels, scan, iterations):
 def _segment(model, TV, TF, scan, landmarks, size):
     """A raw scan's segmentation (stages.segment.segment, the model's mean face TV (n, 3), TF
     (m, 3) as the template, its template landmarks, the scan's `landmarks` (9, 3) or None)
-    and its face with the skin beside it (stages.segment.cut_to_face); FitError when the
+    and its face with the skin beside it (stages.cut.cut_to_face); FitError when the
     model has no template landmarks or the face is found nowhere."""
     from facecli.completion import landmark_rows
     from facecli.errors import InputError
     from facecli.stages import segment
+    from facecli.stages.cut import cut_to_face
 
     if model.landmark_triangle is None:
         raise FitError(f"the scan is {size:.1f} times the face's size (a raw head-and-shoulders "
@@ -109,7 +110,7 @@ def _segment(model, TV, TF, scan, landmarks, size):
     lm_t = landmark_rows(TF, model.landmark_triangle, model.landmark_barycentric, len(TV)) @ TV
     try:
         out = segment.segment(Mesh(TV, TF), lm_t, scan, landmarks=landmarks)
-        cut, _ = segment.cut_to_face(scan, out["label"])
+        cut, _ = cut_to_face(scan, out["label"])
     except (InputError, ValueError) as e:
         raise FitError(f"the scan is {size:.1f} times the face's size (segmented first, with "
                        f"the model's mean face as the template): {e}") from None
@@ -137,8 +138,8 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     (the rigid start: "landmarks" or "search"), segment (None, or for a scan more than
     WHOLE_SCAN times the face's RMS radius — a raw head-and-shoulders scan — stages.segment.
     segment's dict: label (scan vertices,) uint8, fit mm, coloured), scan_face (None, or the
-    part of such a scan that was fitted: its face and the other skin within segment.MARGIN_MM,
-    stages.segment.cut_to_face, with the scan's colours or texture), timings {step: CPU s}.
+    part of such a scan that was fitted: its face and the other skin within cut.MARGIN_MM,
+    stages.cut.cut_to_face, with the scan's colours or texture), timings {step: CPU s}.
 
     A raw scan is segmented first (stages.segment.segment with the model's mean face as the
     template and its template landmarks, which the model must have): its face found in any

@@ -156,7 +156,7 @@ def test_fit_on_a_raw_bust_segments_the_face_first(tiny, raw_busts, tmp_path):
     from scipy.spatial import cKDTree
 
     from facecli.model import AppearanceModel
-    from facecli.stages.segment import FACE, SKIN
+    from facecli.stages.cut import FACE, SKIN
 
     folder, names = raw_busts
     name = names[3]  # a raw bust (names[0] is the dataset's cropped template)

@@ -10,13 +10,14 @@ import pytest
 
 from facecli.formats.images import write_image
 from facecli.formats.landmarks import LANDMARK_NAMES
-from facecli.formats.mesh import Mesh, write_ply
+from facecli.formats.mesh import Mesh, read_mesh, write_ply
 
 from conftest import curved_patch, patch_landmarks, run_cli
 
 HEAVY = ("numpy", "scipy", "scipy.sparse.csgraph", "scipy.sparse.linalg", "scipy.optimize",
          "scipy.ndimage", "igl", "pymeshlab", "OpenImageIO", "matplotlib", "moderngl", "h5py",
-         "dask", "numpy.f2py", "numpy.testing", "scipy.spatial", "scipy.spatial._ckdtree")
+         "dask", "numpy.f2py", "numpy.testing", "scipy.spatial", "scipy.spatial._ckdtree",
+         "facecli.stages.segment")
 # the command line's modules: each command's module is imported only when it runs
 COMMAND_MODULES = tuple(f"facecli.cli.{m}" for m in ("pipeline", "use", "render", "view", "evaluate",
                                                         "export", "build", "auto",
@@ -56,6 +57,9 @@ def files(tmp_path_factory):
     for args in steps:
         res = run_cli(*args, "-q")
         assert res.returncode == 0, (args[0], res.stderr)
+    cleaned = read_mesh(d / "clean/shifted.ply", no_texture=True)
+    write_ply(d / "segments/shifted.ply", Mesh(cleaned.vertices, cleaned.faces,
+                                               props={"label": np.zeros(len(cleaned.vertices), np.uint8)}))
     return d
 
 
@@ -75,15 +79,18 @@ SHIM = {"numpy.f2py", "numpy.testing"}
 OTHERS = set(COMMAND_MODULES) - {"facecli.cli.pipeline"}
 NEVER = SHIM | OTHERS | {"h5py", "dask"}  # in no per-scan stage
 STAGES = {  # command: what its process must not import
-    "clean": NEVER | GRAPHICS | {"scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                                 "scipy.sparse.linalg"},
-    "annotate-import": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize",
-                                           "scipy.ndimage", "scipy.sparse.csgraph",
-                                           "scipy.sparse.linalg"},
+    # libigl imports scipy.sparse (0.1-0.2 s): clean's components and annotate-import's nine
+    # closest points are found without it
+    "clean": NEVER | GRAPHICS | {"igl", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
+                                 "scipy.sparse.linalg", "facecli.stages.segment"},
+    "annotate-import": NEVER | GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO",
+                                           "facecli.stages.segment"},
     # the k-d tree of the refinement's backward pulls, without the scipy.spatial package (0.1 s:
-    # facecli._imports.kdtree_class)
+    # facecli._imports.kdtree_class); its segment read without the segmentation's own module
+    # (stages.cut, 0.13 s)
     "register": NEVER | GRAPHICS | {"pymeshlab", "OpenImageIO", "scipy.optimize", "scipy.ndimage",
-                                    "scipy.sparse.csgraph", "scipy.spatial"},
+                                    "scipy.sparse.csgraph", "scipy.spatial",
+                                    "facecli.stages.segment"},
     "crop": NEVER | GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO"},
     "texwarp": NEVER | GRAPHICS | {"pymeshlab", "scipy.optimize", "scipy.ndimage",
                                    "scipy.sparse.csgraph"},
@@ -111,7 +118,8 @@ def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command,
         "clean": (d / "scan.ply", "-o", tmp_path / "c.ply", "--smooth-steps", "1"),
         "annotate-import": (d / "scan.csv", "--mesh", d / "clean/scan.ply", "-o", tmp_path / "l.json"),
         "register": (d / "clean/scan.ply", d / "lm/scan.json", d / "clean/shifted.ply",
-                     d / "lm/shifted.json", "-o", tmp_path / "r.ply", "--refine", "2"),
+                     d / "lm/shifted.json", "--segment", d / "segments/shifted.ply",
+                     "-o", tmp_path / "r.ply", "--refine", "2"),
         "crop": (d / "full/shifted.ply", "--template", d / "template/template.ply",
                  "-o", tmp_path / "c.ply"),
         "texwarp": (d / "clean/shifted.ply", d / "lm/shifted.json", "--template",

@@ -9,7 +9,8 @@ from facecli.formats.landmarks import read_landmarks
 from facecli.formats.mesh import read_mesh, write_ply
 from facecli.geometry.closest import interpolate
 from facecli.stages.clean import clean_scan
-from facecli.stages.segment import CLOTH, FACE, HAIR, segment
+from facecli.stages.cut import CLOTH, FACE, HAIR
+from facecli.stages.segment import segment
 from facecli.synthetic.groundtruth import load_gt, sidecar_path
 from facecli.synthetic.scans import _SourceGrid
 
@@ -140,7 +141,7 @@ def test_segment_command_writes_labels_and_says_what_was_cut(busts, tmp_path):
 
 def test_the_cut_keeps_the_face_and_near_skin_never_hair_or_clothing(busts):
     out, names, res = busts
-    from facecli.stages.segment import SKIN, cut_to_face
+    from facecli.stages.cut import SKIN, cut_to_face
 
     for name in names[1:]:
         scan = read_mesh(out / f"{name}_clean.ply")

@@ -325,6 +325,7 @@ def segment(scan, template, template_landmarks, landmarks_path, output, near, sk
     from facecli.formats.mesh import Mesh
     from facecli.provenance import record
     from facecli.stages import segment as seg
+    from facecli.stages.cut import FACE, summary
 
     tmesh, tl, _ = _template(template, template_landmarks)
     target = read_scan(scan)
@@ -350,8 +351,8 @@ def segment(scan, template, template_landmarks, landmarks_path, output, near, sk
                   [provenance_of(target), provenance_of(tmesh), tl["provenance"],
                    *([lm["provenance"]] if lm else [])])
     write_mesh(output, mesh, prov)
-    _, line = seg.summary(label)
-    cut = int((label != seg.FACE).sum())
+    _, line = summary(label)
+    cut = int((label != FACE).sum())
     how = "shape and colour" if out["coloured"] else "shape only (no colour)"
     how += ", placed by its landmarks" if lm else ", placed by a search over orientations"
     return (f"segment: {scan.name}: cut {cut} of {len(label)} vertices "

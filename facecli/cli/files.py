@@ -167,12 +167,12 @@ def read_borders(paths, template, n):
 def cut_by_segment(scan_path, target, segment_path):
     """The part of `target` (the cleaned scan read from scan_path) that its segment
     (segment_path, `facecli segment`'s PLY) keeps for the later stages: (Mesh, kept face
-    indices or None when nothing is cut; stages.segment.cut_to_face). A segment of another
+    indices or None when nothing is cut; stages.cut.cut_to_face). A segment of another
     scan is an InputError naming it."""
     import numpy as np
 
     from facecli.errors import InputError
-    from facecli.stages.segment import cut_to_face
+    from facecli.stages.cut import cut_to_face
 
     seg = read_scan(segment_path, no_texture=True)
     label = seg.props.get("label")

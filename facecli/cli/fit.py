@@ -155,7 +155,7 @@ def fit(model_path, scan, out_dir, landmarks_path, noise, landmark_noise, allow_
     part = result["mahalanobis_part"]
     cut = ""
     if res["segment"] is not None:
-        from facecli.stages.segment import summary
+        from facecli.stages.cut import summary
 
         cut = f"; segmented first: {summary(res['segment']['label'])[1]}"
     return (f"fit: {scan.name}: {int(res['valid'].sum())} of {n} points on the scan "
@@ -173,7 +173,7 @@ def _segment_record(segmented):
     of segment's labels over the scan's vertices and its template fit (mm)."""
     if segmented is None:
         return None
-    from facecli.stages.segment import LABEL_NAMES, summary
+    from facecli.stages.cut import LABEL_NAMES, summary
 
     counts, _ = summary(segmented["label"])
     return {**{name: int(c) for name, c in zip(LABEL_NAMES, counts)},
