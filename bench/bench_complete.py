@@ -29,9 +29,11 @@ registration is the truth here).
 times `facecli fit` instead: one process per scan (imports, files, texture and figure
 included), its wall time and CPU time (user + system), with the median over the scans. With
 `--data DATA` (OUT a build of DATA, each SCAN one of DATA's scans) the same scan's per-scan
-chain of `make all` is timed beside it, run right after the fit (bench/bench.py's chain: the
-plan's per-scan stages as whole processes, from its landmark file), and fit / chain is the
-ratio of their CPU times (the issue's bound: fit costs no more than the chain).
+chain of `make all` is timed beside it (bench/bench.py's chain: the plan's per-scan stages as
+whole processes), and fit / chain is the ratio of their CPU times (the issue's bound: fit
+costs no more than the chain), twice: fit against the chain of a scan without a landmark file
+(landmark-auto from the template's landmarks), then `fit --landmarks` (the scan's landmark
+file in DATA) against the chain from that landmark file.
 """
 
 import argparse
@@ -175,16 +177,18 @@ def _cli(model, face, observed, faces):
         return time.perf_counter() - t
 
 
-def time_fit(model, scans):
-    """Rows (scan name, wall s, CPU s) of one `facecli fit` process per scan."""
+def time_fit(model, scans, landmarks=None):
+    """Rows (scan name, wall s, CPU s) of one `facecli fit` process per scan (landmarks: {scan
+    name: its landmark file}, passed as --landmarks)."""
     import os
 
     rows = []
     with tempfile.TemporaryDirectory() as d:
         for i, scan in enumerate(scans):
+            extra = ["--landmarks", str(landmarks[Path(scan).stem])] if landmarks else []
             t = time.perf_counter()
             proc = subprocess.Popen([sys.executable, "-m", "facecli", "fit", str(model), str(scan),
-                                     "-o", str(Path(d) / f"fit{i}"), "-q"])
+                                     *extra, "-o", str(Path(d) / f"fit{i}"), "-q"])
             _, status, usage = os.wait4(proc.pid, 0)
             proc.returncode = os.waitstatus_to_exitcode(status)
             if proc.returncode != 0:
@@ -194,20 +198,40 @@ def time_fit(model, scans):
     return rows
 
 
-def time_chain(data, out, scans):
+def time_chain(data, out, scans, auto=False):
     """CPU s (user + system, whole processes) of make's per-scan chain for each of `scans`
     (paths of DATA's scans; OUT a build of DATA), as bench/bench.py times it: ({name: CPU s},
-    the chain's stage keys)."""
+    the chain's stage keys). auto: the chain of a scan without a landmark file (landmark-auto,
+    its prior the template's landmarks alone, instead of annotate-import)."""
     sys.path.insert(0, str(ROOT / "bench"))
     import bench
 
     data, out = Path(data).resolve(), Path(out).resolve()
     template, _ = bench.build_template(data, out)
     with tempfile.TemporaryDirectory() as tmp:
-        per = bench.per_scan_commands(data, out, template, Path(tmp))
-        keys = bench.chain(per)
+        prior = Path(tmp) / "landmark_prior.json"
+        if auto:
+            bench.run([bench.VENV / "facecli", "landmark-prior", out / "clean" / f"{template}.ply",
+                       out / "landmarks" / f"{template}.json", "-o", prior, "-q"])
+        per = bench.per_scan_commands(data, out, template, Path(tmp), prior)
+        keys = bench.chain(per, auto=auto)
         return {Path(s).stem: sum(bench.run(per[k](Path(s).stem))[1] for k in keys)
                 for s in scans}, keys
+
+
+def _fit_table(title, rows, chain):
+    """Print fit's rows beside the chain's CPU s ({name: s}; empty: fit alone)."""
+    print(f"{title:<28}{'wall s':>9}{'CPU s':>9}"
+          + (f"{'chain CPU s':>13}{'fit/chain':>11}" if chain else ""))
+    for name, wall, cpu in rows:
+        print(f"{name:<28}{wall:>9.2f}{cpu:>9.2f}"
+              + (f"{chain[name]:>13.2f}{cpu / chain[name]:>11.2f}" if chain else ""))
+    med = statistics.median(r[2] for r in rows)
+    line = f"{'median':<28}{statistics.median(r[1] for r in rows):>9.2f}{med:>9.2f}"
+    if chain:
+        mc = statistics.median(chain.values())
+        line += f"{mc:>13.2f}{med / mc:>11.2f}"
+    print(line)
 
 
 def main():
@@ -227,22 +251,22 @@ def main():
         if len(a.fit) < 2:
             ap.error("--fit wants MODEL.npz and at least one scan")
         rows = time_fit(a.fit[0], a.fit[1:])
-        chain, keys = (time_chain(a.data, a.fit[0].parent, a.fit[1:]) if a.data
-                       else ({}, []))
-        print(f"{'fit: scan':<16}{'wall s':>9}{'CPU s':>9}"
-              + (f"{'chain CPU s':>13}{'fit/chain':>11}" if chain else ""))
-        for name, wall, cpu in rows:
-            print(f"{name:<16}{wall:>9.2f}{cpu:>9.2f}"
-                  + (f"{chain[name]:>13.2f}{cpu / chain[name]:>11.2f}" if chain else ""))
-        med = statistics.median(r[2] for r in rows)
-        line = f"{'median':<16}{statistics.median(r[1] for r in rows):>9.2f}{med:>9.2f}"
-        if chain:
-            mc = statistics.median(chain.values())
-            line += f"{mc:>13.2f}{med / mc:>11.2f}"
-        print(line)
-        if chain:
-            print(f"(the chain: {' + '.join(keys)}, one process each, from the scan's landmark "
-                  "file)")
+        if not a.data:
+            _fit_table("fit: scan", rows, {})
+            return
+        # a scan without a landmark file against the chain make runs for such a scan
+        # (landmark-auto), and fit --landmarks against the chain from the landmark file
+        chain_auto, keys_auto = time_chain(a.data, a.fit[0].parent, a.fit[1:], auto=True)
+        _fit_table("fit: scan", rows, chain_auto)
+        print(f"(the chain: {' + '.join(keys_auto)}, one process each, without a landmark file)")
+        from facecli.formats.dataset import check_dataset
+
+        files = check_dataset(a.data)["landmarks"]
+        lms = {Path(s).stem: files[Path(s).stem] for s in a.fit[1:]}
+        rows = time_fit(a.fit[0], a.fit[1:], lms)
+        chain, keys = time_chain(a.data, a.fit[0].parent, a.fit[1:])
+        _fit_table("fit --landmarks: scan", rows, chain)
+        print(f"(the chain: {' + '.join(keys)}, one process each, from the scan's landmark file)")
         return
     rows, facts = (time_complete_build(a.build) if a.build else
                    time_complete(a.faces, a.held, a.step))
