@@ -42,6 +42,10 @@ def files(tmp_path_factory):
         write_image(d / f"{n}.png", np.dstack([xx / 2, yy, 0.5 + 0.2 * np.sin(8 * xx) * yy]))
         (d / f"{n}.csv").write_text("name,x,y,z\n" + "\n".join(
             f"{m},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for m, p in zip(LANDMARK_NAMES, L + shift)) + "\n")
+    # a scan with texture coordinates missing (clean fills them over the mesh)
+    gappy = uv.copy()
+    gappy[::7] = np.nan
+    write_ply(d / "gappy.ply", Mesh(V, F, gappy), texture_name="scan.png")
     steps = []
     for n in ("scan", "shifted"):
         steps += [("clean", d / f"{n}.ply", "-o", d / f"clean/{n}.ply", "--smooth-steps", "0"),
@@ -79,10 +83,9 @@ SHIM = {"numpy.f2py", "numpy.testing"}
 OTHERS = set(COMMAND_MODULES) - {"facecli.cli.pipeline"}
 NEVER = SHIM | OTHERS | {"h5py", "dask"}  # in no per-scan stage
 STAGES = {  # command: what its process must not import
-    # libigl imports scipy.sparse (0.1-0.2 s): clean's components and annotate-import's nine
-    # closest points are found without it
-    "clean": NEVER | GRAPHICS | {"igl", "scipy.optimize", "scipy.ndimage", "scipy.sparse.csgraph",
-                                 "scipy.sparse.linalg", "facecli.stages.segment"},
+    # scipy.sparse (and libigl, which imports it) cost 0.1-0.2 s: clean's components and
+    # texture coordinate fill, and annotate-import's nine closest points, are found without it
+    "clean": NEVER | GRAPHICS | {"scipy", "igl", "facecli.stages.segment"},
     "annotate-import": NEVER | GRAPHICS | {"scipy", "igl", "pymeshlab", "OpenImageIO",
                                            "facecli.stages.segment"},
     # the k-d tree of the refinement's backward pulls, without the scipy.spatial package (0.1 s:
@@ -115,7 +118,7 @@ def test_each_per_scan_stage_imports_only_what_it_uses(files, tmp_path, command,
     if command.startswith("render"):
         request.getfixturevalue("gl")  # skips without offscreen OpenGL
     args = {
-        "clean": (d / "scan.ply", "-o", tmp_path / "c.ply", "--smooth-steps", "1"),
+        "clean": (d / "gappy.ply", "-o", tmp_path / "c.ply", "--smooth-steps", "1"),
         "annotate-import": (d / "scan.csv", "--mesh", d / "clean/scan.ply", "-o", tmp_path / "l.json"),
         "register": (d / "clean/scan.ply", d / "lm/scan.json", d / "clean/shifted.ply",
                      d / "lm/shifted.json", "--segment", d / "segments/shifted.ply",

@@ -128,33 +128,57 @@ def harmonic_fill(faces, values, known):
     """Fill unknown per-vertex values by harmonic (Laplace) interpolation over the mesh.
 
     values: (n, c) float, known: (n,) bool. Unknown vertices in a component without any known
-    vertex get the mean of all known values. Returns (n, c) float64.
+    vertex get the mean of all known values. Returns (n, c) float64. The uniform graph Laplacian
+    (uniform_laplacian's) is applied from the mesh's edges in numpy, without building a
+    sparse matrix: clean, which fills a scan's missing texture coordinates, imports no scipy.
     """
     values = np.asarray(values, np.float64).copy()
     n = len(values)
     if known.all() or not known.any():
         return values
     comp = components(faces, n)
-    orphan = ~known & ~np.isin(comp, np.unique(comp[known]))
+    orphan = ~known & ~(np.bincount(comp[known], minlength=int(comp.max()) + 1) > 0)[comp]
     values[orphan] = values[known].mean(0)
     solve = ~known & ~orphan
     if solve.any():
-        L = uniform_laplacian(faces, n).tocsr()
-        Luu = L[solve][:, solve]
-        rhs = -(L[solve][:, ~solve] @ values[~solve])
-        values[solve] = _conjugate_gradient(Luu, rhs, x0=np.full_like(rhs, 0) + values[known].mean(0))
+        F = np.asarray(faces, np.int64)
+        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        e = np.sort(e[:, 0] * n + e[:, 1])
+        e = e[np.r_[True, e[1:] != e[:-1]]]
+        i, j = e // n, e % n                                  # each edge once, i < j
+        degree = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        local = np.full(n, -1, np.int64)
+        local[solve] = np.arange(int(solve.sum()))
+        a, b = local[i], local[j]
+        inner = (a >= 0) & (b >= 0)                           # both ends solved for
+        u = len(values[solve])
+
+        def neighbour_sum(p, to, frm, weights_at):
+            return np.column_stack([np.bincount(to, weights_at[frm, c], u)
+                                    for c in range(p.shape[1])])
+
+        ai, bi = a[inner], b[inner]
+
+        def laplacian(p):  # L_uu p: degree × p − the sum over the solved neighbours
+            return degree[solve][:, None] * p - neighbour_sum(p, ai, bi, p) - neighbour_sum(
+                p, bi, ai, p)
+
+        # the known neighbours' values, on the right-hand side: −L_uk x_k = Σ x_k
+        to_a, to_b = (a >= 0) & (b < 0), (b >= 0) & (a < 0)
+        rhs = neighbour_sum(values, a[to_a], j[to_a], values) + neighbour_sum(
+            values, b[to_b], i[to_b], values)
+        values[solve] = _conjugate_gradient(laplacian, degree[solve].astype(np.float64), rhs,
+                                            x0=np.full_like(rhs, 0) + values[known].mean(0))
     return values
 
 
-def _conjugate_gradient(A, b, x0, tol=1e-10, max_iter=5000):
-    """Solve A x = b for a sparse symmetric positive-definite A (Jacobi-preconditioned CG).
-
-    b: (u, c), solved column by column in one sweep. Kept here so that registration does not
-    pay for importing scipy.sparse.linalg.
-    """
-    inv_d = 1.0 / A.diagonal()[:, None]
+def _conjugate_gradient(A, diagonal, b, x0, tol=1e-10, max_iter=5000):
+    """Solve A x = b for a symmetric positive-definite operator A (a function (u, c) -> (u, c))
+    with this diagonal (u,) (Jacobi-preconditioned CG). b: (u, c), solved column by column in
+    one sweep."""
+    inv_d = 1.0 / diagonal[:, None]
     x = x0.copy()
-    r = b - A @ x
+    r = b - A(x)
     z = r * inv_d
     p = z.copy()
     rz = (r * z).sum(0)
@@ -162,7 +186,7 @@ def _conjugate_gradient(A, b, x0, tol=1e-10, max_iter=5000):
     for _ in range(max_iter):
         if (np.abs(r).max(0) <= tol * scale).all():
             break
-        Ap = A @ p
+        Ap = A(p)
         alpha = rz / np.where((p * Ap).sum(0) == 0, 1.0, (p * Ap).sum(0))
         x += alpha * p
         r -= alpha * Ap
