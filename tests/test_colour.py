@@ -170,16 +170,6 @@ def _at(V, F, uv, points):
     return tri, interpolate(uv, F, tri, bary)
 
 
-def test_flatten_refuses_a_mesh_that_is_not_a_disc():
-    from facecli.errors import InputError
-    from facecli.geometry.flatten import flatten
-
-    V, F, uv, L = _face_patch()
-    centre = np.hypot(*(uv[F].mean(1) - 0.5).T) < 0.15
-    with pytest.raises(InputError, match="not a disc .2 boundary loops"):
-        flatten(V, F[~centre], L)
-
-
 @pytest.mark.parametrize("kind", ["textured", "vertex", "seams", "plain"])
 def test_prune_keeps_makes_or_leaves_out_the_texture_space(tmp_path, kind):
     from facecli.stages.prune import prune

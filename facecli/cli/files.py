@@ -145,13 +145,14 @@ def read_textures(paths):
 
 
 def read_borders(paths, template, n):
-    """The `border` flags (k, n) bool of registrations against `template` (n vertices), and
-    their provenance records; InputError names a file that is not such a registration."""
+    """The `border` flags (k, n) bool of registrations against `template` (n vertices), where
+    they put each vertex over a hole ((k, n) bool: not `valid`, not on the border), and their
+    provenance records; InputError names a file that is not such a registration."""
     import numpy as np
 
     from facecli.errors import InputError
 
-    borders, ups = [], []
+    borders, holes, ups = [], [], []
     for p in paths:
         reg = read_scan(p, no_texture=True)
         if len(reg.vertices) != n or "border" not in reg.props:
@@ -160,8 +161,10 @@ def read_borders(paths, template, n):
                    f"{len(reg.vertices)} vertices, the template has {n}")
             raise InputError(f"{p}: not a registration of {template} ({why})")
         borders.append(reg.props["border"] > 0)
+        valid = reg.props.get("valid")
+        holes.append(np.zeros(n, bool) if valid is None else (valid == 0) & ~borders[-1])
         ups.append(provenance_of(reg))
-    return np.stack(borders), ups
+    return np.stack(borders), np.stack(holes), ups
 
 
 def cut_by_segment(scan_path, target, segment_path):

@@ -255,7 +255,9 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     """Prune the template to the extent present in every scan.
 
     Template points that any registration put on its scan's outer border go; points over a
-    hole stay (flagged per scan). The pruned template keeps the template's texture
+    hole stay (flagged per scan). The template scan's own holes are closed; holes the scans
+    share (open eyes and mouth: the registrations put their rims over holes of their own)
+    stay holes. The pruned template keeps the template's texture
     coordinates when it has them on every kept vertex, one per vertex (the model's texture
     space; its texture image is copied beside it and fixes the texture size). A template whose
     colour is on its vertices, or in an atlas with seams, gets a texture space facecli makes
@@ -277,10 +279,10 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     from facecli.stages.texwarp import template_texels, texels_bytes, texels_key, texels_path
 
     tmesh = read_scan(template)
-    borders, ups = read_borders(registrations, template, len(tmesh.vertices))
+    borders, over_hole, ups = read_borders(registrations, template, len(tmesh.vertices))
     tl = read_landmark_json(template_landmarks)
     try:
-        pruned, snapped, space = prune_template(tmesh, borders, tl["points"])
+        pruned, snapped, space = prune_template(tmesh, borders, tl["points"], over_hole)
     except InputError as e:
         raise InputError(f"{template}: {e}") from None
     except LandmarkError as e:

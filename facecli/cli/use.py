@@ -233,9 +233,14 @@ def check_data(data, template, colour_file, allow_outside):
               help="Every scan but the template a raw head-and-shoulders scan (hair, ears, neck, "
                    "shoulders, clothing, any pose; vertex colours, no landmark file), with each "
                    "vertex's true label and position in its gt sidecar.")
+@click.option("--openings", is_flag=True,
+              help="Every scan, the template's too, with holes at the eyes and the mouth (open "
+                   "eye fissures and mouth slit, as some face models' meshes have them).")
 @stage
-def simulate(folder, scans, seed, population, vertices, texture_size, raw):
+def simulate(folder, scans, seed, population, vertices, texture_size, raw, openings):
     """Write a dataset FOLDER of simulated textured face scans with ground truth."""
+    if raw and openings:
+        raise InputError("--openings makes cropped scans, not --raw busts")
     if population == "sfm":
         if raw:
             raise InputError("simulate: --raw makes the default population's busts only, not "
@@ -243,11 +248,11 @@ def simulate(folder, scans, seed, population, vertices, texture_size, raw):
         from facecli.synthetic.sfm import simulate_dataset as simulate_sfm
 
         names = simulate_sfm(folder, n_scans=scans, seed=seed, n_vertices=vertices or 22000,
-                             tex_size=texture_size or (600, 600))
+                             tex_size=texture_size or (600, 600), openings=openings)
         return f"simulate: wrote {len(names)} Surrey Face Model scans to {folder}"
     from facecli.synthetic.scans import simulate_dataset
 
     names = simulate_dataset(folder, n_scans=scans, seed=seed, n_vertices=vertices or 30000,
-                             tex_size=texture_size or (800, 400), raw=raw)
+                             tex_size=texture_size or (800, 400), raw=raw, openings=openings)
     kind = f" ({len(names) - 1} raw)" if raw else ""
     return f"simulate: wrote {len(names)} scans{kind} to {folder}"

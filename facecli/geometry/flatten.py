@@ -1,9 +1,10 @@
 """A texture space for a mesh that has none: a seam-free flattening of a disc onto [0, 1]².
 
 Used for a template scan without usable texture coordinates (vertex-coloured, plain, or an OBJ
-atlas with seams): the pruned template, a disc once its holes are closed, is mapped harmonically
-(cotangent weights, libigl) onto the unit square with its boundary on the square's edges, so the
-whole texture is used and no triangle folds. Orientation follows the face: u grows towards the
+atlas with seams): the pruned template, a disc once its holes are filled (for the flattening only:
+a template may keep holes, e.g. open eyes and mouth), is mapped harmonically (cotangent weights,
+libigl) onto the unit square with its outer boundary on the square's edges, so the whole
+texture is used and no triangle folds. Orientation follows the face: u grows towards the
 observer's right, v upwards (from the landmarks when given).
 """
 
@@ -64,32 +65,30 @@ def _square_boundary(vertices, loop, right, up):
 
 
 def flatten(vertices, faces, landmarks=None):
-    """Seam-free texture coordinates (n, 2) in [0, 1]² of a disc-shaped mesh.
+    """Seam-free texture coordinates (n, 2) in [0, 1]² of a disc-shaped mesh, holes allowed.
 
     vertices (n, 3) mm, faces (m, 3) (every vertex used); landmarks (9, 3) or None orient it
-    (face_axes). The boundary goes onto the edges of the unit square (_square_boundary), the
-    interior by a harmonic map with cotangent weights; if that folds a triangle (obtuse
-    triangles can), Tutte's uniform weights, which never fold onto a convex boundary. Raises
-    InputError when the mesh is not a disc (one boundary loop, Euler characteristic 1).
+    (face_axes). Every boundary loop but the outer one (the longest, in mm) is filled virtually
+    for the flattening (fill_holes: a fan to a new centre vertex), so that a template with
+    holes (open eyes and mouth) is flattened as the disc it is with them closed; the virtual
+    parts are dropped again (their texels belong to no face). The outer boundary goes onto the
+    edges of the unit square (_square_boundary), the interior by a harmonic map with cotangent
+    weights; if that folds a triangle (obtuse triangles can), Tutte's uniform weights, which
+    never fold onto a convex boundary. Raises InputError, saying why, when the mesh is no disc
+    with its holes filled (no boundary, or a handle: it would need a cut).
     """
     import igl
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
-    from facecli.geometry.meshops import boundary_edges, uniform_laplacian
+    from facecli.geometry.meshops import uniform_laplacian
 
-    V = np.ascontiguousarray(vertices, np.float64)
-    F = np.ascontiguousarray(faces, np.int64)
+    V0 = np.ascontiguousarray(vertices, np.float64)
+    n0 = len(V0)
+    V, F, loop = fill_holes(V0, np.ascontiguousarray(faces, np.int64))
     n = len(V)
-    be = boundary_edges(F)
-    n_edges = (3 * len(F) + len(be)) // 2
-    loops = igl.boundary_loop_all(F) if len(be) else []
-    if len(loops) != 1 or n - n_edges + len(F) != 1:
-        raise InputError(f"the pruned template is not a disc ({len(loops)} boundary loops, "
-                         f"Euler characteristic {n - n_edges + len(F)}): facecli cannot make "
-                         "a texture space for it (give the template scan texture coordinates)")
-    right, up = face_axes(V, landmarks)
-    loop, bc = _square_boundary(V, np.asarray(loops[0], np.int64), right, up)
+    right, up = face_axes(V0, landmarks)
+    loop, bc = _square_boundary(V, loop, right, up)
     uv = np.asarray(igl.harmonic(V, F, loop, bc, 1), np.float64)
     if _folded(uv, F).any() or not np.isfinite(uv).all():
         L = uniform_laplacian(F, n).tocsr()
@@ -99,7 +98,62 @@ def flatten(vertices, faces, landmarks=None):
         rhs = -(L[inner][:, loop] @ bc)
         uv[inner] = np.c_[[spsolve(sp.csc_matrix(L[inner][:, inner]), rhs[:, c])
                            for c in range(2)]].T
-    return np.clip(uv, 0.0, 1.0)
+    return np.clip(uv[:n0], 0.0, 1.0)
+
+
+def fill_holes(vertices, faces):
+    """The mesh with every boundary loop but the outer one filled virtually, and that outer loop.
+
+    vertices (n, 3), faces (m, 3) int64. The outer loop is the longest (mm); each other loop
+    gets a new vertex at its centroid and a fan of triangles from it to the loop's edges,
+    oriented like the faces beside them. Returns (vertices (n + h, 3), the h centres after the
+    n, faces (m + fan, 3), the real ones first; outer loop (b,) int64). Raises InputError when
+    the result is not a disc (one boundary loop, Euler characteristic 1): a mesh without a
+    boundary, with a non-manifold boundary or with a handle, which only a cut could flatten.
+    """
+    import igl
+
+    from facecli.geometry.meshops import boundary_edges
+
+    n = len(vertices)
+    be = boundary_edges(faces)
+    try:
+        loops = ([np.asarray(lp, np.int64) for lp in igl.boundary_loop_all(faces)]
+                 if len(be) else [])
+    except (RuntimeError, ValueError):
+        loops = []
+    if len(loops) == 0 or sum(len(lp) for lp in loops) != len(be):
+        raise InputError("the pruned template has " + ("no border" if len(be) == 0 else
+                         "a border that is not a set of simple loops (a vertex where two "
+                         "borders meet)") + ": facecli cannot make a texture space for it "
+                         "(give the template scan texture coordinates, or choose another)")
+    length = [float(np.linalg.norm(vertices[lp] - vertices[np.roll(lp, -1)], axis=1).sum())
+              for lp in loops]
+    outer = loops[int(np.argmax(length))]
+    directed = set(map(tuple, be.tolist()))
+    centres, fans = [], []
+    for lp in loops:
+        if lp is outer:
+            continue
+        c = n + len(centres)
+        centres.append(vertices[lp].mean(0))
+        a, b = lp, np.roll(lp, -1)
+        # a face's boundary edge runs a -> b: the fan's face across it runs b -> a
+        if (int(a[0]), int(b[0])) not in directed:
+            a, b = b, a
+        fans.append(np.column_stack([b, a, np.full(len(lp), c)]))
+    V = np.vstack([vertices, *([np.array(centres)] if centres else [])])
+    F = np.vstack([faces, *fans])
+    n_edges = (3 * len(F) + len(boundary_edges(F))) // 2
+    euler = len(V) - n_edges + len(F)
+    if euler != 1:
+        why = ("a handle, which would need a cut" if euler < 1 else
+               "several pieces, or vertices no face uses")
+        raise InputError(f"the pruned template is not a disc with its holes filled (Euler "
+                         f"characteristic {euler}, {len(loops)} boundary loops: {why}): facecli "
+                         "cannot make a texture space for it (give the template scan texture "
+                         "coordinates)")
+    return V, F, outer
 
 
 def _folded(uv, faces):

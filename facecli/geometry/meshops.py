@@ -225,13 +225,16 @@ def _unit(N):
     return np.divide(N, L, out=np.zeros_like(N), where=L > 0)
 
 
-def close_holes(faces, vertices, max_share=0.5):
+def close_holes(faces, vertices, max_share=0.5, over_hole=None, open_share=0.1):
     """Triangles (h, 3) that close the holes of a manifold mesh without new vertices.
 
     Every boundary loop but the longest (the outer border) whose vertex count is below
     `max_share` of the longest is triangulated by ear clipping in its best-fit plane, oriented
-    like the faces around it. Returns an empty (0, 3) array when the mesh has no such hole or its
-    boundary is not manifold.
+    like the faces around it; but for a loop that the scans share: when over_hole (n,) is given
+    (per vertex the share of the scans in which a registration put it over a hole) and its
+    loop's mean reaches `open_share` (an opening like the eyes or the mouth: the hole is not one
+    scan's gap that the others cover). Returns an empty (0, 3) array when the mesh has no such
+    hole or its boundary is not manifold.
     """
     import igl
 
@@ -248,6 +251,8 @@ def close_holes(faces, vertices, max_share=0.5):
     new = []
     for lp in loops:
         if len(lp) == longest or len(lp) < 3 or len(lp) >= max_share * longest:
+            continue
+        if over_hole is not None and over_hole[lp].mean() >= open_share:
             continue
         tris = lp[_ear_clip(vertices[lp])]
         # a hole's edge a→b already belongs to a face: the closing faces must run b→a

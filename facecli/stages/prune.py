@@ -7,13 +7,17 @@ from facecli.geometry import meshops
 from facecli.geometry.flatten import flatten
 
 
-def prune_template(vertices, faces, border):
+def prune_template(vertices, faces, border, over_hole=None):
     """Which template vertices to keep: those that land on no scan's outer border.
 
     vertices (n, 3), faces (m, 3): the full template; border: (k, n) bool, True where registration i put
-    vertex j on scan i's outer border. Keeps the largest connected piece of the faces whose
-    three vertices all stay, and closes its holes (meshops.close_holes). Returns (kept vertex
-    indices (n',) into the full template, pruned faces (m', 3) indexing the kept vertices).
+    vertex j on scan i's outer border; over_hole (k, n) bool or None: where it put vertex j over
+    a hole of scan i (not valid, not on the border). Keeps the largest connected piece of the
+    faces whose three vertices all stay, and closes its holes (meshops.close_holes) but those
+    the scans share (with over_hole: the registrations put at least a tenth of the hole's rim
+    over holes of theirs, as at open eyes and mouth), which stay holes of the model. Returns
+    (kept vertex indices (n',) into the full template, pruned faces (m', 3) indexing the kept
+    vertices).
     """
     n_vertices = len(vertices)
     keep = ~np.asarray(border, bool).any(axis=0)
@@ -25,8 +29,10 @@ def prune_template(vertices, faces, border):
     F = F[comp[F[:, 0]] == largest]
     kept, F = meshops.remove_unreferenced(np.arange(n_vertices), F)
     # the template scan's own holes would be holes in every face of the model: close them
-    # (triangles over the rim, no new points), so its texture space covers them too
-    return kept, np.concatenate([F, meshops.close_holes(F, vertices[kept])])
+    # (triangles over the rim, no new points), so its texture space covers them too; a hole
+    # the scans have too (open eyes, an open mouth) stays one
+    share = None if over_hole is None else np.asarray(over_hole, bool).mean(axis=0)[kept]
+    return kept, np.concatenate([F, meshops.close_holes(F, vertices[kept], over_hole=share)])
 
 
 
@@ -52,11 +58,11 @@ def _own_texture_space(template, kept):
     return bool(np.allclose(corners, template.uv[template.faces[sel]], atol=1e-9))
 
 
-def prune(template, borders, landmarks):
+def prune(template, borders, landmarks, over_hole=None):
     """The pruned template and its landmarks.
 
-    template: the full (cleaned) template Mesh; borders (k, n) bool from the k registrations
-    (see prune_template); landmarks (9, 3) mm on the full template. Returns (pruned Mesh: the
+    template: the full (cleaned) template Mesh; borders (k, n) bool and over_hole (k, n) bool
+    or None from the k registrations (see prune_template); landmarks (9, 3) mm on the full template. Returns (pruned Mesh: the
     kept vertices and faces, with property full_index (n',) = each vertex's index in the full
     template; the landmarks snapped onto it, a dict as stages.annotate.snap_landmarks returns;
     space: what its texture coordinates (pruned.uv) are). space is "template" when the
@@ -65,13 +71,15 @@ def prune(template, borders, landmarks):
     coordinates (vertex colours, an atlas with seams): then pruned.uv is a seam-free flattening
     of the pruned template (geometry.flatten) that texture_in_space fills, and None for a
     template without colour (a shape-only model; pruned.uv None). Pruning itself never needs
-    texture coordinates. Raises LandmarkError when pruning cut off a landmark, InputError when a
-    texture space must be made and the pruned template is not a disc.
+    texture coordinates; a template that keeps holes (those the scans share) gets one too, its
+    holes filled for the flattening only. Raises LandmarkError when pruning cut off a landmark,
+    InputError when a texture space must be made and the pruned template is no disc with its
+    holes filled.
     """
     from facecli.formats.mesh import Mesh
     from facecli.stages.annotate import snap_landmarks
 
-    kept, faces = prune_template(template.vertices, template.faces, borders)
+    kept, faces = prune_template(template.vertices, template.faces, borders, over_hole)
     V = template.vertices[kept]
     if _own_texture_space(template, kept):
         uv, space = template.uv[kept], "template"

@@ -96,8 +96,12 @@ SKIN_TONES = np.array([[0.93, 0.78, 0.68], [0.80, 0.60, 0.47], [0.50, 0.34, 0.25
 
 
 def simulate_dataset(out_dir, n_scans=15, seed=0, n_vertices=30000, tex_size=(800, 400),
-                     prefix="face", template_index=0, raw=False):
+                     prefix="face", template_index=0, raw=False, openings=False):
     """Write a dataset folder of `n_scans` simulated scans with ground truth; returns their names.
+
+    With `openings`, every scan has holes at the eyes and the mouth (openings_mask), as some
+    face models' meshes have them (eye fissures and mouth slit left open); the random holes and
+    everything else stay as they are.
 
     With `raw`, every scan but the template is a raw head-and-shoulders scan
     (facecli.synthetic.raw: per-vertex colour, no landmark file, `raw_label` and
@@ -114,6 +118,8 @@ def simulate_dataset(out_dir, n_scans=15, seed=0, n_vertices=30000, tex_size=(80
     src = _SourceGrid()
     canon = _canonical_layout()
     names = [f"{prefix}{i + 1:02d}" for i in range(n_scans)]
+    if raw and openings:
+        raise ValueError("openings are made for cropped scans only, not raw ones")
     if raw:
         from facecli.synthetic.raw import face_mask, simulate_raw, write_raw
 
@@ -126,11 +132,14 @@ def simulate_dataset(out_dir, n_scans=15, seed=0, n_vertices=30000, tex_size=(80
                 write_raw(out, name, simulate_raw(name, seed, i, n_vertices, src, canon, mask))
     else:
         for i, name in enumerate(names):
-            _write_scan(out, name, _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon))
+            _write_scan(out, name, _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon,
+                                                  openings))
     write_text(out / "template.txt", names[template_index] + "\n")
     readme = _readme(names, seed, n_vertices, tex_size, template_index)
     if raw:
         readme += RAW_README
+    if openings:
+        readme += OPENINGS_README
     write_text(out / "README.md", readme)
     return names
 
@@ -530,8 +539,9 @@ def _draw_crop(rng, lm_sh, R_ref):
                   "margin_top": float(m_top), "R_ref": float(R_ref)}
 
 
-def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
-    """Everything of one scan: the mesh, images, landmarks and gt arrays (dict)."""
+def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon, openings=False):
+    """Everything of one scan: the mesh, images, landmarks and gt arrays (dict); with
+    `openings`, holes at the eyes and the mouth too (openings_mask)."""
     rng_subject, rng_scan, rng_tex, rng_lm = (np.random.default_rng([seed, i, k]) for k in range(4))
     z, P, app = _draw_subject(rng_subject)
     face = _Face(P, app, canon, rng_subject.normal(0, 0.3, (len(CONTROLS), 2)))
@@ -546,7 +556,7 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
     crop, crop_meta = _draw_crop(rng_scan, lm_sh, R_ref)
     sigma = rng_scan.uniform(*RANGES["noise_sigma_mm"])
     X0, F, tri, bary, holes, grid_meta = _scan_mesh(rng_scan, face, G, src, crop, R_ref, lm_canon,
-                                                    n_vertices)
+                                                    n_vertices, canon if openings else None)
 
     # rough surface, texture coordinates, vertices without texture coordinates
     X = X0 + rng_scan.normal(0, sigma, len(X0))[:, None] * vertex_normals(X0, F)
@@ -604,7 +614,7 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
             "cylinder": cyl, "latent_names": list(LATENTS), "latents": z.tolist(),
             "shape_params_mm": P, "anthropometry_mm": anthro,
             "appearance": {k: v for k, v in app.items() if k != "noise"},
-            "warp_min_jacobian": min_jac}
+            "warp_min_jacobian": min_jac, **({"openings": OPENINGS} if openings else {})}
     gt = {"R": R, "t": t, "source_id": np.array(meta["source_id"]),
           "gt_vertices_posed": pose(G), "src_triangles": src.triangles.astype(np.int32),
           "src_uv": src.uv.astype(np.float32), "src_tri_uv": src.triangles.astype(np.int32),
@@ -649,19 +659,21 @@ def _surface(face, src, name):
     return np.column_stack([r * np.sin(theta), ph[:, 1], r * np.cos(theta)]), min_jac
 
 
-def _scan_mesh(rng, face, G, src, crop, R_ref, landmarks, n_vertices):
-    """Noise-free scan mesh over the crop, with holes, one manifold piece.
+def _scan_mesh(rng, face, G, src, crop, R_ref, landmarks, n_vertices, openings=None):
+    """Noise-free scan mesh over the crop, with holes, one manifold piece; with `openings` (the
+    canonical layout, _canonical_layout), holes at the eyes and the mouth too (openings_mask).
 
     Returns vertices X0 (n, 3) on G (canonical frame), faces (m, 3), their source triangles (n,)
     and float32 barycentric coordinates (n, 3), the holes [(centre (3,), radius)] and the grid
     parameters (dict).
     """
     s, h, idx, grid_meta = _scanner_grid(rng, crop, n_vertices)
-    tri, bary = src.locate(face.warp.inverse(np.column_stack([R0 * s / R_ref, h])))
+    q = face.warp.inverse(np.column_stack([R0 * s / R_ref, h]))
+    tri, bary = src.locate(q)
     bary = bary.astype(np.float32)
     X0 = interpolate(G, src.triangles, tri, bary.astype(np.float64))
     holes = _draw_holes(rng, X0, crop.margin(s, h), landmarks)
-    keep = np.ones(len(X0), bool)
+    keep = np.ones(len(X0), bool) if openings is None else ~openings_mask(q, openings)
     for c, rad in holes:
         keep &= np.linalg.norm(X0 - c, axis=1) >= rad
     grid = np.full(idx.shape, -1, np.int64)
@@ -690,6 +702,31 @@ def _scanner_grid(rng, crop, n_vertices):
     meta = {"spacing_mm": spacing, "grid_rotation_deg": float(np.degrees(alpha)),
             "grid_offset": offset.tolist()}
     return s[inside], h[inside], idx, meta
+
+
+# openings (simulate --openings): (landmark a, landmark b, semi-axis along a-b, semi-axis
+# across it), the axes as shares of the a-b distance: the eye fissures and the mouth slit
+OPENINGS = (("left_eye_left", "left_eye_right", 0.38, 0.13),
+            ("right_eye_left", "right_eye_right", 0.38, 0.13),
+            ("mouth_left", "mouth_right", 0.40, 0.07))
+
+
+def openings_mask(q, canon):
+    """Which canonical points q (p, 2) mm lie in an opening at the eyes or the mouth: ellipses
+    of the canonical domain (OPENINGS) between the corners' canonical places (canon, the
+    layout of _canonical_layout), so that the eye and mouth corners stay on the surface, 3-5 mm
+    from the opening's rim, on every face. Returns (p,) bool."""
+    k = {n: i for i, n in enumerate(LANDMARK_NAMES)}
+    out = np.zeros(len(q), bool)
+    for a, b, along, across in OPENINGS:
+        pa, pb = canon[k[a]], canon[k[b]]
+        d = pb - pa
+        length = float(np.hypot(*d))
+        e1 = d / length
+        e2 = np.array([-e1[1], e1[0]])
+        x, y = (q - (pa + pb) / 2) @ e1, (q - (pa + pb) / 2) @ e2
+        out |= (x / (along * length)) ** 2 + (y / (across * length)) ** 2 < 1
+    return out
 
 
 def _draw_holes(rng, X0, margin, landmarks):
@@ -801,6 +838,13 @@ def _write_scan(out, name, scan):
     write_image(out / "gt" / f"{name}_gt_texture.png", scan["gt_texture"])
     write_npz(out / "gt" / f"{name}_gt.npz", scan["gt"], compresslevel=1)
 
+
+OPENINGS_README = """
+Openings (`facecli simulate --openings`): every scan, the template's too, has holes at the eyes
+and the mouth (ellipses of the canonical face domain between the eye corners and between the
+mouth corners, facecli.synthetic.scans.OPENINGS), as face models whose eyes and mouth are open
+have them; `meta_json` says `openings`.
+"""
 
 RAW_README = """
 Raw scans (`facecli simulate --raw`): every scan but the template is a raw head-and-shoulders

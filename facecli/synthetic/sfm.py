@@ -141,14 +141,15 @@ def source():
 
 
 def simulate_dataset(out_dir, n_scans=12, seed=0, n_vertices=22000, tex_size=(600, 600),
-                     prefix="sfm", template_index=0):
+                     prefix="sfm", template_index=0, openings=False):
     """Write a dataset folder of `n_scans` simulated SFM scans with ground truth; returns their
     names (f"{prefix}{i + 1:02d}").
 
     out_dir/scans/NAME.ply (+ NAME.png, the camera's `tex_size` = (width, height) photograph),
     out_dir/landmarks/NAME.csv, out_dir/gt/NAME_gt.npz and NAME_gt_texture.png (the albedo on
     the model's texture layout), out_dir/template.txt and out_dir/README.md. Scans have about
-    `n_vertices` vertices (±10 %).
+    `n_vertices` vertices (±10 %). With `openings`, holes at the eyes and the mouth of every
+    scan too (facecli.synthetic.scans.openings_mask, on the canonical domain the SFM maps to).
     """
     out = Path(out_dir)
     if not 0 <= template_index < n_scans:
@@ -157,9 +158,11 @@ def simulate_dataset(out_dir, n_scans=12, seed=0, n_vertices=22000, tex_size=(60
     canon = base._canonical_layout()
     names = [f"{prefix}{i + 1:02d}" for i in range(n_scans)]
     for i, name in enumerate(names):
-        _write_scan(out, name, _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon))
+        _write_scan(out, name, _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon,
+                                              openings))
     write_text(out / "template.txt", names[template_index] + "\n")
-    write_text(out / "README.md", _readme(names, seed, n_vertices, tex_size, template_index, src))
+    write_text(out / "README.md", _readme(names, seed, n_vertices, tex_size, template_index, src)
+               + (base.OPENINGS_README if openings else ""))
     return names
 
 
@@ -186,7 +189,7 @@ class _Redraw(Exception):
     """This acquisition left a landmark too near the scan's border: draw another."""
 
 
-def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
+def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon, openings=False):
     """Everything of one scan: the mesh, images, landmarks and gt arrays (dict). An acquisition
     (camera, crop, holes) that leaves a landmark under RANGES["min_landmark_border_mm"] from the
     scan's border is drawn again (attempt a ≥ 1 from default_rng([seed, i, 1, a])), and from
@@ -194,13 +197,14 @@ def _simulate_scan(name, seed, i, n_vertices, tex_size, src, canon):
     have their chin within millimetres of its border."""
     for attempt in range(RANGES["attempts"]):
         try:
-            return _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt)
+            return _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt,
+                                  openings)
         except _Redraw as e:
             why = str(e)
     raise RuntimeError(f"{name}: {why} in {RANGES['attempts']} acquisitions")
 
 
-def _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt):
+def _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt, openings=False):
     rng_subject, rng_scan, rng_tex, rng_lm = (np.random.default_rng([seed, i, k]) for k in range(4))
     if attempt:
         rng_scan = np.random.default_rng([seed, i, 1, attempt])
@@ -257,7 +261,8 @@ def _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt):
     border = np.unique(boundary_edges(T))
     margin = cKDTree(X0[border]).query(X0)[0]
     holes = _draw_holes(rng_scan, X0, margin, lm_canon)
-    keep = np.ones(len(X0), bool)
+    keep = (~base.openings_mask(interpolate(src.xi_eta, F, tri, bary.astype(np.float64)), canon)
+            if openings else np.ones(len(X0), bool))
     for c, rad in holes:
         keep &= np.linalg.norm(X0 - c, axis=1) >= rad
     T = base._clean_topology(T[keep[T].all(1)], len(X0))
@@ -322,7 +327,7 @@ def _simulate_once(name, seed, i, n_vertices, tex_size, src, canon, attempt):
             "holes": [{"centre_posed": pose(c).tolist(), "radius_mm": rad} for c, rad in holes],
             "crop": {"ball_centre_mm": centre.tolist(), "ball_radius_mm": radius,
                      "min_landmark_border_dist_mm": min_border, "attempt": attempt},
-            "coefficients": alpha.tolist(),
+            "coefficients": alpha.tolist(), **({"openings": base.OPENINGS} if openings else {}),
             "appearance": {key: v for key, v in app.items() if key != "noise"}}
     gt = {"R": R, "t": t, "source_id": np.array(meta["source_id"]),
           "gt_vertices_posed": pose(G), "src_triangles": F.astype(np.int32),
