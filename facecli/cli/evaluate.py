@@ -115,7 +115,7 @@ def _registrations(build, names, data):
         if len(reg.vertices) != len(template.vertices) or "valid" not in reg.props:
             raise InputError(f"{path}: not a registration in the topology of {build.template}")
         scans[name] = {"vertices": reg.vertices, "valid": reg.props["valid"] > 0,
-                       "moved": reg.props.get("moved")}
+                       "moved": reg.props.get("moved"), "confidence": reg.props.get("confidence")}
         full = read_mesh(build.full(name), no_texture=True) if build.full(name).is_file() else None
         if full is not None and {"valid", "border"} <= set(full.props):
             scans[name]["full_valid"] = full.props["valid"] > 0

@@ -197,7 +197,8 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
 
     The output has the template's vertices and faces, placed on the scan, with per-vertex
     properties `valid` (0 where the point fell on a border or hole rim), `border` (1 on the
-    scan's outer border) and `moved` (mm, the closest-point step's displacement).
+    scan's outer border), `moved` (mm, the closest-point step's displacement) and `confidence`
+    (0-1: 1 / (1 + the point's predicted correspondence error in mm), 0 where not valid).
     """
     import numpy as np
 
@@ -215,7 +216,8 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
     try:
         reg = register_scan(tmesh.vertices, tmesh.faces, tl["points"], target, sl["points"],
                             refine=refine, landmark_rms=landmark_rms,
-                            template_labels=None if labels is None else labels.astype("int8"))
+                            template_labels=None if labels is None else labels.astype("int8"),
+                            with_confidence=True)
     except ValueError as e:
         which = template_landmarks if str(e).startswith("the template's") else scan_landmarks
         raise FaceCliError(f"{which}: {e}") from None
@@ -226,7 +228,7 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
                   [provenance_of(tmesh), provenance_of(target), tl["provenance"],
                    sl["provenance"]])
     props = {"valid": reg["valid"].astype(np.uint8), "border": reg["border"].astype(np.uint8),
-             "moved": reg["moved"]}
+             "moved": reg["moved"], "confidence": reg["confidence"]}
     write_mesh(output, Mesh(reg["vertices"], tmesh.faces, None, None, props), prov)
     moved = reg["moved"][reg["valid"]]
     return (f"register: {scan.name}: {len(moved)} of {len(reg['valid'])} points valid, "

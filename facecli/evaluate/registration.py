@@ -3,7 +3,9 @@ how far the warp through the landmarks alone leaves it off the scan (landmark_wa
 shares of template points on scan borders and over holes, how evenly each registration
 distributes the template's points and, with ground truth, the true correspondence error.
 
-Plain functions on arrays (no printing, no files); lengths in mm. The JSON layout of the
+With a per-point confidence in the registrations (register's), its distribution and, with ground
+truth, how well it ranks the true error (confidence_ranking). Plain functions on arrays (no
+printing, no files); lengths in mm. The JSON layout of the
 registration block is in docs/evaluation.md.
 """
 
@@ -71,6 +73,35 @@ def mesh_uniformity(template_vertices, vertices, faces, valid=None):
             "degenerate": degenerate, "degenerate_share": degenerate / len(F)}
 
 
+def _ranks(x):
+    """Ranks (n,) float64 of x (n,), from 0, ties given their mean rank."""
+    x = np.asarray(x, np.float64)
+    r = np.empty(len(x))
+    r[np.argsort(x, kind="stable")] = np.arange(len(x))
+    _, inv = np.unique(x, return_inverse=True)
+    return (np.bincount(inv, r) / np.bincount(inv))[inv]
+
+
+def confidence_ranking(confidence, error):
+    """How well a per-point confidence (p,) ranks the true error (p,) mm of the same points.
+
+    Returns {spearman: Spearman's rank correlation of the error with −confidence (1: the
+    least confident points are the worst, 0: no relation; None when either is constant),
+    top_decile_precision: the share of the least confident tenth (confidence at or below its
+    10th percentile) that is among the worst tenth (error at or above its 90th percentile):
+    about 0.1 for a constant or random confidence, 1 for a perfect one; count}."""
+    c, e = np.asarray(confidence, np.float64), np.asarray(error, np.float64)
+    if len(c) < 10:
+        return {"spearman": None, "top_decile_precision": None, "count": int(len(c))}
+    rc, re = _ranks(-c), _ranks(e)
+    rc, re = rc - rc.mean(), re - re.mean()
+    denom = np.sqrt((rc ** 2).sum() * (re ** 2).sum())
+    low = c <= np.percentile(c, 10)
+    worst = e >= np.percentile(e, 90)
+    return {"spearman": float((rc * re).sum() / denom) if denom > 0 else None,
+            "top_decile_precision": float((low & worst).sum() / low.sum()), "count": int(len(c))}
+
+
 def landmark_warp_gap(template_vertices, template_landmarks, scan, scan_landmarks):
     """How far the thin-plate spline through the landmarks alone leaves the (full, cleaned)
     template off a scan, as a share of the face's size: register's warp gap
@@ -99,7 +130,8 @@ def registration_report(template_vertices, faces, scans, template_name=None):
 
     template_vertices (n, 3), faces (m, 3): the pruned template. scans: {NAME: dict} with
     vertices (n, 3) the registration (pruned), valid (n,) bool, and optionally moved (n,) mm the
-    closest-point step of the pruned template's points, full_valid / full_border (N,) bool
+    closest-point step of the pruned template's points, confidence (n,) register's
+    per-point confidence, full_valid / full_border (N,) bool
     the flags of the registration against the full template, warp_gap (landmark_warp_gap),
     gt_error (n,) mm and gt_counted (n,) bool the true correspondence error. template_name:
     the scan the template was cut
@@ -127,6 +159,13 @@ def registration_report(template_vertices, faces, scans, template_name=None):
             e["ground_truth"] = distribution(err) | {
                 "rms": float(np.sqrt((err ** 2).mean())) if err.size else None,
                 "counted_share": float(np.mean(s["gt_counted"]))}
+        if s.get("confidence") is not None:
+            conf = np.asarray(s["confidence"], np.float64)
+            e["confidence"] = distribution(conf[valid])
+            if s.get("gt_error") is not None:
+                ranked = valid & np.asarray(s["gt_counted"], bool)
+                e["confidence"]["ranking"] = confidence_ranking(conf[ranked],
+                                                                np.asarray(s["gt_error"])[ranked])
         per_scan[n] = e
 
     def pooled_values(key, sub=None):
@@ -164,7 +203,31 @@ def registration_report(template_vertices, faces, scans, template_name=None):
                                    for n in pooled if "ground_truth" in per_scan[n])}
     else:
         out["ground_truth"] = None
+    out["confidence"] = _pooled_confidence(scans, pooled, per_scan)
     out["per_scan"] = per_scan
+    return out
+
+
+def _pooled_confidence(scans, pooled, per_scan):
+    """The pooled `confidence` block: its distribution over the valid points of the pooled
+    scans and, with ground truth, confidence_ranking over all their counted points together
+    plus the per-scan Spearman's range; None when no registration carries a confidence."""
+    have = [n for n in pooled if scans[n].get("confidence") is not None]
+    if not have:
+        return None
+    conf = [np.asarray(scans[n]["confidence"], np.float64) for n in have]
+    valid = [np.asarray(scans[n]["valid"], bool) for n in have]
+    out = distribution(np.concatenate([c[v] for c, v in zip(conf, valid)]))
+    ranked = [n for n in have if scans[n].get("gt_error") is not None]
+    if ranked:
+        sel = [valid[have.index(n)] & np.asarray(scans[n]["gt_counted"], bool) for n in ranked]
+        out["ranking"] = confidence_ranking(
+            np.concatenate([conf[have.index(n)][m] for n, m in zip(ranked, sel)]),
+            np.concatenate([np.asarray(scans[n]["gt_error"])[m] for n, m in zip(ranked, sel)]))
+        rhos = [per_scan[n]["confidence"]["ranking"]["spearman"] for n in ranked]
+        rhos = [r for r in rhos if r is not None]
+        out["ranking"]["spearman_per_scan"] = ({"min": float(min(rhos)), "max": float(max(rhos)),
+                                                "mean": float(np.mean(rhos))} if rhos else None)
     return out
 
 

@@ -414,6 +414,10 @@ def table(report):
     gt = r.get("ground_truth")
     if gt and gt["mean"] is not None:
         bits.append(f"true error {gt['mean']:.2f} mm (p95 {gt['p95']:.2f})")
+    rank = (r.get("confidence") or {}).get("ranking")
+    if rank and rank["spearman"] is not None:
+        bits.append(f"confidence ranks it: Spearman {rank['spearman']:.2f}, least confident "
+                    f"tenth {100 * rank['top_decile_precision']:.0f} % among the worst tenth")
     rows.append(f"registration ({r['pooled_scans']} scans, template {r['template']}): "
                 + "; ".join(bits))
     rows.append(outlier_line(report.get("outliers")))

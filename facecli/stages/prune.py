@@ -114,9 +114,10 @@ def texture_in_space(pruned, template, image, size):
 def crop(registration, pruned):
     """A registration against the full template, cut to the pruned template.
 
-    registration: Mesh in the full template's topology with per-vertex `valid` (and `moved`);
+    registration: Mesh in the full template's topology with per-vertex `valid` (and `moved`,
+    `confidence`);
     pruned: the pruned template Mesh (property full_index). Returns the Mesh in the pruned
-    topology: vertices (n', 3), pruned.faces, props valid (and moved); no texture coordinates
+    topology: vertices (n', 3), pruned.faces, props valid (and moved, confidence); no texture coordinates
     (the model's texture space is the pruned template's). Raises InputError when the two do not
     belong together.
     """
@@ -127,5 +128,6 @@ def crop(registration, pruned):
     idx = pruned.props["full_index"].astype(np.int64)
     if idx.max() >= len(registration.vertices) or "valid" not in registration.props:
         raise InputError("not a registration against this template's full version")
-    props = {k: registration.props[k][idx] for k in ("valid", "moved") if k in registration.props}
+    props = {k: registration.props[k][idx] for k in ("valid", "moved", "confidence")
+             if k in registration.props}
     return Mesh(registration.vertices[idx], pruned.faces, None, None, props)

@@ -53,7 +53,8 @@ def warp_gap(warped, target, labels, tree=None, closest=None):
 
 
 def register(template_vertices, template_faces, template_landmarks, target, target_landmarks,
-             refine=0, template_labels=None, anderson=ANDERSON, landmark_rms=LANDMARK_RMS):
+             refine=0, template_labels=None, anderson=ANDERSON, landmark_rms=LANDMARK_RMS,
+             with_confidence=False):
     """Register the template onto `target` (a Mesh) by the paper's method.
 
     The target's per-vertex `boundary` property (from clean) is used when present.
@@ -75,6 +76,8 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
       moved (n,) mm     how far the closest-point step moved each warped point;
       warp_rms          mm, the RMS landmark residual of the warp the refinement started from
                         (0: the exact interpolant);
+      confidence (n,)   with `with_confidence`: each point's correspondence confidence in
+                        [0, 1] (see confidence; 0 where not valid);
       timings           {step: CPU s} of each step (the landmark checks, the TPS warp, the fold
                         check, the scan's tree and labels, each refine level and, within them,
                         "refine: …" parts, the closest points, the valid/border flags, the hole
@@ -113,6 +116,7 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
         # iteration's (or, without refine, the closest-point step's)
         first = closest_points(target.vertices, target.faces, warped, tree)
         gap, size = warp_gap(warped, target, labels, closest=first), face_size(target_landmarks)[0]
+    exact = first  # the warp through the landmarks alone, on the surface: a first pass
     if not gap <= MAX_WARP_GAP * size:
         raise ValueError(f"the warp through the landmarks leaves the template {gap:.1f} mm off the "
                          f"scan's surface (median; {100 * gap / size:.1f} % of the face's "
@@ -145,8 +149,75 @@ def register(template_vertices, template_faces, template_landmarks, target, targ
         # harmonically (border points keep their closest point; pruning removes them anyway)
         offset = meshops.harmonic_fill(template_faces, closest - warped, valid | border)
         vertices = np.where(valid[:, None], closest, warped + offset)
-    return {"vertices": vertices, "valid": valid, "border": border, "moved": moved,
-            "warp_rms": warp_rms, "timings": step.seconds}
+    out = {"vertices": vertices, "valid": valid, "border": border, "moved": moved,
+           "warp_rms": warp_rms, "timings": step.seconds}
+    if with_confidence:
+        with step("confidence"):
+            out["confidence"] = confidence(template_vertices, template_faces, template_landmarks,
+                                           vertices, valid, exact[2], target)
+    return out
+
+
+# confidence: log of the predicted correspondence error (mm) = CONFIDENCE_MODEL["offset"] + the
+# sum of each weight times its feature (see confidence), fitted (least squares on log error)
+# to the true error of the valid points of 14 registrations of three simulated populations
+# (6 default-population scans of 12 000 points, 6 sfm scans, 4 of simpop_dev; docs/accuracy.md)
+CONFIDENCE_MODEL = {"offset": -1.37, "border": 0.55, "border_scale_mm": 10.0,
+                    "landmarks_per_mm": 0.028, "passes_per_mm": 0.18, "stretch": 1.13}
+
+
+def confidence(template_vertices, template_faces, template_landmarks, vertices, valid,
+               first_pass, target):
+    """Per-point correspondence confidence (n,) float64 in [0, 1] of a registration: 1 / (1 +
+    ê), ê (mm) its predicted error, and 0 where the point is not valid.
+
+    log ê = offset + border · exp(−d_b / border_scale) + landmarks · d_l + passes · d_p +
+    stretch · s (CONFIDENCE_MODEL), where, for each template point:
+      d_b  mm, the distance from its registered point to the scan's nearest border or hole
+           rim (the surface ends there: closest points slide);
+      d_l  mm, its mean distance on the template to the three nearest template landmarks (the
+           warp is pinned at the landmarks and free between them);
+      d_p  mm, how far its registered point lies from the first pass's (the warp through the
+           landmarks alone, projected onto the scan): where the two passes disagree, the
+           correspondence is uncertain;
+      s    the local stretch of the registration: the mean |log(registered edge length /
+           template edge length)| over its edges, the median over all edges removed (the
+           registration's overall size).
+    template_vertices (n, 3), template_faces (m, 3), template_landmarks (9, 3), vertices (n, 3)
+    the registration, valid (n,) bool, first_pass (n, 3) the first pass's points, target the
+    scan Mesh. Ranks points by their true error (Spearman 0.5-0.8 on the default population,
+    0.0-0.5 on sfm: docs/accuracy.md); a measure to look at, not used by the pipeline.
+    """
+    from facecli.geometry.closest import closest_points, surface_tree
+
+    m = CONFIDENCE_MODEL
+    T = np.asarray(template_vertices, np.float64)
+    X = np.asarray(vertices, np.float64)
+    F = np.asarray(template_faces, np.int64)
+    n = len(T)
+    be = meshops.boundary_edges(np.asarray(target.faces, np.int64))
+    if len(be):
+        segs = np.ascontiguousarray(be[:, [0, 1, 1]])  # each rim edge as a degenerate triangle
+        d_b = closest_points(target.vertices, segs, X, surface_tree(target.vertices, segs))[0]
+    else:
+        d_b = np.full(n, np.inf)
+    L = np.asarray(template_landmarks, np.float64)
+    d2 = ((T[:, None, :] - L[None]) ** 2).sum(2)
+    d_l = np.sqrt(np.partition(d2, 2, axis=1)[:, :3]).mean(1)
+    d_p = np.linalg.norm(X - np.asarray(first_pass, np.float64), axis=1)
+    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), 1), axis=0)
+    lt = np.linalg.norm(T[e[:, 0]] - T[e[:, 1]], axis=1)
+    lr = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
+    ok = (lt > 0) & (lr > 0)
+    logs = np.zeros(len(e))
+    logs[ok] = np.log(lr[ok] / lt[ok])
+    logs = np.abs(logs - np.median(logs[ok])) if ok.any() else logs
+    ends = e.ravel()
+    count = np.bincount(ends, minlength=n)
+    s = np.bincount(ends, np.repeat(logs, 2), n) / np.maximum(count, 1)
+    log_e = (m["offset"] + m["border"] * np.exp(-d_b / m["border_scale_mm"])
+             + m["landmarks_per_mm"] * d_l + m["passes_per_mm"] * d_p + m["stretch"] * s)
+    return np.where(np.asarray(valid, bool), 1.0 / (1.0 + np.exp(log_e)), 0.0)
 
 
 def refine_schedule(iterations, stiffness=STIFFNESS, levels=LEVELS):
