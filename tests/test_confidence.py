@@ -14,8 +14,8 @@ from facecli.formats.mesh import Mesh, read_mesh
 from conftest import curved_patch, patch_landmarks
 
 # measured (docs/accuracy.md), pooled over the scans but the template's: sample_data Spearman
-# SAMPLE_RHO, least confident tenth SAMPLE_TOP among the worst tenth; conftest's sfm_data
-# SFM_RHO / SFM_TOP. A constant or random confidence gives Spearman 0 (or none) and 0.1.
+# 0.51, least confident tenth 42 % among the worst tenth; conftest's sfm_data 0.20 / 31 %. A
+# constant or random confidence gives Spearman 0 (or none) and 10 %.
 BOUNDS = {"sample": {"spearman": 0.4, "top_decile_precision": 0.3},
           "sfm": {"spearman": 0.15, "top_decile_precision": 0.2}}
 
