@@ -328,6 +328,14 @@ def test_components_are_libigl_s_vertex_components_in_any_vertex_order():
     assert np.array_equal(labels, expected)
 
 
+def test_unique_edges_are_numpys_unique_rows_of_the_sorted_pairs():
+    # catches: an edge lost or doubled by the key (i * n + j), another order than np.unique's
+    V, F = grid_mesh(23, 17)
+    F = np.random.default_rng(2).permutation(len(V))[F]
+    pairs = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    np.testing.assert_array_equal(meshops.unique_edges(F, len(V)), np.unique(pairs, axis=0))
+
+
 def test_close_holes_fills_inner_loops_consistently():
     V, F = grid_mesh(hole=(15, 10, 3))
     new = meshops.close_holes(F, V)

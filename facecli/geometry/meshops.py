@@ -124,6 +124,17 @@ def point_boundary_label(faces, labels, triangle, bary, eps=1e-6):
     return out
 
 
+def unique_edges(faces, n):
+    """Each edge of the faces (m, 3) over n vertices once: (k, 2) int64 vertex pairs i < j, in
+    lexicographic order (np.unique(…, axis=0) of the sorted pairs, from one sort of int keys:
+    ten times faster)."""
+    F = np.asarray(faces, np.int64)
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    key = np.sort(e[:, 0] * n + e[:, 1])
+    key = key[np.r_[True, key[1:] != key[:-1]]] if len(key) else key
+    return np.column_stack([key // n, key % n])
+
+
 def harmonic_fill(faces, values, known):
     """Fill unknown per-vertex values by harmonic (Laplace) interpolation over the mesh.
 
@@ -141,11 +152,7 @@ def harmonic_fill(faces, values, known):
     values[orphan] = values[known].mean(0)
     solve = ~known & ~orphan
     if solve.any():
-        F = np.asarray(faces, np.int64)
-        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-        e = np.sort(e[:, 0] * n + e[:, 1])
-        e = e[np.r_[True, e[1:] != e[:-1]]]
-        i, j = e // n, e % n                                  # each edge once, i < j
+        i, j = unique_edges(faces, n).T                       # each edge once, i < j
         degree = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
         local = np.full(n, -1, np.int64)
         local[solve] = np.arange(int(solve.sum()))

@@ -205,7 +205,7 @@ def confidence(template_vertices, template_faces, template_landmarks, vertices, 
     d2 = ((T[:, None, :] - L[None]) ** 2).sum(2)
     d_l = np.sqrt(np.partition(d2, 2, axis=1)[:, :3]).mean(1)
     d_p = np.linalg.norm(X - np.asarray(first_pass, np.float64), axis=1)
-    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), 1), axis=0)
+    e = meshops.unique_edges(F, n)
     lt = np.linalg.norm(T[e[:, 0]] - T[e[:, 1]], axis=1)
     lr = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
     ok = (lt > 0) & (lr > 0)
