@@ -19,6 +19,10 @@ EVALUATE_OPTS ?=
 # default: the template's manual landmarks, so that editing one scan re-registers only that
 # scan (design.md)
 CONSENSUS_SCANS ?= 0
+# LEAVE_OUT=1: a scan that segment, landmark-auto or register refuses is left out of the model
+# with one warning line naming it and why (left-out markers in place of its outputs,
+# docs/makefile.md) instead of stopping the build; empty, the default: the build stops
+LEAVE_OUT ?=
 PYTHON ?= python3
 # what creating .venv does about the Debian packages rendering needs: install (as root, when
 # missing), check (only say what is missing) or skip
@@ -123,6 +127,7 @@ ifneq ($(words $(value CONSENSUS_SCANS))x$(call strip_digits,$(value CONSENSUS_S
 $(error CONSENSUS_SCANS='$(value CONSENSUS_SCANS)': want a number of scans (0: no consensus))
 endif
 CONSENSUS_NAMES := $(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED))
+$(foreach v,$(PLAN_FLAG_VARS),$(if $(filter-out 1,$(value $v)),$(error $v='$(value $v)': want 1 or nothing)))
 
 # --- colour: a textured model, or a shape-only one -------------------------------------------
 # Every scan carries colour (a texture image, or vertex colours) or none does: then the model is
@@ -161,7 +166,7 @@ $(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/
 # from the variable's. The text is the variable's own, unexpanded ($(value)), newlines encoded
 # as ^n; printf writes it as one single-quoted word, so nothing in it runs or names a file.
 OPTS := $(OUT)/.opts
-OPT_VARS := $(PLAN_OPTION_VARS) TEMPLATE CONSENSUS_SCANS
+OPT_VARS := $(PLAN_OPTION_VARS) $(PLAN_FLAG_VARS) TEMPLATE CONSENSUS_SCANS
 opt_text = $(subst $(NEWLINE),^n,$(subst ^,^c,$(if $(filter TEMPLATE,$1),$(TEMPLATE),$(value $1))))
 opt_same = $(and $(findstring x$1x,x$2x),$(findstring x$2x,x$1x))
 ifneq ($(and $(NAMES),$(BUILD_GOALS)),)

@@ -4,6 +4,7 @@
 SCAN_SUFFIXES := .ply .obj .wrl .glb .gltf .stl
 LANDMARK_SUFFIXES := .pp .csv .mrk.json .json .fcsv
 PLAN_OPTION_VARS := CLEAN_OPTS ANNOTATE_OPTS SEGMENT_OPTS AUTO_OPTS REGISTER_OPTS PRUNE_OPTS TEXWARP_OPTS ALIGN_OPTS PCA_OPTS EVALUATE_OPTS
+PLAN_FLAG_VARS := LEAVE_OUT
 
 # every output of the plan (naming every per-scan file keeps make from treating them
 # as intermediate, and deleting them); those of a conditional step only when it runs
@@ -73,8 +74,8 @@ $(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/la
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/segments/$*.ply,SEGMENT_OPTS)
 
 # segment-auto
-$(AUTO_NAMES:%=$(OUT)/segments/%.ply): $(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OPTS)/SEGMENT_OPTS $(OPTS)/TEMPLATE | check-data
-	$(FACECLI) segment $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/segments/$*.ply $(SEGMENT_OPTS)
+$(AUTO_NAMES:%=$(OUT)/segments/%.ply): $(OUT)/segments/%.ply: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMPLATE).json $(OPTS)/SEGMENT_OPTS $(OPTS)/TEMPLATE $(OPTS)/LEAVE_OUT | check-data
+	$(FACECLI) segment $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --template-landmarks $(OUT)/landmarks/$(TEMPLATE).json -o $(OUT)/segments/$*.ply $(if $(LEAVE_OUT),--leave-out) $(SEGMENT_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/segments/$*.ply,SEGMENT_OPTS)
 
 # landmark-prior
@@ -85,8 +86,8 @@ $(OUT)/template/.landmark_prior: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$
 $(OUT)/template/landmark_prior.json &: $(OUT)/template/.landmark_prior ;$(if ,$(MAKE))
 
 # landmark-auto
-$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/template/landmark_prior.json $(OUT)/segments/%.ply $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE | check-data
-	$(FACECLI) landmark-auto $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --prior $(OUT)/template/landmark_prior.json --segment $(OUT)/segments/$*.ply -o $(OUT)/landmarks/$*.json $(AUTO_OPTS)
+$(AUTO_NAMES:%=$(OUT)/landmarks/%.json): $(OUT)/landmarks/%.json: $(OUT)/clean/%.ply $(OUT)/clean/$(TEMPLATE).ply $(OUT)/template/landmark_prior.json $(OUT)/segments/%.ply $(OPTS)/AUTO_OPTS $(OPTS)/TEMPLATE $(OPTS)/LEAVE_OUT | check-data
+	$(FACECLI) landmark-auto $(OUT)/clean/$*.ply --template $(OUT)/clean/$(TEMPLATE).ply --prior $(OUT)/template/landmark_prior.json --segment $(OUT)/segments/$*.ply -o $(OUT)/landmarks/$*.json $(if $(LEAVE_OUT),--leave-out) $(AUTO_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/landmarks/$*.json,AUTO_OPTS)
 
 # first
@@ -102,8 +103,8 @@ $(OUT)/template/.consensus: $(OUT)/clean/$(TEMPLATE).ply $(OUT)/landmarks/$(TEMP
 $(OUT)/template/consensus_landmarks.json &: $(OUT)/template/.consensus ;$(if ,$(MAKE))
 
 # register
-$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/segments/%.ply $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS | check-data
-	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/$*.ply $(if $(filter $*,$(TEMPLATE)),$(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json),$(OUT)/landmarks/$*.json) --segment $(OUT)/segments/$*.ply -o $(OUT)/full/$*.ply $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20) $(REGISTER_OPTS)
+$(OUT)/full/%.ply: $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/%.ply $(OUT)/landmarks/%.json $(OUT)/segments/%.ply $(OPTS)/REGISTER_OPTS $(OPTS)/TEMPLATE $(OPTS)/CONSENSUS_SCANS $(OPTS)/LEAVE_OUT | check-data
+	$(FACECLI) register $(OUT)/clean/$(TEMPLATE).ply $(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json) $(OUT)/clean/$*.ply $(if $(filter $*,$(TEMPLATE)),$(if $(CONSENSUS_NAMES),$(OUT)/template/consensus_landmarks.json,$(OUT)/landmarks/$(TEMPLATE).json),$(OUT)/landmarks/$*.json) --segment $(OUT)/segments/$*.ply -o $(OUT)/full/$*.ply $(if $(filter --refine --refine=%,$(REGISTER_OPTS)),,--refine 20) $(if $(LEAVE_OUT),--leave-out) $(REGISTER_OPTS)
 	@$(call opts_held,$(filter $(OPTS)/%,$^),$(OUT)/full/$*.ply,REGISTER_OPTS)
 
 # prune

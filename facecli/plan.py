@@ -17,7 +17,8 @@ A stage's words are tokens that render both as make text and as paths of one bui
 File (a file of the build or the dataset, of the task's own scan, of the template scan, fixed,
 or of every scan of a set), Source (the scan's own file in DATA/scans or DATA/landmarks, by its
 suffix), Each (those files for every scan of a set), Opts (an option string, split into words),
-When (words only for a textured build), Choice and IfTemplate (one of two words).
+Flag (words when a flag variable is set: LEAVE_OUT), When (words only for a textured build),
+Choice and IfTemplate (one of two words).
 """
 
 import shlex
@@ -39,6 +40,11 @@ OPTION_VARS = ("CLEAN_OPTS", "ANNOTATE_OPTS", "SEGMENT_OPTS", "AUTO_OPTS", "REGI
                "TEXWARP_OPTS", "ALIGN_OPTS", "PCA_OPTS", "EVALUATE_OPTS")
 
 CONSENSUS_SCANS = 0  # make's CONSENSUS_SCANS default: the template's manual landmarks
+
+# make's flag variables (empty or 1; `facecli build --leave-out` …): FLAG_VARS[VAR] the words a
+# stage's Flag(VAR) gives when set. LEAVE_OUT: a scan that segment, landmark-auto or register
+# refuses is left out of the model with a warning (formats.leftout) instead of stopping the build
+FLAG_VARS = {"LEAVE_OUT": ("--leave-out",)}
 
 _MAKE_OUT, _MAKE_DATA = Build(Path("$(OUT)")), Path("$(DATA)")
 
@@ -90,6 +96,13 @@ class Default:
     var: str
     options: tuple
     words: tuple
+
+
+@dataclass(frozen=True)
+class Flag:
+    """FLAG_VARS[`var`]'s words when make's flag variable `var` is set (1), else none."""
+
+    var: str
 
 
 @dataclass(frozen=True)
@@ -173,6 +186,7 @@ PRIOR, CONSENSUS = fixed("landmark_prior"), fixed("consensus_landmarks")
 TEMPLATE_LM = Choice("CONSENSUS_NAMES", CONSENSUS, TEMPLATE_MARKS)
 OUT_DIR, DATA_DIR = File(lambda b, d, n: b.out, ""), File(lambda b, d, n: d, "")
 REFINE = Default("REGISTER_OPTS", ("--refine",), ("--refine", "20"))
+LEAVE_OUT = Flag("LEAVE_OUT")  # the stages that may refuse a scan: leave it out instead
 FIGURES = tuple(File(_out("figure", f"{k}_{p}.png"), "") for k in ("modes", "variance")
                 for p in ("combined", "shape", "texture"))
 # the mean face and mode 1 at -3 and +3 s.d. (modes 2 and 3 too, when the model has them)
@@ -193,9 +207,9 @@ PLAN = (
           (CLEAN, TEMPLATE_SCAN, TEMPLATE_MARKS, LANDMARKS), (SEGMENT,), "MARKED",
           ("SEGMENT_OPTS", "TEMPLATE")),
     Stage("segment-auto", ("segment", CLEAN, "--template", TEMPLATE_SCAN, "--template-landmarks",
-                           TEMPLATE_MARKS, "-o", SEGMENT, Opts("SEGMENT_OPTS")),
+                           TEMPLATE_MARKS, "-o", SEGMENT, LEAVE_OUT, Opts("SEGMENT_OPTS")),
           (CLEAN, TEMPLATE_SCAN, TEMPLATE_MARKS), (SEGMENT,), "AUTO_NAMES",
-          ("SEGMENT_OPTS", "TEMPLATE"), when="auto"),
+          ("SEGMENT_OPTS", "TEMPLATE", "LEAVE_OUT"), when="auto"),
     # scans without a landmark file: where the template and every annotated scan put the nine
     # landmarks on the template, then each such scan's own from a registration without them
     Stage("landmark-prior", ("landmark-prior", TEMPLATE_SCAN, TEMPLATE_MARKS,
@@ -203,9 +217,9 @@ PLAN = (
           (TEMPLATE_SCAN, TEMPLATE_MARKS, Each("ANNOTATED", (CLEAN, LANDMARKS))), (PRIOR,),
           options=("TEMPLATE",), keep=fixed("landmark_prior_ran"), when="auto"),
     Stage("landmark-auto", ("landmark-auto", CLEAN, "--template", TEMPLATE_SCAN, "--prior", PRIOR,
-                            "--segment", SEGMENT, "-o", LANDMARKS, Opts("AUTO_OPTS")),
+                            "--segment", SEGMENT, "-o", LANDMARKS, LEAVE_OUT, Opts("AUTO_OPTS")),
           (CLEAN, TEMPLATE_SCAN, PRIOR, SEGMENT), (LANDMARKS,), "AUTO_NAMES",
-          ("AUTO_OPTS", "TEMPLATE")),
+          ("AUTO_OPTS", "TEMPLATE", "LEAVE_OUT")),
     # with CONSENSUS_SCANS: a first pass registers those scans from the template's manual
     # landmarks; landmark-consensus puts the template's where those scans' own lie on it
     Stage("first", ("register", TEMPLATE_SCAN, TEMPLATE_MARKS, CLEAN, LANDMARKS, "-o",
@@ -221,11 +235,13 @@ PLAN = (
     # every scan against the full (cleaned) template, refined unless REGISTER_OPTS sets --refine
     # (the template onto itself from its own landmarks on both sides: the identity)
     # (onto the scan's segment: its face and the other skin near it; a cropped scan is not cut)
+    # with LEAVE_OUT a refused scan's outputs from here on are left-out markers: prune and
+    # align leave it out (formats.leftout)
     Stage("register", ("register", TEMPLATE_SCAN, TEMPLATE_LM, CLEAN,
                        IfTemplate(TEMPLATE_LM, LANDMARKS), "--segment", SEGMENT, "-o", FULL,
-                       REFINE, Opts("REGISTER_OPTS")),
+                       REFINE, LEAVE_OUT, Opts("REGISTER_OPTS")),
           (TEMPLATE_SCAN, TEMPLATE_LM, CLEAN, LANDMARKS, SEGMENT), (FULL,), "NAMES",
-          ("REGISTER_OPTS", "TEMPLATE", "CONSENSUS_SCANS")),
+          ("REGISTER_OPTS", "TEMPLATE", "CONSENSUS_SCANS", "LEAVE_OUT")),
     # the template cut to what every registration covers, and beside it its texture space
     Stage("prune", ("prune", Each("NAMES", (FULL,)), "--template", TEMPLATE_SCAN,
                     "--template-landmarks", TEMPLATE_LM, "-o", PRUNED, Opts("PRUNE_OPTS")),
@@ -316,6 +332,8 @@ class _Build:
             return [w for w in self.words(token.token, name) if Path(w).exists()]
         if isinstance(token, Opts):
             return list(self.opts.get(token.var, []))
+        if isinstance(token, Flag):
+            return list(FLAG_VARS[token.var]) if self.opts.get(token.var) else []
         if isinstance(token, Default):
             given = any(o == p or o.startswith(p + "=") for o in self.opts.get(token.var, [])
                         for p in token.options)
@@ -346,7 +364,7 @@ def tasks(data, out, dataset, opts=None, until="all", textured=True,
     """The tasks of `make all` for a checked dataset (formats.dataset.check_dataset's dict).
 
     data, out: Paths (absolute, as the workers see them); opts: {make option variable: option
-    string} (missing: empty); until: "model" stops at model.npz (no synth, figures or
+    string} (missing: empty; a flag variable of FLAG_VARS: set when not empty); until: "model" stops at model.npz (no synth, figures or
     evaluation); textured: False for a shape-only build; consensus_scans: make's
     CONSENSUS_SCANS; stages: the plan (default PLAN). Returns the tasks in an order where each
     comes after those it waits for.
@@ -409,6 +427,8 @@ def _make_word(token, name, suffix=None):
         return f"$(wildcard {_make_word(token.token, name, suffix)})"
     if isinstance(token, Opts):
         return f"$({token.var})"
+    if isinstance(token, Flag):
+        return f"$(if $({token.var}),{' '.join(FLAG_VARS[token.var])})"
     if isinstance(token, Default):
         given = " ".join(f"{p} {p}=%" for p in token.options)
         return f"$(if $(filter {given},$({token.var})),,{' '.join(token.words)})"
@@ -491,6 +511,7 @@ def make_rules(stages=None):
              f"SCAN_SUFFIXES := {' '.join(SCAN_SUFFIXES)}",
              f"LANDMARK_SUFFIXES := {' '.join(LANDMARK_SUFFIXES)}",
              f"PLAN_OPTION_VARS := {' '.join(OPTION_VARS)}",
+             f"PLAN_FLAG_VARS := {' '.join(FLAG_VARS)}",
              "",
              "# every output of the plan (naming every per-scan file keeps make from treating them",
              "# as intermediate, and deleting them); those of a conditional step only when it runs",

@@ -63,6 +63,10 @@ def test_build_runs_the_commands_make_runs(tmp_path):
         assert {t.args for t in more} == _make_commands(out, f"CONSENSUS_SCANS={n}")
         assert sum(t.args[0] == "register" for t in more) == 15 + min(n, 14)
         assert sum(t.args[0] == "landmark-consensus" for t in more) == 1
+    # LEAVE_OUT=1 (build's --leave-out): --leave-out on the stages that may refuse a scan
+    leave = pipeline(SAMPLE, out, check_dataset(SAMPLE), {"LEAVE_OUT": "1"})
+    assert {t.args for t in leave} == _make_commands(out, "LEAVE_OUT=1")
+    assert {t.args[0] for t in leave if "--leave-out" in t.args} == {"register"}  # all annotated
     shape_only = pipeline(SAMPLE, out, check_dataset(SAMPLE), {"CLEAN_OPTS": "--no-texture"},
                           textured=False)  # no texwarp, align without --textures
     assert {t.args for t in shape_only} == _make_commands(out, "CLEAN_OPTS=--no-texture")

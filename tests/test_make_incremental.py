@@ -100,6 +100,9 @@ def _assert_up_to_date(data, out):
     ("SEGMENT_OPTS=--skin-sigma 5",  # landmark-auto and register work on the segment
      _per_scan(("segment", "register"), NAMES) + _per_scan(("landmark-auto",), NAMES[2:])
      + Counter({("prune", None): 1}) + _after_prune(NAMES)),
+    ("LEAVE_OUT=1",  # the stages that may refuse a scan: segment, landmark-auto, register
+     _per_scan(("register",), NAMES) + _per_scan(("segment", "landmark-auto"), NAMES[2:])
+     + Counter({("prune", None): 1}) + _after_prune(NAMES)),
     ("TEXWARP_OPTS=--method tps", _per_scan(("texwarp",), NAMES) + ALL_SCANS),
     ("ALIGN_OPTS=--scale", ALL_SCANS),
     ("PCA_OPTS=--variance 0.9", ALL_SCANS - Counter({("align", None): 1})),

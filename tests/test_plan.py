@@ -122,3 +122,12 @@ def test_build_takes_every_option_variable_of_the_plan(tmp_path):
         assert res.exit_code == 0, (flag, res.output)
         lines = [ln for ln in res.output.splitlines() if "--marker-x 7" in ln]
         assert lines, flag
+    # and each flag variable (make's LEAVE_OUT=1: build's --leave-out) the stages that take it
+    for var, words in plan.FLAG_VARS.items():
+        flag = "--" + var.lower().replace("_", "-")
+        res = CliRunner().invoke(main, ["build", str(data), str(tmp_path / "o"), "-n", flag])
+        assert res.exit_code == 0, (flag, res.output)
+        took = {ln.split()[1] for ln in res.output.splitlines() if " ".join(words) in ln}
+        assert took == {s.command[0] for s in plan.PLAN
+                        if any(getattr(t, "var", None) == var for t in s.command)}, took
+        assert took == {"segment", "landmark-auto", "register"}

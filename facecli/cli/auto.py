@@ -6,7 +6,16 @@ landmarks where a first registration pass puts the annotated scans')."""
 import click
 
 from facecli.cli import options as opt
-from facecli.cli.files import cut_by_segment, provenance_of, read_landmark_json, read_scan, write_mesh
+from facecli.cli.files import (
+    cut_by_segment,
+    left_out,
+    pass_left_out,
+    provenance_of,
+    read_landmark_json,
+    read_scan,
+    refuse,
+    write_mesh,
+)
 from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 from facecli.limits import (
@@ -207,8 +216,10 @@ def _texture(mesh):
 @click.option("--segment", "segment_path", type=opt.PathArg,
               help="SCAN's segment (facecli segment): work on its face and the other skin "
                    "within 30 mm of it (nothing is cut from a face-cropped scan).")
+@opt.leave_out()
 @stage
-def landmark_auto(scan, template, prior_path, output, max_confidence, iterations, segment_path):
+def landmark_auto(scan, template, prior_path, output, max_confidence, iterations, segment_path,
+                  leave_out):
     """Find SCAN's nine landmarks without a landmark file.
 
     The template is placed on the scan in any pose (no landmarks), the scan cut to the face
@@ -229,14 +240,20 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     from facecli.stages import autolandmark as al
     from facecli.stages.annotate import check_landmarks
 
+    if (gone := left_out(segment_path)) is not None:
+        return pass_left_out(gone, [output], "landmark-auto")
     tmesh = read_scan(template)
     labels = tmesh.props.get("boundary")
     prior = read_prior(prior_path, len(tmesh.faces))
     target = read_scan(scan)
     clean = (provenance_of(target) or {}).get("stages", {}).get("clean")
     units = clean.get("units") if isinstance(clean, dict) else None
+
+    def refused(error):  # the scan cannot be landmarked: an error, or with --leave-out left out
+        return refuse(error, leave_out, [output], scan.stem, "landmark-auto")
+
     if problem := _size_problem(target.vertices, tmesh.vertices, units):
-        raise InputError(f"{scan}: {problem}")
+        return refused(InputError(f"{scan}: {problem}"))
     kept = None
     if segment_path:
         target, kept = cut_by_segment(scan, target, segment_path)
@@ -254,20 +271,20 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
                                 None if labels is None else labels.astype("int8"), prior["use"],
                                 iterations)
     except ValueError as e:
-        raise InputError(f"{scan}: cannot be registered without landmarks ({e})") from None
+        return refused(InputError(f"{scan}: cannot be registered without landmarks ({e})"))
     reg = out["registration"]
     conf = out["confidence"]
     bad = np.flatnonzero(~(conf <= max_confidence))
     if len(bad):
         which = ", ".join(f"{LANDMARK_NAMES[i]} {conf[i]:.1f} mm" for i in bad)
-        raise FaceCliError(f"{scan}: cannot be landmarked reliably: confidence worse than "
-                           f"{max_confidence:g} mm for {which} (annotate it by hand, or raise "
-                           "--max-confidence)")
+        return refused(FaceCliError(f"{scan}: cannot be landmarked reliably: confidence worse "
+                                    f"than {max_confidence:g} mm for {which} (annotate it by "
+                                    "hand, or raise --max-confidence)"))
     try:
         check_landmarks(out["points"], "check")
     except LandmarkError as e:
-        raise FaceCliError(f"{scan}: cannot be landmarked reliably: the automatic landmarks "
-                           f"are not a face's ({e}); annotate it by hand") from None
+        return refused(FaceCliError(f"{scan}: cannot be landmarked reliably: the automatic "
+                                    f"landmarks are not a face's ({e}); annotate it by hand"))
     uv = (interpolate(target.uv, target.faces, out["triangle"], out["barycentric"])
           if target.uv is not None else np.full((9, 2), np.nan))
     triangle = out["triangle"] if kept is None else kept[out["triangle"]]  # the scan's faces
@@ -309,9 +326,10 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
               help=f"Non-rigid ICP iterations of the registration (default: {SEGMENT_ITERATIONS}; "
                    f"{SEGMENT_LANDMARK_ITERATIONS} with --landmarks, whose placement and affine "
                    "fit find the face well enough for register, which moves the template on).")
+@opt.leave_out()
 @stage
 def segment(scan, template, template_landmarks, landmarks_path, output, near, skin_sigma,
-            iterations):
+            iterations, leave_out):
     """Label every vertex of SCAN (a cleaned scan, any pose) face, hair, other skin or
     clothing, from the template alone.
 
@@ -335,8 +353,8 @@ def segment(scan, template, template_landmarks, landmarks_path, output, near, sk
         out = seg.segment(tmesh, tl["points"], target, near=near, skin_sigma=skin_sigma,
                           iterations=iterations, landmarks=None if lm is None else lm["points"])
     except (InputError, ValueError) as e:
-        if lm is None:
-            raise InputError(f"{scan}: {e}") from None
+        if lm is None:  # no face found: an error, or with --leave-out the scan left out
+            return refuse(InputError(f"{scan}: {e}"), leave_out, [output], scan.stem, "segment")
         # an annotated scan goes on as it came (nothing cut) rather than stop the build
         warn(f"facecli segment: warning: {scan}: {e}; every vertex labelled face")
         out = {"label": np.zeros(len(target.vertices), np.uint8), "fit": float("nan"),

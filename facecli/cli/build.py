@@ -45,12 +45,16 @@ def _stage_options(func):
 @click.option("--dry-run", "-n", is_flag=True,
               help="Print the commands the build would run, one per line in an order that "
                    "runs (as `make -n all`), and run nothing.")
+@click.option("--leave-out", is_flag=True,
+              help="A scan that segment, landmark-auto or register refuses is left out of the "
+                   "model with one warning line naming it and why, instead of stopping the "
+                   "build (make's LEAVE_OUT=1).")
 @click.option("--retries", default=2, show_default=True, type=click.IntRange(0, 100),
               help="Re-run a task this many times when it fails other than by a bad input.")
 @_stage_options
 @stage(atomic=False)
-def build(data, out, template, scheduler, workers, until, consensus_scans, dry_run, retries,
-          **stage_opts):
+def build(data, out, template, scheduler, workers, until, consensus_scans, dry_run, leave_out,
+          retries, **stage_opts):
     """Build the model from dataset DATA into OUT on a Dask cluster, as `make all DATA=… OUT=…`
     does on one machine: the same commands, options and OUT layout.
 
@@ -80,6 +84,7 @@ def build(data, out, template, scheduler, workers, until, consensus_scans, dry_r
         raise FaceCliError(f"OUT={out} and DATA={data} overlap: keep the build folder outside "
                            "the dataset and the dataset outside it")
     opts = {var: stage_opts[var] for var in OPTION_VARS}
+    opts["LEAVE_OUT"] = "1" if leave_out else ""
     allow_outside = "--allow-outside" in opts["CLEAN_OPTS"].split()  # as make passes it to check-data
     from facecli.formats.mesh import dataset_colour
     from facecli.hints import build_form

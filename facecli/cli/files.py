@@ -185,3 +185,55 @@ def cut_by_segment(scan_path, target, segment_path):
         return cut_to_face(target, label.astype(np.uint8))
     except ValueError as e:
         raise InputError(f"{segment_path}: {e}") from None
+
+
+def left_out(*paths):
+    """The record (formats.leftout.read_left_out) of the first of `paths` (None: skipped) that
+    is a left-out marker, else None: a scan an earlier stage left out of the build."""
+    from facecli.formats.leftout import read_left_out
+
+    for p in paths:
+        if p is not None and (record := read_left_out(p)) is not None:
+            return record
+    return None
+
+
+def pass_left_out(record, outputs, stage):
+    """Write the left-out marker of `record` (left_out's) at each of `outputs` and return the
+    stage's report line: the scan's chain runs on, writing markers, to the steps over all scans
+    that leave it out."""
+    from facecli.formats.leftout import write_left_out
+
+    for path in outputs:
+        write_left_out(path, record["name"], record["stage"], record["reason"])
+    return f"{stage}: {record['name']}: left out of the build (by {record['stage']})"
+
+
+def refuse(error, leave_out, outputs, name, stage):
+    """A stage's refusal of scan `name`: raise `error` (a FaceCliError), or with `leave_out`
+    (--leave-out) write a left-out marker at each of `outputs` instead and say so in one
+    warning line naming the scan and why; returns None (the command's report line)."""
+    from facecli.cli.runner import warn
+    from facecli.formats.leftout import write_left_out
+
+    if not leave_out:
+        raise error
+    reason = " ".join(str(error).split())
+    for path in outputs:
+        write_left_out(path, name, stage, reason)
+    warn(f"facecli {stage}: warning: {name} left out of the build (--leave-out): {reason}")
+    return None
+
+
+def kept_scans(paths):
+    """(the paths of `paths` that are not left-out markers, a note naming those that are, '' when
+    none is), for the report line of a step over all scans."""
+    out, gone = [], []
+    for p in paths:
+        record = left_out(p)
+        if record is None:
+            out.append(p)
+        else:
+            gone.append(f"{record['name']} (by {record['stage']})")
+    note = f"; {len(gone)} left out: {', '.join(gone)}" if gone else ""
+    return out, note

@@ -107,6 +107,16 @@ def output(help):
     return click.option("-o", "--output", required=True, type=OutputArg, help=help)
 
 
+def leave_out():
+    """--leave-out: a scan this stage refuses gets a left-out marker (formats.leftout) and a
+    warning instead of an error (make's LEAVE_OUT=1, facecli build --leave-out)."""
+    return click.option("--leave-out", is_flag=True,
+                        help="When the scan is refused, leave it out of the build with one "
+                             "warning line: write a left-out marker in place of the output "
+                             "(the later stages pass it on, prune and align leave the scan "
+                             "out) instead of stopping with the error.")
+
+
 def max_vertices():
     return click.option("--max-vertices", default=MAX_VERTICES, show_default=True,
                         type=click.IntRange(1, None), help="Refuse scans with more vertices.")

@@ -9,9 +9,13 @@ import click
 from facecli.cli import options as opt
 from facecli.cli.files import (
     cut_by_segment,
+    kept_scans,
+    left_out,
+    pass_left_out,
     provenance_of,
     read_landmark_json,
     read_scan,
+    refuse,
     upstream,
     write_mesh,
 )
@@ -190,9 +194,10 @@ def annotate_import(landmarks, mesh_path, output, max_distance, units, left_righ
               help="SCAN's segment (facecli segment): register onto its face and the other skin "
                    "within 30 mm of it, not hair or clothing (nothing is cut from a face-cropped "
                    "scan).")
+@opt.leave_out()
 @stage
 def register(template, template_landmarks, scan, scan_landmarks, output, refine, landmark_rms,
-             segment_path):
+             segment_path, leave_out):
     """Register TEMPLATE onto SCAN: TPS warp through the landmarks, then closest surface points.
 
     The output has the template's vertices and faces, placed on the scan, with per-vertex
@@ -205,6 +210,8 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
     from facecli.provenance import record
     from facecli.stages.register import register as register_scan
 
+    if (gone := left_out(scan_landmarks, segment_path)) is not None:
+        return pass_left_out(gone, [output], "register")
     tmesh = read_scan(template, no_texture=True)
     target = read_scan(scan, no_texture=True)
     kept = None
@@ -217,8 +224,13 @@ def register(template, template_landmarks, scan, scan_landmarks, output, refine,
                             refine=refine, landmark_rms=landmark_rms,
                             template_labels=None if labels is None else labels.astype("int8"))
     except ValueError as e:
-        which = template_landmarks if str(e).startswith("the template's") else scan_landmarks
-        raise FaceCliError(f"{which}: {e}") from None
+        if str(e).startswith("the template's"):
+            raise FaceCliError(f"{template_landmarks}: {e}") from None
+        # the scan cannot be registered: an error, or with --leave-out the scan left out (never
+        # the template itself: the model's template)
+        return refuse(FaceCliError(f"{scan_landmarks}: {e}"),
+                      leave_out and scan.resolve() != template.resolve(), [output], scan.stem,
+                      "register")
     prov = record("register", {"refine": refine, "landmark_rms": landmark_rms if refine else 0.0},
                   # the segment is an input where it cut (a cropped scan's record is as before)
                   [template, template_landmarks, scan, scan_landmarks,
@@ -276,6 +288,9 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
     from facecli.stages.prune import prune as prune_template
     from facecli.stages.texwarp import template_texels, texels_bytes, texels_key, texels_path
 
+    registrations, gone = kept_scans(registrations)
+    if not registrations:
+        raise InputError("every registration is a left-out marker: no scan left to prune by")
     tmesh = read_scan(template)
     borders, ups = read_borders(registrations, template, len(tmesh.vertices))
     tl = read_landmark_json(template_landmarks)
@@ -317,7 +332,7 @@ def prune(registrations, template, template_landmarks, texture_size, max_texels,
                 texels_key(output.read_bytes(), size),
                 *template_texels(written.vertices, written.faces, written.uv, *size)))
     return (f"prune: kept {len(pruned.vertices)} of {len(tmesh.vertices)} template points "
-            f"({len(pruned.faces)} faces) present in all {len(registrations)} scans; {note}")
+            f"({len(pruned.faces)} faces) present in all {len(registrations)} scans; {note}{gone}")
 
 
 @click.command()
@@ -331,6 +346,8 @@ def crop(registration, template, output):
     from facecli.provenance import record
     from facecli.stages.prune import crop as crop_registration
 
+    if (gone := left_out(registration)) is not None:
+        return pass_left_out(gone, [output], "crop")
     pruned = read_scan(template, no_texture=True)
     reg = read_scan(registration, no_texture=True)
     try:
@@ -378,6 +395,8 @@ def texwarp(scan, scan_landmarks, template, template_landmarks, registered, meth
     from facecli.provenance import EXR_PROVENANCE, record, to_json
     from facecli.stages.texwarp import read_texels, texels_key, texels_path, warp_texture
 
+    if (gone := left_out(scan_landmarks, registered)) is not None:
+        return pass_left_out(gone, [output], "texwarp")
     tmesh, smesh = read_scan(template), read_scan(scan)
     if (smesh.texture is None or smesh.uv is None) and smesh.colors is None:
         raise InputError(f"{scan}: has no colour to warp (no texture image, no vertex colours)")
@@ -463,8 +482,10 @@ def align(registered, output, scale, texture_dir, template, min_coverage):
     from facecli.provenance import record, to_json
     from facecli.stages.align import align as align_stack
 
+    registered, gone = kept_scans(registered)
     if len(registered) < 2:
-        raise FaceCliError("align needs at least two registered shapes")
+        raise FaceCliError("align needs at least two registered shapes"
+                           + (f" ({gone[2:]})" if gone else ""))
     first, shapes, valid, ups = read_registrations(registered)
     n, k = len(first.vertices), len(registered)
     inputs, uv = list(registered), first.uv
@@ -494,7 +515,8 @@ def align(registered, output, scale, texture_dir, template, min_coverage):
         note = (f"; {report['texels']} texels (valid in ≥ {min_coverage:.0%} of the scans), "
                 f"{report['missing_texels']} missing")
     return (f"align: {len(registered)} shapes of {n} points; RMS distance to the mean "
-            f"{report['rms_mm']:.2f} mm; {report['missing_points']} missing points" + note)
+            f"{report['rms_mm']:.2f} mm; {report['missing_points']} missing points" + note
+            + gone)
 
 
 @click.command("pca")

@@ -233,6 +233,7 @@ def render_registration(registered, scan, output, max_distance, landmarks_path, 
     --landmarks and --template-landmarks, the nine landmark residuals."""
     import numpy as np
 
+    from facecli.cli.files import left_out, pass_left_out
     from facecli.figures import landmarks_on, registration_figure
     from facecli.formats.landmarks import LANDMARK_NAMES, read_landmarks
     from facecli.formats.mesh import read_mesh
@@ -240,6 +241,8 @@ def render_registration(registered, scan, output, max_distance, landmarks_path, 
     _png(output)
     if template_path is not None and landmarks_path is None:
         raise click.UsageError("--template-landmarks needs --landmarks (the scan's own)")
+    if (gone := left_out(registered, landmarks_path)) is not None:  # no figure of no registration
+        return pass_left_out(gone, [output], "render registration")
     reg = read_mesh(registered, no_texture=True)
     mesh, texture = read_mesh_and_texture(scan, allow_outside=allow_outside)
     valid = reg.props["valid"] > 0 if "valid" in reg.props else None
