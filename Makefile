@@ -273,7 +273,7 @@ sample-data: $(STAMP)
 
 # removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)
 # (DATA: refused above), or holds files a build does not write
-BUILD_ENTRIES := clean landmarks first full template registered textures figures synth aligned.npz \
+BUILD_ENTRIES := clean landmarks segments first full template registered textures figures synth aligned.npz \
   model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.% .colour.mk ..colour.% .opts
 ifneq ($(filter clean,$(MAKECMDGOALS)),)
 CLEAN_REFUSED := $(strip $(if $(filter /,$(call real_path,$(OUT))),it is the root folder,\

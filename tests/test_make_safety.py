@@ -201,8 +201,8 @@ def test_the_colour_file_check_data_writes_is_read(tmp_path, colour):
 
 def _build_like(folder):
     """A folder laid out as a build (what clean may delete)."""
-    for f in ("clean/face01.ply", "registered/face01.ply", "model.npz", "figures/modes_shape.png",
-              ".opts/REGISTER_OPTS", "template/.pruned"):
+    for f in ("clean/face01.ply", "segments/face01.ply", "registered/face01.ply", "model.npz",
+              "figures/modes_shape.png", ".opts/REGISTER_OPTS", "template/.pruned"):
         (folder / f).parent.mkdir(parents=True, exist_ok=True)
         (folder / f).write_bytes(b"x")
     return folder
