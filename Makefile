@@ -269,6 +269,7 @@ bench-scale: $(OUT)/aligned.npz | $(STAMP)
 sample-data: $(STAMP)
 	rm -rf sample_data.new
 	$(FACECLI) simulate sample_data.new --scans 15 --seed 2003
+	$(FACECLI) simulate sample_data.new/raw --raw --scans 4 --seed 11 --vertices 6000 --texture-size 200x100
 	rm -rf sample_data && mv sample_data.new sample_data
 
 # removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)

@@ -1,0 +1,84 @@
+"""The raw sample dataset in CI (issue 22, item 6): sample_data/raw (`make sample-data`: the
+cropped, annotated template and three raw head-and-shoulders busts of about 6000 vertices,
+`simulate --raw --seed 11`, only the template annotated) built from nothing by `make all`, and
+its segments, automatic landmarks and correspondence held to bounds measured with a margin.
+
+Measured (docs/method.md, "Raw scans through make all", the CI dataset): face IoU 0.939, 0.913,
+0.919; of the true face within 15 mm of a landmark 3.0-3.8 % labelled otherwise; landmark-auto
+3.09 mm on average (7.0 mm at most); true correspondence 2.39 mm (worst scan 3.04 mm)."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from facecli.formats.build import Build
+from facecli.formats.mesh import read_mesh
+from facecli.stages.segment import FACE
+from facecli.synthetic.groundtruth import load_gt, sidecar_path
+
+from conftest import SAMPLE, made_once, make
+
+pytestmark = pytest.mark.build
+
+RAW = SAMPLE / "raw"
+NAMES = ("face01", "face02", "face03", "face04")  # face01 the cropped, annotated template
+BUSTS = NAMES[1:]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """OUT of `make all DATA=sample_data/raw` (from nothing, on both cores)."""
+    if not (RAW / "scans").is_dir():
+        pytest.skip("sample_data/raw is missing (make sample-data)")
+    return made_once(tmp_path_factory, "sample_raw_build", lambda out: make("all", RAW, out))
+
+
+def _truth(name):
+    return load_gt(sidecar_path(RAW, name), required=())
+
+
+def _labels(out, name):
+    """(the segment's labels, the true labels, true positions) per cleaned vertex."""
+    seg = read_mesh(Build(out).segment(name), no_texture=True)
+    raw = read_mesh(RAW / "scans" / f"{name}.ply", no_texture=True)
+    gt = _truth(name)
+    ix = cKDTree(raw.vertices).query(seg.vertices)[1]  # clean moves vertices by its smoothing
+    return seg.props["label"], gt["raw_label"][ix], gt["raw_true_posed"][ix]
+
+
+def test_every_scan_is_segmented_and_the_face_found(built):
+    iou, near_wrong = [], []
+    for name in BUSTS:
+        got, truth, pos = _labels(built, name)
+        g, t = got == FACE, truth == FACE
+        iou.append((g & t).sum() / (g | t).sum())
+        near = t & (cKDTree(_truth(name)["landmarks_gt_posed"]).query(pos)[0] < 15)
+        assert near.sum() > 100
+        near_wrong.append((~g[near]).mean())
+    assert np.mean(iou) >= 0.90 and min(iou) >= 0.88, iou
+    assert max(near_wrong) <= 0.06, near_wrong
+    template = read_mesh(Build(built).segment(NAMES[0]), no_texture=True)
+    assert (template.props["label"] == FACE).all()  # the cropped template: all face
+
+
+def test_the_automatic_landmarks_are_near_the_truth(built):
+    err = []
+    for name in BUSTS:
+        doc = json.loads(Build(built).landmarks(name).read_text())
+        assert doc["source"] == "auto"
+        err.append(np.linalg.norm(np.asarray(doc["points"]) - _truth(name)["landmarks_gt_posed"],
+                                  axis=1))
+    err = np.concatenate(err)
+    assert err.mean() <= 4.0 and err.max() <= 10.0, err.round(1)
+
+
+def test_the_model_has_every_scan_and_the_true_correspondence_is_held(built):
+    report = json.loads(Build(built).evaluation.read_text())
+    truth = report["registration"]["ground_truth"]
+    assert truth["mean"] <= 3.0 and truth["worst_scan_mean"] <= 4.0, truth
+    assert truth["counted_share"] >= 0.95
+    from facecli.formats.archive import load_npz
+
+    assert [str(n) for n in load_npz(Build(built).aligned, "aligned")["names"]] == list(NAMES)
