@@ -72,7 +72,11 @@ def test_make_leaves_a_refused_scan_out_and_stops_without_leave_out(data, tmp_pa
     assert "face04" in line and "cannot be landmarked reliably" in line, line
     assert [str(n) for n in load_npz(out / "aligned.npz", "aligned")["names"]] == \
         ["face01", "face02", "face03"]
-    assert (out / "model.npz").is_file() and (out / "evaluation.json").is_file()
+    report = json.loads((out / "evaluation.json").read_text())
+    assert report["names"] == ["face01", "face02", "face03"]
+    (gone,) = report["left_out"]  # the report says which scan was left out, and why
+    assert gone["name"] == "face04" and gone["stage"] == "landmark-auto"
+    assert "cannot be landmarked reliably" in gone["reason"]
     for f in ("landmarks/face04.json", "full/face04.ply", "registered/face04.ply",
               "textures/face04.exr", "figures/registration_face04.png"):
         assert read_left_out(out / f)["name"] == "face04", f

@@ -85,16 +85,28 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, fold
                                     progress=lambda step: say(f"evaluate: {step} ..."))
     except MisfitError as e:
         raise InputError(f"{build.aligned}: {e}") from None
+    report["left_out"] = _left_out(build, names)
     figures = evaluation_figures(report)
     for name, fig in figures.items():
         with atomic_path(figures_dir / f"evaluation_{name}.png") as tmp:
             fig.savefig(tmp, dpi=110)
     write_text(output, to_json(report))
-    say(table(report), stdout=True)
+    say(table(report) + "".join(f"\nleft out: {g['name']} (by {g['stage']}: {g['reason']})"
+                                for g in report["left_out"]), stdout=True)
     parts = [p for p in ("shape", "texture", "combined") if report[p]["available"]]
     return (f"evaluate: {', '.join(parts)} model(s) of {len(names)} faces and "
             f"{len(report['registration']['scans'])} registrations: wrote {output} "
             f"and {len(figures)} figures in {figures_dir}")
+
+
+def _left_out(build, names):
+    """[{"name", "stage", "reason"}] of the scans of the build (OUT/registered) that a stage
+    left out (LEAVE_OUT=1: their registrations are left-out markers, formats.leftout), not
+    among the model's `names`."""
+    from facecli.cli.files import left_out
+
+    records = (left_out(build.registered(n)) for n in build.names("registered") if n not in names)
+    return [r for r in records if r is not None]
 
 
 def _registrations(build, names, data):
