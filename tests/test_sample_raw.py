@@ -3,9 +3,9 @@ cropped, annotated template and three raw head-and-shoulders busts of about 6000
 `simulate --raw --seed 11`, only the template annotated) built from nothing by `make all`, and
 its segments, automatic landmarks and correspondence held to bounds measured with a margin.
 
-Measured (docs/method.md, "Raw scans through make all", the CI dataset): face IoU 0.939, 0.913,
-0.919; of the true face within 15 mm of a landmark 3.0-3.8 % labelled otherwise; landmark-auto
-3.09 mm on average (7.0 mm at most); true correspondence 2.39 mm (worst scan 3.04 mm)."""
+Measured (docs/method.md, "The CI dataset"): face IoU 0.946, 0.920, 0.923; of the true face
+within 15 mm of a landmark 1.4-1.9 % labelled otherwise; landmark-auto 3.31 mm on average
+(8.0 mm at most); true correspondence 2.59 mm (worst scan 3.05 mm)."""
 
 import json
 
@@ -58,7 +58,7 @@ def test_every_scan_is_segmented_and_the_face_found(built):
         assert near.sum() > 100
         near_wrong.append((~g[near]).mean())
     assert np.mean(iou) >= 0.90 and min(iou) >= 0.88, iou
-    assert max(near_wrong) <= 0.06, near_wrong
+    assert max(near_wrong) <= 0.03, near_wrong
     template = read_mesh(Build(built).segment(NAMES[0]), no_texture=True)
     assert (template.props["label"] == FACE).all()  # the cropped template: all face
 

@@ -84,14 +84,15 @@ def test_landmark_placed_segments_find_the_face_without_the_non_rigid_fit(busts)
 
 
 def test_true_face_near_a_landmark_is_face(busts):
-    """Of the true face vertices within 15 mm of a landmark, at most 3 % are labelled
-    otherwise (the issue asks none: see docs/method.md, where the template's border runs within
-    15 mm of a landmark the registered border is off by up to a vertex spacing)."""
+    """Of the true face vertices within 15 mm of a landmark, at most 1 % are labelled
+    otherwise (the issue asks none: see docs/method.md; beside an outer eye corner the
+    registered border falls a few mm short of the true one, which the wider border tolerance
+    near the landmarks covers: 0-0.7 % with it, 1.3-2.2 % without)."""
     _, _, res = busts
     for r in res.values():
         near = (r["truth"] == FACE) & (cKDTree(r["landmarks"]).query(r["true_pos"])[0] < 15)
         assert near.sum() > 100
-        assert (r["out"]["label"][near] != FACE).mean() <= 0.03
+        assert (r["out"]["label"][near] != FACE).mean() <= 0.01
 
 
 def test_hair_over_the_forehead_is_hair_not_face(busts):

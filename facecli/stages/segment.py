@@ -33,6 +33,8 @@ LABEL_NAMES = ("face", "hair", "other skin", "clothing")
 NEAR_MM = SEGMENT_NEAR_MM  # a scan vertex this near the registered template may be face
 NEAR_FIT = 4.0          # ... or this many times the registration's robust residual
 BORDER_MM = 2.0         # ... and, beyond the template's border, this near it
+LANDMARK_MM = 15.0      # ... or, where its closest point lies this near a landmark,
+LANDMARK_BORDER_MM = 6.0  # ... this near it (the registration slides along smooth skin)
 CORE_MM = 15.0          # the skin model's vertices lie this far inside the template's border
 SKIN_SIGMA = SEGMENT_SKIN_SIGMA  # a colour this many (Mahalanobis) sds from skin is not skin
 BROW_MM = 8.0           # hair over the face only above the eyes' line by this much
@@ -46,7 +48,7 @@ SCALE_RANGE = (0.75, 1.35)  # a face's size against the template's
 
 def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
             border=BORDER_MM, skin_sigma=SKIN_SIGMA, iterations=ITERATIONS,
-            max_fit=MAX_FIT_MM):
+            max_fit=MAX_FIT_MM, landmark_border=LANDMARK_BORDER_MM):
     """Label every vertex of `scan` (a cleaned Mesh, any pose).
 
     template: the cleaned template Mesh; template_landmarks (9, 3) its landmarks (LANDMARK_NAMES
@@ -74,12 +76,24 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
     d, tri, _, bary = near_template(X, V)
     where = meshops.point_boundary_label(TF, t_labels, tri, bary)
     tol = max(near, NEAR_FIT * reg["fit"])
-    face = (d <= tol) & ((where != meshops.OUTER_BORDER) | (d <= border))
+    lm_t = np.asarray(template_landmarks, np.float64)
+    lm = _through(near_template, TV, TF, X, lm_t)
+    # beyond the template's border a vertex is face within `border` of it, or, where the border
+    # runs within LANDMARK_MM of a landmark, within `landmark_border`: along smooth skin the
+    # registered border may fall short of the true one by a few mm, and the face around the
+    # landmarks is what landmark-auto and register need whole
+    from facecli._imports import kdtree_class
+
+    beyond = np.full(len(V), float(border))
+    out_b = (where == meshops.OUTER_BORDER) & (d <= tol)
+    if out_b.any() and landmark_border > border:
+        at = interpolate(X, TF, tri[out_b], bary[out_b])
+        beyond[out_b] = np.where(kdtree_class()(lm).query(at)[0] < LANDMARK_MM,
+                                 landmark_border, border)
+    face = (d <= tol) & ((where != meshops.OUTER_BORDER) | (d <= beyond))
     face = _largest_piece(scan.faces, face, len(V))
 
     # the template's frame on the scan: up (chin -> nose bridge), the eyes' and the chin's height
-    lm_t = np.asarray(template_landmarks, np.float64)
-    lm = _through(near_template, TV, TF, X, lm_t)
     up = lm[6] - lm[0]
     up /= np.linalg.norm(up)
     height = (V - lm[6]) @ up                    # above the nose bridge
