@@ -173,8 +173,12 @@ ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
 OPTS_CHANGED := $(foreach v,$(OPT_VARS),$(if $(wildcard $(OPTS)/$v),$(if $(call opt_same,$(call \
   opt_text,$v),$(file <$(OPTS)/$v)),,$v)))
 endif
+# (a flag variable's stamp that was missing, written unset, is dated 1970: a build made before
+# the flag existed was made as without it, and is not rebuilt for it; a changed one is not)
+new_flag = $(and $(filter $(PLAN_FLAG_VARS),$(@F)),$(if $(value $(@F)),,1))
 $(OPT_VARS:%=$(OPTS)/%): | check-data
-	@mkdir -p $(OPTS) && printf '%s\n' '$(subst ','\'',$(call opt_text,$(@F)))' > $@
+	@mkdir -p $(OPTS) && $(if $(new_flag),o=$$(test -e $@ || echo new) && )printf '%s\n' \
+  '$(subst ','\'',$(call opt_text,$(@F)))' > $@$(if $(new_flag), && { test -z "$$o" || touch -t 197001010000 $@; })
 $(OPTS_CHANGED:%=$(OPTS)/%): FORCE
 FORCE:
 # $(call opts_held,STAMPS,FILES,VARS): the last line of the recipe of a stage whose targets

@@ -154,6 +154,18 @@ def test_a_prune_that_writes_the_same_bytes_rebuilds_nothing_after_it(built):
     _assert_up_to_date(data, out)
 
 
+def test_a_build_made_before_a_flag_variable_existed_is_not_rebuilt_for_it(built):
+    """A build whose OUT/.opts has no LEAVE_OUT stamp (made before the flag existed) runs
+    nothing on the next make all (the stamp is written dated 1970), and LEAVE_OUT=1 then still
+    re-runs the stages that take it."""
+    data, out = built
+    _assert_up_to_date(data, out)
+    (out / ".opts" / "LEAVE_OUT").unlink()
+    assert _run(data, out) == Counter()
+    assert (out / ".opts" / "LEAVE_OUT").stat().st_mtime < 86400
+    assert _run(data, out, "LEAVE_OUT=1", dry=True)[("register", "face01")] == 1
+
+
 def test_an_option_stamp_holds_its_text_and_runs_nothing_in_it(built, tmp_path):
     data, _ = built
     out = tmp_path / "out"
