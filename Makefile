@@ -19,6 +19,10 @@ EVALUATE_OPTS ?=
 # default: the template's manual landmarks, so that editing one scan re-registers only that
 # scan (design.md)
 CONSENSUS_SCANS ?= 0
+# LEAVE_OUT=1: a scan that segment, landmark-auto or register refuses is left out of the model
+# with one warning line naming it and why (left-out markers in place of its outputs,
+# docs/makefile.md) instead of stopping the build; empty, the default: the build stops
+LEAVE_OUT ?=
 PYTHON ?= python3
 # what creating .venv does about the Debian packages rendering needs: install (as root, when
 # missing), check (only say what is missing) or skip
@@ -123,6 +127,7 @@ ifneq ($(words $(value CONSENSUS_SCANS))x$(call strip_digits,$(value CONSENSUS_S
 $(error CONSENSUS_SCANS='$(value CONSENSUS_SCANS)': want a number of scans (0: no consensus))
 endif
 CONSENSUS_NAMES := $(wordlist 1,$(CONSENSUS_SCANS),$(ANNOTATED))
+$(foreach v,$(PLAN_FLAG_VARS),$(if $(filter-out 1,$(value $v)),$(error $v='$(value $v)': want 1 or nothing)))
 
 # --- colour: a textured model, or a shape-only one -------------------------------------------
 # Every scan carries colour (a texture image, or vertex colours) or none does: then the model is
@@ -161,15 +166,19 @@ $(COLOUR_FILE): $(foreach n,$(NAMES),$(wildcard $(SCAN_SUFFIXES:%=$(DATA)/scans/
 # from the variable's. The text is the variable's own, unexpanded ($(value)), newlines encoded
 # as ^n; printf writes it as one single-quoted word, so nothing in it runs or names a file.
 OPTS := $(OUT)/.opts
-OPT_VARS := $(PLAN_OPTION_VARS) TEMPLATE CONSENSUS_SCANS
+OPT_VARS := $(PLAN_OPTION_VARS) $(PLAN_FLAG_VARS) TEMPLATE CONSENSUS_SCANS
 opt_text = $(subst $(NEWLINE),^n,$(subst ^,^c,$(if $(filter TEMPLATE,$1),$(TEMPLATE),$(value $1))))
 opt_same = $(and $(findstring x$1x,x$2x),$(findstring x$2x,x$1x))
 ifneq ($(and $(NAMES),$(BUILD_GOALS)),)
 OPTS_CHANGED := $(foreach v,$(OPT_VARS),$(if $(wildcard $(OPTS)/$v),$(if $(call opt_same,$(call \
   opt_text,$v),$(file <$(OPTS)/$v)),,$v)))
 endif
+# (a flag variable's stamp that was missing, written unset, is dated 1970: a build made before
+# the flag existed was made as without it, and is not rebuilt for it; a changed one is not)
+new_flag = $(and $(filter $(PLAN_FLAG_VARS),$(@F)),$(if $(value $(@F)),,1))
 $(OPT_VARS:%=$(OPTS)/%): | check-data
-	@mkdir -p $(OPTS) && printf '%s\n' '$(subst ','\'',$(call opt_text,$(@F)))' > $@
+	@mkdir -p $(OPTS) && $(if $(new_flag),o=$$(test -e $@ || echo new) && )printf '%s\n' \
+  '$(subst ','\'',$(call opt_text,$(@F)))' > $@$(if $(new_flag), && { test -z "$$o" || touch -t 197001010000 $@; })
 $(OPTS_CHANGED:%=$(OPTS)/%): FORCE
 FORCE:
 # $(call opts_held,STAMPS,FILES,VARS): the last line of the recipe of a stage whose targets
@@ -264,11 +273,12 @@ bench-scale: $(OUT)/aligned.npz | $(STAMP)
 sample-data: $(STAMP)
 	rm -rf sample_data.new
 	$(FACECLI) simulate sample_data.new --scans 15 --seed 2003
+	$(FACECLI) simulate sample_data.new/raw --raw --scans 4 --seed 11 --vertices 6000 --texture-size 200x100
 	rm -rf sample_data && mv sample_data.new sample_data
 
 # removes OUT and nothing else: refused when OUT is or holds the root, the repository or $(HOME)
 # (DATA: refused above), or holds files a build does not write
-BUILD_ENTRIES := clean landmarks first full template registered textures figures synth aligned.npz \
+BUILD_ENTRIES := clean landmarks segments first full template registered textures figures synth aligned.npz \
   model.npz model.csv evaluation.json .aligned.% .model.% .evaluation.% .colour.mk ..colour.% .opts
 ifneq ($(filter clean,$(MAKECMDGOALS)),)
 CLEAN_REFUSED := $(strip $(if $(filter /,$(call real_path,$(OUT))),it is the root folder,\
