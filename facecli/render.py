@@ -9,7 +9,8 @@ already composited over the background, alpha = coverage (1 where the mesh is, 0
 background), row 0 at the top.
 
 The viewing frame is computed from the face (`face_frame`): from its landmarks when known, else
-from its shape (principal axes, mirror symmetry, the nose profile); scans come in any pose and
+from its shape (principal axes, mirror symmetry, the nose and its profile: a cropped face, a
+whole head or a head-and-shoulders bust); scans come in any pose and
 templates with any texture layout, so neither an axis nor the UV layout is assumed. Shading is done in linear light (textures are decoded from sRGB, lit, re-encoded).
 """
 
@@ -103,7 +104,12 @@ def landmark_frame(landmarks, center=None):
 # NOSE_STRIP wide and NOSE_BAND high; the side nearer the viewer is up (the nasal ridge rises
 # slowly towards the bridge, below the tip the profile drops to the lip: 10-20 mm on faces)
 NOSE_OFFSETS = (8.0, 12.0, 16.0)
-NOSE_STRIP, NOSE_BAND, NOSE_TIE = 6.0, 2.0, 2.0
+NOSE_STRIP, NOSE_BAND, NOSE_TIE, NOSE_DEPTH = 6.0, 2.0, 2.0, 40.0
+# the nose tip: the peak against the surface this far (mm) above, below and beside it, within
+# PEAK_SIDE mm of the mirror plane
+PEAK_OFFSETS, PEAK_BAND, PEAK_SIDE = (12, 18, 24), 3.0, 30.0
+# the face around the nose tip, within this many mm, gives the profile its normal
+NOSE_FACE = 50.0
 
 
 def shape_frame(vertices, uv=None, max_points=10000, seed=0):
@@ -111,13 +117,16 @@ def shape_frame(vertices, uv=None, max_points=10000, seed=0):
 
     normal: the least-variance principal axis, signed so the middle of the surface is nearer
     the viewer than its rim (a face bulges); right: of the two other principal axes, the one
-    the surface is most mirror-symmetric across (a plane through the nose tip, the most
-    protruding point of the middle), refined by iterated mirror pairs; up: the
-    remaining axis, signed by the nose profile (the midline above the tip, towards the bridge,
-    stands out further than below it, towards the lip). When the profile does not tell (under
-    NOSE_TIE mm: no nose), the texture coordinates uv (n, 2) decide the sign (the way v
-    grows), else +y. Points further than 4× the median distance from the median point are
-    ignored (scanner junk). Returns a Frame centred on the vertices' mean.
+    the surface is most mirror-symmetric across (a plane through the most protruding point of
+    the middle), refined by iterated mirror pairs; the nose tip: the point near that plane that stands out furthest
+    beyond the surface above, below and beside it (`_midline_peak`); on a head or a bust
+    (a front and a back, `_two_sided`) the normal is signed by that instead (the side with
+    the nose); up: the remaining axis, signed by the nose profile in the frame of the face
+    around the tip (the midline above the tip, towards the bridge, stands out further than
+    below it, towards the lip). When the profile does not tell (under NOSE_TIE mm: no nose),
+    the texture coordinates uv (n, 2) decide the sign (the way v grows), else +y. Points
+    further than 4× the median distance from the median point are ignored (scanner junk).
+    Returns a Frame centred on the vertices' mean.
     """
     from scipy.spatial import cKDTree
 
@@ -147,12 +156,21 @@ def shape_frame(vertices, uv=None, max_points=10000, seed=0):
     tree = cKDTree(P)
     probe = P[np.random.default_rng(seed).permutation(len(P))[:1500]]
     starts = (a, b, (a + b) / np.sqrt(2), (a - b) / np.sqrt(2))
-    right, _ = min((_mirror_plane(P, tree, probe, w, tip) for w in starts), key=lambda x: x[1])
+    right, _, mid = min((_mirror_plane(P, tree, probe, w, tip) for w in starts),
+                        key=lambda x: x[1])
     normal = normal - np.dot(normal, right) * right
     normal /= np.linalg.norm(normal)
     up = np.cross(normal, right)
     up /= np.linalg.norm(up)
-    sign = _nose_profile(P, tip, right, up, normal)
+    # bands and strips at least a few vertices wide on a coarse scan
+    h = max(1.0, float(np.median(tree.query(probe[:500], k=2)[0][:, 1])))
+    tip, rise = _midline_peak(V[keep], mid, right, up, normal, tip, h)
+    if _two_sided(P, normal, right, up):
+        # a head or a bust: the face is the side with the nose (its back bulges as much)
+        back, back_rise = _midline_peak(V[keep], mid, right, -up, -normal, tip, h)
+        if back_rise > rise:
+            tip, normal, up = back, -normal, -up
+    sign = _nose_profile(V[keep], *_nose_frame(V[keep], tip, right, normal, h), h)
     if abs(sign) < NOSE_TIE:
         sign = _uv_sign(V[keep], None if uv is None else np.asarray(uv, np.float64)[keep], up)
     if sign == 0:
@@ -168,7 +186,8 @@ def _mirror_plane(P, tree, probe, w, origin, iterations=15):
     plane through `origin` (3,) with unit normal w (3,): each probe point (k, 3) is paired with
     the point of P nearest its mirror image, the plane's normal is the principal direction of
     the pairs' differences and it passes through their midpoints (the nearer half of the pairs
-    only). Returns (unit normal (3,), median distance of the mirrored probe points to P, mm)."""
+    only). Returns (unit normal (3,), median distance of the mirrored probe points to P, mm,
+    a point (3,) on the plane)."""
     c = np.asarray(origin, np.float64)
     for _ in range(iterations):
         mirrored = probe - 2 * ((probe - c) @ w)[:, None] * w
@@ -183,19 +202,102 @@ def _mirror_plane(P, tree, probe, w, origin, iterations=15):
         if converged:
             break
     mirrored = probe - 2 * ((probe - c) @ w)[:, None] * w
-    return w, float(np.median(tree.query(mirrored)[0]))
+    return w, float(np.median(tree.query(mirrored)[0])), c
 
 
-def _nose_profile(P, tip, right, up, normal):
+def _midline_peak(V, origin, right, up, normal, fallback, spacing=1.0):
+    """The nose tip (3,): of the surface within PEAK_SIDE mm of the mirror plane through
+    `origin` (a head may be turned or shifted on its body), the point that stands out furthest
+    towards the viewer beyond the surface PEAK_OFFSETS mm above, below, left and right of it
+    (front-most surfaces on a grid of PEAK_BAND mm cells, or 1.5 vertex spacings (mm) on a
+    coarse mesh). The nose stands out of the lip, the bridge and the cheeks alike; a chin not
+    above the lip, a collar or a brow not beyond its sides, a chest or a forehead nowhere. The
+    sign of `up` is not used. Returns (the tip, its prominence: mm summed over PEAK_OFFSETS),
+    (`fallback`, −inf) when no cell has all its neighbours."""
+    X = V - origin
+    x, y, z = X @ right, X @ up, X @ normal
+    step = max(PEAK_BAND, 1.5 * spacing)
+    ks = [max(1, int(round(d / step))) for d in PEAK_OFFSETS]
+    reach = PEAK_SIDE + (max(ks) + 1) * step
+    near = np.abs(x) < reach
+    if near.sum() < 10:
+        return fallback, -np.inf
+    x, y, z = x[near], y[near], z[near]
+    col = np.floor((x + reach) / step).astype(np.int64)
+    row = np.floor((y - y.min()) / step).astype(np.int64)
+    front = np.full((int(row.max()) + 1, int(col.max()) + 1), -np.inf)
+    np.maximum.at(front, (row, col), z)
+    n, m = front.shape
+    prominence = np.zeros_like(front)
+    for k in ks:
+        if n <= 2 * k or m <= 2 * k:
+            return fallback, -np.inf
+        pad = np.pad(front, k, constant_values=-np.inf)
+        around = np.stack([pad[:n, k:k + m], pad[2 * k:, k:k + m],
+                           pad[k:k + n, :m], pad[k:k + n, 2 * k:]]).max(0)
+        ok = np.isfinite(around) & np.isfinite(front)
+        rise = np.minimum(front - np.where(ok, around, 0.0), NOSE_DEPTH)
+        prominence = np.where(ok, prominence + rise, -np.inf)
+    centres = (np.arange(m) + 0.5) * step - reach
+    prominence[:, np.abs(centres) > PEAK_SIDE] = -np.inf
+    best = np.unravel_index(int(np.argmax(prominence)), prominence.shape)
+    if not np.isfinite(prominence[best]):
+        return fallback, -np.inf
+    on = np.flatnonzero((row == best[0]) & (col == best[1]))
+    return V[near][on[np.argmax(z[on])]], float(prominence[best])
+
+
+def _two_sided(P, normal, right, up, cell=10.0, share=0.5):
+    """Whether the points P (n, 3) are a head rather than a face's shell: in at least `share`
+    of the `cell` mm squares across the view (right, up) they span more than NOSE_FACE mm in
+    depth along `normal` (a front and a back)."""
+    X = P - P.mean(0)
+    ij = np.floor(np.c_[X @ right, X @ up] / cell).astype(np.int64)
+    key = np.unique(ij, axis=0, return_inverse=True)[1].ravel()
+    z = X @ normal
+    hi = np.full(key.max() + 1, -np.inf)
+    lo = np.full(key.max() + 1, np.inf)
+    np.maximum.at(hi, key, z)
+    np.minimum.at(lo, key, z)
+    return float(np.mean(hi - lo > NOSE_FACE)) >= share
+
+
+def _nose_frame(V, tip, right, normal, spacing=1.0):
+    """(tip (3,), right, up, normal (3,) each) about the nose tip `tip`: the normal of the face
+    around it (the least-variance axis of the surface within NOSE_FACE mm, signed as `normal`
+    and square to `right`; a face leans against the body of a bust, a face scan's principal
+    plane against its eyes and mouth), the tip the point of the midline within NOSE_DEPTH / 2
+    that stands out furthest along it; `up` either way (its sign is what the profile tells)."""
+    X = V - tip
+    near = np.einsum("ij,ij->i", X, X) < NOSE_FACE ** 2
+    if near.sum() < 10:
+        return tip, right, np.cross(normal, right), normal
+    Y = X[near] - X[near].mean(0)
+    n = np.linalg.eigh(Y.T @ Y)[1][:, 0]
+    n = n - (n @ right) * right
+    if np.linalg.norm(n) < 1e-9:
+        n = normal
+    n = np.sign(n @ normal or 1.0) * n / np.linalg.norm(n)
+    close = (near & (np.abs(X @ right) < max(NOSE_STRIP, 1.5 * spacing))
+             & (np.linalg.norm(X, axis=1) < NOSE_DEPTH / 2))
+    if close.any():
+        tip = V[close][np.argmax(X[close] @ n)]
+    return tip, right, np.cross(n, right), n
+
+
+def _nose_profile(P, tip, right, up, normal, spacing=1.0):
     """Depth (mm) of the midline above the nose tip minus below it, summed over NOSE_OFFSETS
-    (positive: `up` points up); 0 when a band is empty."""
+    (positive: `up` points up); 0 when a band is empty. Only the surface within NOSE_DEPTH mm
+    behind the tip counts (not the back of a head); the strip and bands widen to 1.5 and 1
+    vertex spacings (mm) on a coarse mesh."""
     X = P - tip
     x, y, z = X @ right, X @ up, X @ normal
-    strip = np.abs(x) < NOSE_STRIP
+    half = max(NOSE_BAND, spacing)
+    strip = (np.abs(x) < max(NOSE_STRIP, 1.5 * spacing)) & (z > -NOSE_DEPTH)
     total = 0.0
     for dy in NOSE_OFFSETS:
-        above = strip & (np.abs(y - dy) < NOSE_BAND)
-        below = strip & (np.abs(y + dy) < NOSE_BAND)
+        above = strip & (np.abs(y - dy) < half)
+        below = strip & (np.abs(y + dy) < half)
         if not above.any() or not below.any():
             return 0.0
         total += np.median(z[above]) - np.median(z[below])

@@ -77,6 +77,30 @@ def test_face_frame_ignores_missing_or_degenerate_uv():
     assert face_frame(V, uv=flat).rotation()[2] @ Rp.T[2] > 0.97
 
 
+@pytest.mark.build  # the shared raw busts' simulation (seconds) and nine frames
+def test_shape_frame_of_a_raw_bust_is_upright_and_faces_the_viewer_in_any_pose(raw_busts):
+    """A head-and-shoulders bust without landmarks (`simulate --raw`: any pose, 12 000
+    vertices): the frame from its shape is the face's (up within 20° of the true landmarks'
+    chin-to-bridge direction, the normal out of the face), in the pose it was written in and
+    turned at random. Before the nose was looked for off the bust's midline and on both sides,
+    two of these three came out upside down in every pose."""
+    from scipy.spatial.transform import Rotation
+
+    from facecli.formats.mesh import read_mesh
+    from facecli.render import face_frame, landmark_frame
+    from facecli.synthetic.groundtruth import load_gt
+
+    folder, names = raw_busts
+    rng = np.random.default_rng(5)
+    for name in names[1:]:  # the first is the cropped template
+        scan = read_mesh(folder / "scans" / f"{name}.ply")
+        truth = load_gt(folder / "gt" / f"{name}_gt.npz")["landmarks_gt_posed"]
+        for Q in (np.eye(3), *Rotation.random(2, random_state=rng.integers(2 ** 31)).as_matrix()):
+            frame, want = face_frame(scan.vertices @ Q.T, scan.uv), landmark_frame(truth @ Q.T)
+            assert frame.up @ want.up > np.cos(np.radians(20)), (name, frame.up @ want.up)
+            assert frame.normal @ want.normal > np.cos(np.radians(20)), name
+
+
 # ---------------------------------------------------------------------------------- render
 
 @pytest.mark.usefixtures("gl")
