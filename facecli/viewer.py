@@ -22,6 +22,12 @@ from facecli.errors import FaceCliError
 BACKGROUND = (1.0, 1.0, 1.0)
 SKIN_LINEAR = tuple(float(x) for x in R.srgb_to_linear(R.SKIN))
 SLIDER_SD = 3.0
+# the model viewer's panel: its sliders' width (pixels), the line of help above them, and the
+# lines it keeps beside the sliders (title, help, model choice, two rows of buttons and a
+# message of three lines, with separators)
+SLIDER_WIDTH = 220
+HELP = "left drag: rotate, scroll: zoom, right drag: pan"
+PANEL_LINES = 11
 
 
 class ViewerError(FaceCliError):
@@ -192,6 +198,20 @@ def _add_texture(mesh, uv, texture, name="texture"):
                             image_origin="upper_left", enabled=True)
 
 
+def panel_layout(psim, labels, help_line):
+    """(width, height) of the model panel's contents in pixels: width, that of a slider and
+    its longest label (or of the help line, when wider); height, of the sliders' scrolling
+    region when they would not fit in the window beside PANEL_LINES other lines, else None."""
+    style = psim.GetStyle()
+    label = max((psim.CalcTextSize(x)[0] for x in labels), default=0.0)
+    width = max(SLIDER_WIDTH + style.ItemInnerSpacing[0] + label, psim.CalcTextSize(help_line)[0])
+    row = psim.GetFrameHeightWithSpacing()
+    room = psim.GetIO().DisplaySize[1] - PANEL_LINES * row - 2 * style.WindowPadding[1]
+    if len(labels) * row <= room:
+        return width, None
+    return width, max(room, 3 * row)
+
+
 class ModelViewer:
     """The model viewer: one face of `model`, a slider per mode of the active model.
 
@@ -207,6 +227,7 @@ class ModelViewer:
         self.save_dir = Path(save_dir)
         self.name = name
         self.message = ""
+        self.panel_box = None
         self._ps = start_polyscope(size, backend)
         self._ps.set_build_default_gui_panels(False)
         self._ps.set_user_gui_is_on_right_side(False)
@@ -288,25 +309,34 @@ class ModelViewer:
         from facecli.figures import variance_share
 
         st = self.state
-        psim.TextUnformatted(f"facecli view: {self.name}")
-        psim.TextUnformatted("left drag: rotate, scroll: zoom, right drag: pan")
+        share = variance_share(st.model, st.part)
+        labels = [f"mode {k + 1} ({100 * share[k]:.1f} %)" for k in range(st.n_modes())]
+        width, rows_height = panel_layout(psim, labels, HELP)
+        # every line wraps at the sliders' width (a Random face's message lists every mode: the
+        # panel grew with it over the face and out of the window)
+        psim.PushTextWrapPos(psim.GetCursorPosX() + width)
+        psim.TextWrapped(f"facecli view: {self.name}")
+        psim.TextWrapped(HELP)
         psim.Separator()
         for i, p in enumerate(st.parts):
             if i:
                 psim.SameLine()
             if psim.RadioButton(p, st.part == p):
                 self.set_part(p)
-        share = variance_share(st.model, st.part)
-        psim.PushItemWidth(220)
         changed = False
-        for k in range(st.n_modes()):
-            ch, val = psim.SliderFloat(f"mode {k + 1} ({100 * share[k]:.1f} %)",
-                                       float(st.values[st.part][k]), -SLIDER_SD, SLIDER_SD,
-                                       format="%+.2f s.d.")
+        scrolled = rows_height is not None
+        if scrolled:  # more modes than the window holds: they scroll, the buttons stay
+            psim.BeginChild("modes", (width + psim.GetStyle().ScrollbarSize, rows_height))
+        psim.PushItemWidth(SLIDER_WIDTH)
+        for k, label in enumerate(labels):
+            ch, val = psim.SliderFloat(label, float(st.values[st.part][k]), -SLIDER_SD,
+                                       SLIDER_SD, format="%+.2f s.d.")
             if ch:
                 st.values[st.part][k] = val
                 changed = True
         psim.PopItemWidth()
+        if scrolled:
+            psim.EndChild()
         if changed:
             self.update()
         psim.Separator()
@@ -332,7 +362,10 @@ class ModelViewer:
             except (OSError, FaceCliError) as e:
                 self.message = f"cannot save: {e}"
         if self.message:
-            psim.TextUnformatted(self.message)
+            psim.TextWrapped(self.message)
+        psim.PopTextWrapPos()
+        # where the panel is drawn, (x, y, width, height) in pixels (the tests read it)
+        self.panel_box = (*psim.GetWindowPos(), *psim.GetWindowSize())
 
 
 class MeshViewer:

@@ -92,7 +92,11 @@ SCRIPT = textwrap.dedent("""
     v.screenshot(out + "/shot.png")
     for k, img in shots.items():
         write_image(f"{out}/{k}.png", img)
-    print(json.dumps({"backend": v._ps.get_render_engine_backend_name()}))
+    # Random face's message on a model of 14 modes, then the panel drawn again
+    v.message = "combined model, " + ", ".join(f"{k}: +1.00" for k in range(1, 15)) + " s.d."
+    v.show(frames=3)
+    print(json.dumps({"backend": v._ps.get_render_engine_backend_name(),
+                      "panel": v.panel_box, "window": v._ps.get_window_size()}))
 """)
 
 
@@ -117,6 +121,11 @@ def test_model_viewer_under_xvfb_slider_changes_the_image(display, model_path, t
     assert np.abs(read_image(tmp_path / "after_show.png") - img["mean"]).max() < 0.05
     assert read_mesh(tmp_path / "random.ply").texture.name == "random.png"
     assert read_image(tmp_path / "shot.png").shape == (480, 640, 3)
+    # the panel keeps its width with a long message (it wraps) and stays in the window: it
+    # grew over the face and out of the window, clipping the lines after "Random face"
+    x, y, w, h = info["panel"]
+    assert tuple(info["window"]) == (640, 480)
+    assert x + w < 0.6 * 640 and y + h <= 480, info["panel"]
 
 
 @pytest.mark.usefixtures("gl")
