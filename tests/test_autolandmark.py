@@ -632,3 +632,44 @@ def test_template_only_landmarks_of_the_worst_sample_scans_and_a_confidence_that
     assert errors.max() > 5.0, errors.round(2)  # bad landmarks to rank
     rho = spearmanr(confidence, errors)[0]
     assert rho > 0, (rho, confidence.round(2), errors.round(2))
+
+
+@pytest.mark.build
+def test_template_only_confidence_ranks_the_worst_landmark_of_a_scan_the_registration_misses(
+        tmp_path):
+    """sfm04 of the sfm population (seed 2024), template sfm01 the only one annotated: the
+    landmark-free registration misses its lower face (chin 23 mm off, mouth corners 11-18 mm,
+    in development runs), and patch matching cannot bring it back. The confidence's agreement
+    term (how far the second round's landmarks lie from the first's) gives the chin, the worst,
+    the highest confidence of the nine, 1.8x their median (3.0 mm); without it the mouth
+    corner 11 mm off had the highest, and the nine lay within 1.0-1.4 mm (1.2x)."""
+    runner = CliRunner()
+    data = tmp_path / "sfm"
+    r = runner.invoke(main, ["simulate", str(data), "--population", "sfm", "-n", "4",
+                             "--seed", "2024", "-q"])
+    assert r.exit_code == 0, r.output
+    for n in ("sfm01", "sfm04"):
+        r = runner.invoke(main, ["clean", str(data / "scans" / f"{n}.ply"), "-o",
+                                 str(tmp_path / f"{n}.ply"), "-q"])
+        assert r.exit_code == 0, r.output
+    r = runner.invoke(main, ["annotate-import", str(data / "landmarks" / "sfm01.csv"), "--mesh",
+                             str(tmp_path / "sfm01.ply"), "-o", str(tmp_path / "sfm01.json"),
+                             "-q"])
+    assert r.exit_code == 0, r.output
+    prior = tmp_path / "prior.json"
+    r = runner.invoke(main, ["landmark-prior", str(tmp_path / "sfm01.ply"),
+                             str(tmp_path / "sfm01.json"), "-o", str(prior), "-q"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "sfm04.json"
+    r = runner.invoke(main, ["landmark-auto", str(tmp_path / "sfm04.ply"), "--template",
+                             str(tmp_path / "sfm01.ply"), "--prior", str(prior), "-o", str(out),
+                             "-q"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(out.read_text())
+    truth = load_gt(data / "gt" / "sfm04_gt.npz", required=())["landmarks_gt_posed"]
+    errors = np.linalg.norm(np.asarray(doc["points"]) - truth, axis=1)
+    confidence = np.asarray(doc["confidence"])
+    assert errors.max() > 10.0, errors.round(2)  # a landmark the method gets badly wrong
+    worst = int(np.argmax(errors))
+    assert int(np.argmax(confidence)) == worst, (errors.round(2), confidence.round(2))
+    assert confidence[worst] > 1.5 * np.median(confidence), confidence.round(2)

@@ -139,7 +139,8 @@ def landmark_prior(template_vertices, template_faces, template_triangle, templat
 
 
 def auto_landmarks(registered_vertices, template_faces, residual, prior_triangle,
-                   prior_barycentric, target, use=None, correction=None, localization=None):
+                   prior_barycentric, target, use=None, correction=None, localization=None,
+                   agreement=None):
     """The nine landmarks of a scan from its landmark-free registration and the prior.
 
     registered_vertices (n, 3), template_faces (m, 3): the template moved onto the scan
@@ -150,15 +151,16 @@ def auto_landmarks(registered_vertices, template_faces, residual, prior_triangle
     points minus where the registration put the template's own landmarks: the registration's
     local slide, the same for every annotated scan's location; None: none); their mean is
     snapped onto the scan (target, a Mesh). localization (9,) mm: how well refine_landmarks
-    pinned each landmark down (its spread), or None.
+    pinned each landmark down (its spread), or None; agreement (9,) mm: how far apart two
+    independent estimates of each landmark are (find_landmarks: its last two rounds), or None.
 
     Returns a dict: points (9, 3) on the scan, triangle (9,), barycentric (9, 3); spread (9,)
     mm, the RMS distance of the k mapped points from their mean (how far the annotated scans
     disagree on the landmark, their annotation and registration errors together;
     ANNOTATION_MM, a manual landmark's own error, when k = 1); fit (9,) mm, the
     registration's RMS residual within NEIGHBOURHOOD_MM of the landmark plus the snap;
-    localization (9,) mm (0 when not given); confidence (9,) mm = sqrt(spread² + fit² +
-    localization²), the error to expect.
+    localization (9,) mm and agreement (9,) mm (0 when not given); confidence (9,) mm =
+    sqrt(spread² + fit² + localization² + agreement²), the error to expect.
     """
     k = len(prior_triangle)
     X = np.asarray(registered_vertices, np.float64)
@@ -177,9 +179,10 @@ def auto_landmarks(registered_vertices, template_faces, residual, prior_triangle
     local = (near * np.asarray(residual)[None] ** 2).sum(1) / np.maximum(near.sum(1), 1)
     fit = np.sqrt(local + d ** 2)
     loc = np.zeros(9) if localization is None else np.asarray(localization, np.float64)
+    agree = np.zeros(9) if agreement is None else np.asarray(agreement, np.float64)
     return {"points": snapped, "triangle": tri, "barycentric": bary, "spread": spread,
-            "fit": fit, "localization": loc,
-            "confidence": np.sqrt(spread ** 2 + fit ** 2 + loc ** 2)}
+            "fit": fit, "localization": loc, "agreement": agree,
+            "confidence": np.sqrt(spread ** 2 + fit ** 2 + loc ** 2 + agree ** 2)}
 
 
 # refine_landmarks: a patch of the template around each landmark, slid over the scan's surface
@@ -356,8 +359,11 @@ def find_landmarks(template_vertices, template_faces, prior_triangle, prior_bary
     patches of the template around them fit the scan best in shape and colour), each round
     after the first from a registration through the last round's landmarks (register.register,
     `refine` iterations: the dense correspondence the pipeline will use), then auto_landmarks
-    with the last round's correction and localization. Without colours one round (for the
-    localization): the shape alone does not move the landmarks.
+    with the last round's correction and localization, and as agreement the distance between
+    the last two rounds' landmarks (a landmark that the registration through the first
+    round's points does not keep there is unsure: a match the scan's surface cannot hold).
+    Without colours one round (for the localization): the shape alone does not move the
+    landmarks.
 
     template_vertices (n, 3), template_faces (m, 3); prior_triangle (k, 9), prior_barycentric
     (k, 9, 3), use (k, 9) bool or None: the prior; target: the scan (Mesh); template_colour
@@ -376,7 +382,7 @@ def find_landmarks(template_vertices, template_faces, prior_triangle, prior_bary
     bary0 = np.asarray(prior_barycentric, np.float64)[0]
     reg = register_free(TV, TF, target, template_labels, iterations)
     tree = surface_tree(target.vertices, target.faces)
-    X, residual, ran, ref = reg["vertices"], reg["residual"], 0, None
+    X, residual, ran, ref, before = reg["vertices"], reg["residual"], 0, None, None
     if template_colour is None or target_colour is None:
         passes = 1  # shape alone: the patch fits where the registration put it (it is that
         # registration's own surface), so a second round would only re-register the same
@@ -388,12 +394,14 @@ def find_landmarks(template_vertices, template_faces, prior_triangle, prior_bary
                                  refine=refine, template_labels=template_labels)
             except ValueError:
                 break
-            X, residual = again["vertices"], again["moved"]
+            X, residual, before = again["vertices"], again["moved"], ref["points"]
         ref = refine_landmarks(TV, TF, template_colour, tri0, bary0, X, target, target_colour,
                                tree, search=SEARCH_MM if p == 0 else SEARCH_MM / 2)
         ran = p + 1
     out = auto_landmarks(X, TF, residual, prior_triangle, prior_barycentric, target, use,
                          correction=ref["points"] - interpolate(X, TF, tri0, bary0),
-                         localization=ref["spread"])
+                         localization=ref["spread"],
+                         agreement=(None if before is None
+                                    else np.linalg.norm(ref["points"] - before, axis=1)))
     out.update(registration=reg, passes=ran, offset=ref["offset"])
     return out
