@@ -130,7 +130,10 @@ def test_unlike_the_default_population(dataset):
 
 def test_simulate_population_sfm_from_the_command_line_and_its_bad_input(tmp_path):
     res = run_cli("simulate", tmp_path / "d", "--population", "sfm", "--raw")
-    assert "--raw" in one_line_error(res) and not (tmp_path / "d").exists()
+    line = one_line_error(res)
+    assert line == ("facecli simulate: error: --raw makes the default population's busts only, "
+                    "not --population sfm's"), line
+    assert not (tmp_path / "d").exists()
     res = run_cli("simulate", tmp_path / "d", "--population", "bust")
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert "population" in res.stderr

@@ -243,7 +243,7 @@ def simulate(folder, scans, seed, population, vertices, texture_size, raw, openi
         raise InputError("--openings makes cropped scans, not --raw busts")
     if population == "sfm":
         if raw:
-            raise InputError("simulate: --raw makes the default population's busts only, not "
+            raise InputError("--raw makes the default population's busts only, not "
                              "--population sfm's")
         from facecli.synthetic.sfm import simulate_dataset as simulate_sfm
 
