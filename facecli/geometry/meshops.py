@@ -154,27 +154,24 @@ def harmonic_fill(faces, values, known):
     if solve.any():
         i, j = unique_edges(faces, n).T                       # each edge once, i < j
         degree = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        u = int(solve.sum())
         local = np.full(n, -1, np.int64)
-        local[solve] = np.arange(int(solve.sum()))
+        local[solve] = np.arange(u)
         a, b = local[i], local[j]
         inner = (a >= 0) & (b >= 0)                           # both ends solved for
-        u = len(values[solve])
-
-        def neighbour_sum(p, to, frm, weights_at):
-            return np.column_stack([np.bincount(to, weights_at[frm, c], u)
-                                    for c in range(p.shape[1])])
-
         ai, bi = a[inner], b[inner]
+        diagonal = degree[solve].astype(np.float64)
+
+        def neighbour_sum(x, to, frm):  # Σ over the edges frm -> to of x[frm], per column
+            return np.column_stack([np.bincount(to, x[frm, c], u) for c in range(x.shape[1])])
 
         def laplacian(p):  # L_uu p: degree × p − the sum over the solved neighbours
-            return degree[solve][:, None] * p - neighbour_sum(p, ai, bi, p) - neighbour_sum(
-                p, bi, ai, p)
+            return diagonal[:, None] * p - neighbour_sum(p, ai, bi) - neighbour_sum(p, bi, ai)
 
         # the known neighbours' values, on the right-hand side: −L_uk x_k = Σ x_k
         to_a, to_b = (a >= 0) & (b < 0), (b >= 0) & (a < 0)
-        rhs = neighbour_sum(values, a[to_a], j[to_a], values) + neighbour_sum(
-            values, b[to_b], i[to_b], values)
-        values[solve] = _conjugate_gradient(laplacian, degree[solve].astype(np.float64), rhs,
+        rhs = neighbour_sum(values, a[to_a], j[to_a]) + neighbour_sum(values, b[to_b], i[to_b])
+        values[solve] = _conjugate_gradient(laplacian, diagonal, rhs,
                                             x0=np.full_like(rhs, 0) + values[known].mean(0))
     return values
 
