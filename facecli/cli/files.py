@@ -217,13 +217,11 @@ def refuse(error, leave_out, outputs, name, stage):
     (--leave-out) write a left-out marker at each of `outputs` instead and say so in one
     warning line naming the scan and why; returns None (the command's report line)."""
     from facecli.cli.runner import warn
-    from facecli.formats.leftout import write_left_out
 
     if not leave_out:
         raise error
     reason = " ".join(str(error).split())
-    for path in outputs:
-        write_left_out(path, name, stage, reason)
+    pass_left_out({"name": name, "stage": stage, "reason": reason}, outputs, stage)
     warn(f"facecli {stage}: warning: {name} left out of the build (--leave-out): {reason}")
     return None
 
