@@ -395,7 +395,6 @@ class Surface:
     u right, v up, NaN missing (such vertices, and texels with alpha 0, take `color`);
     `colors` (n, 3) sRGB per vertex; else the uniform `color` (sRGB). `depth_bias` (in units of
     the depth range, e.g. 1e-4) pulls it towards the camera, to draw over a coincident surface.
-    `wire` draws its edges as lines of colour `wire` (sRGB) instead of filled triangles.
     """
 
     vertices: np.ndarray
@@ -405,7 +404,6 @@ class Surface:
     colors: np.ndarray | None = None
     color: tuple = SKIN
     depth_bias: float = 0.0
-    wire: tuple | None = None
     normals: np.ndarray | None = field(default=None, repr=False)
 
 
@@ -518,7 +516,7 @@ void main() {
 
 _FRAGMENT = """
 #version 330
-uniform int mode;          // 0 uniform colour, 1 vertex colours, 2 texture, 3 unlit (lines)
+uniform int mode;          // 0 uniform colour, 1 vertex colours, 2 texture
 uniform vec3 base_color;   // linear
 uniform sampler2D tex;
 in vec3 v_pos;
@@ -536,7 +534,6 @@ void main() {
     vec3 albedo = base_color;
     if (mode == 1) albedo = v_color;
     if (mode == 2 && v_uv.z > 0.999) albedo = texture(tex, v_uv.xy).rgb;
-    if (mode == 3) { f_color = vec4(to_srgb(base_color), 1.0); return; }
     vec3 n = normalize(v_normal);
     vec3 e = normalize(-v_pos);
     if (dot(n, e) < 0.0) n = -n;               // two-sided: scans have either winding
@@ -653,10 +650,7 @@ def _draw(ctx, prog, s):
     prog["depth_bias"].value = float(s.depth_bias)
     prog["base_color"].value = tuple(float(x) for x in srgb_to_linear(s.color))
     mode = 0
-    if s.wire is not None:
-        mode = 3
-        prog["base_color"].value = tuple(float(x) for x in srgb_to_linear(s.wire))
-    elif s.texture is not None and s.uv is not None:
+    if s.texture is not None and s.uv is not None:
         mode = 2
         uv = np.asarray(s.uv, np.float64)
         ok = np.isfinite(uv).all(1)
@@ -680,16 +674,10 @@ def _draw(ctx, prog, s):
     prog["mode"].value = mode
     content = [(buf(V), "3f", "in_pos"), (buf(normals), "3f", "in_normal"),
                (buf(colors), "3f", "in_color"), (buf(uvw), "3f", "in_uv")]
-    if s.wire is not None:
-        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-        idx = ctx.buffer(np.unique(e, axis=0).astype(np.int32).tobytes())
-        primitive = moderngl.LINES
-    else:
-        idx = ctx.buffer(F.tobytes())
-        primitive = moderngl.TRIANGLES
+    idx = ctx.buffer(F.tobytes())
     res.append(idx)
     vao = ctx.vertex_array(prog, content, idx, index_element_size=4)
     res.append(vao)
-    vao.render(primitive)
+    vao.render(moderngl.TRIANGLES)
     return res
 
