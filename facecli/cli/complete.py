@@ -7,8 +7,6 @@ from facecli.cli import options as opt
 from facecli.cli.files import model_record, read_landmark_json, read_scan, write_mesh
 from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError
-from facecli.limits import COMPLETE_LANDMARK_NOISE_MM as DEFAULT_LANDMARK_NOISE_MM
-from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 
 
 @click.command()
@@ -16,16 +14,12 @@ from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 @click.argument("partial", required=False, type=opt.PathArg)
 @opt.output("The completed face (PLY): PARTIAL's vertices and faces in PARTIAL's frame, each "
             "vertex the posterior mean, uchar `valid` as in PARTIAL, double `sd` (mm).")
-@click.option("--noise", default=DEFAULT_NOISE_MM, show_default=True,
-              type=opt.Finite(0, 100, lo_open=True),
-              help="Noise of the observed points (mm, s.d. per coordinate).")
+@opt.noise("Noise of the observed points (mm, s.d. per coordinate).")
 @click.option("--landmarks", "landmarks_path", type=opt.PathArg,
               help="The face's nine landmarks (any landmark file facecli reads), in PARTIAL's "
                    "frame: observations too; alone (no PARTIAL), the most likely face through "
                    "them.")
-@click.option("--landmark-noise", default=DEFAULT_LANDMARK_NOISE_MM, show_default=True,
-              type=opt.Finite(0, 100, lo_open=True),
-              help="Placement error of the landmarks (mm, s.d. per coordinate).")
+@opt.landmark_noise("Placement error of the landmarks (mm, s.d. per coordinate).")
 @click.option("--template-landmarks", type=opt.PathArg,
               help="The model's template landmarks (OUT/template/template.json: their triangles "
                    "and barycentric coordinates) for --landmarks; default: MODEL's own "

@@ -7,8 +7,6 @@ from facecli.cli import options as opt
 from facecli.cli.files import model_record, read_scan, write_mesh
 from facecli.cli.runner import stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
-from facecli.limits import COMPLETE_LANDMARK_NOISE_MM as DEFAULT_LANDMARK_NOISE_MM
-from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
 
 
 @click.command()
@@ -21,12 +19,8 @@ from facecli.limits import COMPLETE_NOISE_MM as DEFAULT_NOISE_MM
               help="SCAN's nine landmarks (any landmark file facecli reads, in SCAN's frame): "
                    "the rigid start and observations of the posterior, instead of the "
                    "landmark-free pose search; needs a model with its template's landmarks.")
-@click.option("--noise", default=DEFAULT_NOISE_MM, show_default=True,
-              type=opt.Finite(0, 100, lo_open=True),
-              help="Noise of a registered point in the posterior (mm, s.d. per coordinate).")
-@click.option("--landmark-noise", default=DEFAULT_LANDMARK_NOISE_MM, show_default=True,
-              type=opt.Finite(0, 100, lo_open=True),
-              help="Placement error of --landmarks (mm, s.d. per coordinate).")
+@opt.noise("Noise of a registered point in the posterior (mm, s.d. per coordinate).")
+@opt.landmark_noise("Placement error of --landmarks (mm, s.d. per coordinate).")
 @opt.allow_outside()
 @opt.max_vertices()
 @opt.max_texels()

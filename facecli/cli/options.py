@@ -9,7 +9,14 @@ from pathlib import Path
 
 import click
 
-from facecli.limits import MAX_DISTANCE_MM, MAX_TEXELS, MAX_VERTICES, UNITS
+from facecli.limits import (
+    COMPLETE_LANDMARK_NOISE_MM,
+    COMPLETE_NOISE_MM,
+    MAX_DISTANCE_MM,
+    MAX_TEXELS,
+    MAX_VERTICES,
+    UNITS,
+)
 from facecli.provenance import note_inputs
 
 
@@ -137,6 +144,18 @@ def max_distance():
 def units(default, help):
     return click.option("--units", type=click.Choice(list(UNITS)), default=default,
                         show_default=default is not None, help=help)
+
+
+def noise(help):
+    """--noise: the posterior's noise of an observed point (complete, fit)."""
+    return click.option("--noise", default=COMPLETE_NOISE_MM, show_default=True,
+                        type=Finite(0, 100, lo_open=True), help=help)
+
+
+def landmark_noise(help):
+    """--landmark-noise: the placement error of --landmarks in the posterior (complete, fit)."""
+    return click.option("--landmark-noise", default=COMPLETE_LANDMARK_NOISE_MM,
+                        show_default=True, type=Finite(0, 100, lo_open=True), help=help)
 
 
 def allow_outside(help="Allow texture paths that leave the scan's folder."):
