@@ -642,3 +642,33 @@ def test_the_table_gives_the_modes_the_model_keeps():
               "registration": {"available": False, "note": "none"}, "outliers": None}
     (line,) = [ln for ln in table(report).splitlines() if ln.startswith("shape ")]
     assert line.split()[1:3] == ["7", "3"], line
+
+
+def test_segmentation_accuracy_counts_each_vertex_by_its_true_label():
+    """scan_segmentation maps each segment vertex to the nearest true position (clean's
+    smoothing moves it by a fraction of the spacing) and counts IoU and the near-landmark face
+    share exactly. Catches: labels read in the segment's order instead of through the mapping,
+    the near test made on the noisy position or with another radius, IoU over all labels."""
+    from facecli.evaluate.segmentation import scan_segmentation, summary
+
+    rng = np.random.default_rng(4)
+    g = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2) * 2.0
+    true = np.c_[g, np.zeros(len(g))]               # a 2 mm grid, 400 vertices
+    true_labels = np.where(true[:, 0] < 20.0, 0, 3)  # face on the left half
+    order = rng.permutation(len(true))               # the segment's own vertex order
+    seg = true[order] + rng.normal(0, 0.2, (len(true), 3))
+    labels = true_labels[order].copy()
+    landmark = np.array([[10.0, 20.0, 0.0]])
+    near_face = np.flatnonzero((np.linalg.norm(true[order] - landmark, axis=1) < 6.0)
+                               & (labels == 0))
+    labels[near_face[:3]] = 1                        # three face vertices near it called hair
+    wrong_far = np.flatnonzero(true[order][:, 0] > 30.0)[:5]
+    labels[wrong_far] = 0                            # five clothing vertices called face
+    r = scan_segmentation(seg, labels, true, true_labels, landmark, near=6.0)
+    assert r["face_iou"] == pytest.approx(197 / 205)
+    assert r["near_landmarks_not_face"] == pytest.approx(3 / len(near_face))
+    assert r["near_landmarks_count"] == len(near_face)
+    assert r["agreement"] == pytest.approx(392 / 400)
+    s = summary({"b": r, "a": r | {"face_iou": 0.5}})
+    assert s["scans"] == ["a", "b"] and s["face_iou"]["min"] == 0.5
+    assert s["face_iou"]["mean"] == pytest.approx((0.5 + 197 / 205) / 2)

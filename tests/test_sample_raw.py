@@ -59,6 +59,13 @@ def test_every_scan_is_segmented_and_the_face_found(built):
         near_wrong.append((~g[near]).mean())
     assert np.mean(iou) >= 0.90 and min(iou) >= 0.88, iou
     assert max(near_wrong) <= 0.03, near_wrong
+    # evaluation.json reports the same (facecli.evaluate.segmentation, which maps each segment
+    # vertex through the sidecar's true positions, not the raw scan's: an independent path)
+    seg = json.loads(Build(built).evaluation.read_text())["segmentation"]
+    assert seg["scans"] == list(BUSTS)
+    got = [[seg["per_scan"][n][k] for n in BUSTS] for k in ("face_iou", "near_landmarks_not_face")]
+    assert np.allclose(got, [iou, near_wrong], atol=0.002), (got, iou, near_wrong)
+    assert seg["face_iou"]["min"] == min(got[0])
     template = read_mesh(Build(built).segment(NAMES[0]), no_texture=True)
     assert (template.props["label"] == FACE).all()  # the cropped template: all face
 

@@ -75,7 +75,8 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, fold
     # the files it reads (its outputs are dated no earlier: provenance.note_inputs)
     note_inputs([p for p in (build.model, build.aligned, build.template,
                              *[build.registered(n) for n in names], *[build.full(n) for n in names],
-                             *([data / "gt" / f"{n}_gt.npz" for n in names] if data else []))
+                             *([data / "gt" / f"{n}_gt.npz" for n in names] if data else []),
+                             *[build.segment(n) for n in build.names("segments")])
                  if p.is_file()])
     try:
         with one_blas_thread():
@@ -86,13 +87,15 @@ def evaluate(out_dir, data, output, figures_dir, samples, seed, max_points, fold
     except MisfitError as e:
         raise InputError(f"{build.aligned}: {e}") from None
     report["left_out"] = _left_out(build, names)
+    report["segmentation"] = _segmentation(build, data)
     figures = evaluation_figures(report)
     for name, fig in figures.items():
         with atomic_path(figures_dir / f"evaluation_{name}.png") as tmp:
             fig.savefig(tmp, dpi=110)
     write_text(output, to_json(report))
-    say(table(report) + "".join(f"\nleft out: {g['name']} (by {g['stage']}: {g['reason']})"
-                                for g in report["left_out"]), stdout=True)
+    say(table(report) + _segmentation_line(report["segmentation"])
+        + "".join(f"\nleft out: {g['name']} (by {g['stage']}: {g['reason']})"
+                  for g in report["left_out"]), stdout=True)
     parts = [p for p in ("shape", "texture", "combined") if report[p]["available"]]
     return (f"evaluate: {', '.join(parts)} model(s) of {len(names)} faces and "
             f"{len(report['registration']['scans'])} registrations: wrote {output} "
@@ -107,6 +110,48 @@ def _left_out(build, names):
 
     records = (left_out(build.registered(n)) for n in build.names("registered") if n not in names)
     return [r for r in records if r is not None]
+
+
+def _segmentation(build, data):
+    """The segments' accuracy against ground truth (facecli.evaluate.segmentation.summary), or
+    None: no OUT/segments, or DATA has no sidecar with true labels (raw scans). Only segments
+    with something to measure count: a scan whose sidecar has no `raw_label` (a cropped scan,
+    all face by construction) and a left-out marker are skipped."""
+    from facecli.cli.files import left_out
+    from facecli.evaluate.segmentation import scan_segmentation, summary
+    from facecli.formats.mesh import read_mesh
+    from facecli.synthetic.groundtruth import load_gt, sidecar_path
+
+    keys = ("raw_label", "raw_true_posed", "landmarks_gt_posed")
+    per_scan = {}
+    for name in build.names("segments") if data is not None else ():
+        path, gt_path = build.segment(name), sidecar_path(data, name)
+        if not gt_path.is_file() or left_out(path) is not None:
+            continue
+        try:
+            gt = load_gt(gt_path, required=keys)
+        except (OSError, ValueError):
+            continue  # the registration block's note says what is wrong with the sidecars
+        seg = read_mesh(path, no_texture=True)
+        if "label" not in seg.props or len(gt["raw_label"]) != len(gt["raw_true_posed"]):
+            raise InputError(f"{path}: not a segment of the scan its sidecar describes")
+        per_scan[name] = scan_segmentation(seg.vertices, seg.props["label"],
+                                           gt["raw_true_posed"], gt["raw_label"],
+                                           gt["landmarks_gt_posed"])
+    return summary(per_scan) if per_scan else None
+
+
+def _segmentation_line(block):
+    """The table's line of the segmentation block ('' without one)."""
+    if block is None:
+        return ""
+    iou, near = block["face_iou"], block["near_landmarks_not_face"]
+    text = f"\nsegmentation ({len(block['scans'])} raw scans): face IoU {iou['mean']:.3f} " \
+           f"(min {iou['min']:.3f})"
+    if near["mean"] is not None:
+        text += (f"; true face within 15 mm of a landmark labelled otherwise "
+                 f"{100 * near['mean']:.2f} % (max {100 * near['max']:.2f} %)")
+    return text
 
 
 def _registrations(build, names, data):

@@ -8,6 +8,7 @@ writes to OUT/evaluation.json (layout: docs/evaluation.md).
                       block by block of points (bounded memory, docs/scale.md)
     outliers.py       the outlier scans: robust thresholds, leave-one-out Mahalanobis distance
     registration.py   closest-point step, border and hole shares, uniformity, true error
+    segmentation.py   segment's face labels against true ones (raw scans): IoU, near landmarks
     report.py         evaluate_build: the report from the build's arrays; its JSON and table
 
 Arrays (or archive members read by runs) in, dicts out; nothing here prints or writes files
