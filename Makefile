@@ -261,6 +261,7 @@ bench: $(STAMP)
 	$(BYTECODE)
 	$(PY) bench/bench.py --data $(DATA) --out $(OUT)
 	$(PY) bench/bench_accuracy.py --build $(DATA) $(OUT) --sfm $(OUT)-sfm
+	$(PY) bench/bench_raw.py --out $(OUT)-raw
 	$(PY) bench/bench_stats.py
 	$(PY) bench/bench_complete.py
 	$(if $(wildcard $(OUT)/model.npz),$(PY) bench/bench_complete.py --fit $(OUT)/model.npz $(word 2,$(sort $(wildcard $(DATA)/scans/*.ply))) --data $(DATA))

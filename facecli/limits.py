@@ -10,6 +10,11 @@ MAX_POINTS = 30_000  # evaluate: specificity distances above this many points us
 MAX_FOLDS = 100  # evaluate: generalization averages over a seeded subset of this many left-out faces
 DENSE_MODES = 20  # evaluate: every M up to this many modes, then a geometric grid (MODE_STEP)
 MODE_STEP = 1.25
+# clean: Taubin smoothing spreads over about (median edge) × √steps; on coarse meshes the steps
+# are cut so that it reaches no farther than this (mm): there it flattened the eye corners and
+# the nose instead of the noise (docs/method.md, "Cleaning")
+SMOOTH_STEPS = 10
+SMOOTH_REACH_MM = 10.0
 COMPLETE_NOISE_MM = 0.25  # complete: a registered point's noise (s.d. per coordinate)
 COMPLETE_LANDMARK_NOISE_MM = 1.0  # complete: a landmark's placement error (s.d. per coordinate)
 # register: the refinement starts from the smoothest TPS within this RMS (mm) of the landmark

@@ -42,6 +42,44 @@ def test_clean_fills_missing_texture_coordinates_linearly(tmp_path):
     assert np.abs(m.uv[missing] - uv[missing]).max() < 1e-6  # uv is linear over this grid
 
 
+def _distance_to_truth(data, cleaned):
+    """(mean, p99) mm of the cleaned face02 of `data` from its true surface, over its face
+    (a raw bust: the vertices whose true label is face)."""
+    from scipy.spatial import cKDTree
+
+    from facecli.geometry.closest import closest_points
+    from facecli.synthetic.groundtruth import load_gt
+
+    gt = load_gt(data / "gt" / "face02_gt.npz", required=())
+    m = read_mesh(cleaned, no_texture=True)
+    if "raw_true_posed" in gt:
+        raw = read_mesh(data / "scans" / "face02.ply", no_texture=True)
+        X, T = gt["raw_true_posed"], raw.faces
+        keep = gt["raw_label"][cKDTree(raw.vertices).query(m.vertices)[1]] == 0
+    else:
+        X, T = gt["gt_vertices_posed"], gt["src_triangles"].astype(np.int64)
+        keep = np.ones(len(m.vertices), bool)
+    d = closest_points(X, T, m.vertices)[0][keep]
+    return d.mean(), np.percentile(d, 99)
+
+
+@pytest.mark.build  # 4-8 s: two cleans and their distances to the true surfaces
+def test_clean_smooths_a_coarse_scan_less_so_that_its_features_stay(tmp_path):
+    """Ten Taubin steps bring a 1 mm mesh from 0.21 to 0.08 mm off its true surface, but
+    flatten a bust of 7 mm edges (sample_data/raw's face02: 0.22 → 0.36 mm, p99 0.72 → 1.77
+    mm); clean takes round((10 mm / edge)²) of them there (2: 0.19 mm, p99 0.81) and says so.
+    Catches: the steps not scaled by the mesh's edges, or scaled on the fine mesh too."""
+    from conftest import SAMPLE
+
+    for data, bound in ((SAMPLE / "raw", (0.26, 1.2)), (SAMPLE, (0.10, 0.35))):
+        out = tmp_path / f"{data.name}.ply"
+        res = run_cli("clean", data / "scans" / "face02.ply", "-o", out)
+        assert res.returncode == 0, res.stderr
+        mean, p99 = _distance_to_truth(data, out)
+        assert mean <= bound[0] and p99 <= bound[1], (data, mean, p99)
+        assert ("smoothed 2 of 10 steps, its edges 7.1 mm" in res.stderr) == (data != SAMPLE)
+
+
 @pytest.mark.skipif(not MESHMONK.is_dir(), reason="meshmonk_reference not here")
 def test_clean_copes_with_real_scanner_junk(tmp_path):
     res = run_cli("clean", MESHMONK / "DemoFace_10K.obj", "-o", tmp_path / "d.ply")

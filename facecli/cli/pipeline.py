@@ -21,14 +21,19 @@ from facecli.cli.files import (
 )
 from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
-from facecli.limits import LANDMARK_RMS, TEXTURE_SIZE
+from facecli.limits import LANDMARK_RMS, SMOOTH_REACH_MM, SMOOTH_STEPS, TEXTURE_SIZE
 
 
 @click.command()
 @click.argument("scan", type=opt.PathArg)
 @opt.output("Cleaned PLY; its texture is written beside it under the same name.")
-@click.option("--smooth-steps", default=10, show_default=True, type=click.IntRange(0, 1000),
+@click.option("--smooth-steps", default=SMOOTH_STEPS, show_default=True,
+              type=click.IntRange(0, 1000),
               help="Taubin smoothing iterations (λ 0.5, μ −0.53); 0 turns smoothing off.")
+@click.option("--smooth-reach", default=SMOOTH_REACH_MM, show_default=True,
+              type=opt.Finite(0, lo_open=True),
+              help="On a coarse mesh, fewer steps: as many as keep (median edge) × √steps "
+                   "within this (mm), so that the smoothing takes out noise, not features.")
 @click.option("--min-component", default=0.05, show_default=True, type=click.FloatRange(0, 1),
               help="Drop connected pieces with fewer faces than this fraction of the largest.")
 @click.option("--max-edge", default=8.0, show_default=True, type=opt.Finite(1),
@@ -41,8 +46,8 @@ from facecli.limits import LANDMARK_RMS, TEXTURE_SIZE
                  "from the cleaned PLY and converts the landmarks alike. A glTF scan is "
                  "read in mm already (converted from the format's metres): leave it at mm.")
 @stage
-def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow_outside,
-          max_vertices, max_texels, units):
+def clean(scan, output, smooth_steps, smooth_reach, min_component, max_edge, no_texture,
+          allow_outside, max_vertices, max_texels, units):
     """Clean a raw scan (PLY, OBJ+MTL, VRML .wrl, glTF .glb/.gltf or STL) into OUTPUT.ply
     (+ its texture beside it). glTF is in metres and is converted to mm; the others are mm.
 
@@ -66,8 +71,8 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     if mesh.texture is not None:
         check_image(mesh.texture, max_texels)  # unreadable or too large: refuse now
     try:
-        cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, min_component=min_component,
-                                     max_edge=max_edge)
+        cleaned, report = clean_scan(mesh, smooth_steps=smooth_steps, smooth_reach=smooth_reach,
+                                     min_component=min_component, max_edge=max_edge)
     except InputError as e:
         raise InputError(f"{scan}: {e}") from None
     if mesh.texture is None and mesh.colors is None and not no_texture:
@@ -75,7 +80,8 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
              "cleaning the shape only")
     if hint := _black_colours_hint(mesh):
         warn(f"facecli clean: warning: {scan}: {hint}")
-    options = {"smooth_steps": smooth_steps, "min_component": min_component,
+    options = {"smooth_steps": smooth_steps, "smooth_reach": smooth_reach,
+               "min_component": min_component,
                "max_edge": max_edge, "no_texture": no_texture, "units": units}
     prov = record("clean", options, [scan, mesh.texture])
     texture_name = None
@@ -86,7 +92,10 @@ def clean(scan, output, smooth_steps, min_component, max_edge, no_texture, allow
     return (f"clean: {scan.name}: {report['vertices_out']} vertices, {report['faces_out']} faces "
             f"({report['merged_vertices']} merged, {report['removed_faces']} faces and "
             f"{report['removed_vertices']} vertices of junk removed, "
-            f"{report.get('filled_uv', 0)} texture coordinates filled)")
+            f"{report.get('filled_uv', 0)} texture coordinates filled"
+            + (f"; smoothed {report['smooth_steps']} of {smooth_steps} steps, its edges "
+               f"{report['median_edge_mm']:.1f} mm" if report["smooth_steps"] < smooth_steps
+               else "") + ")")
 
 
 def _black_colours_hint(mesh):

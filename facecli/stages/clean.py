@@ -7,14 +7,27 @@ from facecli._imports import meshlab_with_plugin
 from facecli.errors import InputError
 from facecli.formats.mesh import Mesh, corner_texcoords
 from facecli.geometry import meshops
+from facecli.limits import SMOOTH_REACH_MM, SMOOTH_STEPS
 
 MIN_VERTICES = 1000
 
 
-def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max_edge=8.0):
-    """Clean `mesh`; returns (cleaned Mesh, report dict of counts).
+def smoothing_steps(steps, spacing, reach=SMOOTH_REACH_MM):
+    """The Taubin steps clean takes on a mesh of median edge `spacing` (mm): `steps`, or fewer
+    where spacing × √steps would exceed `reach` (mm): round((reach / spacing)²)."""
+    if steps <= 0 or not spacing > 0:
+        return max(0, int(steps))
+    return int(min(steps, round((reach / spacing) ** 2)))
 
-    smooth_steps: Taubin iterations (λ = 0.5, μ = −0.53; 0 = none), volume-preserving.
+
+def clean_scan(mesh, *, smooth_steps=SMOOTH_STEPS, smooth_reach=SMOOTH_REACH_MM,
+               min_component=0.05, merge_tol=1e-6, max_edge=8.0):
+    """Clean `mesh` (mm); returns (cleaned Mesh, report dict of counts).
+
+    smooth_steps: Taubin iterations (λ = 0.5, μ = −0.53; 0 = none), volume-preserving; on a
+    mesh whose median edge h exceeds smooth_reach / √smooth_steps only
+    round((smooth_reach / h)²) of them (smoothing_steps): measured against the true surface,
+    ten steps take out the noise of a 1 mm mesh but flatten the features of a 5 mm one.
     min_component: components with fewer faces than this fraction of the largest are removed.
     merge_tol: vertices closer than this (mm) are merged.
     max_edge: faces with an edge longer than this many median edge lengths are removed (the
@@ -74,8 +87,10 @@ def clean_scan(mesh, *, smooth_steps=10, min_component=0.05, merge_tol=1e-6, max
     if len(V) < MIN_VERTICES:
         raise InputError(f"only {len(V)} vertices left after cleaning (a face scan has at least "
                          f"{MIN_VERTICES})")
-    if smooth_steps > 0:
-        V = taubin_smooth(V, F, smooth_steps)
+    report["median_edge_mm"] = float(np.median(meshops.edge_lengths(V, F)))
+    report["smooth_steps"] = smoothing_steps(smooth_steps, report["median_edge_mm"], smooth_reach)
+    if report["smooth_steps"] > 0:
+        V = taubin_smooth(V, F, report["smooth_steps"])
     if uv is not None:
         known = np.isfinite(uv[:, 0])
         report["filled_uv"] = int((~known).sum())
