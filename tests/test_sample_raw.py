@@ -3,9 +3,11 @@ cropped, annotated template and three raw head-and-shoulders busts of about 6000
 `simulate --raw --seed 11`, only the template annotated) built from nothing by `make all`, and
 its segments, automatic landmarks and correspondence held to bounds measured with a margin.
 
-Measured (docs/method.md, "The CI dataset"): face IoU 0.946, 0.920, 0.923; of the true face
-within 15 mm of a landmark 1.4-1.9 % labelled otherwise; landmark-auto 3.31 mm on average
-(8.0 mm at most); true correspondence 2.59 mm (worst scan 3.05 mm)."""
+Measured (docs/method.md, "The CI dataset"): face IoU 0.945, 0.954, 0.956; of the true face
+within 15 mm of a landmark 0-1.3 % labelled otherwise; landmark-auto 2.76 mm on average
+(5.8 mm at most); true correspondence 2.05 mm (worst scan 2.43 mm). With clean's ten Taubin
+steps on these 7 mm edges (before `--smooth-reach`): IoU 0.930, 3.31 mm, 2.59 mm, which the
+bounds below fail."""
 
 import json
 
@@ -57,8 +59,8 @@ def test_every_scan_is_segmented_and_the_face_found(built):
         near = t & (cKDTree(_truth(name)["landmarks_gt_posed"]).query(pos)[0] < 15)
         assert near.sum() > 100
         near_wrong.append((~g[near]).mean())
-    assert np.mean(iou) >= 0.90 and min(iou) >= 0.88, iou
-    assert max(near_wrong) <= 0.03, near_wrong
+    assert np.mean(iou) >= 0.93 and min(iou) >= 0.92, iou
+    assert max(near_wrong) <= 0.025, near_wrong
     # evaluation.json reports the same (facecli.evaluate.segmentation, which maps each segment
     # vertex through the sidecar's true positions, not the raw scan's: an independent path)
     seg = json.loads(Build(built).evaluation.read_text())["segmentation"]
@@ -78,13 +80,13 @@ def test_the_automatic_landmarks_are_near_the_truth(built):
         err.append(np.linalg.norm(np.asarray(doc["points"]) - _truth(name)["landmarks_gt_posed"],
                                   axis=1))
     err = np.concatenate(err)
-    assert err.mean() <= 4.0 and err.max() <= 10.0, err.round(1)
+    assert err.mean() <= 3.3 and err.max() <= 8.0, err.round(1)
 
 
 def test_the_model_has_every_scan_and_the_true_correspondence_is_held(built):
     report = json.loads(Build(built).evaluation.read_text())
     truth = report["registration"]["ground_truth"]
-    assert truth["mean"] <= 3.0 and truth["worst_scan_mean"] <= 4.0, truth
+    assert truth["mean"] <= 2.4 and truth["worst_scan_mean"] <= 2.9, truth
     assert truth["counted_share"] >= 0.95
     from facecli.formats.archive import load_npz
 
