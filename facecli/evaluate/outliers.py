@@ -50,12 +50,12 @@ def mahalanobis_threshold(k, modes, alpha=MAHALANOBIS_ALPHA):
     """The outlier threshold of a leave-one-out Mahalanobis distance over `modes` modes among
     k examples (the F quantile 1 − alpha / k, as a distance in standard deviations); None when
     the others are too few for the test (n − p < 2, or k < MIN_SCANS)."""
-    from scipy.stats import f as fisher
+    from scipy.special import fdtri  # the F quantile (scipy.stats' f.ppf; a second lighter)
 
     n, p = k - 1, int(modes)
     if k < MIN_SCANS or p < 1 or n - p < 2:
         return None
-    q = float(fisher.ppf(1.0 - alpha / k, p, n - p))
+    q = float(fdtri(p, n - p, 1.0 - alpha / k))
     return float(np.sqrt(q * (n + 1) * (n - 1) * p / (n * (n - p))))
 
 

@@ -214,9 +214,9 @@ def R0_theta(theta):
 def _quantile_level(fraction):
     """The level a _smooth_noise field exceeds on about `fraction` of the surface (its values
     are roughly normal with sd 1)."""
-    from scipy.stats import norm
+    from scipy.special import ndtri  # the normal quantile (scipy.stats' norm.ppf, lighter)
 
-    return float(norm.ppf(1 - fraction))
+    return float(ndtri(1 - fraction))
 
 
 def write_raw(out, name, scan):
