@@ -235,7 +235,7 @@ PYTEST := env -u PYTHONDONTWRITEBYTECODE $(PY) -m pytest
 
 # on both cores: each module's tests on one worker, the long ones first (tests/conftest.py)
 test: lint
-	$(PYTEST) -q --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder
+	$(PYTEST) -q --durations=40 -n 2 --dist loadgroup --no-loadscope-reorder
 
 # the fast core (no make, no pipeline builds): the edit-run loop, under a minute
 test-fast: $(STAMP)
