@@ -110,6 +110,10 @@ NOSE_STRIP, NOSE_BAND, NOSE_TIE, NOSE_DEPTH = 6.0, 2.0, 2.0, 40.0
 PEAK_OFFSETS, PEAK_BAND, PEAK_SIDE = (12, 18, 24), 3.0, 30.0
 # the face around the nose tip, within this many mm, gives the profile its normal
 NOSE_FACE = 50.0
+# mirror planes whose residual is within this factor of the best are told apart by the nose
+# profile of their midline, when it is stronger by more than PROFILE_TIE mm and a nose's (at
+# least PROFILE_NOSE mm: real faces' midlines measured 4.9-8.7 mm, a cut across the nose 0-6.5)
+SYMMETRY_TIE, PROFILE_TIE, PROFILE_NOSE = 1.5, 1.0, 4.0
 
 
 def shape_frame(vertices, uv=None, max_points=10000, seed=0):
@@ -156,14 +160,25 @@ def shape_frame(vertices, uv=None, max_points=10000, seed=0):
     tree = cKDTree(P)
     probe = P[np.random.default_rng(seed).permutation(len(P))[:1500]]
     starts = (a, b, (a + b) / np.sqrt(2), (a - b) / np.sqrt(2))
-    right, _, mid = min((_mirror_plane(P, tree, probe, w, tip) for w in starts),
-                        key=lambda x: x[1])
+    planes = [_mirror_plane(P, tree, probe, w, tip) for w in starts]
+    # bands and strips at least a few vertices wide on a coarse scan
+    h = max(1.0, float(np.median(tree.query(probe[:500], k=2)[0][:, 1])))
+    planes.sort(key=lambda p: p[1])
+    near = [p for p in planes if p[1] <= SYMMETRY_TIE * planes[0][1]]
+    right, _, mid = planes[0]
+    if len(near) > 1:
+        # a face cropped round is nearly as symmetric top to bottom as left to right: of
+        # the planes about as symmetric as the best, the midline is the one with a clearly
+        # stronger nose profile (the ridge above the tip, the drop to the lip below), not a
+        # cut across the nose
+        profile = [abs(_plane_profile(V[keep], p, normal, tip, h)) for p in near]
+        k = int(np.argmax(profile))
+        if profile[k] >= PROFILE_NOSE and profile[k] > profile[0] + PROFILE_TIE:
+            right, _, mid = near[k]
     normal = normal - np.dot(normal, right) * right
     normal /= np.linalg.norm(normal)
     up = np.cross(normal, right)
     up /= np.linalg.norm(up)
-    # bands and strips at least a few vertices wide on a coarse scan
-    h = max(1.0, float(np.median(tree.query(probe[:500], k=2)[0][:, 1])))
     tip, rise = _midline_peak(V[keep], mid, right, up, normal, tip, h)
     if _two_sided(P, normal, right, up):
         # a head or a bust: the face is the side with the nose (its back bulges as much)
@@ -179,6 +194,18 @@ def shape_frame(vertices, uv=None, max_points=10000, seed=0):
         up = -up
     right = np.cross(up, normal)
     return Frame(center, right / np.linalg.norm(right), up, normal)
+
+
+def _plane_profile(V, plane, normal, tip, spacing):
+    """The nose profile (`_nose_profile`, mm) of the midline of a mirror plane (its unit
+    normal, residual, a point on it: `_mirror_plane`'s triple) on the face V (n, 3) whose
+    principal normal is `normal`; `tip` the fallback nose tip."""
+    right, _, mid = plane
+    n = normal - np.dot(normal, right) * right
+    n /= np.linalg.norm(n)
+    up = np.cross(n, right)
+    peak, _ = _midline_peak(V, mid, right, up, n, tip, spacing)
+    return _nose_profile(V, *_nose_frame(V, peak, right, n, spacing), spacing)
 
 
 def _mirror_plane(P, tree, probe, w, origin, iterations=15):

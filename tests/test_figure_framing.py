@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from facecli.formats.images import read_image, write_image
 from facecli.formats.landmarks import read_landmarks, write_landmarks_json
-from facecli.formats.mesh import Mesh, write_ply
+from facecli.formats.mesh import Mesh, read_mesh, write_ply
 
 from conftest import SAMPLE, covered, one_line_error, run_cli
 
@@ -206,6 +206,30 @@ def test_shape_frame_agrees_with_the_landmarks_on_rotated_scans(template):
         want = R.landmark_frame(L @ Q.T)
         assert f.right @ want.right > np.cos(np.radians(8)), (name, f.right @ want.right)
         assert f.up @ want.up > np.cos(np.radians(20)), (name, f.up @ want.up)
+
+
+@pytest.mark.build  # the shared sfm dataset and eight frames
+def test_shape_frame_of_round_cropped_faces_is_upright(sfm_data):
+    """Faces cropped by a ball (the sfm population) or tightly (simpop09) are about as
+    mirror-symmetric top to bottom as left to right; of the nearly equal mirror planes the
+    midline is the one with a nose profile. Before, these came out on their side (80-96° off)
+    in every pose; now up is within 30° of the landmarks' (sfm_data's sfm06 still is not:
+    no start of the mirror search finds its midline)."""
+    from facecli import render as R
+
+    from conftest import SIMPOP
+
+    cases = [(sfm_data, "sfm02"), (sfm_data, "sfm05")]
+    if SIMPOP.is_dir():
+        cases.append((SIMPOP, "simpop09"))
+    rng = np.random.default_rng(3)
+    for data, name in cases:
+        path = next(p for p in (data / "scans").glob(f"{name}.*") if p.suffix in (".ply", ".obj"))
+        scan = read_mesh(path, no_texture=True)
+        L = read_landmarks(next((data / "landmarks").glob(f"{name}.*")))
+        for Q in (np.eye(3), Rotation.random(random_state=rng.integers(2 ** 31)).as_matrix()):
+            f, want = R.face_frame(scan.vertices @ Q.T), R.landmark_frame(L @ Q.T)
+            assert f.up @ want.up > np.cos(np.radians(30)), (name, f.up @ want.up)
 
 
 # ----------------------------------------------------------------------------- mesh figures
