@@ -9,7 +9,8 @@ they are given — then alternates closest points on the scan with the shape mod
 face, lets the regularized non-rigid ICP of register (stages.register.refine_warp) take up
 what the modes leave out from the model's face, and projects it onto the scan. The points
 that land inside the scanned surface are the registration (`valid`); the posterior given
-them completes the rest and gives every point its sd.
+them completes the rest and gives every point its sd. model_rounds is that alternation alone
+(bench/groupwise_study.py runs it with the model of a build's other registrations as the prior).
 
 scores gives the fitted face's parameters in standard deviations (shape, texture, combined),
 its Mahalanobis distance and where it falls among the training faces', the residual and an
@@ -117,6 +118,38 @@ def _segment(model, TV, TF, scan, landmarks, size):
     return out, cut
 
 
+def model_rounds(shape, X, face, labels, tree, sample, iterations=MODEL_ITERATIONS,
+                 noise=COMPLETE_NOISE_MM, scaled=False, **landmarks):
+    """Statistical ICP: `iterations` rounds of closest points on the scan ↔ the shape posterior.
+
+    shape: a shape PCAModel with its residual (residual_variance, residual_length); X (n, 3)
+    the model's template points placed on the scan (its frame, mm); face a Mesh of the scan
+    with boundary labels (N,) int8 and its surface_tree `tree`; sample (p,) the template points
+    that observe (their closest points inside the scanned surface, not more than three times
+    the median distance or 3 mm off); noise σ (mm); scaled: the model's shapes had their size
+    removed; landmarks: completion.complete's landmarks, landmark_map, landmark_noise, or none.
+    Each round replaces X by the model part s̄ + Φ b̂ of the posterior given the closest points
+    (pose and shape together). Returns X (n, 3), the last model face, in the scan's frame.
+    Raises FitError when fewer than three sample points land inside the scan.
+    """
+    n = len(X)
+    rho = np.asarray(shape.residual_variance, np.float64)
+    length = shape.residual_length or 0.0
+    for _ in range(iterations):
+        C, inside, d = _project(face, labels, tree, X[sample])
+        if inside.sum() < 3:
+            raise FitError("the placed model face does not lie on the scan")
+        ok = inside & (d <= max(3.0 * np.median(d[inside]), 3.0))
+        observed = np.zeros(n, bool)
+        observed[sample[ok]] = True
+        points = np.zeros((n, 3))
+        points[sample] = C
+        out = complete(shape, rho, points, observed, noise, scaled=scaled, length=length,
+                       sd=False, **landmarks)
+        X = _model_fit(shape, out)
+    return X
+
+
 def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOISE_MM,
              landmark_noise=COMPLETE_LANDMARK_NOISE_MM, free_iterations=FREE_ITERATIONS,
              model_iterations=MODEL_ITERATIONS, final_iterations=FINAL_ITERATIONS):
@@ -157,7 +190,6 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     rho = np.asarray(shape.residual_variance, np.float64)
     length = shape.residual_length or 0.0
     TV, TF = model_face(model)
-    n = len(TV)
     with step("template labels"):
         tlabels = meshops.boundary_labels(TV, TF)
     segmented = scan_face = None
@@ -196,18 +228,8 @@ def fit_scan(model, scan, landmarks=None, landmark_map=None, noise=COMPLETE_NOIS
     lm_args = {"landmarks": landmarks, "landmark_map": landmark_map,
                "landmark_noise": landmark_noise} if landmarks is not None else {}
     with step("model rounds"):
-        for _ in range(model_iterations):
-            C, inside, d = _project(face, labels, tree, X[sample])
-            if inside.sum() < 3:
-                raise FitError("the placed model face does not lie on the scan")
-            ok = inside & (d <= max(3.0 * np.median(d[inside]), 3.0))
-            observed = np.zeros(n, bool)
-            observed[sample[ok]] = True
-            points = np.zeros((n, 3))
-            points[sample] = C
-            out = complete(shape, rho, points, observed, noise, scaled=model.scaled,
-                           length=length, sd=False, **lm_args)
-            X = _model_fit(shape, out)
+        X = model_rounds(shape, X, face, labels, tree, sample, model_iterations, noise,
+                         model.scaled, **lm_args)
     with step("non-rigid ICP from the model's face"):
         X = refine_warp(X, TF, tlabels, face, labels, tree, final_iterations)
     with step("closest points"):
