@@ -19,7 +19,9 @@ COMPLETE_LANDMARK_NOISE_MM = 1.0  # complete: a landmark's placement error (s.d.
 LANDMARK_RMS = 1.0
 TEXTURE_SIZE = (800, 400)  # W × H of a texture space facecli makes (prune --texture-size)
 DISTANCE_SCALE_MM = 1.0  # render registration: the top of the distance colour scale (mm)
-AUTO_ITERATIONS = 30  # landmark-auto: non-rigid ICP iterations of its registration
+AUTO_ITERATIONS = 30  # landmark-prior, and landmark-auto shape only: non-rigid ICP iterations
+AUTO_START_ITERATIONS = 15  # landmark-auto with colour: its first registration's (the second
+                            # round registers again through the first round's landmarks)
 MAX_CONFIDENCE_MM = 5.0  # landmark-auto: a landmark less sure than this is an error
 SEGMENT_NEAR_MM = 4.0  # segment: a scan vertex this near the registered template may be face
 SEGMENT_SKIN_SIGMA = 4.0  # segment: a colour this many (Mahalanobis) sds from the skin model is not skin

@@ -584,6 +584,30 @@ def test_refine_landmarks_uses_the_shape_where_there_is_no_colour():
     assert np.linalg.norm(out["points"][0, :2] - [30.0, 30.0]) < 0.3, out["points"]
 
 
+def test_refine_landmarks_weighs_a_patch_by_its_area_not_by_the_template_resolution():
+    """A faint wide spot (a tenth of the usual contrast: the posterior has a width), the
+    landmark slid 3.6 mm, matched from a template of 1 mm and of 2 mm vertex spacing onto the
+    same 1 mm scan: the patch is the same 10 mm of skin, so both find the spot within 0.4 mm
+    and pin it down alike (localization spreads within 25 % of each other). Counting the
+    points instead of their area weighs the coarse patch 4 times less against the prior:
+    0.71 mm off and a spread 1.7 times wider (measured)."""
+    grey = np.array([0.6, 0.48, 0.42])
+    scan, colours = _textured_plane([(20.0, 30.0, 4.0)])
+    scan = Mesh(scan.vertices, scan.faces, colors=0.8 * (grey + 0.1 * (colours - grey)) + 0.05)
+    truth = np.array([[20.0, 30.0, 0.0]])
+    slide = np.array([3.0, -2.0, 0.0])
+    spreads = []
+    for step in (1.0, 2.0):
+        template, tcol = _textured_plane([(20.0, 30.0, 4.0)], step=step)
+        tri, bary = _at(template, truth)
+        out = al.refine_landmarks(template.vertices, template.faces, grey + 0.1 * (tcol - grey),
+                                  tri, bary, template.vertices + slide, scan,
+                                  al.colour_at(scan, None))
+        assert np.linalg.norm(out["points"][0] - truth[0]) < 0.4, (step, out["points"])
+        spreads.append(out["spread"][0])
+    assert 0.8 < spreads[1] / spreads[0] < 1.25, spreads
+
+
 @pytest.mark.build
 def test_template_only_landmarks_of_the_worst_sample_scans_and_a_confidence_that_ranks_them(tmp_path):
     """Only face01 (the template) annotated: landmark-auto on face02 and face03, whose outer

@@ -20,6 +20,7 @@ from facecli.cli.runner import say, stage, warn
 from facecli.errors import FaceCliError, InputError, LandmarkError
 from facecli.limits import (
     AUTO_ITERATIONS,
+    AUTO_START_ITERATIONS,
     MAX_CONFIDENCE_MM,
     SEGMENT_ITERATIONS,
     SEGMENT_LANDMARK_ITERATIONS,
@@ -211,8 +212,10 @@ def _texture(mesh):
               type=opt.Finite(0, lo_open=True),
               help="Refuse the scan when a landmark's confidence (its expected error, mm) is "
                    "worse than this.")
-@click.option("--iterations", default=AUTO_ITERATIONS, show_default=True,
-              type=click.IntRange(1, 500), help="Non-rigid ICP iterations of the registration.")
+@click.option("--iterations", type=click.IntRange(1, 500),
+              help=f"Non-rigid ICP iterations of the landmark-free registration (default: "
+                   f"{AUTO_START_ITERATIONS} with colour, whose second round registers again "
+                   f"through the first round's landmarks; {AUTO_ITERATIONS} shape only).")
 @click.option("--segment", "segment_path", type=opt.PathArg,
               help="SCAN's segment (facecli segment): work on its face and the other skin "
                    "within 30 mm of it (nothing is cut from a face-cropped scan).")
@@ -288,7 +291,8 @@ def landmark_auto(scan, template, prior_path, output, max_confidence, iterations
     uv = (interpolate(target.uv, target.faces, out["triangle"], out["barycentric"])
           if target.uv is not None else np.full((9, 2), np.nan))
     triangle = out["triangle"] if kept is None else kept[out["triangle"]]  # the scan's faces
-    prov = record("landmark-auto", {"max_confidence": max_confidence, "iterations": iterations,
+    prov = record("landmark-auto", {"max_confidence": max_confidence,
+                                    "iterations": out["iterations"],
                                     "passes": out["passes"], "colour": colour},
                   [scan, template, prior_path, *([segment_path] if kept is not None else [])],
                   [provenance_of(target), provenance_of(tmesh), prior["provenance"]])

@@ -19,19 +19,22 @@ from facecli.formats.mesh import Mesh
 from facecli.geometry import meshops
 from facecli.geometry.closest import closest_points, interpolate, surface_tree
 from facecli.limits import AUTO_ITERATIONS as ITERATIONS
+from facecli.limits import AUTO_START_ITERATIONS as START_ITERATIONS
 from facecli.stages import rigid
+from facecli.timing import Steps
 
 AFFINE_ITERATIONS = 30     # affine ICP iterations before them
 AMBIGUOUS = 1.15           # a second pose this close (residual ratio) is followed through too
 ANNOTATION_MM = 1.0        # a landmark's spread when only the template is annotated: a manual
                            # landmark's own error (sample_data's and simpop_dev's 1.2-1.4 mm)
 PASSES = 2                 # find_landmarks: rounds of patch matching
+REFINE = 20                # find_landmarks: refinement iterations of a later round's registration
 OUTLIER_MM = 10.0          # landmark_prior: an annotation this far from the others is left out
 NEIGHBOURHOOD_MM = 5.0     # the template points around a landmark whose fit residual counts
 
 
 def register_free(template_vertices, template_faces, target, template_labels=None,
-                  iterations=ITERATIONS, margin=rigid.MARGIN_MM):
+                  iterations=ITERATIONS, margin=rigid.MARGIN_MM, steps=None):
     """Register the template onto `target` (a Mesh, any pose) without landmarks.
 
     template_vertices (n, 3), template_faces (m, 3), template_labels (n,) boundary labels
@@ -47,21 +50,25 @@ def register_free(template_vertices, template_faces, target, template_labels=Non
     fit (mm) the registration's robust residual (rigid.robust_residual of those distances,
     points landing on the region's border capped); region (r,) bool the target faces kept as
     the face region; pose the rigid start (rigid.pose_search's dict); poses_tried.
+    steps: a facecli.timing.Steps that gets the CPU s of the pose search, the face region, the
+    affine and the non-rigid ICP, or None.
     """
+    step = steps if steps is not None else Steps()
     TV = np.asarray(template_vertices, np.float64)
     TF = np.asarray(template_faces, np.int64)
     if template_labels is None:
         template_labels = meshops.boundary_labels(TV, TF)
     labels = target.props.get("boundary")
-    pose = rigid.pose_search(TV, TF, target.vertices, target.faces,
-                             None if labels is None else labels.astype(np.int8), scale=True)
+    with step("pose search"):
+        pose = rigid.pose_search(TV, TF, target.vertices, target.faces,
+                                 None if labels is None else labels.astype(np.int8), scale=True)
     best = pose["poses"][0]
     tried = [best] + [p for p in pose["poses"][1:]
                       if rigid.rotation_angle(p[1], best[1]) > 30.0 and p[0] < AMBIGUOUS * best[0]][:1]
     out = None
     for _, R, s, t in tried:
         reg = _register_from(TV, TF, np.asarray(template_labels, np.int8), target,
-                             s * R, t, iterations, margin)
+                             s * R, t, iterations, margin, step)
         if out is None or reg["fit"] < out["fit"]:
             out = reg
     out["pose"] = pose
@@ -72,25 +79,30 @@ def register_free(template_vertices, template_faces, target, template_labels=Non
 MIN_REGION_FACES = 100  # a face region of fewer faces cannot carry the template
 
 
-def _register_from(TV, TF, template_labels, target, A, b, iterations, margin):
-    """register_free from the placement x -> A x + b: face region, affine ICP, non-rigid ICP."""
+def _register_from(TV, TF, template_labels, target, A, b, iterations, margin, step):
+    """register_free from the placement x -> A x + b: face region, affine ICP, non-rigid ICP
+    (step: a Steps timing each)."""
     from facecli.stages.register import refine_warp
 
     X = TV @ A.T + b
-    region = rigid.face_region(target.vertices, target.faces, X, TF, margin)
+    with step("face region"):
+        region = rigid.face_region(target.vertices, target.faces, X, TF, margin)
     if region.sum() < MIN_REGION_FACES:  # the placed template covers (almost) none of the scan
         raise ValueError(f"the template placed on the scan covers {int(region.sum())} of its "
                          f"{len(region)} faces: not a face the template's size and units")
-    used, F = rigid.submesh(target.vertices, target.faces, region)
-    face = Mesh(target.vertices[used], F)
-    face_labels = meshops.boundary_labels(face.vertices, face.faces)
-    sample = rigid.subsample(TV, rigid.FINE_SAMPLE_MM)
-    A, b, _ = rigid.affine_icp(TV[sample], meshops.vertex_normals(TV, TF)[sample],
-                               rigid.Target.of_mesh(face.vertices, face.faces, face_labels),
-                               A, b, AFFINE_ITERATIONS)
-    tree = surface_tree(face.vertices, face.faces)
-    X = refine_warp(TV @ A.T + b, TF, template_labels, face, face_labels, tree, iterations)
-    d, tri, _, bary = closest_points(face.vertices, face.faces, X, tree)
+    with step("face region"):
+        used, F = rigid.submesh(target.vertices, target.faces, region)
+        face = Mesh(target.vertices[used], F)
+        face_labels = meshops.boundary_labels(face.vertices, face.faces)
+    with step("affine ICP"):
+        sample = rigid.subsample(TV, rigid.FINE_SAMPLE_MM)
+        A, b, _ = rigid.affine_icp(TV[sample], meshops.vertex_normals(TV, TF)[sample],
+                                   rigid.Target.of_mesh(face.vertices, face.faces, face_labels),
+                                   A, b, AFFINE_ITERATIONS)
+    with step("non-rigid ICP"):
+        tree = surface_tree(face.vertices, face.faces)
+        X = refine_warp(TV @ A.T + b, TF, template_labels, face, face_labels, tree, iterations)
+        d, tri, _, bary = closest_points(face.vertices, face.faces, X, tree)
     inside = meshops.point_boundary_label(face.faces, face_labels, tri, bary) == meshops.INTERIOR
     return {"vertices": X, "residual": d, "fit": rigid.robust_residual(d, inside),
             "region": region}
@@ -189,6 +201,8 @@ def auto_landmarks(registered_vertices, template_faces, residual, prior_triangle
 PATCH_MM = 10.0            # template points within this of a landmark form its patch
 SEARCH_MM = 8.0            # the farthest a landmark moves from where the registration put it
 STEP_MM = 1.0              # the coarse grid of offsets (then a finer one around the best)
+COARSE_SAMPLE_MM = 1.5     # the patch sampled this sparsely for the coarse grid's energies
+FINE_SAMPLE_MM = 1.0       # and this densely for the fine grid's
 PRIOR_MM = 5.0             # s.d. of the Gaussian prior on the offset (the registration's slide)
 GEOMETRY_MM = 0.5          # s.d. of the patch's normal residual after a normal shift
 CORRELATION_MM = 2.0       # the patch's points (1 mm apart) count as independent this far apart
@@ -249,34 +263,46 @@ def _ncc(a, b):
     return r, ok.mean(1), (A * A).sum(1) / cnt
 
 
-def _patch_energy(P, normal, offsets, target, tree, labels, colour, target_colour):
-    """The energy (g,) of the patch P (p, 3) moved by each offset (g, 3) onto the scan, a
-    negative log-likelihood over the patch's effective samples (p · (1 mm / CORRELATION_MM)²):
-    its points' residual along `normal` after the best shift along it (Gaussian, GEOMETRY_MM,
-    capped at 3 s.d.), plus, with colours, that of the template's colours (p, 3) given the
-    scan's at the points' closest points under a per-channel gain and offset, ½ log(1 − r²)
-    per channel for r their correlation (≥ 0); and the fraction (g,) of points with both
-    colours."""
-    g, p = len(offsets), len(P)
-    Q = (P[None] + offsets[:, None]).reshape(-1, 3)
+def _patch_energies(patches, offsets, target, tree, labels, target_colour):
+    """The energy (g_j,) of each patch moved by each of its offsets onto the scan, all
+    patches' candidates in one closest-point query: a negative log-likelihood over the patch's
+    effective samples (its area / CORRELATION_MM²): its points' residual along its normal after
+    the best shift along it (Gaussian, GEOMETRY_MM, capped at 3 s.d.), plus, with colours, that
+    of the template's colours given the scan's at the points' closest points under a
+    per-channel gain and offset, ½ log(1 − r²) per channel for r their correlation (≥ 0).
+
+    patches: a list of dicts with points (p, 3) (the patch as the registration placed it, an
+    even sample of it), normal (3,), area (mm², the whole patch's) and colour (p, 3) or None;
+    offsets: a list of (g, 3) per patch; target, tree, labels (boundary labels of the scan),
+    target_colour (colour_at or None). Returns a list of (g_j,) energies."""
+    sizes = [len(o) * len(pt["points"]) for pt, o in zip(patches, offsets)]
+    Q = np.concatenate([(pt["points"][None] + o[:, None]).reshape(-1, 3)
+                        for pt, o in zip(patches, offsets)])
     _, tri, C, bary = closest_points(target.vertices, target.faces, Q, tree)
-    inside = (meshops.point_boundary_label(target.faces, labels, tri, bary)
-              == meshops.INTERIOR).reshape(g, p)
-    s = ((Q - C) @ normal).reshape(g, p)
-    s = s - np.median(np.where(inside, s, np.nan), axis=1, keepdims=True) if inside.any() else s
+    inside_all = meshops.point_boundary_label(target.faces, labels, tri, bary) == meshops.INTERIOR
+    colours = (target_colour(tri, bary) if target_colour is not None
+               and any(pt["colour"] is not None for pt in patches) else None)
+    out, start = [], 0
     cap = 3.0 * GEOMETRY_MM
-    s = np.where(inside & np.isfinite(s), np.minimum(np.abs(s), cap), cap)
-    samples = p / CORRELATION_MM ** 2
-    e = samples * (s ** 2).mean(1) / (2 * GEOMETRY_MM ** 2)
-    seen = np.zeros(g)
-    if colour is not None and target_colour is not None:
-        theirs = target_colour(tri, bary).reshape(g, p, 3)
-        theirs[~inside] = np.nan
-        r, seen, var = _ncc(colour, theirs)
-        r = np.clip(r, 0.0, 1.0)
-        e = e + (p * seen / COLOUR_CORRELATION_MM ** 2) * (var * (1.0 - r ** 2)).sum(1) \
-            / (2 * COLOUR_NOISE ** 2)
-    return e, seen
+    for pt, o, size in zip(patches, offsets, sizes):
+        g, p = len(o), len(pt["points"])
+        part = slice(start, start + size)
+        start += size
+        inside = inside_all[part].reshape(g, p)
+        sd = ((Q[part] - C[part]) @ pt["normal"]).reshape(g, p)
+        if inside.any():
+            sd = sd - np.median(np.where(inside, sd, np.nan), axis=1, keepdims=True)
+        sd = np.where(inside & np.isfinite(sd), np.minimum(np.abs(sd), cap), cap)
+        e = pt["area"] / CORRELATION_MM ** 2 * (sd ** 2).mean(1) / (2 * GEOMETRY_MM ** 2)
+        if colours is not None and pt["colour"] is not None:
+            theirs = colours[part].reshape(g, p, 3).copy()
+            theirs[~inside] = np.nan
+            r, seen, var = _ncc(pt["colour"], theirs)
+            r = np.clip(r, 0.0, 1.0)
+            e = e + (pt["area"] * seen / COLOUR_CORRELATION_MM ** 2) \
+                * (var * (1.0 - r ** 2)).sum(1) / (2 * COLOUR_NOISE ** 2)
+        out.append(e)
+    return out
 
 
 def _disc(radius, step):
@@ -298,12 +324,13 @@ def refine_landmarks(template_vertices, template_faces, template_colour, triangl
     target_colour: colour_at(target, …) or None; tree: the scan's surface_tree.
 
     For each landmark, the registered template points within PATCH_MM of it on the template
-    are slid over the scan by offsets in the tangent plane (within `search` mm, a STEP_MM grid
-    then a finer one around the best); each offset's energy is the patch's shape residual
-    along the normal, the colour disagreement (normalized cross-correlation, so the scans'
-    gain and offset do not count) and a Gaussian prior (PRIOR_MM) on the offset. The best
-    offset moves the landmark; the energies, as a posterior over the offsets, give its
-    spread.
+    are slid over the scan by offsets in the tangent plane (within `search` mm: a STEP_MM grid
+    with the patch sampled every COARSE_SAMPLE_MM, then a finer grid around the best with it
+    sampled every FINE_SAMPLE_MM; the energy counts the patch's area, not its points, so the
+    two samplings weigh alike); each offset's energy is the patch's shape residual along the
+    normal, the colour disagreement (normalized cross-correlation, so the scans' gain and
+    offset do not count) and a Gaussian prior (PRIOR_MM) on the offset. The best offset moves
+    the landmark; the energies, as a posterior over the coarse offsets, give its spread.
 
     Returns a dict: points (9, 3) on the scan (not snapped); offset (9,) mm how far each
     moved; spread (9,) mm the RMS distance of the posterior over the coarse grid from the
@@ -316,44 +343,53 @@ def refine_landmarks(template_vertices, template_faces, template_colour, triangl
     on_template = interpolate(TV, TF, triangle, barycentric)
     start = interpolate(X, TF, triangle, barycentric)
     normals = meshops.vertex_normals(X, TF)
+    area = np.zeros(len(TV))
+    np.add.at(area, TF.ravel(), np.repeat(meshops.face_areas(TV, TF) / 3.0, 3))
     labels = target.props.get("boundary")
     labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
               else np.asarray(labels, np.int8))
+    colour = None if template_colour is None else np.asarray(template_colour, np.float64)
     coarse = _disc(search, STEP_MM)
     fine = _disc(STEP_MM, STEP_MM / 4)
-    points, offset, spread, energy = [], [], [], []
-    for j in range(len(triangle)):
+    frames, sparse, dense = [], [], []
+    for j in range(len(triangle)):  # the nine patches (a loop over landmarks, not points)
         idx = np.flatnonzero(np.linalg.norm(TV - on_template[j], axis=1) < PATCH_MM)
-        idx = idx[rigid.subsample(TV[idx], 1.0)] if len(idx) > 400 else idx
         n = normals[idx].sum(0)
         n /= max(np.linalg.norm(n), 1e-12)
         e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
         e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
-        frame = np.stack([e1, e2])
-        col = None if template_colour is None else np.asarray(template_colour)[idx]
-        P = X[idx]
-        e, _ = _patch_energy(P, n, coarse @ frame, target, tree, labels, col, target_colour)
-        e = e + (coarse ** 2).sum(1) / (2 * PRIOR_MM ** 2)
-        best = coarse[np.argmin(e)]
+        frames.append(np.stack([e1, np.cross(n, e1)]))
+        for spacing, into in ((COARSE_SAMPLE_MM, sparse), (FINE_SAMPLE_MM, dense)):
+            pick = idx[rigid.subsample(TV[idx], spacing)]
+            into.append({"points": X[pick], "normal": n, "area": float(area[idx].sum()),
+                         "colour": None if colour is None else colour[pick]})
+    prior = (coarse ** 2).sum(1) / (2 * PRIOR_MM ** 2)
+    energies = [e + prior for e in _patch_energies(sparse, [coarse @ f for f in frames], target,
+                                                   tree, labels, target_colour)]
+    best = [coarse[np.argmin(e)] for e in energies]
+    cands = [b + fine for b in best]
+    # the coarse optimum again with the dense sample (the fine grid's centre), so that the two
+    # are compared on the same sampling
+    fine_e = _patch_energies(dense, [c @ f for c, f in zip(cands, frames)], target, tree,
+                             labels, target_colour)
+    points, offset, spread, energy = [], [], [], []
+    for j, (e, c, ef) in enumerate(zip(energies, cands, fine_e)):
+        ef = ef + (c ** 2).sum(1) / (2 * PRIOR_MM ** 2)
+        k = int(np.argmin(ef))
+        d = c[k]
         w = np.exp(-(e - e.min()))
         w /= w.sum()
-        cand = best + fine
-        ef, _ = _patch_energy(P, n, cand @ frame, target, tree, labels, col, target_colour)
-        ef = ef + (cand ** 2).sum(1) / (2 * PRIOR_MM ** 2)
-        k = int(np.argmin(ef))
-        d = cand[k] if ef[k] <= e.min() else best
-        points.append(start[j] + d @ frame)
+        points.append(start[j] + d @ frames[j])
         offset.append(float(np.linalg.norm(d)))
         spread.append(float(np.sqrt((w * ((coarse - d) ** 2).sum(1)).sum())))
-        energy.append(float(min(ef[k], e.min())))
+        energy.append(float(ef[k]))
     return {"points": np.asarray(points), "offset": np.asarray(offset),
             "spread": np.asarray(spread), "energy": np.asarray(energy)}
 
 
 def find_landmarks(template_vertices, template_faces, prior_triangle, prior_barycentric, target,
                    template_colour=None, target_colour=None, template_labels=None, use=None,
-                   iterations=ITERATIONS, passes=PASSES, refine=20):
+                   iterations=None, passes=PASSES, refine=REFINE, steps=None):
     """The nine landmarks of a scan without a landmark file: register_free, then `passes`
     rounds of refine_landmarks (the template's own landmarks, prior row 0, slid to where
     patches of the template around them fit the scan best in shape and colour), each round
@@ -368,40 +404,54 @@ def find_landmarks(template_vertices, template_faces, prior_triangle, prior_bary
     template_vertices (n, 3), template_faces (m, 3); prior_triangle (k, 9), prior_barycentric
     (k, 9, 3), use (k, 9) bool or None: the prior; target: the scan (Mesh); template_colour
     (n, 3) or None and target_colour (colour_at) or None: colours to match (shape alone
-    without them); template_labels (n,) boundary labels or None.
+    without them); template_labels (n,) boundary labels or None; iterations: register_free's
+    non-rigid ICP iterations (None: START_ITERATIONS with more than one round, whose second
+    registration replaces the first, else ITERATIONS); steps: a facecli.timing.Steps that gets
+    the CPU s of each step, or None.
 
     Returns auto_landmarks' dict plus registration (register_free's dict), passes (how many
     rounds ran: a registration through a round's landmarks that fails register's checks ends
-    them) and offset (9,) mm, how far the last round moved each landmark.
+    them), offset (9,) mm, how far the last round moved each landmark, iterations (register_free's)
+    and timings ({step: CPU s}: the pose search, face region, affine and non-rigid ICP, each
+    round's patch matching and registration, the transfer).
     """
     from facecli.stages.register import register
 
+    step = steps if steps is not None else Steps()
     TV = np.asarray(template_vertices, np.float64)
     TF = np.asarray(template_faces, np.int64)
     tri0 = np.asarray(prior_triangle, np.int64)[0]
     bary0 = np.asarray(prior_barycentric, np.float64)[0]
-    reg = register_free(TV, TF, target, template_labels, iterations)
-    tree = surface_tree(target.vertices, target.faces)
-    X, residual, ran, ref, before = reg["vertices"], reg["residual"], 0, None, None
     if template_colour is None or target_colour is None:
         passes = 1  # shape alone: the patch fits where the registration put it (it is that
         # registration's own surface), so a second round would only re-register the same
+    if iterations is None:
+        iterations = START_ITERATIONS if passes > 1 else ITERATIONS
+    reg = register_free(TV, TF, target, template_labels, iterations, steps=step)
+    with step("scan tree"):
+        tree = surface_tree(target.vertices, target.faces)
+    X, residual, ran, ref, before = reg["vertices"], reg["residual"], 0, None, None
     for p in range(max(passes, 1)):
         if p > 0:
             points = closest_points(target.vertices, target.faces, ref["points"], tree)[2]
             try:
-                again = register(TV, TF, interpolate(TV, TF, tri0, bary0), target, points,
-                                 refine=refine, template_labels=template_labels)
+                with step("register through round 1"):
+                    again = register(TV, TF, interpolate(TV, TF, tri0, bary0), target, points,
+                                     refine=refine, template_labels=template_labels)
             except ValueError:
                 break
             X, residual, before = again["vertices"], again["moved"], ref["points"]
-        ref = refine_landmarks(TV, TF, template_colour, tri0, bary0, X, target, target_colour,
-                               tree, search=SEARCH_MM if p == 0 else SEARCH_MM / 2)
+        with step(f"patch matching round {p + 1}"):
+            ref = refine_landmarks(TV, TF, template_colour, tri0, bary0, X, target,
+                                   target_colour, tree,
+                                   search=SEARCH_MM if p == 0 else SEARCH_MM / 2)
         ran = p + 1
-    out = auto_landmarks(X, TF, residual, prior_triangle, prior_barycentric, target, use,
-                         correction=ref["points"] - interpolate(X, TF, tri0, bary0),
-                         localization=ref["spread"],
-                         agreement=(None if before is None
-                                    else np.linalg.norm(ref["points"] - before, axis=1)))
-    out.update(registration=reg, passes=ran, offset=ref["offset"])
+    with step("transfer"):
+        out = auto_landmarks(X, TF, residual, prior_triangle, prior_barycentric, target, use,
+                             correction=ref["points"] - interpolate(X, TF, tri0, bary0),
+                             localization=ref["spread"],
+                             agreement=(None if before is None
+                                        else np.linalg.norm(ref["points"] - before, axis=1)))
+    out.update(registration=reg, passes=ran, offset=ref["offset"], iterations=iterations,
+               timings=step.seconds)
     return out
