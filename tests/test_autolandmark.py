@@ -608,6 +608,28 @@ def test_refine_landmarks_weighs_a_patch_by_its_area_not_by_the_template_resolut
     assert 0.8 < spreads[1] / spreads[0] < 1.25, spreads
 
 
+def test_blur_colours_is_a_gaussian_over_the_mesh_and_leaves_missing_colours_out():
+    """A sharp colour edge (0.2 | 0.8 at x = 29.5 mm) on a 1 mm plane, blurred with σ = 2 mm
+    as a scan with vertices 3 mm apart would see it (refine_landmarks compares the template
+    so): along a line across it, the profile is the Gaussian's integral, 0.2 + 0.6 Φ((x −
+    29.5) / 2), within 0.02; vertices without colour (NaN, beyond x = 40) count as none, so a
+    point among them keeps the colour of its coloured neighbours, and one with none near is
+    NaN."""
+    from math import erf
+
+    plane, _ = _textured_plane([])
+    V = plane.vertices
+    C = np.where((V[:, 0] < 29.5)[:, None], 0.2, 0.8) * np.ones((1, 3))
+    C[V[:, 0] > 40.5] = np.nan
+    x = np.arange(24.0, 36.5, 1.0)
+    points = np.stack([x, np.full_like(x, 30.0), np.zeros_like(x)], 1)
+    got = al.blur_colours(V, C, points, 2.0)
+    want = 0.2 + 0.6 * np.array([0.5 * (1 + erf((v - 29.5) / (2.0 * np.sqrt(2)))) for v in x])
+    assert np.abs(got - want[:, None]).max() < 0.02, (got[:, 0].round(3), want.round(3))
+    beyond = al.blur_colours(V, C, [[42.0, 30.0, 0.0], [60.0, 30.0, 0.0]], 2.0)
+    assert np.allclose(beyond[0], 0.8) and np.isnan(beyond[1]).all(), beyond
+
+
 @pytest.mark.build
 def test_template_only_landmarks_of_the_worst_sample_scans_and_a_confidence_that_ranks_them(tmp_path):
     """Only face01 (the template) annotated: landmark-auto on face02 and face03, whose outer

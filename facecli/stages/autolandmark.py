@@ -207,6 +207,8 @@ PRIOR_MM = 5.0             # s.d. of the Gaussian prior on the offset (the regis
 GEOMETRY_MM = 0.5          # s.d. of the patch's normal residual after a normal shift
 CORRELATION_MM = 2.0       # the patch's points (1 mm apart) count as independent this far apart
 COLOUR_CORRELATION_MM = 3.0  # and the colours (texture features are coarser than the mesh)
+COLOUR_BLUR = 0.7          # refine_landmarks: the template's colours blurred by this times
+                           # the vertex spacing of a scan whose colours are its vertices'
 COLOUR_NOISE = 0.03        # s.d. of a colour (sRGB value) the gain and offset do not explain:
                            # skin, moles, lighting differ between people and scanners
 
@@ -228,8 +230,38 @@ def colour_at(mesh, image):
         return at
     if mesh.colors is not None:
         colours = np.asarray(mesh.colors, np.float64)
-        return lambda tri, bary: interpolate(colours, mesh.faces, tri, bary)
+
+        def at(tri, bary):
+            return interpolate(colours, mesh.faces, tri, bary)
+        at.spacing = _median_edge(mesh.vertices, mesh.faces)  # its colours' sample spacing
+        return at
     return None
+
+
+def _median_edge(vertices, faces):
+    """The median edge length (mm) of a mesh's triangles (vertices (n, 3), faces (m, 3))."""
+    V = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    return float(np.median(np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2)))
+
+
+def blur_colours(vertices, colours, points, sigma):
+    """Colours (p, 3) at points (p, 3) of a mesh: the Gaussian-weighted (sigma mm, over 3-D
+    distance, out to 2.5 sigma) mean of the colours (n, 3) of its vertices (n, 3), NaN ones
+    left out (NaN where none is near). What a scan that samples colour every ~sigma / 0.7 mm
+    (its vertices) sees of the same skin."""
+    from facecli._imports import kdtree_class
+
+    KD = kdtree_class()
+    C = np.asarray(colours, np.float64)
+    pairs = KD(np.asarray(points, np.float64)).sparse_distance_matrix(
+        KD(np.asarray(vertices, np.float64)), 2.5 * sigma, output_type="ndarray")
+    ok = np.isfinite(C[pairs["j"]]).all(1)
+    i, j, d = pairs["i"][ok], pairs["j"][ok], pairs["v"][ok]
+    w = np.exp(-d ** 2 / (2 * sigma * sigma))
+    total = np.bincount(i, w, len(points))
+    out = np.stack([np.bincount(i, w * C[j, c], len(points)) for c in range(C.shape[1])], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total[:, None] > 0, out / total[:, None], np.nan)
 
 
 def vertex_colours(mesh, image):
@@ -349,6 +381,11 @@ def refine_landmarks(template_vertices, template_faces, template_colour, triangl
     labels = (meshops.boundary_labels(target.vertices, target.faces) if labels is None
               else np.asarray(labels, np.int8))
     colour = None if template_colour is None else np.asarray(template_colour, np.float64)
+    # a scan whose colours are its vertices' (colour_at's `spacing`) sees the skin blurred
+    # over its triangles: the template's colours are compared blurred alike (COLOUR_BLUR times
+    # that spacing, where it is coarser than the template's own)
+    spacing = getattr(target_colour, "spacing", 0.0)
+    blur = COLOUR_BLUR * spacing if spacing > _median_edge(TV, TF) else 0.0
     coarse = _disc(search, STEP_MM)
     fine = _disc(STEP_MM, STEP_MM / 4)
     frames, sparse, dense = [], [], []
@@ -362,7 +399,8 @@ def refine_landmarks(template_vertices, template_faces, template_colour, triangl
         for spacing, into in ((COARSE_SAMPLE_MM, sparse), (FINE_SAMPLE_MM, dense)):
             pick = idx[rigid.subsample(TV[idx], spacing)]
             into.append({"points": X[pick], "normal": n, "area": float(area[idx].sum()),
-                         "colour": None if colour is None else colour[pick]})
+                         "colour": None if colour is None else
+                         (blur_colours(TV, colour, TV[pick], blur) if blur else colour[pick])})
     prior = (coarse ** 2).sum(1) / (2 * PRIOR_MM ** 2)
     energies = [e + prior for e in _patch_energies(sparse, [coarse @ f for f in frames], target,
                                                    tree, labels, target_colour)]
