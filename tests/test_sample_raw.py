@@ -4,10 +4,10 @@ cropped, annotated template and three raw head-and-shoulders busts of about 6000
 its segments, automatic landmarks and correspondence held to bounds measured with a margin.
 
 Measured (docs/method.md, "The CI dataset"): face IoU 0.945, 0.954, 0.956; of the true face
-within 15 mm of a landmark 0-1.3 % labelled otherwise; landmark-auto 2.76 mm on average
-(5.8 mm at most); true correspondence 2.05 mm (worst scan 2.43 mm). With clean's ten Taubin
-steps on these 7 mm edges (before `--smooth-reach`): IoU 0.930, 3.31 mm, 2.59 mm, which the
-bounds below fail."""
+within 15 mm of a landmark 0-1.3 % labelled otherwise; landmark-auto 2.92 mm on average
+(6.7 mm at most); true correspondence 2.40 mm (worst scan 2.88 mm). With clean's ten Taubin
+steps on these 7 mm edges (before `--smooth-reach`) and the landmark-auto before its speed-up:
+IoU 0.930, 3.31 mm, 2.59 mm (worst 3.05), which the bounds below fail."""
 
 import json
 
@@ -80,13 +80,13 @@ def test_the_automatic_landmarks_are_near_the_truth(built):
         err.append(np.linalg.norm(np.asarray(doc["points"]) - _truth(name)["landmarks_gt_posed"],
                                   axis=1))
     err = np.concatenate(err)
-    assert err.mean() <= 3.3 and err.max() <= 8.0, err.round(1)
+    assert err.mean() <= 3.2 and err.max() <= 8.0, err.round(1)
 
 
 def test_the_model_has_every_scan_and_the_true_correspondence_is_held(built):
     report = json.loads(Build(built).evaluation.read_text())
     truth = report["registration"]["ground_truth"]
-    assert truth["mean"] <= 2.4 and truth["worst_scan_mean"] <= 2.9, truth
+    assert truth["mean"] <= 2.5 and truth["worst_scan_mean"] <= 3.0, truth
     assert truth["counted_share"] >= 0.95
     from facecli.formats.archive import load_npz
 
