@@ -200,3 +200,42 @@ def test_landmark_auto_and_register_work_on_the_segment(busts, tmp_path):
     r = run_cli("register", tclean, tlm, tclean, tlm, "--segment", seg, "-o", b)
     assert r.returncode != 0 and "not a segment of" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def _one_bust(seed, i, n_vertices):
+    """The cropped, annotated template (subject 1) and raw bust i + 1 of `simulate --raw --seed
+    SEED --vertices N` (the same subjects and poses as the whole dataset's), cleaned: (template
+    Mesh, its landmarks (9, 3), bust Mesh, the bust's sidecar as a dict with the raw bust's
+    vertices as raw_vertices)."""
+    from facecli.synthetic.raw import face_mask, simulate_raw
+    from facecli.synthetic.scans import _canonical_layout, _simulate_scan
+
+    src, canon = _SourceGrid(), _canonical_layout()
+    template = _simulate_scan("face01", seed, 0, n_vertices, (64, 32), src, canon)
+    bust = simulate_raw(f"face{i + 1:02d}", seed, i, n_vertices, src, canon,
+                        face_mask(template["gt"], src))
+    gt = dict(bust["gt"], raw_vertices=bust["mesh"].vertices)
+    return (clean_scan(template["mesh"])[0], np.asarray(template["landmarks"], np.float64),
+            clean_scan(bust["mesh"])[0], gt)
+
+
+@pytest.mark.build
+def test_the_pose_search_finds_the_face_of_a_bust_the_pieces_around_seeds_miss():
+    """seed 31's fourth subject as a 6000-vertex bust: no template-sized piece around a seed has
+    principal axes and a centroid within the trimmed ICP's reach of the face (about 10° and
+    10 mm), so the search without anchor_poses refused it ("the template fits the scan
+    nowhere"); its nose tip stands out most, and the template's nose tip placed there finds
+    the face: the template's landmarks, carried through the registration, lie within a few mm
+    of the true ones and the face labels reach IoU 0.9."""
+    from facecli.geometry.closest import NearVertexSearch
+    from facecli.stages import segment as seg
+
+    template, lm, scan, gt = _one_bust(31, 3, 6000)
+    out = segment(template, lm, scan)
+    X = out["registered"]
+    placed = seg._through(NearVertexSearch(template.faces, len(template.vertices)),
+                          template.vertices, template.faces, X, lm)
+    err = np.linalg.norm(placed - gt["landmarks_gt_posed"], axis=1)
+    assert np.median(err) < 4.0 and err.max() < 8.0, err.round(1)
+    truth = gt["raw_label"][cKDTree(gt["raw_vertices"]).query(scan.vertices)[1]]
+    assert _iou(out["label"] == FACE, truth == FACE) >= 0.9

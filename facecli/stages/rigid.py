@@ -2,8 +2,10 @@
 
 pose_search places the template on a scan in any pose: candidate rotations (the 24 proper
 rotations that map the template's principal axes onto the scan's, for the whole scan and for
-template-sized pieces of it), each refined by a short trimmed ICP on a sparse sample, the best
-few refined further; the best by a robust residual wins. face_region cuts the scan to what the
+template-sized pieces of it, and the template's most protruding point, about its nose tip,
+onto each of the scan's most protruding points, turned about their axis in steps), each refined
+by a short trimmed ICP on a sparse sample, the best few refined further; the best by a robust
+residual wins. face_region cuts the scan to what the
 placed template covers plus a margin, so that neck, shoulders, hair or a chair back pull
 neither the fit nor the registration.
 
@@ -33,6 +35,9 @@ KEEP = 6                   # candidates refined after the coarse search
 POINT_WEIGHT = 0.3         # affine_icp: weight of the point-to-point term beside point-to-plane
 ANISOTROPY = 1.5           # affine_icp: the most a face's proportions differ from the template's
 MARGIN_MM = 15.0           # face_region: kept beyond the template's extent
+ANCHOR_MM = 30.0           # anchor_poses: the neighbourhood whose plane a point stands out of
+ANCHORS = 12               # ... the most protruding points of a scan tried as the template's
+ANCHOR_STEP = 20.0         # ... each with the template turned about its normal in these steps
 
 
 def proper_axis_rotations():
@@ -87,6 +92,94 @@ def candidate_poses(source, target, radius, pieces=True):
         Rs.append(R)
         ts.append(cp - R @ cs)
     return np.concatenate(Rs), np.concatenate(ts)
+
+
+def protrusion(points, queries, radius=ANCHOR_MM):
+    """How far each query point (k, 3) stands out of the plane of the `points` (p, 3) within
+    `radius` mm of it: h (k,) mm, the distance from the query to the plane through its
+    neighbours' centroid across their least-variance axis, and that axis (k, 3) unit, pointing
+    from the plane to the query (h 0 and the axis as it comes for a query without
+    neighbours). A nose tip stands out most on a face (10-15 mm at 30 mm); the rim of a crop
+    or a hole does not (its offset from the centroid lies in the plane); no orientation of
+    the surface is needed."""
+    from facecli._imports import kdtree_class
+
+    P = np.asarray(points, np.float64)
+    Q = np.asarray(queries, np.float64)
+    tree = kdtree_class()
+    pairs = tree(Q).sparse_distance_matrix(tree(P), radius, output_type="coo_matrix")
+    i, j = pairs.row, pairs.col
+    k = len(Q)
+    count = np.maximum(np.bincount(i, minlength=k), 1).astype(np.float64)
+    mu = np.stack([np.bincount(i, P[j, a], k) for a in range(3)], 1) / count[:, None]
+    D = P[j] - mu[i]
+    C = np.stack([np.bincount(i, D[:, a] * D[:, b], k) for a in range(3) for b in range(3)], 1)
+    _, vecs = np.linalg.eigh(C.reshape(k, 3, 3) / count[:, None, None])
+    axis = vecs[:, :, 0]
+    h = ((Q - mu) * axis).sum(1)
+    return np.abs(h), axis * np.where(h < 0, -1.0, 1.0)[:, None]
+
+
+def _peaks(points, h, separation, limit):
+    """Indices of up to `limit` points (k, 3), by decreasing h (k,), each farther than
+    `separation` mm from every earlier one (non-maximum suppression)."""
+    order = np.argsort(-h, kind="stable")
+    chosen = []
+    for i in order:
+        if all(np.linalg.norm(points[i] - points[c]) > separation for c in chosen):
+            chosen.append(i)
+            if len(chosen) == limit:
+                break
+    return np.asarray(chosen, np.int64)
+
+
+def anchor_poses(source, target, limit=ANCHORS, step=ANCHOR_STEP, radius=ANCHOR_MM):
+    """Candidate rigid poses (R (c, 3, 3), t (c, 3)) placing `source` (p, 3) on `target`
+    (q, 3), both even samples of their surfaces (`subsample`, a few mm): the source's most
+    protruding point (`protrusion`: on a face, about its nose tip) onto each of the target's
+    `limit` most protruding ones (at least radius / 2 apart), its protrusion axis onto theirs,
+    turned about that axis in `step` degree steps. On a bust the nose tip is one of the few
+    points that stand out (with the chin, the ears, a shoulder), so one of these candidates
+    starts within the trimmed ICP's reach of the face (about 10° and 10 mm), however the
+    template-sized pieces around seeds (candidate_poses) fall on it."""
+    S = np.asarray(source, np.float64)
+    T = np.asarray(target, np.float64)
+    hs, axs = protrusion(S, S, radius)
+    m = int(np.argmax(hs))
+    queries = T[subsample(T, 2.0 * TARGET_MM)] if len(T) > len(S) else T
+    ht, axt = protrusion(T, queries, radius)
+    peaks = _peaks(queries, ht, radius / 2.0, limit)
+    turns = np.radians(np.arange(0.0, 360.0, step))
+    Rs, ts = [], []
+    for p in peaks:
+        R0 = _turn_onto(axs[m], axt[p])
+        for a in turns:
+            R = _about(axt[p], a) @ R0
+            Rs.append(R)
+            ts.append(queries[p] - R @ S[m])
+    if not Rs:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return np.stack(Rs), np.stack(ts)
+
+
+def _about(axis, angle):
+    """The rotation (3, 3) by `angle` (radians) about the unit `axis` (3,) (Rodrigues)."""
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
+
+
+def _turn_onto(u, v):
+    """The smallest rotation (3, 3) taking the unit vector u (3,) onto the unit vector v."""
+    w = np.cross(u, v)
+    c = float(np.clip(u @ v, -1.0, 1.0))
+    n = np.linalg.norm(w)
+    if n < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        e = np.eye(3)[int(np.argmin(np.abs(u)))]  # half a turn about any axis normal to u
+        w = np.cross(u, e)
+        return _about(w / np.linalg.norm(w), np.pi)
+    return _about(w / n, float(np.arctan2(n, c)))
 
 
 def _farthest_points(points, spacing, limit=12):
@@ -180,11 +273,12 @@ def pose_search(template_vertices, template_faces, target_vertices, target_faces
 
     template_vertices (n, 3), template_faces (m, 3); target_vertices (q, 3), target_faces
     (r, 3), target_labels (q,) boundary labels (computed when None). Every candidate_poses
-    candidate gets COARSE_ITERATIONS of trimmed ICP (a SAMPLE_MM sample of the template onto a
-    TARGET_MM sample of the scan); the KEEP best distinct ones (more than 10° apart) get
-    FINE_ITERATIONS (FINE_SAMPLE_MM onto FINE_TARGET_MM; with `scale`, the default, a
-    similarity fit: faces differ in size). pieces=False: the whole scan's candidates only
-    (a scan cropped to about the template's extent: its pieces add nothing but time).
+    and anchor_poses candidate gets COARSE_ITERATIONS of trimmed ICP (a SAMPLE_MM sample of
+    the template onto a TARGET_MM sample of the scan); the KEEP best distinct ones (more than
+    10° apart) get FINE_ITERATIONS (FINE_SAMPLE_MM onto FINE_TARGET_MM; with `scale`, the
+    default, a similarity fit: faces differ in size). pieces=False: the whole scan's
+    candidate_poses only, with the anchor_poses (a scan cropped to about the template's
+    extent: its pieces add nothing but time).
 
     Returns a dict: R (3, 3), s, t (3,) with the posed template s R x + t, the winner;
     residual (robust_residual, mm) of the winner; poses, every refined pose as (residual, R,
@@ -200,6 +294,8 @@ def pose_search(template_vertices, template_faces, target_vertices, target_faces
     fine = subsample(TV, FINE_SAMPLE_MM)
     radius = float(np.sqrt(((TV - TV.mean(0)) ** 2).sum(1).mean())) * 1.5
     Rs, ts = candidate_poses(TV[coarse], coarse_target.V, radius, pieces)
+    aR, at = anchor_poses(TV[subsample(TV, TARGET_MM)], coarse_target.V)
+    Rs, ts = np.concatenate([Rs, aR]), np.concatenate([ts, at])
     results = []
     for R, t in zip(Rs, ts):
         R, _, t, res = rigid_icp(TV[coarse], tn[coarse], coarse_target, R, t, COARSE_ITERATIONS)
