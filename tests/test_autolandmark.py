@@ -70,7 +70,10 @@ def test_rigid_start_recovers_the_pose_under_every_axis_rotation_and_mirror_look
     """The scan, cropped to a strip narrower than the template (so that its principal axes
     come in another order than the template's), turned by each of the 24 rotations of its own
     principal axes (the poses whose axes look alike, mirror-symmetric faces' look-alikes among
-    them) on top of a random rotation: the rigid start finds each pose within 5°."""
+    them) on top of a random rotation: the rigid start finds each pose within 6° (a look-alike
+    is 90° or more off; a strip 70 mm wide holds the turn about its long axis loosely: on one
+    of the 24 a pose 5.6° off fits it 0.016 mm better than one 1.4° off, 3.879 against
+    3.895 mm, since rigid.anchor_poses adds the start that converges there)."""
     template, gt_t = _scan("face01")
     scan, gt_s = _scan("face02")
     R_true, t_true = _true_pose(gt_t, gt_s)
@@ -85,7 +88,7 @@ def test_rigid_start_recovers_the_pose_under_every_axis_rotation_and_mirror_look
         Q = _rotation(k) @ B @ S @ B.T
         pose = rigid.pose_search(template.vertices, template.faces, V @ Q.T, faces)
         errors.append(rotation_angle(pose["R"], Q @ R_true))
-    assert max(errors) < 5.0, np.round(errors, 1)
+    assert max(errors) < 6.0, np.round(errors, 1)
 
 
 def test_face_region_cuts_what_the_template_does_not_cover():

@@ -36,7 +36,7 @@ POINT_WEIGHT = 0.3         # affine_icp: weight of the point-to-point term besid
 ANISOTROPY = 1.5           # affine_icp: the most a face's proportions differ from the template's
 MARGIN_MM = 15.0           # face_region: kept beyond the template's extent
 ANCHOR_MM = 30.0           # anchor_poses: the neighbourhood whose plane a point stands out of
-ANCHORS = 12               # ... the most protruding points of a scan tried as the template's
+ANCHORS = 6                # ... the most protruding points of a scan tried as the template's
 ANCHOR_STEP = 20.0         # ... each with the template turned about its normal in these steps
 
 
