@@ -239,3 +239,20 @@ def test_the_pose_search_finds_the_face_of_a_bust_the_pieces_around_seeds_miss()
     assert np.median(err) < 4.0 and err.max() < 8.0, err.round(1)
     truth = gt["raw_label"][cKDTree(gt["raw_vertices"]).query(scan.vertices)[1]]
     assert _iou(out["label"] == FACE, truth == FACE) >= 0.9
+
+
+@pytest.mark.build
+def test_eyebrows_that_touch_a_low_hairline_stay_face():
+    """seed 31's fifteenth subject as a 12 000-vertex bust: its hairline comes down to the
+    eyebrows, which are hair-coloured, so they join the hair beyond the face and the rule for
+    hair over the forehead took them (5.0 % of the true face within 15 mm of a landmark
+    labelled hair, the issue asks none). No hair over the face within HAIR_CLEAR_MM of a
+    registered landmark: none labelled otherwise."""
+    template, lm, scan, gt = _one_bust(31, 14, 12000)
+    out = segment(template, lm, scan)
+    ix = cKDTree(gt["raw_vertices"]).query(scan.vertices)[1]
+    truth, pos = gt["raw_label"][ix], gt["raw_true_posed"][ix]
+    near = (truth == FACE) & (cKDTree(gt["landmarks_gt_posed"]).query(pos)[0] < 15)
+    assert near.sum() > 200
+    assert (out["label"][near] != FACE).sum() == 0, (out["label"][near] != FACE).mean()
+    assert _iou(out["label"] == FACE, truth == FACE) >= 0.93

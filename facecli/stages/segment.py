@@ -34,6 +34,8 @@ NEAR_FIT = 4.0          # ... or this many times the registration's robust resid
 BORDER_MM = 2.0         # ... and, beyond the template's border, this near it
 LANDMARK_MM = 15.0      # ... or, where its closest point lies this near a landmark,
 LANDMARK_BORDER_MM = 6.0  # ... this near it (the registration slides along smooth skin)
+HAIR_CLEAR_MM = 20.0    # no hair over the face this near a registered landmark (LANDMARK_MM
+                        # and the registered eye corners' error, up to 5 mm)
 CORE_MM = 15.0          # the skin model's vertices lie this far inside the template's border
 SKIN_SIGMA = SEGMENT_SKIN_SIGMA  # a colour this many (Mahalanobis) sds from skin is not skin
 BROW_MM = 8.0           # hair over the face only above the eyes' line by this much
@@ -47,7 +49,8 @@ SCALE_RANGE = (0.75, 1.35)  # a face's size against the template's
 
 def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
             border=BORDER_MM, skin_sigma=SKIN_SIGMA, iterations=ITERATIONS,
-            max_fit=MAX_FIT_MM, landmark_border=LANDMARK_BORDER_MM):
+            max_fit=MAX_FIT_MM, landmark_border=LANDMARK_BORDER_MM, reach=LANDMARK_MM,
+            hair_reach=HAIR_CLEAR_MM):
     """Label every vertex of `scan` (a cleaned Mesh, any pose).
 
     template: the cleaned template Mesh; template_landmarks (9, 3) its landmarks (LANDMARK_NAMES
@@ -56,6 +59,10 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
     nine pairs) instead of by a search over orientations. Returns a dict: label (n,)
     uint8 (FACE, HAIR, SKIN, CLOTH), registered (t, 3) the template moved onto the scan, fit
     (mm) the registration's robust residual, coloured (whether colour was used).
+    near, border, landmark_border, reach, hair_reach (mm): a vertex is face within `near` of
+    the registered template, beyond its outer border within `border`, or `landmark_border`
+    where the vertex or its border point lies within `reach` of a registered landmark; hair
+    over the face is never taken within `hair_reach` of one.
     Raises InputError when the template cannot be placed on the scan (fit above max_fit).
     """
     TV, TF = template.vertices, template.faces
@@ -77,17 +84,19 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
     tol = max(near, NEAR_FIT * reg["fit"])
     lm_t = np.asarray(template_landmarks, np.float64)
     lm = _through(near_template, TV, TF, X, lm_t)
-    # beyond the template's border a vertex is face within `border` of it, or, where the border
-    # runs within LANDMARK_MM of a landmark, within `landmark_border`: along smooth skin the
-    # registered border may fall short of the true one by a few mm, and the face around the
-    # landmarks is what landmark-auto and register need whole
+    # beyond the template's border a vertex is face within `border` of it, or, where it or its
+    # border point lies within `reach` of a registered landmark, within `landmark_border`:
+    # along smooth skin the registered border may fall short of the true one by a few mm, and
+    # the face around the landmarks is what landmark-auto and register need whole
     from facecli._imports import kdtree_class
 
+    lm_tree = kdtree_class()(lm)
+    near_lm = lm_tree.query(V)[0] < reach
     beyond = np.full(len(V), float(border))
     out_b = (where == meshops.OUTER_BORDER) & (d <= tol)
     if out_b.any() and landmark_border > border:
         at = interpolate(X, TF, tri[out_b], bary[out_b])
-        beyond[out_b] = np.where(kdtree_class()(lm).query(at)[0] < LANDMARK_MM,
+        beyond[out_b] = np.where((lm_tree.query(at)[0] < reach) | near_lm[out_b],
                                  landmark_border, border)
     face = (d <= tol) & ((where != meshops.OUTER_BORDER) | (d <= beyond))
     face = _largest_piece(scan.faces, face, len(V))
@@ -118,7 +127,10 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
         above = height > eyes + BROW_MM
         cand = unlike & (~face | above)
         joined = _joined_to(scan.faces, cand, cand & ~face, len(V))
-        hair_on_face = face & joined
+        # ... but never within `hair_reach` of a registered landmark: the eyebrows are hair-
+        # coloured, and where a low hairline touches them they join the hair beyond the face;
+        # the face around the landmarks is what landmark-auto and register need whole
+        hair_on_face = face & joined & (lm_tree.query(V)[0] >= hair_reach)
         face &= ~hair_on_face
         label[:] = SKIN
         label[unlike & (height > chin - CHIN_MM)] = HAIR
