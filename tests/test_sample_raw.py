@@ -3,8 +3,8 @@ cropped, annotated template and three raw head-and-shoulders busts of about 6000
 `simulate --raw --seed 11`, only the template annotated) built from nothing by `make all`, and
 its segments, automatic landmarks and correspondence held to bounds measured with a margin.
 
-Measured (docs/method.md, "The CI dataset"): face IoU 0.945, 0.954, 0.956; of the true face
-within 15 mm of a landmark 0-1.3 % labelled otherwise; landmark-auto 2.92 mm on average
+Measured (docs/method.md, "The CI dataset"): face IoU 0.947, 0.952, 0.956; of the true face
+within 15 mm of a landmark 0-0.7 % labelled otherwise; landmark-auto 2.94 mm on average
 (6.7 mm at most); true correspondence 2.40 mm (worst scan 2.88 mm). With clean's ten Taubin
 steps on these 7 mm edges (before `--smooth-reach`) and the landmark-auto before its speed-up:
 IoU 0.930, 3.31 mm, 2.59 mm (worst 3.05), which the bounds below fail."""
@@ -60,7 +60,7 @@ def test_every_scan_is_segmented_and_the_face_found(built):
         assert near.sum() > 100
         near_wrong.append((~g[near]).mean())
     assert np.mean(iou) >= 0.93 and min(iou) >= 0.92, iou
-    assert max(near_wrong) <= 0.025, near_wrong
+    assert max(near_wrong) <= 0.015, near_wrong
     # evaluation.json reports the same (facecli.evaluate.segmentation, which maps each segment
     # vertex through the sidecar's true positions, not the raw scan's: an independent path)
     seg = json.loads(Build(built).evaluation.read_text())["segmentation"]
