@@ -79,10 +79,12 @@ def register_free(template_vertices, template_faces, target, template_labels=Non
 MIN_REGION_FACES = 100  # a face region of fewer faces cannot carry the template
 
 
-def _register_from(TV, TF, template_labels, target, A, b, iterations, margin, step):
+def _register_from(TV, TF, template_labels, target, A, b, iterations, margin, step=None):
     """register_free from the placement x -> A x + b: face region, affine ICP, non-rigid ICP
-    (step: a Steps timing each)."""
+    (step: a Steps timing each, or None; facecli.fit calls it without)."""
     from facecli.stages.register import refine_warp
+
+    step = step if step is not None else Steps()
 
     X = TV @ A.T + b
     with step("face region"):
