@@ -91,7 +91,8 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
     from facecli._imports import kdtree_class
 
     lm_tree = kdtree_class()(lm)
-    near_lm = lm_tree.query(V)[0] < reach
+    to_landmark = lm_tree.query(V)[0]  # (n,) mm: each vertex's distance to the nearest one
+    near_lm = to_landmark < reach
     beyond = np.full(len(V), float(border))
     out_b = (where == meshops.OUTER_BORDER) & (d <= tol)
     if out_b.any() and landmark_border > border:
@@ -130,7 +131,7 @@ def segment(template, template_landmarks, scan, *, landmarks=None, near=NEAR_MM,
         # ... but never within `hair_reach` of a registered landmark: the eyebrows are hair-
         # coloured, and where a low hairline touches them they join the hair beyond the face;
         # the face around the landmarks is what landmark-auto and register need whole
-        hair_on_face = face & joined & (lm_tree.query(V)[0] >= hair_reach)
+        hair_on_face = face & joined & (to_landmark >= hair_reach)
         face &= ~hair_on_face
         label[:] = SKIN
         label[unlike & (height > chin - CHIN_MM)] = HAIR
