@@ -12,7 +12,7 @@ DENSE_MODES = 20  # evaluate: every M up to this many modes, then a geometric gr
 MODE_STEP = 1.25
 # clean: Taubin smoothing spreads over about (median edge) × √steps; on coarse meshes the steps
 # are cut so that it reaches no farther than this (mm): there it flattened the eye corners and
-# the nose instead of the noise (docs/method.md, "Cleaning")
+# the nose instead of the noise (docs/method.md, "clean")
 SMOOTH_STEPS = 10
 SMOOTH_REACH_MM = 10.0
 COMPLETE_NOISE_MM = 0.25  # complete: a registered point's noise (s.d. per coordinate)

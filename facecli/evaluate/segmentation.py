@@ -39,14 +39,12 @@ def scan_segmentation(vertices, labels, true_positions, true_labels, landmarks,
 def summary(per_scan):
     """{scans, per_scan, face_iou {mean, min}, near_landmarks_not_face {mean, max},
     agreement {mean, min}} of scan_segmentation results {NAME: dict} (None where none)."""
-    def stat(key, *fns):
+    def stat(key, worst):
         v = [s[key] for s in per_scan.values() if s[key] is not None]
-        return {f.__name__: (float(f(v)) if v else None) for f in fns}
-
-    def mean(v):
-        return np.mean(v)
+        return {"mean": float(np.mean(v)) if v else None,
+                worst.__name__: float(worst(v)) if v else None}
 
     return {"scans": sorted(per_scan), "per_scan": per_scan,
-            "face_iou": stat("face_iou", mean, min),
-            "near_landmarks_not_face": stat("near_landmarks_not_face", mean, max),
-            "agreement": stat("agreement", mean, min)}
+            "face_iou": stat("face_iou", min),
+            "near_landmarks_not_face": stat("near_landmarks_not_face", max),
+            "agreement": stat("agreement", min)}
