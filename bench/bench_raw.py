@@ -29,6 +29,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_accuracy import accuracy  # noqa: E402  (bench/ is the script's folder)
+
 from facecli.formats.landmarks import LANDMARK_NAMES, write_pp  # noqa: E402
 from facecli.formats.mesh import read_mesh  # noqa: E402
 from facecli.geometry.closest import closest_points  # noqa: E402
@@ -84,20 +86,14 @@ def build(data, out, log, variables=()):
     return cpu, wall
 
 
-def measures(data, out, busts):
-    """{correspondence (mean, p95), landmarks (mean, share > 5 mm, source), segmentation}."""
+def measures(data, out):
+    """{correspondence (mean, p95), landmarks (mean, share > 5 mm, their source: manual or
+    auto), segmentation} of a build: bench_accuracy's row and evaluation.json's segments."""
+    row = accuracy(data, out)
+    source = "auto" if "auto" in row else "manual"
     ev = json.loads((out / "evaluation.json").read_text())
-    gt = ev["registration"]["ground_truth"]
-    err, sources = [], set()
-    for name in busts:
-        doc = json.loads((out / "landmarks" / f"{name}.json").read_text())
-        sources.add(doc.get("source"))
-        truth = load_gt(sidecar_path(data, name), required=())["landmarks_gt_posed"]
-        err.append(np.linalg.norm(np.asarray(doc["points"]) - truth, axis=1))
-    err = np.concatenate(err)
-    return {"mean": gt["mean"], "p95": gt["p95"], "worst": gt["worst_scan_mean"],
-            "lm_mean": float(err.mean()), "lm_over5": float((err > 5.0).mean()),
-            "lm_source": "/".join(sorted(str(s) for s in sources)),
+    return {"mean": row["mean"], "p95": row["p95"], "lm_mean": row[source]["mean"],
+            "lm_over5": row[source]["over_5mm"], "lm_source": source,
             "segmentation": ev.get("segmentation")}
 
 
@@ -122,7 +118,7 @@ def main():
                         ("raw, only the template annotated", raw)):
         out = root / f"{data.name.removesuffix('-data')}-build"
         cpu, wall = build(data, out, root / f"{out.name}.log", args.variables)
-        rows[label] = measures(data, out, busts) | {"cpu": cpu, "wall": wall}
+        rows[label] = measures(data, out) | {"cpu": cpu, "wall": wall}
     base = rows["cropped, every scan annotated"]
     print(f"raw busts against the same faces cropped: {len(busts)} busts + the cropped template, "
           f"{args.vertices} vertices, seed {args.seed}; make all -j2 {' '.join(args.variables)} "
