@@ -242,8 +242,8 @@ def colour_at(mesh, image):
 
 def _median_edge(vertices, faces):
     """The median edge length (mm) of a mesh's triangles (vertices (n, 3), faces (m, 3))."""
-    V = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
-    return float(np.median(np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2)))
+    return float(np.median(meshops.edge_lengths(np.asarray(vertices, np.float64),
+                                                np.asarray(faces, np.int64))))
 
 
 def blur_colours(vertices, colours, points, sigma):
